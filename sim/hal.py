@@ -334,3 +334,10 @@ def _pair(value: Any) -> tuple[float, float]:
     if not (math.isfinite(v) and math.isfinite(w)):
         raise ValueError(f"wheels: the command must be finite, got {value!r}")
     return v, w
+
+
+def make(robot: Robot, clock: Any, *, world: World | None = None, seed: int = 0) -> VirtualHal:
+    """Entry point ``sim`` of the ``ubswarm_mesh.hal`` group: a robot of ``world``."""
+    if world is None:
+        raise HalError("the sim backend needs a world (ubswarm_sim.world.World)", op="open")
+    return VirtualHal(world, robot)

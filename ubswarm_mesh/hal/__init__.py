@@ -1,17 +1,27 @@
 """Hardware abstraction layer: one interface (:class:`Hal`), backends chosen by a robot's URL.
 
-Backends are imported lazily, by name (as python-can's interface registry):
+Backends are found by name in the entry-point group ``ubswarm_mesh.hal`` (as
+python-can finds its interfaces) and imported only when used, so the library
+never imports a backend it does not run.  Each entry point names a factory
+``make(robot, clock, *, world=None, seed=0) -> Hal``.  This package registers:
 
 =============  =================================================================
 ``kinematic``  :class:`.kinematic.KinematicHal`, a simple body (default for ``virtual``)
-``sim``        ``ubswarm_sim.hal.VirtualHal``, a robot of a pymunk world (needs ``world=``)
+``sim``        the simulator's pymunk robot (``ubswarm_sim``, registers itself; needs ``world=``)
 ``serial``     a real board over a serial URL (``/dev/ttyACM0``, ``socket://``,
-               ``rfc2217://``, ``loop://``): not in this release yet
+               ``rfc2217://``, ``loop://``), once a backend registers it
 =============  =================================================================
+
+Register your own in your package's ``pyproject.toml``::
+
+    [project.entry-points."ubswarm_mesh.hal"]
+    mybot = "mypkg.hal:make"
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from importlib.metadata import entry_points
 from typing import Any
 
 from ..clock import Clock
@@ -19,29 +29,48 @@ from ..errors import HalError
 from ..kb.model import Robot
 from .base import BATTERY, WHEELS, DeviceInfo, Hal
 
-__all__ = ["Hal", "DeviceInfo", "WHEELS", "BATTERY", "BACKENDS", "make_hal"]
+__all__ = ["Hal", "DeviceInfo", "WHEELS", "BATTERY", "ENTRY_POINT_GROUP", "backends", "make_hal"]
 
-BACKENDS = ("kinematic", "sim", "serial")
+ENTRY_POINT_GROUP = "ubswarm_mesh.hal"
+
+HalFactory = Callable[..., Hal]
+
+
+def backends() -> dict[str, Any]:
+    """Registered backend names -> their (not yet loaded) entry points."""
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _load(name: str) -> HalFactory:
+    found = backends()
+    ep = found.get(name)
+    if ep is None:
+        raise ValueError(
+            f"unknown HAL backend {name!r}; registered: {', '.join(sorted(found)) or 'none'} "
+            f"(entry-point group {ENTRY_POINT_GROUP!r}; is the package that provides it installed?)"
+        )
+    try:
+        factory = ep.load()
+    except ImportError as exc:
+        raise HalError(f"HAL backend {name!r} cannot be imported ({exc}); install what it needs", op="open") from exc
+    return factory  # type: ignore[no-any-return]
 
 
 def make_hal(robot: Robot, clock: Clock, *, backend: str | None = None, world: Any = None, seed: int = 0) -> Hal:
     """The HAL for ``robot``: by ``backend`` if given, else by its URL."""
     if backend is None:
         backend = ("sim" if world is not None else "kinematic") if robot.url == "virtual" else "serial"
-    if backend == "kinematic":
-        from .kinematic import KinematicHal
-
-        return KinematicHal(robot, clock, seed=seed)
-    if backend == "sim":
-        if world is None:
-            raise HalError("the sim backend needs a world (ubswarm_sim.world.World)", op="open")
-        from ubswarm_sim.hal import VirtualHal
-
-        return VirtualHal(world, robot)
-    if backend == "serial":
+    if backend == "serial" and "serial" not in backends():
         raise HalError(
-            f"robot {robot.id}: serial boards ({robot.url}) are not supported in this release yet; "
-            "set url = \"virtual\" in the fleet file to run it simulated",
+            f"robot {robot.id}: serial boards ({robot.url}) need the serial backend, which is not "
+            "installed; set url = \"virtual\" in the fleet file to run it simulated",
             op="open",
         )
-    raise ValueError(f"unknown HAL backend {backend!r}; one of {', '.join(BACKENDS)}")
+    return _load(backend)(robot, clock, world=world, seed=seed)
+
+
+def make_kinematic(robot: Robot, clock: Clock, *, world: Any = None, seed: int = 0) -> Hal:
+    """Entry point ``kinematic``."""
+    from .kinematic import KinematicHal
+
+    return KinematicHal(robot, clock, seed=seed)
