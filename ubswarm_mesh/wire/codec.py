@@ -72,6 +72,7 @@ from .messages import (
     Priority,
     Progress,
     Round,
+    Record,
     Scan,
     Status,
     Utility,
@@ -119,6 +120,7 @@ BODY_DEFAULTS: dict[type, tuple[Kind, Category, Priority]] = {
     Progress: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA),
     Round: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA_HIGH),
     Scan: (Kind.DOCUMENT, Category.STREAM, Priority.DATA),
+    Record: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA),
 }
 # Events that change the allocation are raised like commands.
 _URGENT_EVENTS = frozenset(

@@ -41,6 +41,10 @@ __all__ = [
     "Round",
     "RangeReading",
     "Scan",
+    "Outcome",
+    "HandOver",
+    "UtilitySample",
+    "Record",
     "Body",
     "BODY_TYPES",
 ]
@@ -285,8 +289,49 @@ class Scan:
     zeros: int = 0  # zero readings (the URM fault) refused by the robot so far
 
 
+class Outcome(StrEnum):
+    COMPLETE = "complete"  # every sub-task done
+    STOPPED = "stopped"  # `ubswarm mission stop` (or a stop command) ended it first
+
+
+@dataclass(frozen=True, slots=True)
+class HandOver:
+    """One change of a sub-task's holders, as the recording proxy saw it."""
+
+    t: float  # mission time
+    subtask: str
+    epoch: int
+    holders: tuple[str, ...]
+    state: ClaimState
+    reason: str = ""  # the round's reason when an auction made it ("initial" for the first plan)
+    caller: str = ""  # who ran that round (or wrote the claim)
+
+
+@dataclass(frozen=True, slots=True)
+class UtilitySample:
+    t: float  # mission time
+    utility: float  # team utility: the sum of the current holders' claimed utilities
+
+
+@dataclass(frozen=True, slots=True)
+class Record:
+    """A finished or stopped mission, answered on ``mission/<mid>/record`` until deleted."""
+
+    mission: str
+    task: str
+    mode: Mode
+    outcome: Outcome
+    started_at: float  # mission clock at t = 0
+    ended_at: float  # mission clock at the end
+    subtasks: tuple[str, ...]
+    handovers: tuple[HandOver, ...] = ()
+    utility: tuple[UtilitySample, ...] = ()
+    writer: str = ""  # the proxy that answers with this record
+    speed: float = 1.0
+
+
 Body = (
-    Status | Utility | Devices | Command | Event | Bid | Claim | MissionSpec | Progress | Round | Scan
+    Status | Utility | Devices | Command | Event | Bid | Claim | MissionSpec | Progress | Round | Scan | Record
 )
 
 # Wire name of each body type (the envelope's "type" field).
@@ -302,6 +347,7 @@ BODY_TYPES: dict[str, type] = {
     "progress": Progress,
     "round": Round,
     "scan": Scan,
+    "record": Record,
 }
 
 
