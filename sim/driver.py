@@ -51,7 +51,6 @@ from ubswarm_mesh.mesh.net import LoopbackMesh, free_port, loopback_endpoint, op
 from ubswarm_mesh.mesh.proxy import SUPERVISOR_ID, ProxyOptions, RobotProxy
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
 from ubswarm_mesh.mesh.supervisor import Supervisor
-from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.guard import Decoder, DropCounter
 from ubswarm_mesh.wire.messages import (
     Action,
@@ -63,7 +62,6 @@ from ubswarm_mesh.wire.messages import (
     Round,
     Utility,
 )
-from ubswarm_mesh.wire.qos import qos_for
 
 from .barrier import CountingSession, DeliveryBarrier
 from .camera import render_view
@@ -209,7 +207,7 @@ class Recorder:
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         mid = mission.id
-        for sel in (keys.claims(mid), f"{keys.prefix}/mission/{mid}/round/*", keys.robots("event"), keys.robots("utility")):
+        for sel in (keys.claims(mid), keys.rounds(mid), keys.robots("event"), keys.robots("utility")):
             session.subscribe(sel, self._rx)
 
     @property
@@ -332,6 +330,7 @@ class SimRun:
                 r, self.sessions[r.id], self.hals[r.id], self.clock,
                 ProxyOptions(swarm=self.swarm, driven=True,
                              eventlog=str(logdir / f"claims-{r.id}.jsonl") if logdir else None),
+                fleet=[x.id for x in robots],  # the run's team is the quorum's fleet
             )
             for r in robots
         }
@@ -519,9 +518,7 @@ class SimRun:
         elif f.via == "hal":
             getattr(self.hals[f.robot], f.action)(f.device)
         else:
-            cmd = Command(f.robot, _CMD[f.action], args=(("device", f.device),))
-            env = codec.envelope(cmd, "tool", 10_000 + len(self._applied), self.clock.now())
-            self.sessions["tool"].publish(self.keys.cmd(f.robot), codec.encode(env), qos_for(env.category, env.priority))
+            self.control.command(Command(f.robot, _CMD[f.action], args=(("device", f.device),)))
 
     def kill(self, who: str) -> None:
         """Crash a proxy (or the supervisor): its session closes abruptly, nothing is said."""

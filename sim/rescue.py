@@ -170,7 +170,7 @@ class RescueLink:
         self.cam_params = self._camera_params() if self.camera else None
         mid = mission.id
         session.subscribe(keys.robots("event"), self._rx)
-        session.subscribe(keys.claim(mid, "pull"), self._rx)
+        session.subscribe(keys.claims(mid, "pull"), self._rx)
 
     def _camera_params(self) -> CameraParams:
         assert self.camera is not None

@@ -43,7 +43,7 @@ class Run:
     def add(self, rid: str) -> RobotProxy:
         r = self.fleet.robot(rid)
         p = RobotProxy(r, self.mesh[self.slots[rid]], KinematicHal(r, self.clock, seed=self.slots[rid]),
-                       self.clock, ProxyOptions(swarm=self.swarm, status_hz=5))
+                       self.clock, ProxyOptions(swarm=self.swarm, status_hz=5), fleet=self.fleet)
         p.start()
         self.proxies[rid] = p
         return p
@@ -109,7 +109,7 @@ def test_sensor_failure_hands_over_by_auction(run) -> None:
     seen = []  # events and round summaries, subscribed before the fault so none is missed
     k = Keys(r.swarm)
     subs = [r.ctl.session.subscribe(sel, lambda key, p: seen.append(codec.decode(p).body))
-            for sel in (k.robots("event"), f"{k.prefix}/mission/rescue/round/*")]
+            for sel in (k.robots("event"), k.rounds("rescue"))]
     r.command(Command("R3", Action.COVER_DEVICE, args=(("device", "cam"),)))
     summary = r.ctl.follow(mission.id, timeout=120)
     for sub in subs:

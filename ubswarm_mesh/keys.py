@@ -98,24 +98,40 @@ class Keys:
     def spec_all(self) -> str:
         return f"{self.prefix}/mission/*/spec"
 
-    def claim(self, mid: str, sid: str) -> str:
+    def claim(self, mid: str, sid: str, writer: str) -> str:
+        """Where ``writer`` publishes its claim on (mid, sid): the writer segment lets every
+        reader (and an ACL) check who wrote it."""
         return (
             f"{self.prefix}/mission/{check_name(mid, 'mission id')}"
-            f"/claim/{check_name(sid, 'sub-task id')}"
+            f"/claim/{check_name(sid, 'sub-task id')}/{check_name(writer, 'writer id')}"
         )
 
-    def claims(self, mid: str = "*") -> str:
+    def claims(self, mid: str = "*", sid: str = "*") -> str:
+        """Every writer's claims of one mission (or all: ``*``), optionally of one sub-task."""
         m = mid if mid == "*" else check_name(mid, "mission id")
-        return f"{self.prefix}/mission/{m}/claim/*"
+        s = sid if sid == "*" else check_name(sid, "sub-task id")
+        return f"{self.prefix}/mission/{m}/claim/{s}/*"
 
     def progress(self, mid: str) -> str:
         return f"{self.prefix}/mission/{check_name(mid, 'mission id')}/progress"
 
-    def round(self, mid: str, sid: str) -> str:
+    def round(self, mid: str, sid: str, writer: str) -> str:
         return (
             f"{self.prefix}/mission/{check_name(mid, 'mission id')}"
-            f"/round/{check_name(sid, 'sub-task id')}"
+            f"/round/{check_name(sid, 'sub-task id')}/{check_name(writer, 'writer id')}"
         )
+
+    def rounds(self, mid: str = "*") -> str:
+        m = mid if mid == "*" else check_name(mid, "mission id")
+        return f"{self.prefix}/mission/{m}/round/*/*"
+
+    def record(self, mid: str) -> str:
+        """A finished or stopped mission's record (answered as a query until deleted)."""
+        return f"{self.prefix}/mission/{check_name(mid, 'mission id')}/record"
+
+    @property
+    def records(self) -> str:
+        return f"{self.prefix}/mission/*/record"
 
     # auction/<mid>/<sid>/<rid>
     def bid(self, mid: str, sid: str, rid: str) -> str:
@@ -135,15 +151,30 @@ class Keys:
         """What one proxy declares: its bid key for every (mission, sub-task)."""
         return f"{self.prefix}/auction/*/*/{check_name(rid, 'robot id')}"
 
+    def parse_call_for_bids(self, selector: str, rid: str) -> tuple[str, str] | None:
+        """(mission, sub-task) of a call for bids that reaches ``rid``'s queryable, else None.
+
+        A call asks on ``auction/<mid>/<sid>/*`` (a wildcard, so :func:`parse_key`
+        refuses it) or on ``rid``'s own bid key.
+        """
+        parts = str(selector).split("/")
+        if len(parts) != 6 or "/".join(parts[:3]) != f"{self.prefix}/auction" or parts[5] not in ("*", "**", rid):
+            return None
+        mid, sid = parts[3], parts[4]
+        if not (NAME_RE.fullmatch(mid) and NAME_RE.fullmatch(sid)):
+            return None
+        return mid, sid
+
 
 @dataclass(frozen=True, slots=True)
 class ParsedKey:
     swarm: str
-    kind: str  # "robot", "alive", "spec", "claim", "progress", "round", "auction"
+    kind: str  # "robot", "alive", "spec", "claim", "progress", "round", "record", "auction"
     robot: str | None = None
     topic: str | None = None
     mission: str | None = None
     subtask: str | None = None
+    writer: str | None = None  # claim and round keys: who wrote it
 
 
 def parse_key(key: str) -> ParsedKey:
@@ -164,10 +195,12 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(swarm, "spec", mission=mid)
         case ["mission", mid, "progress"]:
             return ParsedKey(swarm, "progress", mission=mid)
-        case ["mission", mid, "claim", sid]:
-            return ParsedKey(swarm, "claim", mission=mid, subtask=sid)
-        case ["mission", mid, "round", sid]:
-            return ParsedKey(swarm, "round", mission=mid, subtask=sid)
+        case ["mission", mid, "claim", sid, writer]:
+            return ParsedKey(swarm, "claim", mission=mid, subtask=sid, writer=writer)
+        case ["mission", mid, "round", sid, writer]:
+            return ParsedKey(swarm, "round", mission=mid, subtask=sid, writer=writer)
+        case ["mission", mid, "record"]:
+            return ParsedKey(swarm, "record", mission=mid)
         case ["auction", mid, sid, rid]:
             return ParsedKey(swarm, "auction", robot=rid, mission=mid, subtask=sid)
     raise ValueError(f"not a key of the ubswarm schema: {key!r}")

@@ -796,15 +796,14 @@ def gateway_main(argv: Sequence[str]) -> int:
     ports = dict((r, int(port)) for r, _, port in (x.partition("=") for x in args.robot))
     fleet = load_fleet(args.fleet)
 
-    def session_for(robot: Any, i: int) -> Any:
-        own = [loopback_endpoint(port) for port in ports.values()]
-        return open_session(MeshConfig(listen=(own[i],), connect=(*args.connect, *own[:i]),
-                                       multicast_scouting=False, lease_s=args.lease, scouting_delay_s=0.0))
-
+    # one session for the whole gateway, listening on every port the layout gave its robots
+    own = tuple(loopback_endpoint(port) for port in ports.values())
+    session = open_session(MeshConfig(listen=own, connect=tuple(args.connect), multicast_scouting=False,
+                                      lease_s=args.lease, scouting_delay_s=0.0))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    gw = Gateway(fleet, list(ports), session_for, ScaledClock(1.0, epoch=0.0),
-                 ProxyOptions(swarm=args.swarm, status_hz=args.status_hz))
+    gw = Gateway(fleet, list(ports), session, ScaledClock(1.0, epoch=0.0),
+                 ProxyOptions(swarm=args.swarm, status_hz=args.status_hz, lease_s=args.lease))
     gw.start()
     sys.stderr.write(f"gateway up: {len(gw.proxies)} proxies\n")
     try:

@@ -18,7 +18,8 @@ from collections.abc import Sequence
 from ..clock import ScaledClock
 from ..keys import check_name
 
-__all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "swarm_of", "clock_of", "BASE_PORT", "RENDEZVOUS"]
+__all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "swarm_of", "clock_of", "BASE_PORT", "RENDEZVOUS",
+           "TOOL_LISTEN"]
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
@@ -58,8 +59,15 @@ def _env_list(name: str) -> list[str] | None:
     return [e.strip() for e in v.split(",") if e.strip()] if v else None
 
 
-def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = ()):  # type: ignore[no-untyped-def]
-    """The MeshConfig for these arguments (see the module docstring for precedence)."""
+TOOL_LISTEN = ("tcp/127.0.0.1:0",)  # tools dial out; they listen on loopback only
+
+
+def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOOL_LISTEN):  # type: ignore[no-untyped-def]
+    """The MeshConfig for these arguments (see the module docstring for precedence).
+
+    Without ``--listen`` (or a json5 file) a tool listens on a random loopback
+    port only: never on every interface.
+    """
     from ..mesh.session import MeshConfig
 
     connect = args.connect or _env_list("UBSWARM_CONNECT")

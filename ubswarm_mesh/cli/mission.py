@@ -3,6 +3,10 @@
   ubswarm mission start FILE [--mode centralized] [--wait]
   ubswarm mission stop MISSION_ID
   ubswarm mission status [MISSION_ID] [--json]
+  ubswarm mission rm MISSION_ID
+
+A finished or stopped mission stays queryable (its record) until ``rm`` or a
+restart of the swarm.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--wait", action="store_true", help="follow progress until the mission completes")
     s.add_argument("--timeout", type=float, default=600.0, help="with --wait: give up after this many wall seconds")
     s.add_argument("--json", action="store_true", help="with --wait: print the final summary as JSON")
+    s.add_argument("--silence", type=float, default=30.0, metavar="S",
+                   help="with --wait: give up when no proxy says anything about the mission for S wall seconds (30)")
     add_speed_arg(s)
     add_mesh_args(s)
     t = sub.add_parser("stop", help="stop a mission on every proxy", description="Stop a mission on every proxy.")
@@ -34,6 +40,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     u.add_argument("--json", action="store_true")
     u.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
     add_mesh_args(u)
+    r = sub.add_parser("rm", help="delete a finished mission's record", description="Delete a finished or stopped mission's record on every robot.")
+    r.add_argument("mission", help="mission id")
+    add_mesh_args(r)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,15 +53,24 @@ def run(args: argparse.Namespace) -> int:
         from ..kb import load_mission
 
         mission = load_mission(args.file)
+        if not args.silence > 0:
+            raise ValueError(f"--silence must be > 0 seconds, got {args.silence}")
         with open_session(mesh_config(args)) as session:
             ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(args))
             if not ctl.wait_for_peers(timeout=10.0):
                 print("ubswarm mission: warning: no proxy answered yet; announcing anyway", file=sys.stderr)
+            else:
+                ctl.check_speed(timeout=2.0)  # a mismatch is a ValueError: one line, exit 2
             spec = ctl.start(mission, Mode(args.mode))
             print(f"mission {mission.id} started ({args.mode}, {len(mission.subtasks)} sub-tasks, speed {spec.speed:g})", file=sys.stderr)
             if not args.wait:
                 return 0
-            summary = ctl.follow(mission.id, timeout=args.timeout, on_change=lambda line: print(line, file=sys.stderr, flush=True))
+            summary = ctl.follow(mission.id, timeout=args.timeout, silence_s=args.silence,
+                                 on_change=lambda line: print(line, file=sys.stderr, flush=True))
+            if not summary["answered"]:
+                print(f"ubswarm mission: no proxy said anything about mission {mission.id} for {args.silence:g} s; "
+                      "are peers running on this swarm and speed? (see 'ubswarm status')", file=sys.stderr)
+                return 1
             if args.json:
                 print(json.dumps(summary, indent=2, sort_keys=True))
             else:
@@ -67,6 +85,17 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"no proxy knows mission {mid!r}; see 'ubswarm mission status'")
             print(f"mission {mid} stopped", file=sys.stderr)
             return 0
+    if args.action == "rm":
+        mid = check_name(args.mission, "mission id")
+        with open_session(mesh_config(args)) as session:
+            ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
+            if mid in ctl.specs(timeout=2.0):
+                raise ValueError(f"mission {mid} is still running; stop it first ('ubswarm mission stop {mid}')")
+            if mid not in ctl.records(mid, timeout=2.0):
+                raise ValueError(f"no robot keeps a record of mission {mid!r}; see 'ubswarm mission status'")
+            n = ctl.forget(mid)
+            print(f"record of mission {mid} deleted on {n} robot(s)", file=sys.stderr)
+            return 0
     mid = check_name(args.mission, "mission id") if args.mission else None
     with open_session(mesh_config(args)) as session:
         ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
@@ -78,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
         print("no running missions" if mid is None else f"no proxy knows mission {mid}")
         return 0 if mid is None else 1
     for m in missions:
-        print(f"mission {m['id']} ({m['mode']}): {m['done']}/{m['total']} sub-tasks done{' - complete' if m['complete'] else ''}")
+        end = {"running": "", "complete": " - complete", "stopped": " - stopped"}.get(m["outcome"], "")
+        took = f" in {m['duration_s']:.1f} s mission time, {m['handovers']} hand-overs" if "duration_s" in m else ""
+        print(f"mission {m['id']} ({m['mode']}): {m['done']}/{m['total']} sub-tasks done{end}{took}")
         for c in m["subtasks"]:
             print(f"  {c['subtask']:<14} {c['state']:<9} epoch {c['epoch']:<3} {','.join(c['holders']) or '-'}")
     return 0

@@ -13,8 +13,8 @@ import sys
 import threading
 
 from ..kb import load_fleet
-from ..mesh.gateway import Gateway, free_rendezvous_port
-from ..mesh.proxy import ProxyOptions
+from ..mesh.gateway import Gateway, open_on_free_port
+from ..mesh.proxy import DEFAULT_LEASE_S, ProxyOptions
 from .common import (
     BASE_PORT,
     RENDEZVOUS,
@@ -43,27 +43,24 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
     clock = clock_of(args)
     swarm = swarm_of(args)
-    taken: set[int] = set()
-
-    def session_for(robot, index):  # type: ignore[no-untyped-def]
-        listen_default: list[str] = []
-        if not args.listen:
-            port = free_rendezvous_port(BASE_PORT, RENDEZVOUS, taken)
-            if port is not None:
-                taken.add(port)
-                listen_default = [f"tcp/127.0.0.1:{port}"]
-            else:
-                listen_default = ["tcp/127.0.0.1:0"]
-        return open_session(mesh_config(args, listen_default=listen_default))
-
+    cfg = mesh_config(args, listen_default=())
+    # one session for every robot of this process (a gateway): one listener, one set of links
+    if cfg.listen or cfg.config_file:
+        session = open_session(cfg)
+        where = ",".join(cfg.listen) or cfg.config_file
+    else:
+        session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
+        where = f"tcp/127.0.0.1:{port}"
+    lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
     gw = Gateway(
-        fleet, args.robot, session_for, clock,
-        ProxyOptions(swarm=swarm, status_hz=args.status_hz), eventlog_dir=args.eventlog,
+        fleet, args.robot, session, clock,
+        ProxyOptions(swarm=swarm, status_hz=args.status_hz, lease_s=lease), eventlog_dir=args.eventlog,
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     gw.start(on_started=lambda p: print(f"peer {p.rid} up ({p.robot.board}, {p.hal.backend})", file=sys.stderr, flush=True))
-    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}; Ctrl-C to stop", file=sys.stderr, flush=True)
+    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}; Ctrl-C to stop",
+          file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.5):
             pass

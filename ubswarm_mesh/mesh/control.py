@@ -15,10 +15,21 @@ from typing import Any
 from ..clock import Clock
 from ..kb.model import Mission
 from ..keys import Keys
-from ..wire import codec
 from ..wire.guard import Decoder, DropCounter
-from ..wire.messages import Claim, ClaimState, Event, MissionSpec, Mode, Progress, Round, Status
-from ..wire.qos import qos_for
+from ..wire.messages import (
+    Action,
+    Claim,
+    ClaimState,
+    Command,
+    Event,
+    MissionSpec,
+    Mode,
+    Progress,
+    Record,
+    Round,
+    Status,
+)
+from .outbox import Outbox
 
 __all__ = ["MissionControl", "TOOL_ID"]
 
@@ -35,12 +46,14 @@ class MissionControl:
         self.origin = origin
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
-        self._seq = 0
+        self.outbox = Outbox(session, keys, origin, clock)
 
     def _send(self, key: str, body: Any) -> None:
-        self._seq += 1
-        env = codec.envelope(body, self.origin, self._seq, self.clock.now())
-        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
+        self.outbox.send_to(key, body)
+
+    def command(self, cmd: Command) -> None:
+        """Send a Command to its target robot."""
+        self.outbox.send_to(self.keys.cmd(cmd.target), cmd)
 
     def _decode(self, key: str, payload: bytes) -> Any:
         env = self._decoder.decode_or_drop(payload, source=key, now=None)
@@ -57,6 +70,22 @@ class MissionControl:
                 return True
             time.sleep(0.1)
         return False
+
+    def swarm_speeds(self, timeout: float = 2.0) -> dict[str, float]:
+        """Each live robot's clock speed, from its status."""
+        return {rid: st.speed for rid, st in self.statuses(timeout).items()}
+
+    def check_speed(self, timeout: float = 2.0) -> None:
+        """Refuse to announce at a speed the swarm does not run at (ValueError naming both)."""
+        mine = float(getattr(self.clock, "speed", 1.0))
+        other = {rid: sp for rid, sp in self.swarm_speeds(timeout).items() if abs(sp - mine) > 1e-9}
+        if other:
+            speeds = sorted(set(other.values()))
+            raise ValueError(
+                f"the swarm runs at speed {', '.join(f'{x:g}' for x in speeds)} "
+                f"({', '.join(sorted(other))}) but this mission would start at speed {mine:g}; "
+                f"pass --speed {speeds[0]:g}"
+            )
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
         spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
@@ -79,6 +108,25 @@ class MissionControl:
                 out[body.mission.id] = body
         return out
 
+    def records(self, mid: str | None = None, timeout: float = 2.0) -> dict[str, Record]:
+        """Finished or stopped missions' records, from every proxy that kept one."""
+        out: dict[str, Record] = {}
+        sel = self.keys.record(mid) if mid else self.keys.records
+        for key, payload in self.session.get(sel, timeout=timeout):
+            body = self._decode(key, payload)
+            if isinstance(body, Record):
+                cur = out.get(body.mission)
+                if cur is None or body.ended_at > cur.ended_at:
+                    out[body.mission] = body
+        return out
+
+    def forget(self, mid: str, timeout: float = 2.0) -> int:
+        """Delete a finished mission's record on every live robot; returns how many were asked."""
+        robots = self.robots(timeout=min(timeout, 1.0))
+        for rid in sorted(robots):
+            self.command(Command(rid, Action.FORGET, mid))
+        return len(robots)
+
     def claims(self, mid: str = "*", timeout: float = 2.0) -> dict[tuple[str, str], Claim]:
         from .claims import ClaimTable
 
@@ -99,9 +147,10 @@ class MissionControl:
         return out
 
     def snapshot(self, mid: str | None = None, timeout: float = 2.0) -> list[dict[str, Any]]:
+        """Running missions (from specs and claims) and finished ones (from their records)."""
         specs = self.specs(timeout)
         claims = self.claims("*", timeout)
-        out = []
+        out = self._finished(mid, set(specs), timeout)
         for m_id, spec in sorted(specs.items()):
             if mid is not None and m_id != mid:
                 continue
@@ -117,7 +166,25 @@ class MissionControl:
             done = sum(1 for s in subs if s["state"] == ClaimState.DONE.value)
             out.append({
                 "id": m_id, "mode": spec.mode.value, "task": spec.mission.task, "total": len(subs),
-                "done": done, "complete": done == len(subs), "subtasks": subs,
+                "done": done, "complete": done == len(subs), "subtasks": subs, "outcome": "running",
+            })
+        return sorted(out, key=lambda m: m["id"])
+
+    def _finished(self, mid: str | None, running: set[str], timeout: float) -> list[dict[str, Any]]:
+        out = []
+        for m_id, rec in sorted(self.records(mid, timeout).items()):
+            if m_id in running:
+                continue
+            last: dict[str, Any] = {}
+            for h in rec.handovers:
+                last[h.subtask] = {"subtask": h.subtask, "state": h.state.value, "epoch": h.epoch, "holders": list(h.holders)}
+            subs = [last.get(s, {"subtask": s, "state": "unassigned", "epoch": 0, "holders": []}) for s in rec.subtasks]
+            done = sum(1 for s in subs if s["state"] == ClaimState.DONE.value)
+            out.append({
+                "id": m_id, "mode": rec.mode.value, "task": rec.task, "total": len(subs), "done": done,
+                "complete": rec.outcome.value == "complete", "subtasks": subs, "outcome": rec.outcome.value,
+                "started_at": rec.started_at, "ended_at": rec.ended_at,
+                "duration_s": rec.ended_at - rec.started_at, "handovers": len(rec.handovers),
             })
         return out
 
@@ -128,8 +195,14 @@ class MissionControl:
         timeout: float,
         on_change: Callable[[str], None] | None = None,
         until: Callable[[dict[str, Any]], bool] | None = None,
+        silence_s: float | None = None,
     ) -> dict[str, Any]:
-        """Watch claims, rounds, events and progress of ``mid`` until it completes (or ``until``)."""
+        """Watch claims, rounds, events and progress of ``mid`` until it completes (or ``until``).
+
+        A mission that already ended returns at once from its record.  With
+        ``silence_s``, gives up (``"answered": False``) when no proxy has said
+        anything about the mission (spec, claim, round) for that many wall seconds.
+        """
         q: queue.Queue[tuple[str, Any]] = queue.Queue()
 
         def rx(key: str, payload: bytes) -> None:
@@ -139,9 +212,10 @@ class MissionControl:
 
         subs = [
             self.session.subscribe(self.keys.claims(mid), rx),
-            self.session.subscribe(f"{self.keys.prefix}/mission/{mid}/round/*", rx),
+            self.session.subscribe(self.keys.rounds(mid), rx),
             self.session.subscribe(self.keys.progress(mid), rx),
             self.session.subscribe(self.keys.robots("event"), rx),
+            self.session.subscribe(self.keys.record(mid), rx),
         ]
         from .claims import ClaimTable
 
@@ -154,12 +228,28 @@ class MissionControl:
         t0 = time.monotonic()
         start_mission = spec.started_at if spec else self.clock.now()
         state: dict[str, Any] = {"complete": False}
+        heard = time.monotonic() if (spec is not None or table.mission(mid)) else None
+        answered = heard is not None
+        record = None if spec is not None else self.records(mid, timeout=1.0).get(mid)
+        if record is not None:
+            state = {"complete": record.outcome.value == "complete"}
+            answered = True
         try:
-            while time.monotonic() - t0 < timeout:
+            while record is None and time.monotonic() - t0 < timeout:
+                if silence_s is not None and time.monotonic() - (heard or t0) > silence_s:
+                    break
                 try:
                     key, body = q.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                if isinstance(body, Record) and body.mission == mid:
+                    record = body
+                    state = {"complete": body.outcome.value == "complete"}
+                    answered = True
+                    break
+                if isinstance(body, Claim | Round) and body.mission == mid:
+                    heard = time.monotonic()
+                    answered = True
                 if spec is None:
                     spec = self.specs(timeout=1.0).get(mid)
                     total = len(spec.mission.subtasks) if spec else None
@@ -199,8 +289,14 @@ class MissionControl:
                 except Exception:  # noqa: BLE001 - the session may be closing
                     pass
         claims = table.mission(mid)
+        if record is not None and not claims:
+            for h in record.handovers:
+                table.apply(Claim(mid, h.subtask, h.holders, 0.0, h.epoch, h.state))
+            claims = table.mission(mid)
         return {
             "mission": mid,
+            "answered": answered,
+            "outcome": record.outcome.value if record is not None else ("complete" if state["complete"] else "running"),
             "complete": bool(state["complete"]),
             "wall_s": time.monotonic() - t0,
             "mission_s": self.clock.now() - start_mission,

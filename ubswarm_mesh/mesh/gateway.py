@@ -1,9 +1,15 @@
-"""A gateway: several robot proxies in one process, each its own Zenoh session and peer."""
+"""A gateway: several robot proxies in one process, sharing one Zenoh session.
+
+One session means one listener and one set of links for the whole process,
+whatever the number of robots; each proxy still declares its own liveliness
+token, subscriptions, queryables and keys.  :func:`open_on_free_port` binds a
+default port instead of probing it first: probing leaves a window in which
+another process takes the port (five ``ubswarm peer`` started at once).
+"""
 
 from __future__ import annotations
 
 import logging
-import socket
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -13,67 +19,80 @@ from typing import Any
 from ..clock import Clock
 from ..errors import MeshError
 from ..hal import make_hal
-from ..kb.model import Fleet, Robot
+from ..kb.model import Fleet
 from .proxy import ProxyOptions, RobotProxy
+from .session import MeshConfig, MeshSession, open_session
 
-__all__ = ["Gateway", "free_rendezvous_port"]
+__all__ = ["Gateway", "open_on_free_port"]
 
 log = logging.getLogger(__name__)
 
 
-def free_rendezvous_port(base: int, count: int, taken: set[int]) -> int | None:
-    """The first port of [base, base+count) nobody listens on (a best effort: others may race)."""
+def _in_use(exc: MeshError) -> bool:
+    text = str(exc).lower()
+    return "address already in use" in text or "addrinuse" in text or "os error 98" in text
+
+
+def open_on_free_port(cfg: MeshConfig, host: str, base: int, count: int) -> tuple[MeshSession, int]:
+    """Open a session listening on the first of ``host:base .. base+count-1`` that binds.
+
+    Each port is tried by binding it for real (Zenoh's listener), so two
+    processes racing for one port cannot both believe they have it; a taken
+    port moves on to the next.  Raises MeshError when every port is taken.
+    """
+    last: MeshError | None = None
     for port in range(base, base + count):
-        if port in taken:
-            continue
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    return None
+        try:
+            return open_session(replace(cfg, listen=(f"tcp/{host}:{port}",))), port
+        except MeshError as exc:
+            if not _in_use(exc):
+                raise
+            last = exc
+            log.debug("port %d is taken, trying the next", port)
+    raise MeshError(
+        f"every port of tcp/{host}:{base}..{base + count - 1} is taken ({last}); "
+        "stop some peers or give --listen tcp/<host>:<port>"
+    )
 
 
 class Gateway:
-    """Start and stop the proxies of some robots of a fleet."""
+    """Start and stop the proxies of some robots of a fleet, on one shared session."""
 
     def __init__(
         self,
         fleet: Fleet,
         robots: Sequence[str],
-        session_factory: Callable[[Robot, int], Any],
+        session: Any,
         clock: Clock,
         options: ProxyOptions,
         *,
         eventlog_dir: str | None = None,
-        hal_factory: Callable[[Robot], Any] | None = None,
+        hal_factory: Callable[[Any], Any] | None = None,
+        owns_session: bool = True,
     ) -> None:
         unknown = [r for r in robots if r not in fleet.ids]
         if unknown:
             raise ValueError(f"robot(s) {', '.join(unknown)} not in fleet {fleet.name}; known: {', '.join(fleet.ids)}")
         self.fleet = fleet
         self.robot_ids = tuple(robots) or fleet.ids
-        self._session_factory = session_factory
+        self.session = session
         # a stable per-robot seed (str hash() changes with every process)
         self._hal_factory = hal_factory or (lambda r: make_hal(r, clock, seed=zlib.crc32(r.id.encode())))
         self.clock = clock
         self.options = options
         self.eventlog_dir = eventlog_dir
         self.proxies: list[RobotProxy] = []
-        self._sessions: list[Any] = []
+        self._owns = owns_session
 
     def start(self, on_started: Callable[[RobotProxy], None] | None = None) -> None:
         try:
-            for i, rid in enumerate(self.robot_ids):
+            for rid in self.robot_ids:
                 robot = self.fleet.robot(rid)
-                session = self._session_factory(robot, i)
-                self._sessions.append(session)
                 opts = self.options
                 if self.eventlog_dir:
                     Path(self.eventlog_dir).mkdir(parents=True, exist_ok=True)
                     opts = replace(opts, eventlog=str(Path(self.eventlog_dir) / f"{rid}.jsonl"))
-                proxy = RobotProxy(robot, session, self._hal_factory(robot), self.clock, opts)
+                proxy = RobotProxy(robot, self.session, self._hal_factory(robot), self.clock, opts, fleet=self.fleet)
                 proxy.start()
                 self.proxies.append(proxy)
                 if on_started:
@@ -85,10 +104,9 @@ class Gateway:
     def stop(self) -> None:
         for p in self.proxies:
             p.stop()
-        for s in self._sessions:
-            try:
-                s.close()
-            except MeshError as exc:
-                log.debug("closing a session: %s", exc)
         self.proxies.clear()
-        self._sessions.clear()
+        if self._owns:
+            try:
+                self.session.close()
+            except MeshError as exc:
+                log.debug("closing the gateway's session: %s", exc)

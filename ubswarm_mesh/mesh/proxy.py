@@ -1,16 +1,22 @@
-"""A robot proxy: one robot, one Zenoh peer (DESIGN.md "Runtime picture").
+"""A robot proxy: the wiring between one robot's coordinator, the mesh and its HAL.
 
-The proxy publishes its status, utilities, devices and events; declares
-``alive/<rid>``; answers calls for bids on ``auction/*/*/<rid>``, spec
-queries and claim queries; and carries out the sub-tasks it holds through
-its HAL.  Decisions (who wins, which claim is current, who runs an
-auction) are made by the pure modules (:mod:`..auction`, :mod:`.claims`,
-:mod:`..ruta`); this module only wires them to the mesh.
+Decisions live in :class:`.coordinator.Coordinator` (no I/O); this module only
+feeds it what arrives (decoded, checked messages; liveliness; transport
+changes; job results) and carries out the effects it returns: publishing
+through the :class:`.outbox.Outbox`, calls for bids and gatherings on a worker
+thread, behaviours stepped through the HAL.
 
-Threads: Zenoh's callback threads only decode and enqueue (or, for bid
-queries, answer from the current state under the lock); one loop thread
-per proxy steps the behaviours and publishes; one worker thread runs the
-auctions and allocation gets, so a call for bids never stalls the loop.
+Threads.  Zenoh's callback threads only decode and enqueue, except the bid
+queryable, which answers from the coordinator's last immutable
+:class:`~.coordinator.Snapshot` without any lock, so a call for bids never
+waits for a robot's step or its HAL.  One loop thread per proxy handles the
+queue, ticks the coordinator and steps the jobs; one worker thread runs the
+gets (calls for bids, gatherings, catch-ups) and posts their results back
+into the queue.  A *driven* proxy (a lockstep simulator) has no threads: the
+simulator calls :meth:`step` every tick and gets run inline.
+
+Several proxies may share one session (a gateway): each has its own
+liveliness token, outbox (sequence numbers) and keys.
 """
 
 from __future__ import annotations
@@ -19,26 +25,21 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
-from .. import auction as auction_rules
-from .. import ruta
 from ..clock import Clock
 from ..errors import HalError, UbswarmError
 from ..hal.base import BATTERY, WHEELS, Hal
-from ..kb.model import Robot
-from ..keys import NAME_RE, Keys, parse_key
-from ..wire import codec
+from ..kb.model import Fleet, Robot
+from ..keys import Keys, parse_key
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
     Bid,
-    Category,
     Claim,
-    ClaimState,
     Command,
     DeviceReport,
     Devices,
@@ -49,34 +50,41 @@ from ..wire.messages import (
     HeldClaim,
     Kind,
     MissionSpec,
-    Mode,
     Priority,
     Progress,
+    Record,
     RobotState,
     Round,
     Scan,
     Status,
-    SubtaskProgress,
     Utility,
-    UtilityValue,
 )
-from ..wire.qos import qos_for
-from . import allocation
+from . import effects as fx
 from .behaviours import Behaviour, Odometry, WorkContext, behaviour_for
-from .claims import ClaimTable, auctioneer
+from .coordinator import (
+    SUPERVISOR_ID,
+    Coordinator,
+    Params,
+    Snapshot,
+    bid_from,
+    call_payload,
+    parse_call_payload,
+)
 from .eventlog import EventLogWriter
 from .interpreter import Interpreter
+from .outbox import Outbox
 
-__all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key"]
+__all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S"]
 
 log = logging.getLogger(__name__)
 
-SUPERVISOR_ID = "supervisor"  # reserved: alive/supervisor is the supervisor's token
+DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
 
 
 def matches_key(key: str, body: Any) -> bool:
-    """A message is only taken on the key it belongs to: a claim on its own claim key,
-    a spec on its mission's spec key, a command on its target's cmd key."""
+    """A message is only taken on the key it belongs to: a claim on its own claim key
+    (written by its writer segment), a spec on its mission's spec key, a command on its
+    target's cmd key."""
     try:
         pk = parse_key(key)
     except ValueError:
@@ -91,9 +99,11 @@ def matches_key(key: str, body: Any) -> bool:
     if pk.kind == "robot":
         return isinstance(body, expected[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
     if pk.kind == "round":
-        return isinstance(body, Round) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
+        return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
     if pk.kind == "progress":
         return isinstance(body, Progress) and body.mission == pk.mission
+    if pk.kind == "record":
+        return isinstance(body, Record) and body.mission == pk.mission
     if pk.kind == "auction":
         return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
     return False
@@ -113,31 +123,30 @@ class ProxyOptions:
     # utilities, a call for bids): at a high --speed, t_out in wall time would otherwise be
     # shorter than a loaded machine takes to answer. Gets end early when everyone answered.
     min_wait_s: float = 1.0
-
-
-@dataclass(slots=True)
-class _Run:
-    """What a proxy knows of one mission."""
-
-    spec: MissionSpec
-    utilities: dict[str, tuple[float, float]] = field(default_factory=dict)  # own, sid -> (u, f)
-    allocated: bool = False
-    complete: bool = False
-    centralized: bool = False
-    last_retry: float = 0.0
-    reasoning_since: float = 0.0
-    allocating: bool = False
+    lease_s: float = DEFAULT_LEASE_S  # the Zenoh lease every peer announces (wall seconds)
+    fence_s: float = 1.0  # wall seconds without quorum before a robot abandons its jobs
+    # driven runs only: the orphan wait in mission seconds (no lease: a kill is seen at once)
+    driven_orphan_wait_s: float = 2.0
 
 
 @dataclass(slots=True)
 class _Job:
     mission: str
     subtask: str
-    epoch: int
     ctx: WorkContext
     behaviour: Behaviour
     progress: float = 0.0
-    helping: bool = False  # a call for help is under way
+    state: RobotState = RobotState.WORKING
+
+
+@dataclass(frozen=True, slots=True)
+class _Answers:
+    """What the queryables answer with, rebuilt after each batch (read without a lock)."""
+
+    snap: Snapshot
+    specs: tuple[MissionSpec, ...] = ()
+    claims: tuple[Claim, ...] = ()
+    records: tuple[Record, ...] = ()
 
 
 class RobotProxy:
@@ -146,47 +155,51 @@ class RobotProxy:
     def __init__(
         self,
         robot: Robot,
-        session: Any,  # mesh.session.MeshSession
+        session: Any,  # mesh.session.MeshSession (possibly shared by a gateway)
         hal: Hal,
         clock: Clock,
         options: ProxyOptions | None = None,
+        *,
+        fleet: Fleet | Sequence[str],
     ) -> None:
         self.robot = robot
         self.rid = robot.id
         self.session = session
         self.hal = hal
         self.clock = clock
-        self.opts = options or ProxyOptions()
-        self.keys = Keys(self.opts.swarm)
+        self.opts = o = options or ProxyOptions()
+        self.keys = Keys(o.swarm)
+        ids = frozenset(fleet.ids if isinstance(fleet, Fleet) else fleet)
+        speed = float(getattr(clock, "speed", 1.0))
+        self.coord = Coordinator(robot, Params(
+            fleet=ids,
+            fence_s=o.fence_s * (1.0 if o.driven else speed),
+            orphan_wait_s=o.driven_orphan_wait_s if o.driven else (o.lease_s + o.fence_s) * speed,
+            republish_s=o.republish_s * speed,
+            resync_s=max(0.2, o.min_wait_s) * speed if not o.driven else 1.0,
+        ))
+        self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
         self._q: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._stop = threading.Event()
-        self._runs: dict[str, _Run] = {}
-        self.claims = ClaimTable()
-        self._live: set[str] = set()
-        self._seen: set[str] = {robot.id}  # every robot whose token was ever seen
         self._jobs: dict[tuple[str, str], _Job] = {}
         self._failed_devices: dict[str, DeviceState] = {}
-        self._state = RobotState.IDLE
-        self._seq = 0
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
-        self._pool = None if self.opts.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"auction-{self.rid}")
+        self._pool = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"gets-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
         self._thread: threading.Thread | None = None
-        self._last_status = 0.0
-        self._last_republish = 0.0
-        self._pending_auctions: set[tuple[str, str]] = set()
-        self._handing_over: set[tuple[str, str]] = set()  # own sub-tasks whose call for bids is under way
-        self._stopped: set[str] = set()  # missions stopped here: their late claims are ignored
-        self._cut_off = False
-        self._late = False  # the message being handled came from a catch-up query
-        self._prompt = False  # a hand-over is due: step at once, not at the next tick
-        self._events = EventLogWriter(self.opts.eventlog, self.rid) if self.opts.eventlog else None
+        self._last_status = -1e18
+        self._paused = False
+        self._prompt = False
+        self._decls: list[Any] = []
+        self._events = EventLogWriter(o.eventlog, self.rid) if o.eventlog else None
         self.interpreter = Interpreter(self.rid, on_error=self._report_error)
         self.interpreter.register("command", Command, self._on_command)
         self.interpreter.register("mission", MissionSpec, self._on_spec)
         self.interpreter.register("claims", Claim, self._on_claim)
+        self.interpreter.register("rounds", Round, self._on_round)
+        self.interpreter.register("records", Record, self._on_record)
         self.interpreter.register("auction", Bid, None, request_reply=True)
         if not hal.is_open:
             hal.open()
@@ -197,25 +210,29 @@ class RobotProxy:
             float(ticks.get("wheel_radius_m", 0.03)),
             float(ticks.get("wheel_base_m", 0.15)),
         )
+        self.coord.on_view(self._view(), clock.now())
+        self._answers = _Answers(self.coord.snapshot())
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
         s, k = self.session, self.keys
-        s.subscribe(f"{k.prefix}/mission/*/spec", self._rx)
-        s.subscribe(f"{k.prefix}/mission/*/claim/*", self._rx)
-        s.subscribe(k.cmd(self.rid), self._rx)
-        s.queryable(k.auction_queryable(self.rid), self._answer_bid)
-        s.queryable(f"{k.prefix}/mission/*/spec", self._answer_spec)
-        s.queryable(f"{k.prefix}/mission/*/claim/*", self._answer_claims)
-        s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot)
-        s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True)
+        d = self._decls
+        d.append(s.subscribe(k.spec_all, self._rx))
+        d.append(s.subscribe(k.claims(), self._rx))
+        d.append(s.subscribe(k.rounds(), self._rx))
+        d.append(s.subscribe(k.cmd(self.rid), self._rx))
+        d.append(s.queryable(k.auction_queryable(self.rid), self._answer_bid))
+        d.append(s.queryable(k.spec_all, self._answer_spec))
+        d.append(s.queryable(k.claims(), self._answer_claims))
+        d.append(s.queryable(k.records, self._answer_records))
+        d.append(s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot))
+        d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
-        s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True)
-        s.declare_token(k.alive(self.rid))
+        d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
+        d.append(s.declare_token(k.alive(self.rid)))
         self._publish_devices()
-        self._event(EventType.JOINED)
-        # catch up with missions already running (late joiner)
-        self._defer(self._catch_up)
+        with self._lock:
+            self._apply(self.coord.start(self.clock.now()))
         if not self.opts.driven:
             self._thread = threading.Thread(target=self._loop, name=f"proxy-{self.rid}", daemon=True)
             self._thread.start()
@@ -236,12 +253,27 @@ class RobotProxy:
             self._event(EventType.LEFT)
         except UbswarmError:
             pass
+        for decl in reversed(self._decls):  # a shared session outlives this proxy
+            try:
+                decl.close()
+            except Exception as exc:  # noqa: BLE001 - the session may be closing
+                log.debug("%s: closing %r: %s", self.rid, decl, exc)
         if self._events:
             self._events.close()
 
+    # ----------------------------------------------------------- read access
     @property
     def state(self) -> RobotState:
-        return self._state
+        return self._robot_state()
+
+    @property
+    def claims(self):  # type: ignore[no-untyped-def]
+        """The coordinator's claim table (read it under no lock only from tests and tools)."""
+        return self.coord.claims
+
+    @property
+    def _runs(self) -> dict[str, Any]:
+        return self.coord.runs
 
     # ------------------------------------------------------------ receiving
     def _rx(self, key: str, payload: bytes) -> None:
@@ -259,25 +291,9 @@ class RobotProxy:
     def _on_leave(self, key: str) -> None:
         self._q.put(("leave", key.rsplit("/", 1)[-1]))
 
-    def _pt(self) -> float:
-        """Time for periods and retries: the wall clock, or the clock when driven."""
-        return self.clock.now() if self.opts.driven else time.monotonic()
-
-    def _wall(self, mission_s: float) -> float:
-        """A span of mission time in the units of :meth:`_pt`."""
-        return mission_s if self.opts.driven else max(self.opts.min_wait_s, self.clock.to_wall(mission_s))
-
-    def _period(self, wall_s: float) -> float:
-        """A wall-clock period in the units of :meth:`_pt` (driven: scaled to mission time)."""
-        return wall_s * getattr(self.clock, "speed", 1.0) if self.opts.driven else wall_s
-
     def _wait_s(self, mission_s: float) -> float:
         """Wall seconds a get may wait for a span of mission time (never below ``min_wait_s``)."""
         return max(self.opts.min_wait_s, self.clock.to_wall(mission_s))
-
-    def _defer(self, fn: Callable[..., None], *args: Any) -> None:
-        """Work that talks to other peers (gets) runs outside the lock, after the step."""
-        self._deferred.append((fn, args))
 
     def _run_deferred(self) -> None:
         with self._lock:
@@ -293,27 +309,38 @@ class RobotProxy:
             fn(*args)
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
-        except Exception:  # a bug in one auction must not kill the worker
+        except Exception:  # a bug in one get must not kill the worker
             log.exception("%s: unexpected error in %s", self.rid, getattr(fn, "__name__", fn))
             self._report_error("internal error (see its log)")
 
     def step(self) -> None:
-        """Handle everything received, step the behaviours, publish; then run deferred gets.
+        """Handle everything received, tick the coordinator, step the jobs, publish; then run the gets.
 
         A driven proxy's simulator calls this once per tick; otherwise the proxy's
         own thread does, every ``tick_s`` wall seconds.
         """
         with self._lock:
-            while True:
-                try:
-                    kind, item = self._q.get_nowait()
-                except queue.Empty:
-                    break
-                self._handle(kind, item)
+            self._drain()
             self._guarded(self._tick)
+            self._refresh_answers()
         self._run_deferred()
+        if self.opts.driven:
+            with self._lock:  # inline gets posted their results: handle them in this tick
+                self._drain()
+                self._refresh_answers()
+            self._run_deferred()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                kind, item = self._q.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(kind, item)
 
     def _handle(self, kind: str, item: Any) -> None:
+        now = self.clock.now()
+        c = self.coord
         try:
             if kind in ("msg", "late"):
                 key, env = item
@@ -323,12 +350,26 @@ class RobotProxy:
                 finally:
                     self._late = False
             elif kind == "join":
-                self._handle_join(item)
+                if item == SUPERVISOR_ID:
+                    return
+                self._apply(c.on_join(item, now))
+                self._prompt = True
             elif kind == "leave":
-                self._handle_leave(item)
-            elif kind == "transport" and item and not self._cut_off:
-                self._cut_off = True
-                log.warning("%s: lost every connection; taking no one's work until reconnected", self.rid)
+                if item == SUPERVISOR_ID:
+                    c.supervisor_left(now)
+                else:
+                    self._apply(c.on_leave(item, now))
+                self._prompt = True
+            elif kind == "transport":
+                self._apply(c.on_transport(bool(item), now))
+            elif kind == "bids":
+                token, bids, latency = item
+                self._apply(c.on_bids(token, bids, latency, now))
+                self._prompt = True
+            elif kind == "gathered":
+                token, table = item
+                self._apply(c.on_gathered(token, table, now))
+                self._prompt = True
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
         except Exception:  # a bug in one handler must not kill the robot's loop
@@ -344,6 +385,8 @@ class RobotProxy:
                 kind, item = self._q.get(timeout=timeout)
                 with self._lock:
                     self._handle(kind, item)
+                    self._refresh_answers()
+                self._run_deferred()
             except queue.Empty:
                 pass
             if time.monotonic() >= next_tick or self._prompt:
@@ -351,106 +394,256 @@ class RobotProxy:
                 next_tick = time.monotonic() + period
                 self.step()
 
-    # ---------------------------------------------------------- liveliness
-    def _handle_join(self, rid: str) -> None:
-        if rid == SUPERVISOR_ID:
-            return
-        was_cut_off = self._cut_off and rid != self.rid
-        self._live.add(rid)
-        self._seen.add(rid)
-        if rid == self.rid:
-            return
-        self._log("alive", "", "", 0, (rid,))
-        if was_cut_off:
-            self._cut_off = False
-            log.warning("%s: reconnected after being cut off; resynchronising claims", self.rid)
-            self._defer(self._catch_up)
-        # a join is a chance for sub-tasks nobody could take
-        self._pending_auctions.update(self._unheld())
+    # ------------------------------------------------------------- handlers
+    _late = False
 
-    def _handle_leave(self, rid: str) -> None:
-        if rid == SUPERVISOR_ID:
-            for run in self._runs.values():
-                if run.centralized and not run.complete:
-                    log.warning("%s: supervisor gone; mission %s goes on decentralized", self.rid, run.spec.mission.id)
-                    run.centralized = False
-                    self._pending_auctions.update(self._unheld(run.spec.mission.id))
-            return
-        if rid not in self._live or rid == self.rid:
-            return
-        self._live.discard(rid)
-        self._log("declared_dead", "", "", 0, (rid,))
-        if len(self._live - {self.rid}) == 0 and len(self._known_robots()) > 1:
-            # Everyone vanished at once: far likelier that we were cut off than
-            # that all the others crashed. Do not take their work; wait.
-            self._cut_off = True
-            log.warning("%s: every peer vanished; assuming this proxy was cut off", self.rid)
-            return
-        for orphan in self.claims.orphans(self._live):
-            run = self._runs.get(orphan.claim.mission)
-            if run is None or run.complete or run.centralized:
-                continue
-            if auctioneer(self._live) == self.rid:
-                self._pending_auctions.add((orphan.claim.mission, orphan.claim.subtask))
-                self._prompt = True
-
-    def _known_robots(self) -> set[str]:
-        out = set(self._live)
-        for c in self.claims.all():
-            out.update(c.holders)
-        return out
-
-    # --------------------------------------------------------------- missions
     def _on_spec(self, env: Envelope, key: str) -> None:
         spec = env.body
         assert isinstance(spec, MissionSpec)
-        mid = spec.mission.id
-        run = self._runs.get(mid)
-        if spec.stopped:
-            if run is not None:
-                self._stop_mission(mid)
-            return
-        if mid in self._stopped:
+        speed = float(getattr(self.clock, "speed", 1.0))
+        if not spec.stopped and abs(spec.speed - speed) > 1e-9 and not self.opts.driven:
             if self._late:
-                return  # an old copy from a peer that has not heard of the stop
-            self._stopped.discard(mid)  # announced again: a new run of that mission
-        if run is not None:
-            return
-        if abs(spec.speed - getattr(self.clock, "speed", 1.0)) > 1e-9:
-            self._report_error(
-                f"mission {mid} runs at speed {spec.speed} but this proxy's clock runs at "
-                f"{getattr(self.clock, 'speed', 1.0)}; restart the peer with --speed {spec.speed}"
+                return
+            raise UbswarmError(
+                f"mission {spec.mission.id} runs at speed {spec.speed:g} but this proxy's clock runs at "
+                f"{speed:g}; restart the peer with --speed {spec.speed:g}"
             )
+        self._apply(self.coord.on_spec(spec, self.clock.now(), late=self._late))
+        self._prompt = True
+
+    def _on_claim(self, env: Envelope, key: str) -> None:
+        claim = env.body
+        assert isinstance(claim, Claim)
+        writer = parse_key(key).writer or env.origin
+        try:
+            self._apply(self.coord.on_claim(claim, writer, self.clock.now()))
+        except ValueError as exc:
+            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+
+    def _on_round(self, env: Envelope, key: str) -> None:
+        assert isinstance(env.body, Round)
+        self.coord.on_round(env.body)
+
+    def _on_record(self, env: Envelope, key: str) -> None:
+        assert isinstance(env.body, Record)
+        self.coord.on_record(env.body)
+
+    def _on_command(self, env: Envelope, key: str) -> None:
+        cmd = env.body
+        assert isinstance(cmd, Command)
+        if cmd.target != self.rid:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"command for {cmd.target}")
             return
-        if spec.mission.robots and self.rid not in spec.mission.robots:
-            self._runs[mid] = _Run(spec=spec, allocated=True)  # known, not taking part
+        args = dict(cmd.args)
+        now = self.clock.now()
+        if cmd.action in (Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE):
+            dev = args.get("device", "")
+            fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[cmd.action]
+            inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
+            if inject is None:
+                raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
+            inject(dev)
+            if cmd.action == Action.RESTORE_DEVICE:
+                self._failed_devices.pop(dev, None)
+                self._apply(self.coord.on_view(self._view(), now))
+                self._publish_devices()
+            self._prompt = True  # a held sub-task may need handing over now
             return
-        run = _Run(spec=spec, centralized=spec.mode == Mode.CENTRALIZED)
-        self._runs[mid] = run
-        run.utilities = self._utilities(spec)
-        self._publish_utility()
-        if self._late:
-            # joined a running mission: the others made the initial plan; we bid from now on
-            run.allocated = True
-            self._pending_auctions.update(self._unheld(mid))
-        elif not run.centralized:
-            self._state = RobotState.REASONING
-            run.reasoning_since = self._pt()
-            self._defer(self._allocate, mid)
+        try:
+            self._apply(self.coord.on_command(cmd, now))
+        except ValueError as exc:
+            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        self._prompt = True
 
-    def _stop_mission(self, mid: str) -> None:
-        for key in [k for k in self._jobs if k[0] == mid]:
-            job = self._jobs.pop(key)
-            job.behaviour.stop(job.ctx)
-        run = self._runs.pop(mid, None)
-        self.claims.forget(mid)
-        self._stopped.add(mid)
-        if run is not None:
-            log.info("%s: mission %s stopped", self.rid, mid)
+    def call_for_help(self, mid: str, sid: str) -> None:
+        with self._lock:
+            self._apply(self.coord.call_for_help(mid, sid, self.clock.now()))
+        if not self.opts.driven:
+            self._run_deferred()
 
-    def _mission_time(self, spec: MissionSpec) -> float:
-        return self.clock.now() - spec.started_at
+    # -------------------------------------------------------------- effects
+    def _apply(self, effects: Iterable[fx.Effect]) -> None:
+        for e in effects:
+            if isinstance(e, fx.Publish):
+                self._publish(e.body)
+            elif isinstance(e, fx.StartJob):
+                self._start_job(e)
+            elif isinstance(e, fx.StopJob):
+                job = self._jobs.pop((e.mission, e.subtask), None)
+                if job is not None:
+                    job.behaviour.stop(job.ctx)
+            elif isinstance(e, fx.Journal):
+                self._journal(e)
+            elif isinstance(e, fx.CallForBids):
+                self._deferred.append((self._call_for_bids, (e,)))
+            elif isinstance(e, fx.Gather):
+                self._deferred.append((self._gather, (e,)))
+            elif isinstance(e, fx.CatchUp):
+                self._deferred.append((self._catch_up, (e.mission,)))
 
+    def _publish(self, body: Any) -> None:
+        urgent = isinstance(body, Claim | Event)
+        self.outbox.send(body, **({"priority": Priority.INTERACTIVE_HIGH} if urgent else {}))
+
+    def _start_job(self, e: fx.StartJob) -> None:
+        run = self.coord.runs.get(e.mission)
+        if run is None:
+            return
+        m = run.spec.mission
+        st = m.subtask(e.subtask)
+        ctx = WorkContext(self.robot, self.hal, m, st, self.odometry, e.holders, self.clock.now() - run.spec.started_at)
+        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, behaviour_for(m, st))
+
+    def _journal(self, e: fx.Journal) -> None:
+        ev = self._events
+        if ev is None:
+            return
+        t = self.clock.now()
+        if e.action == "claim":
+            ev.claim(t, e.mission, e.subtask, e.epoch, e.holders)
+        elif e.action in ("release", "done", "lost"):
+            getattr(ev, e.action)(t, e.mission, e.subtask, e.epoch)
+        elif e.action == "declared_dead":
+            ev.declared_dead(t, e.holders[0])
+        elif e.action == "alive":
+            ev.alive(t, e.holders[0])
+
+    # --------------------------------------------------------- gets (worker)
+    def _call_for_bids(self, e: fx.CallForBids) -> None:
+        t0 = time.perf_counter()
+        replies = self.session.get(
+            self.keys.call_for_bids(e.mission, e.subtask),
+            call_payload(e.reason, e.dead),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
+        )
+        latency = (time.perf_counter() - t0) * 1000.0
+        bids = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
+                bids.append(env.body)
+        self._q.put(("bids", (e.token, tuple(bids), latency)))
+        self._prompt = True
+
+    def _gather(self, e: fx.Gather) -> None:
+        replies = self.session.get(
+            self.keys.robots("utility"),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.utility(r) for r in e.expected},
+        )
+        table: dict[str, dict[str, tuple[float, float]]] = {}
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is None or not isinstance(env.body, Utility) or not matches_key(key, env.body):
+                continue
+            vals = {v.subtask: (v.utility, v.fitness) for v in env.body.values if v.mission == e.mission}
+            if vals:
+                table[env.body.robot] = vals
+        self._q.put(("gathered", (e.token, table)))
+        self._prompt = True
+
+    def _catch_up(self, mission: str) -> None:
+        """Fetch running missions' specs, claims and records from whoever knows them."""
+        k = self.keys
+        sels = [k.spec(mission)] if mission else [k.spec_all, k.claims(), k.records]
+        for sel in sels:
+            for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
+                env = self._decoder.decode_or_drop(payload, source=key, now=None)
+                if env is not None and matches_key(key, env.body):
+                    self._q.put(("late", (key, env)))
+        self._prompt = True
+
+    # -------------------------------------------------------------- executing
+    def _tick(self) -> None:
+        now = self.clock.now()
+        c = self.coord
+        self._apply(c.tick(now))
+        paused = c.paused
+        if paused and not self._paused and self._jobs:
+            try:
+                self.hal.write(WHEELS, (0.0, 0.0))  # no quorum: stand still until it is back
+            except HalError:
+                pass
+        self._paused = paused
+        if not paused:
+            self._step_jobs(now)
+        speed = float(getattr(self.clock, "speed", 1.0))
+        if now - self._last_status >= speed / self.opts.status_hz:
+            self._last_status = now
+            self._apply(c.on_view(self._view(), now, failed=False))
+            self._publish_status()
+
+    def _step_jobs(self, now: float) -> None:
+        c = self.coord
+        for key, job in list(self._jobs.items()):
+            run = c.runs.get(job.mission)
+            if run is None or key not in self._jobs:
+                continue
+            claim = c.claims.get(*key)
+            job.ctx.holders = claim.holders if claim else job.ctx.holders
+            step = job.behaviour.step(job.ctx, now - run.spec.started_at)
+            job.progress = step.progress
+            job.state = step.state
+            if step.failed:
+                self._jobs.pop(key, None)
+                job.behaviour.stop(job.ctx)
+                self._failed_devices[step.failed] = DeviceState.FAILED
+                self._apply(c.on_view(self._view(), now))
+                self._publish_devices()
+                self._apply(c.on_job_failed(job.mission, job.subtask, step.failed, now))
+            elif step.done:
+                self._jobs.pop(key, None)
+                job.behaviour.stop(job.ctx)
+                self._apply(c.on_job_done(job.mission, job.subtask, now))
+                prog = c.progress(job.mission)
+                if prog is not None:
+                    self._publish(prog)
+            elif step.stuck:
+                self._apply(c.on_job_stuck(job.mission, job.subtask, now))
+
+    def _refresh_answers(self) -> None:
+        c = self.coord
+        self._answers = _Answers(
+            c.snapshot(), tuple(c.known_specs()), tuple(c.claims.all()), tuple(c.records[m] for m in sorted(c.records)),
+        )
+
+    # -------------------------------------------------------------- answering
+    def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        target = self.keys.parse_call_for_bids(key, self.rid)
+        if target is None:
+            return []
+        mid, sid = target
+        reason, dead = parse_call_payload(payload)
+        t0 = time.perf_counter()
+        bid = bid_from(self._answers.snap, mid, sid, reason, self.clock.now(), dead)
+        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
+        self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
+        return reply
+
+    def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs]
+
+    def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims]
+
+    def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records]
+
+    def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        topic = key.rsplit("/", 1)[-1]
+        with self._lock:
+            if topic == "status":
+                return [(self.keys.status(self.rid), self.outbox.encode(self._status()))]
+            if topic == "utility":
+                return [(self.keys.utility(self.rid), self.outbox.encode(self.coord.utility_message()))]
+            if topic == "devices":
+                return [(self.keys.devices(self.rid), self.outbox.encode(self._devices()))]
+            if topic == "*":
+                return [r for t in ("status", "utility", "devices") for r in self._answer_robot(f"x/{t}", None)]
+        return []
+
+    # --------------------------------------------------------------- the robot
     def _view(self) -> Robot:
         """This robot as it is now: sensed battery and pose, only healthy devices."""
         devices = tuple(d for d in self.robot.devices if d.name not in self._failed_devices)
@@ -463,444 +656,25 @@ class RobotProxy:
         except HalError:
             return 0.0
 
-    def _utilities(self, spec: MissionSpec) -> dict[str, tuple[float, float]]:
-        m = spec.mission
-        view = self._view()
-        t = self._mission_time(spec)
-        out = {}
-        for st in m.subtasks:
-            f = ruta.fitness(view, st, m)
-            out[st.id] = (f * ruta.priority(t, st.announced_at, m.gains.u1), f)
-        return out
+    def _robot_state(self) -> RobotState:
+        s = self.coord.robot_state()
+        if s in (RobotState.FAILED, RobotState.AUCTIONING, RobotState.REASONING):
+            return s
+        if self._jobs and not self._paused:
+            return next(iter(self._jobs.values())).state
+        return RobotState.IDLE
 
-    def _utility(self) -> Utility:
-        """The utilities this robot shares, for every mission it knows."""
-        return Utility(self.rid, tuple(
-            UtilityValue(mid, sid, u, f)
-            for mid, run in sorted(self._runs.items())
-            for sid, (u, f) in sorted(run.utilities.items())
-        ))
-
-    def _publish_utility(self) -> None:
-        self._send(self.keys.utility(self.rid), self._utility())
-
-    def _allocate(self, mid: str) -> None:
-        """Decentralized initial plan: gather every live robot's utilities; all compute the same plan.
-
-        One gather per call; until every live robot has answered for this mission
-        (or t_out has passed since the spec arrived) the next tick tries again.
-        """
-        with self._lock:
-            run = self._runs.get(mid)
-            if run is None or run.allocated or run.allocating:
-                return
-            run.allocating = True
-            expected = set(self._live) | {self.rid}
-            t_out = run.spec.mission.gains.t_out
-        table: dict[str, dict[str, tuple[float, float]]] = {}
-        try:
-            replies = self.session.get(
-                self.keys.robots("utility"),
-                timeout=self._wait_s(t_out),
-                expected={self.keys.utility(r) for r in expected},
-            )
-        finally:
-            with self._lock:
-                run.allocating = False
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is None or not isinstance(env.body, Utility):
-                continue
-            vals = {v.subtask: (v.utility, v.fitness) for v in env.body.values if v.mission == mid}
-            if vals:
-                table[env.body.robot] = vals
-        with self._lock:
-            run = self._runs.get(mid)
-            if run is None or run.allocated:
-                return
-            waited = self._pt() - run.reasoning_since
-            if not expected <= set(table) and waited < self._wall(t_out):
-                self._defer(self._allocate, mid)  # not everyone has the spec yet: next tick
-                return
-            assignment = allocation.allocate(run.spec.mission, table)
-            for sid, holders in sorted(assignment.items()):
-                claim = Claim(mid, sid, holders, max(table[h][sid][0] for h in holders), 1)
-                self._apply_claim(claim)
-                if holders and holders[0] == self.rid:
-                    self._send_claim(claim)
-            run.allocated = True
-            self._state = RobotState.IDLE
-            self._pending_auctions.update(self._unheld(mid))
-
-    def _unheld(self, mid: str | None = None) -> set[tuple[str, str]]:
-        out = set()
-        for m, run in self._runs.items():
-            if (mid and m != mid) or not run.allocated or run.complete:
-                continue
-            for st in run.spec.mission.subtasks:
-                c = self.claims.get(m, st.id)
-                if c is None or c.state == ClaimState.RELEASED:
-                    out.add((m, st.id))
-        return out
-
-    def _catch_up(self) -> None:
-        """Fetch running missions' specs and claims from whoever holds them."""
-        replies = self.session.get(f"{self.keys.prefix}/mission/*/spec", timeout=1.0)
-        claims = self.session.get(f"{self.keys.prefix}/mission/*/claim/*", timeout=1.0)
-        for key, payload in [*replies, *claims]:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and matches_key(key, env.body):
-                self._q.put(("late", (key, env)))
-
-    # ----------------------------------------------------------------- claims
-    def _on_claim(self, env: Envelope, key: str) -> None:
-        claim = env.body
-        assert isinstance(claim, Claim)
-        if claim.mission in self._stopped:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"claim for stopped mission {claim.mission}")
-            return
-        strangers = [h for h in claim.holders if h not in self._seen]
-        if strangers:
-            # a holder nobody has ever seen on this mesh: a forged or foreign claim
-            self.drops.drop(key, DropReason.UNEXPECTED, f"claim names unknown robot(s) {', '.join(strangers)}")
-            return
-        self._apply_claim(claim)
-
-    def _apply_claim(self, claim: Claim) -> None:
-        old = self.claims.get(claim.mission, claim.subtask)
-        if not self.claims.apply(claim):
-            return
-        k = (claim.mission, claim.subtask)
-        mine_before = old is not None and old.state == ClaimState.HELD and self.rid in old.holders
-        mine_now = claim.state == ClaimState.HELD and self.rid in claim.holders
-        if mine_now and not (mine_before and old is not None and old.epoch == claim.epoch):
-            self._log("claim", claim.mission, claim.subtask, claim.epoch, claim.holders)
-        if mine_before and not mine_now and claim.state != ClaimState.DONE:
-            job = self._jobs.pop(k, None)
-            if job is not None:
-                job.behaviour.stop(job.ctx)
-            if old is not None and claim.epoch > old.epoch and self.rid not in claim.holders:
-                self._log("lost", claim.mission, claim.subtask, old.epoch, old.holders)
-                log.warning("%s: lost its claim on %s/%s (epoch %d -> %d, now %s)", self.rid, claim.mission,
-                            claim.subtask, old.epoch, claim.epoch, ",".join(claim.holders) or "nobody")
-                self._event(EventType.LOST_CLAIM, claim.mission, claim.subtask, f"epoch {claim.epoch}")
-        if claim.state == ClaimState.DONE:
-            job = self._jobs.pop(k, None)
-            if job is not None:
-                job.behaviour.stop(job.ctx)
-            self._check_complete(claim.mission)
-        if claim.state == ClaimState.RELEASED:
-            run = self._runs.get(claim.mission)
-            if run and not run.centralized:
-                self._pending_auctions.add(k)
-
-    def _send_claim(self, claim: Claim) -> None:
-        self._send(self.keys.claim(claim.mission, claim.subtask), claim, priority=Priority.INTERACTIVE_HIGH)
-
-    def _check_complete(self, mid: str) -> None:
-        run = self._runs.get(mid)
-        if run is None or run.complete:
-            return
-        done = self.claims.done(mid)
-        if all(st.id in done for st in run.spec.mission.subtasks):
-            run.complete = True
-            log.info("%s: mission %s complete", self.rid, mid)
-
-    # --------------------------------------------------------------- auctions
-    def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        # A call for bids asks on auction/<mid>/<sid>/* (a wildcard, so parse_key refuses it):
-        # read the mission and sub-task from the selector's own segments.
-        parts = key.split("/")
-        if len(parts) != 6 or "/".join(parts[:3]) != f"{self.keys.prefix}/auction" or parts[5] not in ("*", "**", self.rid):
-            return []
-        mid, sid = parts[3], parts[4]
-        if not (NAME_RE.fullmatch(mid) and NAME_RE.fullmatch(sid)):
-            return []
-        # the call's payload names its reason ("help", "crash", ...); anything else reads as none
-        reason = payload.decode("ascii", "replace") if payload and len(payload) <= 32 else ""
-        t0 = time.perf_counter()
-        with self._lock:
-            bid = self._bid(mid, sid, reason)
-            reply = [(self.keys.bid(bid.mission, bid.subtask, self.rid), self._encode(bid, kind=Kind.REQUEST_REPLY))]
-            self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
-        return reply
-
-    def _bid(self, mid: str, sid: str, reason: str = "") -> Bid:
-        """This robot's bid.  A busy robot bids too (the sub-task joins its schedule), except
-        on a call for help, which needs a robot that can come now."""
-        run = self._runs.get(mid)
-        if run is None or self.rid not in (run.spec.mission.robots or (self.rid,)):
-            return Bid(self.rid, mid, sid, 0.0, 0.0, available=False)
-        try:
-            st = run.spec.mission.subtask(sid)
-        except KeyError:
-            return Bid(self.rid, mid, sid, 0.0, 0.0, available=False)
-        c = self.claims.get(mid, sid)
-        holding = c is not None and c.state == ClaimState.HELD and self.rid in c.holders
-        busy = any(j.mission != mid or j.subtask != sid for j in self._jobs.values())
-        m = run.spec.mission
-        f = ruta.fitness(self._view(), st, m)  # utility is fitness x priority (eq. 6): compute once
-        u = f * ruta.priority(self._mission_time(run.spec), st.announced_at, m.gains.u1)
-        ok = f > 0 and not holding and not (busy and reason == "help") and self._state != RobotState.FAILED
-        return Bid(self.rid, mid, sid, u, f, available=ok)
-
-    def _auction(self, mid: str, sid: str, reason: str, exclude: frozenset[str] = frozenset(), add: bool = False) -> None:
-        """Run one call for bids (worker thread) and publish its outcome."""
-        try:
-            self._auction_once(mid, sid, reason, exclude, add)
-        finally:
-            with self._lock:
-                self._handing_over.discard((mid, sid))
-
-    def _auction_once(self, mid: str, sid: str, reason: str, exclude: frozenset[str], add: bool) -> None:
-        with self._lock:
-            run = self._runs.get(mid)
-            if run is None or run.complete:
-                return
-            old = self.claims.get(mid, sid)
-            if old is not None and old.state == ClaimState.DONE:
-                return
-            st = run.spec.mission.subtask(sid)
-            t_out = run.spec.mission.gains.t_out
-            expected = (self._live | {self.rid}) - set(exclude)
-            prev_state = self._state
-            if old is not None and self.rid in old.holders:
-                self._state = RobotState.AUCTIONING
-        t0 = time.perf_counter()
-        replies = self.session.get(
-            self.keys.call_for_bids(mid, sid),
-            reason.encode("ascii"),
-            timeout=self._wait_s(t_out),
-            expected={self.keys.bid(mid, sid, r) for r in expected},
-        )
-        latency = (time.perf_counter() - t0) * 1000.0
-        bids: list[Bid] = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and env.body.mission == mid and env.body.subtask == sid:
-                bids.append(env.body)
-        with self._lock:
-            if self._state == RobotState.AUCTIONING:
-                self._state = prev_state if prev_state != RobotState.AUCTIONING else RobotState.IDLE
-            cur = self.claims.get(mid, sid)
-            if cur is not None and old is not None and cur.epoch != old.epoch:
-                return  # someone else settled it meanwhile
-            if cur is not None and old is None:
-                return
-            # holders that stay: the live ones, except those being replaced (a call for help keeps them all)
-            gone = frozenset() if add else exclude
-            keep = tuple(h for h in (old.holders if old and old.state == ClaimState.HELD else ()) if h in self._live and h not in gone)
-            need = (st.robots - len(keep)) if not add else 1
-            eligible = [b for b in bids if b.robot not in exclude and b.robot not in keep]
-            if need <= 0:
-                return  # nothing left to give: the holders are all there
-            winners = auction_rules.decide_many(eligible, need)
-            epoch = (cur.epoch if cur else 0) + 1
-            holders = keep + tuple(b.robot for b in winners)
-            answered = {b.robot for b in bids}
-            timeouts = tuple(sorted(expected - answered))
-            summary = Round(mid, sid, self.rid, reason, tuple(bids), ",".join(b.robot for b in winners), epoch, timeouts, latency)
-            if winners or (keep and add):
-                claim = Claim(mid, sid, holders, max((b.utility for b in winners), default=0.0), epoch)
-            else:
-                run.last_retry = self._pt()
-                if cur is not None and cur.state == ClaimState.RELEASED and not keep:
-                    self._send(self.keys.round(mid, sid), summary)
-                    return  # still nobody fit: no new epoch, the retry goes on
-                claim = Claim(mid, sid, keep, 0.0, epoch, ClaimState.RELEASED if not keep else ClaimState.HELD)
-            if old is not None and self.rid in old.holders and self.rid not in claim.holders:
-                self._log("release", mid, sid, old.epoch, old.holders)
-            self._apply_claim(claim)
-            self._send_claim(claim)  # the hand-over first; the summary for the tools after it
-            self._send(self.keys.round(mid, sid), summary)
-            log.info("%s: auction %s/%s (%s): %s in %.1f ms", self.rid, mid, sid, reason, summary.winner or "no winner", latency)
-
-    def call_for_help(self, mid: str, sid: str) -> None:
-        self._defer(self._auction, mid, sid, "help", frozenset({self.rid}), True)
-
-    # -------------------------------------------------------------- executing
-    def _tick(self) -> None:
-        now_wall = self._pt()
-        if self._cut_off:
-            self._pending_auctions.clear()  # whatever we think is orphaned, we cannot know
-        waiting: set[tuple[str, str]] = set()
-        for key in sorted(self._pending_auctions):
-            run = self._runs.get(key[0])
-            if run is not None and not run.centralized and not run.allocated:
-                waiting.add(key)  # decide once the initial plan exists, not never
-                continue
-            if run is None or run.centralized:
-                continue
-            c = self.claims.get(*key)
-            orphaned = c is not None and c.state == ClaimState.HELD and any(h not in self._live for h in c.holders)
-            if c is None or c.state == ClaimState.RELEASED:
-                if auctioneer(self._live | {self.rid}) != self.rid:
-                    continue
-                if now_wall - run.last_retry < self._wall(run.spec.mission.gains.t_out):
-                    continue
-                run.last_retry = now_wall
-                self._defer(self._auction, key[0], key[1], "unassigned")
-            elif orphaned and auctioneer(self._live | {self.rid}) == self.rid:
-                dead = frozenset(h for h in c.holders if h not in self._live)
-                self._defer(self._auction, key[0], key[1], "crash", dead)
-        self._pending_auctions = waiting
-        self._step_jobs()
-        for run in self._runs.values():
-            if run.allocated and not run.complete and not run.centralized and self._unheld(run.spec.mission.id):
-                if auctioneer(self._live | {self.rid}) == self.rid and now_wall - run.last_retry > self._wall(max(1.0, run.spec.mission.gains.t_out)):
-                    self._pending_auctions.update(self._unheld(run.spec.mission.id))
-        if now_wall - self._last_status >= self._period(1.0 / self.opts.status_hz):
-            self._last_status = now_wall
-            self._publish_status()
-        if now_wall - self._last_republish >= self._period(self.opts.republish_s):
-            self._last_republish = now_wall
-            for c in self.claims.held_by(self.rid):
-                if c.holders[0] == self.rid and c.mission in self._runs:
-                    self._send_claim(c)
-
-    def _step_jobs(self) -> None:
-        held = [c for c in self.claims.held_by(self.rid) if c.mission in self._runs]
-        # start the first ready sub-task if nothing runs
-        if not self._jobs and self._state != RobotState.FAILED:
-            for c in sorted(held, key=lambda c: (c.mission, self._order(c.mission, c.subtask))):
-                run = self._runs[c.mission]
-                st = run.spec.mission.subtask(c.subtask)
-                if (c.mission, c.subtask) in self._handing_over:
-                    continue  # its call for bids is under way
-                if not ruta.eligible(self._view(), st, run.spec.mission):
-                    # a device it needs has failed since it was given to us: hand it on now
-                    self._hand_over(c.mission, c.subtask, "sensor_failed")
-                    continue
-                if all(d in self.claims.done(c.mission) for d in st.after):
-                    ctx = WorkContext(self.robot, self.hal, run.spec.mission, st, self.odometry, c.holders, self._mission_time(run.spec))
-                    self._jobs[(c.mission, c.subtask)] = _Job(c.mission, c.subtask, c.epoch, ctx, behaviour_for(run.spec.mission, st))
-                    break
-        if not self._jobs:
-            if self._state not in (RobotState.FAILED, RobotState.AUCTIONING, RobotState.REASONING):
-                self._state = RobotState.IDLE
-            return
-        for key, job in list(self._jobs.items()):
-            run = self._runs.get(job.mission)
-            if run is None:
-                self._jobs.pop(key, None)
-                continue
-            c = self.claims.get(*key)
-            job.ctx.holders = c.holders if c else job.ctx.holders
-            step = job.behaviour.step(job.ctx, self._mission_time(run.spec))
-            job.progress = step.progress
-            self._state = step.state
-            if step.failed:
-                self._failed_devices[step.failed] = DeviceState.FAILED
-                self._event(EventType.SENSOR_FAILED, job.mission, job.subtask, step.failed)
-                self._publish_devices()
-                self._jobs.pop(key, None)
-                job.behaviour.stop(job.ctx)
-                self._state = RobotState.IDLE
-                self._hand_over(job.mission, job.subtask, "sensor_failed")
-                # the robot may still do other work that does not need the device
-            elif step.done:
-                self._jobs.pop(key, None)
-                job.behaviour.stop(job.ctx)
-                if c is not None and c.holders and c.holders[0] == self.rid:
-                    done = Claim(job.mission, job.subtask, c.holders, c.utility, c.epoch, ClaimState.DONE)
-                    self._log("done", job.mission, job.subtask, c.epoch, c.holders)
-                    self._apply_claim(done)
-                    self._send_claim(done)
-                    self._event(EventType.SUBTASK_DONE, job.mission, job.subtask)
-                    self._publish_progress(job.mission)
-            elif step.stuck and not job.helping and not run.centralized:
-                job.helping = True
-                self._event(EventType.HELP, job.mission, job.subtask, "no encoder progress")
-                self.call_for_help(job.mission, job.subtask)
-
-    def _hand_over(self, mid: str, sid: str, reason: str) -> None:
-        """Give up a held sub-task: release it to the supervisor, or auction it to the team."""
-        run = self._runs[mid]
-        if run.centralized:
-            c = self.claims.get(mid, sid)
-            if c is not None:
-                rel = Claim(c.mission, c.subtask, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED)
-                self._log("release", c.mission, c.subtask, c.epoch, c.holders)
-                self._apply_claim(rel)
-                self._send_claim(rel)
-            return
-        self._handing_over.add((mid, sid))
-        self._defer(self._auction, mid, sid, reason, frozenset({self.rid}))
-
-    def _order(self, mid: str, sid: str) -> int:
-        return self._runs[mid].spec.mission.ids.index(sid)
-
-    # ------------------------------------------------------------- commands
-    def _on_command(self, env: Envelope, key: str) -> None:
-        cmd = env.body
-        assert isinstance(cmd, Command)
-        if cmd.target != self.rid:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"command for {cmd.target}")
-            return
-        args = dict(cmd.args)
-        if cmd.action == Action.ASSIGN:
-            holders = tuple(h for h in args.get("holders", self.rid).split(",") if h)
-            claim = Claim(cmd.mission, cmd.subtask, holders, float(args.get("utility", "0") or 0), cmd.epoch)
-            self._apply_claim(claim)
-            if holders and holders[0] == self.rid:
-                self._send_claim(claim)
-        elif cmd.action == Action.RELEASE:
-            job = self._jobs.pop((cmd.mission, cmd.subtask), None)
-            if job:
-                job.behaviour.stop(job.ctx)
-        elif cmd.action in (Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE):
-            dev = args.get("device", "")
-            fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[cmd.action]
-            inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
-            if inject is None:
-                raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
-            inject(dev)
-            self._prompt = cmd.action != Action.RESTORE_DEVICE  # a held sub-task may need handing over now
-            if cmd.action == Action.RESTORE_DEVICE:
-                self._failed_devices.pop(dev, None)
-        elif cmd.action == Action.STOP:
-            self._stop_mission(cmd.mission)
-
-    # -------------------------------------------------------------- answering
-    def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        with self._lock:
-            return [
-                (self.keys.spec(mid), self._encode(run.spec, kind=Kind.DOCUMENT))
-                for mid, run in sorted(self._runs.items())
-                if not run.complete
-            ]
-
-    def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        with self._lock:
-            return [(self.keys.claim(c.mission, c.subtask), self._encode(c)) for c in self.claims.all()]
-
-    def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        topic = key.rsplit("/", 1)[-1]
-        with self._lock:
-            if topic == "status":
-                return [(self.keys.status(self.rid), self._encode(self._status()))]
-            if topic == "utility":
-                return [(self.keys.utility(self.rid), self._encode(self._utility()))]
-            if topic == "devices":
-                return [(self.keys.devices(self.rid), self._encode(self._devices()))]
-            if topic == "*":
-                return [r for t in ("status", "utility", "devices") for r in self._answer_robot(f"x/{t}", None)]
-        return []
-
-    # --------------------------------------------------------------- sending
     def _status(self) -> Status:
         p = self.odometry.pose
-        battery = self._battery()
-        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.claims.held_by(self.rid))
+        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.claims.held_by(self.rid))
         devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
-        mode = Mode.CENTRALIZED if any(r.centralized for r in self._runs.values()) else Mode.DECENTRALIZED
         return Status(
-            self.rid, self._state, p.x, p.y, p.theta, battery, self.robot.slip, mode, held, devices,
-            self.interpreter.response_times(), self.drops.total, getattr(self.clock, "speed", 1.0),
+            self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery(), self.robot.slip, self.coord.mode(),
+            held, devices, self.interpreter.response_times(), self.drops.total, getattr(self.clock, "speed", 1.0),
         )
 
     def _publish_status(self) -> None:
-        self._send(self.keys.status(self.rid), self._status(), category=Category.STREAM, rate_hz=self.opts.status_hz)
+        self.outbox.send(self._status(), rate_hz=self.opts.status_hz)
 
     def _devices(self) -> Devices:
         try:
@@ -918,22 +692,10 @@ class RobotProxy:
         return Devices(self.rid, reports)
 
     def _publish_devices(self) -> None:
-        self._send(self.keys.devices(self.rid), self._devices())
-
-    def _publish_progress(self, mid: str) -> None:
-        run = self._runs.get(mid)
-        if run is None:
-            return
-        done = self.claims.done(mid)
-        parts = []
-        for st in run.spec.mission.subtasks:
-            job = self._jobs.get((mid, st.id))
-            frac = 1.0 if st.id in done else (job.progress if job else 0.0)
-            parts.append(SubtaskProgress(st.id, frac, st.id in done))
-        self._send(self.keys.progress(mid), Progress(mid, tuple(parts), all(p.done for p in parts)))
+        self.outbox.send(self._devices())
 
     def _event(self, kind: EventType, mission: str = "", subtask: str = "", detail: str = "") -> None:
-        self._send(self.keys.event(self.rid), Event(self.rid, kind, mission, subtask, detail), priority=Priority.INTERACTIVE_HIGH)
+        self.outbox.send(Event(self.rid, kind, mission, subtask, detail), priority=Priority.INTERACTIVE_HIGH)
 
     def _report_error(self, detail: str) -> None:
         log.error("%s: %s", self.rid, detail)
@@ -941,28 +703,3 @@ class RobotProxy:
             self._event(EventType.ERROR, detail=detail[:500])
         except UbswarmError:
             pass
-
-    def _log(self, action: str, mission: str, subtask: str, epoch: int, holders: tuple[str, ...]) -> None:
-        """Append to this proxy's claims event log (for the invariant checks)."""
-        ev = self._events
-        if ev is None:
-            return
-        t = self.clock.now()
-        if action == "claim":
-            ev.claim(t, mission, subtask, epoch, holders)
-        elif action in ("release", "done", "lost"):
-            getattr(ev, action)(t, mission, subtask, epoch)
-        elif action == "declared_dead":
-            ev.declared_dead(t, holders[0])
-        elif action == "alive":
-            ev.alive(t, holders[0])
-
-    def _encode(self, body: Any, **kw: Any) -> bytes:
-        self._seq += 1
-        return codec.encode(codec.envelope(body, self.rid, self._seq, self.clock.now(), **kw))
-
-    def _send(self, key: str, body: Any, **kw: Any) -> None:
-        with self._lock:
-            self._seq += 1
-            env = codec.envelope(body, self.rid, self._seq, self.clock.now(), **kw)
-        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))

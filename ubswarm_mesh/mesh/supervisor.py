@@ -22,7 +22,6 @@ from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
 from ..keys import Keys
-from ..wire import codec
 from ..wire.guard import Decoder, DropCounter
 from ..wire.messages import (
     Action,
@@ -38,9 +37,9 @@ from ..wire.messages import (
     Priority,
     Status,
 )
-from ..wire.qos import qos_for
 from .claims import ClaimTable
-from .proxy import SUPERVISOR_ID
+from .coordinator import SUPERVISOR_ID
+from .outbox import Outbox
 
 __all__ = ["Supervisor"]
 
@@ -64,7 +63,7 @@ class Supervisor:
         self._failed_dev: dict[str, set[str]] = {}
         self._missions: dict[str, MissionSpec] = {}
         self._dirty: set[str] = set()
-        self._seq = 0
+        self.outbox = Outbox(session, self.keys, SUPERVISOR_ID, clock)
         self._thread: threading.Thread | None = None
         self.plans: dict[str, planner.Plan] = {}
 
@@ -204,6 +203,4 @@ class Supervisor:
         log.info("supervisor: planned %s: %s", mid, {s: h for s, h in by_sub.items()})
 
     def _send(self, key: str, body: Any) -> None:
-        self._seq += 1
-        env = codec.envelope(body, SUPERVISOR_ID, self._seq, self.clock.now(), priority=Priority.INTERACTIVE_HIGH)
-        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
+        self.outbox.send_to(key, body, priority=Priority.INTERACTIVE_HIGH)

@@ -164,6 +164,7 @@ class Action(StrEnum):
     COVER_DEVICE = "cover_device"
     RESTORE_DEVICE = "restore_device"
     STOP = "stop"  # stop the mission on this robot
+    FORGET = "forget"  # delete a finished mission's record (`ubswarm mission rm`)
     PING = "ping"  # request-reply liveness / response-time probe
 
 
@@ -207,6 +208,7 @@ class Bid:
     utility: float
     fitness: float
     available: bool = True  # False: the robot declines (busy, lacks devices, failed)
+    veto: bool = False  # a crash auction: the bidder still sees a "dead" holder alive
 
 
 class ClaimState(StrEnum):

@@ -1,0 +1,768 @@
+"""The coordinator: who holds what, decided without I/O (a sans-I/O protocol core).
+
+One :class:`Coordinator` per robot.  It keeps the runs (missions it knows),
+the claim table, the live set, pending work and its own jobs.  Its handlers
+(``on_spec``, ``on_claim``, ``on_join``, ``on_leave``, ``on_heard``,
+``on_command``, ``on_gathered``, ``on_bids``, ``on_job_*``, ``tick(now)``)
+take the time as an argument and return :mod:`.effects`; nothing here reads a
+clock, opens a socket or starts a thread, so the proxy wires it to Zenoh and
+the HAL, and :mod:`ubswarm_mesh.chaos` drives many of them on a simulated
+network from one seed.
+
+Rules (docs/design.md "Coordinator" gives the reasons):
+
+* **Quorum.**  Only robot ids of the fleet count: as live robots, as bidders,
+  as holders and as the auctioneer.  A robot has quorum while a majority of
+  the fleet (itself included) is live in its view.  Without it the robot
+  starts no auction, pauses its jobs at once and, after ``fence_s`` more,
+  abandons them.  A new epoch (the initial plan, an auction's outcome) also
+  needs answers from a majority: the replies to the call are the proof that
+  the caller is on the majority side *now*, not as its liveliness view was a
+  lease ago.
+* **Orphans.**  A held claim whose holder has left is re-auctioned by the
+  auctioneer (the live fleet robot with the smallest id) only after
+  ``orphan_wait_s`` (the host sets lease + ``fence_s``): a holder that was
+  merely cut off sees its quorum go within a lease and pauses, so two holder
+  sets never work at once.  A bidder that still sees a "dead" holder alive
+  vetoes the crash auction (a caller cut off link by link must not take the
+  work of robots the others still see).
+* **Initial plan.**  Every robot publishes its utilities; the auctioneer
+  gathers them and publishes the epoch-1 claims of the whole plan.  Any robot
+  that becomes auctioneer while a mission has no claims gathers again, so a
+  planner that dies mid-plan is replaced.
+* **Convergence.**  Claims merge by :func:`.claims.supersedes` (a total
+  order), so any two robots that saw the same claims agree.  After a heal and
+  on joins, robots re-read the claims (``CatchUp``) and republish those they
+  hold or finished.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+
+from .. import auction as rules
+from .. import ruta
+from ..kb.model import Robot
+from ..wire.messages import (
+    Action,
+    Bid,
+    Claim,
+    ClaimState,
+    Command,
+    Event,
+    EventType,
+    MissionSpec,
+    Mode,
+    Outcome,
+    Progress,
+    Record,
+    RobotState,
+    Round,
+    SubtaskProgress,
+    Utility,
+    UtilityValue,
+)
+from . import allocation
+from .claims import ClaimTable, auctioneer
+from .effects import CallForBids, CatchUp, Effect, Gather, Journal, Publish, StartJob, StopJob
+from .records import RunRecord
+
+__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "bid_from", "call_payload", "parse_call_payload",
+           "MAX_EPOCH", "SUPERVISOR_ID"]
+
+log = logging.getLogger(__name__)
+
+SUPERVISOR_ID = "supervisor"  # reserved: alive/supervisor is the supervisor's token
+MAX_EPOCH = 1 << 53  # epochs past this are refused (they could not advance without overflow)
+MAX_RECORDS = 64  # finished missions kept for queries (oldest forgotten first)
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Timing (in the coordinator's clock seconds) and membership."""
+
+    fleet: frozenset[str]  # robot ids that count (the fleet file's)
+    fence_s: float = 1.0  # after this long without quorum, abandon own jobs
+    orphan_wait_s: float = 11.0  # a left holder's work is re-auctioned after this (lease + fence)
+    republish_s: float = 4.0  # own held claims are republished this often
+    resync_s: float = 1.0  # joins within this window share one re-read of the claims
+
+    def __post_init__(self) -> None:
+        if not self.fleet:
+            raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
+        for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Params.{name} must be a positive number of seconds, got {v!r}")
+        if self.orphan_wait_s <= self.fence_s:
+            raise ValueError(
+                f"Params.orphan_wait_s ({self.orphan_wait_s}) must exceed fence_s ({self.fence_s}): "
+                "give it the lease plus the fencing delay"
+            )
+
+    @property
+    def quorum(self) -> int:
+        return len(self.fleet) // 2 + 1
+
+
+class Phase(StrEnum):
+    PLANNING = "planning"  # waiting for the initial plan
+    RUNNING = "running"
+    OBSERVING = "observing"  # this robot takes no part (not in the mission's robots)
+    COMPLETE = "complete"
+    STOPPED = "stopped"
+
+
+@dataclass(slots=True)
+class _Run:
+    spec: MissionSpec
+    phase: Phase
+    utilities: dict[str, tuple[float, float]] = field(default_factory=dict)  # own: sid -> (u, f)
+    record: RunRecord | None = None
+    gathering: int = 0  # token of the gather in flight
+    last_gather: float = -math.inf
+    planning_since: float = 0.0
+    last_retry: dict[str, float] = field(default_factory=dict)
+    orphan_since: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def centralized(self) -> bool:
+        return self.spec.mode == Mode.CENTRALIZED
+
+    @property
+    def active(self) -> bool:
+        return self.phase in (Phase.PLANNING, Phase.RUNNING, Phase.OBSERVING)
+
+
+@dataclass(frozen=True, slots=True)
+class _Auction:
+    mission: str
+    subtask: str
+    reason: str
+    exclude: frozenset[str]
+    add: bool
+    old: Claim | None
+    own: bool  # a hand-over of this robot's own sub-task
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """What a bid is computed from: immutable, so a call for bids never waits for the robot."""
+
+    rid: str
+    view: Robot
+    state: RobotState
+    specs: Mapping[str, MissionSpec]  # active missions this robot takes part in
+    holding: frozenset[tuple[str, str]]
+    busy: bool  # a job runs
+    paused: bool
+    live: frozenset[str] = frozenset()
+
+
+def call_payload(reason: str, dead: Iterable[str] = ()) -> bytes:
+    """A call for bids carries its reason and, for a crash, the holders the caller thinks dead."""
+    return (reason + (":" + ",".join(sorted(dead)) if dead else "")).encode("ascii")
+
+
+def parse_call_payload(payload: bytes | None) -> tuple[str, frozenset[str]]:
+    """(reason, dead holders) of a call's payload; anything malformed reads as no reason."""
+    if not payload or len(payload) > 1024:
+        return "", frozenset()
+    try:
+        text = payload.decode("ascii")
+    except UnicodeDecodeError:
+        return "", frozenset()
+    reason, _, dead = text.partition(":")
+    return reason[:32], frozenset(d for d in dead.split(",") if d)
+
+
+def bid_from(snap: Snapshot, mid: str, sid: str, reason: str, t_now: float, dead: frozenset[str] = frozenset()) -> Bid:
+    """This robot's bid.  A busy robot bids too (the sub-task joins its schedule), except
+    on a call for help, which needs a robot that can come now.  A crash auction for
+    holders this robot still sees alive is vetoed."""
+    if reason == "crash" and dead & snap.live:
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
+    spec = snap.specs.get(mid)
+    if spec is None:
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
+    m = spec.mission
+    try:
+        st = m.subtask(sid)
+    except KeyError:
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
+    f = ruta.fitness(snap.view, st, m)
+    u = f * ruta.priority(t_now - spec.started_at, st.announced_at, m.gains.u1)
+    ok = (
+        f > 0
+        and (mid, sid) not in snap.holding
+        and not (snap.busy and reason == "help")
+        and snap.state != RobotState.FAILED
+        and not snap.paused
+    )
+    return Bid(snap.rid, mid, sid, u, f, available=ok)
+
+
+def _moved(new: float, old: float) -> bool:
+    """Has a fitness changed enough to tell the others (2 %, or eligibility)?"""
+    if (new > 0) != (old > 0):
+        return True
+    return abs(new - old) > 0.02 * max(abs(old), 1e-12)
+
+
+class Coordinator:
+    """One robot's protocol state.  Not thread-safe: the host serialises calls."""
+
+    def __init__(self, robot: Robot, params: Params) -> None:
+        if robot.id not in params.fleet:
+            raise ValueError(f"robot {robot.id} is not in the fleet ({', '.join(sorted(params.fleet))})")
+        self.rid = robot.id
+        self.robot = robot
+        self.view = robot
+        self.p = params
+        self.claims = ClaimTable()
+        self.writers: dict[tuple[str, str], str] = {}  # who wrote the current claim
+        self.runs: dict[str, _Run] = {}
+        self.records: dict[str, Record] = {}
+        self.live: set[str] = {robot.id}
+        self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
+        self.state = RobotState.IDLE
+        self.cut_off = False
+        self.failed = False  # the robot as a whole (every device down)
+        self._inflight: dict[int, _Auction] = {}
+        self._handing_over: set[tuple[str, str]] = set()
+        self._helping: set[tuple[str, str]] = set()
+        self._token = 0
+        self._unfresh_since: float | None = None
+        self._last_republish = -math.inf
+        self._resync_at: float | None = None
+        self._asked_spec: dict[str, float] = {}
+        self._now = 0.0
+
+    # ---------------------------------------------------------------- queries
+    def has_quorum(self) -> bool:
+        return not self.cut_off and len(self.live & self.p.fleet) >= self.p.quorum
+
+    def can_decide(self, now: float) -> bool:
+        """May this robot start an auction or a plan now?"""
+        return self.has_quorum()
+
+    @property
+    def paused(self) -> bool:
+        return self._unfresh_since is not None
+
+    def auctioneer(self) -> str | None:
+        return auctioneer(self.live & self.p.fleet)
+
+    def is_auctioneer(self) -> bool:
+        return self.auctioneer() == self.rid
+
+    def snapshot(self) -> Snapshot:
+        specs = {mid: r.spec for mid, r in self.runs.items() if r.active and r.phase != Phase.OBSERVING}
+        holding = frozenset((c.mission, c.subtask) for c in self.claims.held_by(self.rid))
+        return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
+                        frozenset(self.live))
+
+    def robot_state(self) -> RobotState:
+        if self.failed:
+            return RobotState.FAILED
+        if any(a.own for a in self._inflight.values()):
+            return RobotState.AUCTIONING
+        if any(r.phase == Phase.PLANNING for r in self.runs.values()):
+            return RobotState.REASONING
+        return self.state
+
+    def mode(self) -> Mode:
+        return Mode.CENTRALIZED if any(r.centralized and r.active for r in self.runs.values()) else Mode.DECENTRALIZED
+
+    def utility_message(self) -> Utility:
+        return Utility(self.rid, tuple(
+            UtilityValue(mid, sid, u, f)
+            for mid, run in sorted(self.runs.items()) if run.active
+            for sid, (u, f) in sorted(run.utilities.items())
+        ))
+
+    def progress(self, mid: str, fractions: Mapping[str, float] | None = None) -> Progress | None:
+        run = self.runs.get(mid)
+        if run is None:
+            return None
+        done = self.claims.done(mid)
+        parts = tuple(
+            SubtaskProgress(s, 1.0 if s in done else float((fractions or {}).get(s, 0.0)), s in done)
+            for s in run.spec.mission.ids
+        )
+        return Progress(mid, parts, all(p.done for p in parts))
+
+    def known_specs(self) -> list[MissionSpec]:
+        return [r.spec for _, r in sorted(self.runs.items()) if r.active]
+
+    # ------------------------------------------------------------- membership
+    def start(self, now: float) -> list[Effect]:
+        self._now = now
+        return [Publish(Event(self.rid, EventType.JOINED)), CatchUp()]
+
+    def on_join(self, rid: str, now: float) -> list[Effect]:
+        if rid not in self.p.fleet or rid == self.rid:
+            return []
+        out: list[Effect] = []
+        if rid not in self.live:
+            self.live.add(rid)
+            out.append(Journal("alive", holders=(rid,)))
+        if self.cut_off:
+            self.cut_off = False
+            log.warning("%s: reconnected after being cut off; re-reading the claims", self.rid)
+        if self._resync_at is None:
+            self._resync_at = now + self.p.resync_s
+        return out
+
+    def on_leave(self, rid: str, now: float) -> list[Effect]:
+        if rid not in self.live or rid == self.rid:
+            return []
+        self.live.discard(rid)
+        out: list[Effect] = [Journal("declared_dead", holders=(rid,))]
+        if len(self.live) == 1 and len(self.p.fleet) > 1:
+            # every peer vanished at once: far likelier that we were cut off
+            self.cut_off = True
+            log.warning("%s: every peer vanished; assuming this robot was cut off", self.rid)
+        return out
+
+    def on_transport(self, isolated: bool, now: float) -> list[Effect]:
+        if isolated and not self.cut_off and len(self.p.fleet) > 1:
+            self.cut_off = True
+            log.warning("%s: lost every connection; taking no one's work until reconnected", self.rid)
+        elif not isolated and self.cut_off and self._resync_at is None:
+            self._resync_at = now + self.p.resync_s
+        return []
+
+    # --------------------------------------------------------------- missions
+    def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False) -> list[Effect]:
+        mid = spec.mission.id
+        run = self.runs.get(mid)
+        if spec.stopped:
+            return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active else []
+        if run is not None:
+            if run.active or late:
+                return []  # known; an old copy from a peer that has not heard of the end
+            del self.runs[mid]  # announced again after it ended: a new run of that mission
+            self.records.pop(mid, None)
+        participating = not spec.mission.robots or self.rid in spec.mission.robots
+        phase = Phase.PLANNING if participating else Phase.OBSERVING
+        run = _Run(spec, phase, record=RunRecord(spec), planning_since=now)
+        if spec.mode == Mode.CENTRALIZED and participating:
+            run.phase = Phase.RUNNING
+        self.runs[mid] = run
+        if self.claims.mission(mid) and run.phase == Phase.PLANNING:
+            run.phase = Phase.RUNNING  # claims arrived before the spec (a late joiner)
+        out: list[Effect] = []
+        if participating:
+            run.utilities = self._utilities(spec, now)
+            out.append(Publish(self.utility_message()))
+        return out
+
+    def _utilities(self, spec: MissionSpec, now: float) -> dict[str, tuple[float, float]]:
+        m = spec.mission
+        out = {}
+        for st in m.subtasks:
+            f = ruta.fitness(self.view, st, m)
+            out[st.id] = (f * ruta.priority(now - spec.started_at, st.announced_at, m.gains.u1), f)
+        return out
+
+    def on_gathered(self, token: int, table: Mapping[str, Mapping[str, tuple[float, float]]], now: float) -> list[Effect]:
+        """The utilities every robot shared, for the initial plan (auctioneer only)."""
+        run = next((r for r in self.runs.values() if r.gathering == token), None)
+        if run is None:
+            return []
+        run.gathering = 0
+        mid = run.spec.mission.id
+        if run.phase != Phase.PLANNING or self.claims.mission(mid) or not self.is_auctioneer() or not self.can_decide(now):
+            return []
+        m = run.spec.mission
+        expected = {r for r in self.live & self.p.fleet if not m.robots or r in m.robots}
+        got = {r: t for r, t in table.items() if r in expected}
+        if not expected <= set(got) and now - run.planning_since < m.gains.t_out:
+            return []  # not everyone has the spec yet: the next tick gathers again
+        if len(set(table) & self.p.fleet) < self.p.quorum:
+            return []  # too few answered to be sure this is the majority side
+        plan = allocation.allocate(m, got)
+        for st in m.subtasks:  # what nobody could take is retried after t_out, not at once
+            run.last_retry[st.id] = now
+        out: list[Effect] = []
+        for sid, holders in sorted(plan.items()):
+            claim = Claim(mid, sid, holders, max(got[h][sid][0] for h in holders), 1)
+            out += self._apply(claim, self.rid, now)
+            out.append(Publish(claim))
+        run.phase = Phase.RUNNING
+        log.info("%s: initial plan of %s from %d robots' utilities: %s", self.rid, mid, len(got),
+                 {s: ",".join(h) for s, h in sorted(plan.items())})
+        return out
+
+    def _end(self, mid: str, outcome: Outcome, now: float) -> list[Effect]:
+        run = self.runs[mid]
+        out: list[Effect] = [StopJob(m, s, outcome.value) for (m, s) in list(self.jobs) if m == mid]
+        for key in [k for k in self.jobs if k[0] == mid]:
+            del self.jobs[key]
+        self._handing_over = {k for k in self._handing_over if k[0] != mid}
+        run.phase = Phase.COMPLETE if outcome == Outcome.COMPLETE else Phase.STOPPED
+        assert run.record is not None
+        rec = run.record.finish(outcome, now, self.rid)
+        self.records[mid] = rec
+        while len(self.records) > MAX_RECORDS:
+            oldest = min(self.records, key=lambda k: self.records[k].ended_at)
+            del self.records[oldest]
+            self.runs.pop(oldest, None)
+        log.info("%s: mission %s %s", self.rid, mid, outcome.value)
+        return out
+
+    def on_record(self, rec: Record) -> None:
+        """A record another robot kept (catch-up): keep it too, unless a newer run is known."""
+        run = self.runs.get(rec.mission)
+        if run is not None and run.active:
+            return
+        self.records.setdefault(rec.mission, rec)
+
+    def forget(self, mid: str) -> None:
+        run = self.runs.get(mid)
+        if run is not None and run.active:
+            return
+        self.records.pop(mid, None)
+        self.runs.pop(mid, None)
+        self.claims.forget(mid)
+
+    def on_round(self, r: Round) -> None:
+        run = self.runs.get(r.mission)
+        if run is not None and run.record is not None:
+            run.record.on_round(r)
+
+    # ----------------------------------------------------------------- claims
+    def on_claim(self, claim: Claim, writer: str, now: float) -> list[Effect]:
+        """A claim seen on the wire.  Raises ValueError (and changes nothing) if it is
+        refused (:meth:`refusal` says why)."""
+        why = self.refusal(claim)
+        if why:
+            raise ValueError(why)
+        out: list[Effect] = []
+        if claim.mission not in self.runs and self._asked_spec.get(claim.mission, -math.inf) < now - 5.0:
+            self._asked_spec[claim.mission] = now
+            out.append(CatchUp(claim.mission))
+        return out + self._apply(claim, writer, now)
+
+    def refusal(self, claim: Claim) -> str:
+        """Why a claim from the wire is refused ('' when it is taken)."""
+        strangers = [h for h in claim.holders if h not in self.p.fleet]
+        if strangers:
+            return f"claim names robot(s) not in the fleet: {', '.join(strangers)}"
+        if claim.epoch < 1 or claim.epoch > MAX_EPOCH:
+            return f"claim epoch {claim.epoch} is outside 1..2^53"
+        if claim.state == ClaimState.HELD and not claim.holders:
+            return "a held claim names no holder"
+        run = self.runs.get(claim.mission)
+        if run is not None:
+            try:
+                run.spec.mission.subtask(claim.subtask)
+            except KeyError:
+                return f"mission {claim.mission} has no sub-task {claim.subtask}"
+            if not run.active and claim.state != ClaimState.DONE:
+                return f"mission {claim.mission} has ended"
+        return ""
+
+    def _apply(self, claim: Claim, writer: str, now: float) -> list[Effect]:
+        old = self.claims.get(claim.mission, claim.subtask)
+        if not self.claims.apply(claim):
+            return []
+        k = (claim.mission, claim.subtask)
+        self.writers[k] = writer
+        run = self.runs.get(claim.mission)
+        out: list[Effect] = []
+        mine_before = old is not None and old.state == ClaimState.HELD and self.rid in old.holders
+        mine_now = claim.state == ClaimState.HELD and self.rid in claim.holders
+        if mine_now and not (mine_before and old is not None and old.epoch == claim.epoch):
+            out.append(Journal("claim", claim.mission, claim.subtask, claim.epoch, claim.holders))
+        if k in self.jobs and not mine_now:
+            del self.jobs[k]
+            out.append(StopJob(*k, "done" if claim.state == ClaimState.DONE else "lost"))
+        if k in self.jobs and mine_now:
+            self.jobs[k] = claim.epoch  # same job, more co-holders (help)
+        if mine_before and not mine_now and claim.state != ClaimState.DONE and old is not None:
+            if self.rid not in claim.holders and claim.epoch > old.epoch:
+                out.append(Journal("lost", claim.mission, claim.subtask, old.epoch, old.holders))
+                if writer != self.rid:
+                    log.warning("%s: lost its claim on %s/%s (epoch %d -> %d, now %s)", self.rid, *k,
+                                old.epoch, claim.epoch, ",".join(claim.holders) or "nobody")
+                    out.append(Publish(Event(self.rid, EventType.LOST_CLAIM, *k, f"epoch {claim.epoch}")))
+        if run is not None:
+            if run.phase == Phase.PLANNING:
+                run.phase = Phase.RUNNING
+            run.orphan_since.pop(claim.subtask, None)
+            if run.record is not None:
+                run.record.on_claim(now, claim, writer, self.claims.mission(claim.mission))
+            if run.active and claim.state == ClaimState.DONE:
+                done = self.claims.done(claim.mission)
+                if all(s in done for s in run.spec.mission.ids):
+                    out += self._end(claim.mission, Outcome.COMPLETE, now)
+                    if writer == self.rid:
+                        out.append(Publish(self.records[claim.mission]))
+        return out
+
+    # --------------------------------------------------------------- commands
+    def on_command(self, cmd: Command, now: float) -> list[Effect]:
+        """assign / release / stop / forget (device faults are the host's: they change the view)."""
+        args = dict(cmd.args)
+        if cmd.action == Action.ASSIGN:
+            holders = tuple(h for h in args.get("holders", self.rid).split(",") if h)
+            claim = Claim(cmd.mission, cmd.subtask, holders, float(args.get("utility", "0") or 0), cmd.epoch)
+            why = self.refusal(claim)
+            if why:
+                raise ValueError(why)
+            out = self._apply(claim, SUPERVISOR_ID, now)
+            if holders and holders[0] == self.rid and self.claims.get(cmd.mission, cmd.subtask) == claim:
+                out.append(Publish(claim))
+            return out
+        if cmd.action == Action.RELEASE:
+            k = (cmd.mission, cmd.subtask)
+            if self.jobs.pop(k, None) is not None:
+                return [StopJob(*k, "released")]
+            return []
+        if cmd.action == Action.STOP:
+            run = self.runs.get(cmd.mission)
+            return self._end(cmd.mission, Outcome.STOPPED, now) if run is not None and run.active else []
+        if cmd.action == Action.FORGET:
+            self.forget(cmd.mission)
+        return []
+
+    def supervisor_left(self, now: float) -> None:
+        for run in self.runs.values():
+            if run.centralized and run.active:
+                log.warning("%s: supervisor gone; mission %s goes on decentralized", self.rid, run.spec.mission.id)
+                run.spec = replace(run.spec, mode=Mode.DECENTRALIZED)
+
+    # ---------------------------------------------------------------- the robot
+    def on_view(self, view: Robot, now: float, *, failed: bool = False) -> list[Effect]:
+        """The robot as it is now (battery, pose, healthy devices): utilities follow it."""
+        self.view = view
+        self.failed = failed
+        out: list[Effect] = []
+        changed = False
+        for run in self.runs.values():
+            if run.active and run.phase != Phase.OBSERVING:
+                u = self._utilities(run.spec, now)
+                if any(_moved(f, run.utilities.get(s, (0.0, 0.0))[1]) for s, (_, f) in u.items()):
+                    changed = True
+                run.utilities = u
+        if changed:
+            out.append(Publish(self.utility_message()))
+        return out
+
+    def on_job_done(self, mid: str, sid: str, now: float) -> list[Effect]:
+        k = (mid, sid)
+        self.jobs.pop(k, None)
+        self._helping.discard(k)
+        c = self.claims.get(mid, sid)
+        if c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
+            return []
+        if c.holders[0] != self.rid:
+            return []  # the first holder declares a shared sub-task done
+        done = replace(c, state=ClaimState.DONE)
+        out: list[Effect] = [Journal("done", mid, sid, c.epoch, c.holders)]
+        out += self._apply(done, self.rid, now)
+        out += [Publish(done), Publish(Event(self.rid, EventType.SUBTASK_DONE, mid, sid))]
+        return out
+
+    def on_job_failed(self, mid: str, sid: str, device: str, now: float) -> list[Effect]:
+        self.jobs.pop((mid, sid), None)
+        self._helping.discard((mid, sid))
+        out: list[Effect] = [Publish(Event(self.rid, EventType.SENSOR_FAILED, mid, sid, device))]
+        return out + self._hand_over(mid, sid, "sensor_failed", now)
+
+    def on_job_stuck(self, mid: str, sid: str, now: float) -> list[Effect]:
+        """No encoder progress: call for one more robot (once per job)."""
+        run = self.runs.get(mid)
+        k = (mid, sid)
+        if run is None or run.centralized or k in self._helping or k not in self.jobs:
+            return []
+        self._helping.add(k)
+        return [Publish(Event(self.rid, EventType.HELP, mid, sid, "no encoder progress"))] + self.call_for_help(mid, sid, now)
+
+    def call_for_help(self, mid: str, sid: str, now: float) -> list[Effect]:
+        return self._call(mid, sid, "help", frozenset({self.rid}), now, add=True)
+
+    def _hand_over(self, mid: str, sid: str, reason: str, now: float) -> list[Effect]:
+        """Give up a held sub-task: release it to the supervisor, or auction it to the team."""
+        run = self.runs.get(mid)
+        c = self.claims.get(mid, sid)
+        if run is None or not run.active or c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
+            return []
+        if run.centralized:
+            rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED)
+            return [Journal("release", mid, sid, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
+        self._handing_over.add((mid, sid))
+        return self._call(mid, sid, reason, frozenset({self.rid}), now)
+
+    # --------------------------------------------------------------- auctions
+    def _call(self, mid: str, sid: str, reason: str, exclude: frozenset[str], now: float, *, add: bool = False) -> list[Effect]:
+        run = self.runs.get(mid)
+        if run is None or not run.active or not self.can_decide(now):
+            return []
+        if any((a.mission, a.subtask) == (mid, sid) for a in self._inflight.values()):
+            return []
+        self._token += 1
+        own = (mid, sid) in self._handing_over
+        self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
+        m = run.spec.mission
+        expected = frozenset(r for r in (self.live & self.p.fleet) if r not in exclude and (not m.robots or r in m.robots))
+        dead = exclude if reason == "crash" else frozenset()
+        return [CallForBids(self._token, mid, sid, reason, expected, m.gains.t_out, dead)]
+
+    def on_bids(self, token: int, bids: Iterable[Bid], latency_ms: float, now: float) -> list[Effect]:
+        a = self._inflight.pop(token, None)
+        if a is None:
+            return []
+        mid, sid = a.mission, a.subtask
+        k = (mid, sid)
+        run = self.runs.get(mid)
+        if a.own:
+            self._handing_over.discard(k)
+        cur = self.claims.get(mid, sid)
+        if run is None or not run.active or (cur is not None and cur.state == ClaimState.DONE):
+            return []
+        if cur != a.old:
+            return []  # someone else settled it meanwhile
+        if not self.can_decide(now):
+            if a.own:
+                self._handing_over.add(k)  # retried once quorum is back
+            return []
+        st = run.spec.mission.subtask(sid)
+        valid_bidders = (self.live | {self.rid}) & self.p.fleet
+        bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
+        answered = {b.robot for b in bids} | {self.rid}
+        vetoed = a.reason == "crash" and any(b.veto for b in bids)
+        if len(answered) < self.p.quorum or vetoed:
+            # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
+            if a.own:
+                self._handing_over.add(k)
+            if vetoed:
+                run.orphan_since[sid] = now
+            log.info("%s: auction %s/%s (%s) decided nothing: %s", self.rid, mid, sid, a.reason,
+                     "a bidder still sees the holder" if vetoed else f"{len(answered)} of {self.p.quorum} needed answered")
+            return []
+        gone = frozenset() if a.add else a.exclude
+        old = a.old
+        keep = tuple(h for h in (old.holders if old and old.state == ClaimState.HELD else ()) if h in self.live and h not in gone)
+        need = 1 if a.add else st.robots - len(keep)
+        if need <= 0:
+            return []
+        eligible = [b for b in bids if b.robot not in a.exclude and b.robot not in keep]
+        winners = rules.decide_many(eligible, need)
+        epoch = (cur.epoch if cur else 0) + 1
+        expected = {r for r in (self.live & self.p.fleet) if r not in a.exclude}
+        summary = Round(mid, sid, self.rid, a.reason, tuple(bids), ",".join(b.robot for b in winners), epoch,
+                        tuple(sorted(expected - answered)), latency_ms)
+        run.last_retry[sid] = now
+        if winners or (keep and a.add):
+            claim = Claim(mid, sid, keep + tuple(b.robot for b in winners), max((b.utility for b in winners), default=0.0), epoch)
+        else:
+            if (cur is None or cur.state == ClaimState.RELEASED) and not keep:
+                return [Publish(summary)]  # still nobody fit: no new epoch, the retry goes on
+            claim = Claim(mid, sid, keep, 0.0, epoch, ClaimState.RELEASED if not keep else ClaimState.HELD)
+        out: list[Effect] = []
+        if old is not None and self.rid in old.holders and self.rid not in claim.holders:
+            out.append(Journal("release", mid, sid, old.epoch, old.holders))
+        self.on_round(summary)
+        out += self._apply(claim, self.rid, now)
+        out += [Publish(claim), Publish(summary)]  # the hand-over first; the summary for the tools after it
+        log.info("%s: auction %s/%s (%s): %s in %.1f ms", self.rid, mid, sid, a.reason, summary.winner or "no winner", latency_ms)
+        return out
+
+    # ------------------------------------------------------------------- tick
+    def tick(self, now: float) -> list[Effect]:
+        """Timers: quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
+        self._now = now
+        out: list[Effect] = []
+        fresh = self.has_quorum()
+        if fresh:
+            self._unfresh_since = None
+        elif self._unfresh_since is None:
+            self._unfresh_since = now
+            if self.jobs:
+                log.warning("%s: no quorum (%d of %d needed); pausing its work", self.rid, self.p.quorum, len(self.p.fleet))
+        elif self.jobs and now - self._unfresh_since >= self.p.fence_s:
+            for k in list(self.jobs):
+                out.append(StopJob(*k, "fenced"))
+            self.jobs.clear()
+        if self._resync_at is not None and now >= self._resync_at:
+            self._resync_at = None
+            out.append(CatchUp())
+            out += self._republish(done_too=True)
+        decide = fresh and self.is_auctioneer()
+        for mid, run in sorted(self.runs.items()):
+            if not run.active or run.centralized:
+                continue
+            m = run.spec.mission
+            if run.phase == Phase.PLANNING:
+                if decide and not run.gathering and now - run.last_gather >= min(1.0, m.gains.t_out):
+                    self._token += 1
+                    run.gathering = self._token
+                    run.last_gather = now
+                    expected = frozenset(r for r in self.live & self.p.fleet if not m.robots or r in m.robots)
+                    out.append(Gather(self._token, mid, expected, m.gains.t_out))
+                continue
+            for st in m.subtasks:
+                c = self.claims.get(mid, st.id)
+                if c is not None and c.state == ClaimState.DONE:
+                    continue
+                if c is None or c.state == ClaimState.RELEASED:
+                    if decide and now - run.last_retry.get(st.id, -math.inf) >= m.gains.t_out:
+                        run.last_retry[st.id] = now
+                        out += self._call(mid, st.id, "unassigned", frozenset(), now)
+                    continue
+                dead = frozenset(h for h in c.holders if h not in self.live)
+                if not dead:
+                    run.orphan_since.pop(st.id, None)
+                    continue
+                since = run.orphan_since.setdefault(st.id, now)
+                if decide and now - since >= self.p.orphan_wait_s:
+                    out += self._call(mid, st.id, "crash", dead, now)
+        for k in sorted(self._handing_over):
+            if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                out += self._call(*k, "sensor_failed", frozenset({self.rid}), now)
+        if fresh:
+            out += self._start_jobs(now)
+        if now - self._last_republish >= self.p.republish_s:
+            out += self._republish(done_too=False)
+        return out
+
+    def _republish(self, *, done_too: bool) -> list[Effect]:
+        self._last_republish = self._now
+        out: list[Effect] = []
+        for c in self.claims.all():
+            run = self.runs.get(c.mission)
+            if run is None or not c.holders or c.holders[0] != self.rid:
+                continue
+            if (c.state == ClaimState.HELD and run.active) or (done_too and c.state == ClaimState.DONE):
+                out.append(Publish(c))
+        return out
+
+    def _start_jobs(self, now: float) -> list[Effect]:
+        """Start the first ready held sub-task when nothing runs (one job at a time)."""
+        if self.jobs or self.failed:
+            return []
+        held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
+        held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))
+        out: list[Effect] = []
+        for c in held:
+            k = (c.mission, c.subtask)
+            if k in self._handing_over or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                continue
+            m = self.runs[c.mission].spec.mission
+            st = m.subtask(c.subtask)
+            if not ruta.eligible(self.view, st, m):
+                # a device it needs failed since it was given to us: hand it on now
+                out += self._hand_over(c.mission, c.subtask, "sensor_failed", now)
+                continue
+            if all(d in self.claims.done(c.mission) for d in st.after):
+                self.jobs[k] = c.epoch
+                out.append(StartJob(c.mission, c.subtask, c.epoch, c.holders))
+                break
+        return out

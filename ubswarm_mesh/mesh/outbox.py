@@ -1,0 +1,99 @@
+"""One publishing path for every writer on the mesh: envelope, sequence, key and QoS.
+
+An :class:`Outbox` belongs to one origin (a robot id, ``supervisor``, a tool):
+it numbers that origin's messages, wraps each body in its envelope (header
+defaults from the codec), derives the key from the body (:func:`key_for`, the
+one place that maps a message to where it belongs) and maps category and
+priority onto Zenoh's QoS (:func:`..wire.qos.qos_for`).  Replies to queries
+are encoded by the same outbox, so they are numbered in the same sequence.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from ..clock import Clock
+from ..keys import Keys
+from ..wire import codec
+from ..wire.messages import (
+    Bid,
+    Claim,
+    Devices,
+    Envelope,
+    Event,
+    MissionSpec,
+    Progress,
+    Record,
+    Round,
+    Scan,
+    Status,
+    Utility,
+)
+from ..wire.qos import qos_for
+
+__all__ = ["Outbox", "key_for"]
+
+
+def key_for(keys: Keys, body: Any, writer: str) -> str:
+    """The key a message of ``writer`` is published on (DESIGN: key expressions)."""
+    if isinstance(body, Status):
+        return keys.status(body.robot)
+    if isinstance(body, Utility):
+        return keys.utility(body.robot)
+    if isinstance(body, Devices):
+        return keys.devices(body.robot)
+    if isinstance(body, Event):
+        return keys.event(body.robot)
+    if isinstance(body, Scan):
+        return keys.scan(body.robot)
+    if isinstance(body, Claim):
+        return keys.claim(body.mission, body.subtask, writer)
+    if isinstance(body, Round):
+        return keys.round(body.mission, body.subtask, writer)
+    if isinstance(body, MissionSpec):
+        return keys.spec(body.mission.id)
+    if isinstance(body, Progress):
+        return keys.progress(body.mission)
+    if isinstance(body, Record):
+        return keys.record(body.mission)
+    if isinstance(body, Bid):
+        return keys.bid(body.mission, body.subtask, body.robot)
+    raise ValueError(f"{type(body).__name__} has no key of its own; publish commands with send_to()")
+
+
+class Outbox:
+    """Publishes ``origin``'s messages on ``session`` (a MeshSession or anything with ``publish``)."""
+
+    def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0) -> None:
+        self.session = session
+        self.keys = keys
+        self.origin = origin
+        self.clock = clock
+        self._seq = first_seq
+        self._lock = threading.Lock()
+
+    def _next(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    @property
+    def seq(self) -> int:
+        return self._seq
+
+    def envelope(self, body: Any, **kw: Any) -> Envelope:
+        return codec.envelope(body, self.origin, self._next(), self.clock.now(), **kw)
+
+    def encode(self, body: Any, **kw: Any) -> bytes:
+        """A numbered, encoded envelope (for a query reply)."""
+        return codec.encode(self.envelope(body, **kw))
+
+    def send_to(self, key: str, body: Any, **kw: Any) -> None:
+        """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""
+        env = self.envelope(body, **kw)
+        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
+
+    def send(self, body: Any, **kw: Any) -> None:
+        """Publish ``body`` on the key it belongs to."""
+        self.send_to(key_for(self.keys, body, self.origin), body, **kw)
