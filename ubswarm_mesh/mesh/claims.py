@@ -3,7 +3,10 @@
 Pure logic (no I/O).  Each proxy applies every claim it sees; the same rules
 on the same claims give the same table everywhere:
 
-* a higher epoch always wins (epochs strictly increase at each hand-over);
+* DONE is final: a DONE claim beats every claim that is not DONE, whatever
+  its epoch (a hand-over decided while the finish was in flight must not
+  undo it);
+* otherwise a higher epoch wins (epochs strictly increase at each hand-over);
 * at the same epoch, DONE beats HELD beats RELEASED, then the higher utility,
   then the lexicographically smaller holder tuple (a deterministic tie-break,
   needed only when two auctioneers raced with different live views).
@@ -29,6 +32,9 @@ def supersedes(new: Claim, old: Claim | None) -> bool:
     """True if ``new`` should replace ``old`` for the same (mission, sub-task)."""
     if old is None:
         return True
+    new_done, old_done = new.state == ClaimState.DONE, old.state == ClaimState.DONE
+    if new_done != old_done:
+        return new_done
     if new.epoch != old.epoch:
         return new.epoch > old.epoch
     if new == old:

@@ -68,10 +68,21 @@ from ..wire.messages import (
 )
 from . import allocation
 from .claims import ClaimTable, auctioneer
-from .effects import CallForBids, CatchUp, Effect, Gather, Journal, Publish, StartJob, StopJob
+from .effects import (
+    Call,
+    CallForBids,
+    CatchUp,
+    Confirm,
+    Effect,
+    Gather,
+    Journal,
+    Publish,
+    StartJob,
+    StopJob,
+)
 from .records import RunRecord
 
-__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "bid_from", "call_payload", "parse_call_payload",
+__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AUCTIONEER_REASONS",
            "MAX_EPOCH", "SUPERVISOR_ID"]
 
 log = logging.getLogger(__name__)
@@ -161,31 +172,43 @@ class Snapshot:
     busy: bool  # a job runs
     paused: bool
     live: frozenset[str] = frozenset()
+    current: Mapping[tuple[str, str], tuple[int, str, bool]] = field(default_factory=dict)  # key -> (epoch, first holder, done)
+    auctioneer: str | None = None  # whom this robot takes for the auctioneer
+    accepted: Mapping[tuple[str, str], tuple[int, tuple[str, ...]]] = field(default_factory=dict)  # finishes accepted
 
 
-def call_payload(reason: str, dead: Iterable[str] = ()) -> bytes:
-    """A call for bids carries its reason and, for a crash, the holders the caller thinks dead."""
-    return (reason + (":" + ",".join(sorted(dead)) if dead else "")).encode("ascii")
+AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
 
 
-def parse_call_payload(payload: bytes | None) -> tuple[str, frozenset[str]]:
-    """(reason, dead holders) of a call's payload; anything malformed reads as no reason."""
-    if not payload or len(payload) > 1024:
-        return "", frozenset()
-    try:
-        text = payload.decode("ascii")
-    except UnicodeDecodeError:
-        return "", frozenset()
-    reason, _, dead = text.partition(":")
-    return reason[:32], frozenset(d for d in dead.split(",") if d)
-
-
-def bid_from(snap: Snapshot, mid: str, sid: str, reason: str, t_now: float, dead: frozenset[str] = frozenset()) -> Bid:
+def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bid:
     """This robot's bid.  A busy robot bids too (the sub-task joins its schedule), except
-    on a call for help, which needs a robot that can come now.  A crash auction for
-    holders this robot still sees alive is vetoed."""
-    if reason == "crash" and dead & snap.live:
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
+    on a call for help, which needs a robot that can come now.
+
+    Vetoes (``veto=True``): a call only the auctioneer may make, from a robot this
+    one does not take for the auctioneer (it sees a live robot with a smaller id);
+    a crash auction for holders this robot still sees alive, or for a sub-task it
+    knows done; a confirmation of a finish when the sub-task moved on.
+    """
+    cur = snap.current.get((mid, sid))
+    no = Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
+    if call.reason in AUCTIONEER_REASONS and call.caller and call.caller != snap.auctioneer:
+        return no
+    acc = snap.accepted.get((mid, sid))
+    if call.reason in ("crash", "unassigned") and acc is not None:
+        # a finish was accepted here: if a majority accepted it, it is done; say so
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
+    if call.reason == "crash" and (call.dead & snap.live or (cur is not None and cur[2])):
+        return no
+    if call.reason == "done":
+        # available = "I accept it is done"; a robot whose view may be stale (no quorum, or
+        # claims not yet re-read) abstains rather than vote
+        e = call.epoch
+        first = call.holders[0] if call.holders else ""
+        moved = cur is not None and (cur[0] > e or (cur[0] == e and cur[1] != first) or (cur[2] and cur[0] != e))
+        moved = moved or (acc is not None and (acc[0] > e or (acc[0] == e and acc[1][:1] != (first,))))
+        if snap.paused:
+            return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=not moved, veto=moved)
     spec = snap.specs.get(mid)
     if spec is None:
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
@@ -199,7 +222,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, reason: str, t_now: float, dead
     ok = (
         f > 0
         and (mid, sid) not in snap.holding
-        and not (snap.busy and reason == "help")
+        and not (snap.busy and call.reason == "help")
         and snap.state != RobotState.FAILED
         and not snap.paused
     )
@@ -235,11 +258,16 @@ class Coordinator:
         self._inflight: dict[int, _Auction] = {}
         self._handing_over: set[tuple[str, str]] = set()
         self._helping: set[tuple[str, str]] = set()
+        self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
+        self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
+        self._confirming: dict[int, tuple[str, str]] = {}
         self._token = 0
         self._unfresh_since: float | None = None
+        self._resyncing = False
         self._last_republish = -math.inf
         self._resync_at: float | None = None
         self._asked_spec: dict[str, float] = {}
+        self._ended: dict[str, float] = {}
         self._now = 0.0
 
     # ---------------------------------------------------------------- queries
@@ -248,11 +276,19 @@ class Coordinator:
 
     def can_decide(self, now: float) -> bool:
         """May this robot start an auction or a plan now?"""
-        return self.has_quorum()
+        return self.has_quorum() and not self._resyncing
 
     @property
     def paused(self) -> bool:
-        return self._unfresh_since is not None
+        """Jobs stand still: no quorum, or quorum just regained and the claims not yet re-read."""
+        return self._unfresh_since is not None or self._resyncing
+
+    def on_caught_up(self, now: float) -> list[Effect]:
+        """The host handed over everything a CatchUp fetched: work may go on."""
+        if self._resyncing:
+            self._resyncing = False
+            log.info("%s: claims re-read; resuming", self.rid)
+        return []
 
     def auctioneer(self) -> str | None:
         return auctioneer(self.live & self.p.fleet)
@@ -263,8 +299,10 @@ class Coordinator:
     def snapshot(self) -> Snapshot:
         specs = {mid: r.spec for mid, r in self.runs.items() if r.active and r.phase != Phase.OBSERVING}
         holding = frozenset((c.mission, c.subtask) for c in self.claims.held_by(self.rid))
+        current = {(c.mission, c.subtask): (c.epoch, c.holders[0] if c.holders else "", c.state == ClaimState.DONE)
+                   for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
-                        frozenset(self.live))
+                        frozenset(self.live), current, self.auctioneer(), dict(self._accepted))
 
     def robot_state(self) -> RobotState:
         if self.failed:
@@ -348,6 +386,7 @@ class Coordinator:
                 return []  # known; an old copy from a peer that has not heard of the end
             del self.runs[mid]  # announced again after it ended: a new run of that mission
             self.records.pop(mid, None)
+            self.claims.forget(mid)
         participating = not spec.mission.robots or self.rid in spec.mission.robots
         phase = Phase.PLANNING if participating else Phase.OBSERVING
         run = _Run(spec, phase, record=RunRecord(spec), planning_since=now)
@@ -406,6 +445,7 @@ class Coordinator:
             del self.jobs[key]
         self._handing_over = {k for k in self._handing_over if k[0] != mid}
         run.phase = Phase.COMPLETE if outcome == Outcome.COMPLETE else Phase.STOPPED
+        self._ended[mid] = now
         assert run.record is not None
         rec = run.record.finish(outcome, now, self.rid)
         self.records[mid] = rec
@@ -474,12 +514,17 @@ class Coordinator:
             return []
         k = (claim.mission, claim.subtask)
         self.writers[k] = writer
+        acc = self._accepted.get(k)
+        if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]):
+            del self._accepted[k]
         run = self.runs.get(claim.mission)
         out: list[Effect] = []
         mine_before = old is not None and old.state == ClaimState.HELD and self.rid in old.holders
         mine_now = claim.state == ClaimState.HELD and self.rid in claim.holders
         if mine_now and not (mine_before and old is not None and old.epoch == claim.epoch):
             out.append(Journal("claim", claim.mission, claim.subtask, claim.epoch, claim.holders))
+        if not mine_now or self._finished.get(k, claim.epoch) != claim.epoch:
+            self._finished.pop(k, None)
         if k in self.jobs and not mine_now:
             del self.jobs[k]
             out.append(StopJob(*k, "done" if claim.state == ClaimState.DONE else "lost"))
@@ -556,14 +601,64 @@ class Coordinator:
         return out
 
     def on_job_done(self, mid: str, sid: str, now: float) -> list[Effect]:
+        """The job finished: the first holder asks a majority to confirm before declaring done."""
         k = (mid, sid)
         self.jobs.pop(k, None)
         self._helping.discard(k)
         c = self.claims.get(mid, sid)
         if c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
             return []
+        self._finished[k] = c.epoch
         if c.holders[0] != self.rid:
-            return []  # the first holder declares a shared sub-task done
+            return []  # the first holder declares a shared sub-task done; the others wait for it
+        return self._confirm(k, now)
+
+    def _confirm(self, k: tuple[str, str], now: float) -> list[Effect]:
+        run = self.runs.get(k[0])
+        if run is None or not run.active or not self.can_decide(now):
+            return []
+        if any(t == k for t in self._confirming.values()):
+            return []
+        self._token += 1
+        self._confirming[self._token] = k
+        m = run.spec.mission
+        expected = frozenset(r for r in self.live & self.p.fleet if r != self.rid)
+        c = self.claims.get(*k)
+        call = Call("done", self.rid, self._finished[k], c.holders if c else (self.rid,))
+        return [Confirm(self._token, k[0], k[1], call, expected, m.gains.t_out)]
+
+    def on_done_proposed(self, mid: str, sid: str, call: Call, now: float) -> list[Effect]:
+        """This robot accepted another's confirmation of a finish.  It keeps the acceptance
+        (not a claim): a later crash auction that reaches it learns of the finish, so a finish
+        that a majority accepted is never redone, even if the finisher is cut off right after."""
+        if not call.holders or call.caller != call.holders[0] or not (1 <= call.epoch <= MAX_EPOCH):
+            return []
+        if any(h not in self.p.fleet for h in call.holders):
+            return []
+        cur = self.claims.get(mid, sid)
+        if cur is not None and (cur.epoch > call.epoch or cur.state == ClaimState.DONE):
+            return []
+        self._accepted[(mid, sid)] = (call.epoch, call.holders)
+        return []
+
+    def on_confirmed(self, token: int, bids: Iterable[Bid], now: float) -> list[Effect]:
+        k = self._confirming.pop(token, None)
+        if k is None or k not in self._finished:
+            return []
+        mid, sid = k
+        epoch = self._finished[k]
+        c = self.claims.get(mid, sid)
+        if c is None or c.epoch != epoch or c.state != ClaimState.HELD or self.rid not in c.holders:
+            del self._finished[k]  # it moved on meanwhile (the claim handler stopped us)
+            return []
+        bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in self.p.fleet]
+        if any(b.veto for b in bids):
+            del self._finished[k]
+            log.warning("%s: %s/%s finished but the others say it moved on; not declaring it done", self.rid, mid, sid)
+            return []
+        if len({b.robot for b in bids if b.available} | {self.rid}) < self.p.quorum:
+            return []  # too few accepted: retried from tick while quorum allows
+        del self._finished[k]
         done = replace(c, state=ClaimState.DONE)
         out: list[Effect] = [Journal("done", mid, sid, c.epoch, c.holders)]
         out += self._apply(done, self.rid, now)
@@ -612,8 +707,8 @@ class Coordinator:
         self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
         m = run.spec.mission
         expected = frozenset(r for r in (self.live & self.p.fleet) if r not in exclude and (not m.robots or r in m.robots))
-        dead = exclude if reason == "crash" else frozenset()
-        return [CallForBids(self._token, mid, sid, reason, expected, m.gains.t_out, dead)]
+        call = Call(reason, self.rid, dead=exclude if reason == "crash" else frozenset())
+        return [CallForBids(self._token, mid, sid, call, expected, m.gains.t_out)]
 
     def on_bids(self, token: int, bids: Iterable[Bid], latency_ms: float, now: float) -> list[Effect]:
         a = self._inflight.pop(token, None)
@@ -637,13 +732,24 @@ class Coordinator:
         valid_bidders = (self.live | {self.rid}) & self.p.fleet
         bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
         answered = {b.robot for b in bids} | {self.rid}
-        vetoed = a.reason == "crash" and any(b.veto for b in bids)
+        finished = max((b for b in bids if b.done_epoch > 0 and b.done_holders), key=lambda b: b.done_epoch, default=None)
+        if finished is not None and a.reason in ("crash", "unassigned") and (cur is None or cur.epoch <= finished.done_epoch):
+            # someone accepted a finish of it: the work was done; adopt the finish, redo nothing
+            done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE)
+            if not self.refusal(done):
+                log.info("%s: %s/%s was finished by %s (accepted by %s); adopting it", self.rid, mid, sid,
+                         finished.done_holders[0], finished.robot)
+                return self._apply(done, self.rid, now) + [Publish(done)]
+        vetoed = any(b.veto for b in bids)
         if len(answered) < self.p.quorum or vetoed:
             # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
             if a.own:
                 self._handing_over.add(k)
             if vetoed:
                 run.orphan_since[sid] = now
+                self._asked_spec[mid] = now
+                log.info("%s: crash auction %s/%s vetoed; re-reading its claims", self.rid, mid, sid)
+                return [CatchUp(mid)]
             log.info("%s: auction %s/%s (%s) decided nothing: %s", self.rid, mid, sid, a.reason,
                      "a bidder still sees the holder" if vetoed else f"{len(answered)} of {self.p.quorum} needed answered")
             return []
@@ -681,8 +787,13 @@ class Coordinator:
         self._now = now
         out: list[Effect] = []
         fresh = self.has_quorum()
-        if fresh:
+        if fresh and self._unfresh_since is not None:
+            # quorum is back: what happened meanwhile is unknown here until the claims are re-read
             self._unfresh_since = None
+            self._resyncing = True
+            out.append(CatchUp())
+        if fresh:
+            fresh = not self._resyncing
         elif self._unfresh_since is None:
             self._unfresh_since = now
             if self.jobs:
@@ -706,7 +817,7 @@ class Coordinator:
                     run.gathering = self._token
                     run.last_gather = now
                     expected = frozenset(r for r in self.live & self.p.fleet if not m.robots or r in m.robots)
-                    out.append(Gather(self._token, mid, expected, m.gains.t_out))
+                    out.append(Gather(self._token, mid, Call("plan", self.rid), expected, m.gains.t_out))
                 continue
             for st in m.subtasks:
                 c = self.claims.get(mid, st.id)
@@ -724,6 +835,14 @@ class Coordinator:
                 since = run.orphan_since.setdefault(st.id, now)
                 if decide and now - since >= self.p.orphan_wait_s:
                     out += self._call(mid, st.id, "crash", dead, now)
+                elif now - since >= self.p.orphan_wait_s and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s:
+                    # an orphan nobody resolves here: perhaps its DONE never reached this robot
+                    self._asked_spec[mid] = now
+                    out.append(CatchUp(mid))
+        for k in sorted(self._finished):
+            c = self.claims.get(*k)
+            if fresh and c is not None and c.holders and c.holders[0] == self.rid:
+                out += self._confirm(k, now)
         for k in sorted(self._handing_over):
             if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
                 out += self._call(*k, "sensor_failed", frozenset({self.rid}), now)
@@ -738,9 +857,12 @@ class Coordinator:
         out: list[Effect] = []
         for c in self.claims.all():
             run = self.runs.get(c.mission)
-            if run is None or not c.holders or c.holders[0] != self.rid:
-                continue
-            if (c.state == ClaimState.HELD and run.active) or (done_too and c.state == ClaimState.DONE):
+            mine = bool(c.holders) and c.holders[0] == self.rid
+            wrote = self.writers.get((c.mission, c.subtask)) == self.rid and run is not None and run.active
+            if run is None or not (mine or wrote):
+                continue  # the first holder, and whoever wrote the current claim, keep it alive
+            lingering = run.phase == Phase.COMPLETE and self._now - self._ended.get(c.mission, -math.inf) <= 5 * self.p.republish_s
+            if (c.state == ClaimState.HELD and run.active) or (c.state == ClaimState.DONE and (done_too or run.active or lingering)):
                 out.append(Publish(c))
         return out
 
@@ -753,7 +875,7 @@ class Coordinator:
         out: list[Effect] = []
         for c in held:
             k = (c.mission, c.subtask)
-            if k in self._handing_over or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+            if k in self._handing_over or k in self._finished or any((a.mission, a.subtask) == k for a in self._inflight.values()):
                 continue
             m = self.runs[c.mission].spec.mission
             st = m.subtask(c.subtask)

@@ -13,16 +13,56 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from ..keys import NAME_RE
+
 __all__ = [
+    "Call",
     "Effect",
     "Publish",
     "CallForBids",
+    "Confirm",
     "Gather",
     "CatchUp",
     "StartJob",
     "StopJob",
     "Journal",
 ]
+
+
+@dataclass(frozen=True, slots=True)
+class Call:
+    """What a call for bids (or a confirmation, or a gathering) says about itself.
+
+    Travels as the get's payload, ``reason|caller|epoch|holders|dead`` in ASCII;
+    anything malformed reads as a call with no reason.
+    """
+
+    reason: str
+    caller: str = ""
+    epoch: int = 0  # "done": the epoch being finished
+    holders: tuple[str, ...] = ()  # "done": its holders
+    dead: frozenset[str] = frozenset()  # "crash": the holders the caller thinks dead
+
+    def encode(self) -> bytes:
+        return "|".join((self.reason, self.caller, str(self.epoch), ",".join(self.holders),
+                         ",".join(sorted(self.dead)))).encode("ascii")
+
+    @classmethod
+    def decode(cls, payload: bytes | None) -> Call:
+        if not payload or len(payload) > 4096:
+            return cls("")
+        try:
+            parts = payload.decode("ascii").split("|")
+        except UnicodeDecodeError:
+            return cls("")
+        if len(parts) != 5 or not parts[2].isdigit():
+            return cls(parts[0][:32] if len(parts) == 1 else "")
+        names = [n for n in (*parts[3].split(","), *parts[4].split(","), parts[1]) if n]
+        if any(not NAME_RE.fullmatch(n) for n in names):
+            return cls("")
+        return cls(parts[0][:32], parts[1], int(parts[2]), tuple(h for h in parts[3].split(",") if h),
+                   frozenset(d for d in parts[4].split(",") if d))
+
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,10 +83,23 @@ class CallForBids:
     token: int
     mission: str
     subtask: str
-    reason: str
+    call: Call
     expected: frozenset[str]
     timeout_s: float
-    dead: frozenset[str] = frozenset()  # a crash auction: the holders the caller thinks dead
+
+
+@dataclass(frozen=True, slots=True)
+class Confirm:
+    """Ask every live robot whether (mission, sub-task) at ``epoch`` is still ours to finish;
+    answer with ``on_confirmed(token, bids)``.  A majority of answers and no veto commit
+    the DONE claim, so a holder cut off from the majority never declares done."""
+
+    token: int
+    mission: str
+    subtask: str
+    call: Call  # reason "done", with the epoch and holders being finished
+    expected: frozenset[str]
+    timeout_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +108,7 @@ class Gather:
 
     token: int
     mission: str
+    call: Call  # reason "plan": robots that do not take the caller for the auctioneer do not answer
     expected: frozenset[str]
     timeout_s: float
 
@@ -63,8 +117,8 @@ class Gather:
 class CatchUp:
     """Re-read what others know: running missions' specs, every claim, finished records.
 
-    ``mission`` set: only that mission's spec is needed (a claim or bid named a
-    mission this robot has not heard of).
+    ``mission`` set: only that mission's spec and claims (a claim named a mission
+    this robot has not heard of, or a vetoed crash auction).
     """
 
     mission: str = ""
@@ -101,4 +155,4 @@ class Journal:
     holders: tuple[str, ...] = ()
 
 
-Effect = Publish | CallForBids | Gather | CatchUp | StartJob | StopJob | Journal
+Effect = Publish | CallForBids | Confirm | Gather | CatchUp | StartJob | StopJob | Journal

@@ -67,8 +67,6 @@ from .coordinator import (
     Params,
     Snapshot,
     bid_from,
-    call_payload,
-    parse_call_payload,
 )
 from .eventlog import EventLogWriter
 from .interpreter import Interpreter
@@ -366,6 +364,14 @@ class RobotProxy:
                 token, bids, latency = item
                 self._apply(c.on_bids(token, bids, latency, now))
                 self._prompt = True
+            elif kind == "done_proposed":
+                self._apply(c.on_done_proposed(*item, now))
+            elif kind == "caught_up":
+                self._apply(c.on_caught_up(now))
+            elif kind == "confirmed":
+                token, bids = item
+                self._apply(c.on_confirmed(token, bids, now))
+                self._prompt = True
             elif kind == "gathered":
                 token, table = item
                 self._apply(c.on_gathered(token, table, now))
@@ -476,6 +482,8 @@ class RobotProxy:
                 self._journal(e)
             elif isinstance(e, fx.CallForBids):
                 self._deferred.append((self._call_for_bids, (e,)))
+            elif isinstance(e, fx.Confirm):
+                self._deferred.append((self._confirm, (e,)))
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
@@ -513,7 +521,7 @@ class RobotProxy:
         t0 = time.perf_counter()
         replies = self.session.get(
             self.keys.call_for_bids(e.mission, e.subtask),
-            call_payload(e.reason, e.dead),
+            e.call.encode(),
             timeout=self._wait_s(e.timeout_s),
             expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
         )
@@ -526,9 +534,25 @@ class RobotProxy:
         self._q.put(("bids", (e.token, tuple(bids), latency)))
         self._prompt = True
 
+    def _confirm(self, e: fx.Confirm) -> None:
+        replies = self.session.get(
+            self.keys.call_for_bids(e.mission, e.subtask),
+            e.call.encode(),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
+        )
+        bids = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
+                bids.append(env.body)
+        self._q.put(("confirmed", (e.token, tuple(bids))))
+        self._prompt = True
+
     def _gather(self, e: fx.Gather) -> None:
         replies = self.session.get(
             self.keys.robots("utility"),
+            e.call.encode(),
             timeout=self._wait_s(e.timeout_s),
             expected={self.keys.utility(r) for r in e.expected},
         )
@@ -546,12 +570,13 @@ class RobotProxy:
     def _catch_up(self, mission: str) -> None:
         """Fetch running missions' specs, claims and records from whoever knows them."""
         k = self.keys
-        sels = [k.spec(mission)] if mission else [k.spec_all, k.claims(), k.records]
+        sels = [k.spec(mission), k.claims(mission)] if mission else [k.spec_all, k.claims(), k.records]
         for sel in sels:
             for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
                 env = self._decoder.decode_or_drop(payload, source=key, now=None)
                 if env is not None and matches_key(key, env.body):
                     self._q.put(("late", (key, env)))
+        self._q.put(("caught_up", None))
         self._prompt = True
 
     # -------------------------------------------------------------- executing
@@ -614,9 +639,11 @@ class RobotProxy:
         if target is None:
             return []
         mid, sid = target
-        reason, dead = parse_call_payload(payload)
+        call = fx.Call.decode(payload)
         t0 = time.perf_counter()
-        bid = bid_from(self._answers.snap, mid, sid, reason, self.clock.now(), dead)
+        bid = bid_from(self._answers.snap, mid, sid, call, self.clock.now())
+        if call.reason == "done" and bid.available:
+            self._q.put(("done_proposed", (mid, sid, call)))  # accepted: done here too
         reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
@@ -632,6 +659,9 @@ class RobotProxy:
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         topic = key.rsplit("/", 1)[-1]
+        call = fx.Call.decode(payload)
+        if call.reason == "plan" and call.caller != self._answers.snap.auctioneer:
+            return []  # a gathering for an initial plan by a robot this one does not take for the auctioneer
         with self._lock:
             if topic == "status":
                 return [(self.keys.status(self.rid), self.outbox.encode(self._status()))]

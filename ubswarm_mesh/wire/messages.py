@@ -208,7 +208,9 @@ class Bid:
     utility: float
     fitness: float
     available: bool = True  # False: the robot declines (busy, lacks devices, failed)
-    veto: bool = False  # a crash auction: the bidder still sees a "dead" holder alive
+    veto: bool = False  # the bidder refuses the call (see coordinator.bid_from)
+    done_epoch: int = 0  # the bidder accepted a finish of this sub-task at this epoch
+    done_holders: tuple[str, ...] = ()  # ... by these holders
 
 
 class ClaimState(StrEnum):

@@ -1,0 +1,57 @@
+"""Deterministic simulation testing of the coordinator: seeded schedules, invariants, replay.
+
+:func:`run_seed` runs one seeded schedule (:func:`.sim.random_schedule`) and
+returns its :class:`Outcome`; :func:`shrink` removes faults from a failing
+schedule while it still fails, so a replay prints the shortest history that
+breaks.  ``ubswarm chaos SEED`` replays one seed; ``ubswarm bench chaos``
+runs many.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .checker import Checker, Violation
+from .sim import Fault, Schedule, World, random_schedule
+
+__all__ = ["Outcome", "run_schedule", "run_seed", "shrink", "Fault", "Schedule", "World", "Violation",
+           "random_schedule"]
+
+
+@dataclass(frozen=True, slots=True)
+class Outcome:
+    schedule: Schedule
+    violations: tuple[Violation, ...]
+    sim_time: float
+    faults: int
+    messages: int
+    trace: tuple[str, ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+
+def run_schedule(sched: Schedule, *, trace: bool = False) -> Outcome:
+    checker = Checker()
+    world = World(sched, trace=trace, observer=checker)
+    world.run()
+    checker.finish(world)
+    return Outcome(sched, tuple(checker.violations), world.t, world.faults_injected, world.messages,
+                   tuple(world.trace or ()))
+
+
+def run_seed(seed: int, *, trace: bool = False, robots: int | None = None) -> Outcome:
+    return run_schedule(random_schedule(seed, robots), trace=trace)
+
+
+def shrink(sched: Schedule) -> Schedule:
+    """Drop faults one at a time while the schedule still breaks an invariant."""
+    i = 0
+    while i < len(sched.faults):
+        smaller = sched.without(i)
+        if not run_schedule(smaller).ok:
+            sched = smaller
+        else:
+            i += 1
+    return sched

@@ -1,0 +1,58 @@
+"""Replay one seeded schedule of the coordinator's deterministic simulation.
+
+  ubswarm chaos SEED [--robots N] [--no-shrink] [--json]
+
+Runs the schedule the seed makes (the same one ``ubswarm bench chaos``
+ran), checks the invariants, and, if one breaks, shrinks the schedule to the
+fewest faults that still break it and prints that history up to the first
+violation.  Exit 0 when every invariant held, 1 when one broke.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("seed", type=int, help="the schedule's seed")
+    p.add_argument("--robots", type=int, default=None, metavar="N", help="team size (as given to bench chaos)")
+    p.add_argument("--no-shrink", action="store_true", help="print the full failing history, unshrunk")
+    p.add_argument("--all", action="store_true", help="print the whole trace, not only claims and faults")
+    p.add_argument("--json", action="store_true", help="machine-readable outcome")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..chaos import random_schedule, run_schedule, shrink
+
+    if args.robots is not None and not 3 <= args.robots <= 200:
+        raise ValueError(f"--robots must be 3..200, got {args.robots}")
+    sched = random_schedule(args.seed, args.robots)
+    out = run_schedule(sched)
+    if not out.ok and not args.no_shrink:
+        sched = shrink(sched)
+    out = run_schedule(sched, trace=True)
+    first = min((v.t for v in out.violations), default=None)
+    trace = [line for line in out.trace if first is None or float(line.split()[0]) <= first + 1e-9]
+    if args.json:
+        print(json.dumps({
+            "seed": args.seed, "ok": out.ok, "robots": [r.id for r in sched.robots],
+            "faults": [f.describe() for f in sched.faults], "violations": [str(v) for v in out.violations],
+            "trace": trace,
+        }, indent=2))
+        return 0 if out.ok else 1
+    m = sched.mission
+    subs = ", ".join(s.id + ("<-" + ",".join(s.after) if s.after else "") for s in m.subtasks)
+    print(f"seed {args.seed}: {len(sched.robots)} robots, mission of {len(m.subtasks)} sub-tasks ({subs}), "
+          f"loss {sched.net.loss:g}")
+    print("faults:" + ("".join(f"\n  {f.describe()}" for f in sched.faults) or " none"))
+    shown = trace if args.all or out.ok else [line for line in trace if any(w in line for w in ("FAULT", "publishes", "starts", "stops", "finishes", "heal", "thaws"))]
+    if not out.ok:
+        print(f"history up to the first violation ({len(shown)} lines):")
+        for line in shown:
+            print("  " + line)
+        for v in out.violations:
+            print(f"VIOLATION {v}")
+        return 1
+    print(f"every invariant held ({out.sim_time:.1f} s simulated, {out.messages} messages)")
+    return 0
