@@ -30,7 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("status", "one-shot table of the swarm"),
     "boards": ("boards", "list detected serial boards"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),
-    "bench": ("bench", "benchmarks (plan, failover, sim)"),
+    "dashboard": ("dashboard", "the operator dashboard: a web page for the swarm, live from Zenoh"),
+    "bench": ("bench", "benchmarks (plan, failover, sim, dashboard)"),
 }
 
 

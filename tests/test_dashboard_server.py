@@ -1,0 +1,194 @@
+"""The dashboard server on a real loopback mesh and real HTTP: snapshot, SSE, commands, bad input, records."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from ubswarm_mesh.dashboard.server import Dashboard, ServerThread
+from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.mesh.net import open_loopback_mesh
+from ubswarm_mesh.wire import codec
+from ubswarm_mesh.wire.messages import (
+    Action,
+    ClaimState,
+    Command,
+    DeviceState,
+    HandOver,
+    MissionSpec,
+    Mode,
+    Outcome,
+    Record,
+    RobotState,
+    Status,
+)
+
+from .dashboard_util import SseClient, get_json, post_json, wait_for
+from .meshproc import RESCUE
+
+SWARM = "dashsrv"
+
+
+class Rig:
+    def __init__(self, record: Record | None = None) -> None:
+        self.mesh = open_loopback_mesh(3)
+        self.keys = Keys(SWARM)
+        self.tool = self.mesh[1]
+        self.seq = 0
+        self.recordq = None
+        if record is not None:  # a proxy that remembers a finished mission answers on its record key
+            rec = codec.encode(codec.envelope(record, "R1", 1, 0.0))
+            key = f"{self.keys.prefix}/mission/{record.mission}/record"
+            self.recordq = self.mesh[2].queryable(f"{self.keys.prefix}/mission/*/record", lambda k, p: [(key, rec)])
+        self.dash = Dashboard(self.mesh[0], SWARM, speed=1.0, mission_dirs=[RESCUE.parent], stale_s=2.0)
+        self.server = ServerThread(self.dash.app).start()
+        self.base = self.server.url
+
+    def send(self, key: str, body, ts: float | None = None) -> None:
+        self.seq += 1
+        env = codec.envelope(body, "test", self.seq, time.time() if ts is None else ts)
+        self.tool.publish(key, codec.encode(env))
+
+    def status(self, rid: str, x: float = 1.0, state=RobotState.IDLE) -> None:
+        self.send(self.keys.status(rid), Status(rid, state, x, 2.0, 0.0, 1000.0, 1.0, Mode.DECENTRALIZED, (),
+                                                (("cam", DeviceState.OK),)))
+
+    def close(self) -> None:
+        self.server.stop()
+        self.mesh.close()
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    r = Rig()
+    yield r
+    r.close()
+
+
+def test_snapshot_shows_robots_published_on_the_mesh(rig: Rig) -> None:
+    for rid in ("R1", "R2"):
+        rig.status(rid)
+    snap = wait_for(lambda: (s := get_json(rig.base, "/api/state")) and len(s["robots"]) == 2 and s,
+                    what="two robots in the snapshot")
+    assert snap["meta"]["swarm"] == SWARM and snap["meta"]["live"] is True
+    assert snap["robots"]["R1"]["status"]["x"] == 1.0 and isinstance(snap["seq"], int)
+    page = rig.server  # the page and its module are served from the package
+    import urllib.request
+
+    html = urllib.request.urlopen(page.url + "/", timeout=10).read().decode()
+    assert 'data-testid="robot-table"' in html
+    js = urllib.request.urlopen(page.url + "/static/app.js", timeout=10).read().decode()
+    assert "EventSource" in js
+
+
+def test_sse_ids_increase_and_status_changes_arrive(rig: Rig) -> None:
+    sse = SseClient("127.0.0.1", rig.server.port)
+    try:
+        hello = sse.next(lambda e: e[1] == "hello")
+        assert hello[0] is not None
+        for i in range(5):
+            rig.status("R7", x=float(i))
+            time.sleep(0.15)  # over the 0.1 s coalescing interval: each one is sent
+        got = []
+        while len(got) < 5:
+            got.append(sse.next(lambda e: e[1] == "robot" and e[2]["id"] == "R7"))
+        ids = [e[0] for e in got]
+        assert ids == sorted(ids) and len(set(ids)) == 5
+        assert got[-1][2]["status"]["x"] == 4.0
+        ops = sse.next(lambda e: e[1] == "meta" and e[2]["operators"] >= 1)
+        assert ops[2]["operators"] == 1
+    finally:
+        sse.close()
+
+
+def test_a_burst_of_statuses_is_coalesced_to_the_latest(rig: Rig) -> None:
+    sse = SseClient("127.0.0.1", rig.server.port)
+    try:
+        sse.next(lambda e: e[1] == "hello")
+        for i in range(50):
+            rig.status("R8", x=float(i) / 10)
+        last = sse.next(lambda e: e[1] == "robot" and e[2]["status"]["x"] == 4.9)
+        assert last[2]["id"] == "R8"
+        assert rig.dash.fanout.coalescer.pending == 0
+        assert rig.dash.state.messages >= 50 > rig.dash.fanout.sent  # fewer sent than folded
+    finally:
+        sse.close()
+
+
+def test_bad_messages_are_dropped_counted_and_shown(rig: Rig) -> None:
+    rig.tool.publish(rig.keys.status("R1"), b"\x93not msgpack of ours")
+    # a valid status for R2 put on R1's key does not belong there
+    rig.seq += 1
+    rig.tool.publish(rig.keys.status("R1"), codec.encode(codec.envelope(
+        Status("R2", RobotState.IDLE, 0, 0, 0, 1, 1), "x", rig.seq, time.time())))
+    wait_for(lambda: rig.dash.drops.total >= 2, what="two drops")
+    rig.status("R1")
+    snap = wait_for(lambda: (s := get_json(rig.base, "/api/state")) and "R1" in s["robots"] and s, what="R1")
+    assert snap["meta"]["drops"] >= 2 and "R2" not in snap["robots"]
+
+
+def test_fault_injection_publishes_a_command_on_the_robot_cmd_key(rig: Rig) -> None:
+    got: list[Command] = []
+    rig.mesh[2].subscribe(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
+    rig.status("R3")
+    wait_for(lambda: "R3" in get_json(rig.base, "/api/state")["robots"], what="R3")
+    code, body = post_json(rig.base, "/api/robots/R3/fault", {"action": "cover", "device": "cam"})
+    assert code == 200 and body["ok"], body
+    wait_for(lambda: got, what="the command")
+    assert got[0].action == Action.COVER_DEVICE and dict(got[0].args) == {"device": "cam"} and got[0].target == "R3"
+    evs = get_json(rig.base, "/api/state")["events"]
+    assert any(e["text"] == "dashboard: cover R3/cam" for e in evs)
+
+
+@pytest.mark.parametrize("path, body, status, words", [
+    ("/api/robots/R3/fault", {"action": "melt", "device": "cam"}, 400, "action must be one of cover, fail, restore"),
+    ("/api/robots/R3/fault", {"action": "cover", "device": "laser"}, 400, "R3 has no device 'laser'; it has cam"),
+    ("/api/robots/R9/fault", {"action": "cover", "device": "cam"}, 404, "no robot 'R9'"),
+    ("/api/robots/R3/fault", b"{not json", 400, "must be JSON"),
+    ("/api/missions", {"toml": "[mission\nid="}, 400, "bad TOML syntax"),
+    ("/api/missions", {"toml": "[mission]\nid = 'x'\n"}, 400, "no sub-task"),
+    ("/api/missions", {"file": "nope.toml"}, 400, "choose one of: "),
+    ("/api/missions", {}, 400, "give the mission as"),
+    ("/api/missions", {"file": "rescue.toml", "mode": "anarchy"}, 400, "mode must be one of"),
+    ("/api/missions/ghost/stop", {}, 404, "no robot knows mission 'ghost'"),
+])
+def test_bad_requests_get_one_clear_error(rig: Rig, path, body, status, words) -> None:
+    rig.status("R3")
+    wait_for(lambda: "R3" in get_json(rig.base, "/api/state")["robots"], what="R3")
+    code, out = post_json(rig.base, path, body)
+    assert code == status and words in out["error"], out
+
+
+def test_start_mission_from_a_file_publishes_its_spec_for_the_group(rig: Rig) -> None:
+    specs: list[MissionSpec] = []
+    rig.mesh[2].subscribe(rig.keys.spec_all, lambda k, p: specs.append(codec.decode(p).body))
+    assert "rescue.toml" in get_json(rig.base, "/api/mission-files")["files"]
+    code, out = post_json(rig.base, "/api/missions", {"toml": RESCUE.read_text(), "name": "rescue.toml",
+                                                      "robots": ["R1", "R3", "R5"]})
+    assert code == 200 and out["mission"] == "rescue", out
+    wait_for(lambda: specs, what="the spec")
+    assert specs[0].mission.robots == ("R1", "R3", "R5") and specs[0].mode == Mode.DECENTRALIZED
+    m = wait_for(lambda: get_json(rig.base, "/api/state")["missions"].get("rescue"), what="the mission")
+    assert m["status"] == "running" and [s["id"] for s in m["subtasks"]] == ["navigate", "detect", "grip", "pull"]
+
+
+def test_finished_missions_come_from_their_records_at_start_up() -> None:
+    rec = Record("old1", "human rescue", Mode.DECENTRALIZED, Outcome.COMPLETE, 50.0, 250.0, ("navigate",),
+                 (HandOver(0.5, "navigate", 1, ("R3",), ClaimState.HELD, "initial", "R1"),
+                  HandOver(90.0, "navigate", 2, ("R5",), ClaimState.HELD, "sensor_failed", "R3")), writer="R1")
+    r = Rig(record=rec)
+    try:
+        m = wait_for(lambda: get_json(r.base, "/api/state")["missions"].get("old1"), what="the record")
+        assert m["status"] == "done" and m["record"] and m["lanes"]["navigate"][1]["handover"]
+    finally:
+        r.close()
+
+
+def test_silent_robot_turns_silent_in_the_snapshot(rig: Rig) -> None:
+    rig.status("R4")
+    wait_for(lambda: "R4" in get_json(rig.base, "/api/state")["robots"], what="R4")
+    snap = wait_for(lambda: (s := get_json(rig.base, "/api/state")) and s["robots"]["R4"]["silent"] and s,
+                    timeout=20, what="R4 to turn silent after 2 s")
+    assert snap["robots"]["R4"]["status"]["battery_mah"] == 1000.0 and snap["meta"]["live"] is False

@@ -1,0 +1,82 @@
+"""The operator dashboard: a web page for the swarm, live from Zenoh.
+
+  ubswarm dashboard [--swarm S] [--port 8470] [--host 127.0.0.1] [--connect EP] [--listen EP]
+
+Serves http://HOST:PORT/ from one Zenoh session subscribed to
+ubswarm/<swarm>/**: robots, missions and their holders over time, auction
+rounds, the event log; start and stop missions, inject faults.  The page and
+its scripts ship with the package (no internet, no build step).  Bind
+--host 0.0.0.0 to let other laptops and phones on the LAN open it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+from .common import add_mesh_args, mesh_config, swarm_of
+from .main import UsageError
+
+__all__ = ["add_parser", "run", "default_mission_dirs"]
+
+DEFAULT_PORT = 8470
+
+
+def add_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port (default {DEFAULT_PORT}; 0: any free port)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; 0.0.0.0 serves the LAN: anyone who reaches it can command the swarm)")
+    p.add_argument("--missions", action="append", default=None, metavar="DIR",
+                   help="folder of mission files the page offers (repeatable; default: the shipped scenarios)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="clock speed-up for missions started before any robot reported its own (default 1)")
+    p.add_argument("--stale", type=float, default=3.0, metavar="S",
+                   help="seconds of silence after which a robot turns grey and the swarm shows stale (default 3)")
+    add_mesh_args(p)
+
+
+def default_mission_dirs() -> list[Path]:
+    spec = importlib.util.find_spec("ubswarm_sim")  # the folder only: importing the simulator is not needed
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    return [Path(p) / "scenarios" for p in spec.submodule_search_locations]
+
+
+def _check_deps() -> None:
+    missing = [m for m in ("starlette", "uvicorn", "sse_starlette") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise UsageError(f"the dashboard needs {', '.join(missing)}: pip install 'ubswarm-mesh[dashboard]'")
+
+
+def run(args: argparse.Namespace) -> int:
+    _check_deps()
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port must be 0..65535, got {args.port}")
+    if not args.speed > 0:
+        raise UsageError(f"--speed must be > 0, got {args.speed}")
+    if not args.stale > 0:
+        raise UsageError(f"--stale must be > 0 seconds, got {args.stale}")
+    dirs = [Path(d) for d in args.missions] if args.missions else default_mission_dirs()
+    for d in dirs:
+        if args.missions and not d.is_dir():
+            raise UsageError(f"--missions {d}: no such folder; give a folder of mission .toml files")
+    from ..dashboard.server import Dashboard, ServerThread
+    from ..mesh.session import open_session
+
+    swarm = swarm_of(args)
+    with open_session(mesh_config(args)) as session:
+        dash = Dashboard(session, swarm, speed=args.speed, mission_dirs=dirs, stale_s=args.stale)
+        server = ServerThread(dash.app, args.host, args.port)
+        try:
+            server.start()
+        except Exception as exc:
+            raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc}; is the port taken? try --port 0") from exc
+        shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        print(f"dashboard of swarm {swarm} on http://{shown}:{server.port}/ (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        try:
+            server.wait()
+        finally:
+            server.stop()
+    return 0

@@ -1,0 +1,490 @@
+"""The dashboard's server: one Zenoh session in, a Starlette app out.
+
+One subscriber on ``ubswarm/<swarm>/**`` decodes every sample on Zenoh's
+thread (bad ones are dropped and counted by the wire guard) and hands the
+envelope to the event loop with ``call_soon_threadsafe``; everything else
+(the :class:`~.state.SwarmState`, the :class:`~.fanout.Fanout`) lives on the
+loop, so no lock is shared with Zenoh and a slow browser only ever fills its
+own bounded queue.
+
+HTTP:
+
+=========================================  ======================================================
+``GET /``                                  the page (static files shipped in the package)
+``GET /api/state``                         the full snapshot, with ``seq``: the id of the last change in it
+``GET /api/stream``                        server-sent events: ``robot``, ``mission``, ``round``, ``event``,
+                                           ``meta``, each with an increasing id; ``resync`` when this client's
+                                           queue overflowed (reload the snapshot)
+``GET /api/mission-files``                 mission files the server offers (``--missions``)
+``POST /api/missions``                     start a mission: ``{"toml": text}`` or ``{"file": name}``, optional
+                                           ``"mode"`` and ``"robots"`` (the group it is assigned to)
+``POST /api/missions/<mid>/stop``          stop one mission
+``POST /api/stop-all``                     stop every running mission
+``POST /api/robots/<rid>/fault``           ``{"action": "cover"|"fail"|"restore", "device": name}``: a Command on
+                                           ``robot/<rid>/cmd``
+=========================================  ======================================================
+
+Bad requests get a 400 with ``{"error": "..."}`` that says what to change.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+import tomllib
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ..clock import ScaledClock
+from ..errors import ConfigError, MeshError, UbswarmError
+from ..keys import Keys, check_name
+from ..wire import codec
+from ..wire.guard import Decoder, DropCounter, DropReason
+from ..wire.messages import Action, Command, Envelope, Mode
+from ..wire.qos import qos_for
+from .fanout import ClientQueue, Fanout
+from .state import Change, SwarmState
+
+__all__ = ["Dashboard", "ServerThread", "STATIC", "FAULT_ACTIONS", "DASHBOARD_ID"]
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).with_name("static")
+DASHBOARD_ID = "dashboard"
+FAULT_ACTIONS = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "restore": Action.RESTORE_DEVICE}
+_MAX_TOML = 256 * 1024
+
+
+class _BadRequest(UbswarmError, ValueError):
+    def __init__(self, message: str, status: int = 400) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class Dashboard:
+    """The swarm view of one session, served as a Starlette app (:attr:`app`).
+
+    ``session`` is a :class:`~ubswarm_mesh.mesh.session.MeshSession` the caller
+    opened and closes; ``speed`` is the clock speed-up used to start missions
+    when no robot has reported its own yet.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        swarm: str,
+        *,
+        speed: float = 1.0,
+        mission_dirs: Sequence[str | Path] = (),
+        stale_s: float = 3.0,
+        queue_len: int = 2000,
+        coalesce_s: float = 0.1,
+        query_timeout: float = 2.0,
+    ) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed!r}")
+        self.session = session
+        self.keys = Keys(swarm)
+        self.speed = float(speed)
+        self.mission_dirs = tuple(Path(d) for d in mission_dirs)
+        self.queue_len = queue_len
+        self.query_timeout = query_timeout
+        self.state = SwarmState(swarm, stale_s=stale_s)
+        self.fanout = Fanout(coalesce_s)
+        self.drops = DropCounter(time.monotonic)
+        self._decoder = Decoder(self.drops)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._decls: list[Any] = []
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._flush_handle: asyncio.TimerHandle | None = None
+        self._seq = 0
+        self._controls: dict[float, Any] = {}
+        self.app = self._build_app()
+
+    # ------------------------------------------------------------------ mesh side
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        """Zenoh's thread: decode (or drop and count), then hand over to the loop."""
+        env = self._decoder.decode_or_drop(payload, source=key, now=None)
+        if env is None:
+            return
+        if not _belongs(key, env):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
+            return
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(self._fold, key, env, time.time())
+
+    def _on_alive(self, key: str, present: bool) -> None:
+        loop = self._loop
+        rid = key.rsplit("/", 1)[-1]
+        if loop is not None and not loop.is_closed() and rid != "supervisor":
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._presence, rid, present)
+
+    def _fold(self, key: str, env: Envelope, now: float) -> None:
+        self._submit(self.state.apply(key, env, now), now)
+        ended = self.state.pop_ended()
+        if ended:
+            self._spawn(self._ask_records(f"mission {', '.join(ended)} ended"))
+
+    def _presence(self, rid: str, present: bool) -> None:
+        now = time.time()
+        self._submit(self.state.alive(rid, present, now), now)
+
+    def _submit(self, changes: list[Change], now: float) -> None:
+        for c in changes:
+            self.fanout.submit(c, now)
+        self._schedule_flush(now)
+
+    def _schedule_flush(self, now: float) -> None:
+        due = self.fanout.coalescer.next_due()
+        if due is not None and self._flush_handle is None and self._loop is not None:
+            self._flush_handle = self._loop.call_later(max(0.0, due - now), self._flush)
+
+    def _flush(self) -> None:
+        self._flush_handle = None
+        now = time.time()
+        self.fanout.flush(now)
+        self._schedule_flush(now)
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.append(task)
+        task.add_done_callback(lambda t: self._tasks.remove(t) if t in self._tasks else None)
+
+    async def _query(self, selector: str) -> None:
+        """A get whose replies are folded like samples (catching up with what was said before us)."""
+        try:
+            replies = await asyncio.to_thread(self.session.get, selector, timeout=self.query_timeout)
+        except MeshError as exc:
+            log.warning("dashboard: query %s failed: %s", selector, exc)
+            return
+        for key, payload in replies:
+            self._on_sample(key, payload)
+
+    async def _ask_records(self, why: str) -> None:
+        log.info("dashboard: asking for mission records (%s)", why)
+        await self._query(f"{self.keys.prefix}/mission/*/record")
+
+    async def _housekeeping(self) -> None:
+        was_live = None
+        last_meta = 0.0
+        while True:
+            await asyncio.sleep(0.5)
+            now = time.time()
+            self.state.drops = self.drops.total
+            changes = self.state.expire(now)
+            live = self.state.live(now)
+            if live != was_live or now - last_meta >= 1.0:
+                changes.append(self.state.meta_change(now))
+                was_live, last_meta = live, now
+            self._submit(changes, now)
+
+    async def start(self) -> None:
+        """Subscribe and catch up; called by the app's lifespan on the server's loop."""
+        self._loop = asyncio.get_running_loop()
+        s, k = self.session, self.keys
+        self._decls.append(s.subscribe(k.all, self._on_sample))
+        self._decls.append(s.watch_liveliness(
+            k.alive_all, lambda key: self._on_alive(key, True), lambda key: self._on_alive(key, False), history=True
+        ))
+        self._spawn(self._housekeeping())
+        for sel in (k.spec_all, f"{k.prefix}/mission/*/claim/**", f"{k.prefix}/robot/*/*"):
+            self._spawn(self._query(sel))
+        self._spawn(self._ask_records("start-up"))
+        log.info("dashboard: watching %s", k.all)
+
+    async def stop(self) -> None:
+        for d in self._decls:
+            with contextlib.suppress(MeshError):
+                d.close()
+        self._decls.clear()
+        if self._flush_handle is not None:
+            self._flush_handle.cancel()
+        for t in list(self._tasks):
+            t.cancel()
+        for t in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._loop = None
+
+    # ------------------------------------------------------------------ commands
+    def _control(self) -> Any:
+        from ..mesh.control import MissionControl
+
+        speeds = self.state.speeds()
+        if len(speeds) > 1:
+            raise _BadRequest(
+                f"the robots run at different clock speeds ({', '.join(f'{s:g}' for s in sorted(speeds))}); "
+                "restart them with one --speed", 409)
+        speed = next(iter(speeds)) if speeds else self.speed
+        ctl = self._controls.get(speed)
+        if ctl is None:
+            ctl = self._controls[speed] = MissionControl(
+                self.session, self.keys, ScaledClock(speed, epoch=0.0), origin=DASHBOARD_ID)
+        return ctl
+
+    def mission_files(self) -> dict[str, Path]:
+        out: dict[str, Path] = {}
+        for d in self.mission_dirs:
+            if d.is_dir():
+                for p in sorted(d.glob("*.toml")):
+                    out.setdefault(p.name, p)
+        return out
+
+    def _parse_mission(self, body: dict[str, Any]) -> Any:
+        from ..kb.loader import load_mission, parse_mission
+
+        if "toml" in body:
+            text = body["toml"]
+            if not isinstance(text, str) or not text.strip():
+                raise _BadRequest("'toml' must be the text of a mission file")
+            if len(text) > _MAX_TOML:
+                raise _BadRequest(f"the mission file is over {_MAX_TOML // 1024} KiB; is it a mission file?")
+            name = str(body.get("name") or "<uploaded>")
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as exc:
+                raise _BadRequest(f"{name}: bad TOML syntax: {exc}; fix the file at that place") from exc
+            mission = parse_mission(data, name)
+        elif "file" in body:
+            files = self.mission_files()
+            path = files.get(str(body["file"]))
+            if path is None:
+                raise _BadRequest(f"no mission file {body['file']!r} here; choose one of: {', '.join(files) or '(none)'}")
+            mission = load_mission(path)
+        else:
+            raise _BadRequest("give the mission as {'toml': <file text>} or {'file': <name from /api/mission-files>}")
+        robots = body.get("robots")
+        if robots:
+            if not isinstance(robots, list):
+                raise _BadRequest("'robots' must be a list of robot ids")
+            mission = replace(mission, robots=tuple(check_name(r, "robot id") for r in robots))
+        return mission
+
+    async def start_mission(self, body: dict[str, Any]) -> dict[str, Any]:
+        try:
+            mode = Mode(body.get("mode") or Mode.DECENTRALIZED.value)
+        except ValueError:
+            raise _BadRequest(f"mode must be one of {', '.join(m.value for m in Mode)}") from None
+        mission = self._parse_mission(body)
+        running = self.state.missions.get(mission.id)
+        if running is not None and running.status == "running" and running.started_at is not None:
+            raise _BadRequest(f"mission {mission.id!r} is already running; stop it first", 409)
+        ctl = self._control()
+        spec = await asyncio.to_thread(ctl.start, mission, mode)
+        now = time.time()
+        self._submit([self.state.log(now, "info", f"dashboard: started mission {mission.id} ({mode.value}, "
+                                                  f"{len(mission.subtasks)} sub-tasks)", mission=mission.id,
+                                     kind="command")], now)
+        return {"ok": True, "mission": mission.id, "mode": mode.value, "speed": spec.speed}
+
+    async def stop_mission(self, mid: str) -> dict[str, Any]:
+        check_name(mid, "mission id")
+        ctl = self._control()
+        ok = await asyncio.to_thread(ctl.stop, mid, self.query_timeout)
+        if not ok:
+            raise _BadRequest(f"no robot knows mission {mid!r}", 404)
+        now = time.time()
+        self._submit([self.state.log(now, "warn", f"dashboard: stopped mission {mid}", mission=mid,
+                                     kind="command")], now)
+        return {"ok": True, "mission": mid}
+
+    async def stop_all(self) -> dict[str, Any]:
+        running = [mid for mid, m in sorted(self.state.missions.items()) if m.status == "running"]
+        stopped = []
+        for mid in running:
+            with contextlib.suppress(_BadRequest):
+                stopped.append((await self.stop_mission(mid))["mission"])
+        return {"ok": True, "stopped": stopped}
+
+    def inject_fault(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+        check_name(rid, "robot id")
+        action = FAULT_ACTIONS.get(str(body.get("action")))
+        if action is None:
+            raise _BadRequest(f"action must be one of {', '.join(FAULT_ACTIONS)}")
+        device = body.get("device")
+        if not isinstance(device, str) or not device:
+            raise _BadRequest("give the device's name, e.g. {'action': 'cover', 'device': 'cam'}")
+        robot = self.state.robots.get(rid)
+        if robot is None:
+            raise _BadRequest(f"no robot {rid!r} seen on swarm {self.keys.swarm!r}", 404)
+        names = {d["name"] for d in robot.devices} | {n for n, _ in (robot.status or {}).get("devices", [])}
+        if names and device not in names:
+            raise _BadRequest(f"{rid} has no device {device!r}; it has {', '.join(sorted(names))}")
+        self._seq += 1
+        clock = self._control().clock
+        env = codec.envelope(Command(rid, action, args=(("device", device),)), DASHBOARD_ID, self._seq, clock.now())
+        self.session.publish(self.keys.cmd(rid), codec.encode(env), qos_for(env.category, env.priority))
+        now = time.time()
+        verb = str(body["action"])
+        self._submit([self.state.log(now, "warn" if verb != "restore" else "info",
+                                     f"dashboard: {verb} {rid}/{device}", robot=rid, kind="command")], now)
+        return {"ok": True, "robot": rid, "action": verb, "device": device}
+
+    # ------------------------------------------------------------------ HTTP side
+    def snapshot(self) -> dict[str, Any]:
+        self.state.drops = self.drops.total
+        snap = self.state.snapshot(time.time())
+        snap["seq"] = self.fanout.seq
+        return snap
+
+    async def _stream(self, client: ClientQueue, wake: asyncio.Event) -> AsyncIterator[dict[str, Any]]:
+        try:
+            yield {"event": "hello", "id": str(self.fanout.seq), "data": "{}"}
+            while True:
+                await wake.wait()
+                wake.clear()
+                resync, msgs = client.take()
+                if resync:
+                    yield {"event": "resync", "data": f'{{"dropped":{client.dropped}}}'}
+                for m in msgs:
+                    yield {"event": m.kind, "id": str(m.id), "data": m.payload}
+        finally:
+            self.fanout.clients.discard(client)
+            self.state.operators = len(self.fanout.clients)
+            now = time.time()
+            if self._loop is not None:
+                self._submit([self.state.meta_change(now)], now)
+
+    def _build_app(self) -> Any:
+        from sse_starlette.sse import EventSourceResponse
+        from starlette.applications import Starlette
+        from starlette.requests import Request
+        from starlette.responses import FileResponse, JSONResponse
+        from starlette.routing import Mount, Route
+        from starlette.staticfiles import StaticFiles
+
+        async def body_of(request: Request) -> dict[str, Any]:
+            try:
+                data = await request.json()
+            except ValueError:
+                raise _BadRequest("the request body must be JSON") from None
+            if not isinstance(data, dict):
+                raise _BadRequest("the request body must be a JSON object")
+            return data
+
+        def handler(fn: Callable[[Request], Any]) -> Callable[[Request], Any]:
+            async def wrapped(request: Request) -> Any:
+                try:
+                    return JSONResponse(await fn(request))
+                except _BadRequest as exc:
+                    return JSONResponse({"error": str(exc)}, status_code=exc.status)
+                except (ConfigError, ValueError) as exc:
+                    return JSONResponse({"error": str(exc)}, status_code=400)
+                except MeshError as exc:
+                    log.error("dashboard: %s", exc)
+                    return JSONResponse({"error": f"mesh: {exc}"}, status_code=503)
+            return wrapped
+
+        async def index(request: Request) -> Any:
+            return FileResponse(STATIC / "index.html")
+
+        async def state(request: Request) -> Any:
+            return self.snapshot()
+
+        async def files(request: Request) -> Any:
+            return {"files": sorted(self.mission_files())}
+
+        async def missions(request: Request) -> Any:
+            return await self.start_mission(await body_of(request))
+
+        async def stop(request: Request) -> Any:
+            return await self.stop_mission(request.path_params["mid"])
+
+        async def stop_all(request: Request) -> Any:
+            return await self.stop_all()
+
+        async def fault(request: Request) -> Any:
+            return self.inject_fault(request.path_params["rid"], await body_of(request))
+
+        async def stream(request: Request) -> Any:
+            wake = asyncio.Event()
+            client = ClientQueue(self.queue_len, wake=wake.set)
+            self.fanout.clients.add(client)
+            self.state.operators = len(self.fanout.clients)
+            now = time.time()
+            self._submit([self.state.meta_change(now)], now)
+            return EventSourceResponse(self._stream(client, wake), ping=10)
+
+        @contextlib.asynccontextmanager
+        async def lifespan(app: Any) -> AsyncIterator[None]:
+            await self.start()
+            try:
+                yield
+            finally:
+                await self.stop()
+
+        routes = [
+            Route("/", index),
+            Route("/api/state", handler(state)),
+            Route("/api/mission-files", handler(files)),
+            Route("/api/stream", stream),
+            Route("/api/missions", handler(missions), methods=["POST"]),
+            Route("/api/missions/{mid}/stop", handler(stop), methods=["POST"]),
+            Route("/api/stop-all", handler(stop_all), methods=["POST"]),
+            Route("/api/robots/{rid}/fault", handler(fault), methods=["POST"]),
+            Mount("/static", StaticFiles(directory=STATIC), name="static"),
+        ]
+        return Starlette(routes=routes, lifespan=lifespan)
+
+
+def _belongs(key: str, env: Envelope) -> bool:
+    """The body names the robot or mission its key names (segments up to the sub-task only)."""
+    parts = key.split("/")
+    body = env.body
+    if len(parts) >= 4 and parts[2] == "robot":
+        rid = getattr(body, "robot", None) or getattr(body, "target", None)
+        return rid is None or rid == parts[3]
+    if len(parts) >= 4 and parts[2] == "mission":
+        mid = getattr(body, "mission", None)
+        if mid is not None and not isinstance(mid, str):  # MissionSpec carries the whole mission
+            mid = mid.id
+        return mid is None or mid == parts[3]
+    return True
+
+
+class ServerThread:
+    """uvicorn serving ``app`` on a thread of its own (tests, benches, the demo): ``start()``, ``stop()``."""
+
+    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
+        import uvicorn
+
+        self.host = host
+        self._config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on",
+                                      timeout_graceful_shutdown=1)
+        self.server = uvicorn.Server(self._config)
+        self._thread = threading.Thread(target=self.server.run, name="dashboard-http", daemon=True)
+        self.port = port
+
+    def start(self, timeout: float = 30.0) -> ServerThread:
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.started:
+            if not self._thread.is_alive():
+                raise MeshError(f"the dashboard server did not start on {self.host}:{self.port}; see the log")
+            if time.monotonic() > deadline:
+                raise MeshError(f"the dashboard server did not start within {timeout} s")
+            time.sleep(0.02)
+        sock = self.server.servers[0].sockets[0]
+        self.port = int(sock.getsockname()[1])
+        return self
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def wait(self) -> None:
+        """Block until the server ends (Ctrl-C raises KeyboardInterrupt here)."""
+        while self._thread.is_alive():
+            self._thread.join(timeout=0.5)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self._thread.join(timeout=10)

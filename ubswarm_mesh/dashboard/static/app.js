@@ -1,0 +1,444 @@
+// The ubswarm dashboard page: a snapshot from /api/state, then changes from /api/stream (SSE).
+// Plain ES module, hand-written SVG; no libraries, no build step.
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const tid = (id, root = document) => root.querySelector(`[data-testid="${id}"]`);
+const SVG = "http://www.w3.org/2000/svg";
+
+const view = {
+  meta: {}, robots: {}, missions: {}, rounds: [], events: [],
+  seq: 0, selected: null, offset: 0, filter: "info",
+};
+const MAX_ROUNDS = 200, MAX_EVENTS = 500;
+const dirty = new Set();
+
+function el(tag, attrs = {}, ...children) {
+  const e = tag.startsWith("svg:") ? document.createElementNS(SVG, tag.slice(4)) : document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === "text") e.textContent = v;
+    else if (k.startsWith("on")) e.addEventListener(k.slice(2), v);
+    else e.setAttribute(k, v === true ? "" : v);
+  }
+  for (const c of children) if (c !== null && c !== undefined) e.append(c);
+  return e;
+}
+
+function colour(id) {
+  let h = 0;
+  for (const ch of String(id)) h = (h * 31 + ch.charCodeAt(0)) >>> 0;
+  return `hsl(${(h * 47) % 360} 65% 52%)`;
+}
+
+const fmt = (x, d = 2) => (x === null || x === undefined || Number.isNaN(x)) ? "-" : Number(x).toFixed(d);
+const serverNow = () => Date.now() / 1000 + view.offset;
+
+// ---------------------------------------------------------------- data in
+function applySnapshot(snap) {
+  view.meta = snap.meta; view.robots = snap.robots; view.missions = snap.missions;
+  view.rounds = snap.rounds; view.events = snap.events; view.seq = snap.seq;
+  view.offset = snap.meta.now - Date.now() / 1000;
+  ["header", "robots", "map", "missions", "rounds", "events", "drawer"].forEach((p) => dirty.add(p));
+  schedule();
+}
+
+function applyChange(kind, data) {
+  if (kind === "meta") {
+    view.meta = data; view.offset = data.now - Date.now() / 1000; dirty.add("header"); dirty.add("missions");
+  } else if (kind === "robot") {
+    const old = view.robots[data.id];
+    const trail = old && old.trail ? old.trail : [];
+    const s = data.status;
+    if (s && s.x !== null) {
+      const last = trail[trail.length - 1];
+      if (!last || Math.hypot(s.x - last[0], s.y - last[1]) >= 0.05) trail.push([s.x, s.y]);
+      if (trail.length > 200) trail.shift();
+    }
+    data.trail = trail;
+    view.robots[data.id] = data;
+    dirty.add("robots"); dirty.add("map");
+    if (view.selected === data.id) dirty.add("drawer");
+  } else if (kind === "mission") {
+    view.missions[data.id] = data; dirty.add("missions"); dirty.add("map"); dirty.add("header");
+  } else if (kind === "round") {
+    view.rounds.push(data); if (view.rounds.length > MAX_ROUNDS) view.rounds.shift(); dirty.add("rounds");
+  } else if (kind === "event") {
+    view.events.push(data); if (view.events.length > MAX_EVENTS) view.events.shift(); dirty.add("events");
+  }
+  schedule();
+}
+
+let source = null, buffered = null;
+function connect() {
+  source = new EventSource("/api/stream");
+  buffered = [];
+  const take = (kind) => (ev) => {
+    const id = Number(ev.lastEventId);
+    const data = JSON.parse(ev.data);
+    if (buffered) buffered.push([id, kind, data]);
+    else if (id > view.seq) { view.seq = id; applyChange(kind, data); }
+  };
+  for (const kind of ["meta", "robot", "mission", "round", "event"]) source.addEventListener(kind, take(kind));
+  source.addEventListener("hello", () => reload());  // every (re)connection starts from a snapshot
+  source.addEventListener("resync", () => reload());  // our queue overflowed on the server
+  source.onerror = () => {
+    tid("live-badge").textContent = "reconnecting"; tid("live-badge").className = "badge stale";
+    buffered = [];
+  };
+}
+
+async function reload() {
+  buffered = buffered || [];
+  try {
+    const snap = await (await fetch("/api/state")).json();
+    applySnapshot(snap);
+    for (const [id, kind, data] of buffered) if (id > view.seq) { view.seq = id; applyChange(kind, data); }
+  } finally {
+    buffered = null;
+  }
+}
+
+// ---------------------------------------------------------------- rendering
+let pending = false;
+function schedule() {
+  if (pending) return;
+  pending = true;
+  requestAnimationFrame(() => {
+    pending = false;
+    const todo = [...dirty]; dirty.clear();
+    for (const p of todo) RENDER[p]();
+  });
+}
+
+function renderHeader() {
+  const m = view.meta;
+  tid("swarm").textContent = m.swarm ?? "-";
+  tid("mode").textContent = m.mode ?? "-";
+  tid("operators").textContent = m.operators ?? 0;
+  tid("drops").textContent = m.drops ?? 0;
+  tid("clock").textContent = m.clock === null || m.clock === undefined ? "-" : `${fmt(m.clock, 1)} s`;
+  const b = tid("live-badge");
+  b.textContent = m.live ? "live" : "stale"; b.className = `badge ${m.live ? "live" : "stale"}`;
+  document.title = `ubswarm ${m.swarm ?? ""} ${m.live ? "" : "(stale)"}`;
+}
+
+function utilityOf(r) {
+  const held = (r.status && r.status.held) || [];
+  for (const [mid, sid] of held) if (r.utilities[`${mid}/${sid}`] !== undefined) return r.utilities[`${mid}/${sid}`];
+  const vals = Object.values(r.utilities || {});
+  return vals.length ? Math.max(...vals) : null;
+}
+
+function age(r) {
+  if (!r.last_seen) return "-";
+  const a = Math.max(0, serverNow() - r.last_seen);
+  return a < 60 ? `${a.toFixed(1)} s ago` : `${Math.floor(a / 60)} min ago`;
+}
+
+function renderRobots() {
+  const body = $("tbody", tid("robot-table"));
+  const rows = Object.values(view.robots).sort((a, b) => a.id.localeCompare(b.id, undefined, { numeric: true }));
+  body.replaceChildren(...rows.map((r) => {
+    const s = r.status || {};
+    const faults = Object.entries(r.faults || {});
+    const devs = (s.devices || []).map(([n]) => n).join(" ") || r.devices.map((d) => d.name).join(" ");
+    const held = (s.held || []).map(([m, st]) => `${m}/${st}`).join(" ");
+    return el("tr", {
+      "data-testid": `robot-row-${r.id}`, class: [r.silent ? "silent" : "", view.selected === r.id ? "selected" : ""].join(" "),
+      onclick: () => select(r.id),
+    },
+      el("td", { text: r.id }), el("td", { text: r.type }),
+      el("td", { class: `state-${s.state}`, "data-testid": `robot-state-${r.id}`, text: s.state ?? "-" }),
+      el("td", { text: s.battery_mah === undefined ? "-" : `${fmt(s.battery_mah, 0)} mAh` }),
+      el("td", { text: fmt(utilityOf(r), 3) }),
+      el("td", {}, devs, ...faults.map(([n, st]) => el("span", { class: "badge fault", "data-testid": `fault-badge-${r.id}-${n}`, text: `${n} ${st}` }))),
+      el("td", { "data-testid": `robot-mission-${r.id}`, text: held || "-" }),
+      el("td", { "data-testid": `robot-seen-${r.id}`, text: age(r) }),
+    );
+  }));
+}
+
+function select(rid) {
+  view.selected = view.selected === rid ? null : rid;
+  ["robots", "map", "drawer"].forEach((p) => dirty.add(p));
+  schedule();
+}
+
+function renderDrawer() {
+  const d = tid("robot-drawer");
+  const r = view.robots[view.selected];
+  if (!r) { d.hidden = true; return; }
+  d.hidden = false;
+  tid("drawer-title").textContent = `${r.id} (${r.type})${r.silent ? " silent" : ""}`;
+  const s = r.status || {};
+  const faults = r.faults || {};
+  const devices = r.devices.length ? r.devices : (s.devices || []).map(([name, state]) => ({ name, state, pin: null, kind: "", model: "" }));
+  const rows = devices.map((dv) => {
+    const state = faults[dv.name] || "ok";
+    return el("tr", { "data-testid": `device-row-${dv.name}` },
+      el("td", { text: dv.name }), el("td", { text: dv.kind }), el("td", { text: dv.model }),
+      el("td", { text: dv.pin === null || dv.pin < 0 ? "bus" : String(dv.pin) }),
+      el("td", { class: `dev-${state}`, text: state }),
+      el("td", {},
+        el("button", { "data-testid": `fault-cover-${dv.name}`, onclick: () => fault(r.id, "cover", dv.name), text: "cover" }), " ",
+        el("button", { "data-testid": `fault-fail-${dv.name}`, onclick: () => fault(r.id, "fail", dv.name), text: "fail" }), " ",
+        el("button", { "data-testid": `fault-restore-${dv.name}`, onclick: () => fault(r.id, "restore", dv.name), text: "restore" })),
+    );
+  });
+  const util = Object.entries(r.utilities || {}).map(([k, v]) => `${k} ${fmt(v, 3)}`).join(", ") || "-";
+  const services = (s.services || []).map(([n, ms]) => `${n} ${fmt(ms, 1)} ms`).join(", ") || "-";
+  $(".drawer-body", d).replaceChildren(
+    el("p", {}, `pose (${fmt(s.x)}, ${fmt(s.y)}) m, heading ${fmt(s.theta)} rad, slip ${fmt(s.slip)}, `,
+      `scan #${r.scan}, dropped ${s.dropped ?? 0}, clock x${s.speed ?? "-"}`),
+    el("p", {}, `utilities: ${util}`), el("p", {}, `response times: ${services}`),
+    el("table", { "data-testid": "device-table" },
+      el("thead", {}, el("tr", {}, ...["device", "class", "model", "pin", "state", "fault injection"].map((h) => el("th", { text: h })))),
+      el("tbody", {}, ...rows)),
+  );
+}
+
+function bounds() {
+  const pts = [];
+  let arena = null;
+  for (const m of Object.values(view.missions)) {
+    if (m.status === "running" && m.scenario && Array.isArray(m.scenario.arena_m)) arena = m.scenario.arena_m;
+    for (const st of m.subtasks || []) if (st.location) pts.push(st.location);
+  }
+  for (const r of Object.values(view.robots)) {
+    if (r.status && r.status.x !== null) pts.push([r.status.x, r.status.y]);
+    for (const p of r.trail || []) pts.push(p);
+  }
+  if (arena) pts.push([0, 0], arena);
+  if (!pts.length) return [0, 0, 6, 6];
+  let [x0, y0, x1, y1] = [Infinity, Infinity, -Infinity, -Infinity];
+  for (const [x, y] of pts) { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); }
+  const pad = 0.5;
+  return [x0 - pad, y0 - pad, Math.max(x1 - x0 + 2 * pad, 2), Math.max(y1 - y0 + 2 * pad, 2)];
+}
+
+function renderMap() {
+  const svg = tid("map");
+  const [bx, by, bw, bh] = bounds();
+  svg.setAttribute("viewBox", `${bx} ${-(by + bh)} ${bw} ${bh}`);  // y up: draw at (x, -y)
+  const g = [];
+  for (let x = Math.ceil(bx); x <= bx + bw; x++) g.push(el("svg:line", { class: "gridline", x1: x, x2: x, y1: -by, y2: -(by + bh) }));
+  for (let y = Math.ceil(by); y <= by + bh; y++) g.push(el("svg:line", { class: "gridline", x1: bx, x2: bx + bw, y1: -y, y2: -y }));
+  for (const m of Object.values(view.missions)) {
+    if (m.status !== "running") continue;
+    const sc = m.scenario || {};
+    if (Array.isArray(sc.arena_m)) g.push(el("svg:rect", { class: "arena", x: 0, y: -sc.arena_m[1], width: sc.arena_m[0], height: sc.arena_m[1] }));
+    for (const st of m.subtasks || []) {
+      if (!st.location) continue;
+      const [x, y] = st.location;
+      g.push(el("svg:g", { class: "target", "data-testid": `map-target-${m.id}-${st.id}` },
+        el("svg:rect", { x: x - 0.12, y: -y - 0.12, width: 0.24, height: 0.24 }),
+        el("svg:text", { x: x + 0.18, y: -y + 0.3, text: st.id })));
+    }
+    if (Array.isArray(sc.goal)) g.push(el("svg:g", { class: "goal" }, el("svg:circle", { cx: sc.goal[0], cy: -sc.goal[1], r: 0.2 }),
+      el("svg:text", { x: sc.goal[0] + 0.25, y: -sc.goal[1], text: "goal" })));
+    for (const d of m.detections || []) {
+      g.push(el("svg:g", { class: "detection" }, el("svg:path", { d: `M${d.x - 0.1} ${-d.y - 0.1}L${d.x + 0.1} ${-d.y + 0.1}M${d.x - 0.1} ${-d.y + 0.1}L${d.x + 0.1} ${-d.y - 0.1}` })));
+    }
+  }
+  for (const r of Object.values(view.robots)) {
+    const c = colour(r.id);
+    if ((r.trail || []).length > 1) g.push(el("svg:polyline", { class: "trail", stroke: c, points: r.trail.map(([x, y]) => `${x},${-y}`).join(" ") }));
+  }
+  for (const r of Object.values(view.robots)) {
+    const s = r.status;
+    if (!s || s.x === null) continue;
+    const th = s.theta || 0;
+    g.push(el("svg:g", {
+      class: `robot ${r.silent ? "silent" : ""} ${view.selected === r.id ? "selected" : ""}`,
+      "data-testid": `map-robot-${r.id}`, onclick: () => select(r.id),
+    },
+      el("svg:circle", { cx: s.x, cy: -s.y, r: 0.15, fill: colour(r.id) }),
+      el("svg:line", { x1: s.x, y1: -s.y, x2: s.x + 0.3 * Math.cos(th), y2: -(s.y + 0.3 * Math.sin(th)) }),
+      el("svg:text", { x: s.x + 0.2, y: -s.y - 0.2, text: r.id })));
+  }
+  svg.replaceChildren(...g);
+}
+
+function missionNow(m) {
+  if (m.ended_at !== null && m.ended_at !== undefined) return m.ended_at;
+  return Math.max(view.meta.clock ?? 0, m.started_at ?? 0);
+}
+
+function renderTimeline(m) {
+  const lanes = (m.subtasks || []).map((s) => s.id);
+  for (const sid of Object.keys(m.lanes || {})) if (!lanes.includes(sid)) lanes.push(sid);
+  const W = 900, left = 80, laneH = 22, top = 4, H = top + lanes.length * laneH + 18;
+  let t0 = m.started_at, t1 = missionNow(m);
+  const all = lanes.flatMap((sid) => (m.lanes[sid] || []).map((s) => s.ts));
+  if (t0 === null || t0 === undefined) t0 = all.length ? Math.min(...all) : 0;
+  t1 = Math.max(t1, ...all, t0 + 1);
+  const x = (t) => left + ((t - t0) / (t1 - t0)) * (W - left - 10);
+  const g = [];
+  const step = niceStep((t1 - t0) / 8);
+  const axis = el("svg:g", { class: "axis" });
+  for (let t = 0; t0 + t <= t1; t += step) {
+    axis.append(el("svg:line", { x1: x(t0 + t), x2: x(t0 + t), y1: top, y2: H - 16 }),
+      el("svg:text", { x: x(t0 + t) - 6, y: H - 4, text: `${Math.round(t)} s` }));
+  }
+  g.push(axis);
+  lanes.forEach((sid, i) => {
+    const y = top + i * laneH;
+    const lane = el("svg:g", { "data-testid": `lane-${m.id}-${sid}` }, el("svg:text", { x: 4, y: y + 15, text: sid }));
+    const segs = m.lanes[sid] || [];
+    segs.forEach((s, j) => {
+      const end = j + 1 < segs.length ? segs[j + 1].ts : t1;
+      const holders = s.holders.join("+") || "-";
+      if (s.holders.length && s.state !== "released") {
+        lane.append(el("svg:rect", {
+          class: `seg ${s.state}`, x: x(s.ts), y: y + 2, width: Math.max(1, x(end) - x(s.ts)), height: laneH - 4,
+          fill: colour(s.holders[0]), "data-testid": `seg-${m.id}-${sid}-${j}`,
+        }, el("svg:title", { text: `${sid}: ${holders} (epoch ${s.epoch}, ${s.state}) from ${fmt(s.ts - t0, 1)} s` })));
+        if (x(end) - x(s.ts) > 24) lane.append(el("svg:text", { x: x(s.ts) + 3, y: y + 15, text: holders }));
+      }
+      if (s.handover) {
+        const hx = x(s.ts);
+        lane.append(el("svg:g", { class: "handover-mark", "data-testid": `handover-${m.id}-${sid}-${s.epoch}` },
+          el("svg:line", { class: "handover-line", x1: hx, x2: hx, y1: y, y2: y + laneH }),
+          el("svg:path", { class: "handover", d: `M${hx - 5} ${y}L${hx + 5} ${y}L${hx} ${y + 7}Z` }),
+          el("svg:title", { text: `hand-over at ${fmt(s.ts - t0, 1)} s: ${(s.from || []).join("+")} -> ${holders}${s.reason ? ` (${s.reason}, by ${s.caller})` : ""}` })));
+      }
+    });
+    g.push(lane);
+  });
+  return el("svg:svg", { class: "timeline", viewBox: `0 0 ${W} ${H}`, "data-testid": `timeline-${m.id}` }, ...g);
+}
+
+function niceStep(raw) {
+  const p = Math.pow(10, Math.floor(Math.log10(Math.max(raw, 1e-3))));
+  for (const f of [1, 2, 5, 10]) if (raw <= f * p) return f * p;
+  return 10 * p;
+}
+
+function renderMissions() {
+  const list = tid("mission-list");
+  const ms = Object.values(view.missions).sort((a, b) =>
+    (a.status === "running" ? 0 : 1) - (b.status === "running" ? 0 : 1) || (b.started_at ?? 0) - (a.started_at ?? 0));
+  list.replaceChildren(...ms.map((m) => {
+    const subs = m.subtasks || [];
+    const done = subs.filter((s) => (m.claims[s.id] || {}).state === "done").length;
+    const handovers = Object.values(m.lanes || {}).flat().filter((s) => s.handover).length;
+    const elapsed = m.started_at === null || m.started_at === undefined ? null : missionNow(m) - m.started_at;
+    return el("div", { class: "mission", "data-testid": `mission-${m.id}` },
+      el("div", { class: "mission-head" },
+        el("h3", { text: `${m.id}${m.task && m.task !== m.id ? ` (${m.task})` : ""}` }),
+        el("span", { class: `status-${m.status}`, "data-testid": `mission-status-${m.id}`, text: m.status }),
+        el("span", { text: `${m.mode || "-"}, ${done}/${subs.length} sub-tasks done, ${handovers} hand-over${handovers === 1 ? "" : "s"}` }),
+        el("span", { text: elapsed === null ? "" : `t = ${fmt(elapsed, 1)} s` }),
+        m.record ? el("span", { class: "badge live", text: "record" }) : null,
+        m.robots && m.robots.length ? el("span", { text: `team ${m.robots.join(",")}` }) : null,
+        m.status === "running" ? el("button", { class: "danger", "data-testid": `mission-stop-${m.id}`, onclick: () => stopMission(m.id), text: "stop" }) : null),
+      renderTimeline(m));
+  }));
+}
+
+function renderRounds() {
+  const body = $("tbody", tid("rounds"));
+  const rows = view.rounds.slice(-60).reverse();
+  body.replaceChildren(...rows.map((r) => {
+    const m = view.missions[r.mission];
+    const t = m && m.started_at !== null && m.started_at !== undefined ? r.ts - m.started_at : r.ts;
+    const bids = r.bids.map((b) => el("span", { class: b.available ? (b.robot === r.winner ? "winner" : "") : "bid-no", text: `${b.robot} ${b.available ? fmt(b.utility, 3) : "no"} ` }));
+    return el("tr", { "data-testid": `round-${r.n}`, "data-reason": r.reason, "data-winner": r.winner },
+      el("td", { text: `${fmt(t, 1)} s` }), el("td", { text: `${r.mission}/${r.subtask}` }), el("td", { text: r.reason }),
+      el("td", { text: r.caller }), el("td", {}, ...bids, r.timeouts.length ? `(no answer: ${r.timeouts.join(",")})` : ""),
+      el("td", { class: "winner", text: r.winner || "none" }), el("td", { text: `${fmt(r.latency_ms, 1)} ms` }));
+  }));
+}
+
+const RANK = { info: 0, warn: 1, error: 2 };
+function renderEvents() {
+  const ol = tid("event-log");
+  const min = RANK[view.filter];
+  const rows = view.events.filter((e) => RANK[e.severity] >= min).slice(-200).reverse();
+  ol.replaceChildren(...rows.map((e) => el("li", { class: `sev-${e.severity}`, "data-testid": "event-row", "data-severity": e.severity },
+    `${new Date(e.wall * 1000).toLocaleTimeString()} ${e.severity.padEnd(5)} ${e.text}`)));
+}
+
+const RENDER = { header: renderHeader, robots: renderRobots, map: renderMap, missions: renderMissions,
+  rounds: renderRounds, events: renderEvents, drawer: renderDrawer };
+
+// ---------------------------------------------------------------- commands
+function confirmAction(text) {
+  const dlg = tid("confirm-dialog");
+  tid("confirm-text").textContent = text;
+  return new Promise((resolve) => {
+    dlg.addEventListener("close", () => resolve(dlg.returnValue === "ok"), { once: true });
+    dlg.showModal();
+  });
+}
+
+async function post(url, body) {
+  const resp = await fetch(url, { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(body ?? {}) });
+  const data = await resp.json().catch(() => ({ error: `HTTP ${resp.status}` }));
+  if (!resp.ok) throw new Error(data.error || `HTTP ${resp.status}`);
+  return data;
+}
+
+function say(text, error = false) {
+  const m = tid("mission-message");
+  m.textContent = text; m.className = `message${error ? " error" : ""}`;
+}
+
+async function fault(rid, action, device) {
+  const what = { cover: "Cover", fail: "Fail", restore: "Restore" }[action];
+  if (!(await confirmAction(`${what} device ${device} of ${rid}?`))) return;
+  try { await post(`/api/robots/${rid}/fault`, { action, device }); say(`${action} ${rid}/${device} sent`); }
+  catch (e) { say(e.message, true); }
+}
+
+async function stopMission(mid) {
+  if (!(await confirmAction(`Stop mission ${mid} on every robot?`))) return;
+  try { await post(`/api/missions/${mid}/stop`); say(`mission ${mid} stopped`); } catch (e) { say(e.message, true); }
+}
+
+async function startMission(ev) {
+  ev.preventDefault();
+  const file = tid("mission-file").files[0];
+  const shipped = tid("mission-select").value;
+  const robots = tid("mission-robots").value.split(/[\s,]+/).filter(Boolean);
+  const body = { mode: tid("mission-mode").value };
+  if (robots.length) body.robots = robots;
+  if (file) { body.toml = await file.text(); body.name = file.name; }
+  else if (shipped) body.file = shipped;
+  else { say("choose a mission file first", true); return; }
+  try {
+    const r = await post("/api/missions", body);
+    say(`mission ${r.mission} started (${r.mode}, clock x${r.speed})`);
+  } catch (e) { say(e.message, true); }
+}
+
+async function loadFiles() {
+  try {
+    const { files } = await (await fetch("/api/mission-files")).json();
+    tid("mission-select").append(...files.map((f) => el("option", { value: f, text: f })));
+  } catch { /* the form still takes an uploaded file */ }
+}
+
+function setDark(on) {
+  document.body.classList.toggle("dark", on);
+  localStorage.setItem("ubswarm-dark", on ? "1" : "0");
+}
+
+function init() {
+  const saved = localStorage.getItem("ubswarm-dark");
+  setDark(saved === null ? window.matchMedia("(prefers-color-scheme: dark)").matches : saved === "1");
+  tid("dark-toggle").addEventListener("click", () => setDark(!document.body.classList.contains("dark")));
+  tid("drawer-close").addEventListener("click", () => select(view.selected));
+  tid("mission-form").addEventListener("submit", startMission);
+  tid("event-filter").addEventListener("change", (e) => { view.filter = e.target.value; dirty.add("events"); schedule(); });
+  tid("stop-all").addEventListener("click", async () => {
+    if (!(await confirmAction("Stop every running mission?"))) return;
+    try { const r = await post("/api/stop-all"); say(`stopped: ${r.stopped.join(", ") || "nothing was running"}`); }
+    catch (e) { say(e.message, true); }
+  });
+  setInterval(() => { dirty.add("robots"); schedule(); }, 1000);  // "last seen" ages
+  loadFiles();
+  connect();
+}
+
+init();
