@@ -95,7 +95,7 @@ def test_devices_utilities_and_faults_fold_into_the_robot() -> None:
     st.apply(f"{K}/status", env(status("R3", devices=(("cam", DeviceState.COVERED), ("sonar", DeviceState.OK)))), 1.0)
     r = st.snapshot(1.0)["robots"]["R3"]
     assert r["devices"][1]["pin"] == 7 and r["scan"] == 4
-    assert r["type"] == "camera+ultrasonic"
+    assert r["type"] == "camera+ultrasonic"  # wheels, encoders and buttons: every robot has them
     assert r["utilities"] == {"rescue/detect": 0.8}
     assert r["faults"] == {"cam": "covered"}
     st.apply(f"{K}/status", env(status("R3", devices=(("cam", DeviceState.OK),))), 2.0)

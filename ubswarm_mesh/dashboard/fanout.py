@@ -95,6 +95,10 @@ class ClientQueue:
         if self._wake is not None:
             self._wake()
 
+    def wake(self) -> None:
+        if self._wake is not None:
+            self._wake()
+
     def take(self) -> tuple[bool, list[Message]]:
         """(resync needed, every queued message); clears both."""
         resync, self.resync = self.resync, False

@@ -104,6 +104,7 @@ class Dashboard:
         self._flush_handle: asyncio.TimerHandle | None = None
         self._seq = 0
         self._controls: dict[float, Any] = {}
+        self._closing = False
         self.app = self._build_app()
 
     # ------------------------------------------------------------------ mesh side
@@ -199,6 +200,18 @@ class Dashboard:
             self._spawn(self._query(sel))
         self._spawn(self._ask_records("start-up"))
         log.info("dashboard: watching %s", k.all)
+
+    def close_streams(self) -> None:
+        """End every SSE stream (from any thread), so a server that stops is not held by open pages."""
+        def close() -> None:
+            self._closing = True
+            for c in list(self.fanout.clients):
+                c.wake()
+
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(close)
 
     async def stop(self) -> None:
         for d in self._decls:
@@ -324,6 +337,7 @@ class Dashboard:
         self.session.publish(self.keys.cmd(rid), codec.encode(env), qos_for(env.category, env.priority))
         now = time.time()
         verb = str(body["action"])
+        self._submit(self.state.injected(rid, device, verb), now)
         self._submit([self.state.log(now, "warn" if verb != "restore" else "info",
                                      f"dashboard: {verb} {rid}/{device}", robot=rid, kind="command")], now)
         return {"ok": True, "robot": rid, "action": verb, "device": device}
@@ -338,7 +352,7 @@ class Dashboard:
     async def _stream(self, client: ClientQueue, wake: asyncio.Event) -> AsyncIterator[dict[str, Any]]:
         try:
             yield {"event": "hello", "id": str(self.fanout.seq), "data": "{}"}
-            while True:
+            while not self._closing:
                 await wake.wait()
                 wake.clear()
                 resync, msgs = client.take()
@@ -432,7 +446,9 @@ class Dashboard:
             Route("/api/robots/{rid}/fault", handler(fault), methods=["POST"]),
             Mount("/static", StaticFiles(directory=STATIC), name="static"),
         ]
-        return Starlette(routes=routes, lifespan=lifespan)
+        app = Starlette(routes=routes, lifespan=lifespan)
+        app.state.on_stop = self.close_streams
+        return app
 
 
 def _belongs(key: str, env: Envelope) -> bool:
@@ -453,7 +469,8 @@ def _belongs(key: str, env: Envelope) -> bool:
 class ServerThread:
     """uvicorn serving ``app`` on a thread of its own (tests, benches, the demo): ``start()``, ``stop()``."""
 
-    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0,
+                 on_stop: Callable[[], None] | None = None) -> None:
         import uvicorn
 
         self.host = host
@@ -462,6 +479,7 @@ class ServerThread:
         self.server = uvicorn.Server(self._config)
         self._thread = threading.Thread(target=self.server.run, name="dashboard-http", daemon=True)
         self.port = port
+        self._on_stop = on_stop or getattr(getattr(app, "state", None), "on_stop", None)
 
     def start(self, timeout: float = 30.0) -> ServerThread:
         self._thread.start()
@@ -486,5 +504,7 @@ class ServerThread:
             self._thread.join(timeout=0.5)
 
     def stop(self) -> None:
+        if self._on_stop is not None:
+            self._on_stop()
         self.server.should_exit = True
         self._thread.join(timeout=10)

@@ -58,6 +58,7 @@ _EVENT_SEVERITY = {
     EventType.LOST_CLAIM: "warn",
     EventType.LEFT: "warn",
 }
+_COMMON_KINDS = frozenset({"motor", "encoder", "servo", "button"})  # every robot has them: not its type
 _STATE_RANK = {ClaimState.DONE: 2, ClaimState.HELD: 1, ClaimState.RELEASED: 0}
 
 
@@ -100,6 +101,7 @@ class _Robot:
     ts: float | None = None  # the sender's clock on its last status
     alive: bool | None = None  # liveliness token: None until the dashboard learns it
     silent: bool = False
+    injected: dict[str, str] = field(default_factory=dict)  # device -> fault the dashboard sent (cover, fail)
     trail: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=200))
 
     def kinds(self) -> list[str]:
@@ -118,7 +120,7 @@ class _Robot:
     def to_json(self, trail: bool) -> dict[str, Any]:
         out: dict[str, Any] = {
             "id": self.id,
-            "type": "+".join(k for k in self.kinds() if k not in ("motor", "encoder")) or "-",
+            "type": "+".join(k for k in self.kinds() if k not in _COMMON_KINDS) or "base",
             "status": self.status,
             "utilities": dict(self.utilities),
             "devices": list(self.devices),
@@ -128,6 +130,7 @@ class _Robot:
             "alive": self.alive,
             "silent": self.silent,
             "faults": self.faults(),
+            "injected": dict(sorted(self.injected.items())),
         }
         if trail:
             out["trail"] = [list(p) for p in self.trail]
@@ -434,6 +437,15 @@ class SwarmState:
         """Missions that ended since the last call (the server then asks for their records)."""
         out, self._ended = self._ended, []
         return out
+
+    def injected(self, rid: str, device: str, action: str) -> list[Change]:
+        """The dashboard sent a fault command (cover, fail) or a restore for ``rid``'s ``device``."""
+        r = self._robot(rid, None)
+        if action == "restore":
+            r.injected.pop(device, None)
+        else:
+            r.injected[device] = action
+        return [self._robot_change(r)]
 
     # --------------------------------------------------------------- presence
     def alive(self, rid: str, present: bool, now: float) -> list[Change]:

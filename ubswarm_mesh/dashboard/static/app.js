@@ -7,7 +7,7 @@ const SVG = "http://www.w3.org/2000/svg";
 
 const view = {
   meta: {}, robots: {}, missions: {}, rounds: [], events: [],
-  seq: 0, selected: null, offset: 0, filter: "info",
+  seq: 0, selected: null, offset: 0, filter: "info", clockAt: 0,
 };
 const MAX_ROUNDS = 200, MAX_EVENTS = 500;
 const dirty = new Set();
@@ -32,19 +32,25 @@ function colour(id) {
 
 const fmt = (x, d = 2) => (x === null || x === undefined || Number.isNaN(x)) ? "-" : Number(x).toFixed(d);
 const serverNow = () => Date.now() / 1000 + view.offset;
+// the swarm's mission clock now: the newest status time, moved on at the robots' speed since it came
+function clockNow(speed = 1) {
+  const c = view.meta.clock;
+  if (c === null || c === undefined) return null;
+  return c + Math.max(0, Date.now() / 1000 - view.clockAt) * speed;
+}
 
 // ---------------------------------------------------------------- data in
 function applySnapshot(snap) {
   view.meta = snap.meta; view.robots = snap.robots; view.missions = snap.missions;
   view.rounds = snap.rounds; view.events = snap.events; view.seq = snap.seq;
-  view.offset = snap.meta.now - Date.now() / 1000;
+  view.offset = snap.meta.now - Date.now() / 1000; view.clockAt = Date.now() / 1000;
   ["header", "robots", "map", "missions", "rounds", "events", "drawer"].forEach((p) => dirty.add(p));
   schedule();
 }
 
 function applyChange(kind, data) {
   if (kind === "meta") {
-    view.meta = data; view.offset = data.now - Date.now() / 1000; dirty.add("header"); dirty.add("missions");
+    view.meta = data; view.offset = data.now - Date.now() / 1000; view.clockAt = Date.now() / 1000; dirty.add("header"); dirty.add("missions");
   } else if (kind === "robot") {
     const old = view.robots[data.id];
     const trail = old && old.trail ? old.trail : [];
@@ -116,7 +122,8 @@ function renderHeader() {
   tid("mode").textContent = m.mode ?? "-";
   tid("operators").textContent = m.operators ?? 0;
   tid("drops").textContent = m.drops ?? 0;
-  tid("clock").textContent = m.clock === null || m.clock === undefined ? "-" : `${fmt(m.clock, 1)} s`;
+  const speeds = [...new Set(Object.values(view.robots).filter((r) => r.status && !r.silent).map((r) => r.status.speed))];
+  tid("clock").textContent = speeds.length ? speeds.map((s) => `x${s}`).join(" ") : "-";
   const b = tid("live-badge");
   b.textContent = m.live ? "live" : "stale"; b.className = `badge ${m.live ? "live" : "stale"}`;
   document.title = `ubswarm ${m.swarm ?? ""} ${m.live ? "" : "(stale)"}`;
@@ -140,18 +147,24 @@ function renderRobots() {
   const rows = Object.values(view.robots).sort((a, b) => a.id.localeCompare(b.id, undefined, { numeric: true }));
   body.replaceChildren(...rows.map((r) => {
     const s = r.status || {};
-    const faults = Object.entries(r.faults || {});
-    const devs = (s.devices || []).map(([n]) => n).join(" ") || r.devices.map((d) => d.name).join(" ");
+    const injected = r.injected || {};
+    const faultDevs = [...new Set([...Object.keys(r.faults || {}), ...Object.keys(injected)])].sort();
+    const nDev = (s.devices || []).length || r.devices.length;
+    const devs = `${nDev - Object.keys(r.faults || {}).length}/${nDev} ok `;
     const held = (s.held || []).map(([m, st]) => `${m}/${st}`).join(" ");
     return el("tr", {
-      "data-testid": `robot-row-${r.id}`, class: [r.silent ? "silent" : "", view.selected === r.id ? "selected" : ""].join(" "),
+      "data-testid": `robot-row-${r.id}`, class: [r.silent && "silent", view.selected === r.id && "selected"].filter(Boolean).join(" "),
       onclick: () => select(r.id),
     },
       el("td", { text: r.id }), el("td", { text: r.type }),
       el("td", { class: `state-${s.state}`, "data-testid": `robot-state-${r.id}`, text: s.state ?? "-" }),
       el("td", { text: s.battery_mah === undefined ? "-" : `${fmt(s.battery_mah, 0)} mAh` }),
       el("td", { text: fmt(utilityOf(r), 3) }),
-      el("td", {}, devs, ...faults.map(([n, st]) => el("span", { class: "badge fault", "data-testid": `fault-badge-${r.id}-${n}`, text: `${n} ${st}` }))),
+      el("td", {}, devs, ...faultDevs.map((n) => el("span", {
+        class: "badge fault", "data-testid": `fault-badge-${r.id}-${n}`,
+        title: injected[n] ? `injected from the dashboard: ${injected[n]}` : "reported by the robot",
+        text: `${n} ${(r.faults || {})[n] || "ok"}${injected[n] ? ` (${injected[n]})` : ""}`,
+      }))),
       el("td", { "data-testid": `robot-mission-${r.id}`, text: held || "-" }),
       el("td", { "data-testid": `robot-seen-${r.id}`, text: age(r) }),
     );
@@ -197,11 +210,20 @@ function renderDrawer() {
   );
 }
 
+// the running missions' targets, or the latest mission's when none runs
+function mapMissions() {
+  const all = Object.values(view.missions);
+  const running = all.filter((m) => m.status === "running");
+  if (running.length) return running;
+  const last = all.filter((m) => m.started_at !== null).sort((a, b) => b.started_at - a.started_at)[0];
+  return last ? [last] : [];
+}
+
 function bounds() {
   const pts = [];
   let arena = null;
-  for (const m of Object.values(view.missions)) {
-    if (m.status === "running" && m.scenario && Array.isArray(m.scenario.arena_m)) arena = m.scenario.arena_m;
+  for (const m of mapMissions()) {
+    if (m.scenario && Array.isArray(m.scenario.arena_m)) arena = m.scenario.arena_m;
     for (const st of m.subtasks || []) if (st.location) pts.push(st.location);
   }
   for (const r of Object.values(view.robots)) {
@@ -223,16 +245,20 @@ function renderMap() {
   const g = [];
   for (let x = Math.ceil(bx); x <= bx + bw; x++) g.push(el("svg:line", { class: "gridline", x1: x, x2: x, y1: -by, y2: -(by + bh) }));
   for (let y = Math.ceil(by); y <= by + bh; y++) g.push(el("svg:line", { class: "gridline", x1: bx, x2: bx + bw, y1: -y, y2: -y }));
-  for (const m of Object.values(view.missions)) {
-    if (m.status !== "running") continue;
+  for (const m of mapMissions()) {
     const sc = m.scenario || {};
     if (Array.isArray(sc.arena_m)) g.push(el("svg:rect", { class: "arena", x: 0, y: -sc.arena_m[1], width: sc.arena_m[0], height: sc.arena_m[1] }));
+    const spots = new Map();
     for (const st of m.subtasks || []) {
       if (!st.location) continue;
-      const [x, y] = st.location;
-      g.push(el("svg:g", { class: "target", "data-testid": `map-target-${m.id}-${st.id}` },
+      const k = st.location.join(",");
+      spots.set(k, [...(spots.get(k) || []), st.id]);
+    }
+    for (const [k, ids] of spots) {
+      const [x, y] = k.split(",").map(Number);
+      g.push(el("svg:g", { class: "target", "data-testid": `map-target-${m.id}-${ids[0]}` },
         el("svg:rect", { x: x - 0.12, y: -y - 0.12, width: 0.24, height: 0.24 }),
-        el("svg:text", { x: x + 0.18, y: -y + 0.3, text: st.id })));
+        el("svg:text", { x: x + 0.18, y: -y + 0.3, text: ids.join(", ") })));
     }
     if (Array.isArray(sc.goal)) g.push(el("svg:g", { class: "goal" }, el("svg:circle", { cx: sc.goal[0], cy: -sc.goal[1], r: 0.2 }),
       el("svg:text", { x: sc.goal[0] + 0.25, y: -sc.goal[1], text: "goal" })));
@@ -261,7 +287,11 @@ function renderMap() {
 
 function missionNow(m) {
   if (m.ended_at !== null && m.ended_at !== undefined) return m.ended_at;
-  return Math.max(view.meta.clock ?? 0, m.started_at ?? 0);
+  if (m.status !== "running") {  // stopped: the last thing seen of it
+    const ts = Object.values(m.lanes || {}).flat().map((s) => s.ts);
+    return Math.max(m.started_at ?? 0, ...ts);
+  }
+  return Math.max(clockNow(m.speed || 1) ?? 0, m.started_at ?? 0);
 }
 
 function renderTimeline(m) {
