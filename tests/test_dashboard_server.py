@@ -192,3 +192,51 @@ def test_silent_robot_turns_silent_in_the_snapshot(rig: Rig) -> None:
     snap = wait_for(lambda: (s := get_json(rig.base, "/api/state")) and s["robots"]["R4"]["silent"] and s,
                     timeout=20, what="R4 to turn silent after 2 s")
     assert snap["robots"]["R4"]["status"]["battery_mah"] == 1000.0 and snap["meta"]["live"] is False
+
+
+def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    from .meshproc import ROOT
+
+    with open_loopback_mesh(1) as mesh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ubswarm_mesh.cli.main", "dashboard", "--swarm", "clidash", "--port", "0",
+             "--connect", mesh.endpoints[0]],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        try:
+            line = proc.stderr.readline()
+            m = re.search(r"on (http://127\.0\.0\.1:\d+)/", line)
+            assert m, line
+            seq = 0
+            def robots():
+                nonlocal seq
+                seq += 1
+                st = Status("R1", RobotState.IDLE, 0, 0, 0, 1, 1)
+                mesh[0].publish(Keys("clidash").status("R1"), codec.encode(codec.envelope(st, "R1", seq, time.time())))
+                return "R1" in get_json(m.group(1), "/api/state")["robots"]
+            wait_for(robots, what="R1 through the CLI's dashboard", every=0.2)
+            assert "rescue.toml" in get_json(m.group(1), "/api/mission-files")["files"]
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=30) in (0, 130)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--port", "70000"], "--port must be 0..65535"),
+    (["--missions", "/nonexistent-dir"], "no such folder"),
+    (["--stale", "0"], "--stale must be > 0"),
+])
+def test_cli_refuses_bad_arguments_with_exit_2(argv, words) -> None:
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "dashboard", *argv],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and words in out.stderr, out.stderr

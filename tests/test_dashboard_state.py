@@ -197,16 +197,36 @@ def test_mode_and_speeds_come_from_the_robots() -> None:
     assert st.mode() == "decentralized" and st.speeds() == {10.0}
 
 
-def test_coalescer_sends_at_most_once_per_interval_and_keeps_the_latest() -> None:
-    c = Coalescer(0.1)
-    a1, a2, a3 = (Change("robot", "R1", {"v": i}) for i in (1, 2, 3))
-    assert c.offer(a1, 0.0) is a1
-    assert c.offer(a2, 0.03) is None and c.offer(a3, 0.06) is None
-    assert c.offer(Change("robot", "R2", {}), 0.06) is not None  # other keys are independent
-    assert c.next_due() == pytest.approx(0.1)
-    assert c.due(0.09) == []
-    assert c.due(0.1) == [a3] and c.pending == 0
-    assert c.offer(a1, 0.15) is None  # 0.05 after the flush
+def test_coalescer_holds_a_fast_source_to_the_cap_and_keeps_the_latest() -> None:
+    c = Coalescer(0.1, burst=2)
+    sent, flushed = [], []
+    for i in range(100):  # 100 Hz for 1 s; the server's flush timer runs due() when next_due() comes
+        t = i * 0.01
+        while (due := c.next_due()) is not None and due <= t:
+            flushed += [ch.data["v"] for ch in c.due(due)]
+        if c.offer(Change("robot", "R1", {"v": i}), t) is not None:
+            sent.append(i)
+    while (due := c.next_due()) is not None:
+        t = max(t, due)
+        flushed += [ch.data["v"] for ch in c.due(t)]
+    assert sent[:2] == [0, 1]  # the burst
+    assert 10 <= len(sent) + len(flushed) <= 13  # about 10 per second, plus the burst
+    assert flushed[-1] == 99  # the page ends on the latest value
+    assert c.offer(Change("robot", "R2", {}), 0.5) is not None  # other keys are independent
+
+
+def test_coalescer_lets_a_jittery_source_at_the_cap_through_at_once() -> None:
+    import random
+
+    rng = random.Random(1)
+    c = Coalescer(0.1, burst=2)
+    held = 0
+    for i in range(1000):  # 10 Hz with +-20 ms of jitter: never early on average
+        t = i * 0.1 + rng.uniform(-0.02, 0.02)
+        if c.offer(Change("robot", "R1", {"v": i}), t) is None:
+            held += 1
+            c.due(c.next_due() or t)
+    assert held == 0
 
 
 def test_client_queue_drops_the_oldest_and_asks_for_a_resync() -> None:
@@ -227,9 +247,9 @@ def test_fanout_ids_strictly_increase_and_robots_coalesce() -> None:
     q = ClientQueue(100)
     f.clients.add(q)
     sent = [f.submit(Change("robot", "R1", {"i": i}), i * 0.01) for i in range(10)]  # 10 in 90 ms
-    assert sum(m is not None for m in sent) == 1
+    assert sum(m is not None for m in sent) == 2  # the burst
     f.submit(Change("event", "1", {}), 0.05)  # events are never held back
     later = f.flush(0.2)
     assert [json.loads(m.payload)["i"] for m in later] == [9]
     ids = [m.id for m in q.take()[1]]
-    assert ids == sorted(ids) == [1, 2, 3]
+    assert ids == sorted(ids) == [1, 2, 3, 4]

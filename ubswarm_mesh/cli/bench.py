@@ -23,6 +23,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "failover": ("ubswarm_mesh.bench.failover",
                  "takeover latency (sensor failure, kill -9) vs the raw round trip; status loss; memory"),
     "sim": ("ubswarm_mesh.bench.sim", "real-time factor of the five-robot rescue on the mesh; wall time of a 24-run grid"),
+    "dashboard": ("ubswarm_mesh.bench.dashboard",
+                  "status -> SSE latency p50/p99 of `ubswarm dashboard` with 50 robots at 10 Hz and 5 clients; server CPU"),
 }
 
 

@@ -34,6 +34,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="clock speed-up for missions started before any robot reported its own (default 1)")
     p.add_argument("--stale", type=float, default=3.0, metavar="S",
                    help="seconds of silence after which a robot turns grey and the swarm shows stale (default 3)")
+    p.add_argument("--coalesce", type=float, default=0.1, metavar="S",
+                   help="send each robot's changes at most once per S seconds (default 0.1: about 10 Hz; 0: every one)")
     add_mesh_args(p)
 
 
@@ -58,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--speed must be > 0, got {args.speed}")
     if not args.stale > 0:
         raise UsageError(f"--stale must be > 0 seconds, got {args.stale}")
+    if not args.coalesce >= 0:
+        raise UsageError(f"--coalesce must be >= 0 seconds, got {args.coalesce}")
     dirs = [Path(d) for d in args.missions] if args.missions else default_mission_dirs()
     for d in dirs:
         if args.missions and not d.is_dir():
@@ -67,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
 
     swarm = swarm_of(args)
     with open_session(mesh_config(args)) as session:
-        dash = Dashboard(session, swarm, speed=args.speed, mission_dirs=dirs, stale_s=args.stale)
+        dash = Dashboard(session, swarm, speed=args.speed, mission_dirs=dirs, stale_s=args.stale,
+                         coalesce_s=args.coalesce)
         server = ServerThread(dash.app, args.host, args.port)
         try:
             server.start()

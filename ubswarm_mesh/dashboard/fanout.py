@@ -2,9 +2,10 @@
 
 Pure logic with the time passed in (the server drives it from its event loop):
 
-* :class:`Coalescer` keeps at most one change per key per ``interval``
-  (robots: about 10 Hz); a change that comes too soon waits, and a newer one
-  for the same key replaces it, so the page always ends on the latest value;
+* :class:`Coalescer` holds each key to about one change per ``interval``
+  (robots: about 10 Hz) with a small burst; a change over the cap waits, and
+  a newer one for the same key replaces it, so the page always ends on the
+  latest value;
 * :class:`ClientQueue` is one browser's bounded queue: when it is full the
   oldest message is dropped, counted, and the client is told to reload the
   snapshot (``resync``) instead of applying a stream with holes;
@@ -35,39 +36,60 @@ class Message:
 
 
 class Coalescer:
-    """At most one change per key per ``interval`` seconds; the latest one wins."""
+    """At most about one change per key per ``interval`` seconds; a held change is replaced by newer ones.
 
-    def __init__(self, interval: float) -> None:
+    A token bucket per key: one token every ``interval``, at most ``burst``
+    kept.  A change goes at once while its key has a token, else it waits
+    (the newest one for that key wins) until a token comes.  A source at the
+    same rate as the cap (a robot at 10 Hz) therefore passes with no delay
+    despite its jitter, and any faster one is held to the cap on average.
+    (A plain minimum gap would lock onto the source's phase and delay every
+    change by up to a whole interval.)
+    """
+
+    def __init__(self, interval: float, burst: float = 2.0) -> None:
         if not interval >= 0:
             raise ValueError(f"coalescing interval must be >= 0 seconds, got {interval!r}")
+        if not burst >= 1:
+            raise ValueError(f"burst must be >= 1 change, got {burst!r}")
         self.interval = float(interval)
-        self._last: dict[str, float] = {}
+        self.burst = float(burst)
+        self._bucket: dict[str, tuple[float, float]] = {}  # key -> (tokens, at)
         self._pending: dict[str, Change] = {}
+
+    def _tokens(self, key: str, now: float) -> float:
+        tokens, at = self._bucket.get(key, (self.burst, now))
+        if self.interval == 0:
+            return self.burst
+        return min(self.burst, tokens + max(0.0, now - at) / self.interval)
 
     def offer(self, change: Change, now: float) -> Change | None:
         """The change to send now, or None when it must wait (it is kept, replacing an older one)."""
-        last = self._last.get(change.key)
-        if last is None or now - last >= self.interval:
-            self._last[change.key] = now
-            self._pending.pop(change.key, None)
+        tokens = self._tokens(change.key, now)
+        if tokens >= 1.0:
+            self._bucket[change.key] = (tokens - 1.0, now)
+            self._pending.pop(change.key, None)  # this newer change goes instead
             return change
+        self._bucket[change.key] = (tokens, now)
         self._pending[change.key] = change
         return None
 
     def due(self, now: float) -> list[Change]:
-        """Pending changes whose interval has passed, oldest key first."""
+        """Pending changes whose key has a token again, in the order they were first held."""
         out = []
         for key in list(self._pending):
-            if now - self._last[key] >= self.interval:
+            tokens = self._tokens(key, now)
+            if tokens >= 1.0 - 1e-9:
                 out.append(self._pending.pop(key))
-                self._last[key] = now
+                self._bucket[key] = (max(0.0, tokens - 1.0), now)
         return out
 
     def next_due(self) -> float | None:
         """When the earliest pending change may go (None: nothing pending)."""
         if not self._pending:
             return None
-        return min(self._last[k] for k in self._pending) + self.interval
+        return min(at + max(0.0, 1.0 - tokens) * self.interval
+                   for tokens, at in (self._bucket[k] for k in self._pending))
 
     @property
     def pending(self) -> int:
