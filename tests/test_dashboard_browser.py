@@ -81,9 +81,17 @@ class Swarm:
                            ProxyOptions(swarm=SWARM, status_hz=5))
             p.start()
             self.proxies[r.id] = p
+        self.server = self._serve(0)
+
+    def _serve(self, port: int) -> ServerThread:
         self.dash = Dashboard(self.mesh[len(self.fleet.robots)], SWARM, speed=SPEED,
                               mission_dirs=[RESCUE.parent], stale_s=3.0)
-        self.server = ServerThread(self.dash.app).start()
+        return ServerThread(self.dash.app, port=port).start()
+
+    def restart_server(self) -> None:
+        port = self.server.port
+        self.server.stop()
+        self.server = self._serve(port)
 
     def close(self) -> None:
         self.server.stop()
@@ -115,6 +123,12 @@ def test_operator_starts_rescue_covers_r3_camera_and_sees_the_handover(browser, 
     expect(t("swarm")).to_have_text(SWARM)
     expect(t("operators")).to_have_text("1", timeout=30_000)
     expect(page.locator('[data-testid^="map-robot-"]')).to_have_count(5)
+
+    # the server restarts (a gateway rebooting): the page reconnects and reloads the snapshot
+    with page.expect_request(lambda r: r.url.endswith("/api/state"), timeout=60_000):
+        swarm.restart_server()
+    expect(t("live-badge")).to_have_text("live", timeout=60_000)
+    expect(page.locator('[data-testid^="robot-row-"]')).to_have_count(5, timeout=30_000)
 
     # start the mission from its file
     t("mission-file").set_input_files(str(RESCUE))

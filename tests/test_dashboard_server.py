@@ -174,6 +174,30 @@ def test_start_mission_from_a_file_publishes_its_spec_for_the_group(rig: Rig) ->
     assert m["status"] == "running" and [s["id"] for s in m["subtasks"]] == ["navigate", "detect", "grip", "pull"]
 
 
+def test_start_a_shipped_mission_then_stop_all_stops_it_on_the_mesh(rig: Rig) -> None:
+    specs: list[MissionSpec] = []
+    raw: list[bytes] = []
+
+    def seen(key: str, payload: bytes) -> None:
+        specs.append(codec.decode(payload).body)
+        raw.append(payload)
+
+    rig.mesh[2].subscribe(rig.keys.spec_all, seen)
+    # like a proxy, the other peer answers spec queries with the last spec it saw
+    rig.mesh[2].queryable(rig.keys.spec_all, lambda k, p: [(rig.keys.spec("rescue"), raw[-1])] if raw else [])
+    code, out = post_json(rig.base, "/api/missions", {"file": "rescue.toml", "mode": "centralized"})
+    assert code == 200 and out["mode"] == "centralized", out
+    wait_for(lambda: specs, what="the spec")
+    code, out = post_json(rig.base, "/api/missions", {"file": "rescue.toml"})
+    assert code == 409 and "already running" in out["error"]
+    code, out = post_json(rig.base, "/api/stop-all", {})
+    assert code == 200 and out["stopped"] == ["rescue"], out
+    wait_for(lambda: specs[-1].stopped, what="the stopped spec")
+    m = wait_for(lambda: (m := get_json(rig.base, "/api/state")["missions"]["rescue"])["status"] == "stopped" and m,
+                 what="the mission shown stopped")
+    assert m["mode"] == "centralized"
+
+
 def test_finished_missions_come_from_their_records_at_start_up() -> None:
     rec = Record("old1", "human rescue", Mode.DECENTRALIZED, Outcome.COMPLETE, 50.0, 250.0, ("navigate",),
                  (HandOver(0.5, "navigate", 1, ("R3",), ClaimState.HELD, "initial", "R1"),
