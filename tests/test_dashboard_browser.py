@@ -155,7 +155,9 @@ def test_operator_starts_rescue_covers_r3_camera_and_sees_the_handover(browser, 
     sensor_round = page.locator('[data-testid^="round-"][data-reason="sensor_failed"]')
     expect(sensor_round.first).to_be_visible(timeout=60_000)
     expect(sensor_round.first).to_have_attribute("data-winner", "R5")
-    assert "R3" in (marker.first.locator("title").text_content() or "")
+    hover = marker.first.locator("title").text_content() or ""
+    assert "R3 -> R5" in hover and "sensor_failed" in hover, hover
+    expect(t("map-target-rescue-grip")).to_be_visible()  # grip and pull share the dummy's place
     expect(page.locator('[data-testid="event-row"][data-severity="warn"]').first).to_be_visible()
     # the team finishes without R3's camera; every sub-task's lane ends done
     expect(t("mission-status-rescue")).to_have_text("done", timeout=240_000)
