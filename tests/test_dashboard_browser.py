@@ -16,6 +16,7 @@ this module installs with apt-get when it is missing and it runs as root
 
 from __future__ import annotations
 
+import inspect
 import os
 import re
 import shutil
@@ -76,9 +77,11 @@ class Swarm:
         self.clock = ScaledClock(SPEED, epoch=0.0)
         self.mesh = open_loopback_mesh(len(self.fleet.robots) + 1)
         self.proxies: dict[str, RobotProxy] = {}
+        # the rewritten proxy is told its fleet (the quorum's robot ids); the earlier one took none
+        kw = {"fleet": self.fleet} if "fleet" in inspect.signature(RobotProxy.__init__).parameters else {}
         for i, r in enumerate(self.fleet.robots):
             p = RobotProxy(r, self.mesh[i], KinematicHal(r, self.clock, seed=i), self.clock,
-                           ProxyOptions(swarm=SWARM, status_hz=5))
+                           ProxyOptions(swarm=SWARM, status_hz=5), **kw)
             p.start()
             self.proxies[r.id] = p
         self.server = self._serve(0)
