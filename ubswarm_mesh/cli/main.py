@@ -31,7 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "boards": ("boards", "list detected serial boards"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),
     "chaos": ("chaos", "replay one seeded fault schedule of the coordinator and its invariants"),
-    "bench": ("bench", "benchmarks (plan, failover, sim, chaos)"),
+    "dashboard": ("dashboard", "the operator dashboard: a web page for the swarm, live from Zenoh"),
+    "bench": ("bench", "benchmarks (plan, failover, sim, chaos, dashboard)"),
 }
 
 
