@@ -25,19 +25,23 @@ from ubswarm_mesh.wire.messages import (
     Envelope,
     Event,
     EventType,
+    HandOver,
     HeldClaim,
     Kind,
     MissionSpec,
     Mode,
+    Outcome,
     Priority,
     Progress,
     RangeReading,
+    Record,
     RobotState,
     Round,
     Scan,
     Status,
     SubtaskProgress,
     Utility,
+    UtilitySample,
     UtilityValue,
 )
 
@@ -89,7 +93,7 @@ command = st.builds(
     Command, names, st.sampled_from(Action), maybe_name, maybe_name, small, pairs(text)
 )
 event = st.builds(Event, names, st.sampled_from(EventType), maybe_name, maybe_name, text)
-bid = st.builds(Bid, names, names, names, floats, floats, st.booleans())
+bid = st.builds(Bid, names, names, names, floats, floats, st.booleans(), st.booleans(), small, seq(names))
 claim = st.builds(Claim, names, names, seq(names), floats, small, st.sampled_from(ClaimState))
 plain_value = st.recursive(
     st.one_of(text, anyint, floats, st.booleans()),
@@ -137,6 +141,12 @@ scan = st.builds(
     seq(st.builds(RangeReading, text, floats, floats, floats, floats, floats, floats)), small,
 )
 
+record = st.builds(
+    Record, names, text, st.sampled_from(Mode), st.sampled_from(Outcome), floats, floats, seq(names),
+    seq(st.builds(HandOver, floats, names, small, seq(names), st.sampled_from(ClaimState), text, maybe_name)),
+    seq(st.builds(UtilitySample, floats, floats)), maybe_name, floats,
+)
+
 BODY_STRATEGIES = {
     Status: status,
     Utility: utility,
@@ -149,6 +159,7 @@ BODY_STRATEGIES = {
     Progress: progress,
     Round: round_,
     Scan: scan,
+    Record: record,
 }
 
 

@@ -123,7 +123,7 @@ def test_hostile_peer_changes_nothing(swarm: Swarm) -> None:
     q = qos_for(codec.envelope(Claim("m", "s", ("R1",), 0.0, 1), "x", 1, 0.0).category, codec.envelope(Claim("m", "s", ("R1",), 0.0, 1), "x", 1, 0.0).priority)
     garbage = [b"", b"\xff\xfe", b"not msgpack at all", msgpack.packb({"v": 1, "type": "claim", "body": {"epoch": "x"}}),
                msgpack.packb([1, 2, 3]), msgpack.packb({"v": 99, "type": "status"})]
-    keys = [k.spec("rescue"), k.claim("rescue", "grip"), k.cmd("R1"), k.status("R2"), k.utility("R3"),
+    keys = [k.spec("rescue"), k.claim("rescue", "grip", "EVIL"), k.cmd("R1"), k.status("R2"), k.utility("R3"),
             f"{k.prefix}/mission/rescue/progress", f"{k.prefix}/robot/R4/event"]
     for key in keys:
         for g in garbage:
@@ -131,8 +131,8 @@ def test_hostile_peer_changes_nothing(swarm: Swarm) -> None:
     # valid messages on the wrong key, or naming robots that are not there
     wrong = [
         (k.spec("other"), MissionSpec(mission)),  # a spec on another mission's key
-        (k.claim("rescue", "grip"), Claim("rescue", "pull", ("R1",), 9.0, 50)),  # wrong sub-task for the key
-        (k.claim("rescue", "grip"), Claim("rescue", "grip", ("EVIL",), 9.0, 50)),  # an unknown holder
+        (k.claim("rescue", "grip", "EVIL"), Claim("rescue", "pull", ("R1",), 9.0, 50)),  # wrong sub-task for the key
+        (k.claim("rescue", "grip", "EVIL"), Claim("rescue", "grip", ("EVIL",), 9.0, 50)),  # an unknown holder
         (k.cmd("R1"), Command("R2", Action.STOP, "rescue")),  # a command for another robot
     ]
     for i, (key, body) in enumerate(wrong):

@@ -10,10 +10,10 @@ from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
-from ubswarm_sim import rescue
 
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.kb.model import Mission
+from ubswarm_sim import rescue
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"

@@ -285,7 +285,11 @@ class World:
         box["open"] = False
         rid, e = box["rid"], box["e"]
         node = self.nodes[rid]
-        if not node.alive or node.frozen:
+        if not node.alive:
+            return
+        if node.frozen:  # the asker's thread is stopped: its get returns once it thaws
+            box["open"] = True
+            self._at(self.t + TICK_S, "getdone", box)
             return
         c = node.coord
         if isinstance(e, fx.Gather):

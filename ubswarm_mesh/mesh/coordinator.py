@@ -101,11 +101,12 @@ class Params:
     orphan_wait_s: float = 11.0  # a left holder's work is re-auctioned after this (lease + fence)
     republish_s: float = 4.0  # own held claims are republished this often
     resync_s: float = 1.0  # joins within this window share one re-read of the claims
+    request_expiry_s: float = 60.0  # a request whose answer never came back is forgotten after this
 
     def __post_init__(self) -> None:
         if not self.fleet:
             raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
-        for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s"):
+        for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s", "request_expiry_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Params.{name} must be a positive number of seconds, got {v!r}")
@@ -261,6 +262,7 @@ class Coordinator:
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
         self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
         self._confirming: dict[int, tuple[str, str]] = {}
+        self._asked_at: dict[int, float] = {}  # token -> when asked (a host that never answers is forgotten)
         self._token = 0
         self._unfresh_since: float | None = None
         self._resyncing = False
@@ -620,6 +622,7 @@ class Coordinator:
         if any(t == k for t in self._confirming.values()):
             return []
         self._token += 1
+        self._asked_at[self._token] = now
         self._confirming[self._token] = k
         m = run.spec.mission
         expected = frozenset(r for r in self.live & self.p.fleet if r != self.rid)
@@ -703,6 +706,7 @@ class Coordinator:
         if any((a.mission, a.subtask) == (mid, sid) for a in self._inflight.values()):
             return []
         self._token += 1
+        self._asked_at[self._token] = now
         own = (mid, sid) in self._handing_over
         self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
         m = run.spec.mission
@@ -786,6 +790,16 @@ class Coordinator:
         """Timers: quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
         self._now = now
         out: list[Effect] = []
+        for token, at in list(self._asked_at.items()):
+            if token not in self._inflight and token not in self._confirming:
+                del self._asked_at[token]
+            elif now - at > self.p.request_expiry_s + 4 * max((r.spec.mission.gains.t_out for r in self.runs.values()), default=0.0):
+                # its answer never came back (a host that lost it): forget it so it can be asked again
+                del self._asked_at[token]
+                a = self._inflight.pop(token, None)
+                if a is not None and a.own:
+                    self._handing_over.add((a.mission, a.subtask))
+                self._confirming.pop(token, None)
         fresh = self.has_quorum()
         if fresh and self._unfresh_since is not None:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read

@@ -175,6 +175,7 @@ class RobotProxy:
             orphan_wait_s=o.driven_orphan_wait_s if o.driven else (o.lease_s + o.fence_s) * speed,
             republish_s=o.republish_s * speed,
             resync_s=max(0.2, o.min_wait_s) * speed if not o.driven else 1.0,
+            request_expiry_s=60.0 if o.driven else 10 * (o.min_wait_s + 1.0) * speed,
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
