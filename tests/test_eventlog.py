@@ -85,15 +85,31 @@ def test_team_members_disagreeing_on_the_set_detected():
     assert v.robots == ("R1", "R2", "R3")
 
 
-def test_different_epochs_and_sequential_holders_are_fine():
+def test_sequential_holders_are_fine():
     log = [
         claim(0, "R1", "nav", 1),
-        claim(1, "R2", "nav", 2),  # epoch fencing
-        ev(2, "R1", "release", "m", "pull", 0),
+        ev(0.5, "R1", "release", "m", "nav", 1),
+        claim(1, "R2", "nav", 2),
         claim(3, "R1", "pull", 4),
         ev(4, "R1", "release", "m", "pull", 4),
         claim(5, "R2", "pull", 4),
     ]  # same epoch, no overlap
+    assert check_exclusive(log).ok
+
+
+def test_an_old_epoch_still_held_beside_a_newer_one_is_two_holder_sets():
+    # R1 never let go of epoch 1 while R2 worked epoch 2: a higher epoch does not make it one holder
+    log = [claim(0, "R1", "nav", 1), claim(1, "R2", "nav", 2), ev(6, "R1", "lost", "m", "nav", 1)]
+    (v,) = check_exclusive(log).violations
+    assert (v.t, v.epoch, v.robots) == (1.0, 2, ("R1", "R2"))
+    assert "epoch 1" in v.detail and "5 s" in v.detail
+    assert check_exclusive(log, tolerance=5.5).ok  # shorter than the fencing tolerance: allowed
+
+
+def test_a_co_holder_kept_by_the_next_epoch_is_the_same_team():
+    # R2 was kept when R1's half of the pull was handed to R3 (crash or call for help)
+    log = [claim(0, "R1", "pull", 1, ("R1", "R2")), claim(0, "R2", "pull", 1, ("R1", "R2")),
+           ev(1, "R1", "release", "m", "pull", 1), claim(2, "R3", "pull", 2, ("R2", "R3"))]
     assert check_exclusive(log).ok
 
 

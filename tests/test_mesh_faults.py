@@ -16,6 +16,7 @@ import pytest
 
 from ubswarm_mesh.kb import load_mission
 from ubswarm_mesh.mesh.eventlog import Fault, FaultKind, check_all, merge_logs
+from ubswarm_mesh.mesh.proxy import ProxyOptions
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import Action, Claim, Command, MissionSpec, Mode
 from ubswarm_mesh.wire.qos import qos_for
@@ -27,6 +28,7 @@ pytestmark = pytest.mark.slow
 ROBOTS = ["R1", "R2", "R3", "R4", "R5"]
 SPEED = 40.0
 LEASE = 3.0  # generous: a loaded 2-core machine must not miss keep-alives for this long
+FENCE = ProxyOptions().fence_s  # wall seconds a proxy without quorum waits before abandoning its work
 
 
 @pytest.fixture
@@ -67,8 +69,12 @@ def check_logs(sw: Swarm, faults: list[Fault], until: float, mission) -> None:
     claimers = {e.proxy for e in events if e.action.value == "claim"}
     assert len(claimers) >= 2, f"the logs hold too little to check: {claimers}"
     t_out = mission.gains.t_out
-    bound = (LEASE + 5.0) * SPEED + t_out  # lease + t_out, plus generous slack for a loaded machine
-    report = check_all(events, faults, bound=bound, missions={mission.id: mission.ids}, grace=(LEASE + 5.0) * SPEED)
+    # settled once the orphan wait (lease + fencing delay) and one call for bids are over, with
+    # 2 s of wall-clock slack for a loaded machine; conflicting beliefs may last no longer than
+    # the fencing delay plus a claim in flight (a thawed proxy re-reads the claims before it works)
+    bound = (LEASE + FENCE + 2.0) * SPEED + t_out
+    report = check_all(events, faults, bound=bound, missions={mission.id: mission.ids}, grace=(LEASE + 5.0) * SPEED,
+                       tolerance=(FENCE + 2.0) * SPEED)
     assert report.ok, str(report)
 
 

@@ -19,8 +19,9 @@ truncated last line.
 The checkers are pure; they replay a merged log against the injected faults
 (:class:`Fault`) and return a :class:`Report` listing every violation:
 
-(a) :func:`check_exclusive`: no two different holder sets hold the same
-    (mission, sub-task) in the same epoch at the same time;
+(a) :func:`check_exclusive`: one holder set at a time: no two different
+    holder sets of one epoch, and nobody still holding an older epoch whose
+    holder set the newer one dropped;
 (b) :func:`check_settled`: a given time after the last fault, every sub-task
     of a live mission has exactly one holder set, all of whose members are
     live and hold it;
@@ -388,6 +389,9 @@ class _Liveness:
     def live(self, robot: str, t: float) -> bool:
         return not any(a <= t < b for a, b in self.crashed.get(robot, ()))
 
+    def isolated_at(self, robot: str, t: float) -> bool:
+        return any(a <= t < b for a, b in self.isolated.get(robot, ()))
+
     def down_within(self, robot: str, t0: float, t1: float) -> bool:
         """Crashed or partitioned at some time in [t0, t1]."""
         spans = [*self.crashed.get(robot, ()), *self.isolated.get(robot, ())]
@@ -465,47 +469,59 @@ def _tasks(missions: Mapping[str, Iterable[str]] | None, st: _State) -> list[Tas
 def check_exclusive(
     events: Iterable[ClaimEvent], faults: Iterable[Fault] = (), *, tolerance: float = 0.0
 ) -> Report:
-    """(a) No two holder sets of one (mission, sub-task, epoch) are held at once.
+    """(a) One holder set at a time: no two conflicting beliefs about a (mission, sub-task).
 
-    With ``tolerance`` > 0, only overlaps longer than that many seconds count
-    (e.g. to allow the instant of a raced auction's resolution); 0 counts any.
+    Two proxies' beliefs conflict when they are of the same epoch with
+    different holder sets, or of different epochs where the proxy holding the
+    older one is not a holder of the newer (a co-holder the new epoch kept,
+    after a crash or a call for help, is the same team; anyone else still
+    holding the old epoch is a second holder set).  A proxy partitioned by a fault is not counted while it is
+    cut off (it has no quorum and stands still).  With ``tolerance`` > 0, only
+    conflicts longer than that many seconds count (the fencing delay and a
+    claim in flight); 0 counts any.
     """
     events = tuple(events)
     faults = tuple(faults)
-    open_: dict[tuple[Task, int, tuple[str, ...], tuple[str, ...]], float] = {}
+    live = _Liveness(faults)
+    Key = tuple[Task, Belief, Belief]
+    open_: dict[Key, float] = {}
     out: list[Violation] = []
     end = max((e.t for e in events), default=0.0)
 
-    def close(key: tuple[Task, int, tuple[str, ...], tuple[str, ...]], t: float) -> None:
+    def close(key: Key, t: float) -> None:
         start = open_.pop(key)
-        (m, s), epoch, h1, h2 = key
+        (m, s), (e1, h1), (e2, h2) = key
         if tolerance <= 0 or t - start > tolerance:
+            same = e1 == e2
             out.append(
                 Violation(
                     ViolationKind.DOUBLE_HOLD,
                     start,
-                    f"holder sets {_fmt(h1)} and {_fmt(h2)} both held it from t={start:g} "
-                    f"to t={t:g} ({t - start:g} s)",
+                    (f"holder sets {_fmt(h1)} and {_fmt(h2)} both held it" if same else
+                     f"{_fmt(h1)} (epoch {e1}) and {_fmt(h2)} (epoch {e2}) both held it")
+                    + f" from t={start:g} to t={t:g} ({t - start:g} s)",
                     m,
                     s,
-                    epoch,
+                    e2,
                     tuple(sorted(set(h1) | set(h2))),
                 )
             )
 
+    def conflict(a: tuple[str, Belief], b: tuple[str, Belief]) -> bool:
+        (r1, (e1, h1)), (r2, (e2, h2)) = sorted((a, b), key=lambda x: x[1])
+        return h1 != h2 if e1 == e2 else r1 not in h2
+
     st = _State()
     for t, task in _replay(events, faults, st):
-        active: dict[int, set[tuple[str, ...]]] = {}
-        for epoch, holders in st.beliefs.get(task, {}).values():
-            active.setdefault(epoch, set()).add(holders)
-        for key in [k for k in open_ if k[0] == task]:
-            if key[2] not in active.get(key[1], ()) or key[3] not in active.get(key[1], ()):
-                close(key, t)
-        for epoch, sets in active.items():
-            ordered = sorted(sets)
-            for i, h1 in enumerate(ordered):
-                for h2 in ordered[i + 1 :]:
-                    open_.setdefault((task, epoch, h1, h2), t)
+        held = sorted((r, b) for r, b in st.beliefs.get(task, {}).items() if not live.isolated_at(r, t))
+        now_conflicting = {
+            (task, *sorted((a[1], b[1])))
+            for i, a in enumerate(held) for b in held[i + 1 :] if conflict(a, b)
+        }
+        for key in [k for k in open_ if k[0] == task and k not in now_conflicting]:
+            close(key, t)
+        for key in sorted(now_conflicting):
+            open_.setdefault(key, t)
     for key in list(open_):
         close(key, end)
     out.sort(key=lambda v: (v.t, v.mission, v.subtask))
