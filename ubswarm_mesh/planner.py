@@ -1,58 +1,91 @@
 """Algorithm 1 (SPEC section 3): centralized planning with a growing robot ordering.
 
-Pure, no I/O.  :func:`plan` runs trials; each trial adds to the ordering the
-remaining robot with the highest utility for the still-unassigned sub-tasks
-and then assigns every unassigned sub-task it can to the best robot of the
-ordering whose schedule fits.  It stops when every sub-task is assigned, after
-``Mission.gains.K`` trials, or when no remaining robot can do any remaining
-sub-task.  The ordering's robots that end up with work are the optimal team.
+Pure, no I/O.  :func:`plan` works in *stages*.  A stage takes the *ready*
+sub-tasks (every ``after`` sub-task already assigned) and the *free* robots
+(the ordering's robots, plus the remaining ones while trials are left, each
+with time budget and battery for some ready sub-task) and gives every free
+robot at most one of them, solved exactly: a maximum-weight bipartite
+matching (:func:`scipy.optimize.linear_sum_assignment`) between the ready
+sub-tasks' *slots* (a sub-task needing ``robots = q`` robots has q slots,
+each robot fills at most one) and the robots.  The weight of a pair is its
+utility (eq. 6 at the planning instant); a pair that does not fit is not a
+pair.  The matching first fills as many slots as it can, then maximises
+the summed utility.  The stage's assignments are appended to the robots'
+schedules, which makes the next sub-tasks ready; stages repeat until every
+sub-task is assigned or a stage assigns nothing.
 
-"Highest utility" is, with ``grow="best"`` (the default), a robot's single
-best (utility, fitness) over the unassigned sub-tasks (ties: robot id): SPEC's
-"take the remaining robot with the highest utility" read as the highest
-single utility_ij.  It calls in the robot that is best at *some* open
-sub-task, so specialists (the camera robot for detect, arm robots for grip
-and pull) join the team for the work they rank highest at, and on
-one-sub-task-per-robot missions it comes within about 1 % of the optimal
-assignment of ``scipy.optimize.linear_sum_assignment`` (``ubswarm bench
-plan``).  With ``grow="sum"`` it is a robot's utility for the task as SPEC
-defines it, the sum of eq. 6 over the unassigned sub-tasks (ties: summed
-fitness, then robot id); that favours versatile robots, hence small teams,
-and reaches only about 3/4 of the optimum on the same benchmark.
+Rules of a stage:
 
-Rules of a pass:
-
-* Sub-tasks are taken in a topological order of ``after``: a sub-task is
-  *ready* once all its ``after`` sub-tasks are assigned; among ready ones the
-  one whose best candidate has the highest (utility, fitness) goes first
-  (ties: mission order).  Its robot is the candidate with the highest
-  fitness, which for one sub-task ranks exactly like utility (eq. 5 does not
-  depend on the robot); ties go to the smaller robot id.
 * A robot *fits* a sub-task when the sum of its sub-tasks' durations plus its
-  travel time (straight legs between locations at ``Robot.speed_mps``; 0 for
-  sub-tasks without a location) stays within ``Mission.budget_s`` (t'_m), and
-  the charge of its sub-tasks plus travel (see :mod:`ruta`) stays within its
-  ``battery_mah``.  Waiting for other robots does not count against t'_m.
+  travel time (straight legs between locations at ``Robot.speed_mps``, from
+  wherever its last sub-task left it; 0 for sub-tasks without a location)
+  stays within ``Mission.budget_s`` (t'_m), and the charge of its sub-tasks
+  plus travel (see :mod:`ruta`) stays within its ``battery_mah``.  Waiting
+  for other robots does not count against t'_m.  Robots whose fitness is 0
+  (not eligible, flat battery) are never assigned.
+* A multi-robot sub-task is all or nothing: its q slots are filled in the same
+  stage by q distinct robots with one common start, or it waits.  When the
+  matching fills one only partly, every set of the stage's multi-robot
+  sub-tasks to keep is tried (up to 4 of them; beyond that the partly filled
+  ones wait and the rest is solved again), so small stages stay exact.
+* Look-ahead: a robot with budget for several of the ready sub-tasks enters
+  the matching with extra *later* copies (as many as its remaining budget and
+  battery fit, at the mean cost of what fits it now, and no more than the
+  sub-tasks it is the best robot for).  The copies hold sub-tasks for the
+  robot's next stages; only the robot's next sub-task is committed (the
+  highest-utility one it holds; ties: mission order), the rest are matched
+  again next stage.  This keeps a sub-task for its best robot instead of
+  handing it to a weaker robot that happens to be idle, so one versatile
+  robot that fits everything is the whole team.  When every robot has
+  budget for one sub-task at most, there are no copies and a one-stage
+  mission is planned exactly as the optimal assignment.
+* Sub-tasks whose utility is 0 for every robot (re-announced at this
+  instant, eq. 5) are matched by fitness instead.  On exact ties the earlier
+  sub-task in the mission, then the smaller robot id, wins.
 * A sub-task starts when its robot has finished its previous sub-task and
   travelled there, and after every ``after`` sub-task has ended; unordered
-  sub-tasks run concurrently on different robots.  A sub-task needing
-  ``robots = q > 1`` takes the q fittest fitting robots with one common start.
-* Robots whose fitness is 0 (not eligible, flat battery) are never assigned.
+  sub-tasks run concurrently on different robots.
+
+The robot ordering grows with the robots a stage calls in (robots that
+receive their first sub-task), each one a trial.  Newcomers join in the
+order of the grow key: with ``grow="best"`` (the default) a robot's single
+best (utility, fitness) over the unassigned sub-tasks, SPEC's "take the
+remaining robot with the highest utility" read as the highest single
+utility_ij; with ``grow="sum"`` its utility for the task as SPEC defines
+it, the sum of eq. 6 over the unassigned sub-tasks (ties: summed fitness).
+Ties go to the smaller robot id.  After ``Mission.gains.K`` trials no robot
+joins any more: when a stage would call in more newcomers than trials are
+left, only the first ones by the grow key may join and the stage is solved
+again without the others.  The ordering's robots are the team.
+
+What changed against the paper's literal reading, and why: the paper adds
+one robot per trial and assigns each sub-task to the best robot of the
+ordering in turn.  That greedy pass came within about 1 % of the optimum of
+a one-sub-task-per-robot mission, and growing by one robot per trial made
+the ordering as long as the team (one pass per robot).  Here the ordering
+grows by every robot the exact stage assignment calls in at once, so the
+assignment within a stage is optimal and a trial still adds one robot; the
+grow key decides who joins first when K runs out, and with K at least the
+team size ``best`` and ``sum`` give the same assignments (they differ in
+the ordering's order).  A sub-task's utility stays eq. 6 from the robot's
+pose and charge at the planning instant; where the robot will be and what
+it will have spent enter through the fit (travel legs, budget, battery).
 
 :func:`replan` handles a faulty robot: sub-tasks finished before ``at`` are
 kept, as are the other robots' assignments; the failed robot's unfinished
 sub-tasks are re-announced at ``t_j = at`` (priority per eq. 5, so at the
 instant of announcement candidates rank by fitness) and, with any unfinished
-sub-task depending on them, re-assigned to the rest by the same passes,
-starting with the current ordering and growing it if needed.
+sub-task depending on them, re-assigned to the rest by the same stages,
+starting with the current ordering (no trial) and growing it if needed.
 
-Everything is deterministic for the same input.  The utility matrix is
-computed once, vectorized; each assignment then costs O(robots + sub-tasks)
-numpy work.
+Everything is deterministic for the same input (robots are taken in id
+order, whatever the fleet's order).  The utility matrix is computed once,
+vectorized; a stage costs one matching of its slots against its free robots.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -61,14 +94,12 @@ from typing import Literal
 import numpy as np
 
 from .errors import PlanningError
-from .kb.model import Fleet, Mission, Robot, SubTask, WorkType
+from .kb.model import WORK_DEVICES, Fleet, Mission, Robot, SubTask, WorkType
 from .ruta import UtilityMatrix, utility_matrix
 
 __all__ = ["Assignment", "Unassigned", "Plan", "Grow", "plan", "replan"]
 
 Grow = Literal["sum", "best"]
-
-_NEG = -np.inf
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,6 +137,7 @@ class Plan:
     failed: frozenset[str] = frozenset()
     done: tuple[str, ...] = ()  # sub-tasks finished before ``at`` (kept by replan)
     reassigned: tuple[str, ...] = ()  # sub-tasks replan put up again
+    stages: int = 0  # stages (matchings) that assigned something
 
     @property
     def robots_used(self) -> tuple[str, ...]:
@@ -142,6 +174,7 @@ class Plan:
             "failed": sorted(self.failed),
             "done": list(self.done),
             "reassigned": list(self.reassigned),
+            "stages": self.stages,
         }
 
 
@@ -207,12 +240,17 @@ def _check_failed(fleet: Fleet, failed: Iterable[str]) -> frozenset[str]:
 
 # -------------------------------------------------------------------- core
 
+_TIE = 1e-13  # per rank: on an exact tie, the earlier sub-task, then the smaller robot id
+_LATER = 1e-11  # per rank: a look-ahead copy is worth this much less than the robot's next slot
+_ZERO_PRI = 1e-6  # scale of fitness on sub-tasks whose utility is 0 for all (eq. 5 at t_j)
+_EXACT_MULTI = 4  # partially filled multi-robot sub-tasks: every keep/drop set up to this many
+
 
 class _Core:
     """Mutable working state of one planning run (never escapes this module)."""
 
     def __init__(self, robots: list[Robot], mission: Mission, um: UtilityMatrix, at: float,
-                 to_plan: np.ndarray, excluded: np.ndarray, grow: Grow = "best") -> None:
+                 to_plan: np.ndarray, excluded: np.ndarray, grow: Grow, max_trials: int) -> None:
         self.robots = robots
         self.mission = mission
         self.subs: tuple[SubTask, ...] = mission.subtasks
@@ -226,17 +264,17 @@ class _Core:
         self.sx = np.array([s.location[0] if s.location else 0.0 for s in self.subs], dtype=float)
         self.sy = np.array([s.location[1] if s.location else 0.0 for s in self.subs], dtype=float)
         self.need = np.array([s.robots for s in self.subs], dtype=np.int64)
-        self.multi = np.flatnonzero(self.need > 1)
-        index = {s.id: j for j, s in enumerate(self.subs)}
+        self.index = {s.id: j for j, s in enumerate(self.subs)}
         self.succ: list[list[int]] = [[] for _ in range(m)]
-        self.preds: list[list[int]] = [sorted({index[a] for a in s.after}) for s in self.subs]
+        self.preds: list[list[int]] = [sorted({self.index[a] for a in s.after}) for s in self.subs]
         for j, ps in enumerate(self.preds):
             for p in ps:
                 self.succ[p].append(j)
 
         self.battery = np.array([r.battery_mah for r in robots], dtype=float)
         self.speed = np.array([r.speed_mps for r in robots], dtype=float)
-        self.servo = np.array([r.draw_ma(WorkType.NAVIGATION) for r in robots], dtype=float)
+        self.servo = np.array(_servo_draws(robots), dtype=float)
+
         self.used_time = np.zeros(n)
         self.used_energy = np.zeros(n)
         self.free_at = np.full(n, at)
@@ -252,24 +290,16 @@ class _Core:
         self.end_time = np.full(m, at)
         self.pending = np.array([sum(1 for p in ps if to_plan[p]) for ps in self.preds],
                                 dtype=np.int64)
-        self.FK = np.full((n, m), _NEG)
         self.Fpos = self.F > 0
-        self.live: set[int] = set()  # ordering robots that still fit some open sub-task
-        self.min_ts = float(self.ts[to_plan].min()) if to_plan.any() else 0.0
-        self.colF = np.full(m, _NEG)
-        self.colarg = np.full(m, -1, dtype=np.int64)
+        self.Emax = np.max(self.E, axis=1, where=self.Fpos, initial=0.0) if m else np.zeros(n)
+        usable = self.Fpos if not excluded.any() else self.Fpos & ~excluded[:, None]
+        self.able = usable.sum(axis=0) if n else np.zeros(m, dtype=np.int64)
         self.grow = grow
-        if grow == "sum":
-            self.RU = self.U[:, to_plan].sum(axis=1) if m else np.zeros(n)
-            self.RF = self.F[:, to_plan].sum(axis=1) if m else np.zeros(n)
-        else:  # "best": each robot's best (utility, fitness) over the open sub-tasks
-            self.RU = np.zeros(n)
-            self.RF = np.zeros(n)
-            self.rowarg = np.full(n, -1, dtype=np.int64)
-            self.stale = np.zeros(n, dtype=bool)  # cached best is an upper bound, recompute lazily
-            self._row_best(np.arange(n))
-        self.cnt = (self.F[:, to_plan] > 0).sum(axis=1) if m else np.zeros(n, dtype=np.int64)
+        self.max_trials = max_trials
+        self.trials = 0
+        self.stages = 0
         self.new: list[Assignment] = []
+        self._held: dict[int, list[int]] = {}
 
     # --- robot state ---------------------------------------------------------
 
@@ -285,7 +315,7 @@ class _Core:
         """
         out = [replace(a, order=k) for k, a in enumerate(sorted(kept, key=lambda a: a.order))]
         for a in out:
-            j = self.mission.ids.index(a.subtask)
+            j = self.index[a.subtask]
             self.used_time[i] += a.travel_s + (a.end - a.start)
             self.used_energy[i] += a.energy_mah
             self.free_at[i] = max(self.free_at[i], a.end)
@@ -295,106 +325,258 @@ class _Core:
         self.count[i] = len(out)
         return out
 
-    def _travel(self, i: int, cols: np.ndarray | slice) -> np.ndarray:
-        dx = self.sx[cols] - self.locx[i]
-        dy = self.sy[cols] - self.locy[i]
-        dist = np.where(self.has_loc[cols], np.sqrt(dx * dx + dy * dy), 0.0)
-        if self.speed[i] > 0:
-            return dist / self.speed[i]
-        return np.where(dist > 0, np.inf, 0.0)
-
-    def _travel_one(self, i: int, j: int) -> float:
-        if not self.has_loc[j]:
-            return 0.0
-        dist = math.hypot(float(self.sx[j] - self.locx[i]), float(self.sy[j] - self.locy[i]))
-        if self.speed[i] > 0:
-            return dist / float(self.speed[i])
-        return math.inf if dist > 0 else 0.0
-
-    def refresh(self, i: int) -> None:
-        """Recompute robot ``i``'s fitting row and the per-sub-task best candidates."""
-        old = self.FK[i].copy()
-        if self.used_time[i] + self.min_ts > self.budget:  # full: nothing can fit any more
-            self.FK[i] = _NEG
-            self.live.discard(i)
-            worse = np.flatnonzero(self.colarg == i)
-        else:
-            travel = self._travel(i, slice(None))
-            with np.errstate(invalid="ignore"):
-                ok = travel + self.ts <= self.budget - self.used_time[i]
-                ok &= self.E[i] + travel * (self.servo[i] / 3600.0) <= (
-                    self.battery[i] - self.used_energy[i])
-            ok &= self.Fpos[i]
-            ok &= ~self.assigned
-            row = np.where(ok, self.F[i], _NEG)
-            self.FK[i] = row
-            if ok.any():
-                self.live.add(i)
-                better = (row > self.colF) | ((row == self.colF) & ok & (self.colarg > i))
-                if better.any():
-                    self.colF[better] = row[better]
-                    self.colarg[better] = i
-            else:
-                self.live.discard(i)
-            worse = np.flatnonzero((self.colarg == i) & (row < old))
-        if worse.size:
-            rows = np.array(sorted(self.live), dtype=np.int64)
-            if rows.size == 0:
-                self.colF[worse] = _NEG
-                self.colarg[worse] = -1
-                return
-            sub = self.FK[np.ix_(rows, worse)]
-            arg = sub.argmax(axis=0)
-            val = sub[arg, np.arange(worse.size)]
-            self.colF[worse] = val
-            self.colarg[worse] = np.where(val > _NEG, rows[arg], -1)
-
     def add(self, i: int) -> None:
         self.in_order[i] = True
         self.ordering.append(i)
-        self.refresh(i)
 
-    # --- selection -----------------------------------------------------------
+    def _travel(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Seconds from each robot's current place to each sub-task's (0 without a location)."""
+        dx = self.sx[cols] - self.locx[rows][:, None]
+        dy = self.sy[cols] - self.locy[rows][:, None]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        dist = np.sqrt(dx, out=dx)
+        if not self.has_loc[cols].all():
+            dist *= self.has_loc[cols]
+        speed = self.speed[rows]
+        if (speed > 0).all():
+            dist *= (1.0 / speed)[:, None]
+            return dist
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(dist > 0, dist / speed[:, None], 0.0)
 
-    def _team(self, j: int) -> list[int] | None:
-        q = int(self.need[j])
-        col = self.FK[:, j]
-        cand = np.array(sorted(i for i in self.live if col[i] > _NEG), dtype=np.int64)
-        if cand.size < q:
-            return None
-        order = np.lexsort((cand, -col[cand]))
-        return [int(x) for x in cand[order[:q]]]
+    def _rank(self, idx: np.ndarray) -> np.ndarray:
+        """``idx`` by the grow key over the open sub-tasks, highest first (ties: robot id)."""
+        if idx.size <= 1:
+            return idx
+        cols = np.flatnonzero(~self.assigned)
+        u = self.U[np.ix_(idx, cols)]
+        f = self.F[np.ix_(idx, cols)]
+        if cols.size == 0:
+            k1 = k2 = np.zeros(idx.size)
+        elif self.grow == "sum":
+            k1, k2 = u.sum(axis=1), f.sum(axis=1)
+        else:
+            k1 = u.max(axis=1)
+            k2 = np.where(u == k1[:, None], f, -1.0).max(axis=1)
+        return idx[np.lexsort((idx, -k2, -k1))]
 
-    def select(self) -> tuple[int, list[int]] | None:
-        ready = ~self.assigned & (self.pending == 0)
-        keyF = np.where(ready & (self.colarg >= 0), self.colF, _NEG)
-        teams: dict[int, list[int]] = {}
-        for j in self.multi:
-            keyF[j] = _NEG
-            if ready[j]:
-                team = self._team(int(j))
-                if team is not None:
-                    teams[int(j)] = team
-                    keyF[j] = self.FK[team[-1], j]
-        idx = np.flatnonzero(keyF > _NEG)
-        if idx.size == 0:
-            return None
-        keyU = self.pri[idx] * keyF[idx]
-        tie = idx[keyU == keyU.max()]
-        j = int(tie[np.argmax(keyF[tie])])
-        return j, teams.get(j, [int(self.colarg[j])])
+    # --- one stage -----------------------------------------------------------
+
+    def stage(self) -> bool:
+        """Match the ready slots to the free robots exactly and assign; False if nothing moved."""
+        ready = ~self.assigned & (self.pending == 0) & (self.able >= self.need)
+        cols = np.flatnonzero(ready)
+        if cols.size == 0:
+            return False
+        room = self.budget - self.used_time >= self.ts[cols].min()
+        pool = ~self.excluded & room & (self.in_order | (self.trials < self.max_trials))
+        rows = np.flatnonzero(pool)
+        if rows.size == 0:
+            return False
+        fits = self._fits(rows, cols)
+        teams, held = self._solve(rows, cols, fits)
+        new = self._newcomers(teams, held)
+        left = self.max_trials - self.trials
+        if new.size > left:  # K: let in only the first ``left`` newcomers by the grow key
+            keep = self._rank(new)[:left]
+            sel = self.in_order[rows] | np.isin(rows, keep)
+            rows, fits = rows[sel], fits[sel]
+            teams, held = self._solve(rows, cols, fits)
+            new = self._newcomers(teams, held)
+        if not teams and not held:
+            return False
+        self.stages += 1
+        for i in self._rank(new):
+            self.add(int(i))
+        self.trials += int(new.size)
+        for j, team in teams:
+            self.assign(j, team)
+        self._work_through(held)
+        return True
+
+    def _fits(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(rows, cols) bool: the robot is eligible and has time budget and battery for it.
+
+        Travel and charge are computed only for robots that a bound says could run short:
+        a robot whose remaining budget covers the longest sub-task plus a leg to the far
+        corner of the sub-tasks' bounding box fits every one time-wise, and likewise for
+        charge with its most expensive sub-task.
+        """
+        fits = _take(self.Fpos, rows, cols)
+        rem_t = self.budget - self.used_time[rows]
+        rem_e = self.battery[rows] - self.used_energy[rows]
+        loc = cols[self.has_loc[cols]]
+        if loc.size:
+            fx = np.maximum(np.abs(self.sx[loc].min() - self.locx[rows]),
+                            np.abs(self.sx[loc].max() - self.locx[rows]))
+            fy = np.maximum(np.abs(self.sy[loc].min() - self.locy[rows]),
+                            np.abs(self.sy[loc].max() - self.locy[rows]))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                reach = np.where(fx + fy > 0, np.sqrt(fx * fx + fy * fy) / self.speed[rows], 0.0)
+        else:
+            reach = np.zeros(rows.size)
+        tight = ((rem_t < float(self.ts[cols].max()) + reach)
+                 | (rem_e < self.Emax[rows] + reach * (self.servo[rows] / 3600.0)))
+        if not tight.any():
+            return fits
+        t = np.flatnonzero(tight)
+        rt = rows[t]
+        travel = self._travel(rt, cols)
+        with np.errstate(invalid="ignore"):
+            charge = travel * (self.servo[rt] / 3600.0)[:, None]
+            charge += _take(self.E, rt, cols)
+            ok = travel + self.ts[cols] <= rem_t[t, None]
+            ok &= charge <= rem_e[t, None]
+        fits = fits.copy()
+        fits[t] &= ok
+        return fits
+
+    def _newcomers(self, teams: list[tuple[int, list[int]]], held: dict[int, list[int]]
+                   ) -> np.ndarray:
+        ids = {i for _, team in teams for i in team} | set(held)
+        return np.array(sorted(i for i in ids if not self.in_order[i]), dtype=np.int64)
+
+    def _work_through(self, held: dict[int, list[int]]) -> None:
+        """Each robot does the single-robot sub-tasks it holds, nearest first, while they fit.
+
+        What no longer fits goes back to the pool: the next stage matches it again.
+        """
+        if not held:
+            return
+        ids = np.array(sorted(held), dtype=np.int64)
+        width = max(len(v) for v in held.values())
+        if width == 1:
+            items = np.array([held[i] for i in ids.tolist()], dtype=np.int64)
+        else:
+            items = np.full((ids.size, width), -1, dtype=np.int64)
+            for k, i in enumerate(ids.tolist()):
+                items[k, : len(held[i])] = sorted(held[i])
+        while ids.size:
+            live = items >= 0
+            jj = np.where(live, items, 0)
+            dx = self.sx[jj] - self.locx[ids][:, None]
+            dy = self.sy[jj] - self.locy[ids][:, None]
+            dist = np.where(self.has_loc[jj], np.sqrt(dx * dx + dy * dy), 0.0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tr = np.where(dist > 0, dist / self.speed[ids][:, None], 0.0)
+                ch = self.E[ids[:, None], jj] + tr * (self.servo[ids] / 3600.0)[:, None]
+            ok = live & (tr + self.ts[jj] <= (self.budget - self.used_time[ids])[:, None])
+            ok &= ch <= (self.battery[ids] - self.used_energy[ids])[:, None]
+            go = np.flatnonzero(ok.any(axis=1))
+            if go.size == 0:
+                return
+            k = np.where(ok, tr, np.inf).argmin(axis=1)[go]  # nearest; ties: mission order
+            self.assign_one(items[go, k], ids[go], tr[go, k], ch[go, k])
+            items[go, k] = -1
+            items[~ok] = -1
+            keep = (items >= 0).any(axis=1)
+            ids, items = ids[keep], items[keep]
+
+    def _solve(self, rows: np.ndarray, cols: np.ndarray, fits: np.ndarray
+               ) -> tuple[list[tuple[int, list[int]]], dict[int, list[int]]]:
+        """The stage's matching, in global indices: the multi-robot sub-tasks filled, as
+        (sub-task, team) by sub-task, and the single-robot sub-tasks each robot holds."""
+        ok_c = np.count_nonzero(fits, axis=0) >= self.need[cols]
+        if not ok_c.all():
+            fits, cols = fits[:, ok_c], cols[ok_c]
+        ok_r = fits.any(axis=1)
+        if not ok_r.all():
+            fits, rows = fits[ok_r], rows[ok_r]
+        R, C, f = rows, cols, fits
+        nr, nc = f.shape
+        if nr == 0 or nc == 0:
+            return [], {}
+        need = self.need[C]
+        single = need == 1
+
+        # Weight of each pair: ``tier`` (one more slot filled outweighs any utilities) plus
+        # its eq. 6 utility; where the utility is 0 for every robot (a sub-task re-announced
+        # this instant, eq. 5) the fitness, scaled far below; minus rank terms for exact
+        # ties.  0: the pair does not fit.  All relative to the stage's highest utility.
+        u = _take(self.U, R, C)
+        top = float(u.max())
+        scale = top if top > 0 else 1.0
+        tier = float(need.sum() + 1) * scale
+        w = u + (tier - _TIE * scale * np.arange(nc))
+        zero = self.pri[C] <= 0
+        if zero.any():
+            fz = _take(self.F, R, C[zero])
+            w[:, zero] = (tier - _TIE * scale * np.flatnonzero(zero)) + fz * (
+                _ZERO_PRI * scale / float(fz.max()))
+        w -= (_TIE * scale * np.arange(nr))[:, None]
+        w *= f
+
+        # Capacity: a robot with room for more than one sub-task enters with as many copies
+        # as its remaining budget and battery fit at the mean duration and charge of the
+        # single-robot sub-tasks that fit it now (travel between them is not known yet, so
+        # it is left out: the estimate is optimistic, and what does not fit comes back).
+        fs = f & single
+        copies = np.ones(nr, dtype=np.int64)
+        rem_t = self.budget - self.used_time[R]
+        if single.any() and (rem_t >= 2.0 * float(self.ts[C[single]].min())).any():
+            nfs = np.count_nonzero(fs, axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cost_t = (fs * self.ts[C]).sum(axis=1) / nfs
+                cost_e = np.where(fs, _take(self.E, R, C), 0.0).sum(axis=1) / nfs
+                est = np.minimum(rem_t / cost_t, (self.battery[R] - self.used_energy[R]) / cost_e)
+            est = np.floor(np.nan_to_num(est, nan=1.0, posinf=float(nc)))
+            copies = np.clip(est, 1, np.maximum(nfs, 1)).astype(np.int64)
+
+        slot = np.repeat(np.arange(nc), need)  # slot -> column of C
+        big = w if slot.size == nc else w[:, slot]  # (robot copies, slots)
+        owner = np.arange(nr)  # row of ``big`` -> robot (row of R)
+        extra = copies - 1
+        if extra.any():
+            lr = np.repeat(np.arange(nr), extra)
+            rank = np.arange(lr.size) - np.repeat(np.cumsum(extra) - extra, extra) + 1
+            later = (w[lr] - (_LATER * scale * rank)[:, None]) * fs[lr]  # single slots only
+            big = np.vstack([big, later if slot.size == nc else later[:, slot]])
+            owner = np.concatenate([owner, lr])
+
+        multi = np.flatnonzero(~single)
+        match = _match(big)
+        if _partial(match, slot, need).size:
+            if multi.size <= _EXACT_MULTI:
+                match = _best_keep(big, slot, need, multi)
+            else:  # too many to try every set: drop the partly filled ones and solve again
+                keep = multi
+                while (part := _partial(match, slot, need)).size:
+                    keep = np.setdiff1d(keep, part)
+                    cols_ok = np.flatnonzero(single[slot] | np.isin(slot, keep))
+                    k, s = _match(big[:, cols_ok])
+                    match = (k, cols_ok[s])
+
+        by_team: dict[int, list[int]] = {}
+        held: dict[int, list[int]] = {}
+        for k, s in zip(*match, strict=True):
+            j, i = int(slot[s]), int(owner[k])
+            if single[j]:
+                held.setdefault(i, []).append(j)
+            else:
+                by_team.setdefault(j, []).append(i)
+        teams: list[tuple[int, list[int]]] = []
+        for j, team in sorted(by_team.items()):
+            if len(team) == need[j]:
+                teams.append((int(C[j]), sorted(int(R[i]) for i in team)))
+                for i in team:  # a robot of a team holds nothing else this stage
+                    held.pop(i, None)
+        return teams, {int(R[i]): [int(C[j]) for j in js] for i, js in held.items()}
 
     # --- assignment ----------------------------------------------------------
 
     def assign(self, j: int, team: list[int]) -> None:
+        """Append sub-task ``j`` to each of ``team``'s schedules (a common start)."""
+        tr_all = self._travel(np.array(team, dtype=np.int64), np.array([j]))[:, 0].tolist()
+        legs = [(tr, float(self.E[i, j]) + float(self.servo[i]) * tr / 3600.0)
+                for i, tr in zip(team, tr_all, strict=True)]
         ready_at = max([self.at, *(float(self.end_time[p]) for p in self.preds[j])])
-        travels = {i: self._travel_one(i, j) for i in team}
-        start = max([ready_at, *(float(self.free_at[i]) + travels[i] for i in team)])
+        start = max([ready_at, *(float(self.free_at[i]) + tr for i, (tr, _) in zip(team, legs,
+                                                                                   strict=True))])
         end = start + float(self.ts[j])
         sid = self.subs[j].id
-        for i in team:
-            tr = travels[i]
-            e = float(self.E[i, j]) + float(self.servo[i]) * tr / 3600.0
+        for i, (tr, e) in zip(team, legs, strict=True):
             self.new.append(Assignment(
                 robot=self.robots[i].id, subtask=sid, utility=float(self.U[i, j]),
                 fitness=float(self.F[i, j]), start=start, end=end, order=int(self.count[i]),
@@ -409,81 +591,46 @@ class _Core:
         self.end_time[j] = end
         for k in self.succ[j]:
             self.pending[k] -= 1
-        if self.grow == "sum":
-            self.RU -= self.U[:, j]
-            self.RF -= self.F[:, j]
-        else:
-            self.stale |= self.rowarg == j
-        self.cnt -= self.F[:, j] > 0
-        self.FK[list(self.live), j] = _NEG
-        self.colF[j] = _NEG
-        self.colarg[j] = -1
-        for i in team:
-            self.refresh(i)
 
-    def run_pass(self) -> None:
-        while (pick := self.select()) is not None:
-            self.assign(*pick)
+    def assign_one(self, js: np.ndarray, ids: np.ndarray, tr: np.ndarray, e: np.ndarray) -> None:
+        """:meth:`assign` for single-robot sub-tasks ``js``, one per robot ``ids``, at once."""
+        ready_at = np.array([max([self.at, *(float(self.end_time[p]) for p in self.preds[j])])
+                             for j in js.tolist()])
+        start = np.maximum(ready_at, self.free_at[ids] + tr)
+        end = start + self.ts[js]
+        rid = [self.robots[i].id for i in ids.tolist()]
+        self.new += [
+            Assignment(robot=r, subtask=self.subs[j].id, utility=u, fitness=f, start=s0, end=s1,
+                       order=o, travel_s=t, energy_mah=q)
+            for r, j, u, f, s0, s1, o, t, q in zip(
+                rid, js.tolist(), self.U[ids, js].tolist(), self.F[ids, js].tolist(),
+                start.tolist(), end.tolist(), self.count[ids].tolist(), tr.tolist(), e.tolist(),
+                strict=True)]
+        self.used_time[ids] += tr + self.ts[js]
+        self.used_energy[ids] += e
+        self.free_at[ids] = end
+        self.count[ids] += 1
+        loc = self.has_loc[js]
+        self.locx[ids[loc]] = self.sx[js[loc]]
+        self.locy[ids[loc]] = self.sy[js[loc]]
+        self.assigned[js] = True
+        self.end_time[js] = end
+        for j in js.tolist():
+            for k in self.succ[j]:
+                self.pending[k] -= 1
 
-    def _row_best(self, rows: np.ndarray) -> None:
-        """Each of ``rows``' best (utility, fitness) over the open sub-tasks."""
-        if rows.size == 0:
-            return
-        open_ = ~self.assigned
-        if not open_.any():
-            self.RU[rows], self.RF[rows], self.rowarg[rows] = 0.0, 0.0, -1
-            return
-        full = rows.size == self.n
-        u = np.where(open_, self.U if full else self.U[rows], -1.0)
-        f = self.F if full else self.F[rows]
-        top = u.max(axis=1)
-        arg = np.where(u == top[:, None], f, -1.0).argmax(axis=1)
-        pick = np.arange(rows.size)
-        self.RU[rows] = top
-        self.RF[rows] = f[pick, arg]
-        self.rowarg[rows] = arg
-
-    def next_robot(self) -> int | None:
-        free = ~self.in_order & ~self.excluded & (self.cnt > 0)
-        idx = np.flatnonzero(free)
-        while idx.size:
-            ru = self.RU[idx]
-            tie = idx[ru == ru.max()]
-            i = int(tie[np.argmax(self.RF[tie])])
-            if self.grow == "sum" or not self.stale[i]:
-                return i
-            # Removing sub-tasks only lowers a robot's best, so a fresh top is the true top:
-            # recompute the stale robots that could still beat the best fresh one.
-            st = self.stale[idx]
-            bar = self.RU[idx[~st]].max() if (~st).any() else -np.inf
-            redo = idx[st & (self.RU[idx] >= bar)]
-            self._row_best(redo)
-            self.stale[redo] = False
-        return None
+    def run(self) -> None:
+        while not self.complete() and self.stage():
+            pass
 
     def complete(self) -> bool:
         return bool(np.all(self.assigned))
 
-    def run(self, max_trials: int, first_pass: bool) -> int:
-        trials = 0
-        if first_pass and not self.complete():
-            trials += 1
-            self.run_pass()
-        while not self.complete() and trials < max_trials:
-            i = self.next_robot()
-            if i is None:
-                break
-            trials += 1
-            self.add(i)
-            self.run_pass()
-        return trials
-
-    def reasons(self, trials: int, max_trials: int) -> list[Unassigned]:
+    def reasons(self) -> list[Unassigned]:
         out: list[Unassigned] = []
-        usable = ~self.excluded
         for j in np.flatnonzero(~self.assigned):
             s = self.subs[int(j)]
-            able = int(((self.F[:, j] > 0) & usable).sum())
+            able = int(self.able[j])
             waits = [self.subs[p].id for p in self.preds[int(j)] if not self.assigned[p]]
             if able == 0:
                 why = ("no eligible robot: none has the devices it requires "
@@ -493,8 +640,8 @@ class _Core:
                 why = f"needs {s.robots} robots at once, only {able} eligible"
             elif waits:
                 why = f"waits for unassigned sub-task(s) {waits}"
-            elif trials >= max_trials:
-                why = (f"trial limit K={max_trials} reached before a robot with time budget "
+            elif self.trials >= self.max_trials:
+                why = (f"trial limit K={self.max_trials} reached before a robot with time budget "
                        "and battery left for it joined the ordering")
             else:
                 why = (f"no eligible robot has the time budget (t'_m={self.budget:g} s) "
@@ -503,9 +650,72 @@ class _Core:
         return out
 
 
+def _servo_draws(robots: list[Robot]) -> list[float]:
+    """``Robot.draw_ma(NAVIGATION)`` of each robot (inlined: planning 1000 robots calls it)."""
+    nav = WORK_DEVICES[WorkType.NAVIGATION]
+    out = []
+    for r in robots:
+        total = 0.0
+        for d in r.devices:
+            if d.kind in nav:
+                total += d.current_ma
+        out.append(total)
+    return out
+
+
+def _take(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``a[rows][:, cols]`` for sorted unique indices, without copying what is whole."""
+    whole_r, whole_c = rows.size == a.shape[0], cols.size == a.shape[1]
+    if whole_r and whole_c:
+        return a
+    if whole_r:
+        return a[:, cols]
+    if whole_c:
+        return a[rows]
+    return a[np.ix_(rows, cols)]
+
+
+def _match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-weight assignment of ``w``'s rows to its columns; only pairs of positive weight."""
+    if w.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    from scipy.optimize import linear_sum_assignment  # heavy: imported on first use
+
+    r, c = linear_sum_assignment(w, maximize=True)
+    ok = w[r, c] > 0
+    return r[ok], c[ok]
+
+
+def _partial(match: tuple[np.ndarray, np.ndarray], slot: np.ndarray, need: np.ndarray) -> np.ndarray:
+    """Multi-robot sub-tasks (columns of the stage) with some but not all slots filled."""
+    got = np.bincount(slot[match[1]], minlength=need.size)
+    return np.flatnonzero((need > 1) & (got > 0) & (got < need))
+
+
+def _best_keep(big: np.ndarray, slot: np.ndarray, need: np.ndarray,
+               multi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Try every set of multi-robot sub-tasks to fill completely (the others wait): the best."""
+    single = need[slot] == 1
+    bonus = float((slot.size + 1) * (slot.size + 2))  # filling a kept slot outweighs the rest
+    best: tuple[float, tuple[np.ndarray, np.ndarray]] | None = None
+    for size in range(multi.size, -1, -1):
+        for keep in itertools.combinations(multi.tolist(), size):
+            kept = np.isin(slot, keep)
+            cols = np.flatnonzero(single | kept)
+            sub = big[:, cols]
+            k, s = _match(sub + np.where((sub > 0) & kept[cols], bonus, 0.0))
+            got = np.bincount(slot[cols[s]], minlength=need.size)
+            if np.any(got[list(keep)] < need[list(keep)]):
+                continue
+            score = float(sub[k, s].sum())
+            if best is None or score > best[0]:
+                best = (score, (k, cols[s]))
+    assert best is not None  # keeping none is always possible
+    return best[1]
+
+
 def _finish(mission: Mission, at: float, assignments: list[Assignment], core: _Core,
-            trials: int, max_trials: int, failed: frozenset[str], done: tuple[str, ...],
-            reassigned: tuple[str, ...]) -> Plan:
+            failed: frozenset[str], done: tuple[str, ...], reassigned: tuple[str, ...]) -> Plan:
     ordered = tuple(sorted(assignments, key=lambda a: (a.start, a.robot, a.subtask)))
     return Plan(
         mission=mission.id,
@@ -514,12 +724,13 @@ def _finish(mission: Mission, at: float, assignments: list[Assignment], core: _C
         team_utility=math.fsum(a.utility for a in ordered),
         team_size=len({a.robot for a in ordered}),
         ordering=tuple(core.robots[i].id for i in core.ordering),
-        trials=trials,
+        trials=core.trials,
         complete=core.complete(),
-        unassigned=tuple(core.reasons(trials, max_trials)),
+        unassigned=tuple(core.reasons()),
         failed=failed,
         done=done,
         reassigned=reassigned,
+        stages=core.stages,
     )
 
 
@@ -561,9 +772,9 @@ def plan(
     um = utility_matrix(robots, mission, t=at)
     excluded = np.array([r.id in failed for r in robots], dtype=bool)
     core = _Core(robots, mission, um, at, np.ones(len(mission.subtasks), dtype=bool), excluded,
-                 _check_grow(grow))
-    trials = core.run(k, first_pass=False)
-    return _finish(mission, at, core.new, core, trials, k, failed, (), ())
+                 _check_grow(grow), k)
+    core.run()
+    return _finish(mission, at, core.new, core, failed, (), ())
 
 
 def replan(
@@ -610,7 +821,7 @@ def replan(
     um = utility_matrix(robots, eff, t=at)
     excluded = np.array([r.id in failed for r in robots], dtype=bool)
     to_plan = np.array([s in to_plan_ids for s in ids], dtype=bool)
-    core = _Core(robots, eff, um, at, to_plan, excluded, _check_grow(grow))
+    core = _Core(robots, eff, um, at, to_plan, excluded, _check_grow(grow), k)
 
     by_robot: dict[str, list[Assignment]] = {}
     for a in previous.assignments:
@@ -622,11 +833,11 @@ def replan(
     for rid, lst in by_robot.items():
         kept += core.load(rindex[rid], lst, end_of) if rid in rindex else lst
     for sid, end in end_of.items():
-        core.end_time[ids.index(sid)] = end
+        core.end_time[core.index[sid]] = end
     for rid in previous.ordering:
         if rid in rindex and rid not in failed and not core.in_order[rindex[rid]]:
             core.add(rindex[rid])
-    trials = core.run(k, first_pass=True)
+    core.run()
     done = tuple(sorted(set(previous.done) | finished))
     reassigned = tuple(s for s in ids if s in released)
-    return _finish(eff, at, kept + core.new, core, trials, k, failed, done, reassigned)
+    return _finish(eff, at, kept + core.new, core, failed, done, reassigned)
