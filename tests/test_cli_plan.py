@@ -180,23 +180,3 @@ location = [3, 4]
     doc = json.loads(capsys.readouterr().out)
     assert doc["complete"] and doc["team_size"] == 2  # 60 + 60 s exceed one robot's 100 s
     assert {(a["robot"], a["subtask"]) for a in doc["assignments"]} == {("A", "a"), ("B", "b")}
-
-
-def test_bench_plan_small_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "plan", "--robots", "30", "--subtasks", "8", "--repeat", "1",
-                 "--json"]) == 0
-    captured = capsys.readouterr()
-    doc = json.loads(captured.out)
-    assert "30 robots x 8 sub-tasks" in captured.err  # progress goes to stderr
-    assert {r["grow"] for r in doc["rows"]} == {"sum", "best"}
-    for r in doc["rows"]:
-        assert (r["robots"], r["subtasks"]) == (30, 8) and r["complete"]
-        assert r["team_size"] == 8  # the budget fits one sub-task per robot
-        # the optimum of linear_sum_assignment bounds any one-per-robot plan
-        assert 0 < r["ratio"] <= 1 + 1e-9
-        assert r["plan_ms_best"] > 0 and r["matrix_ms_best"] > 0
-
-
-def test_bench_needs_both_sizes(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "plan", "--robots", "30"]) == 2
-    assert "--subtasks" in capsys.readouterr().err

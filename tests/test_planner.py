@@ -1,12 +1,15 @@
 """Algorithm 1: schedules respect budget, battery, ordering, team needs; replan on a fault;
-and the fast incremental planner agrees with a plain reference of the same rules."""
+a stage's assignment is the optimum (checked by brute force and against
+linear_sum_assignment); plans stop only when nothing ready fits anyone; K and the grow key."""
 
 from __future__ import annotations
 
+import itertools
 import math
+import random
+from collections import Counter
 from dataclasses import replace
 
-import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -203,29 +206,28 @@ def test_replan_after_a_fault() -> None:
 
 
 def test_replan_renumbers_a_schedule_whose_first_subtask_is_put_up_again() -> None:
-    # B alone has a camera and looks; A's first job waits on the look, its next two do not.
-    fleet = Fleet("f", (robot("A", camera=False), robot("B", arm=False, x=9, y=9)))
+    # A and B carry together first; A's next two jobs are its own.  B fails mid-carry.
+    fleet = Fleet("f", (robot("A", camera=False), robot("B", camera=False, x=9, y=9)))
     subs = (
-        SubTask("look", frozenset({SEN}), 40, requires=frozenset({DeviceClass.CAMERA})),
-        SubTask("lift", frozenset({MAN}), 50, after=("look",)),
-        SubTask("a1", frozenset({MAN}), 10),
-        SubTask("a2", frozenset({MAN}), 10),
+        SubTask("carry", frozenset({MAN}), 40, robots=2),
+        SubTask("a1", frozenset({MAN}), 10, allowed=("A",)),
+        SubTask("a2", frozenset({MAN}), 10, allowed=("A",)),
     )
     m = Mission("m", "t", subs, budget_s=200)
     p = plan(fleet, m)
-    assert [a.subtask for a in p.for_robot("A")] == ["lift", "a1", "a2"]  # the set-up
-    q = replan(p, fleet, m, "B", 5.0)  # mid-look: look and lift go up again
-    assert set(q.reassigned) == {"look", "lift"} and not q.complete  # no other camera
+    assert [a.subtask for a in p.for_robot("A")] == ["carry", "a1", "a2"]  # the set-up
+    q = replan(p, fleet, m, "B", 5.0)  # mid-carry: the carry goes up again
+    assert q.reassigned == ("carry",) and not q.complete  # no other partner
     sched = q.for_robot("A")
     assert [(a.subtask, a.order) for a in sched] == [("a1", 0), ("a2", 1)]
     assert [a.start for a in sched] == [a.start for a in p.for_robot("A")[1:]]  # times kept
     check_invariants(q, fleet, replace(m, subtasks=(replace(subs[0], announced_at=5.0), *subs[1:])),
                      before=p)
-    # With a second camera robot the lifted work comes back after the kept schedule.
-    fleet2 = replace(fleet, robots=(*fleet.robots, robot("C", arm=False, x=9, y=0)))
+    # With a second partner the carry comes back after A's kept schedule.
+    fleet2 = replace(fleet, robots=(*fleet.robots, robot("C", camera=False, x=9, y=0)))
     q2 = replan(plan(fleet2, m), fleet2, m, "B", 5.0)
-    assert q2.complete
-    assert [(a.subtask, a.order) for a in q2.for_robot("A")] == [("a1", 0), ("a2", 1), ("lift", 2)]
+    assert q2.complete and q2.holders("carry") == ("A", "C")
+    assert [(a.subtask, a.order) for a in q2.for_robot("A")] == [("a1", 0), ("a2", 1), ("carry", 2)]
 
 
 def test_grow_defaults_to_best_and_sum_stays_available() -> None:
@@ -238,75 +240,6 @@ def test_grow_defaults_to_best_and_sum_stays_available() -> None:
     assert replan(p, fleet, m, victim, 50.0) == replan(p, fleet, m, victim, 50.0, grow="best")
     with pytest.raises(PlanningError, match="grow"):
         plan(fleet, m, grow="most")  # type: ignore[arg-type]
-
-
-# --------------------------------------------------- reference implementation
-
-
-def reference(fleet: Fleet, mission: Mission, grow: str) -> list[tuple[str, str, float]]:
-    """Algorithm 1 with the module's rules, written plainly (slow, obvious)."""
-    robots = sorted(fleet.robots, key=lambda r: r.id)
-    um = ruta.utility_matrix(robots, mission)
-    U, F, E = um.utility, um.fitness, um.energy
-    subs = mission.subtasks
-    n, m = len(robots), len(subs)
-    used = [0.0] * n
-    energy = [0.0] * n
-    free = [0.0] * n
-    loc = [(r.pose.x, r.pose.y) for r in robots]
-    end: dict[int, float] = {}
-    ordering: list[int] = []
-    out = []
-
-    def travel(i: int, j: int) -> float:
-        if subs[j].location is None:
-            return 0.0
-        return math.hypot(subs[j].location[0] - loc[i][0], subs[j].location[1] - loc[i][1]) / robots[i].speed_mps
-
-    def fits(i: int, j: int) -> bool:
-        tr = travel(i, j)
-        return (F[i, j] > 0 and tr + subs[j].duration_s <= mission.budget_s - used[i]
-                and E[i, j] + tr * (robots[i].draw_ma(NAV) / 3600) <= robots[i].battery_mah - energy[i])
-
-    trials = 0
-    while len(end) < m and trials < mission.gains.K:
-        open_ = [j for j in range(m) if j not in end]
-        cands = [i for i in range(n) if i not in ordering and any(F[i, j] > 0 for j in open_)]
-        if not cands:
-            break
-        if grow == "sum":
-            key = {i: (sum(U[i, j] for j in open_), sum(F[i, j] for j in open_)) for i in cands}
-        else:
-            key = {i: max((U[i, j], F[i, j]) for j in open_) for i in cands}
-        ordering.append(max(cands, key=lambda i: (key[i], -i)))
-        trials += 1
-        while True:
-            best = None
-            for j in range(m):
-                if j in end or any(mission.ids.index(a) not in end for a in subs[j].after):
-                    continue
-                team = sorted((i for i in ordering if fits(i, j)), key=lambda i: (-F[i, j], i))
-                if len(team) < subs[j].robots:
-                    continue
-                team = team[: subs[j].robots]
-                k = (um.priority[j] * F[team[-1], j], F[team[-1], j], -j)
-                if best is None or k > best[0]:
-                    best = (k, j, team)
-            if best is None:
-                break
-            _, j, team = best
-            trs = {i: travel(i, j) for i in team}
-            start = max([0.0, *(end[mission.ids.index(a)] for a in subs[j].after),
-                         *(free[i] + trs[i] for i in team)])
-            end[j] = start + subs[j].duration_s
-            for i in team:
-                used[i] += trs[i] + subs[j].duration_s
-                energy[i] += E[i, j] + robots[i].draw_ma(NAV) * trs[i] / 3600
-                free[i] = end[j]
-                if subs[j].location is not None:
-                    loc[i] = subs[j].location
-                out.append((robots[i].id, subs[j].id, start))
-    return sorted(out)
 
 
 @st.composite
@@ -330,18 +263,6 @@ def scenario(draw: st.DrawFn) -> tuple[Fleet, Mission]:
                                    budget_s=draw(st.floats(30, 400)))
 
 
-@settings(max_examples=120, deadline=None)
-@given(sc=scenario(), grow=st.sampled_from(["sum", "best"]))
-def test_fast_planner_matches_reference(sc: tuple[Fleet, Mission], grow: str) -> None:
-    fleet, m = sc
-    p = plan(fleet, m, grow=grow)  # type: ignore[arg-type]
-    check_invariants(p, fleet, m)
-    got = sorted((a.robot, a.subtask, a.start) for a in p.assignments)
-    ref = reference(fleet, m, grow)
-    assert [(r, s) for r, s, _ in got] == [(r, s) for r, s, _ in ref]
-    assert np.allclose([t for *_, t in got], [t for *_, t in ref])
-
-
 @settings(max_examples=60, deadline=None)
 @given(sc=scenario(), data=st.data(), grow=st.sampled_from(["sum", "best"]))
 def test_replan_invariants(sc: tuple[Fleet, Mission], data: st.DataObject, grow: str) -> None:
@@ -356,3 +277,210 @@ def test_replan_invariants(sc: tuple[Fleet, Mission], data: st.DataObject, grow:
     check_invariants(q, fleet, eff, before=p)
     assert victim not in {a.robot for a in q.assignments if a.end > at}
     assert lost <= set(q.reassigned)
+
+
+@settings(max_examples=80, deadline=None)
+@given(sc=scenario(), grow=st.sampled_from(["sum", "best"]), seed=st.integers(0, 2**16))
+def test_plans_respect_rules_and_do_not_depend_on_fleet_order(
+        sc: tuple[Fleet, Mission], grow: str, seed: int) -> None:
+    fleet, m = sc
+    p = plan(fleet, m, grow=grow)  # type: ignore[arg-type]
+    check_invariants(p, fleet, m)
+    assert p.trials == len(p.ordering) <= m.gains.K
+    assert set(p.robots_used) <= set(p.ordering)
+    shuffled = list(fleet.robots)
+    random.Random(seed).shuffle(shuffled)
+    assert plan(replace(fleet, robots=tuple(shuffled)), m, grow=grow) == p  # type: ignore[arg-type]
+
+
+def _final_state(p: Plan, r: Robot) -> tuple[float, float, tuple[float, float]]:
+    """Time used, charge used and place of robot ``r`` at the end of its schedule in ``p``."""
+    sched = p.for_robot(r.id)
+    loc = (r.pose.x, r.pose.y)
+    for a in sched:
+        here = next(s for s in MISSION_OF[p.mission].subtasks if s.id == a.subtask).location
+        loc = here if here is not None else loc
+    return (sum(a.travel_s + (a.end - a.start) for a in sched),
+            sum(a.energy_mah for a in sched), loc)
+
+
+MISSION_OF: dict[str, Mission] = {}
+
+
+def _fits_at_end(p: Plan, r: Robot, s: SubTask, m: Mission) -> bool:
+    if ruta.fitness(r, s, m) <= 0:
+        return False
+    used_t, used_e, loc = _final_state(p, r)
+    dist = 0.0 if s.location is None else math.dist(loc, s.location)
+    travel = dist / r.speed_mps if dist > 0 else 0.0
+    return (used_t + travel + s.duration_s <= m.budget_s - 1e-6
+            and used_e + ruta.energy_mah(r, s) + ruta.travel_energy_mah(r, travel)
+            <= r.battery_mah - 1e-6)
+
+
+@settings(max_examples=80, deadline=None)
+@given(sc=scenario(), grow=st.sampled_from(["sum", "best"]))
+def test_a_plan_stops_only_when_no_usable_robot_fits_a_ready_subtask(
+        sc: tuple[Fleet, Mission], grow: str) -> None:
+    fleet, m = sc
+    p = plan(fleet, m, grow=grow)  # type: ignore[arg-type]
+    MISSION_OF[m.id] = m
+    done = {a.subtask for a in p.assignments}
+    left = m.gains.K - p.trials  # newcomers that may still join the ordering
+    few_teams = sum(s.robots > 1 for s in m.subtasks) <= 4  # beyond, a stage is not exact
+    for s in m.subtasks:
+        if s.id in done or not set(s.after) <= done or (s.robots > 1 and not few_teams):
+            continue
+        able = [r.id for r in fleet.robots if _fits_at_end(p, r, s, m)]
+        inside = [rid for rid in able if rid in p.ordering]
+        assert len(inside) + min(left, len(able) - len(inside)) < s.robots, (
+            f"{s.id} left unassigned though {able} fit it")
+
+
+# ----------------------------------------------------------------- exactness
+
+
+def _fits_alone(r: Robot, s: SubTask, m: Mission) -> bool:
+    dist = 0.0 if s.location is None else math.dist((r.pose.x, r.pose.y), s.location)
+    travel = dist / r.speed_mps if dist > 0 else 0.0
+    return (ruta.fitness(r, s, m) > 0 and travel + s.duration_s <= m.budget_s
+            and ruta.energy_mah(r, s) + ruta.travel_energy_mah(r, travel) <= r.battery_mah)
+
+
+def brute_force(fleet: Fleet, m: Mission) -> tuple[int, float]:
+    """The best (slots filled, utility) of any plan giving each robot one sub-task at most,
+    every sub-task done by exactly as many robots as it needs or by none."""
+    robots = list(fleet.robots)
+    options = [[None, *(j for j, s in enumerate(m.subtasks) if _fits_alone(r, s, m))]
+               for r in robots]
+    best = (0, 0.0)
+    for choice in itertools.product(*options):
+        counts = Counter(j for j in choice if j is not None)
+        if any(k != m.subtasks[j].robots for j, k in counts.items()):
+            continue
+        value = (sum(counts.values()),
+                 math.fsum(ruta.utility(r, m.subtasks[j], m) for r, j in zip(robots, choice,
+                                                                            strict=True)
+                           if j is not None))
+        best = max(best, value)
+    return best
+
+
+@st.composite
+def one_stage(draw: st.DrawFn) -> tuple[Fleet, Mission]:
+    """t'_m = 60 s, durations 31-40 s: a robot fits one sub-task at most (one stage)."""
+    n = draw(st.integers(1, 5))
+    rs = tuple(robot(f"R{i}", battery=draw(st.one_of(st.floats(0.5, 12), st.floats(12, 3000))),
+                     x=draw(st.floats(0, 10)), y=draw(st.floats(0, 10)), arm=draw(st.booleans()),
+                     camera=draw(st.booleans()), slip=draw(st.floats(0.8, 2.0)),
+                     speed=draw(st.floats(0.3, 2.0)))
+               for i in range(n))
+    subs = tuple(SubTask(
+        f"s{j}", draw(st.sets(st.sampled_from(list(WorkType)), min_size=1).map(frozenset)),
+        draw(st.floats(31, 40)),
+        location=draw(st.one_of(st.none(), st.tuples(st.floats(0, 10), st.floats(0, 10)))),
+        robots=draw(st.sampled_from([1, 1, 2, 3])))
+        for j in range(draw(st.integers(1, 4))))
+    return Fleet("f", rs), Mission("m", "t", subs, budget_s=60.0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(sc=one_stage())
+def test_one_stage_plan_is_the_optimum_found_by_brute_force(sc: tuple[Fleet, Mission]) -> None:
+    fleet, m = sc
+    p = plan(fleet, m)
+    check_invariants(p, fleet, m)
+    filled, utility = brute_force(fleet, m)
+    assert len(p.assignments) == filled
+    assert p.team_utility == pytest.approx(utility, rel=1e-9, abs=1e-12)
+
+
+def test_one_subtask_per_robot_plans_equal_linear_sum_assignment() -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    from ubswarm_mesh.bench.plan import make_fleet, make_mission
+
+    for seed in (1, 2, 3):
+        fleet, m = make_fleet(60, seed), make_mission(15, seed + 1, 60)
+        u = ruta.utility_matrix(fleet, m).utility
+        r, c = linear_sum_assignment(u, maximize=True)
+        p = plan(fleet, m)
+        assert p.complete and p.team_size == 15 and p.stages == 1
+        assert p.team_utility == pytest.approx(float(u[r, c].sum()), rel=1e-12)
+
+
+def test_a_subtask_waits_for_its_best_robot_rather_than_go_to_an_idle_weaker_one() -> None:
+    # A is far better at both jobs and has time for both: B, idle, is not called in.
+    fleet = Fleet("f", (robot("A", battery=2400), robot("B", battery=600)))
+    subs = (SubTask("j1", frozenset({MAN}), 30), SubTask("j2", frozenset({MAN}), 30))
+    p = plan(fleet, Mission("m", "t", subs, budget_s=100))
+    assert p.complete and p.ordering == ("A",) and p.stages == 1
+    assert [a.start for a in p.for_robot("A")] == [0.0, 30.0]
+    # Without the time for both, B takes one, and both start at once.
+    q = plan(fleet, Mission("m", "t", subs, budget_s=50))
+    assert q.complete and set(q.robots_used) == {"A", "B"} and {a.start for a in q.assignments} == {0.0}
+
+
+def test_a_multi_robot_subtask_is_all_or_nothing_and_the_stage_stays_exact() -> None:
+    # Two robots with time for one sub-task each; 'lift' needs both at once.  The plain slot
+    # matching would give 'look' to A and half of 'lift' to B; all or nothing, the stage
+    # fills both of lift's slots (more slots filled) and look waits.
+    fleet = Fleet("f", (robot("A", battery=3000), robot("B", battery=2900)))
+    subs = (SubTask("look", frozenset({SEN}), 35, requires=frozenset({DeviceClass.CAMERA})),
+            SubTask("lift", frozenset({MAN}), 35, robots=2))
+    m = Mission("m", "t", subs, budget_s=60)
+    p = plan(fleet, m)
+    check_invariants(p, fleet, m)
+    assert p.holders("lift") == ("A", "B") and p.holders("look") == ()
+    assert (len(p.assignments), p.team_utility) == pytest.approx(brute_force(fleet, m))
+    # With a third robot both are done: look by the best camera robot, lift by the other two.
+    fleet3 = replace(fleet, robots=(*fleet.robots, robot("C", battery=200, camera=False)))
+    p3 = plan(fleet3, m)
+    assert p3.complete and p3.holders("look") == ("A",) and p3.holders("lift") == ("B", "C")
+    assert (len(p3.assignments), p3.team_utility) == pytest.approx(brute_force(fleet3, m))
+
+
+def _specialist_and_all_rounder() -> tuple[Fleet, Mission]:
+    """S is by far the best at 'look' (the best single utility); V, with no camera, is good at
+    the fifteen lifts (the best summed utility)."""
+    def bot(rid: str, devices: tuple[Device, ...]) -> Robot:
+        return Robot(rid, "uno", "virtual", 1.0, 2000.0, 2500.0,
+                     (Device("wheels", DeviceClass.SERVO, "FS90R", (5, 6), 200.0), *devices))
+
+    s = bot("S", (Device("cam", DeviceClass.CAMERA, "ov7670", (), 10.0),
+                  Device("arm", DeviceClass.ARM, "4dof", (7, 8), 2000.0, dof=4)))
+    v = bot("V", (Device("arm", DeviceClass.ARM, "4dof", (7, 8), 100.0, dof=4),))
+    subs = (SubTask("look", frozenset({SEN}), 10, requires=frozenset({DeviceClass.CAMERA})),
+            *(SubTask(f"lift{k}", frozenset({MAN}), 10) for k in range(15)))
+    return Fleet("f", (s, v)), Mission("m", "t", subs, Gains(K=1), budget_s=200)
+
+
+def test_when_k_runs_out_the_grow_key_decides_who_joins() -> None:
+    fleet, m = _specialist_and_all_rounder()
+    best = plan(fleet, m, grow="best")
+    assert best.ordering == ("S",) and best.trials == 1 and best.complete  # S fits it all
+    by_sum = plan(fleet, m, grow="sum")
+    assert by_sum.ordering == ("V",) and by_sum.trials == 1
+    assert not by_sum.complete and by_sum.holders("look") == ()  # V has no camera
+    assert "trial limit K=1" in {u.subtask: u.reason for u in by_sum.unassigned}["look"]
+    # With room for both, the keys give the same assignments and differ only in the ordering.
+    two = replace(m, gains=Gains(K=2))
+    p, q = plan(fleet, two, grow="best"), plan(fleet, two, grow="sum")
+    assert p.assignments == q.assignments
+    assert p.ordering == ("S", "V") and q.ordering == ("V", "S")
+
+
+def test_beyond_four_multi_robot_subtasks_in_a_stage_teams_stay_whole_and_distinct() -> None:
+    # Five two-robot sub-tasks, six robots with time for one each: past the exact limit the
+    # stage keeps what the plain matching filled and adds the others while that helps.
+    for seed in range(5):
+        rnd = random.Random(seed)
+        fleet = Fleet("f", tuple(robot(f"R{i}", battery=rnd.uniform(500, 3000),
+                                       x=rnd.uniform(0, 5), y=rnd.uniform(0, 5))
+                                 for i in range(6)))
+        subs = tuple(SubTask(f"t{k}", frozenset({MAN, NAV}), 35, robots=2,
+                             location=(rnd.uniform(0, 5), rnd.uniform(0, 5))) for k in range(5))
+        m = Mission("m", "t", subs, budget_s=60)
+        p = plan(fleet, m)
+        check_invariants(p, fleet, m)  # whole teams of distinct robots, one common start
+        assert len(p.assignments) == brute_force(fleet, m)[0] == 6

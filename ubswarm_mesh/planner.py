@@ -3,16 +3,16 @@
 Pure, no I/O.  :func:`plan` works in *stages*.  A stage takes the *ready*
 sub-tasks (every ``after`` sub-task already assigned) and the *free* robots
 (the ordering's robots, plus the remaining ones while trials are left, each
-with time budget and battery for some ready sub-task) and gives every free
-robot at most one of them, solved exactly: a maximum-weight bipartite
-matching (:func:`scipy.optimize.linear_sum_assignment`) between the ready
-sub-tasks' *slots* (a sub-task needing ``robots = q`` robots has q slots,
-each robot fills at most one) and the robots.  The weight of a pair is its
-utility (eq. 6 at the planning instant); a pair that does not fit is not a
-pair.  The matching first fills as many slots as it can, then maximises
-the summed utility.  The stage's assignments are appended to the robots'
-schedules, which makes the next sub-tasks ready; stages repeat until every
-sub-task is assigned or a stage assigns nothing.
+with time budget and battery for some ready sub-task) and solves their
+assignment exactly: a maximum-weight bipartite matching
+(:func:`scipy.optimize.linear_sum_assignment`) between the ready sub-tasks'
+*slots* (a sub-task needing ``robots = q`` robots has q slots) and the
+robots' *capacity* (one entry per robot, plus look-ahead copies, below).
+The weight of a pair is its utility (eq. 6 at the planning instant); a pair
+that does not fit is not a pair.  The matching first fills as many slots as
+it can, then maximises the summed utility.  Each robot then does what it
+holds (below); that makes the next sub-tasks ready, and stages repeat until
+every sub-task is assigned or a stage assigns nothing.
 
 Rules of a stage:
 
@@ -26,19 +26,22 @@ Rules of a stage:
 * A multi-robot sub-task is all or nothing: its q slots are filled in the same
   stage by q distinct robots with one common start, or it waits.  When the
   matching fills one only partly, every set of the stage's multi-robot
-  sub-tasks to keep is tried (up to 4 of them; beyond that the partly filled
-  ones wait and the rest is solved again), so small stages stay exact.
-* Look-ahead: a robot with budget for several of the ready sub-tasks enters
-  the matching with extra *later* copies (as many as its remaining budget and
-  battery fit, at the mean cost of what fits it now, and no more than the
-  sub-tasks it is the best robot for).  The copies hold sub-tasks for the
-  robot's next stages; only the robot's next sub-task is committed (the
-  highest-utility one it holds; ties: mission order), the rest are matched
-  again next stage.  This keeps a sub-task for its best robot instead of
+  sub-tasks to keep is tried, so the stage stays exact, up to 4 of them;
+  beyond that (a heuristic) those the matching filled are kept and the others
+  added one at a time, most valuable first, while that raises the score.
+* Capacity: a robot with budget for several of the ready single-robot
+  sub-tasks enters the matching with extra copies, as many as its remaining
+  budget and battery fit at the mean duration and charge of those that fit
+  it now (an optimistic estimate: travel between them is not known yet).
+  It then does the sub-tasks it holds nearest first, each leg from where the
+  last one left it, while they still fit; what no longer fits goes back to
+  the next stage.  This keeps a sub-task for its best robot instead of
   handing it to a weaker robot that happens to be idle, so one versatile
   robot that fits everything is the whole team.  When every robot has
-  budget for one sub-task at most, there are no copies and a one-stage
-  mission is planned exactly as the optimal assignment.
+  budget for one sub-task at most, there are no copies, and a mission
+  without ``after`` constraints is planned exactly as the optimal
+  assignment.  A robot filling a multi-robot slot holds nothing else in
+  that stage.
 * Sub-tasks whose utility is 0 for every robot (re-announced at this
   instant, eq. 5) are matched by fitness instead.  On exact ties the earlier
   sub-task in the mission, then the smaller robot id, wins.
@@ -59,17 +62,19 @@ left, only the first ones by the grow key may join and the stage is solved
 again without the others.  The ordering's robots are the team.
 
 What changed against the paper's literal reading, and why: the paper adds
-one robot per trial and assigns each sub-task to the best robot of the
-ordering in turn.  That greedy pass came within about 1 % of the optimum of
-a one-sub-task-per-robot mission, and growing by one robot per trial made
-the ordering as long as the team (one pass per robot).  Here the ordering
-grows by every robot the exact stage assignment calls in at once, so the
-assignment within a stage is optimal and a trial still adds one robot; the
-grow key decides who joins first when K runs out, and with K at least the
-team size ``best`` and ``sum`` give the same assignments (they differ in
-the ordering's order).  A sub-task's utility stays eq. 6 from the robot's
-pose and charge at the planning instant; where the robot will be and what
-it will have spent enter through the fit (travel legs, budget, battery).
+one robot per trial and then assigns each sub-task to the best robot of the
+ordering, one sub-task at a time.  Read literally that is greedy twice over
+(who joins, who gets what): on one-sub-task-per-robot missions it came to
+about 0.988 of the optimum and was slower than the optimal assignment
+itself, one pass per robot added.  Here the ordering grows by every robot
+the exact stage assignment calls in at once (a trial still adds one robot,
+and K still bounds the ordering), and within a stage the assignment is
+optimal.  The grow key decides who joins first when K runs out; with K at
+least the team size, ``best`` and ``sum`` give the same assignments and
+differ only in the ordering's order.  A sub-task's utility stays eq. 6 from
+the robot's pose and charge at the planning instant; where the robot will
+be and what it will have spent enter through the fit (travel legs, budget,
+battery).
 
 :func:`replan` handles a faulty robot: sub-tasks finished before ``at`` are
 kept, as are the other robots' assignments; the failed robot's unfinished
@@ -87,7 +92,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -241,7 +246,7 @@ def _check_failed(fleet: Fleet, failed: Iterable[str]) -> frozenset[str]:
 # -------------------------------------------------------------------- core
 
 _TIE = 1e-13  # per rank: on an exact tie, the earlier sub-task, then the smaller robot id
-_LATER = 1e-11  # per rank: a look-ahead copy is worth this much less than the robot's next slot
+_LATER = 1e-11  # per extra copy of a robot: between equals, work spreads over robots
 _ZERO_PRI = 1e-6  # scale of fitness on sub-tasks whose utility is 0 for all (eq. 5 at t_j)
 _EXACT_MULTI = 4  # partially filled multi-robot sub-tasks: every keep/drop set up to this many
 
@@ -299,7 +304,6 @@ class _Core:
         self.trials = 0
         self.stages = 0
         self.new: list[Assignment] = []
-        self._held: dict[int, list[int]] = {}
 
     # --- robot state ---------------------------------------------------------
 
@@ -535,18 +539,9 @@ class _Core:
             big = np.vstack([big, later if slot.size == nc else later[:, slot]])
             owner = np.concatenate([owner, lr])
 
-        multi = np.flatnonzero(~single)
         match = _match(big)
         if _partial(match, slot, need).size:
-            if multi.size <= _EXACT_MULTI:
-                match = _best_keep(big, slot, need, multi)
-            else:  # too many to try every set: drop the partly filled ones and solve again
-                keep = multi
-                while (part := _partial(match, slot, need)).size:
-                    keep = np.setdiff1d(keep, part)
-                    cols_ok = np.flatnonzero(single[slot] | np.isin(slot, keep))
-                    k, s = _match(big[:, cols_ok])
-                    match = (k, cols_ok[s])
+            match = _all_or_nothing(big, slot, need, match)
 
         by_team: dict[int, list[int]] = {}
         held: dict[int, list[int]] = {}
@@ -692,26 +687,50 @@ def _partial(match: tuple[np.ndarray, np.ndarray], slot: np.ndarray, need: np.nd
     return np.flatnonzero((need > 1) & (got > 0) & (got < need))
 
 
-def _best_keep(big: np.ndarray, slot: np.ndarray, need: np.ndarray,
-               multi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Try every set of multi-robot sub-tasks to fill completely (the others wait): the best."""
-    single = need[slot] == 1
-    bonus = float((slot.size + 1) * (slot.size + 2))  # filling a kept slot outweighs the rest
-    best: tuple[float, tuple[np.ndarray, np.ndarray]] | None = None
-    for size in range(multi.size, -1, -1):
-        for keep in itertools.combinations(multi.tolist(), size):
-            kept = np.isin(slot, keep)
-            cols = np.flatnonzero(single | kept)
-            sub = big[:, cols]
-            k, s = _match(sub + np.where((sub > 0) & kept[cols], bonus, 0.0))
-            got = np.bincount(slot[cols[s]], minlength=need.size)
-            if np.any(got[list(keep)] < need[list(keep)]):
-                continue
-            score = float(sub[k, s].sum())
-            if best is None or score > best[0]:
-                best = (score, (k, cols[s]))
-    assert best is not None  # keeping none is always possible
-    return best[1]
+def _keeping(big: np.ndarray, slot: np.ndarray, need: np.ndarray, keep: Sequence[int]
+             ) -> tuple[float, tuple[np.ndarray, np.ndarray]] | None:
+    """The best matching that fills every multi-robot sub-task of ``keep`` completely and
+    leaves the other multi-robot ones out: (score, match), or None if it cannot."""
+    kept = np.isin(slot, keep)
+    cols = np.flatnonzero((need[slot] == 1) | kept)
+    sub = big[:, cols]
+    bonus = float(slot.size + 1) * float(big.max(initial=0.0))  # outweighs any matching
+    k, s = _match(sub + np.where((sub > 0) & kept[cols], bonus, 0.0))
+    got = np.bincount(slot[cols[s]], minlength=need.size)
+    if np.any(got[list(keep)] < need[list(keep)]):
+        return None
+    return float(sub[k, s].sum()), (k, cols[s])
+
+
+def _all_or_nothing(big: np.ndarray, slot: np.ndarray, need: np.ndarray,
+                    match: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A matching in which every multi-robot sub-task is filled completely or not at all.
+
+    Up to :data:`_EXACT_MULTI` of them, every set to keep is tried (exact); beyond, those
+    the plain matching filled are kept and the others are added one at a time, most
+    valuable first, while that improves the score.
+    """
+    multi = np.flatnonzero(need > 1)
+    if multi.size <= _EXACT_MULTI:
+        best: tuple[float, tuple[np.ndarray, np.ndarray]] | None = None
+        for size in range(multi.size, -1, -1):
+            for keep in itertools.combinations(multi.tolist(), size):
+                got = _keeping(big, slot, need, keep)
+                if got is not None and (best is None or got[0] > best[0]):
+                    best = got
+        assert best is not None  # keeping none is always possible
+        return best[1]
+    got = np.bincount(slot[match[1]], minlength=need.size)
+    keep = [int(j) for j in multi if got[j] == need[j]]
+    value = np.bincount(slot[match[1]], weights=big[match], minlength=need.size)
+    current = _keeping(big, slot, need, keep)
+    assert current is not None  # the plain matching fills them
+    for j in sorted((int(j) for j in multi if got[j] < need[j]), key=lambda j: (-value[j], j)):
+        trial = _keeping(big, slot, need, [*keep, j])
+        if trial is not None and trial[0] > current[0]:
+            keep.append(j)
+            current = trial
+    return current[1]
 
 
 def _finish(mission: Mission, at: float, assignments: list[Assignment], core: _Core,
