@@ -484,3 +484,19 @@ def test_beyond_four_multi_robot_subtasks_in_a_stage_teams_stay_whole_and_distin
         p = plan(fleet, m)
         check_invariants(p, fleet, m)  # whole teams of distinct robots, one common start
         assert len(p.assignments) == brute_force(fleet, m)[0] == 6
+
+
+def test_a_robot_does_what_it_holds_nearest_first_each_leg_from_the_last_place() -> None:
+    fleet = Fleet("f", (robot("A", speed=1.0),))
+    places = {"far": (9.0, 0.0), "near": (1.0, 0.0), "mid": (4.0, 0.0)}
+    subs = tuple(SubTask(k, frozenset({NAV}), 10, location=xy) for k, xy in places.items())
+    m = Mission("m", "t", subs, budget_s=100)
+    p = plan(fleet, m)
+    check_invariants(p, fleet, m)
+    sched = p.for_robot("A")
+    assert [a.subtask for a in sched] == ["near", "mid", "far"] and p.stages == 1
+    assert [a.travel_s for a in sched] == pytest.approx([1.0, 3.0, 5.0])
+    assert [a.start for a in sched] == pytest.approx([1.0, 14.0, 29.0])
+    # With budget for two (1 + 10 + 3 + 10 s), 'far' no longer fits after them.
+    q = plan(fleet, replace(m, budget_s=30))
+    assert [a.subtask for a in q.for_robot("A")] == ["near", "mid"] and not q.complete

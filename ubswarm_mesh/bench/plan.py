@@ -243,8 +243,8 @@ class PlanBenchReport:
         if self.targets:
             lines.append("")
         for name, t in self.targets.items():
-            lines.append(f"target {name}: {t['value']:.4g} {t['unit']} vs {t['op']} "
-                         f"{t['target']:g}: {'met' if t['met'] else 'MISSED'}")
+            lines.append(f"target {name}: {t['text']} vs {t['op']} {t['target']:g}: "
+                         f"{'met' if t['met'] else 'MISSED'}")
         return "\n".join(lines)
 
 
@@ -375,18 +375,19 @@ def _targets(single: Sequence[SingleRow], multi: Sequence[MultiRow]) -> dict[str
     for r in single:
         if (r.robots, r.subtasks) == TARGET_SINGLE:
             out["single 1000x200 time / optimum's"] = {
-                "value": r.time_ratio, "unit": "x", "op": "<=", "target": 2.0,
+                "value": r.time_ratio, "text": f"{r.time_ratio:.2f}x", "op": "<=", "target": 2.0,
                 "met": r.time_ratio <= 2.0}
             out["single 1000x200 utility / optimum"] = {
-                "value": r.ratio, "unit": "", "op": ">=", "target": 0.999, "met": r.ratio >= 0.999}
+                "value": r.ratio, "text": f"{r.ratio:.4f}", "op": ">=", "target": 0.999,
+                "met": r.ratio >= 0.999}
     for r in multi:
         if (r.robots, r.subtasks) == TARGET_MULTI:
             out["multi 1000x2000 plan time"] = {
-                "value": r.plan_ms_best, "unit": "ms", "op": "<", "target": 1000.0,
-                "met": r.plan_ms_best < 1000.0}
+                "value": r.plan_ms_best, "text": f"{r.plan_ms_best:.1f} ms", "op": "<",
+                "target": 1000.0, "met": r.plan_ms_best < 1000.0}
     if multi:
         done = sum(r.complete for r in multi)
-        out["multi plans complete"] = {"value": float(done), "unit": f"of {len(multi)}",
+        out["multi plans complete"] = {"value": float(done), "text": f"{done} of {len(multi)}",
                                        "op": "=", "target": float(len(multi)),
                                        "met": done == len(multi)}
     return out

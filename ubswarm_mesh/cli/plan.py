@@ -1,5 +1,9 @@
 """Plan a mission centrally with Algorithm 1 and print the plan.
 
+Each stage of the plan is an exact assignment of the ready sub-tasks to the
+free robots (see ubswarm_mesh/planner.py); the table lists who does which
+sub-task when, the team utility and the team (the robot ordering).
+
 Without --fail the plan is made at mission time --at.  With --fail ROBOT the
 initial plan is made at t = 0, ROBOT fails at --at, and the plan after the
 re-assignment is printed with what moved.  --fleet defaults to the fleet file
@@ -32,9 +36,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fail", action="append", default=[], metavar="ROBOT",
                    help="robot that fails at --at (repeatable)")
     p.add_argument("--grow", choices=("best", "sum"), default="best",
-                   help="how the robot ordering grows: the robot with the highest single "
-                        "utility over the unassigned sub-tasks (best, default) or with the "
-                        "highest summed utility (sum)")
+                   help="the order robots join the ordering in, and who joins first when "
+                        "the mission's K trials run out: highest single utility over the "
+                        "unassigned sub-tasks (best, default) or highest summed utility (sum)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
@@ -111,7 +115,8 @@ def format_table(p: Plan) -> str:
     lines.append(f"mission {p.mission} at t = {p.at:g} s: {state}")
     lines.append(f"team utility: {p.team_utility:.4g}")
     lines.append(f"optimal team size: {p.team_size} (ordering {', '.join(p.ordering) or '-'}; "
-                 f"{p.trials} trial{'s' if p.trials != 1 else ''})")
+                 f"{p.trials} trial{'s' if p.trials != 1 else ''}, "
+                 f"{p.stages} stage{'s' if p.stages != 1 else ''})")
     if p.failed:
         lines.append(f"failed: {', '.join(sorted(p.failed))}")
     for u in p.unassigned:
