@@ -90,9 +90,8 @@ vectorized; a stage costs one matching of its slots against its free robots.
 
 from __future__ import annotations
 
-import itertools
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -100,6 +99,7 @@ import numpy as np
 
 from .errors import PlanningError
 from .kb.model import WORK_DEVICES, Fleet, Mission, Robot, SubTask, WorkType
+from .matching import slot_match
 from .ruta import UtilityMatrix, utility_matrix
 
 __all__ = ["Assignment", "Unassigned", "Plan", "Grow", "plan", "replan"]
@@ -248,7 +248,6 @@ def _check_failed(fleet: Fleet, failed: Iterable[str]) -> frozenset[str]:
 _TIE = 1e-13  # per rank: on an exact tie, the earlier sub-task, then the smaller robot id
 _LATER = 1e-11  # per extra copy of a robot: between equals, work spreads over robots
 _ZERO_PRI = 1e-6  # scale of fitness on sub-tasks whose utility is 0 for all (eq. 5 at t_j)
-_EXACT_MULTI = 4  # partially filled multi-robot sub-tasks: every keep/drop set up to this many
 
 
 class _Core:
@@ -539,9 +538,7 @@ class _Core:
             big = np.vstack([big, later if slot.size == nc else later[:, slot]])
             owner = np.concatenate([owner, lr])
 
-        match = _match(big)
-        if _partial(match, slot, need).size:
-            match = _all_or_nothing(big, slot, need, match)
+        match = slot_match(big, slot, need)
 
         by_team: dict[int, list[int]] = {}
         held: dict[int, list[int]] = {}
@@ -668,69 +665,6 @@ def _take(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     if whole_c:
         return a[rows]
     return a[np.ix_(rows, cols)]
-
-
-def _match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Maximum-weight assignment of ``w``'s rows to its columns; only pairs of positive weight."""
-    if w.size == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    from scipy.optimize import linear_sum_assignment  # heavy: imported on first use
-
-    r, c = linear_sum_assignment(w, maximize=True)
-    ok = w[r, c] > 0
-    return r[ok], c[ok]
-
-
-def _partial(match: tuple[np.ndarray, np.ndarray], slot: np.ndarray, need: np.ndarray) -> np.ndarray:
-    """Multi-robot sub-tasks (columns of the stage) with some but not all slots filled."""
-    got = np.bincount(slot[match[1]], minlength=need.size)
-    return np.flatnonzero((need > 1) & (got > 0) & (got < need))
-
-
-def _keeping(big: np.ndarray, slot: np.ndarray, need: np.ndarray, keep: Sequence[int]
-             ) -> tuple[float, tuple[np.ndarray, np.ndarray]] | None:
-    """The best matching that fills every multi-robot sub-task of ``keep`` completely and
-    leaves the other multi-robot ones out: (score, match), or None if it cannot."""
-    kept = np.isin(slot, keep)
-    cols = np.flatnonzero((need[slot] == 1) | kept)
-    sub = big[:, cols]
-    bonus = float(slot.size + 1) * float(big.max(initial=0.0))  # outweighs any matching
-    k, s = _match(sub + np.where((sub > 0) & kept[cols], bonus, 0.0))
-    got = np.bincount(slot[cols[s]], minlength=need.size)
-    if np.any(got[list(keep)] < need[list(keep)]):
-        return None
-    return float(sub[k, s].sum()), (k, cols[s])
-
-
-def _all_or_nothing(big: np.ndarray, slot: np.ndarray, need: np.ndarray,
-                    match: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """A matching in which every multi-robot sub-task is filled completely or not at all.
-
-    Up to :data:`_EXACT_MULTI` of them, every set to keep is tried (exact); beyond, those
-    the plain matching filled are kept and the others are added one at a time, most
-    valuable first, while that improves the score.
-    """
-    multi = np.flatnonzero(need > 1)
-    if multi.size <= _EXACT_MULTI:
-        best: tuple[float, tuple[np.ndarray, np.ndarray]] | None = None
-        for size in range(multi.size, -1, -1):
-            for keep in itertools.combinations(multi.tolist(), size):
-                got = _keeping(big, slot, need, keep)
-                if got is not None and (best is None or got[0] > best[0]):
-                    best = got
-        assert best is not None  # keeping none is always possible
-        return best[1]
-    got = np.bincount(slot[match[1]], minlength=need.size)
-    keep = [int(j) for j in multi if got[j] == need[j]]
-    value = np.bincount(slot[match[1]], weights=big[match], minlength=need.size)
-    current = _keeping(big, slot, need, keep)
-    assert current is not None  # the plain matching fills them
-    for j in sorted((int(j) for j in multi if got[j] < need[j]), key=lambda j: (-value[j], j)):
-        trial = _keeping(big, slot, need, [*keep, j])
-        if trial is not None and trial[0] > current[0]:
-            keep.append(j)
-            current = trial
-    return current[1]
 
 
 def _finish(mission: Mission, at: float, assignments: list[Assignment], core: _Core,
