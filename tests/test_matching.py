@@ -37,7 +37,8 @@ def test_slot_match_is_the_best_whole_team_matching(need: list[int], rows: int, 
     rng = np.random.default_rng(seed)
     need_a = np.array(need)
     slot = np.repeat(np.arange(need_a.size), need_a)
-    big = rng.random((rows, slot.size)) * (rng.random((rows, slot.size)) < density)
+    base = rng.random((rows, need_a.size)) * (rng.random((rows, need_a.size)) < density)
+    big = base[:, slot]  # a sub-task's slots are alike
     k, s = slot_match(big, slot, need_a)
     assert len(set(k.tolist())) == k.size and len(set(s.tolist())) == s.size  # one each
     assert np.all(big[k, s] > 0)
@@ -51,7 +52,7 @@ def test_past_the_exact_limit_teams_are_still_whole() -> None:
     need = np.full(EXACT_MULTI + 2, 2)
     slot = np.repeat(np.arange(need.size), need)
     for _ in range(20):
-        big = rng.random((7, slot.size))
+        big = rng.random((7, need.size))[:, slot]
         k, s = slot_match(big, slot, need)
         got = np.bincount(slot[s], minlength=need.size)
         assert set(got.tolist()) <= {0, 2} and got.sum() == 6  # three whole teams of two

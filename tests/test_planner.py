@@ -500,3 +500,26 @@ def test_a_robot_does_what_it_holds_nearest_first_each_leg_from_the_last_place()
     # With budget for two (1 + 10 + 3 + 10 s), 'far' no longer fits after them.
     q = plan(fleet, replace(m, budget_s=30))
     assert [a.subtask for a in q.for_robot("A")] == ["near", "mid"] and not q.complete
+
+
+def test_small_missions_are_planned_without_importing_scipy_optimize() -> None:
+    # Proxies plan the shipped rescue at every announcement; scipy.optimize costs half a
+    # second to import, and these stages are solved exactly without it.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from ubswarm_mesh.kb.loader import load_fleet_for, load_mission\n"
+        "from ubswarm_mesh.planner import plan, replan\n"
+        "m = load_mission('sim/scenarios/rescue.toml')\n"
+        "f = load_fleet_for(m)\n"
+        "p = replan(plan(f, m), f, m, 'R3', 100.0)\n"
+        "assert p.complete\n"
+        "print('scipy.optimize' in sys.modules)\n")
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

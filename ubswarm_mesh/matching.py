@@ -4,8 +4,9 @@ Pure, no I/O; the planner's stages (:mod:`.planner`) call :func:`slot_match`.
 The matrix ``big`` has one row per entry of robot capacity (a robot, or one
 of its copies) and one column per *slot*; ``slot[s]`` is the sub-task of
 slot ``s`` and ``need[j]`` how many robots sub-task ``j`` needs (its
-slots).  A weight ``<= 0`` means the pair does not fit.  A sub-task needing
-several robots is filled completely or not at all.
+slots); the slots of one sub-task are alike (equal columns).  A weight
+``<= 0`` means the pair does not fit.  A sub-task needing several robots is
+filled completely or not at all.
 """
 
 from __future__ import annotations
@@ -15,15 +16,24 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["EXACT_MULTI", "slot_match", "best_match", "partly_filled", "keeping",
+__all__ = ["EXACT_MULTI", "SHORTCUT_CELLS", "slot_match", "best_match", "partly_filled", "keeping",
            "all_or_nothing"]
 
 EXACT_MULTI = 4  # multi-robot sub-tasks in one matching: every keep set tried up to this many
+SHORTCUT_CELLS = 20_000  # matrices up to this size try the conflict-free maxima first
 
 
 def slot_match(big: np.ndarray, slot: np.ndarray, need: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
     """(rows, slots) of the best matching with every multi-robot sub-task whole or empty."""
+    if slot.size and slot.min() == slot.max():  # one sub-task: its slots are alike
+        q = slot.size
+        col = big[:, 0]
+        top = np.lexsort((np.arange(col.size), -col))[:q]
+        top = top[col[top] > 0]
+        if top.size < q:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.sort(top), np.arange(q)
     match = best_match(big)
     if partly_filled(match, slot, need).size:
         match = all_or_nothing(big, slot, need, match)
@@ -31,10 +41,24 @@ def slot_match(big: np.ndarray, slot: np.ndarray, need: np.ndarray
 
 
 def best_match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Maximum-weight assignment of ``w``'s rows to its columns; only pairs of positive weight."""
+    """Maximum-weight assignment of ``w``'s rows to its columns; only pairs of positive weight.
+
+    On a small matrix where every column's best row is a different row (or every row's
+    best column a different column) that is the answer: it reaches the bound of the
+    column (row) maxima.  Otherwise :func:`scipy.optimize.linear_sum_assignment`
+    (imported on first use: it costs half a second, which small missions then may
+    never pay).
+    """
     if w.size == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    from scipy.optimize import linear_sum_assignment  # heavy: imported on first use
+    for axis in (0, 1) if w.size <= SHORTCUT_CELLS else ():
+        arg = w.argmax(axis=axis)
+        best = w.max(axis=axis)
+        used = best > 0
+        if np.unique(arg[used]).size == int(used.sum()):
+            other = np.flatnonzero(used)
+            return (arg[used], other) if axis == 0 else (other, arg[used])
+    from scipy.optimize import linear_sum_assignment
 
     r, c = linear_sum_assignment(w, maximize=True)
     ok = w[r, c] > 0
