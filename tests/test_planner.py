@@ -7,8 +7,11 @@ from __future__ import annotations
 import itertools
 import math
 import random
+import subprocess
+import sys
 from collections import Counter
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -505,9 +508,6 @@ def test_a_robot_does_what_it_holds_nearest_first_each_leg_from_the_last_place()
 def test_small_missions_are_planned_without_importing_scipy_optimize() -> None:
     # Proxies plan the shipped rescue at every announcement; scipy.optimize costs half a
     # second to import, and these stages are solved exactly without it.
-    import subprocess
-    import sys
-
     code = (
         "import sys\n"
         "from ubswarm_mesh.kb.loader import load_fleet_for, load_mission\n"
@@ -517,8 +517,6 @@ def test_small_missions_are_planned_without_importing_scipy_optimize() -> None:
         "p = replan(plan(f, m), f, m, 'R3', 100.0)\n"
         "assert p.complete\n"
         "print('scipy.optimize' in sys.modules)\n")
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
                          check=True)
