@@ -369,12 +369,18 @@ class Coordinator:
             log.warning("%s: every peer vanished; assuming this robot was cut off", self.rid)
         return out
 
-    def on_transport(self, isolated: bool, now: float) -> list[Effect]:
-        if isolated and not self.cut_off and len(self.p.fleet) > 1:
+    def on_transport(self, isolated: bool, now: float, local: frozenset[str] = frozenset()) -> list[Effect]:
+        """This robot's session lost (or regained) every link to other processes.  ``local``:
+        the robots sharing the session (a gateway); when they are a majority themselves,
+        losing the others cuts off the others, not them."""
+        mine = (local | {self.rid}) & self.p.fleet
+        if isolated and not self.cut_off and len(mine) < self.p.quorum:
             self.cut_off = True
             log.warning("%s: lost every connection; taking no one's work until reconnected", self.rid)
-        elif not isolated and self.cut_off and self._resync_at is None:
-            self._resync_at = now + self.p.resync_s
+        elif not isolated and self.cut_off:
+            self.cut_off = False
+            if self._resync_at is None:
+                self._resync_at = now + self.p.resync_s
         return []
 
     # --------------------------------------------------------------- missions

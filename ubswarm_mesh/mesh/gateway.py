@@ -88,7 +88,7 @@ class Gateway:
         try:
             for rid in self.robot_ids:
                 robot = self.fleet.robot(rid)
-                opts = self.options
+                opts = replace(self.options, local=self.robot_ids)
                 if self.eventlog_dir:
                     Path(self.eventlog_dir).mkdir(parents=True, exist_ok=True)
                     opts = replace(opts, eventlog=str(Path(self.eventlog_dir) / f"{rid}.jsonl"))

@@ -125,6 +125,7 @@ class ProxyOptions:
     fence_s: float = 1.0  # wall seconds without quorum before a robot abandons its jobs
     # driven runs only: the orphan wait in mission seconds (no lease: a kill is seen at once)
     driven_orphan_wait_s: float = 2.0
+    local: tuple[str, ...] = ()  # robots sharing this proxy's session (a gateway's), itself included
 
 
 @dataclass(slots=True)
@@ -360,7 +361,7 @@ class RobotProxy:
                     self._apply(c.on_leave(item, now))
                 self._prompt = True
             elif kind == "transport":
-                self._apply(c.on_transport(bool(item), now))
+                self._apply(c.on_transport(bool(item), now, frozenset(self.opts.local)))
             elif kind == "bids":
                 token, bids, latency = item
                 self._apply(c.on_bids(token, bids, latency, now))
