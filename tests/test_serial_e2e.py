@@ -1,0 +1,202 @@
+"""End to end: the real firmware in simavr behind a real pty, driven through the real SerialHal."""
+
+from __future__ import annotations
+
+import queue
+import random
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.firmware_tools import build_firmware_and_sim
+from ubswarm_mesh.clock import WallClock
+from ubswarm_mesh.errors import DeviceFailed, HalError, HalTimeoutError
+from ubswarm_mesh.hal import make_hal
+from ubswarm_mesh.kb.model import Device, DeviceClass, Robot
+from ubswarm_mesh.serial.hal import SerialHal
+from ubswarm_mesh.serial.simboard import SimBoard
+
+UID = "a1b2c3d4e5f60718"
+US, SONAR, SERVO = 7, 15, 9  # D7, A1, D9
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def built() -> tuple[Path, Path]:
+    return build_firmware_and_sim()
+
+
+def robot(url: str) -> Robot:
+    return Robot(
+        id="U1", board="uno", url=url, slip=1.0, battery_mah=2000.0, capacity_mah=2500.0,
+        devices=(
+            Device("front_us", DeviceClass.ULTRASONIC, "PING)))", (US,), 30.0),
+            Device("side_sonar", DeviceClass.SONAR, "MaxBotix LV-EZ", (SONAR,), 3.0),
+            Device("pan", DeviceClass.SERVO, "SG90", (SERVO,), 100.0),
+            Device("poll", DeviceClass.BUTTON, "poll button", (2,), 0.0),
+        ),
+    )
+
+
+class Events:
+    def __init__(self) -> None:
+        self.q: queue.Queue[tuple[str, Any]] = queue.Queue()
+
+    def __call__(self, what: str, detail: Any) -> None:
+        self.q.put((what, detail))
+
+    def wait(self, what: str, pred: Any = lambda d: True, timeout: float = 30.0) -> Any:
+        while True:
+            try:
+                got, detail = self.q.get(timeout=timeout)
+            except queue.Empty:
+                raise AssertionError(f"no {what!r} event within {timeout} s") from None
+            if got == what and pred(detail):
+                return detail
+
+
+@pytest.fixture()
+def board(built: tuple[Path, Path], tmp_path: Path):
+    elf, sim = built
+    link = tmp_path / "uno0"
+    b = SimBoard(elf=elf, sim=sim, link=link, uid=UID).start()
+    b.attach(US, "ultrasonic", 1.0)
+    b.attach(SERVO, "servo")
+    yield b
+    b.stop()
+
+
+@pytest.fixture()
+def hal(board: SimBoard):
+    h = SerialHal(robot(board.link), WallClock(), timeout_s=5.0, reconnect_s=0.2)
+    events = Events()
+    h.add_listener(events)
+    h.open()
+    h.events = events  # type: ignore[attr-defined]
+    yield h
+    h.close()
+
+
+def states(devices: Any) -> dict[str, str]:
+    return {d.name: d.state for d in devices}
+
+
+def test_handshake_returns_board_type_firmware_version_and_unique_id(hal: SerialHal) -> None:
+    attrs = hal.get_attributes("board")
+    assert attrs["board"] == "uno" and attrs["firmware"] == "0.1.0" and attrs["uid"] == UID
+    assert attrs["connected"] is True
+
+
+def test_entry_point_makes_a_serial_hal_for_a_serial_url(board: SimBoard) -> None:
+    h = make_hal(robot(board.link), WallClock())
+    assert isinstance(h, SerialHal)
+
+
+def test_scan_reports_the_attached_devices_and_the_missing_ones(hal: SerialHal) -> None:
+    assert states(hal.scan()) == {"front_us": "ok", "side_sonar": "absent", "pan": "ok", "poll": "ok"}
+
+
+def test_scan_finds_a_device_the_fleet_file_does_not_list(hal: SerialHal, board: SimBoard) -> None:
+    board.attach(5, "ultrasonic", 0.5)
+    found = {d.name: (d.kind, d.pin, d.state) for d in hal.scan()}
+    assert found["ultrasonic_D5"] == (DeviceClass.ULTRASONIC, 5, "ok")
+    assert hal.read("ultrasonic_D5") == pytest.approx(0.5, abs=0.01)
+
+
+def test_attach_sonar_press_scan_button_the_new_device_appears(hal: SerialHal, board: SimBoard) -> None:
+    events: Events = hal.events  # type: ignore[attr-defined]
+    board.attach(SONAR, "sonar", 1.5)
+    board.click()
+    inv = events.wait("scan", lambda devs: states(devs)["side_sonar"] == "ok")
+    assert states(inv)["front_us"] == "ok"
+    assert states(hal.scan())["side_sonar"] == "ok"
+    # sonar: Vcc/512 per inch on a 10-bit ADC is about 1.3 cm per count
+    assert hal.read("side_sonar") == pytest.approx(1.5, abs=0.02)
+
+
+@pytest.mark.parametrize("metres", [0.3, 1.0, 2.5])
+def test_ultrasonic_read_returns_the_distance_the_test_set(hal: SerialHal, board: SimBoard, metres: float) -> None:
+    board.distance(US, metres)
+    # the firmware reports whole millimetres; micros() ticks 4 us = 0.7 mm of range
+    assert hal.read("front_us") == pytest.approx(metres, abs=0.005)
+
+
+def test_servo_write_drives_the_pwm_the_simulator_reads_back(hal: SerialHal, board: SimBoard) -> None:
+    hal.write("pan", 45)
+    assert hal.read("pan") == 45
+    # 0..180 degrees = 544..2400 us; a pulse every 20 ms
+    def settled() -> tuple[int, int, int]:
+        for _ in range(200):
+            pulse, period, n = board.servo(SERVO)
+            if abs(pulse - 1008) <= 8 and n > 3:
+                return pulse, period, n
+            threading.Event().wait(0.02)
+        return board.servo(SERVO)
+    pulse, period, _ = settled()
+    assert pulse == pytest.approx(1008, abs=8) and period == pytest.approx(20000, abs=50)
+    with pytest.raises(HalError, match="RANGE"):
+        hal.write("pan", 200)
+
+
+def test_a_sensor_that_stops_answering_is_a_failed_device_and_its_return_is_reported(
+    hal: SerialHal, board: SimBoard
+) -> None:
+    events: Events = hal.events  # type: ignore[attr-defined]
+    board.detach(US)
+    with pytest.raises(DeviceFailed, match="no_echo"):
+        hal.read("front_us")
+    assert events.wait("device_error") == "front_us"
+    assert states(hal.inventory)["front_us"] == "failed"
+    board.attach(US, "ultrasonic", 0.7)
+    assert hal.read("front_us") == pytest.approx(0.7, abs=0.005)
+    events.wait("scan", lambda devs: states(devs)["front_us"] == "ok")
+
+
+def test_random_bytes_on_the_line_are_rejected_and_the_link_recovers(hal: SerialHal, board: SimBoard) -> None:
+    before = hal.get_attributes("board")["rx_errors"]
+    rng = random.Random(9)
+    for _ in range(4):
+        hal.link.send_raw(bytes(rng.randrange(256) for _ in range(300)))
+        assert hal.read("front_us") == pytest.approx(1.0, abs=0.005)
+    after = hal.get_attributes("board")
+    assert after["rx_errors"] > before
+    assert after["connected"] is True
+
+
+def test_killing_the_simulator_is_a_board_loss_and_a_restart_reconnects(
+    hal: SerialHal, board: SimBoard, built: tuple[Path, Path]
+) -> None:
+    events: Events = hal.events  # type: ignore[attr-defined]
+    board.kill()
+    events.wait("board_lost")
+    with pytest.raises(DeviceFailed, match="lost"):
+        hal.read("front_us")
+    assert set(states(hal.scan()).values()) == {"failed"}
+    # a board comes back at the same path, with a different world: nothing stale survives
+    elf, sim = built
+    again = SimBoard(elf=elf, sim=sim, link=board.link, uid=UID).start()
+    try:
+        again.attach(US, "ultrasonic", 1.8)
+        again.attach(SONAR, "sonar", 1.0)
+        events.wait("board_back")
+        assert states(hal.scan()) == {"front_us": "ok", "side_sonar": "ok", "pan": "absent", "poll": "ok"}
+        assert hal.read("front_us") == pytest.approx(1.8, abs=0.005)
+        assert hal.link.reconnects == 1
+    finally:
+        again.stop()
+
+
+def test_a_port_with_no_board_fails_the_handshake_with_a_clear_timeout() -> None:
+    h = SerialHal(robot("loop://"), WallClock(), reset_s=0.5, retry_s=0.1, reconnect=False)
+    with pytest.raises(HalTimeoutError, match="no handshake.*ubswarm flash"):
+        h.open()
+    assert not h.is_open
+
+
+def test_a_bad_device_path_is_one_clear_hal_error(tmp_path: Path) -> None:
+    h = SerialHal(robot(str(tmp_path / "nothing")), WallClock(), reconnect=False)
+    with pytest.raises(HalError, match="cannot open board"):
+        h.open()
