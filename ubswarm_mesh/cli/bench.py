@@ -23,6 +23,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "failover": ("ubswarm_mesh.bench.failover",
                  "takeover latency (sensor failure, kill -9) vs the raw round trip; status loss; memory"),
     "sim": ("ubswarm_mesh.bench.sim", "real-time factor of the five-robot rescue on the mesh; wall time of a 24-run grid"),
+    "serial": ("ubswarm_mesh.bench.serial_link", "serial round trip and throughput vs the 115200-baud line limit, simulated Uno"),
 }
 
 

@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
     "boards": ("boards", "list detected serial boards"),
+    "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),
     "bench": ("bench", "benchmarks (plan, failover, sim)"),
 }
