@@ -103,3 +103,11 @@ def test_bench_serial_json_reports_simulated_and_wall_figures_beside_the_line_li
     assert r["rtt_sim_p50_us"] >= r["rtt_limit_us"] > 0
     assert 0 < r["throughput_sim_Bps"] <= r["throughput_limit_Bps"] * 1.001
     assert r["rtt_wall_p50_us"] > 0 and r["host_rejected"] == 0
+
+
+def test_a_board_with_a_blank_eeprom_makes_its_own_unique_id(capsys: pytest.CaptureFixture[str]) -> None:
+    build_firmware_and_sim()
+    with SimBoard() as board:
+        assert main(["boards", "--url", board.pty, "--json"]) == 0
+    uid = json.loads(capsys.readouterr().out)[-1]["uid"]
+    assert len(uid) == 16 and uid != "ff" * 8 and uid != "00" * 8

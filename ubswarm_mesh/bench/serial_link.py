@@ -58,7 +58,7 @@ class SerialBenchReport:
     stream_requests: int
     window: int
     throughput_sim_Bps: float  # reply payload bytes per simulated second
-    throughput_limit_Bps: float  # payload bytes per second if reply frames ran back to back
+    throughput_limit_Bps: float  # payload bytes per second with frames back to back on the busier direction
     throughput_ratio: float  # target >= 0.8
     throughput_wall_Bps: float
     sim_speed: float  # simulated seconds per wall second during the stream
@@ -91,7 +91,8 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SerialBenc
     if args.rounds < 2 or args.stream < 2 or args.window < 1:
         raise ValueError("--rounds and --stream must be >= 2 and --window >= 1")
     payload = bytes((i * 37 + 11) & 0xFF for i in range(args.payload))
-    req_len = len(encode_frame(Msg.PING, 1, payload))
+    # the link sends a 0x00 before each request (it ends any half frame noise left behind)
+    req_len = 1 + len(encode_frame(Msg.PING, 1, payload))
     rep_len = len(encode_frame(Msg.OK, 1, payload))  # the same bytes, so the same COBS length
     progress("starting the simulated Uno ...")
     with SimBoard() as sim:
@@ -109,6 +110,8 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SerialBenc
                 link.request(Msg.PING, payload)
                 wall.append(time.perf_counter() - t0)
             rx, tx = sim.timing()
+            # rx starts at the first byte after the leading 0x00, which shares its arrival cycle:
+            # count that 0x00's byte time too, as the limit does
             if len(rx) != args.rounds or len(tx) != args.rounds:
                 raise RuntimeError(f"expected {args.rounds} frames each way on the UART, saw {len(rx)} and {len(tx)}")
             us_per_cycle = 1e6 / hz
@@ -141,7 +144,8 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SerialBenc
             link.close()
     byte_s = cpb / hz
     limit_rtt = (req_len + rep_len) * byte_s * 1e6
-    limit_bps = args.payload / (rep_len * byte_s)
+    # a stream runs no faster than its busier direction
+    limit_bps = args.payload / (max(req_len, rep_len) * byte_s)
     thr = args.stream * args.payload / span_s
     p50 = statistics.median(sim_rtt)
     return SerialBenchReport(
