@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..mesh.coordinator import Params
 from .checker import Checker, Violation
 from .sim import Fault, Schedule, World, random_schedule
 
@@ -32,9 +33,11 @@ class Outcome:
         return not self.violations
 
 
-def run_schedule(sched: Schedule, *, trace: bool = False) -> Outcome:
+def run_schedule(sched: Schedule, *, trace: bool = False, params: Params | None = None) -> Outcome:
+    """Run one schedule; ``params`` replaces the coordinators' timing (to prove the checker
+    catches an unsafe protocol)."""
     checker = Checker()
-    world = World(sched, trace=trace, observer=checker)
+    world = World(sched, trace=trace, observer=checker, params=params)
     world.run()
     checker.finish(world)
     return Outcome(sched, tuple(checker.violations), world.t, world.faults_injected, world.messages,
@@ -45,12 +48,12 @@ def run_seed(seed: int, *, trace: bool = False, robots: int | None = None) -> Ou
     return run_schedule(random_schedule(seed, robots), trace=trace)
 
 
-def shrink(sched: Schedule) -> Schedule:
+def shrink(sched: Schedule, *, params: Params | None = None) -> Schedule:
     """Drop faults one at a time while the schedule still breaks an invariant."""
     i = 0
     while i < len(sched.faults):
         smaller = sched.without(i)
-        if not run_schedule(smaller).ok:
+        if not run_schedule(smaller, params=params).ok:
             sched = smaller
         else:
             i += 1

@@ -161,15 +161,16 @@ class _Node:
 class World:
     """Runs one :class:`Schedule`.  ``trace`` lists what happened, for a failing seed's replay."""
 
-    def __init__(self, sched: Schedule, *, trace: bool = False, observer: Callable[[World], None] | None = None) -> None:
+    def __init__(self, sched: Schedule, *, trace: bool = False, observer: Callable[[World], None] | None = None,
+                 params: Params | None = None) -> None:
         self.s = sched
         self.rng = random.Random(sched.seed ^ 0x5EED)
         self.t = 0.0
         self._q: list[tuple[float, int, str, Any]] = []
         self._n = 0
         self.fleet = frozenset(r.id for r in sched.robots)
-        self.params = Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S,
-                             republish_s=2.0, resync_s=0.5)
+        self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S,
+                                       republish_s=2.0, resync_s=0.5)
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}
         self.down: set[frozenset[str]] = set()  # links cut
         self.slow_until = 0.0

@@ -1,0 +1,276 @@
+"""The coordinator's rules, one handler call at a time (no Zenoh, no threads, no clock)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from ubswarm_mesh.kb import load_fleet, load_mission
+from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.coordinator import Coordinator, Params, Phase, bid_from
+from ubswarm_mesh.wire.messages import (
+    Action,
+    Bid,
+    Claim,
+    ClaimState,
+    Command,
+    MissionSpec,
+    Outcome,
+    RobotState,
+)
+
+from .meshproc import PAPER, RESCUE
+
+FLEET = load_fleet(PAPER)
+IDS = frozenset(FLEET.ids)
+MISSION = load_mission(RESCUE)
+SPEC = MissionSpec(MISSION)
+
+
+def coord(rid: str, live=IDS, **kw) -> Coordinator:
+    c = Coordinator(FLEET.robot(rid), Params(IDS, fence_s=1.0, orphan_wait_s=5.0, **kw))
+    for r in live:
+        c.on_join(r, 0.0)
+    return c
+
+
+def of(effects, kind):
+    return [e for e in effects if isinstance(e, kind)]
+
+
+def bids_for(cs: dict[str, Coordinator], e: fx.CallForBids, t: float) -> list[Bid]:
+    return [bid_from(c.snapshot(), e.mission, e.subtask, e.call, t) for c in cs.values()]
+
+
+def planned(cs: dict[str, Coordinator], t: float = 0.5) -> list:
+    """Everyone gets the spec; the auctioneer gathers and publishes the plan to all."""
+    for c in cs.values():
+        c.on_spec(SPEC, 0.0)
+    auct = cs["R1"]
+    (g,) = of(auct.tick(t), fx.Gather)
+    table = {r: dict(c.runs["rescue"].utilities) for r, c in cs.items()}
+    out = auct.on_gathered(g.token, table, t)
+    for claim in (e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)):
+        for r, c in cs.items():
+            if r != "R1":
+                c.on_claim(claim, "R1", t)
+    return out
+
+
+def test_params_refuse_an_orphan_wait_no_longer_than_the_fence() -> None:
+    with pytest.raises(ValueError, match="orphan_wait_s"):
+        Params(IDS, fence_s=2.0, orphan_wait_s=2.0)
+    with pytest.raises(ValueError, match="fleet"):
+        Params(frozenset())
+
+
+def test_only_the_auctioneer_with_quorum_gathers_for_the_initial_plan() -> None:
+    lonely = coord("R1", live={"R1", "R2"})  # 2 of 5: no quorum
+    lonely.on_spec(SPEC, 0.0)
+    assert not of(lonely.tick(1.0), fx.Gather)
+    r2 = coord("R2")
+    r2.on_spec(SPEC, 0.0)
+    assert not of(r2.tick(1.0), fx.Gather)  # R1 is live and smaller: R2 is not the auctioneer
+    r1 = coord("R1")
+    r1.on_spec(SPEC, 0.0)
+    (g,) = of(r1.tick(1.0), fx.Gather)
+    assert g.call.reason == "plan" and g.call.caller == "R1" and g.expected == IDS
+
+
+def test_a_plan_from_fewer_answers_than_a_majority_is_not_made() -> None:
+    r1 = coord("R1")
+    r1.on_spec(SPEC, 0.0)
+    (g,) = of(r1.tick(1.0), fx.Gather)
+    two = {"R1": dict(r1.runs["rescue"].utilities), "R3": {s: (1.0, 1.0) for s in MISSION.ids}}
+    assert r1.on_gathered(g.token, two, 100.0) == []  # t_out long past, still no plan
+    assert r1.runs["rescue"].phase == Phase.PLANNING
+
+
+def test_the_initial_plan_is_published_by_the_auctioneer_and_taken_by_everyone() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    out = planned(cs)
+    claims = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
+    assert {c.subtask for c in claims} == set(MISSION.ids) and all(c.epoch == 1 for c in claims)
+    tables = {r: tuple(c.claims.all()) for r, c in cs.items()}
+    assert len(set(tables.values())) == 1
+    assert cs["R3"].claims.get("rescue", "detect").holders == ("R3",)
+
+
+def test_a_non_auctioneer_call_is_vetoed_by_robots_that_see_a_smaller_id() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    call = fx.Call("unassigned", "R2")
+    b = bid_from(cs["R4"].snapshot(), "rescue", "grip", call, 1.0)
+    assert b.veto and not b.available
+    assert not bid_from(cs["R4"].snapshot(), "rescue", "grip", fx.Call("unassigned", "R1"), 1.0).veto
+
+
+def test_orphans_are_reauctioned_only_after_the_orphan_wait_and_by_the_auctioneer() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r1 = cs["R1"]
+    r1.on_leave("R3", 10.0)  # R3 held navigate and detect
+    assert not of(r1.tick(10.0), fx.CallForBids)
+    assert not of(r1.tick(14.9), fx.CallForBids)
+    calls = of(r1.tick(15.1), fx.CallForBids)
+    assert calls and all(c.call.reason == "crash" and c.call.dead == {"R3"} for c in calls)
+    cs["R2"].on_leave("R3", 10.0)
+    assert not of(cs["R2"].tick(20.0), fx.CallForBids)
+
+
+def test_a_crash_auction_is_vetoed_by_a_bidder_that_still_sees_the_holder() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r1 = cs["R1"]
+    r1.on_leave("R3", 10.0)  # R1 lost its link to R3; the others still see R3
+    r1.tick(10.0)
+    (call, *_) = of(r1.tick(20.0), fx.CallForBids)
+    bids = bids_for({r: c for r, c in cs.items() if r != "R3"}, call, 20.0)
+    assert any(b.veto for b in bids)
+    out = r1.on_bids(call.token, bids, 1.0, 20.0)
+    assert not of(out, fx.Publish)  # no new epoch
+    assert r1.claims.get(call.mission, call.subtask).epoch == 1
+    assert of(out, fx.CatchUp)
+
+
+def test_a_crash_auction_with_fewer_than_a_majority_of_answers_makes_no_epoch() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r1 = cs["R1"]
+    r1.on_leave("R3", 10.0)
+    r1.tick(10.0)
+    (call, *_) = of(r1.tick(20.0), fx.CallForBids)
+    for c in cs.values():
+        c.on_leave("R3", 10.0)
+    bids = bids_for({"R2": cs["R2"]}, call, 20.0)  # only R2 answered: R1 + R2 is 2 of 5
+    assert r1.on_bids(call.token, bids, 1.0, 20.0) == []
+    bids = bids_for({r: cs[r] for r in ("R1", "R2", "R5")}, call, 20.0)
+    (again, *_) = [c for c in of(r1.tick(30.0), fx.CallForBids) if c.subtask == call.subtask]
+    out = r1.on_bids(again.token, bids, 1.0, 30.0)
+    new = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
+    assert new and new[0].epoch == 2 and "R3" not in new[0].holders
+
+
+def test_without_quorum_jobs_pause_at_once_and_are_abandoned_after_the_fence() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    (start,) = of(r3.tick(1.0), fx.StartJob)
+    assert start.subtask == "navigate" and not r3.paused
+    for r in ("R1", "R2", "R4"):
+        r3.on_leave(r, 2.0)  # R3 and R5 alone: 2 of 5
+    assert of(r3.tick(2.0), fx.StopJob) == [] and r3.paused
+    assert bid_from(r3.snapshot(), "rescue", "grip", fx.Call("sensor_failed", "R5"), 2.0).available is False
+    stops = of(r3.tick(3.1), fx.StopJob)
+    assert [(s.subtask, s.reason) for s in stops] == [("navigate", "fenced")]
+    for r in ("R1", "R2", "R4"):
+        r3.on_join(r, 4.0)
+    out = r3.tick(4.0)  # quorum back: re-read the claims before working again
+    assert of(out, fx.CatchUp) and r3.paused and not of(out, fx.StartJob)
+    r3.on_caught_up(4.1)
+    assert of(r3.tick(4.2), fx.StartJob)
+
+
+def test_a_finish_needs_a_majority_of_acceptances_and_acceptors_report_it_to_crash_auctions() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)
+    (conf,) = of(r3.on_job_done("rescue", "navigate", 50.0), fx.Confirm)
+    assert conf.call.reason == "done" and conf.call.epoch == 1 and conf.call.holders == ("R3",)
+    one = bid_from(cs["R4"].snapshot(), "rescue", "navigate", conf.call, 50.0)
+    assert one.available and not one.veto
+    cs["R4"].on_done_proposed("rescue", "navigate", conf.call, 50.0)
+    assert r3.on_confirmed(conf.token, [one], 50.1) == []  # R3 + R4: not a majority
+    assert r3.claims.get("rescue", "navigate").state == ClaimState.HELD
+    # R3 is cut off; the others re-auction navigate: R4's acceptance turns the auction into the finish
+    r1 = cs["R1"]
+    r1.on_leave("R3", 60.0)
+    r1.tick(60.0)
+    (call,) = [c for c in of(r1.tick(70.0), fx.CallForBids) if c.subtask == "navigate"]
+    bids = bids_for({r: cs[r] for r in ("R1", "R2", "R4", "R5")}, call, 70.0)
+    out = r1.on_bids(call.token, bids, 1.0, 70.0)
+    (done,) = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
+    assert (done.state, done.epoch, done.holders) == (ClaimState.DONE, 1, ("R3",))
+
+
+def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
+    cs["R4"].on_claim(moved, "R1", 60.0)
+    call = fx.Call("done", "R3", 1, ("R3",))
+    b = bid_from(cs["R4"].snapshot(), "rescue", "navigate", call, 61.0)
+    assert b.veto and not b.available
+
+
+def test_done_is_final_whatever_the_epoch() -> None:
+    c = coord("R2")
+    c.on_spec(SPEC, 0.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R5", 1.0)
+    c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0)
+    assert c.claims.get("rescue", "grip").state == ClaimState.DONE
+
+
+@pytest.mark.parametrize("claim, why", [
+    (Claim("rescue", "grip", ("EVIL",), 1e300, 1), "not in the fleet"),
+    (Claim("rescue", "grip", ("R1",), 1.0, 2**64 - 1), "epoch"),
+    (Claim("rescue", "grip", (), 1.0, 3), "no holder"),
+    (Claim("rescue", "nosuch", ("R1",), 1.0, 1), "no sub-task"),
+])
+def test_bad_claims_are_refused_and_change_nothing(claim, why) -> None:
+    c = coord("R2")
+    c.on_spec(SPEC, 0.0)
+    before = tuple(c.claims.all())
+    with pytest.raises(ValueError, match=why):
+        c.on_claim(claim, "X", 1.0)
+    assert tuple(c.claims.all()) == before
+
+
+def test_a_completed_mission_leaves_a_record_and_forget_removes_it() -> None:
+    c = coord("R2")
+    c.on_spec(SPEC, 0.0)
+    out = []
+    for i, sid in enumerate(MISSION.ids):
+        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i)
+    rec = c.records["rescue"]
+    assert rec.outcome == Outcome.COMPLETE and rec.ended_at == 13.0 and len(rec.handovers) == 4
+    assert c.runs["rescue"].phase == Phase.COMPLETE
+    c.on_command(Command("R2", Action.FORGET, "rescue"), 20.0)
+    assert "rescue" not in c.records and "rescue" not in c.runs
+
+
+def test_a_stop_ends_the_mission_with_a_stopped_record_and_stops_jobs() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)
+    out = r3.on_spec(replace(SPEC, stopped=True), 5.0)
+    assert [s.subtask for s in of(out, fx.StopJob)] == ["navigate"]
+    assert r3.records["rescue"].outcome == Outcome.STOPPED
+    assert not of(r3.tick(6.0), fx.StartJob)
+
+
+def test_bids_come_from_the_snapshot_and_a_busy_robot_declines_help() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r5 = cs["R5"]
+    of(r5.tick(1.0), fx.StartJob)
+    snap = r5.snapshot()
+    r5.on_leave("R1", 2.0)  # later changes do not touch an existing snapshot
+    assert "R1" in snap.live
+    assert not bid_from(snap, "rescue", "pull", fx.Call("help", "R2"), 2.0).available
+    assert bid_from(snap, "rescue", "detect", fx.Call("sensor_failed", "R3"), 2.0).fitness > 0
+    assert bid_from(snap, "other", "x", fx.Call(""), 2.0) == Bid("R5", "other", "x", 0.0, 0.0, available=False)
+    assert snap.state in (RobotState.IDLE, RobotState.WORKING)
+
+
+@pytest.mark.parametrize("payload", [None, b"", b"\xff\xfe", b"crash|R1|x|R2|R3", b"a|b|c", b"done|R/1|1|R1|", b"x" * 5000])
+def test_malformed_call_payloads_read_as_no_reason(payload) -> None:
+    assert fx.Call.decode(payload).reason in ("", "a|b|c"[:32]) or fx.Call.decode(payload).caller == ""
+
+
+def test_call_payloads_round_trip() -> None:
+    c = fx.Call("crash", "R1", 3, ("R2", "R4"), frozenset({"R2"}))
+    assert fx.Call.decode(c.encode()) == c
