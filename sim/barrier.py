@@ -1,4 +1,4 @@
-"""The lockstep delivery barrier (DESIGN.md "Time"): a tick ends when everything sent in it has arrived.
+"""The lockstep delivery barrier (docs/design.md "Time"): a tick ends when everything sent in it has arrived.
 
 Every participant of a simulated run talks to the mesh through a
 :class:`CountingSession`, a thin layer over its real

@@ -1,4 +1,4 @@
-"""The key-expression schema (DESIGN.md "Key expressions"): one place builds and parses keys.
+"""The key-expression schema (docs/design.md "Key expressions"): one place builds and parses keys.
 
 Every key lives under ``ubswarm/<swarm>/``.  Names are ``[A-Za-z0-9_-]+``.
 """

@@ -13,7 +13,9 @@ figures, each with its target (issue 3, item 7):
    split into detection (command -> the holder's ``sensor_failed`` event) and
    the auction's own get (``Round.latency_ms``);
 3. **crash takeover**: ``kill -9`` of the holder's process -> the new claim,
-   against the configured Zenoh lease (target: within lease + 50 ms);
+   against the orphan wait (target: within lease + fencing delay + 50 ms: a
+   crashed robot and a cut-off one look alike, so its work waits until a
+   cut-off holder would have stopped, docs/design.md "The coordinator");
 4. **status fan-out**: every proxy publishes its status at 10 Hz for T
    seconds; the observer subscribes to ``ubswarm/<swarm>/**`` and counts, per
    robot, the envelope sequence numbers that never arrived (target 0 at N=50);
@@ -27,7 +29,7 @@ Process layout.  Where it matters, proxies are separate processes: each
 one robot and its failure path runs in a process of its own, as on a robot.
 The other N-H robots (the bidders) live in gateway processes of up to 10
 proxies each (``Gateway``, each proxy still its own Zenoh session and peer,
-DESIGN.md "Runtime picture"): 50 Python processes would not fit a 2-core
+docs/design.md "Runtime picture"): 50 Python processes would not fit a 2-core
 machine (about 35 MiB and a Python interpreter's start-up each), and the
 bidders' side of an auction is only a queryable answering under the
 proxy's lock.  Every session listens on its own free loopback port and
@@ -106,7 +108,8 @@ MAX_PEERS = 50
 DEVICE = "cam"
 SUBTASK = "watch"
 RATIO_TARGET = 3.0  # takeover p99 / raw round-trip p99, at N = 20
-CRASH_SLACK_MS = 50.0  # crash takeover within lease + this
+CRASH_SLACK_MS = 50.0  # crash takeover within lease + fence + this
+FENCE_S = ProxyOptions().fence_s
 ONE_PROXY_MIB = 80.0
 GATEWAY_MIB = 150.0
 GATEWAY_SIZE = 10  # proxies in the gateway whose memory is the target
@@ -288,10 +291,10 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
                        None if ratio is None else ratio <= RATIO_TARGET,
                        "" if peers == 20 else f"the target is set at N=20; this run has N={peers}"))
     ct = crash.get("total", {})
-    bound = lease_s * 1000.0 + CRASH_SLACK_MS
+    bound = (lease_s + FENCE_S) * 1000.0 + CRASH_SLACK_MS
     p99 = ct.get("p99_ms")
     figs.append(Figure("crash takeover p50", ct.get("p50_ms"), "ms", "-", None, f"{ct.get('n', 0)} kill -9 rounds"))
-    figs.append(Figure("crash takeover p99", p99, "ms", f"<= lease + {CRASH_SLACK_MS:g} = {bound:g} ms",
+    figs.append(Figure("crash takeover p99", p99, "ms", f"<= lease + fence + {CRASH_SLACK_MS:g} = {bound:g} ms",
                        None if p99 is None else p99 <= bound,
                        "" if p99 is None else f"margin {bound - p99:.1f} ms under the bound"))
     lost = fanout.get("lost")

@@ -31,6 +31,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", action="append", default=[], metavar="ID", help="only this robot (repeatable)")
     p.add_argument("--status-hz", type=float, default=2.0, help="status publications per second (default 2)")
     p.add_argument("--eventlog", metavar="DIR", default=None, help="write each proxy's claim events to DIR/<robot>.jsonl")
+    p.add_argument("--fence", type=float, default=1.0, metavar="S",
+                   help="seconds without quorum before a robot abandons its work (default 1); "
+                        "a crashed robot's work is re-auctioned after the lease plus this")
     add_speed_arg(p)
     add_mesh_args(p)
 
@@ -41,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.fleet)
     if not args.status_hz > 0:
         raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
+    if not 0 < args.fence <= 3600:
+        raise ValueError(f"--fence must be > 0 seconds (and at most 3600), got {args.fence}")
     clock = clock_of(args)
     swarm = swarm_of(args)
     cfg = mesh_config(args, listen_default=())
@@ -54,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
     gw = Gateway(
         fleet, args.robot, session, clock,
-        ProxyOptions(swarm=swarm, status_hz=args.status_hz, lease_s=lease), eventlog_dir=args.eventlog,
+        ProxyOptions(swarm=swarm, status_hz=args.status_hz, lease_s=lease, fence_s=args.fence), eventlog_dir=args.eventlog,
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -1,4 +1,4 @@
-"""MessagePack codec for :class:`~ubswarm_mesh.wire.messages.Envelope` (DESIGN.md "Wire format").
+"""MessagePack codec for :class:`~ubswarm_mesh.wire.messages.Envelope` (docs/design.md "Wire format").
 
 One Zenoh sample carries one MessagePack map with string keys::
 

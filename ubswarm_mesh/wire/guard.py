@@ -1,4 +1,4 @@
-"""The bad-message guard (DESIGN.md "Wire format").
+"""The bad-message guard (docs/design.md "Wire format").
 
 A malformed, unexpected or expired message is dropped, counted per source and
 per reason, and logged at most once a second per source; it never crashes a

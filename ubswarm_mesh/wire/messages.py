@@ -1,4 +1,4 @@
-"""Typed, immutable wire messages (DESIGN.md "Wire format").
+"""Typed, immutable wire messages (docs/design.md "Wire format").
 
 One Zenoh sample carries one :class:`Envelope` whose ``body`` is one of the
 message records below.  The codec (:mod:`ubswarm_mesh.wire.codec`) turns them

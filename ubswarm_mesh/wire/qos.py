@@ -1,4 +1,4 @@
-"""Message category x priority -> Zenoh QoS, as plain data (DESIGN.md "Wire format").
+"""Message category x priority -> Zenoh QoS, as plain data (docs/design.md "Wire format").
 
 We let Zenoh do the QoS work (its priority queues, express batching,
 congestion control and reliability) instead of re-implementing it.
