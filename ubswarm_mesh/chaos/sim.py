@@ -170,7 +170,7 @@ class World:
         self._n = 0
         self.fleet = frozenset(r.id for r in sched.robots)
         self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S,
-                                       republish_s=2.0, resync_s=0.5)
+                                       republish_s=3.0, resync_s=0.5)
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}
         self.down: set[frozenset[str]] = set()  # links cut
         self.slow_until = 0.0

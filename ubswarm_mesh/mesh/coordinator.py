@@ -832,7 +832,7 @@ class Coordinator:
                 continue
             m = run.spec.mission
             if run.phase == Phase.PLANNING:
-                if decide and not run.gathering and now - run.last_gather >= min(1.0, m.gains.t_out):
+                if decide and not run.gathering:  # a gathering waits for everyone itself (up to t_out)
                     self._token += 1
                     run.gathering = self._token
                     run.last_gather = now
