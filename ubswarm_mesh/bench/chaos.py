@@ -12,6 +12,7 @@ A violating seed replays with ``ubswarm chaos SEED``.
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -74,6 +75,17 @@ def bench_chaos(n: int, *, first_seed: int = 0, robots: int | None = None,
                 progress: Callable[[str], None] | None = None) -> ChaosReport:
     if n < 1:
         raise ValueError(f"--schedules must be >= 1, got {n}")
+    # the simulated faults make the coordinators warn (cut off, no quorum, ...): expected here
+    quiet = logging.getLogger("ubswarm_mesh.mesh.coordinator")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        return _bench(n, first_seed, robots, progress)
+    finally:
+        quiet.setLevel(level)
+
+
+def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str], None] | None) -> ChaosReport:
     t0 = time.perf_counter()
     sim = 0.0
     faults = messages = 0

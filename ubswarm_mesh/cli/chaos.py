@@ -23,7 +23,12 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging
+
     from ..chaos import random_schedule, run_schedule, shrink
+
+    if not args.verbose:  # the simulated faults make the coordinators warn; the trace says it all
+        logging.getLogger("ubswarm_mesh.mesh.coordinator").setLevel(logging.ERROR)
 
     if args.robots is not None and not 3 <= args.robots <= 200:
         raise ValueError(f"--robots must be 3..200, got {args.robots}")
