@@ -5,6 +5,7 @@ from __future__ import annotations
 import queue
 import random
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,7 @@ def board(built: tuple[Path, Path], tmp_path: Path):
 def hal(board: SimBoard):
     h = SerialHal(robot(board.link), WallClock(), timeout_s=5.0, reconnect_s=0.2)
     events = Events()
-    h.add_listener(events)
+    h.subscribe(events)
     h.open()
     h.events = events  # type: ignore[attr-defined]
     yield h
@@ -200,3 +201,55 @@ def test_a_bad_device_path_is_one_clear_hal_error(tmp_path: Path) -> None:
     h = SerialHal(robot(str(tmp_path / "nothing")), WallClock(), reconnect=False)
     with pytest.raises(HalError, match="cannot open board"):
         h.open()
+
+
+def test_what_the_proxy_asks_of_every_hal_works_on_a_board_without_wheels_or_encoders(board: SimBoard) -> None:
+    r = robot(board.link)
+    r = Robot(id=r.id, board=r.board, url=r.url, slip=r.slip, battery_mah=r.battery_mah, capacity_mah=r.capacity_mah,
+              devices=(*r.devices, Device("enc", DeviceClass.ENCODER, "optical encoder", (3,), 10.0)))
+    h = SerialHal(r, WallClock(), timeout_s=5.0, poll_s=0.0)
+    with h:
+        assert h.get_attributes("wheels")["driven"] is False  # geometry for the odometry, no wheel servos
+        h.write("wheels", (0.0, 0.0))  # standing still is nothing to do
+        with pytest.raises(HalError, match="no left/right wheel servos"):
+            h.write("wheels", (0.2, 0.0))
+        h.set_attributes("power", front_us=True)  # recorded: the Uno cannot switch a sensor's supply
+        assert h.get_attributes("power")["front_us"] is True
+        with pytest.raises(HalError, match="no device 'radar'"):
+            h.set_attributes("power", radar=True)
+        assert states(h.scan())["enc"] == "absent"
+        with pytest.raises(DeviceFailed, match="not served by the ubswarm firmware"):
+            h.read("enc")  # a behaviour that reads it hands its sub-task over instead of erroring forever
+
+
+def test_only_scans_the_host_did_not_ask_for_are_news_and_a_closed_subscription_hears_none(board: SimBoard) -> None:
+    h = SerialHal(robot(board.link), WallClock(), timeout_s=5.0, poll_s=0.0)
+    events = Events()
+    sub = h.subscribe(events)
+    with h:
+        h.scan()
+        board.attach(SONAR, "sonar", 1.0)
+        board.click()
+        assert states(events.wait("scan"))["side_sonar"] == "ok"  # the button's report, not the host's scan
+        sub.close()
+        sub.close()  # twice is harmless
+        scans = h.get_attributes("board")["scans"]
+        board.detach(SONAR)
+        board.click()
+        deadline = time.monotonic() + 30
+        while h.get_attributes("board")["scans"] == scans:  # the report goes out before this reply
+            assert time.monotonic() < deadline, "the button press never ran the polling routine"
+            time.sleep(0.05)
+        assert states(h.inventory)["side_sonar"] == "absent"  # the report was taken, not told
+    assert events.q.empty()
+
+
+def test_the_periodic_poll_tells_scans_nobody_asked_for(board: SimBoard) -> None:
+    h = SerialHal(robot(board.link), WallClock(), timeout_s=5.0, poll_s=0.2)
+    events = Events()
+    h.subscribe(events)
+    with h:
+        board.attach(SONAR, "sonar", 1.0)  # no button press
+        events.wait("scan", lambda devs: states(devs)["side_sonar"] == "ok")
+    with pytest.raises(ValueError, match="poll_s"):
+        SerialHal(robot(board.link), WallClock(), poll_s=-1.0)

@@ -8,8 +8,8 @@ never imports a backend it does not run.  Each entry point names a factory
 =============  =================================================================
 ``kinematic``  :class:`.kinematic.KinematicHal`, a simple body (default for ``virtual``)
 ``sim``        the simulator's pymunk robot (``ubswarm_sim``, registers itself; needs ``world=``)
-``serial``     a real board over a serial URL (``/dev/ttyACM0``, ``socket://``,
-               ``rfc2217://``, ``loop://``), once a backend registers it
+``serial``     a board running the ubswarm firmware over a serial URL (``/dev/ttyACM0``,
+               ``socket://``, ``rfc2217://``, ``loop://``): :class:`ubswarm_mesh.serial.hal.SerialHal`
 =============  =================================================================
 
 Register your own in your package's ``pyproject.toml``::

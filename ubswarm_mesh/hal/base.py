@@ -9,6 +9,14 @@ locking and error translation; a backend implements only the ``_``-prefixed
 hooks.  Backends: ``kinematic`` (a simple body, :mod:`.kinematic`), the
 pymunk virtual robot (``ubswarm_sim``), and the serial bridge (real boards).
 
+News.  A backend whose hardware speaks on its own (a serial board reports its
+scans and failing devices, and can be unplugged) tells :meth:`Hal.subscribe`
+listeners, on its own threads: ``("scan", inventory)`` after a scan nobody
+asked for (a button press, a device back, a periodic poll, a board lost or
+back), ``("device_error", name)``, ``("board_lost", reason)`` and
+``("board_back", description)``.  Backends with nothing to say (the default)
+never call them.
+
 Device names are those of the fleet file.  Two virtual device names exist on
 every robot: ``wheels`` (write ``(v_mps, omega_radps)``) and ``battery``
 (read: remaining mAh).  What a read returns per class:
@@ -27,7 +35,7 @@ from __future__ import annotations
 
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -35,10 +43,28 @@ from typing import Any
 from ..errors import HalError
 from ..kb.model import DeviceClass
 
-__all__ = ["Hal", "DeviceInfo", "WHEELS", "BATTERY"]
+__all__ = ["Hal", "DeviceInfo", "HalListener", "Subscription", "WHEELS", "BATTERY", "NEWS"]
 
 WHEELS = "wheels"
 BATTERY = "battery"
+#: what a :meth:`Hal.subscribe` listener may hear
+NEWS = frozenset({"scan", "device_error", "board_lost", "board_back"})
+
+HalListener = Callable[[str, Any], None]
+
+
+class Subscription:
+    """A listener's registration; ``close()`` ends it (closing twice is harmless)."""
+
+    __slots__ = ("_cancel",)
+
+    def __init__(self, cancel: Callable[[], None] | None = None) -> None:
+        self._cancel = cancel
+
+    def close(self) -> None:
+        cancel, self._cancel = self._cancel, None
+        if cancel is not None:
+            cancel()
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +138,15 @@ class Hal(ABC):
         with self._lock:
             self._check_open("read", None)
             return tuple(self._wrap("read", None, self._scan))
+
+    def subscribe(self, listener: HalListener) -> Subscription:
+        """Hear what the hardware reports without being asked (see the module's *News*).
+
+        ``listener(what, detail)`` runs on the backend's own threads, possibly while
+        another thread uses the HAL: it should only hand the news on (enqueue it).
+        The default backend has no news and never calls it.
+        """
+        return Subscription()
 
     @property
     def is_open(self) -> bool:

@@ -5,15 +5,20 @@ handshakes, sends the fleet file's pin assignments (SET_ATTR KIND per device pin
 runs the polling routine.  Devices the firmware serves: ultrasonic (metres from the echo
 width), sonar and infra-red (metres from the ADC counts, by the sensor's voltage law),
 servos, arm joints and grippers (degrees).  ``wheels`` drives two continuous-rotation
-servos whose names contain ``left`` and ``right``.  ``battery`` reads the fleet file's
-figure: the Uno has no battery gauge.  Encoders and cameras are not served by this
-firmware: they appear in the scan as ``absent``.
+servos whose names contain ``left`` and ``right`` (a robot without them has nothing to
+stop: writing ``(0, 0)`` is accepted, any motion refused).  ``battery`` reads the fleet
+file's figure: the Uno has no battery gauge.  ``power`` (which sensors draw current) is
+recorded only: the Uno cannot switch a sensor's supply.  Encoders and cameras are not
+served by this firmware: they appear in the scan as ``absent`` and reading them raises
+:class:`~ubswarm_mesh.errors.DeviceFailed`.
 
 Board loss: while the board is away every device reads as :class:`~ubswarm_mesh.errors.DeviceFailed`
 and the scan marks every device ``failed``; the link reconnects on its own and the HAL
-re-sends the assignments and rescans.  Listeners (:meth:`SerialHal.add_listener`) hear
-``("scan", devices)`` after every scan (a button press included), ``("device_error",
-name)``, ``("board_lost", reason)`` and ``("board_back", Hello)``.
+re-sends the assignments and rescans.  Listeners (:meth:`SerialHal.subscribe`, the HAL's
+news) hear ``("scan", devices)`` after every scan the host did not ask for itself (a
+button press, a device that works again, a device error, the periodic poll every
+``poll_s`` seconds, a board lost or back), ``("device_error", name)``, ``("board_lost",
+reason)`` and ``("board_back", "<board> firmware <version> id <uid>")``.
 """
 
 from __future__ import annotations
@@ -21,13 +26,14 @@ from __future__ import annotations
 import logging
 import math
 import struct
-from collections.abc import Callable, Iterator, Mapping
+import threading
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
 
 from ..clock import Clock
 from ..errors import DeviceFailed, HalError
-from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
+from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal, HalListener, Subscription
 from ..kb.boards import get_board
 from ..kb.model import DeviceClass, Robot
 from .framing import Frame
@@ -50,13 +56,14 @@ from .protocol import (
     value_body,
 )
 
-__all__ = ["SerialHal", "make", "to_metres", "ADC_MAX"]
+__all__ = ["SerialHal", "make", "to_metres", "ADC_MAX", "POLL_S"]
 
 log = logging.getLogger(__name__)
 
 ADC_MAX = 1023
 _FAILED = (Err.NO_DEVICE, Err.NO_ECHO)
-EventListener = Callable[[str, Any], None]
+POLL_S = 5.0  # wall seconds between the host's own scans (its periodic poll)
+WHEEL_BASE_M, WHEEL_TOP_MPS = 0.15, 0.5  # wheel base; speed at full continuous-servo deflection
 
 
 def to_metres(kind: int, raw: int) -> float:
@@ -77,10 +84,13 @@ class SerialHal(Hal):
     backend = "serial"
 
     def __init__(self, robot: Robot, clock: Clock, *, url: str | None = None, link: BoardLink | None = None,
-                 **link_options: Any) -> None:
+                 poll_s: float = POLL_S, **link_options: Any) -> None:
         super().__init__()
+        if not (isinstance(poll_s, int | float) and math.isfinite(poll_s) and poll_s >= 0):
+            raise ValueError(f"poll_s must be a number of seconds >= 0 (0: no periodic poll), got {poll_s!r}")
         self.robot = robot
         self.clock = clock
+        self.poll_s = float(poll_s)
         self.link = link or BoardLink(url or robot.url, **link_options)
         self._devices = {d.name: d for d in robot.devices}
         # fleet devices the firmware serves: name -> (pins, firmware kind)
@@ -88,14 +98,18 @@ class SerialHal(Hal):
                         if d.kind in CLASS_KIND and d.pins}
         self._found: dict[int, tuple[int, int]] = {}  # pin -> (kind, state) from the last report
         self._inventory: tuple[DeviceInfo, ...] = ()
-        self._listeners: list[EventListener] = []
+        self._listeners: list[HalListener] = []
+        self._news_lock = threading.Lock()  # scans are told in the order they happened
+        self._poll_stop = threading.Event()
+        self._powered: set[str] = set()
         self._battery = robot.battery_mah
         self._wheels = (0.0, 0.0)
         self.link.add_listener(self._on_link)
 
-    # --- listeners -----------------------------------------------------------
-    def add_listener(self, fn: EventListener) -> None:
-        self._listeners.append(fn)
+    # --- news ----------------------------------------------------------------
+    def subscribe(self, listener: HalListener) -> Subscription:
+        self._listeners.append(listener)
+        return Subscription(lambda: self._listeners.remove(listener) if listener in self._listeners else None)
 
     def _emit(self, what: str, detail: Any) -> None:
         for fn in list(self._listeners):
@@ -104,12 +118,31 @@ class SerialHal(Hal):
             except Exception:
                 log.exception("SerialHal listener failed on %s", what)
 
+    def _emit_scan(self) -> None:
+        # the inventory as it is when told, under one lock: a slower thread never tells an older one last
+        with self._news_lock:
+            self._emit("scan", self.inventory)
+
+    def _poll_loop(self, stop: threading.Event) -> None:
+        while not stop.wait(self.poll_s):
+            if not self.link.is_up:
+                continue  # lost: its failed inventory was told when it went
+            try:
+                with self._lock:
+                    if stop.is_set():
+                        return
+                    self._do_scan()
+            except HalError as exc:
+                log.debug("%s: periodic scan failed: %s", self.robot.id, exc)
+                continue
+            self._emit_scan()
+
     def _on_link(self, what: str, detail: Any) -> None:
         if what == "report":
             self._on_report(detail)
         elif what == "down":
             self._emit("board_lost", detail)
-            self._emit("scan", self._lost_inventory())
+            self._emit_scan()
         elif what == "up":
             # the reconnect thread: the reader runs elsewhere, so requests are fine here
             try:
@@ -118,20 +151,25 @@ class SerialHal(Hal):
             except HalError as exc:
                 log.warning("%s: board back but not configured: %s", self.robot.id, exc)
                 return
-            self._emit("board_back", detail)
-            self._emit("scan", self._inventory)
+            self._emit("board_back", f"{detail.board_name} firmware {detail.firmware_version} id {detail.uid_hex}")
+            self._emit_scan()
 
     def _on_report(self, frame: Frame) -> None:
+        if not self.link.is_up:
+            # sent before the handshake ended (the boot report of a board that was waiting in the
+            # port): the scan that follows the handshake says what is there, and is told then
+            log.debug("%s: board report before the handshake ended, superseded by its scan", self.robot.id)
+            return
         try:
             if frame.type == Msg.SCAN_REPORT:
                 self._apply(ScanReport.parse(frame.body))
-                self._emit("scan", self._inventory)
+                self._emit_scan()
             elif frame.type == Msg.DEVICE_ERROR:
                 err = DeviceError.parse(frame.body)
                 self._found[err.pin] = (err.kind, State.FAILED)
                 self._inventory = self._build_inventory()
                 self._emit("device_error", self._name_of(err.pin))
-                self._emit("scan", self._inventory)
+                self._emit_scan()
         except ValueError as exc:  # FrameError: a malformed report is dropped and logged
             log.warning("%s: malformed board report dropped: %s", self.robot.id, exc)
 
@@ -205,8 +243,13 @@ class SerialHal(Hal):
         except HalError:
             self.link.close()
             raise
+        if self.poll_s > 0:
+            self._poll_stop = stop = threading.Event()
+            threading.Thread(target=self._poll_loop, args=(stop,), name=f"serial-poll {self.robot.id}",
+                             daemon=True).start()
 
     def _close(self) -> None:
+        self._poll_stop.set()  # not joined: it may be waiting for the lock this close holds
         try:
             if self.link.is_up:
                 for name, (pins, kind) in self._served.items():
@@ -219,9 +262,7 @@ class SerialHal(Hal):
     def _scan(self) -> tuple[DeviceInfo, ...]:
         if not self.link.is_up:
             return self._lost_inventory()
-        inventory = self._do_scan()
-        self._emit("scan", inventory)
-        return inventory
+        return self._do_scan()  # the caller has the result: no news
 
     def _request(self, type_: Msg, body: bytes, op: str, device: str) -> Frame:
         if not self.link.is_up:
@@ -233,6 +274,12 @@ class SerialHal(Hal):
                 raise DeviceFailed(f"{self.robot.id}: {device}: {Err(exc.code).name.lower()}", op=op,
                                    device=device) from exc
             raise
+        except HalError as exc:
+            if self.link.is_up:
+                raise
+            # the board went away while this request was on the line: the device failed with it
+            raise DeviceFailed(f"{self.robot.id}: {device}: board at {self.link.url} is lost ({exc})", op=op,
+                               device=device) from exc
 
     def _pin_request(self, type_: Msg, body: bytes, op: str, device: str) -> Frame:
         """A per-pin request; a device found by a later scan is opened on first use."""
@@ -251,8 +298,8 @@ class SerialHal(Hal):
             if self._name_of(pin) == device:
                 return (pin,), kind
         if device in self._devices:
-            raise HalError(f"{self.robot.id}: {device} ({self._devices[device].kind}) is not served by the "
-                           "ubswarm firmware", device=device)
+            raise DeviceFailed(f"{self.robot.id}: {device} ({self._devices[device].kind}) is not served by the "
+                               "ubswarm firmware (it scans as absent)", device=device)
         raise HalError(f"no device {device!r} on {self.robot.id}", device=device)
 
     def _read(self, device: str) -> Any:
@@ -296,18 +343,29 @@ class SerialHal(Hal):
         v, w = float(value[0]), float(value[1])
         if not (math.isfinite(v) and math.isfinite(w)):
             raise ValueError(f"wheel command must be finite, got {value!r}")
-        left = next((n for n, d in self._devices.items() if d.kind is DeviceClass.SERVO and "left" in n), None)
-        right = next((n for n, d in self._devices.items() if d.kind is DeviceClass.SERVO and "right" in n), None)
+        left, right = self._wheel_servos()
         if left is None or right is None:
+            if v == 0.0 and w == 0.0:
+                return  # nothing drives it: it stands still already
             raise HalError(f"{self.robot.id} has no left/right wheel servos", op="write", device=WHEELS)
-        base, top = 0.15, 0.5  # wheel base (m), speed at full servo deflection (m/s)
+        base, top = WHEEL_BASE_M, WHEEL_TOP_MPS
         vl, vr = v - w * base / 2, v + w * base / 2
         # continuous-rotation servos: 90 degrees stops, 0/180 full speed; the right one is mirrored
         self._write_angle(left, self._served[left][0][0], max(0, min(180, 90 + 90 * vl / top)))
         self._write_angle(right, self._served[right][0][0], max(0, min(180, 90 - 90 * vr / top)))
         self._wheels = (v, w)
 
+    def _wheel_servos(self) -> tuple[str | None, str | None]:
+        servos = [n for n, d in self._devices.items() if d.kind is DeviceClass.SERVO]
+        return next((n for n in servos if "left" in n), None), next((n for n in servos if "right" in n), None)
+
     def _get_attributes(self, device: str) -> Mapping[str, Any]:
+        if device == WHEELS:
+            left, right = self._wheel_servos()
+            return {"wheel_base_m": WHEEL_BASE_M, "max_speed_mps": WHEEL_TOP_MPS, "servos": (left, right),
+                    "driven": left is not None and right is not None}
+        if device == "power":
+            return {name: name in self._powered for name in self._devices}
         if device == "board":
             hello = self.link.hello
             out: dict[str, Any] = {"url": self.link.url, "connected": self.link.is_up,
@@ -331,6 +389,12 @@ class SerialHal(Hal):
         return out
 
     def _set_attributes(self, device: str, attrs: Mapping[str, Any]) -> None:
+        if device == "power":  # which sensors a sub-task uses; the Uno cannot switch their supply
+            for name, on in attrs.items():
+                if name not in self._devices:
+                    raise HalError(f"no device {name!r} on {self.robot.id}", op="set", device=name)
+                (self._powered.add if on else self._powered.discard)(name)
+            return
         settable = {"servo_us": Attr.SERVO_US, "echo_timeout_us": Attr.ECHO_TIMEOUT_US}
         for key, value in attrs.items():
             if key not in settable:
