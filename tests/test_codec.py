@@ -131,6 +131,8 @@ BODIES = [
            (HandOver(4.0, "nav", 1, ("R3",), ClaimState.HELD, "initial", "R1"),
             HandOver(90.0, "nav", 2, ("R5",), ClaimState.HELD, "sensor_failed", "R3")),
            (UtilitySample(4.0, 2.5), UtilitySample(90.0, 2.25)), "R5", 20.0),
+    Event("S1", EventType.BOARD_LOST, detail="read failed: [Errno 5] Input/output error"),
+    Event("S1", EventType.BOARD_BACK, detail="uno firmware 0.1.0 id a1b2c3d4e5f60718"),
     Round("rescue-1", "nav", "R2", "crash", (), "", 2),
 ]
 
@@ -232,6 +234,7 @@ def test_envelope_defaults_by_body_type():
     )
     assert env(Command("R1", Action.PING)).kind is Kind.REQUEST_REPLY
     assert env(BODIES[5]).priority is Priority.INTERACTIVE_HIGH  # urgent event raised
+    assert env(Event("S1", EventType.BOARD_LOST)).priority is Priority.INTERACTIVE_HIGH  # a board loss too
     assert env(BODIES[6]).priority is Priority.DATA_HIGH
     bid = env(BODIES[7], deadline=5.0)
     assert (bid.kind, bid.category, bid.deadline) == (Kind.REQUEST_REPLY, Category.REALTIME, 5.0)

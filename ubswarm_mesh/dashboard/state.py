@@ -57,6 +57,7 @@ _EVENT_SEVERITY = {
     EventType.STUCK: "warn",
     EventType.LOST_CLAIM: "warn",
     EventType.LEFT: "warn",
+    EventType.BOARD_LOST: "warn",
 }
 _COMMON_KINDS = frozenset({"motor", "encoder", "servo", "button"})  # every robot has them: not its type
 _STATE_RANK = {ClaimState.DONE: 2, ClaimState.HELD: 1, ClaimState.RELEASED: 0}

@@ -124,7 +124,8 @@ BODY_DEFAULTS: dict[type, tuple[Kind, Category, Priority]] = {
 }
 # Events that change the allocation are raised like commands.
 _URGENT_EVENTS = frozenset(
-    {EventType.SENSOR_FAILED, EventType.STUCK, EventType.HELP, EventType.LEFT, EventType.LOST_CLAIM}
+    {EventType.SENSOR_FAILED, EventType.STUCK, EventType.HELP, EventType.LEFT, EventType.LOST_CLAIM,
+     EventType.BOARD_LOST}
 )
 
 _TYPE_NAMES: dict[type, str] = {cls: name for name, cls in BODY_TYPES.items()}

@@ -189,6 +189,8 @@ class EventType(StrEnum):
     ERROR = "error"
     DETECTED = "detected"  # a sensing behaviour found its target; detail: "x=<m> y=<m> [final]"
     SYNC = "sync"  # co-workers of one sub-task synchronise (rescue: "gripped" before pulling)
+    BOARD_LOST = "board_lost"  # the robot's board went away (unplugged, powered off); detail: why
+    BOARD_BACK = "board_back"  # it answered again; detail: "<board> firmware <version> id <uid>"
 
 
 @dataclass(frozen=True, slots=True)
