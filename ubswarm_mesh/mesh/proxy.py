@@ -32,7 +32,7 @@ from typing import Any
 
 from ..clock import Clock
 from ..errors import HalError, UbswarmError
-from ..hal.base import BATTERY, WHEELS, Hal
+from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
 from ..keys import Keys, parse_key
 from ..wire.guard import Decoder, DropCounter, DropReason
@@ -229,9 +229,11 @@ class RobotProxy:
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
         d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
+        # the HAL's own news (a board's scans, failing devices, loss and return), handled on the loop
+        d.append(self.hal.subscribe(lambda what, detail: self._q.put(("hal", (what, detail)))))
         d.append(s.declare_token(k.alive(self.rid)))
-        self._publish_devices()
         with self._lock:
+            self._take_scan(self._scan())
             self._apply(self.coord.start(self.clock.now()))
         if not self.opts.driven:
             self._thread = threading.Thread(target=self._loop, name=f"proxy-{self.rid}", daemon=True)
@@ -377,6 +379,9 @@ class RobotProxy:
             elif kind == "gathered":
                 token, table = item
                 self._apply(c.on_gathered(token, table, now))
+                self._prompt = True
+            elif kind == "hal":
+                self._on_hal(*item)
                 self._prompt = True
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
@@ -708,11 +713,39 @@ class RobotProxy:
     def _publish_status(self) -> None:
         self.outbox.send(self._status(), rate_hz=self.opts.status_hz)
 
-    def _devices(self) -> Devices:
+    def _scan(self) -> tuple[DeviceInfo, ...]:
         try:
-            scan = self.hal.scan()
+            return self.hal.scan()
         except HalError:
-            scan = ()
+            return ()
+
+    def _on_hal(self, what: str, detail: Any) -> None:
+        """What the HAL reported on its own (``Hal.subscribe``): a scan changes the view and is
+        published; a failing device or a lost or returning board is also an event."""
+        if what == "scan":
+            self._take_scan(tuple(detail))
+        elif what == "device_error":
+            self._event(EventType.SENSOR_FAILED, detail=str(detail))
+        elif what in ("board_lost", "board_back"):
+            self._event(EventType(what), detail=str(detail)[:500])
+
+    def _take_scan(self, scan: Sequence[DeviceInfo]) -> None:
+        """A scan the HAL made: a fleet device that is not ok leaves the view (and one that is ok
+        again comes back), utilities follow, and the inventory is published."""
+        fleet_devices = {x.name for x in self.robot.devices}
+        for d in scan:
+            if d.name not in fleet_devices:
+                continue  # found by the scan only: published, not bid with
+            if d.state == DeviceState.OK:
+                self._failed_devices.pop(d.name, None)
+            else:
+                known = d.state in DeviceState._value2member_map_
+                self._failed_devices[d.name] = DeviceState(d.state) if known else DeviceState.FAILED
+        self._apply(self.coord.on_view(self._view(), self.clock.now()))
+        self._publish_devices(scan)
+
+    def _devices(self, scan: Sequence[DeviceInfo] | None = None) -> Devices:
+        scan = self._scan() if scan is None else scan
         reports = tuple(
             DeviceReport(
                 d.name, d.pin, str(d.kind), d.model,
@@ -723,8 +756,8 @@ class RobotProxy:
         )
         return Devices(self.rid, reports)
 
-    def _publish_devices(self) -> None:
-        self.outbox.send(self._devices())
+    def _publish_devices(self, scan: Sequence[DeviceInfo] | None = None) -> None:
+        self.outbox.send(self._devices(scan))
 
     def _event(self, kind: EventType, mission: str = "", subtask: str = "", detail: str = "") -> None:
         self.outbox.send(Event(self.rid, kind, mission, subtask, detail), priority=Priority.INTERACTIVE_HIGH)
