@@ -135,6 +135,31 @@ requires = ["sonar"]
 """
 
 
+# S1 holds "b" while it waits for "a", which only V2 may do: no job of S1 reads the board
+RELAY = """
+[mission]
+id = "relay"
+budget_s = 600
+
+[mission.gains]
+t_out = 2.0
+
+[[subtask]]
+id = "a"
+work = ["sensing"]
+duration_s = 500
+requires = ["ultrasonic"]
+allowed = ["V2"]
+
+[[subtask]]
+id = "b"
+work = ["sensing"]
+duration_s = 100
+requires = ["ultrasonic"]
+after = ["a"]
+"""
+
+
 @pytest.fixture(scope="module")
 def built() -> tuple[Path, Path]:
     return build_firmware_and_sim()
@@ -442,6 +467,27 @@ def test_stopping_the_simulator_mid_mission_re_auctions_its_subtask_and_a_restar
     assert claim is not None and claim.holders == (rnd.winner,)
     # a read on the line when the board died is a failed device, not an error of the proxy
     assert m.seen.count(event_of("S1", EventType.ERROR)) == 0, [b for _, b in m.seen.items if isinstance(b, Event)]
+
+
+def test_a_held_subtask_waiting_its_turn_is_handed_over_when_the_board_goes(
+    boards: Boards, swarm: Callable[..., Mesh]
+) -> None:
+    board = boards.start((US, "ultrasonic", 1.0))
+    m = swarm()
+    m.start(RELAY, "relay")
+    m.seen.wait(claim_of("relay", "a", ("V2",)), "V2 to hold a")
+    m.seen.wait(claim_of("relay", "b", ("S1",)), "S1 to hold b")
+    m.wait_working("V2", "relay", "a")
+    assert not m.proxies["S1"]._jobs  # b waits for a: S1 does not touch its board for it
+    mark = m.seen.mark()
+    board.kill()
+    m.seen.wait(event_of("S1", EventType.BOARD_LOST), "S1's board_lost event", since=mark)
+    # the view lost the ultrasonic b requires: the coordinator hands b over
+    rnd = m.seen.wait(lambda b: sensor_round("relay", "S1")(b) and b.subtask == "b", "S1's call for bids on b",
+                      since=mark)
+    assert rnd.winner in ("V2", "V3"), rnd
+    m.seen.wait(claim_of("relay", "b", (rnd.winner,)), "the new holder of b", since=mark)
+    assert m.seen.count(event_of("S1", EventType.SENSOR_FAILED, mission="relay"), since=mark) == 0  # no job failed
 
 
 def test_a_fleet_entry_with_the_boards_pty_joins_a_mission_through_ubswarm_peer_and_unplugging_re_auctions(
