@@ -274,3 +274,23 @@ def test_malformed_call_payloads_read_as_no_reason(payload) -> None:
 def test_call_payloads_round_trip() -> None:
     c = fx.Call("crash", "R1", 3, ("R2", "R4"), frozenset({"R2"}))
     assert fx.Call.decode(c.encode()) == c
+
+
+def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission() -> None:
+    c = coord("R2")
+    for sid in MISSION.ids:
+        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0)
+    c.on_spec(SPEC, 6.0, late=True)
+    assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
+
+
+def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
+    c = coord("R2")
+    c.on_spec(SPEC, 0.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R4", 1.0)
+    c.on_done_proposed("rescue", "grip", fx.Call("done", "R5", 1, ("R5",)), 2.0)
+    assert c.snapshot().accepted
+    c.on_claim(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1", 3.0)  # same epoch, wins on utility
+    assert not c.snapshot().accepted
+    ok = bid_from(c.snapshot(), "rescue", "grip", fx.Call("done", "R1", 1, ("R1",)), 4.0)
+    assert ok.available and not ok.veto

@@ -401,9 +401,13 @@ class Coordinator:
         if spec.mode == Mode.CENTRALIZED and participating:
             run.phase = Phase.RUNNING
         self.runs[mid] = run
-        if self.claims.mission(mid) and run.phase == Phase.PLANNING:
-            run.phase = Phase.RUNNING  # claims arrived before the spec (a late joiner)
         out: list[Effect] = []
+        if self.claims.mission(mid):  # claims arrived before the spec (a late joiner, a restart)
+            if run.phase == Phase.PLANNING:
+                run.phase = Phase.RUNNING
+            done = self.claims.done(mid)
+            if all(s in done for s in spec.mission.ids):
+                return self._end(mid, Outcome.COMPLETE, now)
         if participating:
             run.utilities = self._utilities(spec, now)
             out.append(Publish(self.utility_message()))
@@ -523,8 +527,9 @@ class Coordinator:
         k = (claim.mission, claim.subtask)
         self.writers[k] = writer
         acc = self._accepted.get(k)
-        if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]):
-            del self._accepted[k]
+        if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]
+                                or (claim.epoch == acc[0] and claim.holders[:1] != acc[1][:1])):
+            del self._accepted[k]  # the finish accepted here lost to a newer claim (or the tie-break)
         run = self.runs.get(claim.mission)
         out: list[Effect] = []
         mine_before = old is not None and old.state == ClaimState.HELD and self.rid in old.holders
