@@ -294,3 +294,23 @@ def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
     assert not c.snapshot().accepted
     ok = bid_from(c.snapshot(), "rescue", "grip", fx.Call("done", "R1", 1, ("R1",)), 4.0)
     assert ok.available and not ok.veto
+
+
+def test_a_robot_that_missed_the_last_done_ends_the_mission_from_the_record() -> None:
+    c = coord("R2")
+    c.on_spec(SPEC, 0.0)
+    other = coord("R4")
+    other.on_spec(SPEC, 0.0)
+    for sid in MISSION.ids:
+        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0)
+    c.on_record(other.records["rescue"], 20.0)
+    assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
+    assert c.held() == [] and c.answerable_claims() == []  # an ended mission is answered by its record
+
+
+def test_held_claims_of_a_stopped_mission_are_not_reported_as_held() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    assert cs["R3"].held()
+    cs["R3"].on_spec(replace(SPEC, stopped=True), 5.0)
+    assert cs["R3"].held() == [] and cs["R3"].snapshot().holding == frozenset()

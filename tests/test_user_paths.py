@@ -204,3 +204,24 @@ def test_tools_listen_on_loopback_only(argv, tmp_path) -> None:
             p.wait(timeout=10)
     finally:
         sw.close()
+
+
+def test_replies_do_not_advance_the_publication_sequence(tmp_path) -> None:
+    from ubswarm_mesh.clock import ManualClock
+    from ubswarm_mesh.keys import Keys
+    from ubswarm_mesh.mesh.outbox import Outbox
+    from ubswarm_mesh.wire import codec
+    from ubswarm_mesh.wire.messages import Event, EventType
+
+    sent: list[bytes] = []
+
+    class Sink:
+        def publish(self, key, payload, qos):  # noqa: ANN001 - a real implementation of publish()
+            sent.append(payload)
+
+    box = Outbox(Sink(), Keys("s"), "R1", ManualClock())
+    box.send(Event("R1", EventType.JOINED))
+    reply = codec.decode(box.encode(Event("R1", EventType.JOINED)))
+    box.send(Event("R1", EventType.LEFT))
+    assert [codec.decode(p).seq for p in sent] == [1, 2]  # no gap for a subscriber to count as a loss
+    assert reply.seq == 1

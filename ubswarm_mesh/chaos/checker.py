@@ -13,7 +13,8 @@
    connected at the end, and the mission was feasible for them, every one of
    them has the mission's record (it completed);
 4. **views agree**: at the end, every robot of the majority side has the
-   same claim table for the mission.
+   same record outcome and no sub-task done at two epochs (once the mission
+   is over, its record is its outcome), or, while it runs, the same claim table.
 """
 
 from __future__ import annotations
@@ -91,6 +92,18 @@ class Checker:
             missing = sorted(r for r in side if m.id not in w.nodes[r].coord.records)
             if missing:
                 self.violations.append(Violation(w.t, "incomplete", f"mission not complete on {', '.join(missing)}"))
+        if all(m.id in w.nodes[r].coord.records for r in side):
+            # complete everywhere: the outcome is the record; the DONEs anyone holds must agree
+            outcomes = {w.nodes[r].coord.records[m.id].outcome for r in side}
+            dones: dict[str, set[int]] = {}
+            for r in side:
+                for c in w.nodes[r].coord.claims.all():
+                    if c.state.value == "done":
+                        dones.setdefault(c.subtask, set()).add(c.epoch)
+            split = {s: e for s, e in dones.items() if len(e) > 1}
+            if len(outcomes) > 1 or split:
+                self.violations.append(Violation(w.t, "disagree", f"outcomes {sorted(outcomes)}, done at several epochs: {split}"))
+            return
         tables = {r: tuple((c.subtask, c.epoch, c.holders, c.state.value) for c in w.nodes[r].coord.claims.all())
                   for r in side}
         if len(set(tables.values())) > 1 and feasible:

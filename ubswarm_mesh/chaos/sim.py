@@ -304,7 +304,7 @@ class World:
         for o in self.nodes:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
-                items: list[Any] = [*oc.known_specs(), *oc.claims.all(), *oc.records.values()]
+                items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *oc.records.values()]
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
         self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", rid)
@@ -324,7 +324,7 @@ class World:
         elif isinstance(body, Round):
             c.on_round(body)
         elif isinstance(body, Record):
-            c.on_record(body)
+            self._effects(rid, c.on_record(body, self.t))
 
     # -- faults
     def _fault(self, f: Fault) -> None:

@@ -300,7 +300,7 @@ class Coordinator:
 
     def snapshot(self) -> Snapshot:
         specs = {mid: r.spec for mid, r in self.runs.items() if r.active and r.phase != Phase.OBSERVING}
-        holding = frozenset((c.mission, c.subtask) for c in self.claims.held_by(self.rid))
+        holding = frozenset((c.mission, c.subtask) for c in self.held())
         current = {(c.mission, c.subtask): (c.epoch, c.holders[0] if c.holders else "", c.state == ClaimState.DONE)
                    for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
@@ -468,12 +468,27 @@ class Coordinator:
         log.info("%s: mission %s %s", self.rid, mid, outcome.value)
         return out
 
-    def on_record(self, rec: Record) -> None:
-        """A record another robot kept (catch-up): keep it too, unless a newer run is known."""
+    def on_record(self, rec: Record, now: float | None = None) -> list[Effect]:
+        """A record another robot kept.  A run still active here that the others saw end
+        (this robot missed its last DONE) ends too; otherwise the record is kept as it is."""
         run = self.runs.get(rec.mission)
         if run is not None and run.active:
-            return
+            if now is None or abs(rec.started_at - run.spec.started_at) > 1e-9:
+                return []  # another run of that mission id
+            out = self._end(rec.mission, rec.outcome, now)
+            self.records[rec.mission] = rec
+            return out
         self.records.setdefault(rec.mission, rec)
+        return []
+
+    def held(self) -> list[Claim]:
+        """This robot's held claims of missions still running."""
+        return [c for c in self.claims.held_by(self.rid) if (r := self.runs.get(c.mission)) is not None and r.active]
+
+    def answerable_claims(self) -> list[Claim]:
+        """The claims a catch-up is answered with: those of missions still running, or not
+        known here (an ended mission's outcome is its record)."""
+        return [c for c in self.claims.all() if (r := self.runs.get(c.mission)) is None or r.active]
 
     def forget(self, mid: str) -> None:
         run = self.runs.get(mid)

@@ -4,8 +4,13 @@ An :class:`Outbox` belongs to one origin (a robot id, ``supervisor``, a tool):
 it numbers that origin's messages, wraps each body in its envelope (header
 defaults from the codec), derives the key from the body (:func:`key_for`, the
 one place that maps a message to where it belongs) and maps category and
-priority onto Zenoh's QoS (:func:`..wire.qos.qos_for`).  Replies to queries
-are encoded by the same outbox, so they are numbered in the same sequence.
+priority onto Zenoh's QoS (:func:`..wire.qos.qos_for`).
+
+Publications are numbered 1, 2, 3, ... with no gaps, so a subscriber that
+sees a gap knows it missed a publication.  Replies to queries are encoded by
+the same outbox but do not advance that sequence: they carry the number of
+the origin's last publication (a reply is an answer to one asker, not part
+of the stream).
 """
 
 from __future__ import annotations
@@ -83,11 +88,12 @@ class Outbox:
         return self._seq
 
     def envelope(self, body: Any, **kw: Any) -> Envelope:
+        """The next publication's envelope."""
         return codec.envelope(body, self.origin, self._next(), self.clock.now(), **kw)
 
     def encode(self, body: Any, **kw: Any) -> bytes:
-        """A numbered, encoded envelope (for a query reply)."""
-        return codec.encode(self.envelope(body, **kw))
+        """An encoded reply to a query (numbered with the last publication's sequence)."""
+        return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), **kw))
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""

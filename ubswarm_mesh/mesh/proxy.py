@@ -439,7 +439,7 @@ class RobotProxy:
 
     def _on_record(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Record)
-        self.coord.on_record(env.body)
+        self._apply(self.coord.on_record(env.body, self.clock.now()))
 
     def _on_command(self, env: Envelope, key: str) -> None:
         cmd = env.body
@@ -577,7 +577,7 @@ class RobotProxy:
     def _catch_up(self, mission: str) -> None:
         """Fetch running missions' specs, claims and records from whoever knows them."""
         k = self.keys
-        sels = [k.spec(mission), k.claims(mission)] if mission else [k.spec_all, k.claims(), k.records]
+        sels = [k.spec(mission), k.claims(mission), k.record(mission)] if mission else [k.spec_all, k.claims(), k.records]
         for sel in sels:
             for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
                 env = self._decoder.decode_or_drop(payload, source=key, now=None)
@@ -637,7 +637,7 @@ class RobotProxy:
     def _refresh_answers(self) -> None:
         c = self.coord
         self._answers = _Answers(
-            c.snapshot(), tuple(c.known_specs()), tuple(c.claims.all()), tuple(c.records[m] for m in sorted(c.records)),
+            c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
         )
 
     # -------------------------------------------------------------- answering
@@ -703,7 +703,7 @@ class RobotProxy:
 
     def _status(self) -> Status:
         p = self.odometry.pose
-        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.claims.held_by(self.rid))
+        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held())
         devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
         return Status(
             self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery(), self.robot.slip, self.coord.mode(),
