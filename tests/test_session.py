@@ -293,3 +293,20 @@ def test_rss_probe_reads_a_fresh_process() -> None:
     r = session_rss(2)
     assert r["sessions"] == 2 and r["rss_mib"] > r["rss_base_mib"] > 0
     assert r["threads"] > r["threads_base"]
+
+
+def test_the_publisher_cache_is_bounded_and_an_evicted_key_still_publishes(loopback_mesh, key_prefix: str) -> None:  # type: ignore[no-untyped-def]
+    from ubswarm_mesh.mesh.session import MAX_PUBLISHERS
+
+    a, b = loopback_mesh(2)
+    got: queue.Queue[str] = queue.Queue()
+    b.subscribe(f"{key_prefix}/k/0", lambda k, p: got.put(k))
+    _barrier(a, b, key_prefix)
+    a.publish(f"{key_prefix}/k/0", b"first")
+    assert got.get(timeout=10) == f"{key_prefix}/k/0"
+    for i in range(1, MAX_PUBLISHERS + 50):  # one mission after another brings new keys
+        a.publish(f"{key_prefix}/k/{i}", b"x")
+    assert len(a._publishers) == MAX_PUBLISHERS
+    assert (f"{key_prefix}/k/0", next(iter(a._publishers))[1]) not in a._publishers  # evicted
+    a.publish(f"{key_prefix}/k/0", b"again")  # declared anew
+    assert got.get(timeout=10) == f"{key_prefix}/k/0"

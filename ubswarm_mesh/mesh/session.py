@@ -77,6 +77,7 @@ import logging
 import os
 import re
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,6 +103,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+MAX_PUBLISHERS = 512  # publishers kept declared per session (least recently used undeclared first)
 
 ENV_CONNECT = "UBSWARM_CONNECT"
 ENV_LISTEN = "UBSWARM_LISTEN"
@@ -542,7 +545,8 @@ class MeshSession:
         self._zid = str(zsession.zid())
         self._lock = threading.RLock()
         self._closed = False
-        self._publishers: dict[tuple[str, tuple[int, bool, str, bool]], Any] = {}
+        # declared publishers, most recently used last; bounded: every mission brings new keys
+        self._publishers: OrderedDict[tuple[str, tuple[int, bool, str, bool]], Any] = OrderedDict()
         self._decls: set[Declaration] = set()
         _track(self)
 
@@ -595,7 +599,9 @@ class MeshSession:
         with self._lock:
             zs = self._live()
             pub = self._publishers.get((key, q))
-            if pub is None:
+            if pub is not None:
+                self._publishers.move_to_end((key, q))
+            else:
                 opts = _put_options(q)
                 opts["reliability"] = z.Reliability.RELIABLE if q[3] else z.Reliability.BEST_EFFORT
                 try:
@@ -603,6 +609,12 @@ class MeshSession:
                 except z.ZError as exc:
                     raise self._fail(f"declaring a publisher on {key!r}", exc) from exc
                 self._publishers[(key, q)] = pub
+                while len(self._publishers) > MAX_PUBLISHERS:
+                    _, old = self._publishers.popitem(last=False)
+                    try:
+                        old.undeclare()
+                    except Exception as exc:  # noqa: BLE001 - a closing session
+                        log.debug("undeclaring an old publisher: %s", exc)
         try:
             pub.put(payload)
         except z.ZError as exc:
