@@ -107,12 +107,18 @@ def test_gateway_with_listen_hosts_every_robot_on_one_endpoint(tmp_path) -> None
         p.stop()
 
 
+def five(tmp_path: Path, swarm: str) -> Swarm:
+    """The paper's five robots, one process each, all up."""
+    sw = Swarm(tmp_path, ROBOTS, speed=40.0, lease=2.0, swarm=swarm)
+    for r in ROBOTS:
+        sw.start_robot(r)
+    sw.wait_robots(set(ROBOTS))
+    return sw
+
+
 def test_robot_killed_while_the_plan_is_made_is_replaced(tmp_path) -> None:
-    sw = Swarm(tmp_path, ROBOTS, speed=40.0, lease=2.0, swarm="earlykill")
+    sw = five(tmp_path, "earlykill")
     try:
-        for r in ROBOTS:
-            sw.start_robot(r)
-        sw.wait_robots(set(ROBOTS))
         ctl = sw.tool()
         mission = load_mission(RESCUE)
         ctl.start(mission)
@@ -125,11 +131,8 @@ def test_robot_killed_while_the_plan_is_made_is_replaced(tmp_path) -> None:
 
 
 def test_finished_mission_stays_queryable_until_removed(tmp_path) -> None:
-    sw = Swarm(tmp_path, ROBOTS, speed=40.0, lease=2.0, swarm="records")
+    sw = five(tmp_path, "records")
     try:
-        for r in ROBOTS:
-            sw.start_robot(r)
-        sw.wait_robots(set(ROBOTS))
         ctl = sw.tool()
         mission = load_mission(RESCUE)
         ctl.start(mission)
