@@ -34,6 +34,7 @@ __all__ = [
     "RangeSensor",
     "RangeMap",
     "SegmentMap",
+    "WallLine",
     "RangeUpdate",
     "PoseEKF",
     "OdometryIntegrator",
@@ -204,6 +205,43 @@ class SegmentMap:
         return best if best <= max_range else math.inf
 
 
+class WallLine:
+    """One straight wall (a line through ``point`` with unit ``normal`` facing the
+    sensor), as a :class:`RangeMap`: what a beam sees of the wall it was matched to.
+
+    ``half_cone > 0`` is a wide beam (a sonar) reading the nearest echo anywhere in
+    its cone: the perpendicular distance while the wall's normal lies inside the
+    cone, else the distance along the cone's edge nearest to it.  A beam from behind
+    the wall, or turned away from it, sees nothing.  How well the wall's place is
+    known: ``sigma`` (m), errors of its own, and ``shared_sigma`` (m), the error of
+    the pose it was drawn from, which a robot reading its own map shares.
+    """
+
+    def __init__(self, point: Point, normal: Point, *, half_cone: float = 0.0, sigma: float = 0.0,
+                 shared_sigma: float = 0.0) -> None:
+        n = math.hypot(normal[0], normal[1])
+        if not n > 0:
+            raise ConfigError("a wall's normal must not be zero", entry="WallLine.normal")
+        self.point = (float(point[0]), float(point[1]))
+        self.normal = (float(normal[0]) / n, float(normal[1]) / n)
+        self.half_cone = float(half_cone)
+        self.sigma = float(sigma)
+        self.shared_sigma = float(shared_sigma)
+
+    def ray_cast(self, x: float, y: float, angle: float, max_range: float) -> float:
+        nx, ny = self.normal
+        dist = (x - self.point[0]) * nx + (y - self.point[1]) * ny  # sensor to the wall
+        if dist <= 0.0:
+            return math.inf
+        # how far the beam turns from the wall's inward direction (-normal)
+        off = wrap_angle(angle - math.atan2(-ny, -nx))
+        off = max(0.0, abs(off) - self.half_cone)
+        if off >= math.pi / 2 - 1e-6:
+            return math.inf
+        r = dist / math.cos(off)
+        return r if r <= max_range else math.inf
+
+
 @dataclass(frozen=True, slots=True)
 class RangeUpdate:
     """What the filter did with one range reading."""
@@ -211,7 +249,7 @@ class RangeUpdate:
     sensor: str
     reading: float
     accepted: bool
-    reason: str  # "ok", "invalid", "no-wall", "ambiguous", "gated"
+    reason: str  # "ok", "invalid", "no-wall", "ambiguous", "grazing", "uninformative", "gated"
     expected: float = math.nan
     innovation: float = math.nan
     mahalanobis: float = math.nan
@@ -242,11 +280,18 @@ class PoseEKF:
         *,
         gate: float = 3.0,
         jacobian_step: float = 1e-3,
+        max_slope: float = 2.0,
+        min_new: float = 0.1,
     ) -> None:
         if gate <= 0:
             raise ConfigError(f"gate must be > 0 sigmas, got {gate}", entry="PoseEKF.gate")
+        if max_slope <= 0 or not 0 < min_new <= 1:
+            raise ConfigError(f"need max_slope > 0 and 0 < min_new <= 1, got {max_slope}, {min_new}",
+                              entry="PoseEKF")
         self.odo = odo
         self.gate = float(gate)
+        self.max_slope = float(max_slope)
+        self.min_new = float(min_new)
         self._h = float(jacobian_step)
         self._slip = odo.slip
         kf = _DiffDriveEKF(dim_x=3, dim_z=1)
@@ -293,51 +338,81 @@ class PoseEKF:
             [0.5 * s - ds * c / (2 * b), 0.5 * s + ds * c / (2 * b)],
             [-1.0 / b, 1.0 / b],
         ])
-        var = [self.odo.dist_noise**2 * abs(w) + (self._slip * w) ** 2 + m * m / 12.0
-               for w in (sl, sr)]
+        # tick quantisation is left out: the encoders count whole ticks of the *total*
+        # travel, so its error stays below one tick instead of adding up step by step
+        var = [self.odo.dist_noise**2 * abs(w) + (self._slip * w) ** 2 for w in (sl, sr)]
         self._kf.Q = g @ np.diag(var) @ g.T + np.diag([1e-10, 1e-10, 1e-10])
         self._kf.predict(u=np.array([sl, sr]))
         self._kf.x[2, 0] = wrap_angle(float(self._kf.x[2, 0]))
         return self.pose
 
     # --- correction ----------------------------------------------------------
+    def _cast(self, sensor: RangeSensor, range_map: RangeMap, st: np.ndarray) -> float:
+        ox, oy, ang = sensor.ray((float(st[0]), float(st[1]), float(st[2])))
+        return range_map.ray_cast(ox, oy, ang, sensor.max_range)
+
     def expected_range(self, sensor: RangeSensor, range_map: RangeMap,
                        state: np.ndarray | None = None) -> float:
         """Range ``sensor`` should read from ``state`` (default: the estimate)."""
         st = self._kf.x.ravel() if state is None else np.asarray(state).ravel()
-        ox, oy, ang = sensor.ray((float(st[0]), float(st[1]), float(st[2])))
-        return range_map.ray_cast(ox, oy, ang, sensor.max_range)
+        return self._cast(sensor, range_map, st)
 
     def update_range(self, sensor: RangeSensor, reading: float, range_map: RangeMap) -> RangeUpdate:
-        """Correct the pose with one reading, unless it is invalid or gated out."""
+        """Correct the pose with one reading, unless it is invalid, cannot be
+        linearised, tells less than the estimate knows, or is gated out."""
         if not valid_range(reading, sensor):
             return self._reject(RangeUpdate(sensor.name, reading, False, "invalid"))
         x0 = self._kf.x.ravel().copy()
-        expected = self.expected_range(sensor, range_map, x0)
+        local = getattr(range_map, "local", None)
+        if local is not None:  # the map picks the wall this reading saw, once
+            wall = local(*sensor.ray((float(x0[0]), float(x0[1]), float(x0[2]))), reading, sensor.max_range)
+            if wall is None:
+                return self._reject(RangeUpdate(sensor.name, reading, False, "no-wall"))
+            range_map = wall
+        expected = self._cast(sensor, range_map, x0)
         if not math.isfinite(expected) or expected >= sensor.max_range * 0.995:
             return self._reject(RangeUpdate(sensor.name, reading, False, "no-wall"))
         # a grid's ranges are piecewise constant: difference over at least a cell
-        h = max(self._h, float(getattr(range_map, "resolution", 0.0)))
+        cell = float(getattr(range_map, "resolution", 0.0))
+        h = max(self._h, cell)
         jac = np.zeros((1, 3))
         for i, step_i in enumerate((h, h, h / max(expected, 1.0))):
             step = np.zeros(3)
             step[i] = step_i
             hp = self.expected_range(sensor, range_map, x0 + step)
             hm = self.expected_range(sensor, range_map, x0 - step)
-            # a jump across a corner or a wall's end has no useful derivative
-            if not (math.isfinite(hp) and math.isfinite(hm)) or abs(hp - hm) > 0.25 + 4.0 * h:
+            # across a corner, a wall's end or a gap the range jumps: the two one-sided
+            # differences disagree and a straight line through them would be a lie
+            if (not (math.isfinite(hp) and math.isfinite(hm))
+                    or abs((hp - expected) - (expected - hm)) > 2.0 * cell + 2.0 * self._h):
                 return self._reject(RangeUpdate(sensor.name, reading, False, "ambiguous",
                                                 expected=expected))
             jac[0, i] = (hp - hm) / (2.0 * step_i)
-        r_var = sensor.std(reading) ** 2
+        # a beam that grazes a wall (incidence past ~60 degrees) ranges mostly its own angle
+        if math.hypot(jac[0, 0], jac[0, 1]) > self.max_slope:
+            return self._reject(RangeUpdate(sensor.name, reading, False, "grazing", expected=expected))
+        P = self._kf.P
+        ph = P @ jac.T
+        hph = float((jac @ ph)[0, 0])
         innov = reading - expected
-        s_var = float((jac @ self._kf.P @ jac.T)[0, 0]) + r_var
+        # a wall we drew ourselves shares our error from when we drew it (shared_sigma):
+        # the reading only tells how far we drifted since, the part of our variance that
+        # is new; a wall drawn about as uncertain as we are now tells nothing
+        shared = float(getattr(range_map, "shared_sigma", 0.0))
+        new = 1.0 - shared**2 / hph if hph > 0 else 0.0
+        if new < self.min_new:
+            return self._reject(RangeUpdate(sensor.name, reading, False, "uninformative",
+                                            expected, innov))
+        r_var = sensor.std(reading) ** 2 + float(getattr(range_map, "sigma", 0.0)) ** 2
+        s_var = new * hph + r_var
         maha = abs(innov) / math.sqrt(s_var)
         if maha > self.gate:
             return self._reject(RangeUpdate(sensor.name, reading, False, "gated", expected,
                                             innov, maha))
-        self._kf.update(np.array([[reading]]), lambda _x: jac, lambda _x: np.array([[expected]]),
-                        R=np.array([[r_var]]))
+        gain = new * ph / s_var
+        self._kf.x = self._kf.x + gain * innov
+        p_new = P + s_var * (gain @ gain.T) - new * (gain @ ph.T + ph @ gain.T)
+        self._kf.P = 0.5 * (p_new + p_new.T)
         self._kf.x[2, 0] = wrap_angle(float(self._kf.x[2, 0]))
         self.accepted += 1
         return RangeUpdate(sensor.name, reading, True, "ok", expected, innov, maha)

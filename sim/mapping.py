@@ -64,6 +64,7 @@ from .ekf import (
     OdometryParams,
     PoseEKF,
     RangeSensor,
+    WallLine,
     valid_range,
     wrap_angle,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "BEHAVIOUR",
     "MappingConfig",
     "ConeMap",
+    "GridWalls",
     "ScanLink",
     "RobotMapping",
     "ExploreBehaviour",
@@ -108,7 +110,7 @@ class MappingConfig:
     region_m: tuple[float, float] | None = None  # half-size of a sub-task's region; None: building / 4
     resolution: float = 0.05
     ekf_updates: int = 2  # range updates per tick at most (they share the map's errors)
-    map_sigma_m: float = 0.15  # std of a wall's place in the robot's own grid (quantisation, old poses)
+    map_sigma_m: float = 0.01  # extra std of a kept echo's place, on top of its reading and its pose
     update_max_m: float = 3.0  # only readings shorter than this correct the pose
     margin_m: float = 0.3  # map margin around the building
 
@@ -200,6 +202,98 @@ class ConeMap:
         return float(t[first].min()) + 0.5 * self.resolution
 
 
+class GridWalls:
+    """The echoes a robot kept, seen as short straight walls, for the EKF (a
+    :class:`~ubswarm_sim.ekf.RangeMap` with ``local``).
+
+    A grid drawn by one panning beam has walls of scattered cells: a ray cast
+    through it slips between them or stops at a stray one, and its range jumps
+    with every centimetre of pose; and a cell's centre is not where the echo was.
+    So the robot keeps, per cell, the echo itself (``echo_xy``) with the std of the
+    pose it was seen from (``echo_sigma``, ``inf`` where none), and a reading is
+    matched once: the kept echo nearest to where the reading ends (within
+    ``match_m``) and those around it (within ``fit_m``) must lie on a thin straight
+    line, and the beam is then ranged against that line
+    (:class:`~ubswarm_sim.ekf.WallLine`), smoothly.  A blob, a corner or too few
+    echoes match nothing; so do echoes in cells the grid (``free``) has since seen
+    empty (a robot that moved away) and walls whose sensor side is not known free.
+    """
+
+    def __init__(self, mapper: Mapper, echo_xy: np.ndarray, echo_sigma: np.ndarray, free: np.ndarray, *,
+                 half_cone: float = 0.0, match_m: float = 0.3, fit_m: float = 0.2, min_echoes: int = 4,
+                 min_length_m: float = 0.15, max_spread_m: float = 0.04, surface_m: float = 0.06) -> None:
+        self.mapper, self._xy, self._sigma, self._free = mapper, echo_xy, echo_sigma, free
+        self.half_cone = half_cone
+        self.match_m, self.fit_m, self.surface_m = match_m, fit_m, surface_m
+        self.min_echoes, self.min_length_m, self.max_spread_m = min_echoes, min_length_m, max_spread_m
+
+    def ray_cast(self, x: float, y: float, angle: float, max_range: float) -> float:
+        """The grid's plain ray cast (what :meth:`local` improves on)."""
+        occ = np.isfinite(self._sigma) & ~self._free
+        return ConeMap(self.mapper, self.half_cone, occupied=occ).ray_cast(x, y, angle, max_range)
+
+    def local(self, ox: float, oy: float, angle: float, reading: float, max_range: float) -> WallLine | None:
+        m = self.mapper
+        px, py = ox + reading * math.cos(angle), oy + reading * math.sin(angle)
+        k = int(math.ceil((self.match_m + self.fit_m) / m.resolution))
+        r0, c0 = (int(v) for v in m.cell_of(px, py))
+        rs, cs = max(0, r0 - k), max(0, c0 - k)
+        win = (slice(rs, max(rs, r0 + k + 1)), slice(cs, max(cs, c0 + k + 1)))
+        rows, cols = np.nonzero(np.isfinite(self._sigma[win]) & ~self._free[win])
+        if len(rows) == 0:
+            return None
+        rows, cols = rows + rs, cols + cs
+        pts = self._xy[rows, cols]
+        d = np.hypot(pts[:, 0] - px, pts[:, 1] - py)
+        near = int(np.argmin(d))
+        if d[near] > self.match_m:
+            return None
+        sel = np.flatnonzero(np.hypot(pts[:, 0] - pts[near, 0], pts[:, 1] - pts[near, 1]) <= self.fit_m)
+        if len(sel) < self.min_echoes:
+            return None
+        # a wall seen from both sides is two surfaces a wall's thickness apart: keep the
+        # one facing the sensor (the cells nearest to it across the wall), then fit again
+        c, n, _, _ = _fit_line(pts[sel], (ox, oy))
+        off = (pts[sel] - c) @ n
+        sel = sel[off >= off.max() - self.surface_m]
+        if len(sel) < self.min_echoes:
+            return None
+        c, n, spread, length = _fit_line(pts[sel], (ox, oy))
+        # a corner, or a wall and something standing at it, is no line: nearly all the
+        # echoes must lie close to it
+        close = sel[np.abs((pts[sel] - c) @ n) <= self.max_spread_m]
+        if len(close) < max(self.min_echoes, 0.8 * len(sel)):
+            return None
+        c, n, spread, length = _fit_line(pts[close], (ox, oy))
+        sel = close
+        if spread > 0.5 * self.max_spread_m or length < self.min_length_m:
+            return None
+        if self.half_cone > 0.0 and abs(wrap_angle(angle - math.atan2(-n[1], -n[0]))) > self.half_cone:
+            return None  # a wide beam meets this wall only with its cone's edge: any echo could win
+        # and the sensor's side of it must be known free: else it is the back of a wall,
+        # or a wall seen through one
+        t = np.array([-n[1], n[0]])
+        probes = c + 2.5 * m.resolution * n + np.outer((-0.1, 0.0, 0.1), t)
+        pr, pc = m.cell_of(probes[:, 0], probes[:, 1])
+        ok = (pr >= 0) & (pr < m.ny) & (pc >= 0) & (pc < m.nx)
+        if int(self._free[pr[ok], pc[ok]].sum()) < 2:
+            return None
+        sig = self._sigma[rows[sel], cols[sel]]
+        return WallLine((float(c[0]), float(c[1])), (float(n[0]), float(n[1])), half_cone=self.half_cone,
+                        sigma=spread / math.sqrt(len(sel)), shared_sigma=float(np.median(sig)))
+
+
+def _fit_line(pts: np.ndarray, toward: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Least-squares line through ``pts``: centroid, unit normal facing ``toward``,
+    rms distance of the points to it and the length they span."""
+    c = pts.mean(axis=0)
+    w, v = np.linalg.eigh(np.cov((pts - c).T))
+    n = v[:, 0]
+    if (toward[0] - c[0]) * n[0] + (toward[1] - c[1]) * n[1] < 0:
+        n = -n
+    return c, n, math.sqrt(max(float(w[0]), 0.0)), math.sqrt(12.0 * max(float(w[1]), 0.0))
+
+
 def read_range(hal: Hal, device: str, retries: int) -> tuple[float | None, int]:
     """Read a ranger, repeating a 0 reading up to ``retries`` times (the paper's fix).
 
@@ -268,7 +362,7 @@ class RobotMapping:
         # encoders over-read by the slip factor: scale it out; its spread is process noise
         self.odo = OdometryParams(
             int(w["ticks_per_rev"]), float(w["wheel_radius_m"]) / slip, float(w["wheel_base_m"]),
-            dist_noise=0.01, slip=0.01 + (0.004 + 0.15 * (slip - 1.0)) / slip,
+            dist_noise=0.002, slip=0.01 + (0.004 + 0.15 * (slip - 1.0)) / slip,
         )
         self.ekf = PoseEKF(self.odo, pose0, gate=3.0)
         self.dead = OdometryIntegrator(self.odo, pose0)
@@ -285,6 +379,10 @@ class RobotMapping:
         self._pan_i = 0
         self._upd = 0
         self._map_sigma = cfg.map_sigma_m
+        # per cell: the echo kept there (world x, y) and the std of the pose it was seen
+        # from (inf: no echo yet)
+        self._echo_xy = np.zeros((*self.map.shape, 2))
+        self._echo_sigma = np.full(self.map.shape, np.inf)
 
     def _read_ticks(self) -> tuple[int, int] | None:
         encs = [d for d in self.robot.devices if d.kind is DeviceClass.ENCODER]
@@ -335,10 +433,15 @@ class RobotMapping:
                     self.dropped += 1
                     continue
                 beams.append((replace(rg.sensor, angle=ang), r, rg.half_cone))
-        if self.cfg.fuse == "average":
-            beams = _fuse(beams)
+        # the filter takes each sensor as it is (its own noise, its own cone); the
+        # paper's average is for the map
         self._correct(beams)
         pose = self.ekf.pose
+        for s, r, cone in beams:
+            if cone <= WIDE_BEAM_RAD and valid_range(r, s):
+                self._keep_echo(s, r)
+        if self.cfg.fuse == "average":
+            beams = _fuse(beams)
         for s, r, cone in beams:
             insert_beam(self.map, (pose.x, pose.y, pose.theta), s, r, cone, robot=self.robot.id)
             if abs(wrap_angle(s.angle)) < math.radians(20) and valid_range(r, s):
@@ -354,6 +457,23 @@ class RobotMapping:
                 self.zeros,
             ))
 
+    def _keep_echo(self, s: RangeSensor, r: float) -> None:
+        """Keep where a narrow beam's echo lies (not just its cell) and how well the pose
+        it was seen from was known: the estimate's position std and its heading std at
+        the echo's distance.  A cell keeps the echo seen from the best-known pose."""
+        pose = self.ekf.pose
+        ox, oy, ang = s.ray((pose.x, pose.y, pose.theta))
+        ex, ey = ox + r * math.cos(ang), oy + r * math.sin(ang)
+        row, col = (int(v) for v in self.map.cell_of(ex, ey))
+        if not (0 <= row < self.map.ny and 0 <= col < self.map.nx):
+            return
+        cov = self.ekf.cov
+        pos_var = float(np.linalg.eigvalsh(cov[:2, :2])[-1])
+        sigma = math.sqrt(pos_var + ((ex - pose.x) ** 2 + (ey - pose.y) ** 2) * float(cov[2, 2]))
+        if sigma < self._echo_sigma[row, col]:
+            self._echo_sigma[row, col] = sigma
+            self._echo_xy[row, col] = (ex, ey)
+
     def _correct(self, beams: Sequence[tuple[RangeSensor, float, float]]) -> None:
         if not beams or self.cfg.ekf_updates == 0:
             return
@@ -362,13 +482,13 @@ class RobotMapping:
             return
         k = self._upd % len(usable)  # rotate so every direction gets its turn
         self._upd += 1
-        occ = self.map.occupied_mask()
-        views: dict[float, ConeMap] = {}
+        free = self.map.free_mask()
+        views: dict[float, GridWalls] = {}
         for s, r, cone in (usable[k:] + usable[:k])[: self.cfg.ekf_updates]:
             c = cone if cone > WIDE_BEAM_RAD else 0.0
-            m = views.get(c) or views.setdefault(c, ConeMap(self.map, c, occupied=occ))
-            # the grid is quantised and was drawn from earlier estimates: that uncertainty is
-            # the map's; and a wall far beyond the reading would be gated anyway, so cast short
+            m = views.get(c) or views.setdefault(
+                c, GridWalls(self.map, self._echo_xy, self._echo_sigma, free, half_cone=c))
+            # a wall far beyond the reading would be gated anyway: cast short
             s = replace(s, sigma=math.hypot(s.sigma, self._map_sigma), max_range=min(s.max_range, r + 0.75))
             self.ekf.update_range(s, r, m)
 
