@@ -2,15 +2,25 @@
 
 The state is ``[x, y, theta]``.  Prediction integrates wheel-encoder tick
 increments (midpoint rule); its process noise grows with the distance each
-wheel travelled, with the wheel-slip factor and with tick quantisation.
-Updates are single range readings (forward ultrasonic, side sonars) against
-a map: the expected range is ray-cast in any :class:`RangeMap` (wall segments
-known so far, :class:`SegmentMap`, or the base station's occupancy grid,
-:class:`ubswarm_sim.mapper.Mapper`), the Jacobian is taken numerically, and
-an innovation gate rejects readings that disagree with the estimate (a robot
-in the way, an echo lost).  Readings that no sensor can mean (0, max range)
-are refused before that by :func:`valid_range`; the paper repeated a zero
-reading until it was not zero, which the caller may still do.
+wheel travelled and with the wheel-slip factor.  Updates are single range
+readings (forward ultrasonic, side sonars) against a map: the expected range
+is ray-cast in any :class:`RangeMap` (wall segments known so far,
+:class:`SegmentMap`; one matched wall, :class:`WallLine`; or an occupancy
+grid, :class:`ubswarm_sim.mapper.Mapper`), the Jacobian is taken numerically,
+and an innovation gate rejects readings that disagree with the estimate (a
+robot in the way, an echo lost).  Readings that no sensor can mean (0, max
+range) are refused before that by :func:`valid_range`; the paper repeated a
+zero reading until it was not zero, which the caller may still do.
+
+A map may do better than ray casts: given ``local(ox, oy, angle, reading,
+max_range)`` it names the one wall the reading saw (or none), and the filter
+linearises against that wall alone.  Readings whose range jumps under a small
+change of pose (a corner, a wall's end), or that graze a wall, are refused.
+A wall the robot drew itself carries ``shared_sigma``: the error of the pose
+it was drawn from, which the estimate shares; such a wall only tells how far
+the robot drifted since, so the update uses only the part of the estimate's
+variance that is newer than the wall, and a wall drawn about as uncertain as
+the estimate is now tells nothing ("uninformative").
 
 The filter uses only ticks, ranges and the map.  :func:`integrate_odometry`
 is the odometry-only estimate for comparison.

@@ -6,20 +6,27 @@ sub-task's location) and runs the ``explore`` behaviour registered here:
 * **Pose.**  A :class:`~ubswarm_sim.ekf.PoseEKF` predicts from the wheel
   encoders (ticks scaled by the robot's known slip factor ``w`` from the
   knowledge base) and corrects with range readings against the robot's *own*
-  occupancy grid of what it has seen so far.  Why its own map and not the
-  base station's: it is there at once (no round trip, no grid on the wire),
-  it keeps working when the link drops, and it is consistent with the
-  robot's own errors, so an update corrects drift since the robot last saw
-  that wall instead of fighting another robot's offset.  The base station's
-  map is the shared product; the robot's map is its working memory.
+  map of what it has seen so far.  Why its own map and not the base
+  station's: it is there at once (no round trip, no grid on the wire), it
+  keeps working when the link drops, and it is consistent with the robot's
+  own errors, so an update corrects drift since the robot last saw that wall
+  instead of fighting another robot's offset.  The base station's map is the
+  shared product; the robot's map is its working memory: an occupancy grid
+  plus, per cell, the echo seen there from the best-known pose and how well
+  that pose was known.  A reading is matched to the straight wall those
+  echoes form near its end (:class:`GridWalls`); a wall drawn from a pose
+  about as uncertain as the estimate is now cannot correct it (see
+  :mod:`ubswarm_sim.ekf`).
 * **Readings.**  The top ultrasonic pans on its servo through ``sweep``
   directions every ``scan_period_s``; side sonars (experiment 2) read every
   tick.  The URM V3.2 sometimes reads 0: the reading is repeated up to
   ``zero_retries`` times and every zero is counted; a reading that stays 0
   is dropped, never mapped.  With ``fuse = "average"`` the top ultrasonic
   pointing sideways and the side sonar on that side are fused by their
-  inverse variances (the paper's average, weighted); a sonar's wide cone is
-  modelled in the EKF by the nearest echo over its cone (:class:`ConeMap`).
+  inverse variances (the paper's average, weighted) for the map; the EKF
+  takes each sensor alone, a sonar as the nearest echo over its wide cone,
+  and only from a wall that faces it (one its cone's edge meets could lose
+  to anything else in the cone).
 * **Motion.**  Nearest-frontier exploration inside the region on the robot's
   grid (a wavefront over cells not near an obstacle, unknown counted
   passable), with a reactive stop when the beam ahead sees something close.
@@ -252,20 +259,20 @@ class GridWalls:
         if len(sel) < self.min_echoes:
             return None
         # a wall seen from both sides is two surfaces a wall's thickness apart: keep the
-        # one facing the sensor (the cells nearest to it across the wall), then fit again
+        # one facing the sensor (the echoes nearest to it across the wall), then fit again
         c, n, _, _ = _fit_line(pts[sel], (ox, oy))
         off = (pts[sel] - c) @ n
         sel = sel[off >= off.max() - self.surface_m]
         if len(sel) < self.min_echoes:
             return None
-        c, n, spread, length = _fit_line(pts[sel], (ox, oy))
+        c, n, _, _ = _fit_line(pts[sel], (ox, oy))
         # a corner, or a wall and something standing at it, is no line: nearly all the
         # echoes must lie close to it
         close = sel[np.abs((pts[sel] - c) @ n) <= self.max_spread_m]
         if len(close) < max(self.min_echoes, 0.8 * len(sel)):
             return None
-        c, n, spread, length = _fit_line(pts[close], (ox, oy))
         sel = close
+        c, n, spread, length = _fit_line(pts[sel], (ox, oy))
         if spread > 0.5 * self.max_spread_m or length < self.min_length_m:
             return None
         if self.half_cone > 0.0 and abs(wrap_angle(angle - math.atan2(-n[1], -n[0]))) > self.half_cone:
