@@ -21,6 +21,7 @@ from ubswarm_sim.ekf import (
     PoseEKF,
     RangeSensor,
     SegmentMap,
+    WallLine,
     integrate_odometry,
     valid_range,
     wrap_angle,
@@ -215,3 +216,90 @@ def test_bad_parameters_are_refused() -> None:
         RangeSensor("x", min_range=2.0, max_range=1.0)
     with pytest.raises(ConfigError):
         PoseEKF(ODO, (0, 0, 0), gate=0)
+
+
+def test_wall_line_ranges_narrow_and_wide_beams_and_sees_nothing_from_behind() -> None:
+    wall = WallLine((3.0, 0.0), (-1.0, 0.0))  # the wall x = 3, facing west
+    assert wall.ray_cast(1.0, 2.0, 0.0, 5.0) == pytest.approx(2.0)
+    assert wall.ray_cast(1.0, 2.0, math.radians(30), 5.0) == pytest.approx(2.0 / math.cos(math.radians(30)))
+    assert math.isinf(wall.ray_cast(1.0, 2.0, math.pi, 5.0))  # turned away
+    assert math.isinf(wall.ray_cast(4.0, 2.0, math.pi, 5.0))  # behind it
+    assert math.isinf(wall.ray_cast(1.0, 2.0, 0.0, 1.5))  # beyond max range
+    cone = WallLine((3.0, 0.0), (-1.0, 0.0), half_cone=math.radians(15))
+    # the nearest echo of a wide beam is the perpendicular while the normal is in the cone...
+    assert cone.ray_cast(1.0, 2.0, math.radians(10), 5.0) == pytest.approx(2.0)
+    # ...else along the cone's edge nearest to it
+    assert cone.ray_cast(1.0, 2.0, math.radians(40), 5.0) == pytest.approx(2.0 / math.cos(math.radians(25)))
+    with pytest.raises(ConfigError):
+        WallLine((0.0, 0.0), (0.0, 0.0))
+
+
+class _OneWall:
+    """A map that names the wall a reading saw (the ``local`` hook), or none."""
+
+    def __init__(self, wall: WallLine | None) -> None:
+        self.wall = wall
+        self.asked = 0
+
+    def ray_cast(self, x: float, y: float, angle: float, max_range: float) -> float:
+        raise AssertionError("the filter must range against the matched wall only")
+
+    def local(self, ox: float, oy: float, angle: float, reading: float, max_range: float) -> WallLine | None:
+        self.asked += 1
+        return self.wall
+
+
+def test_a_reading_is_ranged_against_the_wall_the_map_matched_once() -> None:
+    us = SENSORS[0]  # x = 0.08 ahead
+    f = PoseEKF(ODO, (1.0, 2.0, 0.0), cov0=(0.1**2, 0.1**2, 0.05**2))
+    m = _OneWall(WallLine((3.0, 0.0), (-1.0, 0.0)))
+    res = f.update_range(us, 1.82, m)  # the robot is 10 cm further east than it thinks
+    assert res.accepted and m.asked == 1
+    assert res.expected == pytest.approx(1.92) and res.innovation == pytest.approx(-0.10)
+    r_var = us.std(1.82) ** 2
+    assert f.pose.x == pytest.approx(1.0 + 0.1 * 0.1**2 / (0.1**2 + r_var))  # the Kalman gain on x
+    assert f.pose.y == pytest.approx(2.0) and f.pose.theta == pytest.approx(0.0)
+    assert f.cov[0, 0] < 0.04**2 < 0.1**2 == pytest.approx(f.cov[1, 1])  # x is known now, y is not
+    none = PoseEKF(ODO, (1.0, 2.0, 0.0))
+    assert none.update_range(us, 1.82, _OneWall(None)).reason == "no-wall"
+
+
+def test_a_wall_drawn_from_our_own_uncertain_pose_corrects_only_what_we_drifted_since() -> None:
+    us = SENSORS[0]
+    cov0 = (0.1**2, 0.1**2, 0.05**2)
+
+    def after(shared: float) -> tuple[PoseEKF, bool]:
+        f = PoseEKF(ODO, (1.0, 2.0, 0.0), cov0=cov0)
+        res = f.update_range(us, 1.82, _OneWall(WallLine((3.0, 0.0), (-1.0, 0.0), shared_sigma=shared)))
+        return f, res.accepted
+
+    known, _ = after(0.0)  # a wall whose place is known outright (the outline, a survey)
+    drawn, ok = after(0.06)  # drawn while we were 6 cm uncertain (now 10 cm)
+    assert ok
+    # the reading moves us less, and we cannot end up surer than the pose we drew it from
+    assert 1.0 < drawn.pose.x < known.pose.x
+    assert drawn.cov[0, 0] >= 0.06**2 > known.cov[0, 0]
+    same, ok = after(0.099)  # drawn about as uncertain as we are now: it tells nothing
+    assert not ok and same.pose == Pose(1.0, 2.0, 0.0) and same.rejected == 1
+
+
+def test_corners_and_grazing_beams_are_refused() -> None:
+    m = SegmentMap(WALLS)
+    f = PoseEKF(ODO, (5.0, 3.0, 0.0), cov0=(0.05**2, 0.05**2, 0.02**2))
+    corner = math.atan2(ROOM_H - 3.0, ROOM_W - 5.08)  # straight at the north-east corner
+    aimed = RangeSensor("us", x=0.08, angle=corner, max_range=4.0)
+    assert f.update_range(aimed, m.ray_cast(*aimed.ray((5.0, 3.0, 0.0)), 4.0), m).reason == "ambiguous"
+    low = PoseEKF(ODO, (1.0, 0.5, 0.0), cov0=(0.05**2, 0.05**2, 0.02**2))
+    flat = RangeSensor("us", angle=-math.radians(15), max_range=4.0)  # 75 degrees onto the floor wall
+    r = m.ray_cast(*flat.ray((1.0, 0.5, 0.0)), 4.0)
+    assert math.isfinite(r)
+    assert low.update_range(flat, r, m).reason == "grazing"
+    assert f.accepted == low.accepted == 0
+
+
+def test_standing_still_adds_no_process_noise() -> None:
+    f = PoseEKF(ODO, (1.0, 1.0, 0.0))
+    before = f.cov
+    for _ in range(1000):
+        f.predict(0, 0)
+    assert np.allclose(f.cov, before, atol=1e-6)

@@ -22,11 +22,12 @@ from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import RangeReading, RobotState, Scan, Status
 from ubswarm_mesh.wire.qos import qos_for
 from ubswarm_sim.basestation import BaseStation, insert_beam
-from ubswarm_sim.ekf import RangeSensor
+from ubswarm_sim.ekf import OdometryParams, PoseEKF, RangeSensor
 from ubswarm_sim.hal import VirtualHal
 from ubswarm_sim.mapper import Mapper
 from ubswarm_sim.mapping import (
     ConeMap,
+    GridWalls,
     MappingConfig,
     _fuse,
     distance_field,
@@ -124,6 +125,77 @@ def test_cone_map_reads_the_nearest_echo_across_the_cone() -> None:
     assert math.isinf(ray.ray_cast(1.0, 2.0, math.pi, 5.0))
 
 
+class _Echoes:
+    """A robot's working map built by hand: the grid plus the echoes it keeps (as
+    RobotMapping does), each with the std of the pose it was seen from."""
+
+    def __init__(self) -> None:
+        self.map = Mapper((0.0, 0.0, 6.0, 4.0), 0.05)
+        self.xy = np.zeros((*self.map.shape, 2))
+        self.sigma = np.full(self.map.shape, np.inf)
+
+    def see(self, origin: tuple[float, float], point: tuple[float, float], sigma: float = 0.02) -> None:
+        """Three readings of ``point`` from ``origin`` (three make its beam's cells free)."""
+        dx, dy = point[0] - origin[0], point[1] - origin[1]
+        for _ in range(3):
+            self.map.insert_ray(origin[0], origin[1], math.atan2(dy, dx), math.hypot(dx, dy), 5.0)
+        row, col = (int(v) for v in self.map.cell_of(*point))
+        self.xy[row, col] = point
+        self.sigma[row, col] = min(self.sigma[row, col], sigma)
+
+    def walls(self, half_cone: float = 0.0) -> GridWalls:
+        return GridWalls(self.map, self.xy, self.sigma, self.map.free_mask(), half_cone=half_cone)
+
+
+def test_grid_walls_match_a_reading_to_the_straight_wall_its_echoes_form() -> None:
+    e = _Echoes()
+    for y in np.arange(1.5, 2.55, 0.05):  # the wall x = 3.02, seen from (1, 2)
+        e.see((1.0, 2.0), (3.02, float(y)), sigma=0.03)
+    wall = e.walls().local(1.0, 2.0, 0.05, 2.0, 5.0)
+    assert wall is not None
+    assert wall.normal == pytest.approx((-1.0, 0.0), abs=1e-6)
+    assert wall.point[0] == pytest.approx(3.02)  # the echoes' place, not the cells' centres
+    assert wall.shared_sigma == pytest.approx(0.03) and wall.sigma < 0.005
+    # and a robot 10 cm off localises against it, no further than the wall is known
+    us = RangeSensor("us", max_range=5.0)
+    f = PoseEKF(OdometryParams(64, 0.033, 0.14), (1.1, 2.0, 0.0), cov0=(0.1**2, 0.1**2, 0.02**2))
+    res = f.update_range(us, 2.02, e.walls())
+    assert res.accepted, res
+    assert f.pose.x < 1.03 and f.cov[0, 0] >= 0.03**2
+    assert e.walls().local(1.0, 2.0, 0.05, 1.5, 5.0) is None  # nothing kept within 30 cm of its end
+
+
+def test_grid_walls_range_a_wall_seen_from_both_sides_on_the_face_the_beam_meets() -> None:
+    e = _Echoes()
+    for y in np.arange(1.5, 2.55, 0.05):  # a 10 cm wall round x = 3, both faces mapped
+        e.see((1.0, 2.0), (2.95, float(y)))
+        e.see((5.0, 2.0), (3.05, float(y)))
+    west = e.walls().local(1.0, 2.0, 0.0, 1.95, 5.0)
+    east = e.walls().local(5.0, 2.0, math.pi, 1.95, 5.0)
+    assert west is not None and east is not None
+    assert west.point[0] == pytest.approx(2.95) and west.normal[0] == pytest.approx(-1.0)
+    assert east.point[0] == pytest.approx(3.05) and east.normal[0] == pytest.approx(1.0)
+
+
+def test_grid_walls_match_no_corner_no_unseen_side_and_no_wall_a_sonar_meets_edge_on() -> None:
+    e = _Echoes()
+    for k in range(8):  # a corner: x = 3 going north from y = 2, y = 2 going west from x = 3
+        e.see((1.5, 3.0), (3.0, 2.0 + 0.04 * k))
+        e.see((1.5, 3.0), (3.0 - 0.04 * k, 2.0))
+    assert e.walls().local(1.5, 3.0, math.atan2(-1.0, 1.5), math.hypot(1.5, 1.0), 5.0) is None
+    bare = _Echoes()
+    for y in np.arange(1.5, 2.55, 0.05):  # echoes kept but nothing seen free in front of them
+        row, col = (int(v) for v in bare.map.cell_of(3.0, float(y)))
+        bare.xy[row, col], bare.sigma[row, col] = (3.0, float(y)), 0.02
+    assert bare.walls().local(1.0, 2.0, 0.0, 2.0, 5.0) is None
+    straight = _Echoes()
+    for y in np.arange(1.0, 3.05, 0.05):
+        straight.see((1.0, 2.0), (3.0, float(y)))
+    cone = math.radians(15)
+    assert straight.walls(cone).local(1.0, 2.0, math.radians(10), 2.0, 6.0) is not None
+    assert straight.walls(cone).local(1.0, 2.0, math.radians(25), 2.2, 6.0) is None
+
+
 def test_distance_field_goes_round_a_wall_and_not_through_it() -> None:
     passable = np.ones((20, 20), bool)
     passable[0:15, 10] = False
@@ -199,19 +271,25 @@ def test_a_mapping_run_on_the_mesh_builds_a_good_map(runs: dict[str, dict], name
     assert cov[0] < 0.2 and cov[len(cov) // 4] < cov[len(cov) // 2] < cov[-1]
     assert s["coverage"] >= 0.9 and s["time_to_90_s"] is not None
     assert s["wall_points"] > 500
-    assert s["wall_error_mean_m"] < 0.06  # measured about 2 cm
-    assert s["wall_error_max_m"] < 0.6  # measured 17-50 cm: ghosts of robots and door jambs
+    assert s["wall_error_mean_m"] < 0.06  # measured 1.4 cm
+    assert s["wall_error_max_m"] < 0.6  # measured 12-18 cm: ghosts of robots and door jambs
     assert (Path(s["out_dir"]) / "map.png").stat().st_size > 10_000
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["mapping-exp1", "mapping-exp2"])
-def test_the_ekf_beats_raw_odometry(runs: dict[str, dict], name: str) -> None:
-    pose = runs[name]["pose_error"]
-    ekf = np.mean([p["ekf_mean_m"] for p in pose.values()])
-    odo = np.mean([p["odometry_mean_m"] for p in pose.values()])
-    assert ekf < odo, pose
-    assert all(p["range_updates_accepted"] > 500 for p in pose.values())
+def test_on_seeds_1_to_3_the_ekf_uses_ranges_and_beats_odometry_averaged_over_robots(
+    runs: dict[str, dict], name: str
+) -> None:
+    # every robot corrects with over 50 range readings (not just dead reckoning); the lockstep
+    # simulation is chaotic, a seed is one set of paths: so three of them
+    m = mission(name)
+    for s in [runs[name]] + [run_mapping(load_fleet_for(m), m, seed=seed) for seed in (2, 3)]:
+        pose = s["pose_error"]
+        assert all(p["range_updates_accepted"] > 50 for p in pose.values()), (s["seed"], pose)
+        ekf = np.mean([p["ekf_mean_m"] for p in pose.values()])
+        odo = np.mean([p["odometry_mean_m"] for p in pose.values()])
+        assert ekf < odo, (s["seed"], pose)
 
 
 @pytest.mark.slow
