@@ -14,6 +14,8 @@
      │    └── HalTimeoutError   the hardware did not answer in time (also TimeoutError)
      ├── FrameError             a serial frame was corrupt or truncated
      ├── EventLogError          a claims event-log line or record is malformed
+     ├── MissingExtraError      a command needs an optional extra that is not installed
+     │     (also an ImportError)
      └── MeshError              a Zenoh-level operation failed (translated at the edge)
           └── MeshTimeoutError  (also TimeoutError)
 
@@ -35,6 +37,7 @@ __all__ = [
     "HalTimeoutError",
     "FrameError",
     "EventLogError",
+    "MissingExtraError",
     "MeshError",
     "MeshTimeoutError",
 ]
@@ -97,6 +100,18 @@ class FrameError(UbswarmError, ValueError):
 
 class EventLogError(UbswarmError, ValueError):
     """A claims event-log record is invalid, or a log file has a corrupt line (names file and line)."""
+
+
+class MissingExtraError(UbswarmError, ImportError):
+    """A command needs an optional extra (e.g. ``sim``) whose packages are not installed.
+
+    ``str(err)`` says which command, which packages are missing and the pip command that adds them.
+    """
+
+    def __init__(self, message: str, *, extra: str, missing: tuple[str, ...] = ()) -> None:
+        self.extra = extra
+        self.missing = missing
+        super().__init__(message)
 
 
 class MeshError(UbswarmError):

@@ -220,5 +220,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SimBenchReport:
+    from ..extras import require
+
+    require("sim", "ubswarm bench sim")
     return bench_sim(seed=args.seed, max_time=args.max_time, trials=args.trials, teams=args.teams,
                      jobs=args.jobs, progress=progress)

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..extras import require
 from .main import UsageError
 
 __all__ = ["add_parser", "run"]
@@ -141,6 +142,7 @@ def _outcome(rec: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("sim", "ubswarm compare")
     from ubswarm_sim import compare as cmp
 
     if args.jobs is not None and args.jobs < 1:

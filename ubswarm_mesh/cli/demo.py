@@ -21,6 +21,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from ..extras import require
 from .main import UsageError
 
 __all__ = ["add_parser", "run", "SCENARIOS"]
@@ -46,6 +47,7 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("sim", f"ubswarm demo {args.scenario}")
     if args.scenario == "mapping":
         return _mapping(args)
     return _rescue(args)
