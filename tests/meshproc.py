@@ -29,13 +29,15 @@ RESCUE = ROOT / "sim" / "scenarios" / "rescue.toml"
 class Proc:
     """One ``ubswarm`` child process whose stderr lines are queued."""
 
-    def __init__(self, name: str, argv: list[str], log: Path) -> None:
+    def __init__(self, name: str, argv: list[str], log: Path, *, prefix: tuple[str, ...] = (),
+                 env: dict[str, str] | None = None) -> None:
+        """``prefix`` runs the command inside something, e.g. ``("ip", "netns", "exec", "ns1")``."""
         self.name = name
         self.log = log
         self.lines: queue.Queue[str] = queue.Queue()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "ubswarm_mesh.cli.main", *argv],
+            [*prefix, sys.executable, "-m", "ubswarm_mesh.cli.main", *argv],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
             text=True, env=env, cwd=ROOT,
         )

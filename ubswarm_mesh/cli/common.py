@@ -12,14 +12,16 @@ find each other with no router and no flags.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 
 from ..clock import ScaledClock
 from ..keys import check_name
 
-__all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "swarm_of", "clock_of", "BASE_PORT", "RENDEZVOUS",
-           "TOOL_LISTEN"]
+__all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of", "BASE_PORT",
+           "RENDEZVOUS", "TOOL_LISTEN", "env_list"]
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
@@ -34,7 +36,8 @@ def add_mesh_args(p: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint to listen on (repeatable; env UBSWARM_LISTEN)")
     g.add_argument("--config", default=None, metavar="FILE", help="a Zenoh json5 config file (env UBSWARM_ZENOH_CONFIG); arguments override it")
     g.add_argument("--lease", type=float, default=None, metavar="S",
-                   help="seconds after which a silent peer is declared gone (Zenoh lease; default 10)")
+                   help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, else 10); "
+                        "give every node of a swarm the same")
 
 
 def add_speed_arg(p: argparse.ArgumentParser) -> None:
@@ -54,7 +57,7 @@ def clock_of(args: argparse.Namespace) -> ScaledClock:
     return ScaledClock(speed, epoch=0.0)
 
 
-def _env_list(name: str) -> list[str] | None:
+def env_list(name: str) -> list[str] | None:
     v = os.environ.get(name)
     return [e.strip() for e in v.split(",") if e.strip()] if v else None
 
@@ -70,8 +73,8 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
     """
     from ..mesh.session import MeshConfig
 
-    connect = args.connect or _env_list("UBSWARM_CONNECT")
-    listen = args.listen or _env_list("UBSWARM_LISTEN")
+    connect = args.connect or env_list("UBSWARM_CONNECT")
+    listen = args.listen or env_list("UBSWARM_LISTEN")
     cfg_file = args.config or os.environ.get("UBSWARM_ZENOH_CONFIG")
     if connect is None and cfg_file is None:
         connect = [f"tcp/127.0.0.1:{BASE_PORT + i}" for i in range(RENDEZVOUS)]
@@ -82,4 +85,18 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
         if not args.lease > 0:
             raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
         kw["lease_s"] = args.lease
-    return MeshConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), config_file=cfg_file, **kw)
+    cfg = MeshConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), config_file=cfg_file, **kw)
+    if cfg.lease_s is None and cfg.config_file:
+        # the lease the json5 file announces (or Zenoh's default): the proxies' take-over waits count on it
+        cfg = replace(cfg, lease_s=file_lease_s(cfg))
+    return cfg
+
+
+def file_lease_s(cfg) -> float:  # type: ignore[no-untyped-def]
+    """The Zenoh lease, in seconds, that ``cfg`` (its json5 file, then Zenoh's default) makes a session announce."""
+    raw = cfg.to_zenoh_config().get_json("transport/link/tx/lease")
+    try:
+        ms = float(json.loads(raw))
+    except (TypeError, ValueError):
+        raise ValueError(f"{cfg.config_file}: transport/link/tx/lease must be a number of milliseconds, got {raw}") from None
+    return ms / 1000.0
