@@ -78,6 +78,12 @@ def test_laptop_and_gateway_dial_only_their_connect_list(name: str) -> None:
     assert _get(_zcfg(ZENOH / name), "scouting/gossip/autoconnect") == {"router": [], "peer": []}
 
 
+@pytest.mark.parametrize("name", ["laptop.json5", "gateway.json5", "router.json5"])
+def test_deployment_configs_retry_a_lost_link_within_a_second(name: str) -> None:
+    retry = _get(_zcfg(ZENOH / name), "connect/retry")
+    assert retry["period_init_ms"] <= 250 and retry["period_max_ms"] <= 1000, retry
+
+
 def test_gateway_and_router_listen_on_the_well_known_port_and_multicast_is_off() -> None:
     for name in ("gateway.json5", "router.json5"):
         cfg = _zcfg(ZENOH / name)

@@ -51,44 +51,56 @@ FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"
 README = ROOT / "README.md"
 
-# the site plan of the README: host -> (address on LAN 1, robots, hosts it dials)
+# The site plans of the README: host -> ({LAN: host number}, robots, addresses it dials), in start order.
+# One LAN, three gateways and a laptop:
 SITE = {
-    "A": ("10.250.1.1", ["R1", "R2"], []),
-    "B": ("10.250.1.2", ["R4", "R5"], ["A"]),
-    "C": ("10.250.1.3", ["R3"], ["A", "B"]),
+    "A": ({1: 1}, ["R1", "R2"], []),
+    "B": ({1: 2}, ["R4", "R5"], ["10.250.1.1"]),
+    "C": ({1: 3}, ["R3"], ["10.250.1.1", "10.250.1.2"]),
 }
-LAPTOP_IP = "10.250.1.10"
+LAPTOP_AT = {1: 10}
+LAPTOP_DIALS = ["10.250.1.1", "10.250.1.2", "10.250.1.3"]
+# Two sites, a router each (LAN 0 joins the routers); the laptop is on site 1, the majority's:
+ROUTERS = {
+    "R1x": ({0: 1, 1: 254}, [], []),
+    "R2x": ({0: 2, 2: 254}, [], ["10.250.0.1"]),
+}
+SITES2 = {
+    "A": ({1: 1}, ["R1", "R2"], ["10.250.1.254"]),
+    "B": ({1: 2}, ["R4", "R5"], ["10.250.1.254", "10.250.1.1"]),
+    "C": ({2: 1}, ["R3"], ["10.250.2.254"]),
+}
+LAPTOP2_DIALS = ["10.250.1.254", "10.250.1.1", "10.250.1.2"]  # its router for site 2, its site's gateways directly
+SITE2_TOOL_DIALS = ["10.250.2.254", "10.250.2.1"]  # as a laptop of site 2 would: its router and gateway
+
+
+def _dial(ips: list[str]) -> list[str]:
+    return [a for ip in ips for a in ("--connect", f"tcp/{ip}:7447")]
 
 
 def gateway_argv(host: str, site: dict = SITE) -> list[str]:
     """The README's command for one gateway host (without the test-only options)."""
     _, robots, dials = site[host]
-    argv = ["peer", "--config", GATEWAY, "--fleet", FLEET]
-    for r in robots:
-        argv += ["--robot", r]
-    for d in dials:
-        argv += ["--connect", f"tcp/{site[d][0]}:7447"]
-    return argv
+    return ["peer", "--config", GATEWAY, "--fleet", FLEET, *(a for r in robots for a in ("--robot", r)), *_dial(dials)]
 
 
-def laptop_mesh(site: dict = SITE) -> list[str]:
-    out = ["--config", LAPTOP]
-    for h in site:
-        out += ["--connect", f"tcp/{site[h][0]}:7447"]
-    return out
+def router_argv(host: str) -> list[str]:
+    return ["router", "--config", ROUTER, *_dial(ROUTERS[host][2])]
 
 
-def mission_argv() -> list[str]:
-    return ["mission", "start", MISSION, *laptop_mesh(), "--wait"]
+def mission_argv(dials: list[str] = LAPTOP_DIALS) -> list[str]:
+    return ["mission", "start", MISSION, "--config", LAPTOP, *_dial(dials), "--wait"]
 
 
-def status_argv() -> list[str]:
-    return ["mission", "status", "rescue", *laptop_mesh()]
+def status_argv(dials: list[str] = LAPTOP_DIALS) -> list[str]:
+    return ["mission", "status", "rescue", "--config", LAPTOP, *_dial(dials)]
 
 
-def test_readme_shows_the_three_machine_commands_the_namespace_test_runs() -> None:
+def test_readme_shows_the_commands_the_namespace_tests_run() -> None:
     text = README.read_text()
-    for argv in [*(gateway_argv(h) for h in SITE), mission_argv(), status_argv()]:
+    cmds = [*(gateway_argv(h) for h in SITE), mission_argv(), status_argv(),
+            *(router_argv(h) for h in ROUTERS), *(gateway_argv(h, SITES2) for h in SITES2), mission_argv(LAPTOP2_DIALS)]
+    for argv in cmds:
         cmd = "ubswarm " + shlex.join(argv)
         assert cmd in text, f"README lacks: {cmd}"
 
@@ -166,12 +178,16 @@ def lab():
         lab.close()
 
 
+def make_hosts(lab: Lab, plan: dict) -> dict[str, Host]:
+    return {name: lab.host(name, lans=lans) for name, (lans, _, _) in plan.items()}
+
+
 def extra(swarm: str, tmp: Path) -> list[str]:
     """Test-only options: a swarm of its own, faster mission time, a short lease, the claims logs."""
     return ["--swarm", swarm, "--speed", f"{SPEED:g}", "--lease", f"{LEASE:g}", "--eventlog", str(tmp / "events")]
 
 
-def start_gateways(lab: Lab, hosts: dict[str, Host], tmp: Path, swarm: str, site: dict = SITE) -> dict[str, Proc]:
+def start_gateways(lab: Lab, hosts: dict[str, Host], tmp: Path, swarm: str, site: dict) -> dict[str, Proc]:
     procs: dict[str, Proc] = {}
     for name in site:  # in the plan's order: each dials only those started before it
         procs[name] = Proc(name, [*gateway_argv(name, site), *extra(swarm, tmp)], tmp / f"{name}.log",
@@ -190,7 +206,7 @@ def tcp_peers(host: Host) -> list[str]:
 
 def assert_one_link_per_pair(hosts: dict[str, Host]) -> None:
     """Only one side of each pair dialled: one TCP connection per pair of hosts, none doubled."""
-    by_ip = {h.ip: n for n, h in hosts.items()}
+    by_ip = {ip: n for n, h in hosts.items() for ip in h.addrs.values()}
     for name, h in hosts.items():
         seen = [by_ip.get(ip, ip) for ip in tcp_peers(h)]
         doubled = sorted({p for p in seen if seen.count(p) > 1})
@@ -216,55 +232,99 @@ def claims_of(status_json: str) -> dict[str, tuple[str, int, tuple[str, ...]]]:
     return {c["subtask"]: (c["state"], c["epoch"], tuple(c["holders"])) for c in m["subtasks"]}
 
 
-# ------------------------------------------------------------------ one LAN, three hosts
+# ------------------------------------------------------------------ the scenario
+
+
+def cut_mid_mission_and_heal(
+    lab: Lab, tmp: Path, swarm: str, *, plan: dict, hosts: dict[str, Host], laptop: Host, laptop_dials: list[str],
+    cut, heal, views: dict[str, tuple[Host, list[str]]], routers: dict[str, Proc] | None = None,
+) -> None:
+    """Start the plan's gateways, the rescue from the laptop; cut R3 off once it detects; heal; check."""
+    clock = ScaledClock(SPEED, epoch=0.0)
+    procs: dict[str, Proc] = {}
+    tool: Tool | None = None
+    try:
+        procs = start_gateways(lab, hosts, tmp, swarm, plan)
+        tool = Tool(laptop, [*mission_argv(laptop_dials), "--json", "--swarm", swarm, "--speed", f"{SPEED:g}",
+                             "--lease", f"{LEASE:g}"], tmp / "mission.log")
+        # mid-mission: R3 has searched and is detecting (90 mission s, 4.5 wall s) when it is cut off
+        tool.expect(r"navigate\s+done\s+epoch 1 -> R3")
+        assert_one_link_per_pair({**hosts, "L": laptop})
+        t_cut = clock.now()
+        cut()
+        m = tool.expect(r"detect\s+held\s+epoch (\d+) -> (\S+)", timeout=90.0)
+        epoch, holders = int(m[1]), m[2].split(",")
+        assert epoch >= 2 and "R3" not in holders, m[0]
+        t_heal = clock.now()
+        heal()
+        assert tool.wait(timeout=180.0) == 0, f"mission did not complete; see {tool.log}"
+        summary = json.loads("".join(tool.out))
+        assert summary["complete"], summary
+        assert "R3" not in summary["claims"]["detect"]["holders"]
+        # converged: tools on either side of the cut see the same finished mission
+        seen = {}
+        for name, (where, dials) in views.items():
+            done = run_in(where, [*status_argv(dials), "--json", "--timeout", "3", "--swarm", swarm])
+            assert done.returncode == 0, done.stderr
+            seen[name] = claims_of(done.stdout)
+        # and R3, back on the mesh, holds nothing any more (it may have learned of the hand-over as a
+        # lost claim or, when it came back later, as the sub-task done)
+        c_host, c_dials = list(views.values())[-1]  # the view from R3's side of the cut
+        deadline = time.monotonic() + 60.0
+        while True:
+            st = run_in(c_host, ["status", "--json", "--config", LAPTOP, *_dial(c_dials), "--swarm", swarm])
+            robots = json.loads(st.stdout)["robots"] if st.returncode == 0 else {}
+            if "R3" in robots and not robots["R3"]["held"]:
+                break
+            assert time.monotonic() < deadline, f"R3 still holds {robots.get('R3', {}).get('held')}: {st.stderr}"
+            time.sleep(0.5)
+        first = next(iter(seen.values()))
+        assert all(v == first for v in seen.values()), seen
+        assert all(state == "done" for state, _, _ in first.values()), seen
+        assert first["detect"][1] >= 2 and "R3" not in first["detect"][2], first
+        # R3 held detect when it was cut off and never finished it; the logs keep the invariants
+        events = merge_logs(sorted((tmp / "events").glob("*.jsonl")))
+        assert any(e.proxy == "R3" and e.action.value == "claim" and e.subtask == "detect" and e.epoch == 1
+                   and e.t < t_cut for e in events)
+        assert not any(e.proxy == "R3" and e.action.value == "done" and e.subtask == "detect" for e in events)
+        check_logs(tmp, [Fault(t_cut, "R3", FaultKind.PARTITION), Fault(t_heal, "R3", FaultKind.HEAL)], clock.now())
+    finally:
+        if tool is not None:
+            tool.stop()
+        for p in procs.values():
+            p.stop()
 
 
 def test_three_hosts_majority_reauctions_a_cut_hosts_subtask_and_all_converge_after_heal(
     lab: Lab, tmp_path: Path
 ) -> None:
-    hosts = {n: lab.host(n, lans={1: int(ip.rsplit(".", 1)[1])}) for n, (ip, _, _) in SITE.items()}
-    laptop = lab.host("L", lans={1: int(LAPTOP_IP.rsplit(".", 1)[1])})
-    swarm = "ns3"
-    clock = ScaledClock(SPEED, epoch=0.0)
-    procs: dict[str, Proc] = {}
-    tool: Tool | None = None
+    hosts = make_hosts(lab, SITE)
+    laptop = lab.host("L", lans=LAPTOP_AT)
+    cut_mid_mission_and_heal(
+        lab, tmp_path, "ns3", plan=SITE, hosts=hosts, laptop=laptop, laptop_dials=LAPTOP_DIALS,
+        cut=lambda: lab.cut(hosts["C"]), heal=lambda: lab.heal(hosts["C"]),
+        views={"laptop": (laptop, LAPTOP_DIALS), "C": (hosts["C"], LAPTOP_DIALS)},
+    )
+
+
+def test_two_sites_joined_by_routers_majority_site_goes_on_when_the_link_between_them_is_cut(
+    lab: Lab, tmp_path: Path
+) -> None:
+    routers = make_hosts(lab, ROUTERS)
+    hosts = make_hosts(lab, SITES2)
+    laptop = lab.host("L", lans=LAPTOP_AT)
+    procs: list[Proc] = []
     try:
-        procs = start_gateways(lab, hosts, tmp_path, swarm)
-        tool = Tool(laptop, [*mission_argv(), "--json", "--swarm", swarm, "--speed", f"{SPEED:g}",
-                             "--lease", f"{LEASE:g}"], tmp_path / "mission.log")
-        # mid-mission: R3 has searched and is detecting (90 mission s, 4.5 wall s) when its host goes dark
-        tool.expect(r"navigate\s+done\s+epoch 1 -> R3")
-        assert_one_link_per_pair({**hosts, "L": laptop})
-        t_cut = clock.now()
-        lab.cut(hosts["C"])
-        m = tool.expect(r"detect\s+held\s+epoch (\d+) -> (\S+)", timeout=90.0)
-        epoch, holders = int(m[1]), m[2].split(",")
-        assert epoch >= 2 and "R3" not in holders, m[0]
-        t_heal = clock.now()
-        lab.heal(hosts["C"])
-        procs["C"].expect("R3: lost its claim on rescue/detect", timeout=90.0)
-        assert tool.wait(timeout=180.0) == 0, f"mission did not complete; see {tool.log}"
-        summary = json.loads("".join(tool.out))
-        assert summary["complete"], summary
-        assert "R3" not in summary["claims"]["detect"]["holders"]
-        # converged: the laptop and the healed host C see the same finished mission
-        seen = {}
-        for name, where in (("laptop", laptop), ("C", hosts["C"])):
-            done = run_in(where, [*status_argv(), "--json", "--timeout", "3", "--swarm", swarm])
-            assert done.returncode == 0, done.stderr
-            seen[name] = claims_of(done.stdout)
-        assert seen["laptop"] == seen["C"], seen
-        assert all(state == "done" for state, _, _ in seen["laptop"].values()), seen
-        assert seen["laptop"]["detect"][1] >= 2 and "R3" not in seen["laptop"]["detect"][2]
-        # R3 held detect when its host was cut off; R5 (the other camera) took it at a higher epoch
-        events = merge_logs(sorted((tmp_path / "events").glob("*.jsonl")))
-        assert any(e.proxy == "R3" and e.action.value == "claim" and e.subtask == "detect" and e.epoch == 1
-                   and e.t < t_cut for e in events)
-        assert not any(e.proxy == "R3" and e.action.value == "done" and e.subtask == "detect" for e in events)
-        check_logs(tmp_path, [Fault(t_cut, "R3", FaultKind.PARTITION), Fault(t_heal, "R3", FaultKind.HEAL)],
-                   clock.now())
+        for name in ROUTERS:  # site 1's first: site 2's dials it
+            procs.append(Proc(name, [*router_argv(name), "--lease", f"{LEASE:g}"], tmp_path / f"{name}.log",
+                              prefix=routers[name].prefix()))
+            procs[-1].expect("router ")
+        procs[0].expect("router: router ")  # the routers are linked
+        cut_mid_mission_and_heal(
+            lab, tmp_path, "ns2", plan=SITES2, hosts={**hosts, **routers}, laptop=laptop, laptop_dials=LAPTOP2_DIALS,
+            cut=lambda: lab.cut(routers["R2x"], lan=0), heal=lambda: lab.heal(routers["R2x"], lan=0),
+            views={"site 1": (laptop, LAPTOP2_DIALS), "site 2": (hosts["C"], SITE2_TOOL_DIALS)},
+        )
     finally:
-        if tool is not None:
-            tool.stop()
-        for p in procs.values():
+        for p in procs:
             p.stop()
