@@ -41,8 +41,9 @@ from .netns import Host, Lab, require_netns
 
 pytestmark = pytest.mark.slow
 
-SPEED = 20.0
-LEASE = 2.0  # wall seconds, the same on every node (overrides the files' 5 s)
+SPEED = 15.0  # R3 detects for 90 mission s = 6 wall s: it is still detecting when it learns it is cut off
+LEASE = 3.0  # wall seconds, the same on every node (overrides the files' 5 s); as the loopback fault tests,
+# generous enough that a loaded 2-core machine never misses keep-alives for this long
 FENCE = ProxyOptions().fence_s
 GATEWAY = "deploy/zenoh/gateway.json5"
 LAPTOP = "deploy/zenoh/laptop.json5"
@@ -247,7 +248,7 @@ def cut_mid_mission_and_heal(
         procs = start_gateways(lab, hosts, tmp, swarm, plan)
         tool = Tool(laptop, [*mission_argv(laptop_dials), "--json", "--swarm", swarm, "--speed", f"{SPEED:g}",
                              "--lease", f"{LEASE:g}"], tmp / "mission.log")
-        # mid-mission: R3 has searched and is detecting (90 mission s, 4.5 wall s) when it is cut off
+        # mid-mission: R3 has searched and is detecting (90 mission s, 6 wall s) when it is cut off
         tool.expect(r"navigate\s+done\s+epoch 1 -> R3")
         assert_one_link_per_pair({**hosts, "L": laptop})
         t_cut = clock.now()
