@@ -518,3 +518,12 @@ def test_shipped_missions_travel_unchanged(path):
 
     e = env(MissionSpec(load_mission(path)))
     assert decode(encode(e)) == e
+
+
+def test_a_round_won_by_a_team_names_every_winner() -> None:
+    r = Round("rescue-1", "pull", "R2", "help", (), "R5,R2", 3)
+    assert decode(encode(env(r))).body.winner == "R5,R2"
+    with pytest.raises(WireError, match="winner"):
+        encode(env(Round("rescue-1", "pull", "R2", "help", (), "R5,R/2", 3)))
+    with pytest.raises(WireError, match="winner"):
+        encode(env(Round("rescue-1", "pull", "R2", "help", (), "R5,", 3)))

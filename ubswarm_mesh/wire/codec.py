@@ -32,7 +32,8 @@ so adding a defaulted field stays readable by older senders; unknown fields
 are refused.  String fields that go into key expressions (robot, mission and
 sub-task ids: see ``NAME_FIELDS``) must pass :func:`ubswarm_mesh.keys.check_name`;
 they may be empty only where the record's default is ``""`` (e.g.
-``Command.mission``) or where empty means "nobody" (``Round.winner``).
+``Command.mission``) or where empty means "nobody" (``Round.winner``, which
+names several robots joined by commas when a team won).
 
 :func:`decode` raises :class:`~ubswarm_mesh.errors.WireError` naming the field
 and the problem (``body.held[1].epoch: expected int, got str``) and never any
@@ -101,6 +102,7 @@ NAME_FIELDS = frozenset(
     "id robot mission subtask target origin holders caller winner timeouts after allowed robots".split()
 )
 _EMPTY_MEANS_NOBODY = frozenset({"winner"})
+_COMMA_LISTS = frozenset({"winner"})  # several names joined by commas (a team won the round)
 
 DEFAULT_STREAM_RATE_HZ = 1.0
 
@@ -183,11 +185,12 @@ class _Conv:
 
 
 class _Str(_Conv):
-    __slots__ = ("name", "empty_ok")
+    __slots__ = ("name", "empty_ok", "listed")
 
-    def __init__(self, name: str | None, empty_ok: bool) -> None:
+    def __init__(self, name: str | None, empty_ok: bool, listed: bool = False) -> None:
         self.name = name  # what the string names, when it goes into keys
         self.empty_ok = empty_ok
+        self.listed = listed  # comma-separated names
 
     def _check(self, v: Any) -> str:
         if type(v) is not str:
@@ -196,7 +199,8 @@ class _Str(_Conv):
             raise _Invalid(f"string of {len(v)} characters exceeds the limit of {MAX_STRING}")
         if self.name is not None and not (self.empty_ok and v == ""):
             try:
-                check_name(v, self.name)
+                for part in v.split(",") if self.listed else (v,):
+                    check_name(part, self.name)
             except InvalidNameError as e:
                 raise _Invalid(str(e)) from None
         return v
@@ -523,7 +527,7 @@ def _conv_for(tp: Any, field_name: str, empty_ok: bool) -> _Conv:
         raise TypeError(f"codec supports only 'X | None' unions, not {tp!r} ({field_name})")
     if tp is str:
         name = field_name if field_name in NAME_FIELDS else None
-        return _Str(name, empty_ok or field_name in _EMPTY_MEANS_NOBODY)
+        return _Str(name, empty_ok or field_name in _EMPTY_MEANS_NOBODY, field_name in _COMMA_LISTS)
     if tp is bool:
         return _Bool()
     if tp is int:
