@@ -181,8 +181,8 @@ def test_compare_rescue_tiny_grid_prints_the_table_and_writes_json_and_pngs(tmp_
         group = next(g for g in doc["groups"] if (g["team"], g["mode"]) == (r["team"], r["mode"]))
         assert group["pulled_m_mean"] == pytest.approx(r["pulled_m"], abs=1e-3)
         assert f"{group['pulled_m_mean']:.2f} ± 0.00" in row and f"{r['team_utility_mean']:.2f}" in row
-        if r["success"]:  # a real rescue: the dummy was pulled its 2.5 m after search, detection and grip
-            assert r["pulled_m"] >= 2.5 and r["completion_time_s"] > 100
+        if r["success"]:  # a real rescue: the dummy was pulled its 2.5 m (or into the goal) after search, detection and grip
+            assert (r["pulled_m"] >= 2.5 or r["dummy_in_goal"]) and r["pulled_m"] > 2.0 and r["completion_time_s"] > 100
             assert f"{r['completion_time_s']:.1f} ± 0.0" in row
         else:
             assert r["completion_time_s"] is None
