@@ -1,8 +1,10 @@
-"""Launch robot proxies (one Zenoh peer each) for the robots of a fleet file.
+"""Launch robot proxies for the robots of a fleet file, on one Zenoh session per process.
 
 All robots of the fleet by default, or those named with --robot.  Runs until
 interrupted (Ctrl-C or SIGTERM).  Robots with url = "virtual" drive a simple
-kinematic body; serial boards come with the firmware release.
+kinematic body; a serial url (a device path, socket://, rfc2217://) opens a
+board running the firmware.  Without --listen the process binds the first
+free port of tcp/127.0.0.1:7447..7462.
 """
 
 from __future__ import annotations

@@ -193,6 +193,7 @@ class RobotProxy:
         self._paused = False
         self._prompt = False
         self._decls: list[Any] = []
+        self._late = False  # the message being handled came from a catch-up query
         self._events = EventLogWriter(o.eventlog, self.rid) if o.eventlog else None
         self.interpreter = Interpreter(self.rid, on_error=self._report_error)
         self.interpreter.register("command", Command, self._on_command)
@@ -408,7 +409,6 @@ class RobotProxy:
                 self.step()
 
     # ------------------------------------------------------------- handlers
-    _late = False
 
     def _on_spec(self, env: Envelope, key: str) -> None:
         spec = env.body
