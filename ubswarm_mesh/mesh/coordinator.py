@@ -67,6 +67,7 @@ from ..wire.messages import (
     UtilityValue,
 )
 from . import allocation
+from .bids import AUCTIONEER_REASONS, Snapshot, bid_from
 from .claims import ClaimTable, auctioneer
 from .effects import (
     Call,
@@ -159,75 +160,6 @@ class _Auction:
     add: bool
     old: Claim | None
     own: bool  # a hand-over of this robot's own sub-task
-
-
-@dataclass(frozen=True, slots=True)
-class Snapshot:
-    """What a bid is computed from: immutable, so a call for bids never waits for the robot."""
-
-    rid: str
-    view: Robot
-    state: RobotState
-    specs: Mapping[str, MissionSpec]  # active missions this robot takes part in
-    holding: frozenset[tuple[str, str]]
-    busy: bool  # a job runs
-    paused: bool
-    live: frozenset[str] = frozenset()
-    current: Mapping[tuple[str, str], tuple[int, str, bool]] = field(default_factory=dict)  # key -> (epoch, first holder, done)
-    auctioneer: str | None = None  # whom this robot takes for the auctioneer
-    accepted: Mapping[tuple[str, str], tuple[int, tuple[str, ...]]] = field(default_factory=dict)  # finishes accepted
-
-
-AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
-
-
-def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bid:
-    """This robot's bid.  A busy robot bids too (the sub-task joins its schedule), except
-    on a call for help, which needs a robot that can come now.
-
-    Vetoes (``veto=True``): a call only the auctioneer may make, from a robot this
-    one does not take for the auctioneer (it sees a live robot with a smaller id);
-    a crash auction for holders this robot still sees alive, or for a sub-task it
-    knows done; a confirmation of a finish when the sub-task moved on.
-    """
-    cur = snap.current.get((mid, sid))
-    no = Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
-    if call.reason in AUCTIONEER_REASONS and call.caller and call.caller != snap.auctioneer:
-        return no
-    acc = snap.accepted.get((mid, sid))
-    if call.reason in ("crash", "unassigned") and acc is not None:
-        # a finish was accepted here: if a majority accepted it, it is done; say so
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
-    if call.reason == "crash" and (call.dead & snap.live or (cur is not None and cur[2])):
-        return no
-    if call.reason == "done":
-        # available = "I accept it is done"; a robot whose view may be stale (no quorum, or
-        # claims not yet re-read) abstains rather than vote
-        e = call.epoch
-        first = call.holders[0] if call.holders else ""
-        moved = cur is not None and (cur[0] > e or (cur[0] == e and cur[1] != first) or (cur[2] and cur[0] != e))
-        moved = moved or (acc is not None and (acc[0] > e or (acc[0] == e and acc[1][:1] != (first,))))
-        if snap.paused:
-            return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=not moved, veto=moved)
-    spec = snap.specs.get(mid)
-    if spec is None:
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
-    m = spec.mission
-    try:
-        st = m.subtask(sid)
-    except KeyError:
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
-    f = ruta.fitness(snap.view, st, m)
-    u = f * ruta.priority(t_now - spec.started_at, st.announced_at, m.gains.u1)
-    ok = (
-        f > 0
-        and (mid, sid) not in snap.holding
-        and not (snap.busy and call.reason == "help")
-        and snap.state != RobotState.FAILED
-        and not snap.paused
-    )
-    return Bid(snap.rid, mid, sid, u, f, available=ok)
 
 
 def _moved(new: float, old: float) -> bool:
