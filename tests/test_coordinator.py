@@ -314,3 +314,12 @@ def test_held_claims_of_a_stopped_mission_are_not_reported_as_held() -> None:
     assert cs["R3"].held()
     cs["R3"].on_spec(replace(SPEC, stopped=True), 5.0)
     assert cs["R3"].held() == [] and cs["R3"].snapshot().holding == frozenset()
+
+
+@pytest.mark.parametrize("t_out, speed, wall", [(2.0, 1.0, 2.0), (2.0, 40.0, 1.0), (1e7, 1.0, 30.0), (float("inf"), 1.0, 30.0),
+                                                (float("nan"), 1.0, 30.0), (120.0, 2.0, 30.0)])
+def test_a_get_waits_between_the_floor_and_the_cap_whatever_t_out_says(t_out, speed, wall) -> None:
+    from ubswarm_mesh.clock import ScaledClock
+    from ubswarm_mesh.mesh.proxy import wait_wall_s
+
+    assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0) == pytest.approx(wall)

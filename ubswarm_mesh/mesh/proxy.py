@@ -72,11 +72,22 @@ from .eventlog import EventLogWriter
 from .interpreter import Interpreter
 from .outbox import Outbox
 
-__all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S"]
+__all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S", "MAX_WAIT_S", "wait_wall_s"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
+
+
+MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
+
+
+def wait_wall_s(clock: Clock, mission_s: float, floor_s: float) -> float:
+    """Wall seconds a get may wait for ``mission_s`` of mission time: never below ``floor_s``
+    (a loaded machine answers slowly), never above :data:`MAX_WAIT_S` (a spec that names a
+    huge t_out, or a queryable that never answers, must not hold the robot's worker)."""
+    want = clock.to_wall(mission_s) if mission_s == mission_s else MAX_WAIT_S  # NaN: the cap
+    return min(MAX_WAIT_S, max(floor_s, want))
 
 
 def matches_key(key: str, body: Any) -> bool:
@@ -295,8 +306,7 @@ class RobotProxy:
         self._q.put(("leave", key.rsplit("/", 1)[-1]))
 
     def _wait_s(self, mission_s: float) -> float:
-        """Wall seconds a get may wait for a span of mission time (never below ``min_wait_s``)."""
-        return max(self.opts.min_wait_s, self.clock.to_wall(mission_s))
+        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s)
 
     def _run_deferred(self) -> None:
         with self._lock:
