@@ -470,9 +470,6 @@ class World:
             elif not up and b in node.sees:
                 node.sees.discard(b)
                 self._effects(a, node.coord.on_leave(b, self.t))
-                # a frozen or cut peer: when it can be reached again it is seen again
-            if not up:
-                pass
 
     def _tick(self, dt: float) -> None:
         for rid, node in self.nodes.items():

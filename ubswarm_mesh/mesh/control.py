@@ -184,7 +184,9 @@ class MissionControl:
                 "id": m_id, "mode": rec.mode.value, "task": rec.task, "total": len(subs), "done": done,
                 "complete": rec.outcome.value == "complete", "subtasks": subs, "outcome": rec.outcome.value,
                 "started_at": rec.started_at, "ended_at": rec.ended_at,
-                "duration_s": rec.ended_at - rec.started_at, "handovers": len(rec.handovers),
+                "duration_s": rec.ended_at - rec.started_at,
+                # hand-overs: claims past the initial plan (not every held/done change)
+                "handovers": len({(h.subtask, h.epoch) for h in rec.handovers if h.epoch > 1}),
             })
         return out
 

@@ -185,9 +185,7 @@ class Coordinator:
         self.records: dict[str, Record] = {}
         self.live: set[str] = {robot.id}
         self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
-        self.state = RobotState.IDLE
         self.cut_off = False
-        self.failed = False  # the robot as a whole (every device down)
         self._inflight: dict[int, _Auction] = {}
         self._handing_over: set[tuple[str, str]] = set()
         self._helping: set[tuple[str, str]] = set()
@@ -239,13 +237,12 @@ class Coordinator:
                         frozenset(self.live), current, self.auctioneer(), dict(self._accepted))
 
     def robot_state(self) -> RobotState:
-        if self.failed:
-            return RobotState.FAILED
+        """What the protocol has this robot doing (the host adds its jobs' own states)."""
         if any(a.own for a in self._inflight.values()):
             return RobotState.AUCTIONING
         if any(r.phase == Phase.PLANNING for r in self.runs.values()):
             return RobotState.REASONING
-        return self.state
+        return RobotState.IDLE
 
     def mode(self) -> Mode:
         return Mode.CENTRALIZED if any(r.centralized and r.active for r in self.runs.values()) else Mode.DECENTRALIZED
@@ -544,10 +541,9 @@ class Coordinator:
                 run.spec = replace(run.spec, mode=Mode.DECENTRALIZED)
 
     # ---------------------------------------------------------------- the robot
-    def on_view(self, view: Robot, now: float, *, failed: bool = False) -> list[Effect]:
+    def on_view(self, view: Robot, now: float) -> list[Effect]:
         """The robot as it is now (battery, pose, healthy devices): utilities follow it."""
         self.view = view
-        self.failed = failed
         out: list[Effect] = []
         changed = False
         for run in self.runs.values():
@@ -840,7 +836,7 @@ class Coordinator:
 
     def _start_jobs(self, now: float) -> list[Effect]:
         """Start the first ready held sub-task when nothing runs (one job at a time)."""
-        if self.jobs or self.failed:
+        if self.jobs:
             return []
         held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
         held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))

@@ -613,8 +613,9 @@ class RobotProxy:
         speed = float(getattr(self.clock, "speed", 1.0))
         if now - self._last_status >= speed / self.opts.status_hz:
             self._last_status = now
-            self._apply(c.on_view(self._view(), now, failed=False))
-            self._publish_status()
+            view = self._view()  # one battery read serves the utilities and the status
+            self._apply(c.on_view(view, now))
+            self._publish_status(view.battery_mah)
 
     def _step_jobs(self, now: float) -> None:
         c = self.coord
@@ -711,17 +712,18 @@ class RobotProxy:
             return next(iter(self._jobs.values())).state
         return RobotState.IDLE
 
-    def _status(self) -> Status:
+    def _status(self, battery: float | None = None) -> Status:
         p = self.odometry.pose
         held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held())
         devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
         return Status(
-            self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery(), self.robot.slip, self.coord.mode(),
+            self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
+            self.robot.slip, self.coord.mode(),
             held, devices, self.interpreter.response_times(), self.drops.total, getattr(self.clock, "speed", 1.0),
         )
 
-    def _publish_status(self) -> None:
-        self.outbox.send(self._status(), rate_hz=self.opts.status_hz)
+    def _publish_status(self, battery: float | None = None) -> None:
+        self.outbox.send(self._status(battery), rate_hz=self.opts.status_hz)
 
     def _scan(self) -> tuple[DeviceInfo, ...]:
         try:
