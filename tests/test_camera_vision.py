@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ubswarm_mesh.errors import ConfigError
-from ubswarm_sim.camera import WALL_GREY, WHITE, CameraParams, Drawable, render_view
-from ubswarm_sim.vision import detect_stripe, detection_world_point
+from ubswarm_sim.estimation.vision import detect_stripe, detection_world_point
+from ubswarm_sim.world.camera import WALL_GREY, WHITE, CameraParams, Drawable, render_view
 
 PARAMS = CameraParams(tile_size=0.3)
 ROOM = [((0, 0), (6, 0)), ((6, 0), (6, 5)), ((6, 5), (0, 5)), ((0, 5), (0, 0))]

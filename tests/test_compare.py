@@ -16,7 +16,7 @@ import pytest
 
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb import load_fleet, load_mission
-from ubswarm_sim import compare as cmp
+from ubswarm_sim.run import compare as cmp
 
 ROOT = Path(__file__).resolve().parent.parent
 FLEET = ROOT / "deploy/fleets/paper.toml"

@@ -15,7 +15,7 @@ import pytest
 
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb.model import Pose
-from ubswarm_sim.ekf import (
+from ubswarm_sim.estimation.ekf import (
     OdometryIntegrator,
     OdometryParams,
     PoseEKF,

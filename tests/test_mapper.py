@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from ubswarm_mesh.errors import ConfigError
-from ubswarm_sim.ekf import OdometryParams, PoseEKF, RangeMap, RangeSensor, SegmentMap
-from ubswarm_sim.mapper import Mapper, point_segment_distance, time_to_coverage
+from ubswarm_sim.estimation.ekf import OdometryParams, PoseEKF, RangeMap, RangeSensor, SegmentMap
+from ubswarm_sim.estimation.mapper import Mapper, point_segment_distance, time_to_coverage
 
 ROOM = [(0.0, 0.0), (6.0, 0.0), (6.0, 4.0), (0.0, 4.0)]
 PILLAR = [(2.8, 1.6), (3.4, 1.6), (3.4, 2.2), (2.8, 2.2)]

@@ -21,21 +21,20 @@ from ubswarm_mesh.mesh.behaviours import behaviour_for
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import RangeReading, RobotState, Scan, Status
 from ubswarm_mesh.wire.qos import qos_for
-from ubswarm_sim.basestation import BaseStation, insert_beam
-from ubswarm_sim.ekf import OdometryParams, PoseEKF, RangeSensor
-from ubswarm_sim.hal import VirtualHal
-from ubswarm_sim.mapper import Mapper
-from ubswarm_sim.mapping import (
+from ubswarm_sim.estimation.ekf import OdometryParams, PoseEKF, RangeSensor
+from ubswarm_sim.estimation.mapper import Mapper
+from ubswarm_sim.experiments.mapping.basestation import BaseStation, insert_beam
+from ubswarm_sim.experiments.mapping.explore import (
     ConeMap,
     GridWalls,
     MappingConfig,
     _fuse,
     distance_field,
     read_range,
-    run_mapping,
-    with_explore,
 )
-from ubswarm_sim.world import World
+from ubswarm_sim.experiments.mapping.scenario import run_mapping, with_explore
+from ubswarm_sim.world.hal import VirtualHal
+from ubswarm_sim.world.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
 

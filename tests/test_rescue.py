@@ -13,7 +13,7 @@ import pytest
 
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.kb.model import Mission
-from ubswarm_sim import rescue
+from ubswarm_sim.experiments.rescue import behaviours as rescue
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"

@@ -12,8 +12,8 @@ import pytest
 
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.kb.model import Mission
-from ubswarm_sim.barrier import DeliveryBarrier
-from ubswarm_sim.driver import Fault, SimRun
+from ubswarm_sim.run.barrier import DeliveryBarrier
+from ubswarm_sim.run.driver import Fault, SimRun
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"

@@ -12,8 +12,8 @@ from ubswarm_mesh.errors import DeviceFailed, HalError
 from ubswarm_mesh.hal.base import BATTERY, WHEELS, Hal
 from ubswarm_mesh.kb import load_fleet
 from ubswarm_mesh.kb.model import Device, DeviceClass, Pose, Robot
-from ubswarm_sim.hal import VirtualHal
-from ubswarm_sim.world import World
+from ubswarm_sim.world.hal import VirtualHal
+from ubswarm_sim.world.world import World
 
 DEVICES = (
     Device("wheel_left", DeviceClass.SERVO, "Parallax continuous-rotation servo", (5,), 150.0),

@@ -9,9 +9,9 @@ import pytest
 
 from ubswarm_mesh.errors import DeviceFailed
 from ubswarm_mesh.kb.model import DeviceClass, Pose
-from ubswarm_sim.camera import CameraParams, render_view
-from ubswarm_sim.robot import SimRobot
-from ubswarm_sim.sensors import (
+from ubswarm_sim.world.camera import CameraParams, render_view
+from ubswarm_sim.world.robot import SimRobot
+from ubswarm_sim.world.sensors import (
     Battery,
     Camera,
     EncoderChannel,
@@ -21,7 +21,7 @@ from ubswarm_sim.sensors import (
     WheelServo,
     range_spec,
 )
-from ubswarm_sim.world import World
+from ubswarm_sim.world.world import World
 
 FRONT = Mount(0.1, 0.0, 0.0)
 

@@ -9,8 +9,8 @@ import pytest
 
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb.model import Device, DeviceClass, Pose, Robot
-from ubswarm_sim.hal import VirtualHal
-from ubswarm_sim.world import World, layout_names, load_layout
+from ubswarm_sim.world.hal import VirtualHal
+from ubswarm_sim.world.world import World, layout_names, load_layout
 
 
 def run(world: World, seconds: float, tick: float = 0.1) -> None:

@@ -90,8 +90,8 @@ def _cpu_s() -> float:
 def _physics_only(fleet: Any, mission: Any, seed: int, sim_time: float, tick: float, mass_g: float) -> float:
     """Steps per wall second of the rescue world alone (robots driving in arcs), as a real-time factor."""
     from ubswarm_mesh.hal.base import WHEELS
-    from ubswarm_sim.hal import VirtualHal
-    from ubswarm_sim.world import World
+    from ubswarm_sim.world.hal import VirtualHal
+    from ubswarm_sim.world.world import World
 
     name = mission.param("world") or mission.scenario or "arena"
     world = World.from_layout(str(name), seed, dt=0.02)
@@ -115,8 +115,8 @@ def _physics_only(fleet: Any, mission: Any, seed: int, sim_time: float, tick: fl
 def measure_rtf(cpus: Sequence[int] = (0,), seed: int = 0, max_time: float | None = None) -> dict[str, Any]:
     """Run the five-robot rescue in this process (pinned to ``cpus``) and the physics-only baseline."""
     _pin(cpus)
-    from ubswarm_sim import rescue
-    from ubswarm_sim.compare import default_grid, resolve
+    from ubswarm_sim.experiments.rescue import behaviours as rescue
+    from ubswarm_sim.run.compare import default_grid, resolve
 
     fleet, mission, _mpath, _fpath = resolve(default_grid("rescue"))
     fault = rescue.mission_fault(mission)
@@ -144,7 +144,7 @@ def _grid_wall(trials: int | None, teams: Sequence[str] | None, max_time: float 
                progress: Callable[[str], None]) -> dict[str, Any]:
     from dataclasses import replace
 
-    from ubswarm_sim import compare as cmp
+    from ubswarm_sim.run import compare as cmp
 
     grid = cmp.default_grid("rescue")
     changes: dict[str, Any] = {}

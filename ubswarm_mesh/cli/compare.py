@@ -75,7 +75,7 @@ def grid_from_args(args: argparse.Namespace) -> Any:
     """The grid file (or the default grid) with every given flag applied over it."""
     from dataclasses import replace
 
-    from ubswarm_sim import compare as cmp
+    from ubswarm_sim.run import compare as cmp
 
     grid = cmp.load_grid(args.grid, args.scenario) if args.grid else cmp.default_grid(args.scenario)
     changes: dict[str, Any] = {"source": grid.source if not _flags_given(args) else f"{grid.source} + flags"}
@@ -143,7 +143,7 @@ def _outcome(rec: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     require("sim", "ubswarm compare")
-    from ubswarm_sim import compare as cmp
+    from ubswarm_sim.run import compare as cmp
 
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")

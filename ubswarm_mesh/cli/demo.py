@@ -8,13 +8,12 @@ time.  Progress goes to stderr; then the timeline (who held which sub-task
 when, the hand-over after the fault, calls for help) and the outcome.  The
 report folder (default ./ubswarm-demo-<scenario>/) gets run.json,
 trajectories.png and utilities.png.  ``demo mapping`` runs the mapping
-experiment (ubswarm_sim.mapping).
+experiment (ubswarm_mesh.cli.demo_mapping).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from importlib import resources
@@ -54,17 +53,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _mapping(args: argparse.Namespace) -> int:
-    try:
-        mod = importlib.import_module("ubswarm_sim.mapping")
-    except ModuleNotFoundError as exc:
-        if exc.name == "ubswarm_sim.mapping":
-            raise UsageError("demo mapping is not available in this build yet (ubswarm_sim.mapping is missing); "
-                             "run 'ubswarm demo rescue'") from None
-        raise
-    entry = getattr(mod, "run_demo", None)
-    if entry is None:
-        raise UsageError("ubswarm_sim.mapping has no run_demo(args); update the simulator")
-    return int(entry(args) or 0)
+    from .demo_mapping import run_demo
+
+    return run_demo(args)
 
 
 def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
@@ -91,8 +82,8 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
 
 
 def _rescue(args: argparse.Namespace) -> int:
-    from ubswarm_sim import rescue
-    from ubswarm_sim.report import summary, timeline_lines, write_report
+    from ubswarm_sim.experiments.rescue import behaviours as rescue
+    from ubswarm_sim.run.report import summary, timeline_lines, write_report
 
     fleet, mission = _load(args, "rescue")
     if args.mass is not None and not args.mass > 0:

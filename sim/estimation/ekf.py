@@ -6,7 +6,7 @@ wheel travelled and with the wheel-slip factor.  Updates are single range
 readings (forward ultrasonic, side sonars) against a map: the expected range
 is ray-cast in any :class:`RangeMap` (wall segments known so far,
 :class:`SegmentMap`; one matched wall, :class:`WallLine`; or an occupancy
-grid, :class:`ubswarm_sim.mapper.Mapper`), the Jacobian is taken numerically,
+grid, :class:`ubswarm_sim.estimation.mapper.Mapper`), the Jacobian is taken numerically,
 and an innovation gate rejects readings that disagree with the estimate (a
 robot in the way, an echo lost).  Readings that no sensor can mean (0, max
 range) are refused before that by :func:`valid_range`; the paper repeated a

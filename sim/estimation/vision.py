@@ -32,7 +32,7 @@ import numpy as np
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb.model import Pose
 
-from .camera import CameraParams
+from ..world.camera import CameraParams
 
 __all__ = ["Detection", "DetectorParams", "detect_stripe", "detection_world_point"]
 

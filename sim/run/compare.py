@@ -424,7 +424,7 @@ def _base_record(spec: RunSpec) -> dict[str, Any]:
 
 
 def _rescue_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, Any]:
-    from . import rescue
+    from ..experiments.rescue import behaviours as rescue
     from .report import summary
 
     faults, fault_note = faults_for(spec.fault, fleet, mission, spec.team)
@@ -454,7 +454,7 @@ def _rescue_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, A
 
 
 def _mapping_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, Any]:
-    from .mapping import run_mapping
+    from ..experiments.mapping.scenario import run_mapping
 
     faults, _note = faults_for(spec.fault, fleet, mission, spec.team)
     s = run_mapping(fleet, mission, spec.seed, None, mode=spec.mode, max_time=spec.max_time, faults=faults)

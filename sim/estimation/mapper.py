@@ -178,7 +178,7 @@ class Mapper:
 
     def ray_cast(self, x: float, y: float, angle: float, max_range: float) -> float:
         """Distance to the first occupied cell along a ray, ``inf`` if none in range
-        (the :class:`ubswarm_sim.ekf.RangeMap` protocol)."""
+        (the :class:`ubswarm_sim.estimation.ekf.RangeMap` protocol)."""
         step = self.resolution / 4.0
         t = np.arange(0.0, max_range + step, step)
         rows, cols = self.cell_of(x + t * math.cos(angle), y + t * math.sin(angle))

@@ -14,7 +14,7 @@ ray casts and camera drawables, with noise from the world's one RNG:
   grows with range; no echo reads ``max_range_m``; readings are clipped to
   ``[min_range_m, max_range_m]`` and quantised.  The URM V3.2 returns ``0.0``
   at ``zero_rate`` (the paper's fault; the fix is to read again).
-* :class:`Camera` calls a renderer (default :func:`ubswarm_sim.camera.render_view`)
+* :class:`Camera` calls a renderer (default :func:`ubswarm_sim.world.camera.render_view`)
   with the world's drawables and the robot pose.  A *covered* camera still
   delivers frames, dark and uniform, as a real covered lens does; a *failed*
   one raises :class:`~ubswarm_mesh.errors.DeviceFailed`.

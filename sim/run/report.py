@@ -1,7 +1,7 @@
 """Reports of simulated runs: the timeline as text, ``run.json``, and the PNGs.
 
 Headless: matplotlib is imported lazily with the Agg backend, only when a
-figure is drawn.  Everything here reads a :class:`~ubswarm_sim.driver.RunResult`
+figure is drawn.  Everything here reads a :class:`~ubswarm_sim.run.driver.RunResult`
 (plus the world's static layout for the map); nothing runs the simulation.
 """
 
@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from ..world.world import WorldLayout
     from .driver import RunResult
-    from .world import WorldLayout
 
 __all__ = ["timeline_lines", "summary", "write_report", "plot_trajectories", "plot_utilities"]
 

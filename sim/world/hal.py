@@ -1,4 +1,4 @@
-"""``VirtualHal``: one robot of a :class:`~ubswarm_sim.world.World` behind the seven HAL operations.
+"""``VirtualHal``: one robot of a :class:`~ubswarm_sim.world.world.World` behind the seven HAL operations.
 
 Built from a knowledge-base :class:`~ubswarm_mesh.kb.model.Robot`: each fleet
 device becomes a simulated device of its class (:mod:`.sensors`), mounted by
@@ -339,5 +339,5 @@ def _pair(value: Any) -> tuple[float, float]:
 def make(robot: Robot, clock: Any, *, world: World | None = None, seed: int = 0) -> VirtualHal:
     """Entry point ``sim`` of the ``ubswarm_mesh.hal`` group: a robot of ``world``."""
     if world is None:
-        raise HalError("the sim backend needs a world (ubswarm_sim.world.World)", op="open")
+        raise HalError("the sim backend needs a world (ubswarm_sim.world.world.World)", op="open")
     return VirtualHal(world, robot)

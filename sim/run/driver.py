@@ -2,10 +2,10 @@
 
 :class:`SimRun` builds, for a fleet and a mission:
 
-* the :class:`~ubswarm_sim.world.World` named by the mission's ``[scenario]
+* the :class:`~ubswarm_sim.world.world.World` named by the mission's ``[scenario]
   world`` (or the one given), seeded;
-* a :class:`~ubswarm_sim.hal.VirtualHal` per robot (camera renderer
-  :func:`ubswarm_sim.camera.render_view`);
+* a :class:`~ubswarm_sim.world.hal.VirtualHal` per robot (camera renderer
+  :func:`ubswarm_sim.world.camera.render_view`);
 * one *driven* :class:`~ubswarm_mesh.mesh.proxy.RobotProxy` per robot, each on
   its own Zenoh session of a real loopback mesh; in centralized mode a driven
   :class:`~ubswarm_mesh.mesh.supervisor.Supervisor` on one more; a ``tool``
@@ -15,7 +15,7 @@
 
 :meth:`SimRun.run` loops: ``world.step(tick)``; advance the clock; hand over
 what was delivered during the previous tick
-(:meth:`~ubswarm_sim.barrier.DeliveryBarrier.flush`, canonical order); apply
+(:meth:`~ubswarm_sim.run.barrier.DeliveryBarrier.flush`, canonical order); apply
 due faults (so what they send always arrives at the next flush); step
 every participant in a fixed order (robots in fleet order, added
 participants, supervisor, recorder); wait at the barrier until everything
@@ -45,35 +45,28 @@ from typing import Any, Literal, Protocol
 from ubswarm_mesh.clock import ManualClock
 from ubswarm_mesh.kb.model import Fleet, Mission
 from ubswarm_mesh.keys import Keys
-from ubswarm_mesh.mesh.claims import ClaimTable
 from ubswarm_mesh.mesh.control import MissionControl
 from ubswarm_mesh.mesh.net import LoopbackMesh, free_port, loopback_endpoint, open_loopback_mesh
 from ubswarm_mesh.mesh.proxy import SUPERVISOR_ID, ProxyOptions, RobotProxy
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
 from ubswarm_mesh.mesh.supervisor import Supervisor
-from ubswarm_mesh.wire.guard import Decoder, DropCounter
 from ubswarm_mesh.wire.messages import (
     Action,
-    Claim,
-    ClaimState,
     Command,
-    Event,
     Mode,
-    Round,
-    Utility,
 )
 
+from ..world.camera import render_view
+from ..world.hal import VirtualHal
+from ..world.world import World
 from .barrier import CountingSession, DeliveryBarrier
-from .camera import render_view
-from .hal import VirtualHal
-from .world import World
+from .recorder import Recorder
 
 __all__ = [
     "LockstepClock",
     "Fault",
     "FAULT_ACTIONS",
     "Participant",
-    "Recorder",
     "RunResult",
     "SimRun",
 ]
@@ -184,85 +177,6 @@ class RunResult:
             "timing": dict(self.timing),
             "extra": dict(self.extra),
         }
-
-
-class Recorder:
-    """The run's observer on the ``tool`` session: claims, rounds, events, utilities.
-
-    Times come from the publishers' envelope stamps (mission clock), so the
-    record is the same whatever the wall-clock latency.
-    """
-
-    def __init__(self, session: Any, keys: Keys, mission: Mission) -> None:
-        self.keys = keys
-        self.mission = mission
-        self.started_at = 0.0
-        self.table = ClaimTable()
-        self.claims: list[dict[str, Any]] = []
-        self.rounds: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
-        self.utilities: list[dict[str, Any]] = []
-        self.utility_of: dict[tuple[str, str], float] = {}  # (robot, sub-task) -> latest known utility
-        self.completed_at: float | None = None
-        self.drops = DropCounter(time.monotonic)
-        self._decoder = Decoder(self.drops)
-        mid = mission.id
-        for sel in (keys.claims(mid), keys.rounds(mid), keys.robots("event"), keys.robots("utility")):
-            session.subscribe(sel, self._rx)
-
-    @property
-    def complete(self) -> bool:
-        return self.completed_at is not None
-
-    def _rx(self, key: str, payload: bytes) -> None:
-        env = self._decoder.decode_or_drop(payload, source=key, now=None)
-        if env is None:
-            return
-        body, t = env.body, env.ts - self.started_at
-        mid = self.mission.id
-        if isinstance(body, Claim) and body.mission == mid:
-            if not self.table.apply(body):
-                return
-            self.claims.append({"t": t, "subtask": body.subtask, "state": body.state.value, "epoch": body.epoch,
-                                "holders": list(body.holders), "utility": body.utility, "by": env.origin})
-            if self.completed_at is None and all(s in self.table.done(mid) for s in self.mission.ids):
-                self.completed_at = t
-            self._utility_point(t)
-        elif isinstance(body, Round) and body.mission == mid:
-            for b in body.bids:
-                self.utility_of[(b.robot, b.subtask)] = b.utility
-            self.rounds.append({
-                "t": t, "subtask": body.subtask, "reason": body.reason, "caller": body.caller,
-                "winner": body.winner, "epoch": body.epoch, "latency_ms": round(body.latency_ms, 3),
-                "bids": [{"robot": b.robot, "utility": b.utility, "available": b.available}
-                         for b in sorted(body.bids, key=lambda b: b.robot)],
-                "timeouts": list(body.timeouts),
-            })
-        elif isinstance(body, Event) and body.mission in ("", mid) and body.event.value != "joined":
-            self.events.append({"t": t, "robot": body.robot, "event": body.event.value,
-                                "subtask": body.subtask, "detail": body.detail})
-        elif isinstance(body, Utility):
-            for v in body.values:
-                if v.mission == mid:
-                    self.utility_of[(body.robot, v.subtask)] = v.utility
-
-    def holdings(self) -> dict[str, list[str]]:
-        """Robot -> sub-tasks it holds now (HELD claims)."""
-        out: dict[str, list[str]] = {}
-        for sid, c in sorted(self.table.mission(self.mission.id).items()):
-            if c.state == ClaimState.HELD:
-                for h in c.holders:
-                    out.setdefault(h, []).append(sid)
-        return out
-
-    def _utility_point(self, t: float) -> None:
-        per: dict[str, float] = {}
-        for sid, c in self.table.mission(self.mission.id).items():
-            if c.state != ClaimState.HELD:
-                continue
-            for h in c.holders:
-                per[h] = per.get(h, 0.0) + self.utility_of.get((h, sid), c.utility)
-        self.utilities.append({"t": t, "team": sum(per.values()), "robots": dict(sorted(per.items()))})
 
 
 class SimRun:

@@ -8,7 +8,7 @@ and ``rescue.pull``; :func:`with_behaviours` names them in a mission):
   from what the front range sensor sees and from the arena's edges (by the
   robot's own pose estimate), the camera on; stripe sightings are shared.
 * **detect**: frames through the HAL at 2 Hz, the stripe found by
-  :func:`ubswarm_sim.vision.detect_stripe`, turned into a world point with the
+  :func:`ubswarm_sim.estimation.vision.detect_stripe`, turned into a world point with the
   robot's *own* pose estimate (wheel odometry corrected by its known slip
   factor), never the simulator's truth.  Each sighting goes on the mesh as an
   Event ``detected`` (``x=.. y=..``); a robot that knows a sighting goes and
@@ -69,10 +69,10 @@ from ubswarm_mesh.wire.guard import Decoder, DropCounter
 from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, EventType, Priority, RobotState
 from ubswarm_mesh.wire.qos import qos_for
 
-from .camera import CameraParams
-from .driver import Fault, RunResult, SimRun
-from .vision import detect_stripe, detection_world_point
-from .world import World
+from ...estimation.vision import detect_stripe, detection_world_point
+from ...run.driver import Fault, RunResult, SimRun
+from ...world.camera import CameraParams
+from ...world.world import World
 
 __all__ = [
     "BEHAVIOURS",
@@ -287,7 +287,7 @@ def _link(ctx: WorkContext) -> RescueLink:
     if link is None:
         raise RuntimeError(
             f"{ctx.robot.id}: rescue behaviours need a RescueLink for this robot; build the run with "
-            "ubswarm_sim.rescue.build() or call attach(run)"
+            "ubswarm_sim.experiments.rescue.behaviours.build() or call attach(run)"
         )
     return link
 

@@ -2,7 +2,7 @@
 
 It subscribes to ``robot/*/scan`` (:class:`~ubswarm_mesh.wire.messages.Scan`,
 stream category), and on each :meth:`BaseStation.step` folds what arrived
-into a :class:`~ubswarm_sim.mapper.Mapper`: every reading is a beam from the
+into a :class:`~ubswarm_sim.estimation.mapper.Mapper`: every reading is a beam from the
 sensor at the robot's *estimated* pose, as the robot sent it.  Readings that
 cannot be echoes (the URM's 0, NaN, below the sensor's minimum) are refused
 and counted, never mapped; scans whose pose is too uncertain are skipped.
@@ -28,8 +28,8 @@ from ubswarm_mesh.keys import Keys, parse_key
 from ubswarm_mesh.wire.guard import Decoder, DropCounter, DropReason
 from ubswarm_mesh.wire.messages import Scan
 
-from .ekf import RangeSensor
-from .mapper import Mapper
+from ...estimation.ekf import RangeSensor
+from ...estimation.mapper import Mapper
 
 __all__ = ["BaseStation", "BASE_ID", "WIDE_BEAM_RAD", "insert_beam"]
 

@@ -419,7 +419,7 @@ class World:
             return nearest_in_reach(self.robot(rid), [d.body for d in self.dummies])
 
     def drawables(self) -> tuple[Drawable, ...]:
-        """What the camera can see (:class:`ubswarm_sim.camera.Drawable` records, world metres).
+        """What the camera can see (:class:`ubswarm_sim.world.camera.Drawable` records, world metres).
 
         Flat things (goal patch, dummy, its white stripe) come in painting
         order; walls, obstacles and robots are prisms with a height.

@@ -1,0 +1,1 @@
+"""Running a simulated swarm: the lockstep driver and barrier, the recorder, reports, grids of runs."""
