@@ -41,8 +41,12 @@ from ubswarm_mesh.wire.messages import (
     RobotState,
     Round,
     Scan,
+    Sighting,
+    SightingBasis,
     Status,
     SubtaskProgress,
+    Sync,
+    SyncKind,
     Utility,
     UtilitySample,
     UtilityValue,
@@ -133,6 +137,10 @@ BODIES = [
            (UtilitySample(4.0, 2.5), UtilitySample(90.0, 2.25)), "R5", 20.0),
     Event("S1", EventType.BOARD_LOST, detail="read failed: [Errno 5] Input/output error"),
     Event("S1", EventType.BOARD_BACK, detail="uno firmware 0.1.0 id a1b2c3d4e5f60718"),
+    Sighting("R3", "rescue-1", "detect", 4.212, 3.981, SightingBasis.CAMERA, 0.87),
+    Sighting("R5", "rescue-1", "pull", 3.1, 4.0, SightingBasis.MOVED),
+    Sync("R2", "rescue-1", "pull", SyncKind.GRIPPED, slot=1),
+    Sync("R1", "rescue-1", "grip", SyncKind.PARKED, x=2.5, y=1.25),
     Round("rescue-1", "nav", "R2", "crash", (), "", 2),
 ]
 

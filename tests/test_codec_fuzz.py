@@ -38,8 +38,12 @@ from ubswarm_mesh.wire.messages import (
     RobotState,
     Round,
     Scan,
+    Sighting,
+    SightingBasis,
     Status,
     SubtaskProgress,
+    Sync,
+    SyncKind,
     Utility,
     UtilitySample,
     UtilityValue,
@@ -147,6 +151,9 @@ record = st.builds(
     seq(st.builds(UtilitySample, floats, floats)), maybe_name, floats,
 )
 
+sighting = st.builds(Sighting, names, names, names, floats, floats, st.sampled_from(SightingBasis), floats)
+sync = st.builds(Sync, names, names, names, st.sampled_from(SyncKind), anyint, floats, floats)
+
 BODY_STRATEGIES = {
     Status: status,
     Utility: utility,
@@ -160,6 +167,8 @@ BODY_STRATEGIES = {
     Round: round_,
     Scan: scan,
     Record: record,
+    Sighting: sighting,
+    Sync: sync,
 }
 
 

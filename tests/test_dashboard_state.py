@@ -27,6 +27,8 @@ from ubswarm_mesh.wire.messages import (
     Record,
     RobotState,
     Round,
+    Sighting,
+    SightingBasis,
     Status,
     SubtaskProgress,
     Utility,
@@ -181,6 +183,14 @@ def test_events_go_to_a_bounded_ring_with_severities() -> None:
     assert st.snapshot(1.0)["missions"]["rescue"]["detections"] == [{"robot": "R2", "x": 4.1, "y": 3.9, "final": True}]
     with pytest.raises(ValueError, match="severity"):
         st.log(1.0, "fatal", "x")
+
+
+def test_typed_sightings_mark_the_map_with_their_basis() -> None:
+    st = SwarmState("s")
+    st.apply(f"{K}/team", env(Sighting("R3", "rescue", "detect", 4.2, 3.9, SightingBasis.CAMERA, 0.8)), 1.0)
+    st.apply(f"{K}/team", env(Sighting("R3", "rescue", "detect", 4.1, 4.0, SightingBasis.ESTIMATE)), 1.0)
+    assert st.snapshot(1.0)["missions"]["rescue"]["detections"] == [
+        {"robot": "R3", "x": 4.2, "y": 3.9, "final": False}, {"robot": "R3", "x": 4.1, "y": 4.0, "final": True}]
 
 
 def test_spec_carries_targets_and_scenario_to_the_map() -> None:

@@ -17,7 +17,7 @@ from ubswarm_mesh.clock import ManualClock
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb import load_fleet_for, load_mission
 from ubswarm_mesh.keys import Keys
-from ubswarm_mesh.mesh.behaviours import behaviour_for
+from ubswarm_mesh.mesh.behaviours import factory_for
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import RangeReading, RobotState, Scan, Status
 from ubswarm_mesh.wire.qos import qos_for
@@ -30,6 +30,7 @@ from ubswarm_sim.experiments.mapping.explore import (
     MappingConfig,
     _fuse,
     distance_field,
+    explore,
     read_range,
 )
 from ubswarm_sim.experiments.mapping.scenario import run_mapping, with_explore
@@ -54,12 +55,12 @@ def test_scenario_config_and_behaviours_from_the_mission_files() -> None:
     assert c1.region((2.0, 1.5)) == (0.0, 0.0, 4.0, 3.0)
     for m in (m1, m2):
         for st in m.subtasks:
-            assert type(behaviour_for(m, st)).__name__ == "ExploreBehaviour"
+            assert factory_for(m, st) is explore
     bad = replace(m1, params=tuple(sorted({**dict(m1.params), "fuse": "median"}.items())))
     with pytest.raises(ConfigError, match="fuse"):
         MappingConfig.from_mission(bad)
     plain = replace(m1, params=())
-    assert all(type(behaviour_for(with_explore(plain), st)).__name__ == "ExploreBehaviour" for st in m1.subtasks)
+    assert all(factory_for(with_explore(plain), st) is explore for st in m1.subtasks)
 
 
 def test_zero_readings_are_retried_counted_and_never_returned() -> None:

@@ -13,7 +13,8 @@ import pytest
 
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.kb.model import Mission
-from ubswarm_sim.experiments.rescue import behaviours as rescue
+from ubswarm_sim.experiments.rescue import behaviours
+from ubswarm_sim.experiments.rescue import scenario as rescue
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"
@@ -59,10 +60,10 @@ def test_centralized_without_fault_both_pullers_grip_sync_and_pull() -> None:
     pull = [c for c in res.claims if c["subtask"] == "pull" and c["state"] == "held"]
     holders = set(pull[-1]["holders"])
     assert len(holders) == 2
-    synced = {e["robot"] for e in res.events if e["event"] == "sync" and "gripped" in e["detail"].split()}
-    assert synced == holders  # every puller gripped and said so before the pull
-    slots = {e["robot"]: e["detail"] for e in res.events if e["event"] == "sync" and "gripped" in e["detail"]}
-    assert len(set(slots.values())) == len(slots)  # at different slots
+    gripped = [e for e in res.team if e["type"] == "sync" and e["kind"] == "gripped"]
+    assert {e["robot"] for e in gripped} == holders  # every puller gripped and said so before the pull
+    slots = {e["robot"]: e["slot"] for e in gripped}
+    assert len(set(slots.values())) == len(slots) and min(slots.values()) >= 0  # at different slots
     assert [e for e in res.events if e["event"] == "subtask_done" and e["subtask"] == "pull"]
 
 
@@ -82,23 +83,23 @@ def test_a_1200_g_dummy_is_not_pulled_by_one_robot_but_is_by_three() -> None:
 
 def test_a_robot_done_with_its_part_steps_off_the_dummys_way_to_the_goal() -> None:
     link = SimpleNamespace(goal=(1.7, 4.0), arena=(6.0, 6.0), odo=SimpleNamespace(x=3.2, y=3.9))
-    spot = rescue._clear_point(link, (4.2, 4.0))  # type: ignore[arg-type]
+    spot = behaviours._clear_point(link, (4.2, 4.0))  # type: ignore[arg-type]
     assert spot is not None
-    assert abs(spot[1] - 4.0) > rescue.CORRIDOR_M and 1.7 <= spot[0] <= 3.4  # beside the way, on its side
+    assert abs(spot[1] - 4.0) > behaviours.CORRIDOR_M and 1.7 <= spot[0] <= 3.4  # beside the way, on its side
     assert spot[1] < 4.0
-    link.odo = SimpleNamespace(x=3.2, y=4.0 - rescue.CORRIDOR_M - 0.05)
-    assert rescue._clear_point(link, (4.2, 4.0)) is None  # already clear  # type: ignore[arg-type]
+    link.odo = SimpleNamespace(x=3.2, y=4.0 - behaviours.CORRIDOR_M - 0.05)
+    assert behaviours._clear_point(link, (4.2, 4.0)) is None  # already clear  # type: ignore[arg-type]
     link.odo = SimpleNamespace(x=5.5, y=4.0)
-    assert rescue._clear_point(link, (4.2, 4.0)) is None  # beyond the pullers, not in the way  # type: ignore[arg-type]
+    assert behaviours._clear_point(link, (4.2, 4.0)) is None  # beyond the pullers, not in the way  # type: ignore[arg-type]
 
 
 def test_a_missed_slot_moves_on_to_one_no_teammate_holds() -> None:
     link = SimpleNamespace(rid="R2", slots={"R5": 1})
-    ap = rescue._Approach(0)
+    ap = behaviours._Approach(0)
     assert ap._free_slot(link, 1) == 2  # type: ignore[arg-type]
-    for _ in range(rescue.SLOT_TRIES):
+    for _ in range(behaviours.SLOT_TRIES):
         ap._missed(link, 10.0, "test")  # type: ignore[arg-type]
-    assert ap.slot == 2 and ap.phase == "back" and ap.attempts == rescue.SLOT_TRIES
+    assert ap.slot == 2 and ap.phase == "back" and ap.attempts == behaviours.SLOT_TRIES
     link.slots = {"R5": 0, "R1": 2, "R2": 1}  # its own record does not block it
     assert ap._free_slot(link, 1) == 1  # type: ignore[arg-type]
 

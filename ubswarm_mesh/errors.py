@@ -7,6 +7,7 @@
      ├── NameError_             a swarm/robot/mission/sub-task name is not [A-Za-z0-9_-]+
      │     (exported as InvalidNameError; also a ValueError)
      ├── PlanningError          the planner was given something it cannot plan
+     ├── BehaviourError         a mission names a behaviour that cannot be found or loaded
      ├── WireError              a message could not be decoded or validated
      │    └── DeadlineExpired   a realtime message arrived after its deadline
      ├── HalError               a hardware operation failed (open/close/read/write/...)
@@ -30,6 +31,7 @@ __all__ = [
     "ConfigError",
     "InvalidNameError",
     "PlanningError",
+    "BehaviourError",
     "WireError",
     "DeadlineExpired",
     "HalError",
@@ -67,6 +69,10 @@ class InvalidNameError(UbswarmError, ValueError):
 
 class PlanningError(UbswarmError, ValueError):
     """The planner cannot work on its input (e.g. an unknown robot marked as failed)."""
+
+
+class BehaviourError(UbswarmError, ValueError):
+    """A behaviour name is unknown, or its factory cannot be imported or is not callable."""
 
 
 class WireError(UbswarmError, ValueError):

@@ -22,7 +22,7 @@ __all__ = [
 ROOT = "ubswarm"
 NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
 
-ROBOT_TOPICS = ("status", "utility", "devices", "cmd", "event", "scan")
+ROBOT_TOPICS = ("status", "utility", "devices", "cmd", "event", "scan", "team")
 
 
 def check_name(name: object, what: str = "name") -> str:
@@ -75,6 +75,10 @@ class Keys:
 
     def scan(self, rid: str) -> str:
         return self.robot(rid, "scan")
+
+    def team(self, rid: str) -> str:
+        """What ``rid`` tells the co-workers of its mission (typed sightings and syncs)."""
+        return self.robot(rid, "team")
 
     def robots(self, topic: str) -> str:
         """Wildcard over every robot's ``topic``."""

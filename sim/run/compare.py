@@ -424,7 +424,7 @@ def _base_record(spec: RunSpec) -> dict[str, Any]:
 
 
 def _rescue_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, Any]:
-    from ..experiments.rescue import behaviours as rescue
+    from ..experiments.rescue import scenario as rescue
     from .report import summary
 
     faults, fault_note = faults_for(spec.fault, fleet, mission, spec.team)

@@ -135,6 +135,7 @@ class RunResult:
     claims: tuple[dict[str, Any], ...]
     rounds: tuple[dict[str, Any], ...]
     events: tuple[dict[str, Any], ...]
+    team: tuple[dict[str, Any], ...]  # the robots' typed news to each other (robot/<rid>/team)
     faults: tuple[dict[str, Any], ...]
     utilities: tuple[dict[str, Any], ...]  # (t, team, per robot) whenever holdings change
     trajectories: dict[str, tuple[tuple[float, float, float, float], ...]]  # truth: t, x, y, theta
@@ -169,6 +170,7 @@ class RunResult:
             "claims": list(self.claims),
             "rounds": list(self.rounds),
             "events": list(self.events),
+            "team": list(self.team),
             "faults": list(self.faults),
             "utilities": list(self.utilities),
             "trajectories": {k: [list(p) for p in v] for k, v in self.trajectories.items()},
@@ -242,7 +244,7 @@ class SimRun:
         self.proxies: dict[str, RobotProxy] = {
             r.id: RobotProxy(
                 r, self.sessions[r.id], self.hals[r.id], self.clock,
-                ProxyOptions(swarm=self.swarm, driven=True,
+                ProxyOptions(swarm=self.swarm, driven=True, seed=self.seed,
                              eventlog=str(logdir / f"claims-{r.id}.jsonl") if logdir else None),
                 fleet=[x.id for x in robots],  # the run's team is the quorum's fleet
             )
@@ -457,6 +459,7 @@ class SimRun:
             claims=tuple(rec.claims),
             rounds=tuple(rec.rounds),
             events=tuple(rec.events),
+            team=tuple(rec.team),
             faults=tuple(self._applied),
             utilities=tuple(rec.utilities),
             trajectories={k: tuple(v) for k, v in self._traj.items()},

@@ -1,7 +1,7 @@
 """The run's observer: claims, rounds, events and utilities as the mesh carried them.
 
 A :class:`Recorder` sits on the run's ``tool`` session next to the mission
-control; the driver's :class:`~ubswarm_sim.run.driver.RunResult` is made from
+control (the robots' team news too: typed sightings and syncs); the driver's :class:`~ubswarm_sim.run.driver.RunResult` is made from
 what it saw.  Times come from the publishers' envelope stamps (mission clock).
 """
 
@@ -14,7 +14,7 @@ from ubswarm_mesh.kb.model import Mission
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.claims import ClaimTable
 from ubswarm_mesh.wire.guard import Decoder, DropCounter
-from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, Round, Utility
+from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, Round, Sighting, Sync, Utility
 
 __all__ = ["Recorder"]
 
@@ -34,13 +34,15 @@ class Recorder:
         self.claims: list[dict[str, Any]] = []
         self.rounds: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
+        self.team: list[dict[str, Any]] = []  # the robots' typed news to each other (sightings, syncs)
         self.utilities: list[dict[str, Any]] = []
         self.utility_of: dict[tuple[str, str], float] = {}  # (robot, sub-task) -> latest known utility
         self.completed_at: float | None = None
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         mid = mission.id
-        for sel in (keys.claims(mid), keys.rounds(mid), keys.robots("event"), keys.robots("utility")):
+        for sel in (keys.claims(mid), keys.rounds(mid), keys.robots("event"), keys.robots("utility"),
+                    keys.robots("team")):
             session.subscribe(sel, self._rx)
 
     @property
@@ -74,6 +76,12 @@ class Recorder:
         elif isinstance(body, Event) and body.mission in ("", mid) and body.event.value != "joined":
             self.events.append({"t": t, "robot": body.robot, "event": body.event.value,
                                 "subtask": body.subtask, "detail": body.detail})
+        elif isinstance(body, Sighting) and body.mission == mid:
+            self.team.append({"t": t, "robot": body.robot, "type": "sighting", "subtask": body.subtask,
+                              "x": body.x, "y": body.y, "basis": body.basis.value, "confidence": body.confidence})
+        elif isinstance(body, Sync) and body.mission == mid:
+            self.team.append({"t": t, "robot": body.robot, "type": "sync", "subtask": body.subtask,
+                              "kind": body.kind.value, "slot": body.slot, "x": body.x, "y": body.y})
         elif isinstance(body, Utility):
             for v in body.values:
                 if v.mission == mid:

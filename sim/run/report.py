@@ -38,15 +38,20 @@ def timeline_lines(result: RunResult) -> list[str]:
         bids = ", ".join(f"{b['robot']} {b['utility']:.2f}" for b in r["bids"] if b["available"]) or "no fit bidder"
         rows.append((r["t"], 1, f"auction   {r['subtask']:<9} ({r['reason']}, by {r['caller']}): "
                                 f"{r['winner'] or 'no winner'}  [{bids}]"))
-    seen_detect: set[str] = set()
     for e in result.events:
-        if e["event"] == "detected":
-            final = "final" in e["detail"].split()
-            key = f"{e['robot']}:{e['subtask']}"
-            if not final and key in seen_detect:
-                continue  # the first sighting per robot and sub-task, and every final estimate
-            seen_detect.add(key)
         rows.append((e["t"], 3, f"event     {e['robot']}: {e['event']} {e['subtask']} {e['detail']}".rstrip()))
+    seen_sighting: set[str] = set()
+    for e in result.team:
+        if e["type"] == "sighting":
+            key = f"{e['robot']}:{e['subtask']}"
+            if e["basis"] == "camera" and key in seen_sighting:
+                continue  # the first sighting per robot and sub-task, and every estimate
+            seen_sighting.add(key)
+            what = f"sighting  {e['subtask']} x={e['x']:.3f} y={e['y']:.3f} ({e['basis']})"
+        else:
+            what = f"sync      {e['subtask']} {e['kind']}" + (f" slot {e['slot']}" if e["slot"] >= 0 else "") \
+                + (f" at x={e['x']:.3f} y={e['y']:.3f}" if e["kind"] == "parked" else "")
+        rows.append((e["t"], 3, f"team      {e['robot']}: {what}"))
     rows.sort(key=lambda r: (round(r[0], 6), r[1]))
     return [f"[{t:7.1f} s] {text}" for t, _, text in rows]
 
@@ -149,10 +154,9 @@ def plot_trajectories(result: RunResult, path: str | Path, layout: WorldLayout |
         if pulled is not None:
             ax.annotate(f"pulled {pulled:.2f} m", (x_end, y_end), textcoords="offset points", xytext=(-10, -22),
                         fontsize=9, ha="center")
-    for e in result.events:
-        if e["event"] == "detected" and "final" in e["detail"].split() and e["subtask"] == "detect":
-            f = dict(p.split("=", 1) for p in e["detail"].split() if "=" in p)
-            ax.plot(float(f["x"]), float(f["y"]), "x", color="#d62728", ms=11, mew=2.5, label="detected (estimate)")
+    for e in result.team:
+        if e["type"] == "sighting" and e["basis"] == "estimate" and e["subtask"] == "detect":
+            ax.plot(e["x"], e["y"], "x", color="#d62728", ms=11, mew=2.5, label="detected (estimate)")
     outcome = "success" if result.extra.get("success") else ("complete" if result.complete else "not complete")
     t = result.completed_at if result.completed_at is not None else result.sim_time
     ax.set_title(f"{result.mission}: {result.mode}, seed {result.seed} — {outcome} at {t:.0f} s\n"

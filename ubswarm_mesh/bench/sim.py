@@ -115,7 +115,7 @@ def _physics_only(fleet: Any, mission: Any, seed: int, sim_time: float, tick: fl
 def measure_rtf(cpus: Sequence[int] = (0,), seed: int = 0, max_time: float | None = None) -> dict[str, Any]:
     """Run the five-robot rescue in this process (pinned to ``cpus``) and the physics-only baseline."""
     _pin(cpus)
-    from ubswarm_sim.experiments.rescue import behaviours as rescue
+    from ubswarm_sim.experiments.rescue import scenario as rescue
     from ubswarm_sim.run.compare import default_grid, resolve
 
     fleet, mission, _mpath, _fpath = resolve(default_grid("rescue"))

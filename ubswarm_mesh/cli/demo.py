@@ -82,7 +82,7 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
 
 
 def _rescue(args: argparse.Namespace) -> int:
-    from ubswarm_sim.experiments.rescue import behaviours as rescue
+    from ubswarm_sim.experiments.rescue import scenario as rescue
     from ubswarm_sim.run.report import summary, timeline_lines, write_report
 
     fleet, mission = _load(args, "rescue")

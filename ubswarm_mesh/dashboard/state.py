@@ -44,6 +44,7 @@ from ..wire.messages import (
     Progress,
     Record,
     Round,
+    Sighting,
     Status,
     Utility,
 )
@@ -246,6 +247,8 @@ class SwarmState:
             out = self._progress(body)
         elif isinstance(body, Record):
             out = self._record(body)
+        elif isinstance(body, Sighting):
+            out = self._sighting(body)
         else:  # commands, bids, scans: nothing to show
             out = []
         if not was_live:
@@ -319,6 +322,13 @@ class SwarmState:
             del m.detections[:-20]
             out.append(Change("mission", m.id, m.to_json()))
         return out
+
+    def _sighting(self, s: Sighting) -> list[Change]:
+        """A robot's typed sighting of its mission's target: a mark on the map (the latest 20)."""
+        m = self._mission(s.mission)
+        m.detections.append({"robot": s.robot, "x": s.x, "y": s.y, "final": s.final})
+        del m.detections[:-20]
+        return [Change("mission", m.id, m.to_json())]
 
     def _mission(self, mid: str) -> _Mission:
         m = self.missions.get(mid)

@@ -1,40 +1,73 @@
-"""How a proxy carries out a sub-task through its HAL: odometry and behaviours.
+"""How a proxy carries out a sub-task through its HAL: behaviours, their context, odometry.
 
-A :class:`Behaviour` is stepped by the proxy on the mission clock and
-returns a :class:`Step` (progress, done, a failed device, stuck).  It sees
-the robot only through the HAL (encoder ticks, ranges, frames): never the
-simulator's ground truth.  ``generic`` navigates to the sub-task's location
-by wheel odometry, then works for ``duration_s`` using the devices the
-sub-task requires; a device that fails raises the failure to the proxy,
-which hands the sub-task over by auction.  Scenarios register their own
-behaviours (``register``) and missions choose them per sub-task with
-``[scenario] behaviours = { <sid> = "<name>" }``.
+A **behaviour** is a factory: ``factory(ctx) -> step``.  The proxy calls it
+when a sub-task starts on this robot, with the robot's
+:class:`BehaviourContext`, and then calls ``step(now)`` on the mission clock
+(``now``: mission seconds since the mission began) until the returned
+:class:`Step` says done or failed; a behaviour that needs to clean up (stop
+the wheels, open a gripper) registers it with ``ctx.on_stop``.  A behaviour
+sees the robot only through its context: the HAL (encoder ticks, ranges,
+frames), never the simulator's ground truth.
+
+Everything a behaviour keeps lives in its context, never in module state:
+``ctx.notes`` for this sub-task, ``ctx.memory`` for what the robot's
+behaviours keep across its sub-tasks of one mission (a pose estimator, a
+map), ``ctx.team`` for what teammates said (typed messages heard on
+``robot/*/team`` and the claims of the mission), ``ctx.outbox`` to say
+something (a :class:`~ubswarm_mesh.wire.messages.Sighting`, a
+:class:`~ubswarm_mesh.wire.messages.Sync`), ``ctx.rng`` for chance (seeded:
+a run repeats).
+
+Missions choose a behaviour per sub-task with ``[scenario] behaviours =
+{ <sid> = "<name>" }``.  A name is looked up in this process's table
+(:func:`register`, which holds ``generic``), then in the entry-point group
+``ubswarm.behaviours`` (add your own in your package's ``pyproject.toml``);
+``"package.module:function"`` names a factory directly.  ``generic``
+navigates to the sub-task's location by wheel odometry, then works for
+``duration_s`` using the devices the sub-task requires; a device that fails
+raises the failure to the proxy, which hands the sub-task over.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from importlib.metadata import entry_points
+from typing import Any
 
-from ..errors import DeviceFailed, HalError
+import numpy as np
+
+from ..clock import Clock
+from ..errors import BehaviourError, DeviceFailed, HalError
 from ..hal.base import WHEELS, Hal
 from ..kb.model import DeviceClass, Mission, Pose, Robot, SubTask, WorkType
 from ..wire.messages import RobotState
 
 __all__ = [
+    "ENTRY_POINT_GROUP",
     "Odometry",
     "Step",
-    "WorkContext",
-    "Behaviour",
-    "GenericBehaviour",
+    "StepFn",
+    "BehaviourFactory",
+    "TeamLog",
+    "RobotMemory",
+    "BehaviourContext",
+    "behaviour_rng",
+    "drive_towards",
+    "generic",
     "register",
-    "behaviour_for",
+    "factory_named",
+    "name_for",
+    "factory_for",
 ]
 
 log = logging.getLogger(__name__)
+
+ENTRY_POINT_GROUP = "ubswarm.behaviours"
 
 _SENSING = (
     DeviceClass.ULTRASONIC,
@@ -88,38 +121,120 @@ class Step:
     stuck: bool = False  # commanded motion, no progress: call for help
 
 
+StepFn = Callable[[float], Step]
+
+
+class TeamLog:
+    """What a robot heard from its team during one mission, in the order it arrived.
+
+    The proxy appends, as they are delivered, the typed team messages
+    (``Sighting``, ``Sync``) of the mission and its claims; a behaviour folds
+    them into its own view with :meth:`since`.  At most ``cap`` entries are
+    kept (the oldest go first); :meth:`since` skips what is gone.
+    """
+
+    def __init__(self, cap: int = 100_000) -> None:
+        self._items: list[Any] = []
+        self._first = 0  # absolute index of _items[0]
+        self._cap = cap
+        self._lock = threading.Lock()
+
+    def append(self, body: Any) -> None:
+        with self._lock:
+            self._items.append(body)
+            if len(self._items) > self._cap:
+                drop = len(self._items) - self._cap
+                del self._items[:drop]
+                self._first += drop
+
+    def since(self, n: int) -> tuple[list[Any], int]:
+        """The entries from absolute index ``n`` on, and the index to ask from next."""
+        with self._lock:
+            start = max(0, n - self._first)
+            return self._items[start:], self._first + len(self._items)
+
+    def __len__(self) -> int:
+        return self._first + len(self._items)
+
+
+def behaviour_rng(seed: int, rid: str) -> np.random.Generator:
+    """A robot's random stream for one run: the run's seed and the robot's id decide it."""
+    return np.random.default_rng([int(seed), sum(ord(c) for c in rid), 7])
+
+
 @dataclass(slots=True)
-class WorkContext:
+class RobotMemory:
+    """One robot's memory of one mission, shared by the behaviours of its sub-tasks."""
+
+    rng: np.random.Generator
+    team: TeamLog = field(default_factory=TeamLog)
+    store: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class BehaviourContext:
+    """Everything a behaviour may use, for one sub-task on one robot (see the module docstring)."""
+
     robot: Robot
     hal: Hal
+    clock: Clock
     mission: Mission
     subtask: SubTask
-    odometry: Odometry
-    holders: tuple[str, ...]
+    odometry: Odometry  # the proxy's wheel odometry (its status pose), shared by the robot's jobs
+    outbox: Any  # mesh.outbox.Outbox: the robot's one publishing path
+    memory: RobotMemory
+    holders: tuple[str, ...]  # who holds this sub-task now (updated by the proxy every step)
     started: float  # mission-clock time the behaviour started
-    notes: dict[str, Any] = field(default_factory=dict)  # scratch space for behaviours
+    notes: dict[str, Any] = field(default_factory=dict)  # scratch space for this sub-task
+    _stops: list[Callable[[], None]] = field(default_factory=list)
 
-    def read_ticks(self) -> None:
-        """Fold the wheel encoders into the odometry: one device read as (left, right),
-        or two devices named ``*left*`` / ``*right*`` read as one count each."""
+    @property
+    def rid(self) -> str:
+        return self.robot.id
+
+    @property
+    def rng(self) -> np.random.Generator:
+        return self.memory.rng
+
+    @property
+    def team(self) -> TeamLog:
+        return self.memory.team
+
+    @property
+    def store(self) -> dict[str, Any]:
+        """What the robot's behaviours keep across its sub-tasks of this mission."""
+        return self.memory.store
+
+    def on_stop(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` when this sub-task ends here (done, failed, handed over, the mission stopped)."""
+        self._stops.append(fn)
+
+    def stop(self) -> None:
+        """Run the stop hooks once (the proxy calls this)."""
+        todo, self._stops = self._stops, []
+        for fn in todo:
+            fn()
+
+    def read_ticks(self) -> tuple[int, int] | None:
+        """Fold the wheel encoders into the odometry and return them: one device read as
+        (left, right), or two devices named ``*left*`` / ``*right*`` read as one count each."""
         encs = [d for d in self.robot.devices if d.kind == DeviceClass.ENCODER]
         if not encs:
-            return
+            return None
         if len(encs) == 1:
             left, right = self.hal.read(encs[0].name)
         else:
             by_side = {("left" if "left" in d.name.lower() else "right"): d.name for d in encs}
             left, right = self.hal.read(by_side["left"]), self.hal.read(by_side["right"])
-        self.odometry.update((int(left), int(right)))
+        ticks = (int(left), int(right))
+        self.odometry.update(ticks)
+        return ticks
 
 
-class Behaviour(Protocol):
-    def step(self, ctx: WorkContext, now: float) -> Step: ...
-
-    def stop(self, ctx: WorkContext) -> None: ...
+BehaviourFactory = Callable[[BehaviourContext], StepFn]
 
 
-def drive_towards(ctx: WorkContext, goal: tuple[float, float], now: float, *, tol: float = 0.1) -> float:
+def drive_towards(ctx: BehaviourContext, goal: tuple[float, float], now: float, *, tol: float = 0.1) -> float:
     """One control step of go-to-goal on the odometry estimate; returns remaining distance.
 
     The turn rate is capped so that one control period never turns past the
@@ -144,15 +259,17 @@ def drive_towards(ctx: WorkContext, goal: tuple[float, float], now: float, *, to
     return dist
 
 
-class GenericBehaviour:
+class _Generic:
     """Navigate to the location (if any), then work for ``duration_s``."""
 
-    def __init__(self) -> None:
+    def __init__(self, ctx: BehaviourContext) -> None:
+        self.ctx = ctx
         self._arrived: float | None = None
         self._d0: float | None = None
         self._last_check: tuple[float, float] | None = None  # (time, travelled)
 
-    def step(self, ctx: WorkContext, now: float) -> Step:
+    def step(self, now: float) -> Step:
+        ctx = self.ctx
         st = ctx.subtask
         try:
             ctx.read_ticks()
@@ -166,11 +283,11 @@ class GenericBehaviour:
                     if dist <= 0.1:
                         self._arrived = now
                     else:
-                        stuck = self._stuck(ctx, now)
+                        stuck = self._stuck(now)
                         nav_only = st.work == frozenset({WorkType.NAVIGATION})
                         frac = max(0.0, 1.0 - dist / self._d0) if nav_only else 0.0
                         return Step(frac * (0.99 if nav_only else 0.0), RobotState.NAVIGATING, stuck=stuck)
-            self._use_devices(ctx)
+            self._use_devices()
         except DeviceFailed as exc:
             ctx.hal.write(WHEELS, (0.0, 0.0))
             return Step(0.0, RobotState.FAILED, failed=exc.device or "?")
@@ -182,9 +299,10 @@ class GenericBehaviour:
             return Step(1.0, RobotState.IDLE, done=True)
         return Step(frac, RobotState.WORKING)
 
-    def _stuck(self, ctx: WorkContext, now: float) -> bool:
+    def _stuck(self, now: float) -> bool:
         # no encoder progress over 5 s of mission time while driving forward
         # (turning in place moves no distance and is not being stuck)
+        ctx = self.ctx
         if not ctx.notes.get("forward"):
             self._last_check = None
             return False
@@ -194,7 +312,8 @@ class GenericBehaviour:
             return prev is not None and ctx.odometry.travelled - prev[1] < 0.02
         return False
 
-    def _use_devices(self, ctx: WorkContext) -> None:
+    def _use_devices(self) -> None:
+        ctx = self.ctx
         if not ctx.notes.get("powered"):
             on = {d.name: True for d in ctx.robot.devices if d.kind in ctx.subtask.requires and d.kind in _POWERED}
             if on:
@@ -211,7 +330,8 @@ class GenericBehaviour:
                     ctx.notes[f"closed:{dev.name}"] = True
                 ctx.hal.read(dev.name)
 
-    def stop(self, ctx: WorkContext) -> None:
+    def stop(self) -> None:
+        ctx = self.ctx
         try:
             ctx.hal.write(WHEELS, (0.0, 0.0))
             # the sensors this sub-task used stop drawing current (switched on again at first use)
@@ -222,25 +342,69 @@ class GenericBehaviour:
             log.debug("stop: %s", exc)
 
 
-_REGISTRY: dict[str, Callable[[], Behaviour]] = {"generic": GenericBehaviour}
+def generic(ctx: BehaviourContext) -> StepFn:
+    """The ``generic`` behaviour: go to the sub-task's location, then work for its duration."""
+    b = _Generic(ctx)
+    ctx.on_stop(b.stop)
+    return b.step
 
 
-def register(name: str, factory: Callable[[], Behaviour]) -> None:
-    """Make a behaviour available to missions under ``name``."""
+_REGISTRY: dict[str, BehaviourFactory] = {"generic": generic}
+_LOADED: dict[str, BehaviourFactory] = {}  # entry points and "module:function" names, once loaded
+
+
+def register(name: str, factory: BehaviourFactory) -> None:
+    """Make ``factory`` available to missions of this process under ``name``."""
+    if not callable(factory):
+        raise BehaviourError(f"behaviour {name!r}: the factory must be callable, got {factory!r}")
     _REGISTRY[name] = factory
 
 
-def behaviour_for(mission: Mission, subtask: SubTask) -> Behaviour:
+def _known() -> list[str]:
+    return sorted({*_REGISTRY, *(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))})
+
+
+def factory_named(name: str) -> BehaviourFactory:
+    """The factory a behaviour name stands for (the table, the entry points, ``module:function``)."""
+    found = _REGISTRY.get(name) or _LOADED.get(name)
+    if found is not None:
+        return found
+    eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    try:
+        if name in eps:
+            obj = eps[name].load()
+        elif ":" in name:
+            mod, _, attr = name.partition(":")
+            obj = importlib.import_module(mod)
+            for part in attr.split("."):
+                obj = getattr(obj, part)
+        else:
+            raise BehaviourError(
+                f"unknown behaviour {name!r}; known: {', '.join(_known())} (register one in the entry-point "
+                f"group {ENTRY_POINT_GROUP!r}, or name a factory as 'package.module:function')"
+            )
+    except (ImportError, AttributeError) as exc:
+        raise BehaviourError(f"behaviour {name!r} cannot be loaded ({exc}); is its package installed?") from exc
+    if not callable(obj):
+        raise BehaviourError(f"behaviour {name!r} is {obj!r}, not a factory (a callable taking the context)")
+    _LOADED[name] = obj
+    return obj  # type: ignore[no-any-return]
+
+
+def name_for(mission: Mission, subtask: SubTask) -> str:
+    """The behaviour name a mission gives a sub-task (``generic`` unless it names one)."""
     chosen = mission.param("behaviours") or {}
-    name = "generic"
     if isinstance(chosen, dict):
-        name = str(chosen.get(subtask.id, "generic"))
-    elif isinstance(chosen, tuple):  # stored as sorted pairs
-        name = str(dict(chosen).get(subtask.id, "generic"))  # type: ignore[arg-type]
-    factory = _REGISTRY.get(name)
-    if factory is None:
-        raise ValueError(
-            f"mission {mission.id}: sub-task {subtask.id} asks for behaviour {name!r}; "
-            f"known behaviours: {', '.join(sorted(_REGISTRY))}"
-        )
-    return factory()
+        return str(chosen.get(subtask.id, "generic"))
+    if isinstance(chosen, tuple):  # stored as sorted pairs
+        return str(dict(chosen).get(subtask.id, "generic"))  # type: ignore[arg-type]
+    return "generic"
+
+
+def factory_for(mission: Mission, subtask: SubTask) -> BehaviourFactory:
+    """The factory of the behaviour the mission names for ``subtask``."""
+    name = name_for(mission, subtask)
+    try:
+        return factory_named(name)
+    except BehaviourError as exc:
+        raise BehaviourError(f"mission {mission.id}: sub-task {subtask.id}: {exc}") from None

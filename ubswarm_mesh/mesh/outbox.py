@@ -32,7 +32,9 @@ from ..wire.messages import (
     Record,
     Round,
     Scan,
+    Sighting,
     Status,
+    Sync,
     Utility,
 )
 from ..wire.qos import qos_for
@@ -52,6 +54,8 @@ def key_for(keys: Keys, body: Any, writer: str) -> str:
         return keys.event(body.robot)
     if isinstance(body, Scan):
         return keys.scan(body.robot)
+    if isinstance(body, Sighting | Sync):
+        return keys.team(body.robot)
     if isinstance(body, Claim):
         return keys.claim(body.mission, body.subtask, writer)
     if isinstance(body, Round):

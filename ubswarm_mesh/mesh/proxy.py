@@ -56,11 +56,13 @@ from ..wire.messages import (
     RobotState,
     Round,
     Scan,
+    Sighting,
     Status,
+    Sync,
     Utility,
 )
 from . import effects as fx
-from .behaviours import Behaviour, Odometry, WorkContext, behaviour_for
+from .behaviours import BehaviourContext, Odometry, RobotMemory, StepFn, behaviour_rng, factory_for
 from .coordinator import (
     SUPERVISOR_ID,
     Coordinator,
@@ -104,7 +106,8 @@ def matches_key(key: str, body: Any) -> bool:
         return isinstance(body, Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
     if pk.kind == "robot" and pk.topic == "cmd":
         return isinstance(body, Command) and body.target == pk.robot
-    expected = {"status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan}
+    expected: dict[str, Any] = {"status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan,
+                                "team": (Sighting, Sync)}
     if pk.kind == "robot":
         return isinstance(body, expected[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
     if pk.kind == "round":
@@ -116,6 +119,9 @@ def matches_key(key: str, body: Any) -> bool:
     if pk.kind == "auction":
         return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
     return False
+
+
+_MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,14 +143,15 @@ class ProxyOptions:
     # driven runs only: the orphan wait in mission seconds (no lease: a kill is seen at once)
     driven_orphan_wait_s: float = 2.0
     local: tuple[str, ...] = ()  # robots sharing this proxy's session (a gateway's), itself included
+    seed: int = 0  # the run's seed: with the robot id it seeds the behaviours' random stream
 
 
 @dataclass(slots=True)
 class _Job:
     mission: str
     subtask: str
-    ctx: WorkContext
-    behaviour: Behaviour
+    ctx: BehaviourContext
+    step: StepFn
     progress: float = 0.0
     state: RobotState = RobotState.WORKING
 
@@ -194,6 +201,8 @@ class RobotProxy:
         self._q: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._stop = threading.Event()
         self._jobs: dict[tuple[str, str], _Job] = {}
+        self._memories: dict[str, RobotMemory] = {}  # mission -> what its behaviours keep and heard
+        self._mem_lock = threading.Lock()
         self._failed_devices: dict[str, DeviceState] = {}
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
@@ -233,6 +242,7 @@ class RobotProxy:
         d.append(s.subscribe(k.claims(), self._rx))
         d.append(s.subscribe(k.rounds(), self._rx))
         d.append(s.subscribe(k.cmd(self.rid), self._rx))
+        d.append(s.subscribe(k.robots("team"), self._rx_team))
         d.append(s.queryable(k.auction_queryable(self.rid), self._answer_bid))
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
@@ -262,7 +272,7 @@ class RobotProxy:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
         for job in list(self._jobs.values()):
-            job.behaviour.stop(job.ctx)
+            job.ctx.stop()
         try:
             self._event(EventType.LEFT)
         except UbswarmError:
@@ -297,7 +307,37 @@ class RobotProxy:
         if not matches_key(key, env.body):
             self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
             return
+        if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
+            self._hear(env.body.mission, env.body)
         self._q.put(("msg", (key, env)))
+
+    def _rx_team(self, key: str, payload: bytes) -> None:
+        """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
+        behaviour stepped (or stopped) after this delivery has heard it."""
+        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
+        if env is None:
+            return
+        if not matches_key(key, env.body):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
+            return
+        self._hear(env.body.mission, env.body)
+
+    def _hear(self, mid: str, body: Any) -> None:
+        mem = self._memories.get(mid)
+        if mem is None and mid in self.coord.runs:
+            mem = self.behaviour_memory(mid)
+        if mem is not None:
+            mem.team.append(body)
+
+    def behaviour_memory(self, mid: str) -> RobotMemory:
+        """What this robot's behaviours keep and heard during mission ``mid`` (made on first use)."""
+        with self._mem_lock:
+            mem = self._memories.get(mid)
+            if mem is None:
+                mem = self._memories[mid] = RobotMemory(behaviour_rng(self.opts.seed, self.rid))
+                for old in [m for m in self._memories if m not in self.coord.runs][:-_MEMORIES_KEPT]:
+                    del self._memories[old]  # a long-lived peer keeps the latest finished missions only
+            return mem
 
     def _on_join(self, key: str) -> None:
         self._q.put(("join", key.rsplit("/", 1)[-1]))
@@ -494,7 +534,7 @@ class RobotProxy:
             elif isinstance(e, fx.StopJob):
                 job = self._jobs.pop((e.mission, e.subtask), None)
                 if job is not None:
-                    job.behaviour.stop(job.ctx)
+                    job.ctx.stop()
             elif isinstance(e, fx.Journal):
                 self._journal(e)
             elif isinstance(e, fx.CallForBids):
@@ -516,8 +556,9 @@ class RobotProxy:
             return
         m = run.spec.mission
         st = m.subtask(e.subtask)
-        ctx = WorkContext(self.robot, self.hal, m, st, self.odometry, e.holders, self.clock.now() - run.spec.started_at)
-        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, behaviour_for(m, st))
+        ctx = BehaviourContext(self.robot, self.hal, self.clock, m, st, self.odometry, self.outbox,
+                               self.behaviour_memory(e.mission), e.holders, self.clock.now() - run.spec.started_at)
+        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, factory_for(m, st)(ctx))
 
     def _journal(self, e: fx.Journal) -> None:
         ev = self._events
@@ -625,19 +666,19 @@ class RobotProxy:
                 continue
             claim = c.claims.get(*key)
             job.ctx.holders = claim.holders if claim else job.ctx.holders
-            step = job.behaviour.step(job.ctx, now - run.spec.started_at)
+            step = job.step(now - run.spec.started_at)
             job.progress = step.progress
             job.state = step.state
             if step.failed:
                 self._jobs.pop(key, None)
-                job.behaviour.stop(job.ctx)
+                job.ctx.stop()
                 self._failed_devices[step.failed] = DeviceState.FAILED
                 self._apply(c.on_view(self._view(), now))
                 self._publish_devices()
                 self._apply(c.on_job_failed(job.mission, job.subtask, step.failed, now))
             elif step.done:
                 self._jobs.pop(key, None)
-                job.behaviour.stop(job.ctx)
+                job.ctx.stop()
                 self._apply(c.on_job_done(job.mission, job.subtask, now))
                 prog = c.progress(job.mission)
                 if prog is not None:

@@ -75,7 +75,9 @@ from .messages import (
     Record,
     Round,
     Scan,
+    Sighting,
     Status,
+    Sync,
     Utility,
 )
 
@@ -123,6 +125,9 @@ BODY_DEFAULTS: dict[type, tuple[Kind, Category, Priority]] = {
     Round: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA_HIGH),
     Scan: (Kind.DOCUMENT, Category.STREAM, Priority.DATA),
     Record: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA),
+    # co-workers wait on each other's syncs (a pull starts when every puller gripped)
+    Sighting: (Kind.EVENT, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
+    Sync: (Kind.EVENT, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
 }
 # Events that change the allocation are raised like commands.
 _URGENT_EVENTS = frozenset(

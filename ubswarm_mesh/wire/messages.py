@@ -41,6 +41,10 @@ __all__ = [
     "Round",
     "RangeReading",
     "Scan",
+    "SightingBasis",
+    "Sighting",
+    "SyncKind",
+    "Sync",
     "Outcome",
     "HandOver",
     "UtilitySample",
@@ -187,8 +191,10 @@ class EventType(StrEnum):
     LEFT = "left"
     LOST_CLAIM = "lost_claim"  # a returning proxy learned its claim moved on
     ERROR = "error"
-    DETECTED = "detected"  # a sensing behaviour found its target; detail: "x=<m> y=<m> [final]"
-    SYNC = "sync"  # co-workers of one sub-task synchronise (rescue: "gripped" before pulling)
+    # older peers' free-text coordination ("x=<m> y=<m> [final]", "gripped slot=k"), still decoded;
+    # the shipped behaviours send the typed Sighting and Sync on robot/<rid>/team instead
+    DETECTED = "detected"
+    SYNC = "sync"
     BOARD_LOST = "board_lost"  # the robot's board went away (unplugged, powered off); detail: why
     BOARD_BACK = "board_back"  # it answered again; detail: "<board> firmware <version> id <uid>"
 
@@ -295,6 +301,56 @@ class Scan:
     zeros: int = 0  # zero readings (the URM fault) refused by the robot so far
 
 
+class SightingBasis(StrEnum):
+    """What a :class:`Sighting`'s position rests on."""
+
+    CAMERA = "camera"  # one frame's detection
+    ESTIMATE = "estimate"  # the robot's estimate from its own sightings (a detect sub-task's result)
+    GRIP = "grip"  # measured by the robot's gripper as it took hold
+    MOVED = "moved"  # where the robots pulling it have moved it, by their encoders
+
+
+@dataclass(frozen=True, slots=True)
+class Sighting:
+    """Where a robot saw (or measured) its mission's target, in world metres by its own pose estimate."""
+
+    robot: str
+    mission: str
+    subtask: str
+    x: float
+    y: float
+    basis: SightingBasis = SightingBasis.CAMERA
+    confidence: float = 0.0  # the detector's, for camera sightings
+
+    @property
+    def final(self) -> bool:
+        """An estimate of where the target is now, not one frame's detection."""
+        return self.basis is not SightingBasis.CAMERA
+
+
+class SyncKind(StrEnum):
+    """Where a robot is in work shared with co-workers (the rescue's grip and pull)."""
+
+    MOVING = "moving"  # it started a sub-task: it no longer stands where it said
+    PARKED = "parked"  # it stopped and stands at (x, y)
+    GRIPPED = "gripped"  # it holds the target at ``slot``
+    RELEASED = "released"  # it let go (to take hold again elsewhere)
+    PULLED = "pulled"  # its encoders show the sub-task's distance pulled
+
+
+@dataclass(frozen=True, slots=True)
+class Sync:
+    """One robot's step in work shared with its co-workers of a mission."""
+
+    robot: str
+    mission: str
+    subtask: str
+    kind: SyncKind
+    slot: int = -1  # GRIPPED: the place around the target it holds (-1: none)
+    x: float = 0.0  # PARKED: where it stands, by its own estimate (m)
+    y: float = 0.0
+
+
 class Outcome(StrEnum):
     COMPLETE = "complete"  # every sub-task done
     STOPPED = "stopped"  # `ubswarm mission stop` (or a stop command) ended it first
@@ -338,6 +394,7 @@ class Record:
 
 Body = (
     Status | Utility | Devices | Command | Event | Bid | Claim | MissionSpec | Progress | Round | Scan | Record
+    | Sighting | Sync
 )
 
 # Wire name of each body type (the envelope's "type" field).
@@ -354,6 +411,8 @@ BODY_TYPES: dict[str, type] = {
     "round": Round,
     "scan": Scan,
     "record": Record,
+    "sighting": Sighting,
+    "sync": Sync,
 }
 
 

@@ -1,7 +1,7 @@
 """The mapping experiment (SPEC section 4): robots explore a building, a base station maps it.
 
 Each robot holds one or more ``explore_*`` sub-tasks (a region around the
-sub-task's location) and runs the ``explore`` behaviour registered here:
+sub-task's location) and runs the ``explore`` behaviour (:func:`explore`):
 
 * **Pose.**  A :class:`~ubswarm_sim.estimation.ekf.PoseEKF` predicts from the wheel
   encoders (ticks scaled by the robot's known slip factor ``w`` from the
@@ -32,20 +32,20 @@ sub-task's location) and runs the ``explore`` behaviour registered here:
   passable), with a reactive stop when the beam ahead sees something close.
   A sub-task is done when the region has no reachable frontier left or its
   ``duration_s`` is over.
-* **Mesh.**  Every tick's readings travel as one :class:`Scan` (estimated
-  pose, covariance, readings) on ``robot/<rid>/scan`` to the
+* **Mesh.**  Every step's readings travel as one :class:`Scan` (estimated
+  pose, covariance, readings) through the robot's outbox on
+  ``robot/<rid>/scan`` to the
   :class:`~ubswarm_sim.experiments.mapping.basestation.BaseStation`, which builds the one map.
 
-:func:`run_mapping` runs a whole experiment on a real loopback Zenoh mesh
-(one driven proxy per robot plus the base station) and measures the map
-against the true walls (ground truth is read **only** there, for metrics).
+:func:`~.scenario.run_mapping` runs a whole experiment on a real loopback
+Zenoh mesh (one driven proxy per robot plus the base station) and measures
+the map against the true walls (ground truth is read **only** there).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -53,15 +53,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ubswarm_mesh.clock import Clock
 from ubswarm_mesh.errors import ConfigError, DeviceFailed, HalError
 from ubswarm_mesh.hal.base import WHEELS, Hal
 from ubswarm_mesh.kb.model import DeviceClass, Mission, Pose, Robot
-from ubswarm_mesh.keys import Keys
-from ubswarm_mesh.mesh.behaviours import Step, WorkContext, register
-from ubswarm_mesh.wire import codec
+from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
 from ubswarm_mesh.wire.messages import RangeReading, RobotState, Scan
-from ubswarm_mesh.wire.qos import qos_for
 
 from ...estimation.ekf import (
     OdometryIntegrator,
@@ -80,10 +76,9 @@ __all__ = [
     "MappingConfig",
     "ConeMap",
     "GridWalls",
-    "ScanLink",
     "RobotMapping",
     "ExploreBehaviour",
-    "attach",
+    "explore",
     "mapping_of",
     "read_range",
     "distance_field",
@@ -91,7 +86,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-BEHAVIOUR = "explore"
+BEHAVIOUR = "explore"  # its entry point in ``ubswarm.behaviours``
+SCAN_RATE_HZ = 10.0  # the stream rate a first scan announces (one scan per step after it)
 _RANGERS = (DeviceClass.ULTRASONIC, DeviceClass.SONAR, DeviceClass.INFRARED)
 
 
@@ -335,28 +331,13 @@ def _rangers(robot: Robot, hal: Hal) -> list[_Ranger]:
     return out
 
 
-class ScanLink:
-    """Publishes a robot's scans on ``robot/<rid>/scan`` through its proxy's session."""
-
-    def __init__(self, session: Any, swarm: str, rid: str, clock: Clock, rate_hz: float = 10.0) -> None:
-        self.session = session
-        self.key = Keys(swarm).scan(rid)
-        self.rid = rid
-        self.clock = clock
-        self.rate_hz = rate_hz
-        self.sent = 0
-
-    def publish(self, scan: Scan) -> None:
-        self.sent += 1
-        env = codec.envelope(scan, self.rid, self.sent, self.clock.now(), rate_hz=self.rate_hz)
-        self.session.publish(self.key, codec.encode(env), qos_for(env.category, env.priority))
-
-
 class RobotMapping:
     """One robot's estimator, sensors and working map; lives across its sub-tasks."""
 
-    def __init__(self, robot: Robot, hal: Hal, cfg: MappingConfig, pose0: Pose, link: ScanLink | None = None) -> None:
-        self.robot, self.hal, self.cfg, self.link = robot, hal, cfg, link
+    def __init__(self, robot: Robot, hal: Hal, cfg: MappingConfig, pose0: Pose, outbox: Any = None) -> None:
+        self.robot, self.hal, self.cfg, self.outbox = robot, hal, cfg, outbox
+        self.sent = 0  # scans published
+        self._last_sense: float | None = None
         w = hal.get_attributes(WHEELS)
         slip = max(1.0, robot.slip)
         # encoders over-read by the slip factor: scale it out; its spread is process noise
@@ -410,7 +391,7 @@ class RobotMapping:
             self._pan_t = now
         return out
 
-    def sense(self, ctx: WorkContext, now: float) -> None:
+    def sense(self, ctx: BehaviourContext, now: float) -> None:
         """One tick: predict from the encoders, read, correct, map, publish."""
         ticks = self._read_ticks()
         if ticks is not None:
@@ -449,13 +430,17 @@ class RobotMapping:
             elif abs(wrap_angle(s.angle)) < math.radians(20):
                 self.front = (s.max_range, now)
         ctx.odometry.x, ctx.odometry.y, ctx.odometry.theta = pose.x, pose.y, pose.theta
-        if self.link is not None:
-            self.link.publish(Scan(
+        # one scan per step: its stream rate is the rate this behaviour is stepped at
+        last, self._last_sense = self._last_sense, now
+        rate = 1.0 / (now - last) if last is not None and now > last else SCAN_RATE_HZ
+        if self.outbox is not None:
+            self.sent += 1
+            self.outbox.send(Scan(
                 self.robot.id, now, pose.x, pose.y, pose.theta,
                 tuple(float(v) for v in self.ekf.cov.ravel()),
                 tuple(RangeReading(s.name, r, s.max_range, s.x, s.y, s.angle, s.std(r), c) for s, r, c in beams),
                 self.zeros,
-            ))
+            ), rate_hz=rate)
 
     def _keep_echo(self, s: RangeSensor, r: float) -> None:
         """Keep where a narrow beam's echo lies (not just its cell) and how well the pose
@@ -524,29 +509,21 @@ def _fuse(beams: list[tuple[RangeSensor, float, float]]) -> list[tuple[RangeSens
     return out
 
 
-# --- the registry: a robot's mapping state, found by its HAL -----------------------
+# --- a robot's mapping state, in its behaviour memory ------------------------------
 
-_STATE: weakref.WeakKeyDictionary[Hal, RobotMapping] = weakref.WeakKeyDictionary()
-_LINKS: weakref.WeakKeyDictionary[Hal, tuple[ScanLink | None, MappingConfig | None]] = weakref.WeakKeyDictionary()
-
-
-def attach(hal: Hal, link: ScanLink | None, cfg: MappingConfig | None = None) -> None:
-    """Give the robot behind ``hal`` its scan link (and config) before its proxy starts."""
-    _LINKS[hal] = (link, cfg)
-    _STATE.pop(hal, None)
+_STORE_KEY = "mapping"
 
 
-def mapping_of(hal: Hal) -> RobotMapping | None:
-    """The mapping state of the robot behind ``hal`` (None until it explored)."""
-    return _STATE.get(hal)
+def mapping_of(store: dict[str, Any]) -> RobotMapping | None:
+    """The mapping state a robot's behaviour memory holds (None until it explored)."""
+    return store.get(_STORE_KEY)
 
 
-def _state_for(ctx: WorkContext) -> RobotMapping:
-    st = _STATE.get(ctx.hal)
+def _state_for(ctx: BehaviourContext) -> RobotMapping:
+    st = ctx.store.get(_STORE_KEY)
     if st is None:
-        link, cfg = _LINKS.get(ctx.hal, (None, None))
-        st = RobotMapping(ctx.robot, ctx.hal, cfg or MappingConfig.from_mission(ctx.mission), ctx.odometry.pose, link)
-        _STATE[ctx.hal] = st
+        cfg = MappingConfig.from_mission(ctx.mission)
+        st = ctx.store[_STORE_KEY] = RobotMapping(ctx.robot, ctx.hal, cfg, ctx.odometry.pose, ctx.outbox)
     return st
 
 
@@ -618,7 +595,7 @@ class ExploreBehaviour:
         self._progress_check: tuple[float, float, float] | None = None  # (t, x, y)
         self._exhausted = False
 
-    def step(self, ctx: WorkContext, now: float) -> Step:
+    def step(self, ctx: BehaviourContext, now: float) -> Step:
         try:
             st = _state_for(ctx)
             if self._started is None:
@@ -637,7 +614,7 @@ class ExploreBehaviour:
         frac = min(0.99, elapsed / ctx.subtask.duration_s) if ctx.subtask.duration_s > 0 else 0.99
         return Step(frac, RobotState.WORKING)
 
-    def _plan(self, st: RobotMapping, ctx: WorkContext, now: float) -> None:
+    def _plan(self, st: RobotMapping, ctx: BehaviourContext, now: float) -> None:
         self._planned = now
         m = st.map
         occ = m.occupied_mask().astype(np.uint8)
@@ -718,11 +695,15 @@ class ExploreBehaviour:
                     self._planned = -math.inf
             self._progress_check = (now, p.x, p.y)
 
-    def stop(self, ctx: WorkContext) -> None:
+    def stop(self, ctx: BehaviourContext) -> None:
         try:
             ctx.hal.write(WHEELS, (0.0, 0.0))
         except HalError as exc:
             log.debug("explore stop: %s", exc)
 
 
-register(BEHAVIOUR, ExploreBehaviour)
+def explore(ctx: BehaviourContext) -> StepFn:
+    """The ``explore`` behaviour: map the sub-task's region (see the module docstring)."""
+    b = ExploreBehaviour()
+    ctx.on_stop(lambda: b.stop(ctx))
+    return lambda now: b.step(ctx, now)

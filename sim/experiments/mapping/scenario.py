@@ -20,7 +20,7 @@ from ubswarm_mesh.hal.base import Hal
 from ubswarm_mesh.kb.model import Fleet, Mission, Robot
 
 from ...estimation.mapper import Mapper, point_segment_distance
-from .explore import BEHAVIOUR, MappingConfig, ScanLink, attach, mapping_of
+from .explore import BEHAVIOUR, MappingConfig, RobotMapping, mapping_of
 
 __all__ = [
     "EXPERIMENTS",
@@ -104,7 +104,7 @@ class _Sampler:
     def sample(self) -> None:
         t = self.run.now
         c = self.base.mapper.record(t, self.mask)
-        _sample(self.series, t, c, self.run.hals, self.run.world)
+        _sample(self.series, t, c, self.run)
         if self.progress is not None:
             self.progress(t, c)
 
@@ -142,9 +142,6 @@ def run_mapping(
     with SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm) as run:
         if tweak is not None:
             tweak(run.hals)
-        links = {rid: ScanLink(run.sessions[rid], run.swarm, rid, run.clock, rate_hz=1.0 / tick) for rid in run.hals}
-        for rid, hal in run.hals.items():
-            attach(hal, links[rid], cfg)
         base = BaseStation(run.open_session(BASE_ID), run.swarm, cfg.bounds, run.clock, resolution=cfg.resolution)
         run.add_participant(base, BASE_ID)
         sampler = _Sampler(run, base, truth_free_mask(base.mapper, run.world, cfg.building_m), sample_s, progress)
@@ -152,8 +149,9 @@ def run_mapping(
         result = run.run(max_time=max_time)
         sampler.sample()
         robots = [fleet.robot(rid) for rid in run.hals]
-        summary = _summary(mission, seed, robots, run.world, base, run.hals, sampler.series, run.now,
-                           result.wall_s, result.complete, list(links.values()))
+        states = {rid: _mapping_state(run, rid) for rid in run.hals}
+        summary = _summary(mission, seed, robots, run.world, base, states, sampler.series, run.now,
+                           result.wall_s, result.complete)
         summary["mode"] = mode
         summary["completed_at_s"] = result.completed_at
         summary["held"] = _holders(result.claims)
@@ -174,13 +172,17 @@ def _holders(claims: Sequence[Mapping[str, Any]]) -> dict[str, list[str]]:
     return out
 
 
-def _sample(series: _Series, t: float, cov: float, hals: Mapping[str, Hal], world: Any) -> None:
+def _mapping_state(run: Any, rid: str) -> RobotMapping | None:
+    return mapping_of(run.proxies[rid].behaviour_memory(run.mission.id).store)
+
+
+def _sample(series: _Series, t: float, cov: float, run: Any) -> None:
     series.t.append(t)
     series.coverage.append(cov)
-    for rid, hal in hals.items():
-        tp = world.truth_pose(rid)
+    for rid in run.hals:
+        tp = run.world.truth_pose(rid)
         series.truth.setdefault(rid, []).append((tp.x, tp.y, tp.theta))
-        st = mapping_of(hal)
+        st = _mapping_state(run, rid)
         if st is not None:
             e, o = st.ekf.pose, st.dead.pose
             series.est.setdefault(rid, []).append((e.x, e.y, e.theta))
@@ -197,8 +199,8 @@ def _pos_err(a: Sequence[tuple[float, float, float]], b: Sequence[tuple[float, f
 
 
 def _summary(
-    mission: Mission, seed: int, robots: Sequence[Robot], world: Any, base: Any, hals: Mapping[str, Hal],
-    series: _Series, t: float, wall: float, complete: bool, links: Sequence[ScanLink],
+    mission: Mission, seed: int, robots: Sequence[Robot], world: Any, base: Any,
+    states: Mapping[str, RobotMapping | None], series: _Series, t: float, wall: float, complete: bool,
 ) -> dict[str, Any]:
     pts = base.mapper.wall_points()
     err = wall_point_errors(pts, world)
@@ -211,7 +213,7 @@ def _summary(
             "ekf_mean_m": float(e.mean()), "ekf_max_m": float(e.max()), "ekf_final_m": float(e[-1]),
             "odometry_mean_m": float(o.mean()), "odometry_max_m": float(o.max()), "odometry_final_m": float(o[-1]),
         }
-        st = mapping_of(hals[r.id])
+        st = states[r.id]
         zeros[r.id] = 0 if st is None else st.zeros
         if st is not None:
             poses[r.id]["range_updates_accepted"] = st.ekf.accepted
@@ -233,7 +235,7 @@ def _summary(
         "wall_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
         "pose_error": poses,
         "zero_readings": zeros,
-        "scans_sent": int(sum(lk.sent for lk in links)),
+        "scans_sent": int(sum(st.sent for st in states.values() if st is not None)),
         "scans_received": int(base.received),
         "beams_mapped": int(base.inserted),
         "readings_refused_at_base": int(base.refused),

@@ -1,8 +1,9 @@
-"""The human-rescue scenario (SPEC section 4) on the real mesh: behaviours, set-up and metrics.
+"""The rescue behaviours (SPEC section 4): search, detect, grip and pull, each a behaviour factory.
 
 Sub-tasks of ``sim/scenarios/rescue.toml`` and the behaviours that carry
-them out (registered as ``rescue.search``, ``rescue.detect``, ``rescue.grip``
-and ``rescue.pull``; :func:`with_behaviours` names them in a mission):
+them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
+``rescue.pull`` of the group ``ubswarm.behaviours``;
+:func:`~.scenario.with_behaviours` names them in a mission):
 
 * **navigate** (``rescue.search``): a seeded random walk that turns away
   from what the front range sensor sees and from the arena's edges (by the
@@ -10,10 +11,11 @@ and ``rescue.pull``; :func:`with_behaviours` names them in a mission):
 * **detect**: frames through the HAL at 2 Hz, the stripe found by
   :func:`ubswarm_sim.estimation.vision.detect_stripe`, turned into a world point with the
   robot's *own* pose estimate (wheel odometry corrected by its known slip
-  factor), never the simulator's truth.  Each sighting goes on the mesh as an
-  Event ``detected`` (``x=.. y=..``); a robot that knows a sighting goes and
+  factor), never the simulator's truth.  Each sighting goes on the mesh as a
+  typed ``Sighting`` (basis ``camera``); a robot that knows a sighting goes and
   looks from about a metre away.  Done after the sub-task's time with at
-  least three own sightings; the final estimate is published with ``final``.
+  least three own sightings; the final estimate is a ``Sighting`` of basis
+  ``estimate``.
   A run of dark, uniform frames (a covered lens) is a failed camera: the
   step reports it and the proxy hands the sub-task over by auction.
 * **grip**: go to a slot around the dummy's estimated position (slot 0: the end
@@ -26,24 +28,24 @@ and ``rescue.pull``; :func:`with_behaviours` names them in a mission):
   the body should be, it tries its jaws first (its odometry may have drifted).
   A robot with a camera keeps looking on its way: its own fresh sightings beat
   an older estimate.  On the grip it publishes the body's position as measured
-  by its own gripper (``final grip``).
-* **pull**: grip (if not yet), publish an Event ``sync`` (``gripped slot=k``),
+  by its own gripper (a ``Sighting`` of basis ``grip``).
+* **pull**: grip (if not yet), publish a ``Sync`` ``gripped`` with its slot,
   wait for every co-holder's, then pull towards the goal: the end puller backs
   towards it, side pullers face it and tow, their bodies swinging away from the
   end (so no two lock into each other), pulling ``PULL_MARGIN_M`` beyond
   ``pull_m`` by their encoders.  Teammates parked on the way (each behaviour
-  that ends says where it stands, ``parked x=.. y=..``) are passed round.
+  that ends says where it stands: a ``Sync`` ``parked``) are passed round.
   Progress is the distance travelled along the pull direction by the robot's
   own encoders; no progress for 5 s is ``Step(stuck=True)``: the proxy calls for
   help and the auction sends one more robot.  Stuck for longer, the last robot
-  to grip lets go (``released``) and grips again at a free slot.  Skid, stalls
+  to grip lets go (a ``Sync`` ``released``) and grips again at a free slot.  Skid, stalls
   and crowding come from the physics, nothing is scripted.
 * A detecting robot that has reported steps out of the way the body will be
   pulled before it declares ``detect`` done.
 
-Each robot's behaviours reach the mesh through a :class:`RescueLink` on the
-robot's own session (looked up by the robot's HAL).  Ground truth is read
-only by :func:`metrics`, for the report.
+Each robot's behaviours share one :class:`~.team.RescueLink` (its view of the
+team, kept in the robot's behaviour memory) and speak through the robot's
+outbox.  Ground truth is read only by :func:`~.scenario.metrics`, for the report.
 """
 
 from __future__ import annotations
@@ -51,50 +53,30 @@ from __future__ import annotations
 import logging
 import math
 import statistics
-import weakref
-from collections.abc import Callable, Sequence
-from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
-from ubswarm_mesh.clock import Clock
 from ubswarm_mesh.errors import DeviceFailed, HalError
-from ubswarm_mesh.hal.base import WHEELS, Hal
-from ubswarm_mesh.kb.model import DeviceClass, Fleet, Mission, Pose, Robot
-from ubswarm_mesh.keys import Keys
-from ubswarm_mesh.mesh.behaviours import Odometry, Step, WorkContext, register
-from ubswarm_mesh.wire import codec
-from ubswarm_mesh.wire.guard import Decoder, DropCounter
-from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, EventType, Priority, RobotState
-from ubswarm_mesh.wire.qos import qos_for
+from ubswarm_mesh.hal.base import WHEELS
+from ubswarm_mesh.kb.model import DeviceClass
+from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
+from ubswarm_mesh.wire.messages import RobotState, SightingBasis, SyncKind
 
 from ...estimation.vision import detect_stripe, detection_world_point
-from ...run.driver import Fault, RunResult, SimRun
-from ...world.camera import CameraParams
-from ...world.world import World
+from .team import RescueLink, link_in, link_of, scenario_pair
 
 __all__ = [
-    "BEHAVIOURS",
-    "RescueLink",
-    "register_behaviours",
-    "with_behaviours",
-    "mission_fault",
-    "build",
-    "attach",
-    "metrics",
-    "run_rescue",
+    "search",
+    "detect",
+    "grip",
+    "pull",
+    "SearchBehaviour",
+    "DetectBehaviour",
+    "GripBehaviour",
+    "PullBehaviour",
 ]
 
 log = logging.getLogger(__name__)
-
-#: sub-task id -> behaviour name, for the rescue mission's sub-tasks
-BEHAVIOURS: dict[str, str] = {
-    "navigate": "rescue.search",
-    "detect": "rescue.detect",
-    "grip": "rescue.grip",
-    "pull": "rescue.pull",
-}
 
 FRAME_PERIOD_S = 0.5  # the camera streams at 2 Hz
 DARK_MEAN, DARK_STD, DARK_RUN = 25.0, 6.0, 4  # a covered lens: 4 dark uniform frames in a row
@@ -110,190 +92,22 @@ SLOT_TRIES = 2  # missed grips at one slot before moving to a free one
 PULL_MARGIN_M = 0.05  # pull this much beyond pull_m by the encoders: their error must not fall short
 CORRIDOR_M = 0.6  # half-width of the dummy's way to the goal, which a robot done with its part leaves
 CLEAR_S = 25.0  # at most this long to step out of it
-#: what the rescuers are told of the dummy (length, width in m) unless [scenario] dummy_size_m says
-DUMMY_SIZE_M = (0.40, 0.15)
-_LINKS: weakref.WeakKeyDictionary[Hal, RescueLink] = weakref.WeakKeyDictionary()
 
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def _pair(value: Any, what: str) -> tuple[float, float]:
-    try:
-        x, y = value
-        return float(x), float(y)
-    except (TypeError, ValueError):
-        raise ValueError(f"rescue mission: [scenario] {what} must be [x, y] in metres, got {value!r}") from None
-
-
-# --------------------------------------------------------------------------- the link
-class RescueLink:
-    """One robot's rescue state on the mesh: sightings, syncs, pull holders, its pose estimate."""
-
-    def __init__(self, robot: Robot, hal: Hal, session: Any, keys: Keys, mission: Mission, seed: int,
-                 clock: Clock) -> None:
-        self.robot = robot
-        self.clock = clock
-        self.rid = robot.id
-        self.hal = hal
-        self.session = session
-        self.keys = keys
-        self.mission = mission
-        self.rng = np.random.default_rng([seed, sum(ord(c) for c in robot.id), 7])
-        self.goal = _pair(mission.param("goal"), "goal")
-        self.pull_m = float(mission.param("pull_m", 2.5))  # type: ignore[arg-type]
-        arena = mission.param("arena_m")
-        self.arena = _pair(arena, "arena_m") if arena is not None else None
-        self.sightings: list[tuple[str, float, float, bool]] = []  # (robot, x, y, final)
-        self.synced: dict[str, set[str]] = {}
-        self.slots: dict[str, int] = {}  # robot -> slot it gripped at (from the syncs; own included)
-        self.parked: dict[str, tuple[float, float]] = {}  # teammates standing still, where they say
-        self.grip_order: list[str] = []  # who gripped, in the order their syncs came
-        self.pull_holders: tuple[str, ...] = ()
-        size = mission.param("dummy_size_m")
-        self.dummy_size = _pair(size, "dummy_size_m") if size is not None else DUMMY_SIZE_M
-        self._seq = 1 << 24  # envelope sequence apart from the proxy's own
-        self._decoder = Decoder(DropCounter(lambda: 0.0))
-        attrs = hal.get_attributes(WHEELS)
-        # The robot knows its own slip factor (fleet file): it divides the encoders' over-reading.
-        tpr = float(attrs.get("ticks_per_rev", 64)) * robot.slip
-        self.length_m = float(attrs.get("length_m", 0.2))
-        self.reach_m = float(attrs.get("reach_m", 0.05))
-        self.odo = Odometry(robot.pose, tpr, float(attrs.get("wheel_radius_m", 0.033)),
-                            float(attrs.get("wheel_base_m", 0.14)))
-        self._encoders = [d for d in robot.devices if d.kind is DeviceClass.ENCODER]
-        self.ranger = next((d.name for d in robot.devices
-                            if d.kind in (DeviceClass.ULTRASONIC, DeviceClass.INFRARED, DeviceClass.SONAR)
-                            and "left" not in d.name and "right" not in d.name), None)
-        self.camera = next((d.name for d in robot.devices if d.kind is DeviceClass.CAMERA), None)
-        self.cam_params = self._camera_params() if self.camera else None
-        mid = mission.id
-        session.subscribe(keys.robots("event"), self._rx)
-        session.subscribe(keys.claims(mid, "pull"), self._rx)
-
-    def _camera_params(self) -> CameraParams:
-        assert self.camera is not None
-        a = self.hal.get_attributes(self.camera)
-        keys = ("width", "height", "hfov", "mount_height", "mount_x", "max_distance", "pixel_noise")
-        return CameraParams(**{k: a[k] for k in keys if k in a})
-
-    # -- the mesh
-    def _rx(self, key: str, payload: bytes) -> None:
-        env = self._decoder.decode_or_drop(payload, source=key, now=None)
-        if env is None:
-            return
-        body = env.body
-        if isinstance(body, Event) and body.mission == self.mission.id:
-            if body.event == EventType.DETECTED:
-                try:
-                    fields = dict(p.split("=", 1) for p in body.detail.split() if "=" in p)
-                    x, y = float(fields["x"]), float(fields["y"])
-                except (KeyError, ValueError):
-                    return
-                if math.isfinite(x) and math.isfinite(y):
-                    self.sightings.append((body.robot, x, y, "final" in body.detail.split()))
-            elif body.event == EventType.SYNC:
-                words = body.detail.split()
-                if "gripped" in words or "pulled" in words:
-                    tag = f"{body.subtask}:pulled" if "pulled" in words else body.subtask
-                    self.synced.setdefault(tag, set()).add(body.robot)
-                    if "gripped" in words:
-                        self.grip_order = [r for r in self.grip_order if r != body.robot] + [body.robot]
-                elif "released" in words:
-                    self.synced.get(body.subtask, set()).discard(body.robot)
-                    self.slots.pop(body.robot, None)
-                    self.grip_order = [r for r in self.grip_order if r != body.robot]
-                slot = next((w[5:] for w in words if w.startswith("slot=")), None)
-                if slot is not None and slot.isdigit():
-                    self.slots[body.robot] = int(slot)
-                if "parked" in words:
-                    fields = dict(w.split("=", 1) for w in words if "=" in w)
-                    try:
-                        px, py = float(fields["x"]), float(fields["y"])
-                    except (KeyError, ValueError):
-                        return
-                    if math.isfinite(px) and math.isfinite(py):
-                        self.parked[body.robot] = (px, py)
-                elif "moving" in words:
-                    self.parked.pop(body.robot, None)
-        elif isinstance(body, Claim) and body.mission == self.mission.id and body.subtask == "pull":
-            if body.state == ClaimState.HELD:
-                self.pull_holders = body.holders
-
-    def publish(self, kind: EventType, subtask: str, detail: str) -> None:
-        self._seq += 1
-        ev = Event(self.rid, kind, self.mission.id, subtask, detail)
-        env = codec.envelope(ev, self.rid, self._seq, self._now(), priority=Priority.INTERACTIVE_HIGH)
-        self.session.publish(self.keys.event(self.rid), codec.encode(env), qos_for(env.category, env.priority))
-
-    def _now(self) -> float:
-        return self.clock.now()
-
-    # -- what the robot senses
-    def read_ticks(self, ctx: WorkContext) -> None:
-        encs = self._encoders
-        if not encs:
-            return
-        if len(encs) == 1:
-            left, right = self.hal.read(encs[0].name)
-        else:
-            side = {("left" if "left" in d.name.lower() else "right"): d.name for d in encs}
-            left, right = self.hal.read(side["left"]), self.hal.read(side["right"])
-        ticks = (int(left), int(right))
-        ctx.odometry.update(ticks)
-        self.odo.update(ticks)
-
-    def front_range(self) -> float | None:
-        """Front range (m), a zero reading repeated as the paper did; None without a ranger."""
-        if self.ranger is None:
-            return None
-        r = 0.0
-        for _ in range(3):
-            r = float(self.hal.read(self.ranger))
-            if r > 0:
-                break
-        return r if r > 0 else None
-
-    def estimate(self) -> tuple[float, float] | None:
-        """The dummy's position: this robot's own camera if it saw the body three times since the
-        latest final report (detect's result, a grip, or where the pullers moved it), else that
-        report, else its own sightings if it has three, else everyone's (median)."""
-        last = max((i for i, s in enumerate(self.sightings) if s[3]), default=-1)
-        if last >= 0:
-            fresh = [(x, y) for r, x, y, f in self.sightings[last + 1:] if r == self.rid and not f][-10:]
-            if len(fresh) >= 3:
-                return statistics.median(p[0] for p in fresh), statistics.median(p[1] for p in fresh)
-            _, x, y, _ = self.sightings[last]
-            return x, y
-        own = [(x, y) for r, x, y, _ in self.sightings if r == self.rid]
-        pts = own if len(own) >= 3 else [(x, y) for _, x, y, _ in self.sightings]
-        if not pts:
-            return None
-        return statistics.median(p[0] for p in pts), statistics.median(p[1] for p in pts)
-
-    def own_sightings(self) -> list[tuple[float, float]]:
-        return [(x, y) for r, x, y, f in self.sightings if r == self.rid and not f]
-
-    def front_point(self) -> tuple[float, float]:
-        """Where the gripper is, by this robot's own odometry."""
-        o = self.odo
-        h = 0.5 * self.length_m
-        return o.x + h * math.cos(o.theta), o.y + h * math.sin(o.theta)
-
-
-def _link(ctx: WorkContext) -> RescueLink:
-    link = _LINKS.get(ctx.hal)
-    if link is None:
-        raise RuntimeError(
-            f"{ctx.robot.id}: rescue behaviours need a RescueLink for this robot; build the run with "
-            "ubswarm_sim.experiments.rescue.behaviours.build() or call attach(run)"
-        )
+def _caught_up(ctx: BehaviourContext) -> RescueLink | None:
+    """The robot's link if a rescue behaviour made one, up to date (for ``stop``)."""
+    link = link_in(ctx.store)
+    if link is not None:
+        link.catch_up()
     return link
 
 
 # --------------------------------------------------------------------------- motion
-def _drive(ctx: WorkContext, v: float, w: float) -> None:
+def _drive(ctx: BehaviourContext, v: float, w: float) -> None:
     ctx.hal.write(WHEELS, (v, w))
     ctx.notes["cmd"] = (v, w)
 
@@ -309,7 +123,7 @@ class _Unstick:
         self.until = -1.0
         self.count = 0
 
-    def active(self, ctx: WorkContext, now: float) -> bool:
+    def active(self, ctx: BehaviourContext, now: float) -> bool:
         """Drive the recovery while it lasts; True while it does."""
         if now >= self.until:
             return False
@@ -320,7 +134,7 @@ class _Unstick:
             _drive(ctx, 0.0, turn)
         return True
 
-    def watch(self, ctx: WorkContext, link: RescueLink, now: float) -> bool:
+    def watch(self, ctx: BehaviourContext, link: RescueLink, now: float) -> bool:
         """After a motion command: True when a stall was found and the recovery begins."""
         v, w = ctx.notes.get("cmd", (0.0, 0.0))
         o = link.odo
@@ -340,7 +154,7 @@ class _Unstick:
         return True
 
 
-def _goto(ctx: WorkContext, link: RescueLink, goal: tuple[float, float], tol: float = 0.08,
+def _goto(ctx: BehaviourContext, link: RescueLink, goal: tuple[float, float], tol: float = 0.08,
           speed: float | None = None) -> float:
     o = link.odo
     dx, dy = goal[0] - o.x, goal[1] - o.y
@@ -355,7 +169,7 @@ def _goto(ctx: WorkContext, link: RescueLink, goal: tuple[float, float], tol: fl
     return dist
 
 
-def _turn_to(ctx: WorkContext, link: RescueLink, heading: float, tol: float = 0.06) -> bool:
+def _turn_to(ctx: BehaviourContext, link: RescueLink, heading: float, tol: float = 0.06) -> bool:
     err = _wrap(heading - link.odo.theta)
     if abs(err) <= tol:
         _drive(ctx, 0.0, 0.0)
@@ -375,13 +189,13 @@ class _Wander:
         self.curve = 0.0
         self.unstick = _Unstick()
 
-    def step(self, ctx: WorkContext, link: RescueLink, now: float) -> None:
+    def step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> None:
         if self.unstick.active(ctx, now):
             return
         self._step(ctx, link, now)
         self.unstick.watch(ctx, link, now)
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> None:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> None:
         if now < self.turn_until:
             _drive(ctx, 0.0, self.turn_rate)
             return
@@ -414,11 +228,11 @@ class _Base:
     def __init__(self) -> None:
         self._t0: float | None = None
 
-    def step(self, ctx: WorkContext, now: float) -> Step:
-        link = _link(ctx)
+    def step(self, ctx: BehaviourContext, now: float) -> Step:
+        link = link_of(ctx)
         if self._t0 is None:
             self._t0 = now
-            link.publish(EventType.SYNC, ctx.subtask.id, "moving")
+            link.sync(ctx.subtask.id, SyncKind.MOVING)
         try:
             link.read_ticks(ctx)
             return self._step(ctx, link, now)
@@ -429,18 +243,18 @@ class _Base:
                 pass
             return Step(0.0, RobotState.FAILED, failed=exc.device or "?")
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> Step:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         raise NotImplementedError
 
-    def stop(self, ctx: WorkContext) -> None:
+    def stop(self, ctx: BehaviourContext) -> None:
         try:
             _drive(ctx, 0.0, 0.0)
         except HalError as exc:
             log.debug("%s: stop: %s", ctx.robot.id, exc)
-        link = _LINKS.get(ctx.hal)
+        link = _caught_up(ctx)
         if link is not None and self._t0 is not None:  # standing still from now on: say where
             o = link.odo
-            link.publish(EventType.SYNC, ctx.subtask.id, f"parked x={o.x:.3f} y={o.y:.3f}")
+            link.sync(ctx.subtask.id, SyncKind.PARKED, at=(o.x, o.y))
 
 
 class _Looking(_Base):
@@ -453,7 +267,7 @@ class _Looking(_Base):
         self._last_pub = -1e9
         self.wander: _Wander | None = None
 
-    def _look(self, ctx: WorkContext, link: RescueLink, now: float) -> bool:
+    def _look(self, ctx: BehaviourContext, link: RescueLink, now: float) -> bool:
         """Process a frame when one is due; True when this frame saw the stripe."""
         if link.camera is None or link.cam_params is None or now < self._next_frame:
             return False
@@ -475,14 +289,14 @@ class _Looking(_Base):
         link.sightings.append((link.rid, x, y, False))  # own sightings count at once
         if now - self._last_pub >= 1.0:
             self._last_pub = now
-            link.publish(EventType.DETECTED, ctx.subtask.id, f"x={x:.3f} y={y:.3f} conf={det.confidence:.2f}")
+            link.sight(ctx.subtask.id, x, y, SightingBasis.CAMERA, det.confidence)
         return True
 
 
 class SearchBehaviour(_Looking):
     """navigate: wander with the camera on for the sub-task's time."""
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> Step:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         assert self._t0 is not None
         if self.wander is None:
             self.wander = _Wander(link.rng)
@@ -513,7 +327,7 @@ class DetectBehaviour(_Looking):
         self.result = (0.0, 0.0)
         self.cleared_from: float | None = None
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> Step:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         assert self._t0 is not None
         if self.wander is None:
             self.wander = _Wander(link.rng)
@@ -533,7 +347,7 @@ class DetectBehaviour(_Looking):
             _drive(ctx, 0.0, 0.0)
             x = statistics.median(p[0] for p in own)
             y = statistics.median(p[1] for p in own)
-            link.publish(EventType.DETECTED, ctx.subtask.id, f"x={x:.3f} y={y:.3f} final")
+            link.sight(ctx.subtask.id, x, y, SightingBasis.ESTIMATE)
             link.sightings.append((link.rid, x, y, True))
             self.result, self.cleared_from = (x, y), now
             return Step(0.99, RobotState.NAVIGATING)
@@ -594,11 +408,11 @@ def _clear_point(link: RescueLink, est: tuple[float, float]) -> tuple[float, flo
     return None
 
 
-def _dummy_estimate(ctx: WorkContext, link: RescueLink) -> tuple[float, float]:
+def _dummy_estimate(ctx: BehaviourContext, link: RescueLink) -> tuple[float, float]:
     """Where the dummy is believed to be: the mesh's estimate, else the sub-task's location."""
     est = link.estimate()
     if est is None:
-        est = _pair(ctx.subtask.location or link.mission.param("dummy"), "dummy")
+        est = scenario_pair(link.mission, "dummy", ctx.subtask.location or link.mission.param("dummy"))
     return est
 
 
@@ -634,7 +448,7 @@ class _Approach:
         self.placed = False
         self.ring_dir = 0.0
 
-    def target(self, ctx: WorkContext, link: RescueLink) -> tuple[tuple[float, float], float]:
+    def target(self, ctx: BehaviourContext, link: RescueLink) -> tuple[tuple[float, float], float]:
         est = _dummy_estimate(ctx, link)
         gx, gy = link.goal
         to_goal = math.atan2(gy - est[1], gx - est[0])
@@ -665,7 +479,7 @@ class _Approach:
                       self.misses_here, why, new)
             self.slot, self.misses_here = new, 0
 
-    def _glance(self, ctx: WorkContext, link: RescueLink, now: float) -> None:
+    def _glance(self, ctx: BehaviourContext, link: RescueLink, now: float) -> None:
         """A frame now and then if this robot has a working camera; never fails the approach."""
         if link.camera is None or link.cam_params is None or now < self.next_frame:
             return
@@ -682,7 +496,7 @@ class _Approach:
             x, y = detection_world_point(det, link.odo.pose, link.cam_params)
             link.sightings.append((link.rid, x, y, False))
 
-    def _gripped(self, ctx: WorkContext, link: RescueLink, now: float) -> None:
+    def _gripped(self, ctx: BehaviourContext, link: RescueLink, now: float) -> None:
         """Record the slot and tell the team where the body is.
 
         The grip measures the body along this robot's heading only (its face is a jaw's reach
@@ -699,10 +513,10 @@ class _Approach:
         across = max(-0.5 * link.dummy_size[0], min(0.5 * link.dummy_size[0], across))  # it is in the jaws
         x, y = fx + depth * c - across * s, fy + depth * s + across * c
         link.sightings.append((link.rid, x, y, True))
-        link.publish(EventType.DETECTED, ctx.subtask.id, f"x={x:.3f} y={y:.3f} final grip slot={self.slot}")
+        link.sight(ctx.subtask.id, x, y, SightingBasis.GRIP)
         log.debug("%s: t=%.1f gripped at slot %d; body at (%.2f, %.2f)", link.rid, now, self.slot, x, y)
 
-    def step(self, ctx: WorkContext, link: RescueLink, now: float, grip_dev: str) -> bool:
+    def step(self, ctx: BehaviourContext, link: RescueLink, now: float, grip_dev: str) -> bool:
         """One control step; True once the gripper reads back that it holds the body."""
         if not self.placed:  # a teammate may already hold this robot's slot
             self.placed, self.slot = True, self._free_slot(link, self.slot)
@@ -774,7 +588,7 @@ class _Approach:
             _drive(ctx, 0.06, 2.0 * err)
         return self.phase == "held"
 
-    def _goto_stage(self, ctx: WorkContext, link: RescueLink, now: float, est: tuple[float, float], a: float,
+    def _goto_stage(self, ctx: BehaviourContext, link: RescueLink, now: float, est: tuple[float, float], a: float,
                     stage: tuple[float, float]) -> None:
         o = link.odo
         if now < self.avoid_until:  # detour: turn away, then drive on
@@ -802,7 +616,7 @@ class _Approach:
             self.phase, self.face, self.goto_deadline = "face", _wrap(a + math.pi), None
 
 
-def _gripper(ctx: WorkContext) -> str:
+def _gripper(ctx: BehaviourContext) -> str:
     for kind in (DeviceClass.GRIPPER, DeviceClass.ARM):
         for d in ctx.robot.devices:
             if d.kind is kind:
@@ -810,7 +624,7 @@ def _gripper(ctx: WorkContext) -> str:
     raise DeviceFailed(f"{ctx.robot.id} has no gripper or arm", op="write", device="gripper")
 
 
-def _holding(ctx: WorkContext, dev: str) -> bool:
+def _holding(ctx: BehaviourContext, dev: str) -> bool:
     return ctx.hal.read(dev) is True
 
 
@@ -821,7 +635,7 @@ class GripBehaviour(_Base):
         super().__init__()
         self.approach: _Approach | None = None
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> Step:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         dev = _gripper(ctx)
         if self.approach is None:
             holders = link.pull_holders
@@ -831,9 +645,9 @@ class GripBehaviour(_Base):
             return Step(1.0, RobotState.IDLE, done=True)
         return Step(0.5 if self.approach.phase in ("creep", "sweep", "aim") else 0.2, RobotState.NAVIGATING)
 
-    def stop(self, ctx: WorkContext) -> None:
+    def stop(self, ctx: BehaviourContext) -> None:
         super().stop(ctx)
-        link = _LINKS.get(ctx.hal)
+        link = _caught_up(ctx)
         if link is not None and link.rid not in link.pull_holders:
             try:  # not one of the pullers: a robot standing still on the dummy would brake the pull
                 ctx.hal.write(_gripper(ctx), "open")
@@ -874,9 +688,9 @@ class PullBehaviour(_Base):
         if last is not None and math.hypot(x - last[0], y - last[1]) < 0.05:
             return  # it has not moved: nothing new to say
         link.sightings.append((link.rid, x, y, True))
-        link.publish(EventType.DETECTED, "pull", f"x={x:.3f} y={y:.3f} final moved")
+        link.sight("pull", x, y, SightingBasis.MOVED)
 
-    def _step(self, ctx: WorkContext, link: RescueLink, now: float) -> Step:
+    def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         dev = _gripper(ctx)
         if not self.synced:
             if not _holding(ctx, dev):
@@ -887,7 +701,7 @@ class PullBehaviour(_Base):
                     return Step(0.0, RobotState.NAVIGATING)
             _drive(ctx, 0.0, 0.0)
             slot = link.slots.setdefault(link.rid, self.approach.slot if self.approach else 0)
-            link.publish(EventType.SYNC, ctx.subtask.id, f"gripped slot={slot}")
+            link.sync(ctx.subtask.id, SyncKind.GRIPPED, slot=slot)
             link.synced.setdefault(ctx.subtask.id, set()).add(link.rid)
             link.grip_order = [r for r in link.grip_order if r != link.rid] + [link.rid]
             self.synced = True
@@ -916,7 +730,7 @@ class PullBehaviour(_Base):
         self.progress = (o.x - self.start[0]) * self.u[0] + (o.y - self.start[1]) * self.u[1]
         pulled = link.synced.get(f"{ctx.subtask.id}:pulled", set())
         if self.progress >= link.pull_m + PULL_MARGIN_M and link.rid not in pulled:
-            link.publish(EventType.SYNC, f"{ctx.subtask.id}", "pulled")
+            link.sync(ctx.subtask.id, SyncKind.PULLED)
             pulled.add(link.rid)
             link.synced[f"{ctx.subtask.id}:pulled"] = pulled
         if pulled and ctx.holders and ctx.holders[0] == link.rid:
@@ -944,7 +758,7 @@ class PullBehaviour(_Base):
                 return Step(self._frac(link), RobotState.NAVIGATING, stuck=True)
         return Step(self._frac(link), RobotState.WORKING, stuck=stuck)
 
-    def _replace(self, ctx: WorkContext, link: RescueLink, now: float, dev: str) -> bool:
+    def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str) -> bool:
         """Stuck with co-pullers all gripping: the last to grip may be locked into a teammate; it
         lets go and grips again at a free slot (a few times at most).  True if it did."""
         others = [h for h in ctx.holders if h != link.rid]
@@ -953,7 +767,7 @@ class PullBehaviour(_Base):
         self.regrips += 1
         old = link.slots.pop(link.rid, 0)
         ctx.hal.write(dev, "open")
-        link.publish(EventType.SYNC, ctx.subtask.id, "released")
+        link.sync(ctx.subtask.id, SyncKind.RELEASED)
         link.synced.get(ctx.subtask.id, set()).discard(link.rid)
         link.grip_order.remove(link.rid)
         log.debug("%s: t=%.1f no progress with %s: letting go at slot %d to grip elsewhere", link.rid, now,
@@ -963,7 +777,7 @@ class PullBehaviour(_Base):
         self.synced, self.start, self.stuck_runs = False, None, 0
         return True
 
-    def _heading(self, ctx: WorkContext, link: RescueLink) -> tuple[float, float]:
+    def _heading(self, ctx: BehaviourContext, link: RescueLink) -> tuple[float, float]:
         """Where to pull now: along the way to the goal, or round the nearest teammate parked on it.
 
         Every puller reckons it from the same parked positions (the mesh) and its own share of
@@ -995,7 +809,7 @@ class PullBehaviour(_Base):
     def _frac(self, link: RescueLink) -> float:
         return max(0.0, min(0.99, self.progress / link.pull_m))
 
-    def stop(self, ctx: WorkContext) -> None:
+    def stop(self, ctx: BehaviourContext) -> None:
         super().stop(ctx)
         try:
             ctx.hal.write(_gripper(ctx), "open")
@@ -1003,132 +817,27 @@ class PullBehaviour(_Base):
             log.debug("%s: opening the gripper: %s", ctx.robot.id, exc)
 
 
-_FACTORIES: dict[str, Callable[[], Any]] = {
-    "rescue.search": SearchBehaviour,
-    "rescue.detect": DetectBehaviour,
-    "rescue.grip": GripBehaviour,
-    "rescue.pull": PullBehaviour,
-}
+# --------------------------------------------------------------------------- the factories
+def _bind(b: _Base, ctx: BehaviourContext) -> StepFn:
+    ctx.on_stop(lambda: b.stop(ctx))
+    return lambda now: b.step(ctx, now)
 
 
-def register_behaviours() -> None:
-    """Make the rescue behaviours available to missions (idempotent)."""
-    for name, factory in _FACTORIES.items():
-        register(name, factory)
+def search(ctx: BehaviourContext) -> StepFn:
+    """``rescue.search``: wander with the camera on, sharing sightings."""
+    return _bind(SearchBehaviour(), ctx)
 
 
-# --------------------------------------------------------------------------- set-up
-def with_behaviours(mission: Mission) -> Mission:
-    """The mission with ``[scenario] behaviours`` naming the rescue behaviours (unless it names its own)."""
-    if mission.param("behaviours"):
-        return mission
-    chosen = tuple(sorted((sid, BEHAVIOURS[sid]) for sid in mission.ids if sid in BEHAVIOURS))
-    params = tuple(sorted((*mission.params, ("behaviours", chosen))))
-    return replace(mission, params=params)
+def detect(ctx: BehaviourContext) -> StepFn:
+    """``rescue.detect``: find the stripe, look from about a metre, report the estimate."""
+    return _bind(DetectBehaviour(), ctx)
 
 
-def mission_fault(mission: Mission) -> Fault | None:
-    """The mission's ``[scenario] fault = {at, robot, device}`` as a camera-cover fault."""
-    raw = mission.param("fault")
-    if not raw:
-        return None
-    f = dict(raw) if not isinstance(raw, dict) else raw  # type: ignore[arg-type]
-    try:
-        return Fault(float(f["at"]), str(f["robot"]), str(f.get("action", "cover")), str(f["device"]))
-    except KeyError as exc:
-        raise ValueError(f"mission {mission.id}: [scenario] fault needs at, robot and device; {exc} is missing") from None
+def grip(ctx: BehaviourContext) -> StepFn:
+    """``rescue.grip``: place around the dummy and grip it."""
+    return _bind(GripBehaviour(), ctx)
 
 
-def build(
-    fleet: Fleet,
-    mission: Mission,
-    *,
-    mode: str = "decentralized",
-    seed: int = 0,
-    faults: Sequence[Fault] | None = None,
-    dummy_mass_g: float | None = None,
-    tick: float = 0.1,
-    swarm: str | None = None,
-) -> SimRun:
-    """A :class:`SimRun` of the rescue: world with the dummy, behaviours, links.  ``faults=None``: the mission's."""
-    register_behaviours()
-    mission = with_behaviours(mission)
-    name = mission.param("world") or mission.scenario or "arena"
-    world = World.from_layout(str(name), seed, dt=0.02)
-    mass_g = float(dummy_mass_g if dummy_mass_g is not None else mission.param("dummy_mass_g", 800))  # type: ignore[arg-type]
-    if not mass_g > 0:
-        raise ValueError(f"dummy mass must be > 0 g, got {mass_g}")
-    pose = None
-    if mission.param("dummy") is not None:
-        x, y = _pair(mission.param("dummy"), "dummy")
-        pose = Pose(x, y, world.layout.dummy.theta if world.layout and world.layout.dummy else 0.0)
-    world.add_dummy(mass_g / 1000.0, pose)
-    if faults is None:
-        f = mission_fault(mission)
-        faults = (f,) if f is not None else ()
-    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world)
-    run.extra["dummy_mass_g"] = mass_g
-    attach(run)
-    return run
-
-
-def attach(run: SimRun) -> dict[str, RescueLink]:
-    """A :class:`RescueLink` per robot of ``run``, on the robot's own session."""
-    links: dict[str, RescueLink] = {}
-    for rid, hal in run.hals.items():
-        link = RescueLink(run.proxies[rid].robot, hal, run.sessions[rid], run.keys, run.mission, run.seed, run.clock)
-        _LINKS[hal] = link
-        links[rid] = link
-    run.rescue_links = links  # type: ignore[attr-defined]
-    run.estimate_pose = lambda rid: links[rid].odo.pose  # what the behaviours steer by
-    return links
-
-
-def metrics(run: SimRun) -> dict[str, Any]:
-    """Ground-truth outcome of a rescue run (report only): pulled distance, success, time."""
-    m = run.mission
-    goal = _pair(m.param("goal"), "goal")
-    start = _pair(m.param("dummy"), "dummy") if m.param("dummy") is not None else None
-    traj = run.result().trajectories.get("dummy", ())
-    p = run.world.truth_dummy_pose(0)
-    if start is None:
-        start = (traj[0][1], traj[0][2]) if traj else (p.x, p.y)
-    d = math.hypot(goal[0] - start[0], goal[1] - start[1]) or 1.0
-    u = ((goal[0] - start[0]) / d, (goal[1] - start[1]) / d)
-    pulled = (p.x - start[0]) * u[0] + (p.y - start[1]) * u[1]
-    pull_m = float(m.param("pull_m", 2.5))  # type: ignore[arg-type]
-    in_goal = run.world.in_goal(p.x, p.y)
-    det = [e for e in run.recorder.events
-           if e["event"] == "detected" and e["subtask"] == "detect" and "final" in e["detail"].split()]
-    est_err = None
-    if det:
-        f = dict(x.split("=", 1) for x in det[-1]["detail"].split() if "=" in x)
-        est_err = math.hypot(float(f["x"]) - start[0], float(f["y"]) - start[1])
-    return {
-        "dummy_mass_g": run.extra.get("dummy_mass_g"),
-        "pulled_m": round(pulled, 3),
-        "pull_m": pull_m,
-        "dummy_in_goal": in_goal,
-        "success": bool(in_goal or pulled >= pull_m - 1e-9),
-        "completed_at_s": run.recorder.completed_at,
-        "detection_error_m": None if est_err is None else round(est_err, 3),
-        "dummy_final": [round(p.x, 3), round(p.y, 3)],
-    }
-
-
-def run_rescue(
-    fleet: Fleet,
-    mission: Mission,
-    *,
-    mode: str = "decentralized",
-    seed: int = 0,
-    faults: Sequence[Fault] | None = None,
-    dummy_mass_g: float | None = None,
-    max_time: float | None = None,
-    on_progress: Callable[[SimRun], None] | None = None,
-) -> RunResult:
-    """Build, run to completion (or ``max_time``), measure, close; the result carries the metrics."""
-    with build(fleet, mission, mode=mode, seed=seed, faults=faults, dummy_mass_g=dummy_mass_g) as run:
-        run.run(max_time=max_time, on_progress=on_progress)
-        run.extra.update(metrics(run))
-        return run.result()
+def pull(ctx: BehaviourContext) -> StepFn:
+    """``rescue.pull``: grip, sync with the co-holders, pull to the goal."""
+    return _bind(PullBehaviour(), ctx)

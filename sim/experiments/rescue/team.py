@@ -1,0 +1,194 @@
+"""One robot's view of the rescue team: sightings of the dummy, grips, pulls, who stands where.
+
+A :class:`RescueLink` lives in the robot's behaviour memory for the mission
+(``ctx.store``), made by the first rescue behaviour the robot runs.  It folds
+what the team said (the typed :class:`~ubswarm_mesh.wire.messages.Sighting`
+and :class:`~ubswarm_mesh.wire.messages.Sync` messages and the pull's
+claims, from ``ctx.team`` in the order they arrived) into its view, and says
+this robot's part through the robot's outbox.  Its pose estimate is wheel
+odometry corrected by the robot's known slip factor.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from typing import Any
+
+from ubswarm_mesh.errors import ConfigError
+from ubswarm_mesh.hal.base import WHEELS
+from ubswarm_mesh.kb.model import DeviceClass, Mission
+from ubswarm_mesh.mesh.behaviours import BehaviourContext, Odometry
+from ubswarm_mesh.wire.messages import Claim, ClaimState, Sighting, SightingBasis, Sync, SyncKind
+
+from ...world.camera import CameraParams
+
+__all__ = ["RescueLink", "link_of", "link_in", "DUMMY_SIZE_M", "scenario_pair"]
+
+#: what the rescuers are told of the dummy (length, width in m) unless [scenario] dummy_size_m says
+DUMMY_SIZE_M = (0.40, 0.15)
+_STORE_KEY = "rescue"
+
+
+def scenario_pair(mission: Mission, what: str, value: Any) -> tuple[float, float]:
+    """``[scenario] <what>`` as an (x, y) pair in metres."""
+    try:
+        x, y = value
+        return float(x), float(y)
+    except (TypeError, ValueError):
+        raise ConfigError(f"must be [x, y] in metres, got {value!r}", file=mission.source,
+                          entry=f"[scenario] {what}") from None
+
+
+def _mm(v: float) -> float:
+    """A position as the team is told it: to the millimetre."""
+    return round(v, 3)
+
+
+class RescueLink:
+    """One robot's rescue state: sightings, syncs, slots, pull holders, its pose estimate."""
+
+    def __init__(self, ctx: BehaviourContext) -> None:
+        robot, hal, mission = ctx.robot, ctx.hal, ctx.mission
+        self.robot = robot
+        self.rid = robot.id
+        self.hal = hal
+        self.mission = mission
+        self.outbox = ctx.outbox
+        self.team = ctx.team
+        self.rng = ctx.rng
+        self.goal = scenario_pair(mission, "goal", mission.param("goal"))
+        self.pull_m = float(mission.param("pull_m", 2.5))  # type: ignore[arg-type]
+        arena = mission.param("arena_m")
+        self.arena = scenario_pair(mission, "arena_m", arena) if arena is not None else None
+        self.sightings: list[tuple[str, float, float, bool]] = []  # (robot, x, y, final)
+        self.synced: dict[str, set[str]] = {}
+        self.slots: dict[str, int] = {}  # robot -> slot it gripped at (from the syncs; own included)
+        self.parked: dict[str, tuple[float, float]] = {}  # teammates standing still, where they say
+        self.grip_order: list[str] = []  # who gripped, in the order their syncs came
+        self.pull_holders: tuple[str, ...] = ()
+        size = mission.param("dummy_size_m")
+        self.dummy_size = scenario_pair(mission, "dummy_size_m", size) if size is not None else DUMMY_SIZE_M
+        self._heard = 0  # how much of the team log is folded in
+        attrs = hal.get_attributes(WHEELS)
+        # The robot knows its own slip factor (fleet file): it divides the encoders' over-reading.
+        tpr = float(attrs.get("ticks_per_rev", 64)) * robot.slip
+        self.length_m = float(attrs.get("length_m", 0.2))
+        self.reach_m = float(attrs.get("reach_m", 0.05))
+        self.odo = Odometry(robot.pose, tpr, float(attrs.get("wheel_radius_m", 0.033)),
+                            float(attrs.get("wheel_base_m", 0.14)))
+        self.ranger = next((d.name for d in robot.devices
+                            if d.kind in (DeviceClass.ULTRASONIC, DeviceClass.INFRARED, DeviceClass.SONAR)
+                            and "left" not in d.name and "right" not in d.name), None)
+        self.camera = next((d.name for d in robot.devices if d.kind is DeviceClass.CAMERA), None)
+        self.cam_params = self._camera_params() if self.camera else None
+
+    def _camera_params(self) -> CameraParams:
+        assert self.camera is not None
+        a = self.hal.get_attributes(self.camera)
+        keys = ("width", "height", "hfov", "mount_height", "mount_x", "max_distance", "pixel_noise")
+        return CameraParams(**{k: a[k] for k in keys if k in a})
+
+    # -- what the team said
+    def catch_up(self) -> None:
+        """Fold in what the team log received since the last call, in arrival order."""
+        items, self._heard = self.team.since(self._heard)
+        mid = self.mission.id
+        for body in items:
+            if getattr(body, "mission", None) != mid:
+                continue
+            if isinstance(body, Sighting):
+                self.sightings.append((body.robot, body.x, body.y, body.final))
+            elif isinstance(body, Sync):
+                self._on_sync(body)
+            elif isinstance(body, Claim) and body.subtask == "pull" and body.state == ClaimState.HELD:
+                self.pull_holders = body.holders
+
+    def _on_sync(self, s: Sync) -> None:
+        k, rid = s.kind, s.robot
+        if k in (SyncKind.GRIPPED, SyncKind.PULLED):
+            tag = f"{s.subtask}:pulled" if k is SyncKind.PULLED else s.subtask
+            self.synced.setdefault(tag, set()).add(rid)
+            if k is SyncKind.GRIPPED:
+                self.grip_order = [r for r in self.grip_order if r != rid] + [rid]
+                if s.slot >= 0:
+                    self.slots[rid] = s.slot
+        elif k is SyncKind.RELEASED:
+            self.synced.get(s.subtask, set()).discard(rid)
+            self.slots.pop(rid, None)
+            self.grip_order = [r for r in self.grip_order if r != rid]
+        elif k is SyncKind.PARKED:
+            self.parked[rid] = (s.x, s.y)
+        elif k is SyncKind.MOVING:
+            self.parked.pop(rid, None)
+
+    # -- saying this robot's part
+    def sight(self, subtask: str, x: float, y: float, basis: SightingBasis, confidence: float = 0.0) -> None:
+        """Tell the team where the dummy is (a frame's detection or an estimate)."""
+        if math.isfinite(x) and math.isfinite(y):
+            self.outbox.send(Sighting(self.rid, self.mission.id, subtask, _mm(x), _mm(y), basis,
+                                      round(confidence, 2)))
+
+    def sync(self, subtask: str, kind: SyncKind, *, slot: int = -1, at: tuple[float, float] | None = None) -> None:
+        """Tell co-workers where this robot is in the work (gripped, pulled, parked ...)."""
+        x, y = at if at is not None else (0.0, 0.0)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return
+        self.outbox.send(Sync(self.rid, self.mission.id, subtask, kind, slot, _mm(x), _mm(y)))
+
+    # -- what the robot senses
+    def read_ticks(self, ctx: BehaviourContext) -> None:
+        ticks = ctx.read_ticks()
+        if ticks is not None:
+            self.odo.update(ticks)
+
+    def front_range(self) -> float | None:
+        """Front range (m), a zero reading repeated as the paper did; None without a ranger."""
+        if self.ranger is None:
+            return None
+        r = 0.0
+        for _ in range(3):
+            r = float(self.hal.read(self.ranger))
+            if r > 0:
+                break
+        return r if r > 0 else None
+
+    def estimate(self) -> tuple[float, float] | None:
+        """The dummy's position: this robot's own camera if it saw the body three times since the
+        latest final report (detect's result, a grip, or where the pullers moved it), else that
+        report, else its own sightings if it has three, else everyone's (median)."""
+        last = max((i for i, s in enumerate(self.sightings) if s[3]), default=-1)
+        if last >= 0:
+            fresh = [(x, y) for r, x, y, f in self.sightings[last + 1:] if r == self.rid and not f][-10:]
+            if len(fresh) >= 3:
+                return statistics.median(p[0] for p in fresh), statistics.median(p[1] for p in fresh)
+            _, x, y, _ = self.sightings[last]
+            return x, y
+        own = [(x, y) for r, x, y, _ in self.sightings if r == self.rid]
+        pts = own if len(own) >= 3 else [(x, y) for _, x, y, _ in self.sightings]
+        if not pts:
+            return None
+        return statistics.median(p[0] for p in pts), statistics.median(p[1] for p in pts)
+
+    def own_sightings(self) -> list[tuple[float, float]]:
+        return [(x, y) for r, x, y, f in self.sightings if r == self.rid and not f]
+
+    def front_point(self) -> tuple[float, float]:
+        """Where the gripper is, by this robot's own odometry."""
+        o = self.odo
+        h = 0.5 * self.length_m
+        return o.x + h * math.cos(o.theta), o.y + h * math.sin(o.theta)
+
+
+def link_of(ctx: BehaviourContext) -> RescueLink:
+    """The robot's link for this mission (made on first use), up to date with the team log."""
+    link = ctx.store.get(_STORE_KEY)
+    if link is None:
+        link = ctx.store[_STORE_KEY] = RescueLink(ctx)
+    link.catch_up()
+    return link
+
+
+def link_in(store: dict[str, Any]) -> RescueLink | None:
+    """The link a robot's behaviour memory holds, if a rescue behaviour made one."""
+    return store.get(_STORE_KEY)

@@ -1,0 +1,109 @@
+"""Behaviour factories: how a name is found, and what a factory's context gives it on a live run.
+
+The run is a real lockstep swarm (loopback Zenoh mesh, pymunk robots, driven
+proxies); the factory under test is registered in this process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from ubswarm_mesh.errors import BehaviourError
+from ubswarm_mesh.kb import load_fleet, load_mission
+from ubswarm_mesh.kb.model import Mission
+from ubswarm_mesh.mesh.behaviours import (
+    BehaviourContext,
+    Step,
+    StepFn,
+    TeamLog,
+    factory_for,
+    factory_named,
+    generic,
+    register,
+)
+from ubswarm_mesh.wire.messages import Claim, RobotState, Sync, SyncKind
+from ubswarm_sim.experiments.mapping import explore
+from ubswarm_sim.experiments.rescue import behaviours as rescue
+from ubswarm_sim.run.driver import SimRun
+
+FLEET = "deploy/fleets/paper.toml"
+MISSION = "sim/scenarios/rescue.toml"
+
+
+def test_names_resolve_to_the_table_the_entry_points_and_module_paths() -> None:
+    assert factory_named("generic") is generic
+    assert factory_named("rescue.search") is rescue.search  # entry point of ubswarm.behaviours
+    assert factory_named("rescue.pull") is rescue.pull
+    assert factory_named("explore") is explore.explore
+    assert factory_named("ubswarm_mesh.mesh.behaviours:generic") is generic
+    with pytest.raises(BehaviourError, match=r"unknown behaviour 'patrol'; known: explore, generic, rescue\.detect"):
+        factory_named("patrol")
+    with pytest.raises(BehaviourError, match="cannot be loaded"):
+        factory_named("ubswarm_mesh.mesh.behaviours:no_such_factory")
+    with pytest.raises(BehaviourError, match="not a factory"):
+        factory_named("ubswarm_mesh.mesh.behaviours:ENTRY_POINT_GROUP")
+    m = load_mission(MISSION)
+    named = replace(m, params=tuple(sorted((*m.params, ("behaviours", (("detect", "nope"),))))))
+    with pytest.raises(BehaviourError, match="mission rescue: sub-task detect: unknown behaviour 'nope'"):
+        factory_for(named, m.subtask("detect"))
+    assert factory_for(named, m.subtask("navigate")) is generic
+
+
+def test_the_team_log_hands_out_what_arrived_since_and_skips_what_it_dropped() -> None:
+    log = TeamLog(cap=3)
+    for i in range(5):
+        log.append(i)
+    assert len(log) == 5
+    assert log.since(0) == ([2, 3, 4], 5)  # the two oldest are gone
+    assert log.since(4) == ([4], 5)
+    assert log.since(5) == ([], 5)
+
+
+def _all_on(m: Mission, name: str) -> Mission:
+    params = tuple(p for p in m.params if p[0] != "behaviours")
+    return replace(m, params=tuple(sorted((*params, ("behaviours", tuple((s, name) for s in m.ids))))))
+
+
+def test_a_registered_factory_gets_its_robots_context_memory_and_team_news_on_a_live_run() -> None:
+    seen: list[BehaviourContext] = []
+    stops: list[tuple[str, str]] = []
+
+    def note(ctx: BehaviourContext) -> StepFn:
+        seen.append(ctx)
+        ctx.store.setdefault("jobs", []).append(ctx.subtask.id)
+        ctx.on_stop(lambda: stops.append((ctx.rid, ctx.subtask.id)))
+        t0: list[float] = []
+
+        def step(now: float) -> Step:
+            if not t0:
+                t0.append(now)
+                ctx.outbox.send(Sync(ctx.rid, ctx.mission.id, ctx.subtask.id, SyncKind.MOVING))
+            if now - t0[0] >= 2.0:
+                return Step(1.0, RobotState.IDLE, done=True)
+            return Step(0.5, RobotState.WORKING)
+
+        return step
+
+    register("test.note", note)
+    m = load_mission(MISSION)
+    small = replace(m, id="notes", subtasks=tuple(replace(m.subtask(s), duration_s=2.0, after=())
+                                                  for s in ("navigate", "detect")), budget_s=60.0)
+    with SimRun(load_fleet(FLEET), _all_on(small, "test.note"), seed=3) as run:
+        res = run.run(max_time=30.0)
+        memories = {rid: p.behaviour_memory("notes") for rid, p in run.proxies.items()}
+    assert res.complete
+    assert sorted(c.subtask.id for c in seen) == ["detect", "navigate"]
+    assert sorted(s for _, s in stops) == ["detect", "navigate"]  # every job's stop hook ran, once
+    for ctx in seen:
+        mem = memories[ctx.rid]
+        assert ctx.store is mem.store and ctx.rng is mem.rng and ctx.clock is run.clock
+        assert ctx.hal is run.hals[ctx.rid] and ctx.robot.id == ctx.rid and ctx.mission.id == "notes"
+        assert ctx.subtask.id in ctx.store["jobs"]
+    # every robot heard the claims and every worker's typed news, its own included
+    for rid, mem in memories.items():
+        heard, _ = mem.team.since(0)
+        assert any(isinstance(b, Claim) and b.mission == "notes" for b in heard), rid
+        assert {b.robot for b in heard if isinstance(b, Sync)} == {c.rid for c in seen}, rid
+    assert {e["robot"] for e in res.team if e["kind"] == "moving"} == {c.rid for c in seen}
