@@ -16,6 +16,8 @@
      ├── EventLogError          a claims event-log line or record is malformed
      ├── MissingExtraError      a command needs an optional extra that is not installed
      │     (also an ImportError)
+     ├── RequestError           a client's request cannot be carried out: an unknown
+     │     mission or robot, a mode or speed the swarm does not take (also a ValueError)
      └── MeshError              a Zenoh-level operation failed (translated at the edge)
           └── MeshTimeoutError  (also TimeoutError)
 
@@ -38,6 +40,7 @@ __all__ = [
     "FrameError",
     "EventLogError",
     "MissingExtraError",
+    "RequestError",
     "MeshError",
     "MeshTimeoutError",
 ]
@@ -112,6 +115,10 @@ class MissingExtraError(UbswarmError, ImportError):
         self.extra = extra
         self.missing = missing
         super().__init__(message)
+
+
+class RequestError(UbswarmError, ValueError):
+    """A request to the swarm is wrong (:class:`ubswarm_mesh.Swarm`); the message names what and how to fix it."""
 
 
 class MeshError(UbswarmError):

@@ -1,30 +1,30 @@
 """Options every mesh command shares, and turning them into a session.
 
-Precedence (as python-can's ``load_config``): a command-line argument, then
-the environment (``UBSWARM_SWARM``, ``UBSWARM_CONNECT``, ``UBSWARM_LISTEN``,
-``UBSWARM_ZENOH_CONFIG``), then the Zenoh json5 file, then the embedded
-default: peers on loopback, multicast scouting off, every process connecting
-to the rendezvous ports ``tcp/127.0.0.1:7447..7462`` where ``ubswarm peer``
-processes listen (the first free one each), so two terminals on one machine
-find each other with no router and no flags.
+Precedence and the embedded default are :mod:`ubswarm_mesh.mesh.connect`'s,
+the one path :class:`ubswarm_mesh.Swarm` takes too: a command-line argument,
+then the environment (``UBSWARM_SWARM``, ``UBSWARM_CONNECT``,
+``UBSWARM_LISTEN``, ``UBSWARM_ZENOH_CONFIG``), then the Zenoh json5 file, then
+peers on loopback dialling the rendezvous ports ``tcp/127.0.0.1:7447..7462``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from collections.abc import Sequence
-from dataclasses import replace
 
 from ..clock import ScaledClock
-from ..keys import check_name
+from ..mesh.connect import (
+    BASE_PORT,
+    RENDEZVOUS,
+    TOOL_LISTEN,
+    file_lease_s,
+    resolve_connection,
+    swarm_name,
+)
 
 __all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of", "BASE_PORT",
-           "RENDEZVOUS", "TOOL_LISTEN", "env_list"]
-
-BASE_PORT = 7447
-RENDEZVOUS = 16  # ports scanned from BASE_PORT
+           "RENDEZVOUS", "TOOL_LISTEN", "env_list", "client_of"]
 
 
 def add_mesh_args(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def add_speed_arg(p: argparse.ArgumentParser) -> None:
 
 
 def swarm_of(args: argparse.Namespace) -> str:
-    return check_name(args.swarm or os.environ.get("UBSWARM_SWARM") or "default", "swarm name")
+    return swarm_name(args.swarm)
 
 
 def clock_of(args: argparse.Namespace) -> ScaledClock:
@@ -62,41 +62,18 @@ def env_list(name: str) -> list[str] | None:
     return [e.strip() for e in v.split(",") if e.strip()] if v else None
 
 
-TOOL_LISTEN = ("tcp/127.0.0.1:0",)  # tools dial out; they listen on loopback only
-
-
 def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOOL_LISTEN):  # type: ignore[no-untyped-def]
-    """The MeshConfig for these arguments (see the module docstring for precedence).
+    """The MeshConfig for these arguments (see :func:`ubswarm_mesh.mesh.connect.resolve_connection`).
 
     Without ``--listen`` (or a json5 file) a tool listens on a random loopback
     port only: never on every interface.
     """
-    from ..mesh.session import MeshConfig
-
-    connect = args.connect or env_list("UBSWARM_CONNECT")
-    listen = args.listen or env_list("UBSWARM_LISTEN")
-    cfg_file = args.config or os.environ.get("UBSWARM_ZENOH_CONFIG")
-    if connect is None and cfg_file is None:
-        connect = [f"tcp/127.0.0.1:{BASE_PORT + i}" for i in range(RENDEZVOUS)]
-    if listen is None and cfg_file is None:
-        listen = list(listen_default)
-    kw = {}
-    if args.lease is not None:
-        if not args.lease > 0:
-            raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
-        kw["lease_s"] = args.lease
-    cfg = MeshConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), config_file=cfg_file, **kw)
-    if cfg.lease_s is None and cfg.config_file:
-        # the lease the json5 file announces (or Zenoh's default): the proxies' take-over waits count on it
-        cfg = replace(cfg, lease_s=file_lease_s(cfg))
-    return cfg
+    return resolve_connection(connect=args.connect, listen=args.listen, config_file=args.config,
+                              lease_s=args.lease, listen_default=listen_default)
 
 
-def file_lease_s(cfg) -> float:  # type: ignore[no-untyped-def]
-    """The Zenoh lease, in seconds, that ``cfg`` (its json5 file, then Zenoh's default) makes a session announce."""
-    raw = cfg.to_zenoh_config().get_json("transport/link/tx/lease")
-    try:
-        ms = float(json.loads(raw))
-    except (TypeError, ValueError):
-        raise ValueError(f"{cfg.config_file}: transport/link/tx/lease must be a number of milliseconds, got {raw}") from None
-    return ms / 1000.0
+def client_of(args: argparse.Namespace, **kw):  # type: ignore[no-untyped-def]
+    """The :class:`ubswarm_mesh.Swarm` for these arguments, connected as :func:`mesh_config` says."""
+    from ..client import Swarm
+
+    return Swarm(args.swarm, mesh=mesh_config(args), **kw)

@@ -15,9 +15,9 @@ import argparse
 import json
 import sys
 
-from ..keys import Keys, check_name
+from ..keys import check_name
 from ..wire.messages import Mode
-from .common import add_mesh_args, add_speed_arg, clock_of, mesh_config, swarm_of
+from .common import add_mesh_args, add_speed_arg, client_of, clock_of
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -46,27 +46,23 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..mesh.control import MissionControl
-    from ..mesh.session import open_session
-
     if args.action == "start":
         from ..kb import load_mission
 
         mission = load_mission(args.file)
         if not args.silence > 0:
             raise ValueError(f"--silence must be > 0 seconds, got {args.silence}")
-        with open_session(mesh_config(args)) as session:
-            ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(args))
-            if not ctl.wait_for_peers(timeout=10.0):
-                print("ubswarm mission: warning: no proxy answered yet; announcing anyway", file=sys.stderr)
-            else:
-                ctl.check_speed(timeout=2.0)  # a mismatch is a ValueError: one line, exit 2
-            spec = ctl.start(mission, Mode(args.mode))
-            print(f"mission {mission.id} started ({args.mode}, {len(mission.subtasks)} sub-tasks, speed {spec.speed:g})", file=sys.stderr)
+        clock_of(args)  # --speed must be > 0
+        with client_of(args, speed=args.speed) as swarm:
+            handle = swarm.start(mission, Mode(args.mode))
+            if not handle.robots:
+                print("ubswarm mission: warning: no proxy answered yet; announced anyway", file=sys.stderr)
+            print(f"mission {mission.id} started ({args.mode}, {len(mission.subtasks)} sub-tasks, speed {handle.spec.speed:g})",
+                  file=sys.stderr)
             if not args.wait:
                 return 0
-            summary = ctl.follow(mission.id, timeout=args.timeout, silence_s=args.silence,
-                                 on_change=lambda line: print(line, file=sys.stderr, flush=True))
+            summary = handle.follow(args.timeout, silence=args.silence,
+                                    on_change=lambda line: print(line, file=sys.stderr, flush=True))
             if not summary["answered"]:
                 print(f"ubswarm mission: no proxy said anything about mission {mission.id} for {args.silence:g} s; "
                       "are peers running on this swarm and speed? (see 'ubswarm status')", file=sys.stderr)
@@ -79,38 +75,29 @@ def run(args: argparse.Namespace) -> int:
             return 0 if summary["complete"] else 1
     if args.action == "stop":
         mid = check_name(args.mission, "mission id")
-        with open_session(mesh_config(args)) as session:
-            ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
-            if not ctl.stop(mid, timeout=3.0):
-                raise ValueError(f"no proxy knows mission {mid!r}; see 'ubswarm mission status'")
-            print(f"mission {mid} stopped", file=sys.stderr)
-            return 0
+        with client_of(args) as swarm:
+            swarm.stop(mid)
+        print(f"mission {mid} stopped", file=sys.stderr)
+        return 0
     if args.action == "rm":
         mid = check_name(args.mission, "mission id")
-        with open_session(mesh_config(args)) as session:
-            ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
-            if mid in ctl.specs(timeout=2.0):
-                raise ValueError(f"mission {mid} is still running; stop it first ('ubswarm mission stop {mid}')")
-            if mid not in ctl.records(mid, timeout=2.0):
-                raise ValueError(f"no robot keeps a record of mission {mid!r}; see 'ubswarm mission status'")
-            n = ctl.forget(mid)
-            print(f"record of mission {mid} deleted on {n} robot(s)", file=sys.stderr)
-            return 0
+        with client_of(args) as swarm:
+            n = swarm.forget(mid)
+        print(f"record of mission {mid} deleted on {n} robot(s)", file=sys.stderr)
+        return 0
     mid = check_name(args.mission, "mission id") if args.mission else None
-    with open_session(mesh_config(args)) as session:
-        ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
-        missions = ctl.snapshot(mid, timeout=args.timeout)
+    with client_of(args, timeout=args.timeout) as swarm:
+        missions = swarm.missions if mid is None else [m for m in [swarm.mission(mid)] if m is not None]
     if args.json:
-        print(json.dumps(missions, indent=2, sort_keys=True))
+        print(json.dumps([m.to_json() for m in missions], indent=2, sort_keys=True))
         return 0
     if not missions:
         print("no running missions" if mid is None else f"no proxy knows mission {mid}")
         return 0 if mid is None else 1
     for m in missions:
-        end = {"running": "", "complete": " - complete", "stopped": " - stopped"}.get(m["outcome"], "")
-        took = f" in {m['duration_s']:.1f} s mission time, {m['handovers']} hand-overs" if "duration_s" in m else ""
-        print(f"mission {m['id']} ({m['mode']}): {m['done']}/{m['total']} sub-tasks done{end}{took}")
-        for c in m["subtasks"]:
-            print(f"  {c['subtask']:<14} {c['state']:<9} epoch {c['epoch']:<3} {','.join(c['holders']) or '-'}")
+        end = {"running": "", "complete": " - complete", "stopped": " - stopped"}.get(m.outcome, "")
+        took = f" in {m.duration_s:.1f} s mission time, {m.handovers} hand-overs" if m.record is not None else ""
+        print(f"mission {m.id} ({m.mode.value}): {m.done}/{m.total} sub-tasks done{end}{took}")
+        for c in m.subtasks:
+            print(f"  {c.id:<14} {c.state:<9} epoch {c.epoch:<3} {','.join(c.holders) or '-'}")
     return 0
-

@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..clock import WallClock
-from ..keys import Keys
-from .common import add_mesh_args, mesh_config, swarm_of
-from .watch import plain
+from ..client.views import plain
+from .common import add_mesh_args, client_of
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -18,15 +16,14 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..mesh.control import MissionControl
-    from ..mesh.session import open_session
-
-    with open_session(mesh_config(args)) as session:
-        ctl = MissionControl(session, Keys(swarm_of(args)), WallClock())
-        statuses = ctl.statuses(timeout=args.timeout)
-        missions = ctl.snapshot(timeout=args.timeout)
+    if not args.timeout > 0:
+        raise ValueError(f"--timeout must be > 0 seconds, got {args.timeout}")
+    with client_of(args, timeout=args.timeout) as swarm:
+        statuses = {rid: r.status for rid, r in swarm.robots.items() if r.status is not None}
+        missions = swarm.missions
     if args.json:
-        print(json.dumps({"robots": {r: plain(s) for r, s in sorted(statuses.items())}, "missions": missions}, indent=2, sort_keys=True))
+        print(json.dumps({"robots": {r: plain(s) for r, s in sorted(statuses.items())},
+                          "missions": [m.to_json() for m in missions]}, indent=2, sort_keys=True))
         return 0
     if not statuses:
         print("no robots answered (is `ubswarm peer` running on this swarm?)")
@@ -37,5 +34,5 @@ def run(args: argparse.Namespace) -> int:
             bad = [f"{n}:{st.value}" for n, st in s.devices if st.value != "ok"]
             print(f"{rid:<8}{s.state.value:<12}{s.mode.value:<15}{s.battery_mah:>7.0f}mAh  {held:<20} {'all ok' if not bad else ' '.join(bad)}")
     for m in missions:
-        print(f"mission {m['id']} ({m['mode']}): {m['done']}/{m['total']} done{' - complete' if m['complete'] else ''}")
+        print(f"mission {m.id} ({m.mode.value}): {m.done}/{m.total} done{' - complete' if m.complete else ''}")
     return 0

@@ -9,81 +9,56 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
-import time
 from typing import Any
 
-from ..keys import Keys
-from ..wire import codec
+from ..client import Message
+from ..client.views import plain
 from ..wire.messages import Claim, Event, Round, Status, Utility
-from .common import add_mesh_args, mesh_config, swarm_of
+from .common import add_mesh_args, client_of
+
+__all__ = ["add_parser", "run", "plain"]
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("keyexpr", nargs="?", help="key expression to watch (default ubswarm/<swarm>/**)")
+    p.add_argument("keyexpr", nargs="?",
+                   help="key expression to watch: under ubswarm/<swarm>/ (robot/*/status) or whole (default ubswarm/<swarm>/**)")
     p.add_argument("--json", action="store_true", help="one JSON object per message on stdout")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
     add_mesh_args(p)
 
 
-def plain(value: Any) -> Any:
-    """A decoded record as JSON-ready data."""
-    import dataclasses
-    import enum
-
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, (tuple, list, frozenset, set)):
-        items = [plain(v) for v in value]
-        return sorted(items, key=str) if isinstance(value, (frozenset, set)) else items
-    if isinstance(value, float) and value != value:
-        return None
-    return value
-
-
 def run(args: argparse.Namespace) -> int:
-    from ..mesh.session import open_session
-
-    keys = Keys(swarm_of(args))
-    sel = args.keyexpr or keys.all
     if args.count is not None and args.count < 1:
         raise ValueError("--count must be >= 1")
-    q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
     seen = 0
     robots: dict[str, dict[str, Any]] = {}
-    with open_session(mesh_config(args)) as session:
-        session.subscribe(sel, lambda k, p: q.put((k, p)))
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        if not args.json:
-            print(f"watching {sel} (Ctrl-C to stop)", file=sys.stderr, flush=True)
-        try:
-            while deadline is None or time.monotonic() < deadline:
-                try:
-                    key, payload = q.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                try:
-                    env = codec.decode(payload)
-                except ValueError as exc:
+    with client_of(args) as swarm:
+        sel = swarm.selector(args.keyexpr or "**")
+        with swarm.events(sel, undecodable=True, duration=args.duration) as events:
+            if not args.json:
+                print(f"watching {sel} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+            try:
+                for msg in events:
+                    if not isinstance(msg, Message):
+                        if args.json:
+                            print(json.dumps({"key": msg.key, "error": msg.error}), flush=True)
+                        else:
+                            print(f"! {msg.key}: undecodable message: {msg.error}", flush=True)
+                        continue
+                    seen += 1
                     if args.json:
-                        print(json.dumps({"key": key, "error": str(exc)}), flush=True)
+                        print(json.dumps({"key": msg.key, "type": msg.type, "origin": msg.origin,
+                                          "seq": msg.seq, "ts": msg.ts, "body": plain(msg.body)}), flush=True)
                     else:
-                        print(f"! {key}: undecodable message: {exc}", flush=True)
-                    continue
-                seen += 1
-                if args.json:
-                    print(json.dumps({"key": key, "type": codec.wire_name(type(env.body)), "origin": env.origin,
-                                      "seq": env.seq, "ts": env.ts, "body": plain(env.body)}), flush=True)
-                else:
-                    _show(env.body, robots)
-                if args.count is not None and seen >= args.count:
-                    break
-        except KeyboardInterrupt:
-            pass
+                        _show(msg.body, robots)
+                    if args.count is not None and seen >= args.count:
+                        break
+            except KeyboardInterrupt:
+                pass
     return 0
 
 

@@ -1,7 +1,8 @@
-"""What tools do to missions over the mesh: start, stop, snapshot, follow.
+"""What tools do to missions over the mesh: start, stop, query, follow.
 
-Used by ``ubswarm mission``, ``ubswarm demo`` and the tests; a thin layer over
-a session: it publishes specs and reads claims, progress, rounds and events.
+The engine under :class:`ubswarm_mesh.Swarm` (and so ``ubswarm mission``,
+``status``), the simulator's driver, the dashboard and the tests; a thin layer
+over a session: it publishes specs and reads claims, progress, rounds and events.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from ..wire.guard import Decoder, DropCounter
 from ..wire.messages import (
     Action,
     Claim,
-    ClaimState,
     Command,
     Event,
     MissionSpec,
@@ -74,18 +74,6 @@ class MissionControl:
     def swarm_speeds(self, timeout: float = 2.0) -> dict[str, float]:
         """Each live robot's clock speed, from its status."""
         return {rid: st.speed for rid, st in self.statuses(timeout).items()}
-
-    def check_speed(self, timeout: float = 2.0) -> None:
-        """Refuse to announce at a speed the swarm does not run at (ValueError naming both)."""
-        mine = float(getattr(self.clock, "speed", 1.0))
-        other = {rid: sp for rid, sp in self.swarm_speeds(timeout).items() if abs(sp - mine) > 1e-9}
-        if other:
-            speeds = sorted(set(other.values()))
-            raise ValueError(
-                f"the swarm runs at speed {', '.join(f'{x:g}' for x in speeds)} "
-                f"({', '.join(sorted(other))}) but this mission would start at speed {mine:g}; "
-                f"pass --speed {speeds[0]:g}"
-            )
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
         spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
@@ -146,50 +134,6 @@ class MissionControl:
                 out[body.robot] = body
         return out
 
-    def snapshot(self, mid: str | None = None, timeout: float = 2.0) -> list[dict[str, Any]]:
-        """Running missions (from specs and claims) and finished ones (from their records)."""
-        specs = self.specs(timeout)
-        claims = self.claims("*", timeout)
-        out = self._finished(mid, set(specs), timeout)
-        for m_id, spec in sorted(specs.items()):
-            if mid is not None and m_id != mid:
-                continue
-            subs = []
-            for st in spec.mission.subtasks:
-                c = claims.get((m_id, st.id))
-                subs.append({
-                    "subtask": st.id,
-                    "state": c.state.value if c else "unassigned",
-                    "epoch": c.epoch if c else 0,
-                    "holders": list(c.holders) if c else [],
-                })
-            done = sum(1 for s in subs if s["state"] == ClaimState.DONE.value)
-            out.append({
-                "id": m_id, "mode": spec.mode.value, "task": spec.mission.task, "total": len(subs),
-                "done": done, "complete": done == len(subs), "subtasks": subs, "outcome": "running",
-            })
-        return sorted(out, key=lambda m: m["id"])
-
-    def _finished(self, mid: str | None, running: set[str], timeout: float) -> list[dict[str, Any]]:
-        out = []
-        for m_id, rec in sorted(self.records(mid, timeout).items()):
-            if m_id in running:
-                continue
-            last: dict[str, Any] = {}
-            for h in rec.handovers:
-                last[h.subtask] = {"subtask": h.subtask, "state": h.state.value, "epoch": h.epoch, "holders": list(h.holders)}
-            subs = [last.get(s, {"subtask": s, "state": "unassigned", "epoch": 0, "holders": []}) for s in rec.subtasks]
-            done = sum(1 for s in subs if s["state"] == ClaimState.DONE.value)
-            out.append({
-                "id": m_id, "mode": rec.mode.value, "task": rec.task, "total": len(subs), "done": done,
-                "complete": rec.outcome.value == "complete", "subtasks": subs, "outcome": rec.outcome.value,
-                "started_at": rec.started_at, "ended_at": rec.ended_at,
-                "duration_s": rec.ended_at - rec.started_at,
-                # hand-overs: claims past the initial plan (not every held/done change)
-                "handovers": len({(h.subtask, h.epoch) for h in rec.handovers if h.epoch > 1}),
-            })
-        return out
-
     def follow(
         self,
         mid: str,
@@ -198,13 +142,20 @@ class MissionControl:
         on_change: Callable[[str], None] | None = None,
         until: Callable[[dict[str, Any]], bool] | None = None,
         silence_s: float | None = None,
+        started_at: float | None = None,
     ) -> dict[str, Any]:
         """Watch claims, rounds, events and progress of ``mid`` until it completes (or ``until``).
 
         A mission that already ended returns at once from its record.  With
         ``silence_s``, gives up (``"answered": False``) when no proxy has said
         anything about the mission (spec, claim, round) for that many wall seconds.
+        With ``started_at`` (the spec's), only that run counts: a record of an
+        earlier run of the same mission id is not its end.
         """
+
+        def this_run(rec: Record | None) -> bool:
+            return rec is not None and (started_at is None or abs(rec.started_at - started_at) < 1e-6)
+
         q: queue.Queue[tuple[str, Any]] = queue.Queue()
 
         def rx(key: str, payload: bytes) -> None:
@@ -228,11 +179,13 @@ class MissionControl:
         total = len(spec.mission.subtasks) if spec else None
         timeline: list[dict[str, Any]] = []
         t0 = time.monotonic()
-        start_mission = spec.started_at if spec else self.clock.now()
+        start_mission = spec.started_at if spec else (self.clock.now() if started_at is None else started_at)
         state: dict[str, Any] = {"complete": False}
         heard = time.monotonic() if (spec is not None or table.mission(mid)) else None
         answered = heard is not None
         record = None if spec is not None else self.records(mid, timeout=1.0).get(mid)
+        if not this_run(record):
+            record = None
         if record is not None:
             state = {"complete": record.outcome.value == "complete"}
             answered = True
@@ -244,7 +197,7 @@ class MissionControl:
                     key, body = q.get(timeout=0.2)
                 except queue.Empty:
                     continue
-                if isinstance(body, Record) and body.mission == mid:
+                if isinstance(body, Record) and body.mission == mid and this_run(body):
                     record = body
                     state = {"complete": body.outcome.value == "complete"}
                     answered = True

@@ -1,0 +1,73 @@
+"""How a process finds its swarm: the one path from connection options to a :class:`MeshConfig`.
+
+Every mesh command and :class:`ubswarm_mesh.Swarm` resolve their options here.
+Precedence (as python-can's ``load_config``): an argument, then the
+environment (``UBSWARM_SWARM``, ``UBSWARM_CONNECT``, ``UBSWARM_LISTEN``,
+``UBSWARM_ZENOH_CONFIG``; :meth:`MeshConfig.resolve`), then the Zenoh json5
+file, then the embedded default: peers on loopback, multicast scouting off,
+every process connecting to the rendezvous ports ``tcp/127.0.0.1:7447..7462``
+where ``ubswarm peer`` processes listen (the first free one each), so two
+terminals on one machine find each other with no router and no flags.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import replace
+
+from ..keys import check_name
+from .session import MeshConfig
+
+__all__ = ["BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "ENV_SWARM", "swarm_name", "resolve_connection", "file_lease_s"]
+
+BASE_PORT = 7447
+RENDEZVOUS = 16  # ports scanned from BASE_PORT
+TOOL_LISTEN = ("tcp/127.0.0.1:0",)  # tools dial out; they listen on loopback only
+ENV_SWARM = "UBSWARM_SWARM"
+
+
+def swarm_name(swarm: str | None = None, environ: Mapping[str, str] | None = None) -> str:
+    """The swarm name: ``swarm``, else ``UBSWARM_SWARM``, else ``default`` (checked: ``[A-Za-z0-9_-]+``)."""
+    env = os.environ if environ is None else environ
+    return check_name(swarm or env.get(ENV_SWARM) or "default", "swarm name")
+
+
+def resolve_connection(
+    *,
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    config_file: str | os.PathLike[str] | None = None,
+    lease_s: float | None = None,
+    listen_default: Sequence[str] = TOOL_LISTEN,
+    environ: Mapping[str, str] | None = None,
+) -> MeshConfig:
+    """The :class:`MeshConfig` for these options (see the module docstring for precedence).
+
+    Without ``listen`` (or a json5 file) a tool listens on ``listen_default``,
+    a random loopback port: never on every interface.  Without ``connect`` (or
+    a json5 file) it dials the rendezvous ports.  With a json5 file and no
+    ``lease_s``, the lease is the one the file announces (or Zenoh's default),
+    because the proxies' take-over waits count on it.
+    """
+    if lease_s is not None and not (isinstance(lease_s, int | float) and not isinstance(lease_s, bool) and lease_s > 0):
+        raise ValueError(f"--lease must be > 0 seconds, got {lease_s}")
+    cfg = MeshConfig.resolve(connect=connect, listen=listen, config_file=config_file, lease_s=lease_s, environ=environ)
+    if not cfg.connect and cfg.config_file is None:
+        cfg = replace(cfg, connect=tuple(f"tcp/127.0.0.1:{BASE_PORT + i}" for i in range(RENDEZVOUS)))
+    if not cfg.listen and cfg.config_file is None:
+        cfg = replace(cfg, listen=tuple(listen_default))
+    if cfg.lease_s is None and cfg.config_file:
+        cfg = replace(cfg, lease_s=file_lease_s(cfg))
+    return cfg
+
+
+def file_lease_s(cfg: MeshConfig) -> float:
+    """The Zenoh lease, in seconds, that ``cfg`` (its json5 file, then Zenoh's default) makes a session announce."""
+    raw = cfg.to_zenoh_config().get_json("transport/link/tx/lease")
+    try:
+        ms = float(json.loads(raw))
+    except (TypeError, ValueError):
+        raise ValueError(f"{cfg.config_file}: transport/link/tx/lease must be a number of milliseconds, got {raw}") from None
+    return ms / 1000.0
