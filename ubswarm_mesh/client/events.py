@@ -36,14 +36,17 @@ class Message:
 
     @property
     def body(self) -> Body:
+        """The wire record: Status, Claim, Event, Round, Record, ... (see ``ubswarm_mesh.wire.messages``)."""
         return self.envelope.body
 
     @property
     def origin(self) -> str:
+        """Who sent it (a robot id, ``supervisor``, ``tool``)."""
         return self.envelope.origin
 
     @property
     def seq(self) -> int:
+        """The sender's publication number (a gap means a lost message)."""
         return self.envelope.seq
 
     @property
@@ -125,8 +128,7 @@ class Events:
             self._buf.append(item)
             self._cond.notify_all()
             waiters, self._waiters = self._waiters, []
-        for loop, fut in waiters:
-            loop.call_soon_threadsafe(_wake, fut)
+        _wake_all(waiters)
 
     # -- the reader's side
 
@@ -136,12 +138,15 @@ class Events:
         if self._deadline is not None:
             end = self._deadline if end is None else min(end, self._deadline)
         with self._cond:
-            while not self._buf and not self._closed:
+            while True:
+                if self._expired():
+                    return None
+                if self._buf:
+                    return self._buf.popleft()
                 left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
+                if self._closed or (left is not None and left <= 0):
                     return None
                 self._cond.wait(left)
-            return self._buf.popleft() if self._buf else None
 
     def __iter__(self) -> Iterator[Message | Undecodable]:
         return self
@@ -159,9 +164,11 @@ class Events:
         loop = asyncio.get_running_loop()
         while True:
             with self._cond:
+                if self._expired():
+                    raise StopAsyncIteration
                 if self._buf:
                     return self._buf.popleft()
-                if self._closed or self._expired():
+                if self._closed:
                     raise StopAsyncIteration
                 fut: asyncio.Future[None] = loop.create_future()
                 self._waiters.append((loop, fut))
@@ -170,6 +177,9 @@ class Events:
                 await asyncio.wait_for(fut, left)
             except TimeoutError:
                 pass
+            finally:
+                with self._cond:  # not woken (a timeout, a cancelled task): no wake-up for a loop that may be gone
+                    self._waiters = [w for w in self._waiters if w[1] is not fut]
 
     def _expired(self) -> bool:
         return self._deadline is not None and time.monotonic() >= self._deadline
@@ -178,6 +188,7 @@ class Events:
 
     @property
     def closed(self) -> bool:
+        """True once closed (by ``close()``, ``with`` or the client's close)."""
         return self._closed
 
     def close(self) -> None:
@@ -188,8 +199,7 @@ class Events:
             self._closed = True
             self._cond.notify_all()
             waiters, self._waiters = self._waiters, []
-        for loop, fut in waiters:
-            loop.call_soon_threadsafe(_wake, fut)
+        _wake_all(waiters)
         try:
             self._decl.close()
         except Exception as exc:  # noqa: BLE001 - the session may be closing
@@ -211,3 +221,11 @@ class Events:
 def _wake(fut: asyncio.Future[None]) -> None:
     if not fut.done():
         fut.set_result(None)
+
+
+def _wake_all(waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]]) -> None:
+    for loop, fut in waiters:
+        try:
+            loop.call_soon_threadsafe(_wake, fut)
+        except RuntimeError:  # that loop is closed: nobody waits there any more
+            pass

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+import weakref
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from ..mesh.connect import resolve_connection, swarm_name
 from ..mesh.control import MissionControl
 from ..mesh.session import MeshConfig, MeshSession, open_session
 from ..wire.guard import Decoder, DropSnapshot
-from ..wire.messages import Action, Command, MissionSpec, Mode, Record
+from ..wire.messages import Action, Command, Devices, DeviceState, MissionSpec, Mode, Record
 from .events import Events, Message, Undecodable
 from .views import DEFAULT_STALE_S, MissionInfo, Robot, RobotTable, missions_from
 
@@ -42,6 +43,7 @@ __all__ = ["Swarm", "MissionHandle", "FAULTS"]
 log = logging.getLogger(__name__)
 
 FAULTS = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "restore": Action.RESTORE_DEVICE}
+_FAULT_STATE = {"cover": DeviceState.COVERED, "fail": DeviceState.FAILED, "restore": DeviceState.OK}
 _MODES = ", ".join(m.value for m in Mode)
 
 
@@ -100,6 +102,7 @@ class MissionHandle:
         return self._swarm.mission(self.id)
 
     def stop(self) -> None:
+        """Stop this mission on every robot (see :meth:`Swarm.stop`)."""
         self._swarm.stop(self.id)
 
 
@@ -145,6 +148,7 @@ class Swarm:
         self.drops = self._ctl.drops
         self._decoder = Decoder(self.drops)
         self._live: list[Any] | None = None
+        self._streams: weakref.WeakSet[Events] = weakref.WeakSet()
 
     # -- life
 
@@ -155,11 +159,16 @@ class Swarm:
         self.close()
 
     def close(self) -> None:
-        """Leave the mesh (every subscription of this client ends).  Idempotent."""
-        self._session.close()
+        """Leave the mesh (every stream of this client ends).  Idempotent."""
+        try:
+            for stream in list(self._streams):
+                stream.close()
+        finally:
+            self._session.close()
 
     @property
     def closed(self) -> bool:
+        """True once the client left the mesh."""
         return self._session.closed
 
     def __repr__(self) -> str:
@@ -336,11 +345,28 @@ class Swarm:
 
     # -- commands
 
-    def fault(self, robot: str, device: str, fault: str = "cover") -> None:
+    def inventory(self, robot: str) -> Devices:
+        """A robot's devices now: name, pin, class, model, state, current (a query, answered with a fresh scan).
+
+        On a serial robot the scan re-probes the board's pins.
+        """
+        rid = check_name(robot, "robot id")
+        for key, payload in self._session.get(self.keys.devices(rid), timeout=self.timeout, expected=1):
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Devices) and env.body.robot == rid:
+                self._table.apply(env.body, time.time())
+                return env.body
+        raise RequestError(f"robot {rid} did not answer on swarm {self.name!r} within {self.timeout:g} s; "
+                           "see Swarm.robots or 'ubswarm status'")
+
+    def fault(self, robot: str, device: str, fault: str = "cover", *, timeout: float = 5.0) -> DeviceState:
         """Inject a device fault on a live robot: ``cover`` (a camera), ``fail``, or ``restore`` it.
 
-        The robot's HAL applies it; a robot holding a sub-task that needs the
-        device reports the failure and the sub-task is re-auctioned.
+        Returns the device's state once the robot's inventory shows it out
+        of order (covered, or failed once a sub-task tried it) or ok again
+        (MeshTimeoutError after ``timeout``: the serial HAL, for one,
+        refuses fault commands).  A robot whose running sub-task reads
+        the device then reports the failure, and the sub-task is re-auctioned.
         """
         rid = check_name(robot, "robot id")
         dev = check_name(device, "device name")
@@ -349,7 +375,20 @@ class Swarm:
             raise RequestError(f"unknown fault {fault!r}; use one of {', '.join(FAULTS)}")
         if rid not in self.alive():
             raise RequestError(f"robot {rid} is not alive on swarm {self.name!r}; see Swarm.robots or 'ubswarm status'")
+        names = [d.name for d in self.inventory(rid).devices]
+        if dev not in names:
+            raise RequestError(f"robot {rid} has no device {dev!r}; its devices: {', '.join(names) or 'none'}")
+        want = _FAULT_STATE[fault]
         self._ctl.command(Command(rid, action, args=(("device", dev),)))
+        deadline = time.monotonic() + _positive(timeout, "timeout")
+        while True:
+            state = next(d.state for d in self.inventory(rid).devices if d.name == dev)
+            if (state is DeviceState.OK) == (want is DeviceState.OK):  # a covered device it read is failed to it
+                return state
+            if time.monotonic() >= deadline:
+                raise MeshTimeoutError(f"robot {rid} still reports {dev} {state.value} {timeout:g} s after the "
+                                       f"{fault} command; its HAL may not take fault commands (the serial HAL refuses them)")
+            time.sleep(0.05)
 
     # -- events
 
@@ -374,8 +413,10 @@ class Swarm:
         closed.
         """
         sel = self.selector(keyexpr)
-        return Events(lambda rx: self._session.subscribe(sel, rx), sel, self.drops, callback=callback,
-                      undecodable=undecodable, duration=duration, maxsize=maxsize)
+        stream = Events(lambda rx: self._session.subscribe(sel, rx), sel, self.drops, callback=callback,
+                        undecodable=undecodable, duration=duration, maxsize=maxsize)
+        self._streams.add(stream)
+        return stream
 
     def selector(self, keyexpr: str) -> str:
         """The full key expression ``events`` subscribes to for ``keyexpr``."""

@@ -64,10 +64,12 @@ class Robot:
 
     @property
     def state(self) -> RobotState | None:
+        """Its last reported state (idle, auctioning, working, ...), None before a status."""
         return None if self.status is None else self.status.state
 
     @property
     def battery_mah(self) -> float | None:
+        """Its last reported battery charge in mAh, None before a status."""
         return None if self.status is None else self.status.battery_mah
 
     @property
@@ -164,14 +166,17 @@ class MissionInfo:
 
     @property
     def total(self) -> int:
+        """How many sub-tasks the mission has."""
         return len(self.subtasks)
 
     @property
     def done(self) -> int:
+        """How many of them are done."""
         return sum(1 for s in self.subtasks if s.state == ClaimState.DONE.value)
 
     @property
     def running(self) -> bool:
+        """True until the mission completes or is stopped."""
         return self.outcome == "running"
 
     @property
