@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 import weakref
 from collections.abc import Callable, Iterable, Mapping
@@ -148,6 +149,7 @@ class Swarm:
         self.drops = self._ctl.drops
         self._decoder = Decoder(self.drops)
         self._live: list[Any] | None = None
+        self._live_lock = threading.Lock()
         self._streams: weakref.WeakSet[Events] = weakref.WeakSet()
 
     # -- life
@@ -188,8 +190,9 @@ class Swarm:
         The first read subscribes to statuses, inventories and liveliness and
         asks every live robot for its status; later reads cost nothing.
         """
-        if self._live is None:
-            self._start_live()
+        with self._live_lock:
+            if self._live is None:
+                self._start_live()
         return self._table.view(time.time())
 
     def _start_live(self) -> None:
@@ -202,7 +205,7 @@ class Swarm:
             def on(key: str) -> None:
                 rid = key.rsplit("/", 1)[-1]
                 if rid != "supervisor":
-                    self._table.presence(rid, present, time.time())
+                    self._table.presence(rid, present)
             return on
 
         s, k = self._session, self.keys

@@ -126,7 +126,7 @@ class RobotTable:
                 seen.inventory = body
             seen.last_seen = now if seen.last_seen is None else max(seen.last_seen, now)
 
-    def presence(self, rid: str, present: bool, now: float) -> None:
+    def presence(self, rid: str, present: bool) -> None:
         """A robot's liveliness token appeared (``present``) or went away."""
         with self._lock:
             self._seen.setdefault(rid, _Seen()).alive = present
