@@ -72,3 +72,14 @@ def test_missions_are_running_from_specs_and_finished_from_records() -> None:
         "subtasks": [{"subtask": "a", "state": "done", "epoch": 2, "holders": ["R2"]},
                      {"subtask": "b", "state": "unassigned", "epoch": 0, "holders": []}]}
     assert missions_from({}, {}, {"old": rec}, mid="rescue") == []
+
+
+def test_status_watch_and_mission_commands_are_built_on_the_client() -> None:
+    import inspect
+
+    from ubswarm_mesh.cli import mission, status, watch
+
+    for mod in (status, watch, mission):
+        src = inspect.getsource(mod)
+        assert "client_of(" in src, mod.__name__
+        assert "MissionControl" not in src and "open_session" not in src, f"{mod.__name__} has a client of its own"
