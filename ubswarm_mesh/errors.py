@@ -11,7 +11,10 @@
      │    └── DeadlineExpired   a realtime message arrived after its deadline
      ├── HalError               a hardware operation failed (open/close/read/write/...)
      │    ├── DeviceFailed      the device is known and has failed (or is covered)
-     │    └── HalTimeoutError   the hardware did not answer in time (also TimeoutError)
+     │    ├── NoSuchDevice      the robot has no device of that name
+     │    ├── DeviceBusy        in use by the robot's current sub-task, or locked by another
+     │    └── HalTimeoutError   the hardware (or a remote HAL) did not answer in time
+     │                          (also TimeoutError)
      ├── FrameError             a serial frame was corrupt or truncated
      ├── EventLogError          a claims event-log line or record is malformed
      ├── MissingExtraError      a command needs an optional extra that is not installed
@@ -34,6 +37,8 @@ __all__ = [
     "DeadlineExpired",
     "HalError",
     "DeviceFailed",
+    "NoSuchDevice",
+    "DeviceBusy",
     "HalTimeoutError",
     "FrameError",
     "EventLogError",
@@ -88,6 +93,19 @@ class HalError(UbswarmError):
 
 class DeviceFailed(HalError):
     """The device exists but has failed (broken, covered, unplugged)."""
+
+
+class NoSuchDevice(HalError):
+    """The robot has no device of that name (the fleet file's names, plus ``wheels`` and ``battery``)."""
+
+
+class DeviceBusy(HalError):
+    """A remote write was refused: the device is in use by the robot's current sub-task, or
+    another client holds its lock. ``holder`` names the lock's owner (empty: the sub-task)."""
+
+    def __init__(self, message: str, *, op: str | None = None, device: str | None = None, holder: str = "") -> None:
+        self.holder = holder
+        super().__init__(message, op=op, device=device)
 
 
 class HalTimeoutError(HalError, TimeoutError):

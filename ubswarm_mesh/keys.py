@@ -82,6 +82,33 @@ class Keys:
             raise ValueError(f"unknown robot topic {topic!r}")
         return f"{self.prefix}/robot/*/{topic}"
 
+    # robot/<rid>/hal/<device>: the remote HAL (request-reply)
+    def hal(self, rid: str, device: str) -> str:
+        """Where a client asks one device of ``rid`` (a get; the robot's proxy answers)."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/hal/{check_name(device, 'device name')}"
+
+    def hal_queryable(self, rid: str) -> str:
+        """What one proxy declares: every device of its robot."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/hal/*"
+
+    def parse_hal(self, key: str) -> tuple[str, str] | None:
+        """(robot, device) of a concrete remote-HAL key of this swarm, else None."""
+        try:
+            pk = parse_key(key)
+        except ValueError:
+            return None
+        if pk.kind != "hal" or pk.swarm != self.swarm or pk.robot is None or pk.device is None:
+            return None
+        return pk.robot, pk.device
+
+    # client/<cid>: a tool's liveliness token (remote-HAL locks end with it)
+    def client(self, cid: str) -> str:
+        return f"{self.prefix}/client/{check_name(cid, 'client id')}"
+
+    @property
+    def clients_all(self) -> str:
+        return f"{self.prefix}/client/*"
+
     # alive/<rid>
     def alive(self, rid: str) -> str:
         return f"{self.prefix}/alive/{check_name(rid, 'robot id')}"
@@ -169,12 +196,14 @@ class Keys:
 @dataclass(frozen=True, slots=True)
 class ParsedKey:
     swarm: str
-    kind: str  # "robot", "alive", "spec", "claim", "progress", "round", "record", "auction"
+    kind: str  # "robot", "hal", "alive", "client", "spec", "claim", "progress", "round", "record", "auction"
     robot: str | None = None
     topic: str | None = None
     mission: str | None = None
     subtask: str | None = None
     writer: str | None = None  # claim and round keys: who wrote it
+    device: str | None = None  # hal keys
+    client: str | None = None  # client keys
 
 
 def parse_key(key: str) -> ParsedKey:
@@ -189,8 +218,12 @@ def parse_key(key: str) -> ParsedKey:
     match rest:
         case ["robot", rid, topic] if topic in ROBOT_TOPICS:
             return ParsedKey(swarm, "robot", robot=rid, topic=topic)
+        case ["robot", rid, "hal", device]:
+            return ParsedKey(swarm, "hal", robot=rid, topic="hal", device=device)
         case ["alive", rid]:
             return ParsedKey(swarm, "alive", robot=rid)
+        case ["client", cid]:
+            return ParsedKey(swarm, "client", client=cid)
         case ["mission", mid, "spec"]:
             return ParsedKey(swarm, "spec", mission=mid)
         case ["mission", mid, "progress"]:

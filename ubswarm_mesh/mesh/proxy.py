@@ -69,6 +69,7 @@ from .coordinator import (
     bid_from,
 )
 from .eventlog import EventLogWriter
+from .halserver import HalServer, devices_in_use
 from .interpreter import Interpreter
 from .outbox import Outbox
 
@@ -157,6 +158,7 @@ class _Answers:
     specs: tuple[MissionSpec, ...] = ()
     claims: tuple[Claim, ...] = ()
     records: tuple[Record, ...] = ()
+    in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
 
 
 class RobotProxy:
@@ -224,6 +226,11 @@ class RobotProxy:
         )
         self.coord.on_view(self._view(), clock.now())
         self._answers = _Answers(self.coord.snapshot())
+        self.hal_server = HalServer(
+            robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
+            encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
+        )
+        self._overridden: frozenset[str] = frozenset()
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
@@ -238,6 +245,10 @@ class RobotProxy:
         d.append(s.queryable(k.claims(), self._answer_claims))
         d.append(s.queryable(k.records, self._answer_records))
         d.append(s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot))
+        d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
+        # a remote-HAL client's locks end with its session (its liveliness token)
+        d.append(s.watch_liveliness(k.clients_all, lambda key: None,
+                                    lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=False))
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
         d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
@@ -608,7 +619,15 @@ class RobotProxy:
             except HalError:
                 pass
         self._paused = paused
-        if not paused:
+        overridden = self.hal_server.overridden() if self._jobs else frozenset()
+        if overridden and not self._overridden:
+            log.info("%s: jobs wait: a remote client holds the lock of %s", self.rid, ", ".join(sorted(overridden)))
+            try:
+                self.hal.write(WHEELS, (0.0, 0.0))  # the lock holder drives; the sub-task waits
+            except HalError:
+                pass
+        self._overridden = overridden
+        if not paused and not overridden:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))
         if now - self._last_status >= speed / self.opts.status_hz:
@@ -647,8 +666,10 @@ class RobotProxy:
 
     def _refresh_answers(self) -> None:
         c = self.coord
+        in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
         self._answers = _Answers(
             c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
+            tuple(in_use.items()),
         )
 
     # -------------------------------------------------------------- answering

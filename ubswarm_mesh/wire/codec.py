@@ -68,6 +68,8 @@ from .messages import (
     Envelope,
     Event,
     EventType,
+    HalReply,
+    HalRequest,
     Kind,
     MissionSpec,
     Priority,
@@ -99,7 +101,7 @@ MAX_PLAIN_DEPTH = 4  # nesting of arrays inside an ``object`` value
 
 # Fields whose strings become key-expression segments (str or tuple[str, ...] fields).
 NAME_FIELDS = frozenset(
-    "id robot mission subtask target origin holders caller winner timeouts after allowed robots".split()
+    "id robot mission subtask target origin holders caller winner timeouts after allowed robots device client holder".split()
 )
 _EMPTY_MEANS_NOBODY = frozenset({"winner"})
 _COMMA_LISTS = frozenset({"winner"})  # several names joined by commas (a team won the round)
@@ -123,6 +125,9 @@ BODY_DEFAULTS: dict[type, tuple[Kind, Category, Priority]] = {
     Round: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA_HIGH),
     Scan: (Kind.DOCUMENT, Category.STREAM, Priority.DATA),
     Record: (Kind.DOCUMENT, Category.SIMPLE, Priority.DATA),
+    # an operator's request to one device: ahead of data; reads are realtime (a deadline)
+    HalRequest: (Kind.REQUEST_REPLY, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
+    HalReply: (Kind.REQUEST_REPLY, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
 }
 # Events that change the allocation are raised like commands.
 _URGENT_EVENTS = frozenset(

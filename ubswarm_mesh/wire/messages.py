@@ -45,6 +45,10 @@ __all__ = [
     "HandOver",
     "UtilitySample",
     "Record",
+    "HalOp",
+    "HalCode",
+    "HalRequest",
+    "HalReply",
     "Body",
     "BODY_TYPES",
 ]
@@ -336,8 +340,63 @@ class Record:
     speed: float = 1.0
 
 
+class HalOp(StrEnum):
+    """The remote HAL's operations (the HAL's seven, with lock split into lock and unlock)."""
+
+    OPEN = "open"  # the device is there and usable: answers its scan entry
+    CLOSE = "close"  # the caller is done with it: a drive stops, a sensor powers off, its lock ends
+    READ = "read"
+    WRITE = "write"
+    GET = "get"  # get attributes
+    SET = "set"  # set attributes
+    LOCK = "lock"  # take or renew the device's lock for lease_s seconds
+    UNLOCK = "unlock"
+
+
+class HalCode(StrEnum):
+    """A remote HAL reply's outcome; each error names a class of the HAL's error tree."""
+
+    OK = "ok"
+    HAL_ERROR = "hal_error"  # HalError
+    DEVICE_FAILED = "device_failed"  # DeviceFailed
+    NO_DEVICE = "no_device"  # NoSuchDevice
+    BUSY = "busy"  # DeviceBusy: in use by the current sub-task, or locked by another client
+    TIMEOUT = "timeout"  # HalTimeoutError
+    BAD_REQUEST = "bad_request"  # HalError: the request itself is wrong (value, attributes, lease)
+
+
+@dataclass(frozen=True, slots=True)
+class HalRequest:
+    """A get on ``robot/<robot>/hal/<device>``; reads travel realtime, with a deadline."""
+
+    robot: str
+    device: str
+    op: HalOp
+    client: str  # who asks: its liveliness token is client/<client>, and it owns the locks it takes
+    value: object = ""  # write: the value (wheels: [v, omega])
+    attrs: tuple[tuple[str, object], ...] = ()  # set: the attributes
+    lease_s: float = 0.0  # lock: seconds the lock lasts unless renewed
+    budget_ms: float = 0.0  # realtime: wall milliseconds the asker waits (the robot drops a later reply)
+
+
+@dataclass(frozen=True, slots=True)
+class HalReply:
+    """The robot's answer: a value (read), attributes (get, open), or an error code and message."""
+
+    robot: str
+    device: str
+    op: HalOp
+    code: HalCode = HalCode.OK
+    value: object = ""
+    attrs: tuple[tuple[str, object], ...] = ()
+    error: str = ""  # what went wrong and how to fix it
+    holder: str = ""  # the lock's owner (lock replies; a busy refusal by a lock)
+    lease_s: float = 0.0  # seconds left on that lock
+
+
 Body = (
     Status | Utility | Devices | Command | Event | Bid | Claim | MissionSpec | Progress | Round | Scan | Record
+    | HalRequest | HalReply
 )
 
 # Wire name of each body type (the envelope's "type" field).
@@ -354,6 +413,8 @@ BODY_TYPES: dict[str, type] = {
     "round": Round,
     "scan": Scan,
     "record": Record,
+    "hal_request": HalRequest,
+    "hal_reply": HalReply,
 }
 
 
