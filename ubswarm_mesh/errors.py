@@ -13,6 +13,8 @@
      │    ├── DeviceFailed      the device is known and has failed (or is covered)
      │    ├── NoSuchDevice      the robot has no device of that name
      │    ├── DeviceBusy        in use by the robot's current sub-task, or locked by another
+     │    ├── InvalidHalRequest a remote HAL request's value, attributes or lease is wrong
+     │    │     (also a ValueError)
      │    └── HalTimeoutError   the hardware (or a remote HAL) did not answer in time
      │                          (also TimeoutError)
      ├── FrameError             a serial frame was corrupt or truncated
@@ -39,6 +41,7 @@ __all__ = [
     "DeviceFailed",
     "NoSuchDevice",
     "DeviceBusy",
+    "InvalidHalRequest",
     "HalTimeoutError",
     "FrameError",
     "EventLogError",
@@ -106,6 +109,10 @@ class DeviceBusy(HalError):
     def __init__(self, message: str, *, op: str | None = None, device: str | None = None, holder: str = "") -> None:
         self.holder = holder
         super().__init__(message, op=op, device=device)
+
+
+class InvalidHalRequest(HalError, ValueError):
+    """A remote HAL request is wrong in itself: its value, attributes or lease (the message says which)."""
 
 
 class HalTimeoutError(HalError, TimeoutError):

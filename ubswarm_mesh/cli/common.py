@@ -27,7 +27,8 @@ BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
 
 
-def add_mesh_args(p: argparse.ArgumentParser) -> None:
+def add_mesh_args(p: argparse.ArgumentParser, *, lease: bool = True) -> None:
+    """The connection options; ``lease=False`` leaves out ``--lease`` (a command using it for its own lease)."""
     g = p.add_argument_group("mesh connection")
     g.add_argument("--swarm", default=None, help="swarm name, the key prefix ubswarm/<swarm>/ (env UBSWARM_SWARM; default 'default')")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
@@ -35,6 +36,8 @@ def add_mesh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable; env UBSWARM_LISTEN)")
     g.add_argument("--config", default=None, metavar="FILE", help="a Zenoh json5 config file (env UBSWARM_ZENOH_CONFIG); arguments override it")
+    if not lease:
+        return
     g.add_argument("--lease", type=float, default=None, metavar="S",
                    help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, else 10); "
                         "give every node of a swarm the same")
@@ -81,7 +84,7 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
     if listen is None and cfg_file is None:
         listen = list(listen_default)
     kw = {}
-    if args.lease is not None:
+    if getattr(args, "lease", None) is not None:
         if not args.lease > 0:
             raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
         kw["lease_s"] = args.lease

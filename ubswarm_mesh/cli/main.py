@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
+    "hal": ("hal", "read, write, set or lock one device of a remote robot (remote HAL)"),
     "boards": ("boards", "list detected serial boards"),
     "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),

@@ -55,7 +55,10 @@ class RemoteHal:
         clock: Clock | None = None,
         budget_s: float = DEFAULT_BUDGET_S,
         timeout_s: float = DEFAULT_TIMEOUT_S,
+        token: bool = True,
     ) -> None:
+        """``token=False``: act for a client whose token another process declares (a command run
+        under ``ubswarm hal ... lock``, which shares its client id); its locks end with that one."""
         if not budget_s > 0 or not timeout_s > 0:
             raise ValueError(f"budget and timeout must be > 0 seconds, got {budget_s!r} and {timeout_s!r}")
         self.session = session
@@ -70,11 +73,12 @@ class RemoteHal:
         self._mutex = threading.Lock()
         self.reads = 0
         self.late = 0  # reads whose reply was dropped for coming after the deadline, or never came
-        self._token = session.declare_token(keys.client(self.client))
+        self._token = session.declare_token(keys.client(self.client)) if token else None
 
     def close(self) -> None:
         """End the client: its token goes, and with it every lock it holds."""
-        self._token.close()
+        if self._token is not None:
+            self._token.close()
 
     def __enter__(self) -> RemoteHal:
         return self

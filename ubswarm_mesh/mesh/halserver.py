@@ -36,7 +36,15 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
-from ..errors import DeviceBusy, DeviceFailed, HalError, HalTimeoutError, NoSuchDevice, UbswarmError
+from ..errors import (
+    DeviceBusy,
+    DeviceFailed,
+    HalError,
+    HalTimeoutError,
+    InvalidHalRequest,
+    NoSuchDevice,
+    UbswarmError,
+)
 from ..hal.base import BATTERY, WHEELS, Hal
 from ..kb.model import DeviceClass, Robot, SubTask
 from ..keys import Keys, check_name
@@ -68,6 +76,7 @@ CODES: dict[HalCode, type[HalError]] = {
     HalCode.BUSY: DeviceBusy,
     HalCode.DEVICE_FAILED: DeviceFailed,
     HalCode.TIMEOUT: HalTimeoutError,
+    HalCode.BAD_REQUEST: InvalidHalRequest,
     HalCode.HAL_ERROR: HalError,
 }
 
@@ -81,7 +90,7 @@ def code_for(exc: HalError) -> HalCode:
 
 
 def error_for(reply: HalReply) -> HalError:
-    """The exception an error reply stands for (a bad request is a plain HalError)."""
+    """The exception an error reply stands for."""
     cls = CODES.get(reply.code, HalError)
     msg = reply.error or f"{reply.robot}: {reply.op.value} {reply.device} failed ({reply.code.value})"
     if cls is DeviceBusy:

@@ -362,7 +362,7 @@ class HalCode(StrEnum):
     NO_DEVICE = "no_device"  # NoSuchDevice
     BUSY = "busy"  # DeviceBusy: in use by the current sub-task, or locked by another client
     TIMEOUT = "timeout"  # HalTimeoutError
-    BAD_REQUEST = "bad_request"  # HalError: the request itself is wrong (value, attributes, lease)
+    BAD_REQUEST = "bad_request"  # InvalidHalRequest: the request itself is wrong (value, attributes, lease)
 
 
 @dataclass(frozen=True, slots=True)
