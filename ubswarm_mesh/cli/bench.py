@@ -27,6 +27,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "dashboard": ("ubswarm_mesh.bench.dashboard",
                   "status -> SSE latency p50/p99 of `ubswarm dashboard` with 50 robots at 10 Hz and 5 clients; server CPU"),
     "serial": ("ubswarm_mesh.bench.serial_link", "serial round trip and throughput vs the 115200-baud line limit, simulated Uno"),
+    "hal": ("ubswarm_mesh.bench.hal", "remote HAL read round trip p50/p99 vs a raw Zenoh query; reads/s over 5 robots"),
 }
 
 

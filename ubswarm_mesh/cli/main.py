@@ -35,7 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),
     "chaos": ("chaos", "replay one seeded fault schedule of the coordinator and its invariants"),
     "dashboard": ("dashboard", "the operator dashboard: a web page for the swarm, live from Zenoh"),
-    "bench": ("bench", "benchmarks (plan, failover, sim, chaos, dashboard)"),
+    "bench": ("bench", "benchmarks (plan, failover, sim, chaos, dashboard, serial, hal)"),
 }
 
 
