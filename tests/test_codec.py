@@ -28,6 +28,10 @@ from ubswarm_mesh.wire.messages import (
     Envelope,
     Event,
     EventType,
+    HalCode,
+    HalOp,
+    HalReply,
+    HalRequest,
     HandOver,
     HeldClaim,
     Kind,
@@ -133,7 +137,11 @@ BODIES = [
            (UtilitySample(4.0, 2.5), UtilitySample(90.0, 2.25)), "R5", 20.0),
     Event("S1", EventType.BOARD_LOST, detail="read failed: [Errno 5] Input/output error"),
     Event("S1", EventType.BOARD_BACK, detail="uno firmware 0.1.0 id a1b2c3d4e5f60718"),
-    Round("rescue-1", "nav", "R2", "crash", (), "", 2),
+    HalRequest("R2", "arm", HalOp.SET, "hal-1a2b", attrs=(("speed", 0.5), ("mode", "soft"))),
+    HalRequest("R1", "wheels", HalOp.WRITE, "hal-1a2b", value=(0.1, 0.0), budget_ms=0.0),
+    HalReply("R1", "front_us", HalOp.READ, value=1.25),
+    HalReply("R1", "wheel_left", HalOp.LOCK, HalCode.BUSY, error="locked by hal-9f", holder="hal-9f", lease_s=3.5),
+    Round("rescue-1", "nav", "R2", "crash", (), "", 2),  # last: test_empty_names_only_where_they_mean_none
 ]
 
 

@@ -25,6 +25,10 @@ from ubswarm_mesh.wire.messages import (
     Envelope,
     Event,
     EventType,
+    HalCode,
+    HalOp,
+    HalReply,
+    HalRequest,
     HandOver,
     HeldClaim,
     Kind,
@@ -147,6 +151,11 @@ record = st.builds(
     seq(st.builds(UtilitySample, floats, floats)), maybe_name, floats,
 )
 
+hal_attrs = st.dictionaries(text, plain_value, max_size=3).map(lambda d: tuple(d.items()))
+hal_request = st.builds(HalRequest, names, names, st.sampled_from(HalOp), names, plain_value, hal_attrs, floats, floats)
+hal_reply = st.builds(HalReply, names, names, st.sampled_from(HalOp), st.sampled_from(HalCode), plain_value,
+                      hal_attrs, text, maybe_name, floats)
+
 BODY_STRATEGIES = {
     Status: status,
     Utility: utility,
@@ -160,6 +169,8 @@ BODY_STRATEGIES = {
     Round: round_,
     Scan: scan,
     Record: record,
+    HalRequest: hal_request,
+    HalReply: hal_reply,
 }
 
 

@@ -313,3 +313,53 @@ def test_a_serial_boards_ranger_reads_remotely_and_its_servo_is_busy_while_it_wo
             time.sleep(0.02)
         with pytest.raises(DeviceBusy, match="S1: pan is in use by sub-task survey/range"):
             hal.write("S1", "pan", 90)
+
+
+# ------------------------------------------------------------------------ pure parts
+def test_hal_keys_are_built_and_parsed_in_keys_and_refuse_wildcards_and_other_swarms() -> None:
+    k = Keys("s1")
+    assert k.hal("R1", "front_us") == "ubswarm/s1/robot/R1/hal/front_us"
+    assert k.hal_queryable("R1") == "ubswarm/s1/robot/R1/hal/*"
+    assert k.parse_hal("ubswarm/s1/robot/R1/hal/front_us") == ("R1", "front_us")
+    assert k.parse_hal("ubswarm/s1/robot/R1/hal/*") is None
+    assert k.parse_hal("ubswarm/other/robot/R1/hal/front_us") is None
+    assert k.parse_hal("ubswarm/s1/robot/R1/status") is None
+    assert k.client("hal-1") == "ubswarm/s1/client/hal-1"
+    with pytest.raises(ValueError, match="device name"):
+        k.hal("R1", "front us")
+
+
+def test_a_lock_lapses_after_its_lease_unless_renewed_and_ends_with_its_owner() -> None:
+    from ubswarm_mesh.mesh.halserver import LockTable
+
+    t = LockTable()
+    t.acquire("arm", "a", 5.0, now=100.0)
+    with pytest.raises(DeviceBusy, match="locked by a for 2.0 s more"):
+        t.acquire("arm", "b", 5.0, now=103.0)
+    t.acquire("arm", "a", 5.0, now=104.0)  # renewed: now until 109
+    with pytest.raises(DeviceBusy):
+        t.acquire("arm", "b", 5.0, now=108.5)
+    assert t.acquire("arm", "b", 5.0, now=109.0).owner == "b"  # lapsed: anyone may take it
+    assert t.drop_owner("b") == ["arm"] and t.holder("arm", now=109.5) is None
+    with pytest.raises(ValueError, match="lease"):
+        t.acquire("arm", "a", 0.0, now=110.0)
+
+
+def test_a_running_subtask_uses_the_drive_and_the_classes_it_requires() -> None:
+    from ubswarm_mesh.mesh.halserver import devices_in_use
+
+    fleet = load_fleet(PAPER)
+    watch = load_mission_text(WATCH).subtask("watch")
+    used = devices_in_use(fleet.robot("R1"), [("halwatch", watch)])
+    assert set(used) == {"wheels", "wheel_left", "wheel_right", "enc_left", "enc_right", "front_us"}
+    assert set(used.values()) == {"halwatch/watch"}
+    assert devices_in_use(fleet.robot("R1"), []) == {}
+
+
+def load_mission_text(text: str):  # type: ignore[no-untyped-def]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "m.toml"
+        path.write_text(text)
+        return load_mission(path)
