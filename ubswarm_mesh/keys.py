@@ -93,13 +93,13 @@ class Keys:
 
     def parse_hal(self, key: str) -> tuple[str, str] | None:
         """(robot, device) of a concrete remote-HAL key of this swarm, else None."""
-        try:
-            pk = parse_key(key)
-        except ValueError:
+        parts = str(key).split("/")
+        if len(parts) != 6 or parts[0] != ROOT or parts[1] != self.swarm or parts[2] != "robot" or parts[4] != "hal":
             return None
-        if pk.kind != "hal" or pk.swarm != self.swarm or pk.robot is None or pk.device is None:
+        rid, device = parts[3], parts[5]
+        if not (NAME_RE.fullmatch(rid) and NAME_RE.fullmatch(device)):
             return None
-        return pk.robot, pk.device
+        return rid, device
 
     # client/<cid>: a tool's liveliness token (remote-HAL locks end with it)
     def client(self, cid: str) -> str:

@@ -18,6 +18,7 @@ client after its deadline is dropped and counted (:attr:`RemoteHal.late`,
 
 from __future__ import annotations
 
+import functools
 import logging
 import secrets
 import threading
@@ -174,8 +175,7 @@ class RemoteHal:
             env = codec.envelope(body, self.client, seq, now, kind=Kind.REQUEST_REPLY)
             wait = self.timeout_s
         t0 = time.monotonic()
-        replies = self.session.get(key, codec.encode(env), timeout=wait, expected=1,
-                                   qos=qos_for(env.category, env.priority))
+        replies = self.session.get(key, codec.encode(env), timeout=wait, expected=1, qos=_qos(env.category, env.priority))
         got = None
         for rkey, payload in replies:
             renv = self._decoder.decode_or_drop(payload, source=rkey, now=self.clock.now() if budget_s else None)
@@ -219,6 +219,9 @@ class RemoteHal:
                 "check the robot id and --swarm", op=op.value, device=device,
             )
         return HalTimeoutError(f"{rid}: {op.value} {device}: no answer within {wait:g} s", op=op.value, device=device)
+
+
+_qos = functools.lru_cache(maxsize=None)(qos_for)  # two categories, one priority: computed once
 
 
 def _plain(value: Any) -> Any:

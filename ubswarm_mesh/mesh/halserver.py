@@ -47,7 +47,7 @@ from ..errors import (
 )
 from ..hal.base import BATTERY, WHEELS, Hal
 from ..kb.model import DeviceClass, Robot, SubTask
-from ..keys import Keys, check_name
+from ..keys import Keys
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import Envelope, HalCode, HalOp, HalReply, HalRequest
 
@@ -290,7 +290,6 @@ class HalServer:
         """Serve one decoded request: the reply, an error code and message on failure."""
         base = HalReply(self.rid, req.device, req.op)
         try:
-            check_name(req.client, "client id")
             return self._serve(req, base)
         except HalError as exc:
             holder = exc.holder if isinstance(exc, DeviceBusy) else ""
@@ -310,7 +309,7 @@ class HalServer:
         if op in WRITES:
             self._check_writable(dev, req.client, op, now)
         if op is HalOp.READ:
-            return _ok(base, value=plain_value(hal.read(dev)))
+            return HalReply(self.rid, dev, op, value=plain_value(hal.read(dev)))
         if op is HalOp.WRITE:
             hal.write(dev, _writable(req.value))
             return base
