@@ -275,11 +275,11 @@ def test_bad_requests_are_dropped_or_answered_with_an_error_and_the_proxy_keeps_
 
 
 # ---------------------------------------------------------------- the simulator's robots
-def test_the_simulators_pymunk_robots_answer_the_same_requests_and_refuse_a_busy_drive() -> None:
+def test_the_simulators_pymunk_robots_answer_the_same_requests_and_a_lock_on_their_drive_stops_the_subtask() -> None:
     from ubswarm_sim.driver import SimRun
 
     m = load_mission(ROOT / "sim" / "scenarios" / "rescue.toml")
-    nav = replace(m.subtask("navigate"), duration_s=600.0)
+    nav = replace(m.subtask("navigate"), duration_s=600.0, location=(5.5, 5.5))  # a long drive
     mission = replace(m, id="simhal", subtasks=(nav,), budget_s=1200.0)
     with SimRun(load_fleet(PAPER), mission, seed=1) as run:
         run.start()
@@ -290,10 +290,22 @@ def test_the_simulators_pymunk_robots_answer_the_same_requests_and_refuse_a_busy
         while not any(p._jobs for p in run.proxies.values()):
             assert time.monotonic() < deadline, "nobody started navigating"
             run.step()
-        run.step()
+        for _ in range(3):
+            run.step()
         worker = next(rid for rid, p in run.proxies.items() if p._jobs)
+        assert hal.read(worker, "wheels") != (0.0, 0.0)  # driving to the sub-task's location
         with pytest.raises(DeviceBusy, match=f"{worker}: wheels is in use by sub-task simhal/navigate"):
             hal.write(worker, "wheels", (0.3, 0.0))
+        hal.lock(worker, "wheels", 30.0)
+        for _ in range(5):  # the sub-task waits while a client holds its drive's lock
+            run.step()
+            assert hal.read(worker, "wheels") == (0.0, 0.0)
+        hal.write(worker, "wheels", (0.0, 0.5))  # the holder drives
+        assert hal.read(worker, "wheels") == (0.0, 0.5)
+        hal.unlock(worker, "wheels")
+        for _ in range(3):
+            run.step()
+        assert hal.read(worker, "wheels")[0] > 0.0  # the sub-task drives again
         hal.close()
 
 
