@@ -27,7 +27,13 @@ import pytest
 from tests.meshproc import PAPER, ROOT, Proc
 from tests.test_serial_mesh import SERVO, SURVEY, US, Boards, Mesh, boards, built, swarm  # noqa: F401
 from ubswarm_mesh.clock import ScaledClock
-from ubswarm_mesh.errors import DeviceBusy, DeviceFailed, HalTimeoutError, InvalidHalRequest, NoSuchDevice
+from ubswarm_mesh.errors import (
+    DeviceBusy,
+    DeviceFailed,
+    HalTimeoutError,
+    InvalidHalRequest,
+    NoSuchDevice,
+)
 from ubswarm_mesh.hal.kinematic import KinematicHal
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.keys import Keys
@@ -271,6 +277,9 @@ def test_bad_requests_are_dropped_or_answered_with_an_error_and_the_proxy_keeps_
             hal.write("R1", "gripper", "")
         assert hal.read("R1", "front_us") > 0
         assert hal.get("R1", "front_us")["kind"] == "ultrasonic"
+        hal.set("R1", "arm", speed=0.5)
+        assert hal.get("R1", "arm") == {"kind": "arm", "model": "4-DoF servo arm (MG996R/SG90)", "current_ma": 900.0,
+                                        "speed": 0.5}
         assert hal.open("R1", "front_us")["state"] == "ok"
         one.proxy.hal.fail("front_us")
         try:

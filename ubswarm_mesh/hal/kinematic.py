@@ -181,14 +181,15 @@ class KinematicHal(Hal):
         raise HalError(f"{device} ({dev.kind}) cannot be written", op="write", device=device)
 
     def _get_attributes(self, device: str) -> Mapping[str, Any]:
-        if device in self._attrs:
-            return self._attrs[device]
         dev = self._devices.get(device)
         if dev is None:
+            if device in self._attrs:
+                return self._attrs[device]
             raise HalError(f"no device {device!r}", op="get", device=device)
         out: dict[str, Any] = {"kind": str(dev.kind), "model": dev.model, "current_ma": dev.current_ma}
         if dev.kind in _RANGE:
             out["max_range_m"] = _RANGE[dev.kind]
+        out.update(self._attrs.get(device, {}))  # what set_attributes set
         return out
 
     def _set_attributes(self, device: str, attrs: Mapping[str, Any]) -> None:
