@@ -36,11 +36,10 @@ def add_mesh_args(p: argparse.ArgumentParser, *, lease: bool = True) -> None:
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable; env UBSWARM_LISTEN)")
     g.add_argument("--config", default=None, metavar="FILE", help="a Zenoh json5 config file (env UBSWARM_ZENOH_CONFIG); arguments override it")
-    if not lease:
-        return
-    g.add_argument("--lease", type=float, default=None, metavar="S",
-                   help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, else 10); "
-                        "give every node of a swarm the same")
+    if lease:
+        g.add_argument("--lease", type=float, default=None, metavar="S",
+                       help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, "
+                            "else 10); give every node of a swarm the same")
 
 
 def add_speed_arg(p: argparse.ArgumentParser) -> None:
