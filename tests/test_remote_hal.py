@@ -44,7 +44,7 @@ from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.guard import DropReason
-from ubswarm_mesh.wire.messages import HalOp, HalReply, HalRequest, Kind
+from ubswarm_mesh.wire.messages import HalCode, HalOp, HalReply, HalRequest, Kind
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -238,6 +238,7 @@ def test_a_read_the_robot_answers_after_its_deadline_is_dropped_and_counted_by_b
             time.sleep(0.02)
         assert one.proxy.drops.snapshot().count(reason=DropReason.EXPIRED) == before + 1
         assert hal.read("R1", "front_us") > 0  # and goes on answering
+    assert dict(one.proxy.interpreter.response_times())["hal"] >= 0.0  # in its status's service times
 
 
 def test_a_reply_reaching_the_client_after_its_deadline_is_dropped_and_counted(one: One) -> None:
@@ -270,12 +271,14 @@ def test_bad_requests_are_dropped_or_answered_with_an_error_and_the_proxy_keeps_
     env = codec.envelope(other, "tool", 1, one.clock.now(), kind=Kind.REQUEST_REPLY)
     assert s.get(k.hal("R1", "front_us"), codec.encode(env), timeout=2.0) == []
     assert one.proxy.drops.total == before + 2
+    refused = dict(one.proxy.hal_server.refused)
     with RemoteHal(s, k) as hal:
         with pytest.raises(NoSuchDevice, match="R1 has no device 'laser'"):
             hal.read("R1", "laser")
         with pytest.raises(InvalidHalRequest, match="write needs a value"):
             hal.write("R1", "gripper", "")
         assert hal.read("R1", "front_us") > 0
+        assert one.proxy.hal_server.refused[HalCode.NO_DEVICE] == refused.get(HalCode.NO_DEVICE, 0) + 1
         assert hal.get("R1", "front_us")["kind"] == "ultrasonic"
         hal.set("R1", "arm", speed=0.5)
         assert hal.get("R1", "arm") == {"kind": "arm", "model": "4-DoF servo arm (MG996R/SG90)", "current_ma": 900.0,

@@ -224,6 +224,7 @@ class HalServer:
         drops: DropCounter,
         in_use: Callable[[], Mapping[str, str]],
         monotonic: Callable[[], float] = time.monotonic,
+        on_served: Callable[[float], None] | None = None,
     ) -> None:
         self.robot = robot
         self.rid = robot.id
@@ -236,9 +237,12 @@ class HalServer:
         self._in_use = in_use
         self._now = monotonic
         self._devices = frozenset({d.name for d in robot.devices} | {WHEELS, BATTERY})
+        self._on_served = on_served  # ms per answered request (the proxy's service times)
         self._counts_lock = threading.Lock()
         self.served = 0  # requests answered (errors included)
         self.late = 0  # replies not sent: the HAL made them after the asker's budget
+        self.refused: dict[HalCode, int] = {}  # error replies, by code
+        self._last_log = -1e18
 
     # ------------------------------------------------------------- the edge
     def answer(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
@@ -267,13 +271,25 @@ class HalServer:
                                 f"{req.op.value} for {req.client} took {elapsed_ms:.0f} ms, past its "
                                 f"{req.budget_ms:.0f} ms budget; reply not sent")
                 return []
-            with self._counts_lock:
-                self.served += 1
+            self._count(reply, elapsed_ms)
             return [(key, self._encode(reply, env.deadline))]
         except Exception:  # a bug here must not take the robot down: count it, keep the trace
             log.exception("%s: remote HAL failed on %s", self.rid, key)
             self.drops.drop(key, DropReason.MALFORMED, "internal error serving a remote-HAL request (see the log)")
             return []
+
+    def _count(self, reply: HalReply, elapsed_ms: float) -> None:
+        now = self._now()
+        quiet = True
+        with self._counts_lock:
+            self.served += 1
+            if reply.code is not HalCode.OK:
+                self.refused[reply.code] = self.refused.get(reply.code, 0) + 1
+                quiet, self._last_log = now - self._last_log < 1.0, now if now - self._last_log >= 1.0 else self._last_log
+        if not quiet:  # at most one line a second
+            log.info("%s: refused %s %s: %s (%s)", self.rid, reply.op.value, reply.device, reply.error, reply.code.value)
+        if self._on_served is not None:
+            self._on_served(elapsed_ms)
 
     def client_left(self, cid: str) -> None:
         """The client's liveliness token went away: its locks end."""

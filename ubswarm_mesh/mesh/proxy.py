@@ -47,6 +47,7 @@ from ..wire.messages import (
     Envelope,
     Event,
     EventType,
+    HalRequest,
     HeldClaim,
     Kind,
     MissionSpec,
@@ -215,6 +216,7 @@ class RobotProxy:
         self.interpreter.register("rounds", Round, self._on_round)
         self.interpreter.register("records", Record, self._on_record)
         self.interpreter.register("auction", Bid, None, request_reply=True)
+        self.interpreter.register("hal", HalRequest, None, request_reply=True)
         if not hal.is_open:
             hal.open()
         ticks = hal.get_attributes(WHEELS)
@@ -229,6 +231,7 @@ class RobotProxy:
         self.hal_server = HalServer(
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
+            on_served=lambda ms: self.interpreter.record("hal", ms),
         )
         self._overridden: frozenset[str] = frozenset()
 
