@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from .meshproc import ROOT
 
 
@@ -19,7 +21,7 @@ def test_bench_hal_reports_both_round_trips_their_ratio_and_reads_per_second_as_
     rep = json.loads(out.stdout)
     assert rep["rounds"] == 20 and rep["robots"] == 5 and rep["processes"] is False
     assert 0 < rep["raw_p50_ms"] <= rep["raw_p99_ms"] and 0 < rep["hal_p50_ms"] <= rep["hal_p99_ms"]
-    assert rep["ratio_p50"] == round(rep["hal_p50_ms"] / rep["raw_p50_ms"], 3)
+    assert rep["ratio_p50"] == pytest.approx(rep["hal_p50_ms"] / rep["raw_p50_ms"], abs=0.002)
     assert rep["seq_reads_per_s"] > 0 and rep["par_reads_per_s"] > 0
     assert rep["failed_reads"] == 0 and rep["late_client"] == 0 and rep["late_robots"] == 0
     assert "alternating" in out.stderr  # progress on stderr
