@@ -284,12 +284,13 @@ def test_bad_requests_are_dropped_or_answered_with_an_error_and_the_proxy_keeps_
         assert hal.get("R1", "arm") == {"kind": "arm", "model": "4-DoF servo arm (MG996R/SG90)", "current_ma": 900.0,
                                         "speed": 0.5}
         assert hal.open("R1", "front_us")["state"] == "ok"
-        one.proxy.hal.fail("front_us")
+        one.proxy.hal.fail("front_us")  # the sensor breaks; the robot has not noticed yet
         try:
-            with pytest.raises(DeviceFailed, match="front_us is failed"):
+            with pytest.raises(DeviceFailed, match="R1: front_us is failed"):
                 hal.open("R1", "front_us")
         finally:
             one.proxy.hal.restore("front_us")
+        assert hal.open("R1", "front_us")["state"] == "ok"
 
 
 # ---------------------------------------------------------------- the simulator's robots

@@ -49,7 +49,7 @@ from ..hal.base import BATTERY, WHEELS, Hal
 from ..kb.model import DeviceClass, Robot, SubTask
 from ..keys import Keys
 from ..wire.guard import Decoder, DropCounter, DropReason
-from ..wire.messages import Envelope, HalCode, HalOp, HalReply, HalRequest
+from ..wire.messages import HalCode, HalOp, HalReply, HalRequest
 
 __all__ = [
     "CODES",
@@ -211,7 +211,9 @@ class HalServer:
     ``in_use()`` gives the devices the robot's running sub-tasks use
     (:func:`devices_in_use`), read without a lock; ``encode(reply, deadline)``
     wraps a reply in the robot's envelope (the request's deadline, if any,
-    makes it realtime).
+    makes it realtime); ``state_of(device)`` is the device's state as the
+    robot last saw it (``open`` answers with it, and reads a sensor, rather
+    than re-scan a board).
     """
 
     def __init__(
@@ -225,6 +227,7 @@ class HalServer:
         in_use: Callable[[], Mapping[str, str]],
         monotonic: Callable[[], float] = time.monotonic,
         on_served: Callable[[float], None] | None = None,
+        state_of: Callable[[str], str] = lambda _device: "ok",
     ) -> None:
         self.robot = robot
         self.rid = robot.id
@@ -238,6 +241,7 @@ class HalServer:
         self._now = monotonic
         self._devices = frozenset({d.name for d in robot.devices} | {WHEELS, BATTERY})
         self._on_served = on_served  # ms per answered request (the proxy's service times)
+        self._state_of = state_of  # a device's state as the robot last saw it (its scans, its failures)
         self._counts_lock = threading.Lock()
         self.served = 0  # requests answered (errors included)
         self.late = 0  # replies not sent: the HAL made them after the asker's budget
@@ -262,7 +266,7 @@ class HalServer:
                 self.drops.drop(key, DropReason.UNEXPECTED,
                                 f"request for {req.robot}/{req.device} does not belong on this key")
                 return []
-            reply = self.handle(req, env)
+            reply = self.handle(req)
             elapsed_ms = (self._now() - t0) * 1000.0
             if req.budget_ms > 0 and elapsed_ms > req.budget_ms:
                 with self._counts_lock:
@@ -302,7 +306,7 @@ class HalServer:
         return frozenset(d for d in self._in_use() if d in held) if held else frozenset()
 
     # ------------------------------------------------------------ the rules
-    def handle(self, req: HalRequest, env: Envelope | None = None) -> HalReply:
+    def handle(self, req: HalRequest) -> HalReply:
         """Serve one decoded request: the reply, an error code and message on failure."""
         base = HalReply(self.rid, req.device, req.op)
         try:
@@ -338,11 +342,14 @@ class HalServer:
             return base
         if op is HalOp.OPEN:
             hal.open()  # a no-op when the robot runs (its board is open)
-            found = next((d for d in hal.scan() if d.name == dev), None)
-            if found is not None and not found.ok:
-                raise DeviceFailed(f"{self.rid}: {dev} is {found.state}", op="open", device=dev)
-            info = {"state": "ok"} if found is None else {"kind": str(found.kind), "model": found.model,
-                                                           "pin": found.pin, "state": found.state}
+            state = self._state_of(dev)
+            if state != "ok":
+                raise DeviceFailed(f"{self.rid}: {dev} is {state}", op="open", device=dev)
+            d = next((d for d in self.robot.devices if d.name == dev), None)
+            if d is not None and d.kind in _POWERED:
+                hal.read(dev)  # a sensor is usable when it reads (DeviceFailed if not), without re-scanning the board
+            info = {"state": state} if d is None else {"kind": str(d.kind), "model": d.model,
+                                                       "pin": d.pins[0] if d.pins else -1, "state": state}
             return _ok(base, attrs=_attrs(info))
         if op is HalOp.CLOSE:
             self._stop(dev)

@@ -232,6 +232,7 @@ class RobotProxy:
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
             on_served=lambda ms: self.interpreter.record("hal", ms),
+            state_of=lambda dev: str(self._failed_devices.get(dev, DeviceState.OK)),
         )
         self._overridden: frozenset[str] = frozenset()
 
