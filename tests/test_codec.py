@@ -28,6 +28,10 @@ from ubswarm_mesh.wire.messages import (
     Envelope,
     Event,
     EventType,
+    HalCode,
+    HalOp,
+    HalReply,
+    HalRequest,
     HandOver,
     HeldClaim,
     Kind,
@@ -141,7 +145,11 @@ BODIES = [
     Sighting("R5", "rescue-1", "pull", 3.1, 4.0, SightingBasis.MOVED),
     Sync("R2", "rescue-1", "pull", SyncKind.GRIPPED, slot=1),
     Sync("R1", "rescue-1", "grip", SyncKind.PARKED, x=2.5, y=1.25),
-    Round("rescue-1", "nav", "R2", "crash", (), "", 2),
+    HalRequest("R2", "arm", HalOp.SET, "hal-1a2b", attrs=(("speed", 0.5), ("mode", "soft"))),
+    HalRequest("R1", "wheels", HalOp.WRITE, "hal-1a2b", value=(0.1, 0.0), budget_ms=0.0),
+    HalReply("R1", "front_us", HalOp.READ, value=1.25),
+    HalReply("R1", "wheel_left", HalOp.LOCK, HalCode.BUSY, error="locked by hal-9f", holder="hal-9f", lease_s=3.5),
+    Round("rescue-1", "nav", "R2", "crash", (), "", 2),  # last: test_empty_names_only_where_they_mean_none
 ]
 
 

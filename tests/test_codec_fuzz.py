@@ -25,6 +25,10 @@ from ubswarm_mesh.wire.messages import (
     Envelope,
     Event,
     EventType,
+    HalCode,
+    HalOp,
+    HalReply,
+    HalRequest,
     HandOver,
     HeldClaim,
     Kind,
@@ -153,6 +157,10 @@ record = st.builds(
 
 sighting = st.builds(Sighting, names, names, names, floats, floats, st.sampled_from(SightingBasis), floats)
 sync = st.builds(Sync, names, names, names, st.sampled_from(SyncKind), anyint, floats, floats)
+hal_attrs = st.dictionaries(text, plain_value, max_size=3).map(lambda d: tuple(d.items()))
+hal_request = st.builds(HalRequest, names, names, st.sampled_from(HalOp), names, plain_value, hal_attrs, floats, floats)
+hal_reply = st.builds(HalReply, names, names, st.sampled_from(HalOp), st.sampled_from(HalCode), plain_value,
+                      hal_attrs, text, maybe_name, floats)
 
 BODY_STRATEGIES = {
     Status: status,
@@ -169,6 +177,8 @@ BODY_STRATEGIES = {
     Record: record,
     Sighting: sighting,
     Sync: sync,
+    HalRequest: hal_request,
+    HalReply: hal_reply,
 }
 
 
@@ -267,7 +277,7 @@ def _set(m, path, value):
 
 def _wrong_for(value, path):
     """Replacements certain to be invalid where ``value`` stood."""
-    if "params" in path:  # ``object`` values take scalars and arrays of them
+    if "params" in path or "attrs" in path or path[1:2] == ("value",):  # ``object`` values take scalars and arrays
         return [GARBAGE]
     if value is None:
         return [GARBAGE]

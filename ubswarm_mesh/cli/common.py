@@ -27,7 +27,8 @@ __all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swa
            "RENDEZVOUS", "TOOL_LISTEN", "env_list", "client_of"]
 
 
-def add_mesh_args(p: argparse.ArgumentParser) -> None:
+def add_mesh_args(p: argparse.ArgumentParser, *, lease: bool = True) -> None:
+    """The connection options; ``lease=False`` leaves out ``--lease`` (a command using it for its own lease)."""
     g = p.add_argument_group("mesh connection")
     g.add_argument("--swarm", default=None, help="swarm name, the key prefix ubswarm/<swarm>/ (env UBSWARM_SWARM; default 'default')")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
@@ -35,9 +36,10 @@ def add_mesh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable; env UBSWARM_LISTEN)")
     g.add_argument("--config", default=None, metavar="FILE", help="a Zenoh json5 config file (env UBSWARM_ZENOH_CONFIG); arguments override it")
-    g.add_argument("--lease", type=float, default=None, metavar="S",
-                   help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, else 10); "
-                        "give every node of a swarm the same")
+    if lease:
+        g.add_argument("--lease", type=float, default=None, metavar="S",
+                       help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, "
+                            "else 10); give every node of a swarm the same")
 
 
 def add_speed_arg(p: argparse.ArgumentParser) -> None:
@@ -69,7 +71,7 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
     port only: never on every interface.
     """
     return resolve_connection(connect=args.connect, listen=args.listen, config_file=args.config,
-                              lease_s=args.lease, listen_default=listen_default)
+                              lease_s=getattr(args, "lease", None), listen_default=listen_default)
 
 
 def client_of(args: argparse.Namespace, **kw):  # type: ignore[no-untyped-def]

@@ -29,12 +29,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
+    "hal": ("hal", "read, write, set or lock one device of a remote robot (remote HAL)"),
     "boards": ("boards", "list detected serial boards"),
     "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),
     "chaos": ("chaos", "replay one seeded fault schedule of the coordinator and its invariants"),
     "dashboard": ("dashboard", "the operator dashboard: a web page for the swarm, live from Zenoh"),
-    "bench": ("bench", "benchmarks (plan, failover, sim, chaos, dashboard)"),
+    "bench": ("bench", "benchmarks (plan, failover, sim, chaos, dashboard, serial, hal)"),
 }
 
 

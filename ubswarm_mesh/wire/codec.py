@@ -68,6 +68,8 @@ from .messages import (
     Envelope,
     Event,
     EventType,
+    HalReply,
+    HalRequest,
     Kind,
     MissionSpec,
     Priority,
@@ -101,7 +103,7 @@ MAX_PLAIN_DEPTH = 4  # nesting of arrays inside an ``object`` value
 
 # Fields whose strings become key-expression segments (str or tuple[str, ...] fields).
 NAME_FIELDS = frozenset(
-    "id robot mission subtask target origin holders caller winner timeouts after allowed robots".split()
+    "id robot mission subtask target origin holders caller winner timeouts after allowed robots device client holder".split()
 )
 _EMPTY_MEANS_NOBODY = frozenset({"winner"})
 _COMMA_LISTS = frozenset({"winner"})  # several names joined by commas (a team won the round)
@@ -128,6 +130,9 @@ BODY_DEFAULTS: dict[type, tuple[Kind, Category, Priority]] = {
     # co-workers wait on each other's syncs (a pull starts when every puller gripped)
     Sighting: (Kind.EVENT, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
     Sync: (Kind.EVENT, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
+    # an operator's request to one device: ahead of data; reads are realtime (a deadline)
+    HalRequest: (Kind.REQUEST_REPLY, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
+    HalReply: (Kind.REQUEST_REPLY, Category.SIMPLE, Priority.INTERACTIVE_HIGH),
 }
 # Events that change the allocation are raised like commands.
 _URGENT_EVENTS = frozenset(
