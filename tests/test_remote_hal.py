@@ -295,7 +295,7 @@ def test_bad_requests_are_dropped_or_answered_with_an_error_and_the_proxy_keeps_
 
 # ---------------------------------------------------------------- the simulator's robots
 def test_the_simulators_pymunk_robots_answer_the_same_requests_and_a_lock_on_their_drive_stops_the_subtask() -> None:
-    from ubswarm_sim.driver import SimRun
+    from ubswarm_sim.run.driver import SimRun
 
     m = load_mission(ROOT / "sim" / "scenarios" / "rescue.toml")
     nav = replace(m.subtask("navigate"), duration_s=600.0, location=(5.5, 5.5))  # a long drive
