@@ -16,8 +16,9 @@
      ├── EventLogError          a claims event-log line or record is malformed
      ├── MissingExtraError      a command needs an optional extra that is not installed
      │     (also an ImportError)
-     └── MeshError              a Zenoh-level operation failed (translated at the edge)
-          └── MeshTimeoutError  (also TimeoutError)
+     ├── MeshError              a Zenoh-level operation failed (translated at the edge)
+     │    └── MeshTimeoutError  (also TimeoutError)
+     └── RecordingError         a recording (MCAP file) cannot be written or read (also a ValueError)
 
 Foreign exceptions (zenoh, serial, tomllib, msgpack) are translated once, at
 the boundary where they occur, and chained with ``from``.
@@ -40,6 +41,7 @@ __all__ = [
     "MissingExtraError",
     "MeshError",
     "MeshTimeoutError",
+    "RecordingError",
 ]
 
 
@@ -120,3 +122,7 @@ class MeshError(UbswarmError):
 
 class MeshTimeoutError(MeshError, TimeoutError):
     """A Zenoh query or wait did not complete in time."""
+
+
+class RecordingError(UbswarmError, ValueError):
+    """A recording (an MCAP file of ``ubswarm record``) cannot be written or read (names the file and why)."""

@@ -44,10 +44,14 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mass", type=float, default=None, metavar="G", help="rescue: dummy mass in grams (300, 800, 1200)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="stop after this many simulated seconds (default: the mission's budget)")
+    p.add_argument("--record", metavar="FILE", default=None,
+                   help="rescue: also record every message of the run into this MCAP file (see `ubswarm replay`)")
 
 
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
+    if args.record and args.scenario == "mapping":
+        raise UsageError("--record is for the rescue demo only so far (demo mapping cannot record yet)")
     if args.scenario == "mapping":
         return _mapping(args)
     return _rescue(args)
@@ -116,6 +120,10 @@ def _rescue(args: argparse.Namespace) -> int:
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
     with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass) as sim:
+        if args.record:
+            from ubswarm_sim.recording import record_run
+
+            record_run(sim, args.record)
         sim.run(max_time=args.max_time, on_progress=progress, progress_every=10.0)
         sim.extra.update(rescue.metrics(sim))
         result = sim.result()
@@ -139,4 +147,6 @@ def _rescue(args: argparse.Namespace) -> int:
         print(f"team utility: mean {s['team_utility_mean']:.2f}, max {s['team_utility_max']:.2f}; "
               f"{result.sim_time:.0f} simulated s in {result.wall_s:.1f} wall s ({result.rtf:.0f}x real time)")
         print(f"report: {out}/ (run.json, trajectories.png, utilities.png)")
+        if args.record:
+            print(f"recording: {args.record} (ubswarm replay {args.record})")
     return 0 if s.get("success") else 1

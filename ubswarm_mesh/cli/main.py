@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
+    "record": ("record", "record every message on the mesh into an MCAP file"),
+    "replay": ("replay", "republish a recording so tools see the run again"),
     "boards": ("boards", "list detected serial boards"),
     "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),

@@ -1,0 +1,104 @@
+"""Record every message on the mesh into an MCAP file (Foxglove, the mcap tools and `ubswarm replay` open it).
+
+Subscribes to KEYEXPR (default: the whole swarm, ubswarm/<swarm>/**) and to the
+liveliness tokens under it, and writes each message as JSON with a JSON Schema
+per message type, one channel per key; anything JSON cannot carry exactly is
+kept verbatim (msgpack).  Progress on stderr; Ctrl-C or SIGTERM closes the file
+cleanly (a recorder killed outright leaves every finished chunk readable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+from ..keys import Keys
+from .common import add_mesh_args, mesh_config, swarm_of
+from .main import UsageError
+
+
+def add_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("keyexpr", nargs="?", help="key expression to record (default ubswarm/<swarm>/**)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="the MCAP file to write (e.g. run.mcap)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
+    p.add_argument("--raw", action="store_true",
+                   help="keep every message as its MessagePack bytes only (faster; replays the same, but viewers see no fields)")
+    p.add_argument("--no-tokens", action="store_true", help="do not record liveliness tokens (robots appearing and vanishing)")
+    p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    add_mesh_args(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..mesh.session import open_session
+    from ..recording.format import RecordingWriter
+    from ..recording.recorder import MeshRecorder
+
+    keys = Keys(swarm_of(args))
+    sel = args.keyexpr or keys.all
+    if args.count is not None and args.count < 1:
+        raise UsageError("--count must be >= 1")
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError("--duration must be > 0 seconds")
+    if os.path.exists(args.output) and not args.force:
+        raise UsageError(f"{args.output} exists; give another -o FILE or --force to overwrite it")
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(sel)
+    except zenoh.ZError as exc:
+        raise UsageError(f"invalid key expression {sel!r}: {exc}") from None
+    cfg = mesh_config(args)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    err = sys.stderr
+    with open_session(cfg) as session:
+        parts = sel.split("/")
+        info = {"swarm": parts[1]} if len(parts) > 2 and parts[0] == "ubswarm" and "*" not in parts[1] else {}
+        writer = RecordingWriter(args.output, keyexpr=sel, raw=args.raw, info=info)
+        rec = MeshRecorder(session, writer, sel, tokens=not args.no_tokens).start()
+        print(f"recording {sel} into {args.output} (Ctrl-C to stop)", file=err, flush=True)
+        t0 = time.monotonic()
+        deadline = None if args.duration is None else t0 + args.duration
+        last, last_n = t0, 0
+        try:
+            while not stop.wait(0.2):
+                now = time.monotonic()
+                st = rec.stats
+                if deadline is not None and now >= deadline:
+                    break
+                if args.count is not None and st.samples >= args.count:
+                    break
+                if rec.error is not None:
+                    break
+                if now - last >= 2.0:
+                    rate = (st.samples - last_n) / (now - last)
+                    print(f"  [{now - t0:6.1f} s] {st.samples} messages ({rate:.0f}/s), {st.tokens} token changes, "
+                          f"{_size(args.output)}", file=err, flush=True)
+                    last, last_n = now, st.samples
+        except KeyboardInterrupt:
+            pass
+        rec.stop()
+    st = rec.stats
+    summary = {"file": args.output, "keyexpr": sel, "seconds": round(time.monotonic() - t0, 3), "bytes": os.path.getsize(args.output),
+               **st.as_dict()}
+    types = ", ".join(f"{k} {v}" for k, v in summary["by_type"].items()) or "nothing"
+    print(f"recorded {st.samples} messages and {st.tokens} token changes in {summary['seconds']:.1f} s into {args.output} "
+          f"({_size(args.output)}): {types}", file=err, flush=True)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _size(path: str) -> str:
+    try:
+        n = os.path.getsize(path)
+    except OSError:
+        return "?"
+    return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"

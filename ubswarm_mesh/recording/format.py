@@ -1,0 +1,306 @@
+"""The layout of a recording: an MCAP file (https://mcap.dev) that Foxglove and the ``mcap`` tools open.
+
+* **One channel per key**, the Zenoh key as its topic (``ubswarm/<swarm>/robot/R1/status``).
+* **Messages as JSON** (message encoding ``json``), each the wire message exactly as
+  ``msgpack.unpackb`` reads it (envelope and body), with a **``jsonschema`` schema per
+  message type** (``ubswarm.status``, ``ubswarm.claim``, ...) derived from the codec
+  (:mod:`ubswarm_mesh.wire.jsonschema`).
+* **Lossless**: a message goes to JSON only when packing the decoded map again
+  gives back its exact bytes (true of everything the codec writes); anything else
+  (a foreign encoder's float32, bytes, an undecodable payload) is kept verbatim on
+  a channel of that key with message encoding ``msgpack`` and no schema.  Replay
+  republishes the very bytes that were on the wire either way.
+* **Liveliness tokens** (``alive/<rid>``) as JSON ``{"alive": true|false}`` on a
+  channel of the token's key (schema ``ubswarm.liveliness``): when a robot appeared
+  and vanished.
+* A ``ubswarm`` **metadata** record: format version, the recorded key expression,
+  and which clock the log times are on (``wall``: receive time, ns since the Unix
+  epoch; ``mission``: a simulated run's mission clock, from the wall time of its start).
+
+Data is written in zstd-compressed chunks of :data:`CHUNK_SIZE` bytes, so a recorder
+killed outright leaves every finished chunk readable (:func:`read` stops at the
+torn end and says so); a clean close adds the summary and index.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import msgpack
+
+from ..errors import RecordingError
+from ..wire.jsonschema import schema_bytes
+from ..wire.messages import BODY_TYPES
+
+__all__ = ["CHUNK_SIZE", "FORMAT", "FORMAT_VERSION", "LIVELINESS_SCHEMA", "Item", "Recording", "RecordingStats",
+           "RecordingWriter", "read"]
+
+log = logging.getLogger(__name__)
+
+FORMAT = "ubswarm-recording"
+FORMAT_VERSION = "1"
+CHUNK_SIZE = 256 * 1024  # bytes of messages per chunk: what a kill -9 can lose at most
+LIVELINESS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "ubswarm liveliness token",
+    "type": "object",
+    "properties": {"alive": {"type": "boolean", "description": "the token appeared (true) or vanished (false)"}},
+    "required": ["alive"],
+    "additionalProperties": False,
+}
+_ENCODE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_ALIVE = (b'{"alive":false}', b'{"alive":true}')
+
+
+@dataclass(slots=True)
+class RecordingStats:
+    """What went into a recording so far."""
+
+    samples: int = 0  # messages (puts) recorded
+    tokens: int = 0  # liveliness changes recorded
+    raw: int = 0  # samples kept verbatim (msgpack channel) instead of as JSON
+    bytes_in: int = 0  # payload bytes received
+    by_type: Counter[str] = field(default_factory=Counter)
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        span = 0.0 if self.first_ns is None or self.last_ns is None else (self.last_ns - self.first_ns) / 1e9
+        return {"samples": self.samples, "tokens": self.tokens, "raw": self.raw, "bytes_in": self.bytes_in,
+                "by_type": dict(sorted(self.by_type.items())), "span_s": round(span, 3)}
+
+
+class RecordingWriter:
+    """Write samples and liveliness changes into an MCAP file (see the module docstring).
+
+    ``raw=True`` keeps every sample verbatim (msgpack channels only): cheaper to
+    write and still replayed byte for byte, but viewers that need JSON see no fields.
+    Not thread-safe: one writer thread.
+    """
+
+    def __init__(self, out: str | Path | IO[bytes], *, keyexpr: str, clock: str = "wall", raw: bool = False,
+                 chunk_size: int = CHUNK_SIZE, info: dict[str, str] | None = None) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        if clock not in ("wall", "mission"):
+            raise ValueError(f"clock must be 'wall' or 'mission', not {clock!r}")
+        if isinstance(out, (str, Path)):
+            try:
+                self._file: IO[bytes] | None = open(out, "wb")  # noqa: SIM115 - closed in close()
+            except OSError as exc:
+                raise RecordingError(f"cannot write the recording {out}: {exc.strerror or exc}") from exc
+            stream: IO[bytes] = self._file
+        else:
+            self._file, stream = None, out
+        self._stream = stream
+        self._w = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="ubswarm-mesh")
+        self._w.add_metadata("ubswarm", {"format": FORMAT, "version": FORMAT_VERSION, "keyexpr": keyexpr,
+                                         "clock": clock, "encoding": "raw" if raw else "json", **(info or {})})
+        self._raw = raw
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._pack = msgpack.Packer(use_bin_type=True).pack
+        self.stats = RecordingStats()
+        self._closed = False
+
+    # ---------------------------------------------------------------- channels
+    def _schema(self, name: str) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            if name == "liveliness":
+                data = json.dumps(LIVELINESS_SCHEMA, separators=(",", ":")).encode()
+            else:
+                data = schema_bytes(name)
+            sid = self._schemas[name] = self._w.register_schema(f"ubswarm.{name}", "jsonschema", data)
+        return sid
+
+    def _channel(self, key: str, what: str) -> int:
+        cid = self._channels.get((key, what))
+        if cid is None:
+            if what == "raw":
+                cid = self._w.register_channel(key, "msgpack", 0, {"ubswarm": "raw"})
+            else:
+                kind = "liveliness" if what == "liveliness" else "message"
+                cid = self._w.register_channel(key, "json", self._schema(what), {"ubswarm": kind})
+            self._channels[(key, what)] = cid
+        return cid
+
+    # ---------------------------------------------------------------- writing
+    def _time(self, t_ns: int) -> None:
+        st = self.stats
+        if st.first_ns is None:
+            st.first_ns = t_ns
+        st.last_ns = t_ns
+
+    def sample(self, key: str, payload: bytes, t_ns: int) -> None:
+        """One message put on ``key``, received at ``t_ns``."""
+        st = self.stats
+        self._time(t_ns)
+        st.samples += 1
+        st.bytes_in += len(payload)
+        data, what, seq = payload, "raw", 0
+        if not self._raw:
+            try:
+                obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+                tname = obj.get("type") if type(obj) is dict else None
+                if tname in BODY_TYPES and self._pack(obj) == payload:
+                    data, what = _ENCODE_JSON(obj).encode(), tname
+                    s = obj.get("seq")
+                    seq = s if type(s) is int and 0 <= s < 1 << 32 else 0
+            except Exception:  # noqa: BLE001 - msgpack and json raise several types; the bytes are kept verbatim
+                pass
+        if what == "raw":
+            st.raw += 1
+            st.by_type["raw"] += 1
+        else:
+            st.by_type[what] += 1
+        self._w.add_message(self._channel(key, what), t_ns, data, t_ns, seq)
+
+    def token(self, key: str, alive: bool, t_ns: int) -> None:
+        """A liveliness token on ``key`` appeared (``alive``) or vanished."""
+        self._time(t_ns)
+        self.stats.tokens += 1
+        self._w.add_message(self._channel(key, "liveliness"), t_ns, _ALIVE[bool(alive)], t_ns, 0)
+
+    def flush(self) -> None:
+        """Push what finished chunks are buffered to the OS (a killed process keeps them)."""
+        try:
+            self._stream.flush()
+        except (OSError, ValueError) as exc:
+            log.debug("flushing the recording: %s", exc)
+
+    def close(self) -> None:
+        """Finish the file: last chunk, summary, index, footer.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._w.finish()
+        finally:
+            if self._file is not None:
+                self._file.close()
+
+
+# -------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True, slots=True)
+class Item:
+    """One recorded thing: a sample (``payload``, the exact wire bytes) or a token change (``alive``)."""
+
+    t_ns: int
+    key: str
+    payload: bytes | None = None
+    alive: bool | None = None
+
+
+class Recording:
+    """An open recording: its metadata now, its items streamed by :meth:`items` (see :func:`read`)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        self.complete = False  # set by items(): False when the file ends mid-way (a killed recorder)
+        self.problem = ""  # why it is incomplete
+        self.info = self._info()
+
+    def _open(self) -> IO[bytes]:
+        try:
+            return open(self.path, "rb")  # noqa: SIM115 - the callers close it
+        except OSError as exc:
+            raise RecordingError(f"cannot read the recording {self.path}: {exc.strerror or exc}") from exc
+
+    def _info(self) -> dict[str, str]:
+        from mcap.records import Header, Metadata
+
+        p = self.path
+        info: dict[str, str] | None = None
+        with self._open() as f:
+            for rec in self._records(f):
+                if isinstance(rec, Metadata) and rec.name == "ubswarm":
+                    info = dict(rec.metadata)
+                    break
+                if not isinstance(rec, Header):
+                    break  # the recorder writes its metadata right after the header
+        if info is None or info.get("format") != FORMAT:
+            raise RecordingError(f"{p} is an MCAP file but not a ubswarm recording (no 'ubswarm' metadata "
+                                 "after its header); record one with `ubswarm record`")
+        if info.get("version") != FORMAT_VERSION:
+            raise RecordingError(f"{p} is a ubswarm recording of format version {info.get('version')!r}; "
+                                 f"this version reads {FORMAT_VERSION!r}")
+        return info
+
+    def _records(self, f: IO[bytes]) -> Iterator[Any]:
+        from mcap.exceptions import InvalidMagic, McapError
+        from mcap.stream_reader import StreamReader
+
+        p, n = self.path, 0
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                n += 1
+                yield rec
+        except InvalidMagic:
+            raise RecordingError(f"{p} is not an MCAP file (no MCAP magic at its start); "
+                                 "give a file written by `ubswarm record`") from None
+        except RecordingError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - EndOfFile, zstd, struct: a torn or damaged end
+            if n == 0:
+                raise RecordingError(f"{p} is not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+            kind = "ends early" if isinstance(exc, McapError) else "is damaged"
+            self.problem = f"the file {kind} after {n} records ({type(exc).__name__}); it was not closed (a killed recorder?)"
+
+    def items(self) -> Iterator[Item]:
+        """Every sample and token change in file order (the order they were received)."""
+        from mcap.records import Channel, Footer, Message
+
+        p = self.path
+        channels: dict[int, tuple[str, str]] = {}
+        self.complete, self.problem = False, ""
+        with self._open() as f:
+            for rec in self._records(f):
+                if isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue  # a channel of an encoding we skip
+                    key, kind = ch
+                    if kind == "liveliness":
+                        try:
+                            alive = json.loads(rec.data)["alive"]
+                        except (ValueError, KeyError, TypeError):
+                            raise RecordingError(f"{p}: a liveliness record on {key} is not {{\"alive\": bool}}") from None
+                        yield Item(rec.log_time, key, alive=bool(alive))
+                    elif kind == "json":
+                        try:
+                            payload = msgpack.packb(json.loads(rec.data), use_bin_type=True)
+                        except ValueError as exc:
+                            raise RecordingError(f"{p}: a message on {key} is not JSON: {exc}") from None
+                        yield Item(rec.log_time, key, payload=payload)
+                    else:
+                        yield Item(rec.log_time, key, payload=bytes(rec.data))
+                elif isinstance(rec, Channel):
+                    if rec.metadata.get("ubswarm") == "liveliness":
+                        channels[rec.id] = (rec.topic, "liveliness")
+                    elif rec.message_encoding in ("json", "msgpack"):
+                        channels[rec.id] = (rec.topic, rec.message_encoding)
+                    else:
+                        log.warning("%s: skipping channel %s (message encoding %r)", p, rec.topic, rec.message_encoding)
+                elif isinstance(rec, Footer):
+                    self.complete = True
+        if not self.complete and not self.problem:
+            self.problem = "the file has no footer; it was not closed (a killed recorder?)"
+
+
+def read(path: str | Path) -> Recording:
+    """Open a recording written by :class:`RecordingWriter`; iterate ``.items()``, which tolerates a torn end.
+
+    Raises RecordingError naming the file and the problem when it is not an MCAP
+    file or not a ubswarm recording.
+    """
+    return Recording(path)
