@@ -159,6 +159,7 @@ class RunSpec:
     seed: int
     max_time: float | None
     log_level: int = logging.ERROR
+    record: str | None = None  # an MCAP file to record the run into (`compare --record DIR`)
 
     @property
     def label(self) -> str:
@@ -429,7 +430,7 @@ def _rescue_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, A
 
     faults, fault_note = faults_for(spec.fault, fleet, mission, spec.team)
     res = rescue.run_rescue(fleet, mission, mode=spec.mode, seed=spec.seed, faults=faults,
-                            dummy_mass_g=spec.mass_g, max_time=spec.max_time)
+                            dummy_mass_g=spec.mass_g, max_time=spec.max_time, record=spec.record)
     s = summary(res)
     end = res.completed_at if res.completed_at is not None else res.sim_time
     return {
@@ -457,7 +458,8 @@ def _mapping_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, 
     from .mapping import run_mapping
 
     faults, _note = faults_for(spec.fault, fleet, mission, spec.team)
-    s = run_mapping(fleet, mission, spec.seed, None, mode=spec.mode, max_time=spec.max_time, faults=faults)
+    s = run_mapping(fleet, mission, spec.seed, None, mode=spec.mode, max_time=spec.max_time, faults=faults,
+                    record=spec.record)
     t90 = s.get("time_to_90_s")
     return {
         "status": "ok",
@@ -485,6 +487,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     rec = _base_record(spec)
     body = _rescue_record(spec, fleet, mission) if spec.scenario == "rescue" else _mapping_record(spec, fleet, mission)
     rec.update(body)
+    if spec.record:
+        rec["recording"] = spec.record
     rec["process_wall_s"] = round(time.perf_counter() - t0, 3)
     rec["pid"] = os.getpid()
     return rec

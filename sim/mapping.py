@@ -826,6 +826,7 @@ def run_mapping(
     sample_s: float = 1.0,
     progress: Callable[[float, float], None] | None = None,
     tweak: Callable[[Mapping[str, Hal]], None] | None = None,
+    record: str | None = None,
 ) -> dict[str, Any]:
     """Run a mapping mission over a real loopback mesh (:class:`ubswarm_sim.driver.SimRun`)
     with a base station on its own session; write ``map.png`` and ``run.json`` to
@@ -835,7 +836,7 @@ def run_mapping(
     (default: the mission's ``budget_s``).  ``progress(t, coverage)`` is called
     every ``sample_s``; ``tweak(hals)`` may change the virtual robots (e.g. raise a
     sensor's zero rate) before the run starts; ``faults`` are
-    :class:`ubswarm_sim.driver.Fault` records.
+    :class:`ubswarm_sim.driver.Fault` records; ``record``: an MCAP file to record the run into.
     """
     from .basestation import BASE_ID, BaseStation
     from .driver import SimRun
@@ -845,6 +846,10 @@ def run_mapping(
     with SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm) as run:
         if tweak is not None:
             tweak(run.hals)
+        if record:
+            from .recording import record_run
+
+            record_run(run, record)
         links = {rid: ScanLink(run.sessions[rid], run.swarm, rid, run.clock, rate_hz=1.0 / tick) for rid in run.hals}
         for rid, hal in run.hals.items():
             attach(hal, links[rid], cfg)
@@ -1042,8 +1047,11 @@ def run_demo(args: Any, out: Any = None, err: Any = None) -> int:
                 err.flush()
 
         folder = root / mission.id if len(names) > 1 else root
+        record = getattr(args, "record", None)
+        if record and len(names) > 1:  # one file per experiment: run-mapping-exp1.mcap, ...
+            record = str(Path(record).with_name(f"{Path(record).stem}-{mission.id}{Path(record).suffix or '.mcap'}"))
         summaries.append(run_mapping(fleet, mission, args.seed, folder, mode=args.mode,
-                                     max_time=args.max_time, progress=progress))
+                                     max_time=args.max_time, progress=progress, record=record))
     if args.json:
         data: Any = summaries[0] if len(summaries) == 1 else {s["mission"]: s for s in summaries}
         out.write(json.dumps(data, indent=1, default=str) + "\n")

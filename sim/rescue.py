@@ -1126,9 +1126,16 @@ def run_rescue(
     dummy_mass_g: float | None = None,
     max_time: float | None = None,
     on_progress: Callable[[SimRun], None] | None = None,
+    record: str | None = None,
 ) -> RunResult:
-    """Build, run to completion (or ``max_time``), measure, close; the result carries the metrics."""
+    """Build, run to completion (or ``max_time``), measure, close; the result carries the metrics.
+
+    ``record``: an MCAP file to record every message of the run into (:mod:`ubswarm_sim.recording`)."""
     with build(fleet, mission, mode=mode, seed=seed, faults=faults, dummy_mass_g=dummy_mass_g) as run:
+        if record:
+            from .recording import record_run
+
+            record_run(run, record)
         run.run(max_time=max_time, on_progress=on_progress)
         run.extra.update(metrics(run))
         return run.result()

@@ -62,6 +62,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet", metavar="FILE", default=None, help="fleet file (default: the one the mission names)")
     p.add_argument("--out", metavar="DIR", default=None, help="report folder (default ./ubswarm-compare-<scenario>)")
     p.add_argument("--json", action="store_true", help="print the runs and the aggregated rows as JSON")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="record every run into DIR/run-<n>-<team>-<mode>-<fault>-t<trial>.mcap (see `ubswarm replay`)")
 
 
 def _list(text: str, flag: str) -> tuple[str, ...]:
@@ -154,6 +156,14 @@ def run(args: argparse.Namespace) -> int:
                               else logging.ERROR)
     if not specs:
         raise UsageError("nothing to run: " + ("; ".join(notes) or "the grid is empty"))
+    if args.record:
+        from dataclasses import replace
+
+        rdir = Path(args.record)
+        rdir.mkdir(parents=True, exist_ok=True)
+        specs = [replace(s, record=str(rdir / f"run-{s.index + 1:03d}-{'-'.join(s.team)}-{s.mode}-{s.fault.name}"
+                                               f"{f'-{s.mass_g:g}g' if s.mass_g is not None else ''}-t{s.trial + 1}.mcap"))
+                 for s in specs]
     jobs = args.jobs or os.cpu_count() or 1
     out = Path(args.out or f"ubswarm-compare-{grid.scenario}")
     err = sys.stderr

@@ -45,13 +45,12 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="stop after this many simulated seconds (default: the mission's budget)")
     p.add_argument("--record", metavar="FILE", default=None,
-                   help="rescue: also record every message of the run into this MCAP file (see `ubswarm replay`)")
+                   help="also record every message of the run into this MCAP file (mapping: one per experiment, "
+                        "FILE's name + the experiment); see `ubswarm replay`")
 
 
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
-    if args.record and args.scenario == "mapping":
-        raise UsageError("--record is for the rescue demo only so far (demo mapping cannot record yet)")
     if args.scenario == "mapping":
         return _mapping(args)
     return _rescue(args)
