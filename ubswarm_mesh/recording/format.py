@@ -56,6 +56,7 @@ LIVELINESS_SCHEMA = {
 }
 _ENCODE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _ALIVE = (b'{"alive":false}', b'{"alive":true}')
+_MAGIC = b"\x89MCAP0\r\n"
 
 
 @dataclass(slots=True)
@@ -241,6 +242,10 @@ class Recording:
         from mcap.stream_reader import StreamReader
 
         p, n = self.path, 0
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise RecordingError(f"{p} is not an MCAP file (no MCAP magic at its start); "
+                                 "give a file written by `ubswarm record`")
+        f.seek(0)
         try:
             for rec in StreamReader(f, skip_magic=False).records:
                 n += 1
