@@ -26,6 +26,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "chaos": ("ubswarm_mesh.bench.chaos", "seeded fault schedules of the coordinator: schedules/min, violations"),
     "dashboard": ("ubswarm_mesh.bench.dashboard",
                   "status -> SSE latency p50/p99 of `ubswarm dashboard` with 50 robots at 10 Hz and 5 clients; server CPU"),
+    "record": ("ubswarm_mesh.bench.record",
+               "the recorder's sustained rate (one core, no loss) vs Zenoh's raw delivery; file size per robot-hour"),
     "serial": ("ubswarm_mesh.bench.serial_link", "serial round trip and throughput vs the 115200-baud line limit, simulated Uno"),
 }
 
