@@ -96,13 +96,18 @@ def test_readme_snippet_reads_the_recorded_demo(demo_recording: Path) -> None:
     assert robots == ROBOTS
 
 
-def test_replay_into_a_live_watch_and_status_shows_the_recorded_robots(demo_recording: Path) -> None:
+def test_replay_into_a_live_watch_status_and_recorder_shows_the_recorded_robots(demo_recording: Path, tmp_path: Path) -> None:
+    """`replay` into a fresh swarm: `watch --json` sees every robot's status, `status` gets answers from the
+    replay's tokens and queryable, and a `ubswarm record` process hears it all and closes its file on SIGTERM."""
     swarm = f"replay{secrets.token_hex(4)}"
     port = free_port()
     mesh = ["--swarm", swarm, "--connect", f"tcp/127.0.0.1:{port}"]
-    player = popen("replay", str(demo_recording), "--speed", "4", "--hold", "--swarm", swarm,
-                   "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{free_port()}")
+    again = tmp_path / "again.mcap"
+    recorder = popen("record", "-o", str(again), *mesh)
+    player = None
     try:
+        player = popen("replay", str(demo_recording), "--speed", "4", "--hold", "--swarm", swarm,
+                       "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{free_port()}")
         w = ubswarm("watch", "--json", "--count", "40", "--duration", "60", *mesh, timeout=120)
         assert w.returncode == 0, w.stderr
         lines = [json.loads(x) for x in w.stdout.splitlines()]
@@ -119,10 +124,21 @@ def test_replay_into_a_live_watch_and_status_shows_the_recorded_robots(demo_reco
         assert set(robots) == ROBOTS
         assert {r["robot"] for r in robots.values()} == ROBOTS
     finally:
-        player.send_signal(signal.SIGTERM)
-        _, err = player.communicate(timeout=60)
+        recorder.send_signal(signal.SIGTERM)
+        _, rec_err = recorder.communicate(timeout=60)
+        if player is not None:
+            player.send_signal(signal.SIGTERM)
+            _, err = player.communicate(timeout=60)
     assert player.returncode == 0, err
     assert re.search(r"replayed \d+ messages and 5 token changes", err)
+    assert recorder.returncode == 0, rec_err
+    assert re.search(r"recorded \d+ messages and \d+ token changes", rec_err)
+    again_rec = fmt.read(again)
+    items = list(again_rec.items())
+    assert again_rec.complete, again_rec.problem  # SIGTERM closed it: summary and footer written
+    heard = {it.key.rsplit("/", 2)[-2] for it in items if it.payload is not None and it.key.endswith("/status")}
+    assert heard == ROBOTS
+    assert {it.key.rsplit("/", 1)[-1] for it in items if it.alive} == ROBOTS
 
 
 def test_replay_republishes_the_recorded_bytes_in_order_and_keeps_foreign_ones_verbatim(loopback_mesh, tmp_path: Path) -> None:

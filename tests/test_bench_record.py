@@ -1,0 +1,25 @@
+"""`ubswarm bench record` runs end to end at a tiny size: every phase delivers every message and the table says so."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_bench_record_small_run_loses_nothing_and_reports_the_target() -> None:
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "bench", "record", "--messages", "2000",
+                        "--max-time", "5", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout)
+    z = r["zenoh"]
+    for phase in ("raw", "recorder_json", "recorder_raw"):
+        assert z[phase]["lost"] == 0 and z[phase]["rate"] > 0, (phase, z[phase])
+    assert z["recorder_json"]["in_file"] == 2000
+    mix = r["mix"]
+    assert mix["robots"] == 5 and mix["by_type"]["status"] > 0 and mix["mb_per_robot_hour"] > 0
+    assert mix["raw_bytes"] < mix["wire_bytes"]  # compressed chunks
+    assert r["writer"]["json"]["rate"] > 0 and r["writer"]["raw"]["rate"] > 0
