@@ -249,3 +249,15 @@ def _declared(subscriber, publisher) -> None:  # type: ignore[no-untyped-def]
     key = f"ubswarm/_sync{secrets.token_hex(4)}/x"
     with subscriber.declare_token(key):
         publisher.wait_alive(key.rsplit("/", 1)[0] + "/*", [key], timeout=30.0)
+
+
+def test_record_from_re_encodes_raw_and_back_keeping_every_item(demo_recording: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    raw, back = tmp_path / "raw.mcap", tmp_path / "back.mcap"
+    assert main(["record", "--from", str(demo_recording), "--raw", "-o", str(raw)]) == 0
+    assert main(["record", "--from", str(raw), "-o", str(back)]) == 0
+    assert "(0 kept verbatim)" in capsys.readouterr().err
+    items = lambda p: [(i.t_ns, i.key, i.payload, i.alive) for i in fmt.read(p).items()]  # noqa: E731
+    assert items(raw) == items(demo_recording) == items(back)
+    assert fmt.read(raw).info["encoding"] == "raw" and fmt.read(back).info["clock"] == "mission"
+    assert raw.stat().st_size < demo_recording.stat().st_size

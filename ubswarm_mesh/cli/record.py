@@ -29,6 +29,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
     p.add_argument("--raw", action="store_true",
                    help="keep every message as its MessagePack bytes only (faster; replays the same, but viewers see no fields)")
+    p.add_argument("--from", dest="source", metavar="RECORDING", default=None,
+                   help="instead of the mesh, re-encode this recording into FILE (e.g. a --raw one as JSON for viewers)")
     p.add_argument("--no-tokens", action="store_true", help="do not record liveliness tokens (robots appearing and vanishing)")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
     p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
@@ -48,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--duration must be > 0 seconds")
     if os.path.exists(args.output) and not args.force:
         raise UsageError(f"{args.output} exists; give another -o FILE or --force to overwrite it")
+    if args.source is not None:
+        return _convert(args)
     import zenoh
 
     try:
@@ -93,6 +97,33 @@ def run(args: argparse.Namespace) -> int:
           f"({_size(args.output)}): {types}", file=err, flush=True)
     if args.json:
         print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    """Re-encode a recording: the same items, times and metadata, JSON (or --raw) channels."""
+    from ..recording.format import RecordingWriter, read
+
+    src = read(args.source)
+    keep = {k: v for k, v in src.info.items() if k not in ("format", "version", "keyexpr", "clock", "encoding")}
+    w = RecordingWriter(args.output, keyexpr=src.info.get("keyexpr", "?"), clock=src.info.get("clock", "wall"),
+                        raw=args.raw, info=keep)
+    try:
+        for it in src.items():
+            if it.payload is not None:
+                w.sample(it.key, it.payload, it.t_ns)
+            elif not args.no_tokens:
+                w.token(it.key, bool(it.alive), it.t_ns)
+    finally:
+        w.close()
+    st = w.stats
+    if not src.complete:
+        print(f"warning: {args.source}: {src.problem}; converted what it holds", file=sys.stderr)
+    print(f"re-encoded {st.samples} messages ({st.raw} kept verbatim) and {st.tokens} token changes from {args.source} "
+          f"into {args.output} ({_size(args.output)})", file=sys.stderr, flush=True)
+    if args.json:
+        print(json.dumps({"file": args.output, "from": args.source, "bytes": os.path.getsize(args.output), **st.as_dict()},
+                         indent=1))
     return 0
 
 
