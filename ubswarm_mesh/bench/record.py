@@ -63,16 +63,18 @@ class RecordBenchReport:
             f"record: the rescue's mix ({mix['messages']} messages of {mix['robots']} robots over {mix['mission_s']:.0f} "
             f"mission s: {', '.join(f'{k} {v}' for k, v in mix['by_type'].items())}), {self.params['messages']} "
             f"messages per phase; pinned to CPU {f['cpu']}",
-            f"  {'phase':<34}{'msg/s':>10}{'lost':>8}{'vs raw':>9}",
-            f"  {'zenoh raw delivery (baseline)':<34}{z['raw']['rate']:>10.0f}{z['raw']['lost']:>8}{1.0:>9.2f}",
+            f"  {'phase':<34}{'msg/s':>10}{'lost':>8}{'vs raw':>9}{'offered':>10}",
+            f"  {'zenoh raw delivery (baseline)':<34}{z['raw']['rate']:>10.0f}{z['raw']['lost']:>8}{1.0:>9.2f}"
+            f"{_offered(z['raw']):>10.0f}",
         ]
         for name in ("json", "raw"):
             r = z[f"recorder_{name}"]
             lines.append(f"  {f'recorder ({name}) end to end':<34}{r['rate']:>10.0f}{r['lost']:>8}"
-                         f"{r['rate'] / z['raw']['rate']:>9.2f}")
+                         f"{r['rate'] / z['raw']['rate']:>9.2f}{_offered(r):>10.0f}   queue peak {r['max_backlog']}")
         for name in ("json", "raw"):
             lines.append(f"  {f'writer alone ({name}), no network':<34}{w[name]['rate']:>10.0f}{'-':>8}{'':>9}")
-        lines.append(f"  publisher alone: {z['publisher_rate']:.0f} msg/s")
+        lines.append(f"  offered: the publisher process's own put rate in that phase (a phase cannot go faster); "
+                     f"load average {self.params['load_average'][0]:.1f} before, {self.params['load_average_after'][0]:.1f} after")
         j = z["recorder_json"]
         met = j["rate"] >= TARGET_RATE and j["lost"] == 0
         lines.append(f"  target >= {TARGET_RATE} msg/s on one core without loss (JSON recorder): "
@@ -81,6 +83,11 @@ class RecordBenchReport:
                      f"(payloads on the wire: {mix['wire_mb_per_robot_hour']:.2f} MB; "
                      f"{mix['messages_per_robot_hour']:.0f} messages per robot-hour)")
         return "\n".join(lines)
+
+
+def _offered(phase: dict[str, Any]) -> float:
+    pub = phase["publisher"]
+    return pub["published"] / pub["seconds"] if pub["seconds"] > 0 else 0.0
 
 
 # ------------------------------------------------------------------ the mix
