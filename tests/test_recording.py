@@ -123,6 +123,8 @@ def test_replay_into_a_live_watch_status_and_recorder_shows_the_recorded_robots(
                 break
         assert set(robots) == ROBOTS
         assert {r["robot"] for r in robots.values()} == ROBOTS
+        second = ubswarm("replay", str(demo_recording), *mesh, "--listen", f"tcp/127.0.0.1:{free_port()}", timeout=60)
+        assert second.returncode == 2 and "has live robots (R1, R2, R3, R4, R5)" in second.stderr, second.stderr
     finally:
         recorder.send_signal(signal.SIGTERM)
         _, rec_err = recorder.communicate(timeout=60)
