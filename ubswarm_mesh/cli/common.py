@@ -21,7 +21,7 @@ from ..clock import ScaledClock
 from ..keys import check_name
 
 __all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of", "BASE_PORT",
-           "RENDEZVOUS", "TOOL_LISTEN", "env_list"]
+           "RENDEZVOUS", "TOOL_LISTEN", "env_list", "open_peer_session"]
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
@@ -100,3 +100,15 @@ def file_lease_s(cfg) -> float:  # type: ignore[no-untyped-def]
     except (TypeError, ValueError):
         raise ValueError(f"{cfg.config_file}: transport/link/tx/lease must be a number of milliseconds, got {raw}") from None
     return ms / 1000.0
+
+
+def open_peer_session(cfg):  # type: ignore[no-untyped-def]
+    """A session that others dial, as ``ubswarm peer`` opens it: on ``cfg``'s listeners (or its json5 file),
+    else on the first free port of the rendezvous range.  Returns ``(session, where it listens)``."""
+    from ..mesh.gateway import open_on_free_port
+    from ..mesh.session import open_session
+
+    if cfg.listen or cfg.config_file:
+        return open_session(cfg), ",".join(cfg.listen) or cfg.config_file
+    session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
+    return session, f"tcp/127.0.0.1:{port}"

@@ -15,15 +15,14 @@ import sys
 import threading
 
 from ..kb import load_fleet
-from ..mesh.gateway import Gateway, open_on_free_port
+from ..mesh.gateway import Gateway
 from ..mesh.proxy import DEFAULT_LEASE_S, ProxyOptions
 from .common import (
-    BASE_PORT,
-    RENDEZVOUS,
     add_mesh_args,
     add_speed_arg,
     clock_of,
     mesh_config,
+    open_peer_session,
     swarm_of,
 )
 
@@ -41,8 +40,6 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..mesh.session import open_session
-
     fleet = load_fleet(args.fleet)
     if not args.status_hz > 0:
         raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
@@ -52,12 +49,7 @@ def run(args: argparse.Namespace) -> int:
     swarm = swarm_of(args)
     cfg = mesh_config(args, listen_default=())
     # one session for every robot of this process (a gateway): one listener, one set of links
-    if cfg.listen or cfg.config_file:
-        session = open_session(cfg)
-        where = ",".join(cfg.listen) or cfg.config_file
-    else:
-        session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
-        where = f"tcp/127.0.0.1:{port}"
+    session, where = open_peer_session(cfg)
     lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
     gw = Gateway(
         fleet, args.robot, session, clock,

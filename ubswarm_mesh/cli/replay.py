@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 
-from .common import BASE_PORT, RENDEZVOUS, add_mesh_args, mesh_config
+from .common import add_mesh_args, mesh_config, open_peer_session
 from .main import UsageError
 
 
@@ -36,8 +36,6 @@ def run(args: argparse.Namespace) -> int:
 
     from ..errors import MeshError
     from ..keys import check_name
-    from ..mesh.gateway import open_on_free_port
-    from ..mesh.session import open_session
     from ..recording.format import read
     from ..recording.replay import Replayer
 
@@ -49,12 +47,7 @@ def run(args: argparse.Namespace) -> int:
         check_name(swarm, "swarm name")
     target = swarm or rec.info.get("swarm")
     cfg = mesh_config(args, listen_default=())
-    if cfg.listen or cfg.config_file:
-        session = open_session(cfg)
-        where = ",".join(cfg.listen) or cfg.config_file
-    else:
-        session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
-        where = f"tcp/127.0.0.1:{port}"
+    session, where = open_peer_session(cfg)
     err = sys.stderr
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
