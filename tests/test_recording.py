@@ -214,6 +214,18 @@ def test_a_recording_cut_off_mid_write_is_read_up_to_its_last_chunk(tmp_path: Pa
     assert [msgpack.unpackb(it.payload)["i"] for it in items] == list(range(len(items)))
 
 
+def test_a_quiet_recording_ends_a_chunk_every_few_recorded_seconds_so_a_kill_loses_little(tmp_path: Path) -> None:
+    path = tmp_path / "quiet.mcap"
+    w = fmt.RecordingWriter(path, keyexpr="ubswarm/q/**")  # the default 256 kB would hold all of these
+    t0, step = 10**18, int(fmt.CHUNK_SPAN_S * 1e9 / 2)
+    for i in range(7):  # 2 statuses per chunk span: chunks end at items 2, 4, 6
+        w.sample("ubswarm/q/robot/R1/event", msgpack.packb({"i": i}), t0 + i * step)
+    w.flush()
+    (tmp_path / "killed.mcap").write_bytes(path.read_bytes())  # never closed
+    items = list(fmt.read(tmp_path / "killed.mcap").items())
+    assert [msgpack.unpackb(it.payload)["i"] for it in items] == list(range(6))  # only the open chunk is missing
+
+
 def test_bad_files_are_one_clear_error_with_exit_2(tmp_path: Path, demo_recording: Path, capsys: pytest.CaptureFixture[str]) -> None:
     text = tmp_path / "notes.mcap"
     text.write_text("hello\n")

@@ -113,12 +113,13 @@ def _mix(max_time: float | None, tmp: Path, progress: Callable[[str], None]) -> 
         run.run(max_time=max_time)
         mission_s, robots = run.now, len(run.hals)
     stats = rec.recorder.stats
-    items = [(it.key, it.payload) for it in fmt.read(path).items() if it.payload is not None]
+    timed = [(it.t_ns, it.key, it.payload) for it in fmt.read(path).items() if it.payload is not None]
     raw_path = tmp / "mix-raw.mcap"
     w = fmt.RecordingWriter(raw_path, keyexpr="ubswarm/**", raw=True)
-    for i, (k, p) in enumerate(items):
-        w.sample(k, p, i)
+    for t, k, p in timed:
+        w.sample(k, p, t)  # the recorded times: the same chunks as a live recorder's
     w.close()
+    items = [(k, p) for _, k, p in timed]
     hours = robots * mission_s / 3600.0
     mix = {
         "messages": stats.samples, "tokens": stats.tokens, "robots": robots, "mission_s": round(mission_s, 1),

@@ -17,8 +17,9 @@
   and which clock the log times are on (``wall``: receive time, ns since the Unix
   epoch; ``mission``: a simulated run's mission clock, from the wall time of its start).
 
-Data is written in zstd-compressed chunks of :data:`CHUNK_SIZE` bytes, so a recorder
-killed outright leaves every finished chunk readable (:func:`read` stops at the
+Data is written in zstd-compressed chunks of at most :data:`CHUNK_SIZE` bytes or
+:data:`CHUNK_SPAN_S` recorded seconds, so a recorder killed outright leaves every
+finished chunk readable (:func:`read` stops at the
 torn end and says so); a clean close adds the summary and index.
 """
 
@@ -38,14 +39,15 @@ from ..errors import RecordingError
 from ..wire.jsonschema import schema_bytes
 from ..wire.messages import BODY_TYPES
 
-__all__ = ["CHUNK_SIZE", "FORMAT", "FORMAT_VERSION", "LIVELINESS_SCHEMA", "Item", "Recording", "RecordingStats",
+__all__ = ["CHUNK_SIZE", "CHUNK_SPAN_S", "FORMAT", "FORMAT_VERSION", "LIVELINESS_SCHEMA", "Item", "Recording", "RecordingStats",
            "RecordingWriter", "read"]
 
 log = logging.getLogger(__name__)
 
 FORMAT = "ubswarm-recording"
 FORMAT_VERSION = "1"
-CHUNK_SIZE = 256 * 1024  # bytes of messages per chunk: what a kill -9 can lose at most
+CHUNK_SIZE = 256 * 1024  # bytes of messages per chunk at most
+CHUNK_SPAN_S = 5.0  # recorded seconds per chunk at most: with CHUNK_SIZE, what a kill -9 can lose
 LIVELINESS_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "ubswarm liveliness token",
@@ -86,7 +88,8 @@ class RecordingWriter:
     """
 
     def __init__(self, out: str | Path | IO[bytes], *, keyexpr: str, clock: str = "wall", raw: bool = False,
-                 chunk_size: int = CHUNK_SIZE, info: dict[str, str] | None = None) -> None:
+                 chunk_size: int = CHUNK_SIZE, chunk_span_s: float = CHUNK_SPAN_S,
+                 info: dict[str, str] | None = None) -> None:
         from mcap.writer import CompressionType, Writer
 
         if clock not in ("wall", "mission"):
@@ -105,6 +108,12 @@ class RecordingWriter:
         self._w.add_metadata("ubswarm", {"format": FORMAT, "version": FORMAT_VERSION, "keyexpr": keyexpr,
                                          "clock": clock, "encoding": "raw" if raw else "json", **(info or {})})
         self._raw = raw
+        # mcap ends a chunk by size only; this ends one after chunk_span_s of recorded time too
+        self._cut = getattr(self._w, "_Writer__finalize_chunk", None)
+        if self._cut is None:
+            log.warning("this mcap version cannot end a chunk early; a killed recorder may lose up to %d bytes", chunk_size)
+        self._span_ns = int(chunk_span_s * 1e9)
+        self._chunk_t0: int | None = None
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         self._pack = msgpack.Packer(use_bin_type=True).pack
@@ -139,6 +148,12 @@ class RecordingWriter:
         if st.first_ns is None:
             st.first_ns = t_ns
         st.last_ns = t_ns
+        t0 = self._chunk_t0
+        if t0 is None:
+            self._chunk_t0 = t_ns
+        elif t_ns - t0 >= self._span_ns and self._cut is not None:
+            self._cut()  # this item opens the next chunk
+            self._chunk_t0 = t_ns
 
     def sample(self, key: str, payload: bytes, t_ns: int) -> None:
         """One message put on ``key``, received at ``t_ns``."""

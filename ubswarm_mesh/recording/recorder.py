@@ -81,7 +81,11 @@ class MeshRecorder:
         next_flush = time.monotonic() + _FLUSH_S
         try:
             while True:
-                item = get()
+                try:
+                    item = get(timeout=_FLUSH_S)
+                except queue.Empty:  # quiet: push the chunks already ended to the OS
+                    w.flush()
+                    continue
                 if item is _STOP:
                     break
                 t, key, x = item
