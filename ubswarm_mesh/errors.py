@@ -24,8 +24,9 @@
      │     (also an ImportError)
      ├── RequestError           a client's request cannot be carried out: an unknown
      │     mission or robot, a mode or speed the swarm does not take (also a ValueError)
-     └── MeshError              a Zenoh-level operation failed (translated at the edge)
-          └── MeshTimeoutError  (also TimeoutError)
+     ├── MeshError              a Zenoh-level operation failed (translated at the edge)
+     │    └── MeshTimeoutError  (also TimeoutError)
+     └── RecordingError         a recording (MCAP file) cannot be written or read (also a ValueError)
 
 Foreign exceptions (zenoh, serial, tomllib, msgpack) are translated once, at
 the boundary where they occur, and chained with ``from``.
@@ -53,6 +54,7 @@ __all__ = [
     "RequestError",
     "MeshError",
     "MeshTimeoutError",
+    "RecordingError",
 ]
 
 
@@ -158,3 +160,7 @@ class MeshError(UbswarmError):
 
 class MeshTimeoutError(MeshError, TimeoutError):
     """A Zenoh query or wait did not complete in time."""
+
+
+class RecordingError(UbswarmError, ValueError):
+    """A recording (an MCAP file of ``ubswarm record``) cannot be written or read (names the file and why)."""

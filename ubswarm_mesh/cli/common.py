@@ -24,7 +24,7 @@ from ..mesh.connect import (
 )
 
 __all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of", "BASE_PORT",
-           "RENDEZVOUS", "TOOL_LISTEN", "env_list", "client_of"]
+           "RENDEZVOUS", "TOOL_LISTEN", "env_list", "client_of", "open_peer_session"]
 
 
 def add_mesh_args(p: argparse.ArgumentParser, *, lease: bool = True) -> None:
@@ -79,3 +79,15 @@ def client_of(args: argparse.Namespace, **kw):  # type: ignore[no-untyped-def]
     from ..client import Swarm
 
     return Swarm(args.swarm, mesh=mesh_config(args), **kw)
+
+
+def open_peer_session(cfg):  # type: ignore[no-untyped-def]
+    """A session that others dial, as ``ubswarm peer`` opens it: on ``cfg``'s listeners (or its json5 file),
+    else on the first free port of the rendezvous range.  Returns ``(session, where it listens)``."""
+    from ..mesh.gateway import open_on_free_port
+    from ..mesh.session import open_session
+
+    if cfg.listen or cfg.config_file:
+        return open_session(cfg), ",".join(cfg.listen) or cfg.config_file
+    session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
+    return session, f"tcp/127.0.0.1:{port}"

@@ -62,7 +62,10 @@ def run_demo(args: Any, out: Any = None, err: Any = None) -> int:
                 err.flush()
 
         folder = root / mission.id if len(names) > 1 else root
-        summaries.append(run_mapping(fleet, mission, args.seed, folder, mode=args.mode,
+        record = getattr(args, "record", None)
+        if record and len(names) > 1:  # one file per experiment: run-mapping-exp1.mcap, ...
+            record = str(Path(record).with_name(f"{Path(record).stem}-{mission.id}{Path(record).suffix or '.mcap'}"))
+        summaries.append(run_mapping(fleet, mission, args.seed, folder, mode=args.mode, record=record,
                                      max_time=args.max_time, progress=progress))
     if args.json:
         data: Any = summaries[0] if len(summaries) == 1 else {s["mission"]: s for s in summaries}

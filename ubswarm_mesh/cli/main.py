@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
     "hal": ("hal", "read, write, set or lock one device of a remote robot (remote HAL)"),
+    "record": ("record", "record every message on the mesh into an MCAP file"),
+    "replay": ("replay", "republish a recording so tools see the run again"),
     "boards": ("boards", "list detected serial boards"),
     "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),

@@ -123,6 +123,7 @@ def run_mapping(
     sample_s: float = 1.0,
     progress: Callable[[float, float], None] | None = None,
     tweak: Callable[[Mapping[str, Hal]], None] | None = None,
+    record: str | None = None,
 ) -> dict[str, Any]:
     """Run a mapping mission over a real loopback mesh (:class:`ubswarm_sim.run.driver.SimRun`)
     with a base station on its own session; write ``map.png`` and ``run.json`` to
@@ -142,6 +143,10 @@ def run_mapping(
     with SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm) as run:
         if tweak is not None:
             tweak(run.hals)
+        if record:
+            from ...run.recording import record_run
+
+            record_run(run, record)
         base = BaseStation(run.open_session(BASE_ID), run.swarm, cfg.bounds, run.clock, resolution=cfg.resolution)
         run.add_participant(base, BASE_ID)
         sampler = _Sampler(run, base, truth_free_mask(base.mapper, run.world, cfg.building_m), sample_s, progress)
