@@ -323,3 +323,37 @@ def test_a_get_waits_between_the_floor_and_the_cap_whatever_t_out_says(t_out, sp
     from ubswarm_mesh.mesh.proxy import wait_wall_s
 
     assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0) == pytest.approx(wall)
+
+
+def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_when_added() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)  # navigate runs
+    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "1"),)), 2.0)
+    events = [e.body for e in of(out, fx.Publish) if type(e.body).__name__ == "Event"]
+    assert events[0].event.value == "left" and events[0].detail.startswith("removed by the operator")
+    assert [s.subtask for s in of(out, fx.StopJob)] == ["navigate"]
+    calls = of(out, fx.CallForBids)
+    assert {c.subtask for c in calls} == {"navigate", "detect"} and {c.call.reason for c in calls} == {"removed"}
+    assert all(u.utility == 0.0 and u.fitness == 0.0 for u in r3.utility_message().values)
+    assert not bid_from(r3.snapshot(), "rescue", "grip", fx.Call("sensor_failed", "R5"), 2.0).available
+    with pytest.raises(ValueError, match="out of service"):
+        r3.on_command(Command("R3", Action.ASSIGN, "rescue", "grip", 9, (("holders", "R3"),)), 2.0)
+    nav = next(c for c in calls if c.subtask == "navigate")
+    won = r3.on_bids(nav.token, bids_for({r: c for r, c in cs.items() if r != "R3"}, nav, 2.0), 1.0, 2.1)
+    (claim,) = [e.body for e in of(won, fx.Publish) if isinstance(e.body, Claim)]
+    assert "R3" not in claim.holders and claim.holders and claim.epoch == 2
+    out = r3.on_command(Command("R3", Action.ADD), 3.0)
+    assert [e.body.event.value for e in of(out, fx.Publish) if type(e.body).__name__ == "Event"] == ["joined"]
+    assert not r3.removed and any(u.fitness > 0 for u in r3.utility_message().values)
+
+
+def test_a_robot_removed_without_reassigning_keeps_its_work_and_takes_no_more() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)
+    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "0"),)), 2.0)
+    assert not of(out, fx.StopJob) and not of(out, fx.CallForBids)
+    assert r3.jobs and not of(r3.tick(3.0), fx.CallForBids)

@@ -23,6 +23,11 @@ EXTRAS: dict[str, tuple[tuple[str, str], ...]] = {
         ("filterpy", "filterpy"),
         ("matplotlib", "matplotlib"),
     ),
+    "dashboard": (
+        ("starlette", "starlette"),
+        ("uvicorn", "uvicorn"),
+        ("sse_starlette", "sse-starlette"),
+    ),
 }
 
 

@@ -1,10 +1,13 @@
 """The operator dashboard: a web page for the swarm, live from Zenoh.
 
   ubswarm dashboard [--swarm S] [--port 8470] [--host 127.0.0.1] [--connect EP] [--listen EP]
+                    [--compare DIR] [--fleet F --flash]
 
 Serves http://HOST:PORT/ from one Zenoh session subscribed to
 ubswarm/<swarm>/**: robots, missions and their holders over time, auction
-rounds, the event log; start and stop missions, inject faults.  The page and
+rounds, the event log; start and stop missions, inject faults, take robots
+out of service and back, plot `ubswarm compare` results (--compare) and, on
+the machine the boards are plugged into, upload firmware (--fleet F --flash).  The page and
 its scripts ship with the package (no internet, no build step).  Bind
 --host 0.0.0.0 to let other laptops and phones on the LAN open it.
 """
@@ -36,7 +39,19 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="seconds of silence after which a robot turns grey and the swarm shows stale (default 3)")
     p.add_argument("--coalesce", type=float, default=0.1, metavar="S",
                    help="send each robot's changes at most once per S seconds (default 0.1: about 10 Hz; 0: every one)")
+    p.add_argument("--compare", action="append", default=None, metavar="DIR",
+                   help="folder (or compare.json) of `ubswarm compare` results to plot (repeatable; "
+                        "default: ./ubswarm-compare-*/ here)")
+    p.add_argument("--fleet", metavar="FILE", default=None,
+                   help="fleet file: which robots have serial boards (for --flash)")
+    p.add_argument("--flash", action="store_true",
+                   help="let the page build and upload firmware to the fleet's serial boards on this machine "
+                        "(runs make and avrdude, as `ubswarm flash` does)")
     add_mesh_args(p)
+
+
+def default_compare_dirs() -> list[Path]:
+    return sorted(Path.cwd().glob("ubswarm-compare-*"))
 
 
 def default_mission_dirs() -> list[Path]:
@@ -66,13 +81,24 @@ def run(args: argparse.Namespace) -> int:
     for d in dirs:
         if args.missions and not d.is_dir():
             raise UsageError(f"--missions {d}: no such folder; give a folder of mission .toml files")
+    if args.flash and not args.fleet:
+        raise UsageError("--flash needs --fleet FILE: the fleet file says which robot has which board on which port")
+    fleet = None
+    if args.fleet:
+        from ..kb import load_fleet
+
+        fleet = load_fleet(args.fleet)
+    compare = [Path(d) for d in args.compare] if args.compare else default_compare_dirs()
+    for d in compare:
+        if args.compare and not d.exists():
+            raise UsageError(f"--compare {d}: no such folder or file; give the folder `ubswarm compare` wrote")
     from ..dashboard.server import Dashboard, ServerThread
     from ..mesh.session import open_session
 
     swarm = swarm_of(args)
     with open_session(mesh_config(args)) as session:
         dash = Dashboard(session, swarm, speed=args.speed, mission_dirs=dirs, stale_s=args.stale,
-                         coalesce_s=args.coalesce)
+                         coalesce_s=args.coalesce, compare_dirs=compare, fleet=fleet, flash=args.flash)
         server = ServerThread(dash.app, args.host, args.port)
         try:
             server.start()

@@ -8,12 +8,16 @@ time.  Progress goes to stderr; then the timeline (who held which sub-task
 when, the hand-over after the fault, calls for help) and the outcome.  The
 report folder (default ./ubswarm-demo-<scenario>/) gets run.json,
 trajectories.png and utilities.png.  ``demo mapping`` runs the mapping
-experiment (ubswarm_sim.mapping).
+experiment (ubswarm_sim.mapping).  ``--dashboard`` serves the operator
+dashboard on the running rescue (its URL on stderr), paces the run to
+``--pace`` times real time (10 by default) so it can be watched, and keeps
+serving after the end until Ctrl-C (or ``--linger S`` seconds).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import sys
@@ -44,13 +48,45 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mass", type=float, default=None, metavar="G", help="rescue: dummy mass in grams (300, 800, 1200)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="stop after this many simulated seconds (default: the mission's budget)")
+    p.add_argument("--dashboard", action="store_true",
+                   help="rescue: serve the operator dashboard on the running demo (prints its URL)")
+    p.add_argument("--dashboard-port", type=int, default=8470, metavar="P",
+                   help="the dashboard's HTTP port on 127.0.0.1 (default 8470; 0: any free port)")
+    p.add_argument("--pace", type=float, default=None, metavar="X",
+                   help="with --dashboard: run at most X times real time (default 10; 0: as fast as it can)")
+    p.add_argument("--linger", type=float, default=None, metavar="S",
+                   help="with --dashboard: keep serving S seconds after the run (default: until Ctrl-C)")
 
 
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
     if args.scenario == "mapping":
+        if args.dashboard:
+            raise UsageError("--dashboard works with the rescue demo; run 'ubswarm demo rescue --dashboard'")
         return _mapping(args)
-    return _rescue(args)
+    with _dashboard(args) as live:
+        return _rescue(args, live)
+
+
+def _dashboard(args: argparse.Namespace) -> Any:
+    """The dashboard that will serve this run (attached once the run is built), or nothing."""
+    pace = 10.0 if args.pace is None else args.pace
+    if not pace >= 0:
+        raise UsageError(f"--pace must be >= 0 (0: as fast as it can), got {pace}")
+    if args.linger is not None and not args.linger >= 0:
+        raise UsageError(f"--linger must be >= 0 seconds, got {args.linger}")
+    if not args.dashboard:
+        if args.pace is not None or args.linger is not None:
+            raise UsageError("--pace and --linger go with --dashboard")
+        return contextlib.nullcontext(None)
+    if not 0 <= args.dashboard_port <= 65535:
+        raise UsageError(f"--dashboard-port must be 0..65535, got {args.dashboard_port}")
+    require("dashboard", "ubswarm demo --dashboard")
+    from ..dashboard.hosted import SimDashboard
+    from .dashboard import default_compare_dirs, default_mission_dirs
+
+    return SimDashboard(port=args.dashboard_port, pace=pace, mission_dirs=default_mission_dirs(),
+                        compare_dirs=default_compare_dirs())
 
 
 def _mapping(args: argparse.Namespace) -> int:
@@ -90,7 +126,7 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
     return fleet, mission
 
 
-def _rescue(args: argparse.Namespace) -> int:
+def _rescue(args: argparse.Namespace, live: Any = None) -> int:
     from ubswarm_sim import rescue
     from ubswarm_sim.report import summary, timeline_lines, write_report
 
@@ -116,7 +152,16 @@ def _rescue(args: argparse.Namespace) -> int:
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
     with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass) as sim:
-        sim.run(max_time=args.max_time, on_progress=progress, progress_every=10.0)
+        if live is not None:
+            try:
+                live.attach(sim)
+            except Exception as exc:
+                raise UsageError(f"cannot serve the dashboard on port {args.dashboard_port}: {exc}; "
+                                 "is the port taken? try --dashboard-port 0") from exc
+            print(f"dashboard of swarm {sim.keys.swarm} on {live.url} (the run goes at {live.pace:g}x real time)",
+                  file=err, flush=True)
+        sim.run(max_time=args.max_time, on_progress=progress, progress_every=10.0,
+                until=live.until if live is not None else None)
         sim.extra.update(rescue.metrics(sim))
         result = sim.result()
         layout = sim.world.layout
@@ -139,4 +184,8 @@ def _rescue(args: argparse.Namespace) -> int:
         print(f"team utility: mean {s['team_utility_mean']:.2f}, max {s['team_utility_max']:.2f}; "
               f"{result.sim_time:.0f} simulated s in {result.wall_s:.1f} wall s ({result.rtf:.0f}x real time)")
         print(f"report: {out}/ (run.json, trajectories.png, utilities.png)")
+    if live is not None:
+        print(f"dashboard still on {live.url}: " + ("Ctrl-C to end" if args.linger is None else f"for {args.linger:g} s"),
+              file=err, flush=True)
+        live.linger(args.linger)
     return 0 if s.get("success") else 1

@@ -20,8 +20,14 @@ HTTP:
                                            ``"mode"`` and ``"robots"`` (the group it is assigned to)
 ``POST /api/missions/<mid>/stop``          stop one mission
 ``POST /api/stop-all``                     stop every running mission
-``POST /api/robots/<rid>/fault``           ``{"action": "cover"|"fail"|"restore", "device": name}``: a Command on
-                                           ``robot/<rid>/cmd``
+``POST /api/robots/<rid>/fault``           ``{"action": "cover"|"fail"|"restore", "device": name}``,
+                                           ``{"action": "drain", "mah": remaining}`` or ``{"action": "kill"}``: a
+                                           Command on ``robot/<rid>/cmd`` (a kill of a robot this process hosts
+                                           goes to its ``kill`` hook instead)
+``POST /api/robots/<rid>/remove``          ``{"reassign": true}``: out of service, its sub-tasks re-auctioned
+``POST /api/robots/<rid>/add``             back in service
+``POST /api/robots/<rid>/firmware``        build its firmware and upload it to its board (``flash=True`` only)
+``GET /api/compare``                       the ``compare.json`` results found in ``compare_dirs``
 =========================================  ======================================================
 
 Bad requests get a 400 with ``{"error": "..."}`` that says what to change.
@@ -32,6 +38,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import threading
 import time
 import tomllib
@@ -56,7 +63,9 @@ log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).with_name("static")
 DASHBOARD_ID = "dashboard"
-FAULT_ACTIONS = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "restore": Action.RESTORE_DEVICE}
+FAULT_ACTIONS = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "restore": Action.RESTORE_DEVICE,
+                 "drain": Action.DRAIN_BATTERY, "kill": Action.KILL}
+DEVICE_ACTIONS = frozenset({"cover", "fail", "restore"})
 _MAX_TOML = 256 * 1024
 
 
@@ -71,7 +80,12 @@ class Dashboard:
 
     ``session`` is a :class:`~ubswarm_mesh.mesh.session.MeshSession` the caller
     opened and closes; ``speed`` is the clock speed-up used to start missions
-    when no robot has reported its own yet.
+    when no robot has reported its own yet.  ``clock``: the clock missions are
+    started on, when the robots run on one the caller owns (a simulation's);
+    ``kill``: crashes a robot this process hosts (the demo's simulator);
+    ``compare_dirs``: folders searched for ``compare.json`` results; ``fleet``
+    with ``flash=True``: robots whose fleet entry names a serial board can be
+    flashed from the page (``ubswarm flash``'s commands, run here).
     """
 
     def __init__(
@@ -85,6 +99,11 @@ class Dashboard:
         queue_len: int = 2000,
         coalesce_s: float = 0.1,
         query_timeout: float = 2.0,
+        clock: Any = None,
+        kill: Callable[[str], None] | None = None,
+        compare_dirs: Sequence[str | Path] = (),
+        fleet: Any = None,
+        flash: bool = False,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed!r}")
@@ -94,6 +113,12 @@ class Dashboard:
         self.mission_dirs = tuple(Path(d) for d in mission_dirs)
         self.queue_len = queue_len
         self.query_timeout = query_timeout
+        self.clock = clock
+        self.kill = kill
+        self.compare_dirs = tuple(Path(d) for d in compare_dirs)
+        self.fleet = fleet
+        self.flash = flash
+        self._flashing: set[str] = set()
         self.state = SwarmState(swarm, stale_s=stale_s)
         self.fanout = Fanout(coalesce_s)
         self.drops = DropCounter(time.monotonic)
@@ -231,6 +256,11 @@ class Dashboard:
     def _control(self) -> Any:
         from ..mesh.control import MissionControl
 
+        if self.clock is not None:
+            ctl = self._controls.get(-1.0)
+            if ctl is None:
+                ctl = self._controls[-1.0] = MissionControl(self.session, self.keys, self.clock, origin=DASHBOARD_ID)
+            return ctl
         speeds = self.state.speeds()
         if len(speeds) > 1:
             raise _BadRequest(
@@ -317,30 +347,140 @@ class Dashboard:
                 stopped.append((await self.stop_mission(mid))["mission"])
         return {"ok": True, "stopped": stopped}
 
-    def inject_fault(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+    def _send(self, rid: str, action: Action, args: tuple[tuple[str, str], ...] = ()) -> None:
+        self._seq += 1
+        clock = self._control().clock
+        env = codec.envelope(Command(rid, action, args=args), DASHBOARD_ID, self._seq, clock.now())
+        self.session.publish(self.keys.cmd(rid), codec.encode(env), qos_for(env.category, env.priority))
+
+    def _known(self, rid: str) -> Any:
         check_name(rid, "robot id")
-        action = FAULT_ACTIONS.get(str(body.get("action")))
-        if action is None:
-            raise _BadRequest(f"action must be one of {', '.join(FAULT_ACTIONS)}")
-        device = body.get("device")
-        if not isinstance(device, str) or not device:
-            raise _BadRequest("give the device's name, e.g. {'action': 'cover', 'device': 'cam'}")
         robot = self.state.robots.get(rid)
         if robot is None:
             raise _BadRequest(f"no robot {rid!r} seen on swarm {self.keys.swarm!r}", 404)
-        names = {d["name"] for d in robot.devices} | {n for n, _ in (robot.status or {}).get("devices", [])}
-        if names and device not in names:
-            raise _BadRequest(f"{rid} has no device {device!r}; it has {', '.join(sorted(names))}")
-        self._seq += 1
-        clock = self._control().clock
-        env = codec.envelope(Command(rid, action, args=(("device", device),)), DASHBOARD_ID, self._seq, clock.now())
-        self.session.publish(self.keys.cmd(rid), codec.encode(env), qos_for(env.category, env.priority))
+        return robot
+
+    def inject_fault(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+        robot = self._known(rid)
+        verb = str(body.get("action"))
+        action = FAULT_ACTIONS.get(verb)
+        if action is None:
+            raise _BadRequest(f"action must be one of {', '.join(FAULT_ACTIONS)}")
         now = time.time()
-        verb = str(body["action"])
+        if verb in DEVICE_ACTIONS:
+            device = body.get("device")
+            if not isinstance(device, str) or not device:
+                raise _BadRequest("give the device's name, e.g. {'action': 'cover', 'device': 'cam'}")
+            names = {d["name"] for d in robot.devices} | {n for n, _ in (robot.status or {}).get("devices", [])}
+            if names and device not in names:
+                raise _BadRequest(f"{rid} has no device {device!r}; it has {', '.join(sorted(names))}")
+            self._send(rid, action, (("device", device),))
+            what = f"{rid}/{device}"
+        elif verb == "drain":
+            mah = body.get("mah", 0)
+            if isinstance(mah, bool) or not isinstance(mah, int | float) or not (math.isfinite(mah) and mah >= 0):
+                raise _BadRequest(f"'mah' must be the charge left, a number >= 0, got {mah!r}")
+            self._send(rid, action, (("mah", f"{float(mah):g}"),))
+            device, what = "battery", f"{rid}'s battery to {float(mah):g} mAh"
+        else:  # kill
+            if self.kill is not None:
+                self.kill(rid)
+            else:
+                self._send(rid, action)
+            device, what = "robot", rid
         self._submit(self.state.injected(rid, device, verb), now)
         self._submit([self.state.log(now, "warn" if verb != "restore" else "info",
-                                     f"dashboard: {verb} {rid}/{device}", robot=rid, kind="command")], now)
+                                     f"dashboard: {verb} {what}", robot=rid, kind="command")], now)
         return {"ok": True, "robot": rid, "action": verb, "device": device}
+
+    def membership(self, rid: str, add: bool, body: dict[str, Any]) -> dict[str, Any]:
+        """Take a robot out of service (its sub-tasks re-auctioned when ``reassign``) or back in."""
+        self._known(rid)
+        reassign = body.get("reassign", True)
+        if not isinstance(reassign, bool):
+            raise _BadRequest("'reassign' must be true or false")
+        if add:
+            self._send(rid, Action.ADD)
+        else:
+            self._send(rid, Action.REMOVE, (("reassign", "1" if reassign else "0"),))
+        now = time.time()
+        self._submit(self.state.membership_sent(rid, not add), now)
+        text = f"dashboard: add {rid}" if add else f"dashboard: remove {rid}" + (" (reassign its sub-tasks)" if reassign else "")
+        self._submit([self.state.log(now, "info" if add else "warn", text, robot=rid, kind="command")], now)
+        return {"ok": True, "robot": rid, "removed": not add, "reassign": reassign and not add}
+
+    # ------------------------------------------------------------------ firmware
+    def flashable(self) -> dict[str, dict[str, str]]:
+        """Robots whose board can be flashed from here: id -> {board, port}."""
+        if not self.flash or self.fleet is None:
+            return {}
+        from ..serial.flashing import SUPPORTED
+
+        return {r.id: {"board": r.board, "port": r.url} for r in self.fleet.robots
+                if r.url != "virtual" and "://" not in r.url and r.board in SUPPORTED}
+
+    async def upload_firmware(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+        from ..serial.flashing import assignments_header, avrdude_command, make_command
+        from ..serial.simboard import firmware_dir
+
+        check_name(rid, "robot id")
+        if not self.flash:
+            raise _BadRequest("firmware upload is off; start the dashboard with --flash --fleet F on the machine "
+                              "the boards are plugged into", 403)
+        target = self.flashable().get(rid)
+        if target is None:
+            raise _BadRequest(f"{rid} has no serial board in the fleet file that can be flashed "
+                              f"(flashable: {', '.join(self.flashable()) or 'none'})", 404)
+        if rid in self._flashing:
+            raise _BadRequest(f"{rid}'s board is being flashed already; wait for it", 409)
+        robot = self.fleet.robot(rid)
+        fw = firmware_dir()
+        build = fw / "build" / rid
+        hex_text = body.get("hex")
+        steps: list[list[str]] = []
+        if hex_text is not None:
+            if not isinstance(hex_text, str) or not hex_text.startswith(":"):
+                raise _BadRequest("'hex' must be the text of an Intel HEX file (lines starting with ':')")
+            hex_file = build / "uploaded.hex"
+        else:
+            steps.append(make_command(fw, build, build / "assignments.h"))
+            hex_file = build / "ubswarm.hex"
+        steps.append(avrdude_command(target["port"], hex_file, board=target["board"]))
+        self._flashing.add(rid)
+        now = time.time()
+        self._submit([self.state.log(now, "warn", f"dashboard: flashing {rid}'s {target['board']} on {target['port']}",
+                                     robot=rid, kind="command")], now)
+        try:
+            out = await asyncio.to_thread(_run_steps, steps, build, hex_file, hex_text, assignments_header(robot))
+        finally:
+            self._flashing.discard(rid)
+        now = time.time()
+        self._submit([self.state.log(now, "info" if out["ok"] else "error",
+                                     f"dashboard: flashing {rid}: {'done' if out['ok'] else out['error']}",
+                                     robot=rid, kind="command")], now)
+        if not out["ok"]:
+            raise _BadRequest(f"flashing {rid} failed: {out['error']}", 502)
+        return {"ok": True, "robot": rid, **out}
+
+    # ------------------------------------------------------------------ compare results
+    def compare_results(self) -> list[dict[str, Any]]:
+        """Every ``compare.json`` under the compare folders (one level deep): its grid and groups."""
+        import json
+
+        found: list[dict[str, Any]] = []
+        for d in self.compare_dirs:
+            paths = [d] if d.is_file() else sorted([*d.glob("compare.json"), *d.glob("*/compare.json")])
+            for p in paths:
+                try:
+                    doc = json.loads(p.read_text(encoding="utf-8"))
+                    groups = doc["groups"]
+                    scenario = doc.get("grid", {}).get("scenario", "rescue")
+                except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+                    log.warning("dashboard: %s is not a compare result: %s", p, exc)
+                    continue
+                found.append({"name": str(p.parent.name or p), "path": str(p), "scenario": scenario,
+                              "groups": groups, "wall_s": doc.get("wall_s")})
+        return found
 
     # ------------------------------------------------------------------ HTTP side
     def snapshot(self) -> dict[str, Any]:
@@ -418,6 +558,21 @@ class Dashboard:
         async def fault(request: Request) -> Any:
             return self.inject_fault(request.path_params["rid"], await body_of(request))
 
+        async def remove(request: Request) -> Any:
+            return self.membership(request.path_params["rid"], False, await body_of(request))
+
+        async def add(request: Request) -> Any:
+            return self.membership(request.path_params["rid"], True, await body_of(request))
+
+        async def firmware(request: Request) -> Any:
+            return await self.upload_firmware(request.path_params["rid"], await body_of(request))
+
+        async def compare(request: Request) -> Any:
+            return {"results": await asyncio.to_thread(self.compare_results)}
+
+        async def features(request: Request) -> Any:
+            return {"flash": self.flashable(), "kill": "local" if self.kill is not None else "command"}
+
         async def stream(request: Request) -> Any:
             wake = asyncio.Event()
             client = ClientQueue(self.queue_len, wake=wake.set)
@@ -444,11 +599,45 @@ class Dashboard:
             Route("/api/missions/{mid}/stop", handler(stop), methods=["POST"]),
             Route("/api/stop-all", handler(stop_all), methods=["POST"]),
             Route("/api/robots/{rid}/fault", handler(fault), methods=["POST"]),
+            Route("/api/robots/{rid}/remove", handler(remove), methods=["POST"]),
+            Route("/api/robots/{rid}/add", handler(add), methods=["POST"]),
+            Route("/api/robots/{rid}/firmware", handler(firmware), methods=["POST"]),
+            Route("/api/compare", handler(compare)),
+            Route("/api/features", handler(features)),
             Mount("/static", StaticFiles(directory=STATIC), name="static"),
         ]
         app = Starlette(routes=routes, lifespan=lifespan)
         app.state.on_stop = self.close_streams
         return app
+
+
+def _run_steps(steps: list[list[str]], build: Path, hex_file: Path, hex_text: str | None,
+               header: str) -> dict[str, Any]:
+    """Run a build and an upload (``ubswarm flash``'s commands); the output's tail, or why it failed."""
+    import shutil
+    import subprocess
+
+    build.mkdir(parents=True, exist_ok=True)
+    if hex_text is not None:
+        hex_file.write_text(hex_text, encoding="ascii")
+    else:
+        (build / "assignments.h").write_text(header, encoding="utf-8")
+    lines: list[str] = []
+    for cmd in steps:
+        if shutil.which(cmd[0]) is None:
+            return {"ok": False, "error": f"{cmd[0]} is not installed on the dashboard's machine "
+                                          f"(apt-get install {cmd[0]})", "log": "\n".join(lines)}
+        lines.append("$ " + " ".join(cmd))
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            return {"ok": False, "error": f"{cmd[0]} took over 300 s", "log": "\n".join(lines)}
+        lines += (proc.stdout + proc.stderr).strip().splitlines()[-20:]
+        if proc.returncode != 0:
+            return {"ok": False, "error": f"{cmd[0]} exited with {proc.returncode}: "
+                                          f"{(proc.stderr.strip().splitlines() or ['no output'])[-1]}",
+                    "log": "\n".join(lines)}
+    return {"ok": True, "log": "\n".join(lines)}
 
 
 def _belongs(key: str, env: Envelope) -> bool:

@@ -32,6 +32,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..mesh.coordinator import ADDED, REMOVED
 from ..wire.messages import (
     Claim,
     ClaimState,
@@ -103,6 +104,8 @@ class _Robot:
     alive: bool | None = None  # liveliness token: None until the dashboard learns it
     silent: bool = False
     injected: dict[str, str] = field(default_factory=dict)  # device -> fault the dashboard sent (cover, fail)
+    removed: bool | None = None  # out of service: the robot's own LEFT / JOINED event says so
+    remove_sent: bool | None = None  # what the dashboard last asked (remove: True, add: False)
     trail: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=200))
 
     def kinds(self) -> list[str]:
@@ -132,6 +135,8 @@ class _Robot:
             "silent": self.silent,
             "faults": self.faults(),
             "injected": dict(sorted(self.injected.items())),
+            "removed": bool(self.removed),
+            "remove_sent": self.remove_sent,
         }
         if trail:
             out["trail"] = [list(p) for p in self.trail]
@@ -304,6 +309,10 @@ class SwarmState:
 
     def _event(self, e: Event, ts: float, now: float) -> list[Change]:
         r = self._robot(e.robot, now)
+        if e.event == EventType.LEFT and e.detail.startswith(REMOVED):
+            r.removed = True
+        elif e.event == EventType.JOINED and e.detail.startswith(ADDED):
+            r.removed = False
         where = "/".join(p for p in (e.mission, e.subtask) if p)
         text = f"{e.robot}: {e.event.value}" + (f" {where}" if where else "") + (f" ({e.detail})" if e.detail else "")
         out = [self._robot_change(r), self._log(now, severity_of(e.event), text, robot=e.robot,
@@ -330,7 +339,9 @@ class SwarmState:
         mission = spec.mission
         m = self._mission(mission.id)
         if m.record and not spec.stopped:
-            return []  # a finished mission announced again would be a new run: its record stays
+            if spec.started_at == m.started_at:
+                return []  # the finished run announced again (a late copy): its record stays
+            m = self.missions[mission.id] = _Mission(mission.id)  # a new run of that mission
         m.task, m.mode, m.speed = mission.task, spec.mode.value, spec.speed
         m.started_at = spec.started_at
         m.robots = list(mission.robots)
@@ -408,6 +419,8 @@ class SwarmState:
         m = self._mission(rec.mission)
         if m.record:
             return []  # every proxy that saw the end answers with the same outcome
+        if m.started_at is not None and m.status == "running" and abs(rec.started_at - m.started_at) > 1e-9:
+            return []  # an earlier run's record; this run goes on
         m.record = True
         m.task = m.task or rec.task
         m.mode = rec.mode.value
@@ -446,6 +459,12 @@ class SwarmState:
             r.injected.pop(device, None)
         else:
             r.injected[device] = action
+        return [self._robot_change(r)]
+
+    def membership_sent(self, rid: str, removed: bool) -> list[Change]:
+        """The dashboard asked ``rid`` to leave service (``removed``) or to come back."""
+        r = self._robot(rid, None)
+        r.remove_sent = removed
         return [self._robot_change(r)]
 
     # --------------------------------------------------------------- presence

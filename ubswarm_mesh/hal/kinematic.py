@@ -75,6 +75,16 @@ class KinematicHal(Hal):
     def restore(self, device: str) -> None:
         self._set_state(device, "ok")
 
+    def drain(self, to_mah: float = 0.0) -> None:
+        """The battery drops to ``to_mah`` at once (never rises); flat, the wheels stop and do not turn."""
+        if isinstance(to_mah, bool) or not isinstance(to_mah, int | float) or not (math.isfinite(to_mah) and to_mah >= 0):
+            raise ValueError(f"drain the battery to a charge >= 0 mAh, got {to_mah!r}")
+        with self._lock:
+            self._advance()
+            self._battery = min(self._battery, float(to_mah))
+            if self._battery <= 0.0:
+                self._v = self._w = 0.0
+
     def _set_state(self, device: str, state: str) -> None:
         with self._lock:
             if device not in self._devices:
@@ -169,6 +179,9 @@ class KinematicHal(Hal):
             v, w = (float(value[0]), float(value[1]))
             if not (math.isfinite(v) and math.isfinite(w)):
                 raise ValueError(f"wheel command must be finite, got {value!r}")
+            if self._battery <= 0.0 and (v or w):
+                self._v = self._w = 0.0
+                raise DeviceFailed(f"{self.robot.id}: battery is flat; the wheels do not turn", op="write", device=WHEELS)
             m = self._attrs[WHEELS]["max_speed_mps"]
             self._v = max(-m, min(m, v))
             self._w = max(-4.0, min(4.0, w))

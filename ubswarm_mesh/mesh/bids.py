@@ -34,6 +34,7 @@ class Snapshot:
     current: Mapping[tuple[str, str], tuple[int, str, bool]] = field(default_factory=dict)  # key -> (epoch, first holder, done)
     auctioneer: str | None = None  # whom this robot takes for the auctioneer
     accepted: Mapping[tuple[str, str], tuple[int, tuple[str, ...]]] = field(default_factory=dict)  # finishes accepted
+    removed: bool = False  # out of service (the operator's remove)
 
 
 AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
@@ -84,5 +85,6 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         and not (snap.busy and call.reason == "help")
         and snap.state != RobotState.FAILED
         and not snap.paused
+        and not snap.removed
     )
     return Bid(snap.rid, mid, sid, u, f, available=ok)

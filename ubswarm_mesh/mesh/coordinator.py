@@ -83,10 +83,14 @@ from .effects import (
 )
 from .records import RunRecord
 
-__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AUCTIONEER_REASONS",
+__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AUCTIONEER_REASONS", "REMOVED", "ADDED",
            "MAX_EPOCH", "SUPERVISOR_ID"]
 
 log = logging.getLogger(__name__)
+
+# the detail of the LEFT / JOINED event a robot publishes when the operator removes or adds it
+REMOVED = "removed by the operator"
+ADDED = "added by the operator"
 
 SUPERVISOR_ID = "supervisor"  # reserved: alive/supervisor is the supervisor's token
 MAX_EPOCH = 1 << 53  # epochs past this are refused (they could not advance without overflow)
@@ -188,6 +192,9 @@ class Coordinator:
         self.cut_off = False
         self._inflight: dict[int, _Auction] = {}
         self._handing_over: set[tuple[str, str]] = set()
+        self._handover_why: dict[tuple[str, str], str] = {}  # the reason a hand-over's retries give
+        self.removed = False  # out of service (the operator's remove): bids for nothing, is given nothing
+        self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[str, str]] = set()
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
         self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
@@ -234,7 +241,7 @@ class Coordinator:
         current = {(c.mission, c.subtask): (c.epoch, c.holders[0] if c.holders else "", c.state == ClaimState.DONE)
                    for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
-                        frozenset(self.live), current, self.auctioneer(), dict(self._accepted))
+                        frozenset(self.live), current, self.auctioneer(), dict(self._accepted), self.removed)
 
     def robot_state(self) -> RobotState:
         """What the protocol has this robot doing (the host adds its jobs' own states)."""
@@ -346,7 +353,7 @@ class Coordinator:
         m = spec.mission
         out = {}
         for st in m.subtasks:
-            f = ruta.fitness(self.view, st, m)
+            f = 0.0 if self.removed else ruta.fitness(self.view, st, m)
             out[st.id] = (f * ruta.priority(now - spec.started_at, st.announced_at, m.gains.u1), f)
         return out
 
@@ -512,7 +519,13 @@ class Coordinator:
     def on_command(self, cmd: Command, now: float) -> list[Effect]:
         """assign / release / stop / forget (device faults are the host's: they change the view)."""
         args = dict(cmd.args)
+        if cmd.action == Action.REMOVE:
+            return self._remove(args.get("reassign", "1") != "0", now)
+        if cmd.action == Action.ADD:
+            return self._add(now)
         if cmd.action == Action.ASSIGN:
+            if self.removed:
+                raise ValueError(f"{self.rid} is out of service (removed by the operator); not taking {cmd.subtask}")
             holders = tuple(h for h in args.get("holders", self.rid).split(",") if h)
             claim = Claim(cmd.mission, cmd.subtask, holders, float(args.get("utility", "0") or 0), cmd.epoch)
             why = self.refusal(claim)
@@ -533,6 +546,43 @@ class Coordinator:
         if cmd.action == Action.FORGET:
             self.forget(cmd.mission)
         return []
+
+    def _remove(self, reassign: bool, now: float) -> list[Effect]:
+        """Out of service: zero utilities, no bids; with ``reassign`` its held sub-tasks are auctioned
+        to the others now (released to the supervisor in centralized mode), else it finishes them."""
+        self.removed, self._reassign = True, reassign
+        log.warning("%s: %s%s", self.rid, REMOVED, "; reassigning its sub-tasks" if reassign else "")
+        out: list[Effect] = [Publish(Event(self.rid, EventType.LEFT, detail=REMOVED + (
+            "; its sub-tasks reassigned" if reassign else "; finishing what it holds")))]
+        out += self._refresh_utilities(now)
+        if reassign:
+            out += self._give_up_all(now)
+        return out
+
+    def _add(self, now: float) -> list[Effect]:
+        if not self.removed:
+            return []
+        self.removed = self._reassign = False
+        log.info("%s: %s", self.rid, ADDED)
+        return [Publish(Event(self.rid, EventType.JOINED, detail=ADDED)), *self._refresh_utilities(now)]
+
+    def _refresh_utilities(self, now: float) -> list[Effect]:
+        for run in self.runs.values():
+            if run.active and run.phase != Phase.OBSERVING:
+                run.utilities = self._utilities(run.spec, now)
+        return [Publish(self.utility_message())]
+
+    def _give_up_all(self, now: float) -> list[Effect]:
+        out: list[Effect] = []
+        for c in self.held():
+            k = (c.mission, c.subtask)
+            if k in self._handing_over or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                continue
+            if self.jobs.pop(k, None) is not None:
+                out.append(StopJob(*k, "removed"))
+            self._finished.pop(k, None)
+            out += self._hand_over(c.mission, c.subtask, "removed", now)
+        return out
 
     def supervisor_left(self, now: float) -> None:
         for run in self.runs.values():
@@ -650,6 +700,7 @@ class Coordinator:
             rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED)
             return [Journal("release", mid, sid, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
         self._handing_over.add((mid, sid))
+        self._handover_why[(mid, sid)] = reason
         return self._call(mid, sid, reason, frozenset({self.rid}), now)
 
     # --------------------------------------------------------------- auctions
@@ -813,7 +864,8 @@ class Coordinator:
                 out += self._confirm(k, now)
         for k in sorted(self._handing_over):
             if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
-                out += self._call(*k, "sensor_failed", frozenset({self.rid}), now)
+                out += self._call(*k, self._handover_why.get(k, "sensor_failed"), frozenset({self.rid}), now)
+        self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
         if fresh:
             out += self._start_jobs(now)
         if now - self._last_republish >= self.p.republish_s:
@@ -836,6 +888,8 @@ class Coordinator:
 
     def _start_jobs(self, now: float) -> list[Effect]:
         """Start the first ready held sub-task when nothing runs (one job at a time)."""
+        if self.removed and self._reassign:
+            return self._give_up_all(now)  # given something meanwhile (an old plan, a supervisor)
         if self.jobs:
             return []
         held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]

@@ -193,6 +193,7 @@ class RobotProxy:
         self._lock = threading.RLock()
         self._q: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._stop = threading.Event()
+        self._killed = False
         self._jobs: dict[tuple[str, str], _Job] = {}
         self._failed_devices: dict[str, DeviceState] = {}
         self.drops = DropCounter(time.monotonic)
@@ -253,6 +254,11 @@ class RobotProxy:
         else:
             self._run_deferred()
 
+    def kill(self) -> None:
+        """Crash on purpose (fault injection): stop at once, say nothing (no LEFT event)."""
+        self._killed = True
+        self.stop()
+
     def stop(self) -> None:
         if self._stop.is_set():
             return
@@ -264,7 +270,8 @@ class RobotProxy:
         for job in list(self._jobs.values()):
             job.behaviour.stop(job.ctx)
         try:
-            self._event(EventType.LEFT)
+            if not self._killed:
+                self._event(EventType.LEFT)
         except UbswarmError:
             pass
         for decl in reversed(self._decls):  # a shared session outlives this proxy
@@ -471,6 +478,20 @@ class RobotProxy:
                 self._apply(self.coord.on_view(self._view(), now))
                 self._publish_devices()
             self._prompt = True  # a held sub-task may need handing over now
+            return
+        if cmd.action == Action.DRAIN_BATTERY:
+            drain: Callable[[float], None] | None = getattr(self.hal, "drain", None)
+            if drain is None:
+                raise HalError(f"{self.hal.backend} HAL cannot drain its battery", op="set", device=BATTERY)
+            drain(float(args.get("mah", "0") or 0))
+            self._apply(self.coord.on_view(self._view(), now))
+            self._prompt = True
+            return
+        if cmd.action == Action.KILL:
+            if self.opts.driven:
+                raise ValueError("a driven proxy is killed by its driver (the simulator), not by a command")
+            log.warning("%s: killed by a command from %s", self.rid, env.origin)
+            threading.Thread(target=self.kill, name=f"kill-{self.rid}", daemon=True).start()
             return
         try:
             self._apply(self.coord.on_command(cmd, now))

@@ -38,7 +38,7 @@ from ..wire.messages import (
     Status,
 )
 from .claims import ClaimTable
-from .coordinator import SUPERVISOR_ID
+from .coordinator import ADDED, REMOVED, SUPERVISOR_ID
 from .outbox import Outbox
 
 __all__ = ["Supervisor"]
@@ -61,6 +61,7 @@ class Supervisor:
         self._live: set[str] = set()
         self._status: dict[str, Status] = {}
         self._failed_dev: dict[str, set[str]] = {}
+        self._removed: set[str] = set()  # robots the operator took out of service
         self._missions: dict[str, MissionSpec] = {}
         self._dirty: set[str] = set()
         self.outbox = Outbox(session, self.keys, SUPERVISOR_ID, clock)
@@ -136,6 +137,11 @@ class Supervisor:
                 self._failed_dev.setdefault(body.robot, set()).add(body.detail)
                 if body.mission in self._missions:
                     self._dirty.add(body.mission)
+            elif body.event == EventType.LEFT and body.detail.startswith(REMOVED):
+                self._removed.add(body.robot)
+            elif body.event == EventType.JOINED and body.detail.startswith(ADDED):
+                self._removed.discard(body.robot)
+                self._dirty.update(self._missions)
         elif isinstance(body, MissionSpec):
             mid = body.mission.id
             if body.stopped:
@@ -169,7 +175,7 @@ class Supervisor:
         if spec is None or self._complete(mid):
             return
         mission = spec.mission
-        robots = tuple(self._robot_view(r) for r in self.fleet.robots if r.id in self._live)
+        robots = tuple(self._robot_view(r) for r in self.fleet.robots if r.id in self._live and r.id not in self._removed)
         if not robots:
             return
         done = self.claims.done(mid)

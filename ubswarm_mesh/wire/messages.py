@@ -164,6 +164,10 @@ class Action(StrEnum):
     COVER_DEVICE = "cover_device"
     RESTORE_DEVICE = "restore_device"
     STOP = "stop"  # stop the mission on this robot
+    KILL = "kill"  # fault injection: the proxy crashes (stops at once, says nothing)
+    DRAIN_BATTERY = "drain_battery"  # fault injection: args {"mah": remaining charge, default 0}
+    REMOVE = "remove"  # the operator takes the robot out of service: args {"reassign": "1"|"0"}
+    ADD = "add"  # back in service after a remove
     FORGET = "forget"  # delete a finished mission's record (`ubswarm mission rm`)
     PING = "ping"  # request-reply liveness / response-time probe
 

@@ -8,7 +8,9 @@ const SVG = "http://www.w3.org/2000/svg";
 const view = {
   meta: {}, robots: {}, missions: {}, rounds: [], events: [],
   seq: 0, selected: null, offset: 0, filter: "info", clockAt: 0,
+  features: { flash: {}, kill: "command" }, compare: [], compareSel: null,
 };
+const ROBOT_FAULTS = { robot: "killed", battery: "battery drained" };  // injected keys that are not devices
 const MAX_ROUNDS = 200, MAX_EVENTS = 500;
 const dirty = new Set();
 
@@ -163,12 +165,20 @@ function renderRobots() {
       el("td", {}, devs, ...faultDevs.map((n) => el("span", {
         class: "badge fault", "data-testid": `fault-badge-${r.id}-${n}`,
         title: injected[n] ? `injected from the dashboard: ${injected[n]}` : "reported by the robot",
-        text: `${n} ${(r.faults || {})[n] || "ok"}${injected[n] ? ` (${injected[n]})` : ""}`,
-      }))),
+        text: ROBOT_FAULTS[n] && !(r.faults || {})[n] ? ROBOT_FAULTS[n]
+          : `${n} ${(r.faults || {})[n] || "ok"}${injected[n] ? ` (${injected[n]})` : ""}`,
+      })), membershipBadge(r)),
       el("td", { "data-testid": `robot-mission-${r.id}`, text: held || "-" }),
       el("td", { "data-testid": `robot-seen-${r.id}`, text: age(r) }),
     );
   }));
+}
+
+function membershipBadge(r) {
+  // the robot's own word (its LEFT / JOINED event) once it came; until then what was asked
+  if (r.removed) return el("span", { class: "badge removed", "data-testid": `removed-badge-${r.id}`, text: "removed" });
+  if (r.remove_sent) return el("span", { class: "badge removed", "data-testid": `removed-badge-${r.id}`, text: "removing…" });
+  return null;
 }
 
 function select(rid) {
@@ -194,7 +204,7 @@ function renderDrawer() {
       el("td", { class: `dev-${state}`, text: state }),
       el("td", {},
         el("button", { "data-testid": `fault-cover-${dv.name}`, onclick: () => fault(r.id, "cover", dv.name), text: "cover" }), " ",
-        el("button", { "data-testid": `fault-fail-${dv.name}`, onclick: () => fault(r.id, "fail", dv.name), text: "fail" }), " ",
+        el("button", { "data-testid": `fault-fail-${dv.name}`, title: "the device fails (reads raise)", onclick: () => fault(r.id, "fail", dv.name), text: "disable" }), " ",
         el("button", { "data-testid": `fault-restore-${dv.name}`, onclick: () => fault(r.id, "restore", dv.name), text: "restore" })),
     );
   });
@@ -208,6 +218,33 @@ function renderDrawer() {
       el("thead", {}, el("tr", {}, ...["device", "class", "model", "pin", "state", "fault injection"].map((h) => el("th", { text: h })))),
       el("tbody", {}, ...rows)),
   );
+  // the controls keep what the operator typed or chose: rebuilt only when what they offer changes
+  const key = JSON.stringify([r.id, Boolean(r.removed || r.remove_sent), view.features.flash[r.id] || null]);
+  const controls = $(".drawer-controls", d);
+  if (controls.dataset.key === key) return;
+  controls.dataset.key = key;
+  controls.replaceChildren(
+    el("div", { class: "actions" }, el("b", { text: "faults" }),
+      el("button", { class: "danger", "data-testid": "fault-kill", onclick: () => fault(r.id, "kill"), text: "kill" }),
+      el("button", { class: "danger", "data-testid": "fault-drain", onclick: () => fault(r.id, "drain"), text: "drain battery" }),
+      el("label", {}, "to ", el("input", { "data-testid": "drain-mah", type: "number", min: 0, step: 50, value: 0, size: 5, style: "width:5em" }), " mAh")),
+    el("div", { class: "actions" }, el("b", { text: "service" }),
+      r.removed || r.remove_sent
+        ? el("button", { "data-testid": "robot-add", onclick: () => membership(r.id, true), text: "add back" })
+        : el("button", { class: "danger", "data-testid": "robot-remove", onclick: () => membership(r.id, false), text: "remove" }),
+      el("label", {}, el("input", { type: "checkbox", "data-testid": "robot-reassign", checked: true }), " reassign its sub-tasks")),
+    ...[firmwareSection(r)].filter(Boolean),
+  );
+}
+
+function firmwareSection(r) {
+  const target = view.features.flash[r.id];
+  if (!target) return null;  // no board of its own here (virtual, or the server was not started with --flash)
+  return el("div", { class: "actions", "data-testid": "firmware" }, el("b", { text: "firmware" }),
+    `${target.board} on ${target.port}: `,
+    el("label", {}, el("input", { type: "file", accept: ".hex", "data-testid": "firmware-file" }), " (empty: build its own)"),
+    el("button", { class: "danger", "data-testid": "firmware-upload", onclick: () => uploadFirmware(r.id), text: "upload" }),
+    el("pre", { "data-testid": "firmware-log", hidden: true }));
 }
 
 // the running missions' targets, or the latest mission's when none runs
@@ -389,7 +426,91 @@ function renderEvents() {
     `${new Date(e.wall * 1000).toLocaleTimeString()} ${e.severity.padEnd(5)} ${e.text}`)));
 }
 
-const RENDER = { header: renderHeader, robots: renderRobots, map: renderMap, missions: renderMissions,
+// ---------------------------------------------------------------- compare results
+const MODES = ["centralized", "decentralized"];
+function renderCompare() {
+  const box = tid("compare-plots");
+  const res = view.compareSel;
+  if (!res) return;
+  const groups = (res.groups || []).filter((g) => g.status === "ok" || g.status === undefined);
+  const teams = [...new Set(groups.map((g) => g.team))];
+  const faults = [...new Set(groups.map((g) => g.fault))];
+  const rescue = res.scenario !== "mapping";
+  const metrics = rescue
+    ? [["time", "completion time (s), mean ± sd", (g) => g.completion_time_mean_s, (g) => g.completion_time_sd_s],
+       ["utility", "team utility (time-weighted mean)", (g) => g.team_utility_mean, null],
+       ["success", "success (%)", (g) => 100 * (g.success_rate ?? 0), null]]
+    : [["time", "time to 90 % coverage (s)", (g) => g.time_to_90_mean_s, (g) => g.time_to_90_sd_s],
+       ["error", "wall-point error (cm)", (g) => g.wall_error_mean_m == null ? null : 100 * g.wall_error_mean_m, null],
+       ["coverage", "coverage (%)", (g) => g.coverage_mean == null ? null : 100 * g.coverage_mean, null]];
+  const keyOf = (g) => `${g.team}|${g.fault}|${g.mass_g ?? ""}`;
+  const cols = [...new Set(groups.map(keyOf))];
+  const figs = metrics.map(([id, label, value, err]) => {
+    const W = 420, H = 220, left = 40, bottom = 34, top = 8;
+    const vals = groups.map((g) => (value(g) ?? 0) + ((err && err(g)) || 0));
+    const ymax = Math.max(1e-9, ...vals) * 1.15;
+    const y = (v) => top + (H - top - bottom) * (1 - v / ymax);
+    const bw = (W - left - 8) / Math.max(1, cols.length);
+    const g = [el("svg:g", { class: "axis" }, ...[0, 0.25, 0.5, 0.75, 1].flatMap((f) => [
+      el("svg:line", { x1: left, x2: W, y1: y(f * ymax), y2: y(f * ymax) }),
+      el("svg:text", { x: 2, y: y(f * ymax) + 3, text: fmt(f * ymax, ymax > 20 ? 0 : 1) })]))];
+    cols.forEach((c, i) => {
+      const [team, fault, mass] = c.split("|");
+      const x0 = left + i * bw;
+      g.push(el("svg:text", { x: x0 + 4, y: H - 20, text: team }),
+        el("svg:text", { x: x0 + 4, y: H - 6, text: `${fault === "none" ? "no fault" : fault}${mass ? ` ${mass} g` : ""}` }));
+      MODES.forEach((mode, j) => {
+        const grp = groups.find((q) => keyOf(q) === c && q.mode === mode);
+        if (!grp) return;
+        const v = value(grp);
+        const bx = x0 + 6 + j * (bw - 12) / 2, w = (bw - 12) / 2 - 3;
+        if (v === null || v === undefined) {
+          g.push(el("svg:text", { x: bx, y: y(0) - 4, text: "none" }));
+          return;
+        }
+        g.push(el("svg:rect", { class: `bar ${mode}`, x: bx, y: y(v), width: w, height: Math.max(0, y(0) - y(v)),
+          "data-testid": `compare-bar-${id}-${grp.team}-${mode}`, "data-value": v },
+          el("svg:title", { text: `${grp.team} ${mode} (${grp.fault}): ${fmt(v, 2)}${err && err(grp) ? ` ± ${fmt(err(grp), 2)}` : ""}; ${grp.successes}/${grp.trials} successful` })));
+        const e = err && err(grp);
+        if (e) g.push(el("svg:line", { class: "err", x1: bx + w / 2, x2: bx + w / 2, y1: y(v + e), y2: y(Math.max(0, v - e)) }));
+        g.push(el("svg:text", { x: bx, y: y(v + (e || 0)) - 3, text: fmt(v, v > 20 ? 0 : 2) }));
+      });
+    });
+    return el("figure", {}, el("svg:svg", { viewBox: `0 0 ${W} ${H}`, "data-testid": `compare-plot-${id}` }, ...g),
+      el("figcaption", { text: label }));
+  });
+  box.replaceChildren(
+    el("p", { class: "compare-legend", "data-testid": "compare-title" },
+      `${res.name}: ${res.scenario}, ${groups.length} groups, faults ${faults.join(", ")} `,
+      ...MODES.map((m) => el("span", {}, el("i", { class: "", style: `background:${m === "centralized" ? "#1f77b4" : "#d62728"}` }), m))),
+    ...figs);
+}
+
+async function loadCompare() {
+  try {
+    const { results } = await (await fetch("/api/compare")).json();
+    view.compare = results;
+    tid("compare-select").append(...results.map((r, i) => el("option", { value: String(i), text: r.name })));
+    if (results.length) { view.compareSel = results[0]; tid("compare-select").value = "0"; dirty.add("compare"); schedule(); }
+  } catch { /* the panel still opens a file */ }
+}
+
+async function openCompareFile(ev) {
+  const file = ev.target.files[0];
+  if (!file) return;
+  try {
+    const doc = JSON.parse(await file.text());
+    if (!Array.isArray(doc.groups)) throw new Error("no 'groups' in it");
+    view.compareSel = { name: file.name, scenario: (doc.grid || {}).scenario || "rescue", groups: doc.groups };
+    dirty.add("compare"); schedule();
+  } catch (e) { say(`${file.name} is not a compare.json: ${e.message}`, true); }
+}
+
+async function loadFeatures() {
+  try { view.features = await (await fetch("/api/features")).json(); dirty.add("drawer"); schedule(); } catch { /* defaults */ }
+}
+
+const RENDER = { compare: renderCompare, header: renderHeader, robots: renderRobots, map: renderMap, missions: renderMissions,
   rounds: renderRounds, events: renderEvents, drawer: renderDrawer };
 
 // ---------------------------------------------------------------- commands
@@ -415,10 +536,42 @@ function say(text, error = false) {
 }
 
 async function fault(rid, action, device) {
-  const what = { cover: "Cover", fail: "Fail", restore: "Restore" }[action];
-  if (!(await confirmAction(`${what} device ${device} of ${rid}?`))) return;
-  try { await post(`/api/robots/${rid}/fault`, { action, device }); say(`${action} ${rid}/${device} sent`); }
+  const body = { action };
+  let question;
+  if (action === "kill") question = `Kill ${rid}? It stops at once and says nothing; the others take over its work.`;
+  else if (action === "drain") {
+    body.mah = Number(tid("drain-mah").value || 0);
+    question = `Drain the battery of ${rid} to ${body.mah} mAh?`;
+  } else {
+    body.device = device;
+    question = `${{ cover: "Cover", fail: "Disable", restore: "Restore" }[action]} device ${device} of ${rid}?`;
+  }
+  if (!(await confirmAction(question))) return;
+  try { await post(`/api/robots/${rid}/fault`, body); say(`${action} ${rid}${device ? `/${device}` : ""} sent`); }
   catch (e) { say(e.message, true); }
+}
+
+async function membership(rid, add) {
+  const reassign = tid("robot-reassign").checked;
+  const question = add ? `Add ${rid} back into service?`
+    : `Remove ${rid} from service${reassign ? " and reassign its sub-tasks" : " (it finishes what it holds)"}?`;
+  if (!(await confirmAction(question))) return;
+  try {
+    await post(`/api/robots/${rid}/${add ? "add" : "remove"}`, add ? {} : { reassign });
+    say(`${add ? "add" : "remove"} ${rid} sent`);
+  } catch (e) { say(e.message, true); }
+}
+
+async function uploadFirmware(rid) {
+  const file = tid("firmware-file").files[0];
+  const t = view.features.flash[rid];
+  if (!(await confirmAction(`Upload ${file ? file.name : "its own build"} to ${rid}'s ${t.board} on ${t.port}? The board resets.`))) return;
+  const out = tid("firmware-log");
+  out.hidden = false; out.textContent = "flashing…";
+  try {
+    const r = await post(`/api/robots/${rid}/firmware`, file ? { hex: await file.text() } : {});
+    out.textContent = r.log; say(`${rid} flashed`);
+  } catch (e) { out.textContent = e.message; say(e.message, true); }
 }
 
 async function stopMission(mid) {
@@ -467,7 +620,13 @@ function init() {
     catch (e) { say(e.message, true); }
   });
   setInterval(() => { dirty.add("robots"); schedule(); }, 1000);  // "last seen" ages
+  tid("compare-select").addEventListener("change", (e) => {
+    view.compareSel = view.compare[Number(e.target.value)] || null; dirty.add("compare"); schedule();
+  });
+  tid("compare-file").addEventListener("change", openCompareFile);
   loadFiles();
+  loadFeatures();
+  loadCompare();
   connect();
 }
 
