@@ -17,6 +17,7 @@ this module installs with apt-get when it is missing and it runs as root
 from __future__ import annotations
 
 import inspect
+import json
 import os
 import re
 import shutil
@@ -33,6 +34,7 @@ from ubswarm_mesh.kb import load_fleet
 from ubswarm_mesh.mesh.net import open_loopback_mesh
 from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
 
+from .dashboard_util import get_json, wait_for
 from .meshproc import PAPER, RESCUE, ROOT
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -41,6 +43,22 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
 SPEED = 10.0
 SWARM = "dashweb"
 OUT = Path(os.environ.get("UBSWARM_TEST_OUTPUT", ROOT / "test-output"))
+
+
+def compare_results(folder: Path) -> Path:
+    """A compare.json as `ubswarm compare` writes it: its groups aggregated by the compare module itself."""
+    from ubswarm_sim import compare as cmp
+
+    records = [{"team": team, "mode": mode, "fault": "camera", "mass_g": 800.0, "trial": k, "status": "ok",
+                "success": True, "completion_time_s": t0 + 9.0 * k, "pulled_m": 2.6, "team_utility_mean": u + k,
+                "wall_s": 3.0}
+               for team, mode, t0, u in (("R2,R3,R5", "centralized", 266.0, 13.3), ("R2,R3,R5", "decentralized", 259.0, 13.6),
+                                         ("R1,R2,R3,R5", "centralized", 250.0, 17.0), ("R1,R2,R3,R5", "decentralized", 247.0, 17.4))
+               for k in (1, 2, 3)]
+    path = folder / "ubswarm-compare-rescue" / "compare.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"grid": {"scenario": "rescue"}, "groups": cmp.aggregate(records), "runs": records}))
+    return path
 
 
 def ensure_chromium() -> Path:
@@ -72,7 +90,8 @@ def browser() -> Iterator:
 
 
 class Swarm:
-    def __init__(self) -> None:
+    def __init__(self, compare_dir: Path) -> None:
+        self.compare_dir = compare_dir
         self.fleet = load_fleet(PAPER)
         self.clock = ScaledClock(SPEED, epoch=0.0)
         self.mesh = open_loopback_mesh(len(self.fleet.robots) + 1)
@@ -88,7 +107,7 @@ class Swarm:
 
     def _serve(self, port: int) -> ServerThread:
         self.dash = Dashboard(self.mesh[len(self.fleet.robots)], SWARM, speed=SPEED,
-                              mission_dirs=[RESCUE.parent], stale_s=3.0)
+                              mission_dirs=[RESCUE.parent], stale_s=3.0, compare_dirs=[self.compare_dir])
         return ServerThread(self.dash.app, port=port).start()
 
     def restart_server(self) -> None:
@@ -104,13 +123,14 @@ class Swarm:
 
 
 @pytest.fixture
-def swarm() -> Iterator[Swarm]:
-    s = Swarm()
+def swarm(tmp_path: Path) -> Iterator[Swarm]:
+    compare_results(tmp_path)
+    s = Swarm(tmp_path)
     yield s
     s.close()
 
 
-def test_operator_starts_rescue_covers_r3_camera_and_sees_the_handover(browser, swarm: Swarm) -> None:
+def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands_the_swarm(browser, swarm: Swarm) -> None:
     from playwright.sync_api import expect
 
     OUT.mkdir(parents=True, exist_ok=True)
@@ -165,24 +185,88 @@ def test_operator_starts_rescue_covers_r3_camera_and_sees_the_handover(browser, 
     # the team finishes without R3's camera; every sub-task's lane ends done
     expect(t("mission-status-rescue")).to_have_text("done", timeout=240_000)
     expect(t("mission-rescue")).to_contain_text("4/4 sub-tasks done")
-    shot = OUT / "dashboard.png"
-    page.screenshot(path=str(shot), full_page=True)
-    if os.environ.get("UBSWARM_UPDATE_DOCS") == "1":
-        shutil.copyfile(shot, ROOT / "docs" / "dashboard.png")
+    page.screenshot(path=str(OUT / "dashboard-rescue.png"), full_page=True)
 
     # the severity filter keeps warnings and errors only
     t("event-filter").select_option("warn")
     expect(page.locator('[data-testid="event-row"][data-severity="info"]')).to_have_count(0)
+
+    # centralized against decentralized, from the compare results the server found
+    expect(t("compare-title")).to_contain_text("ubswarm-compare-rescue", timeout=30_000)
+    for mode in ("centralized", "decentralized"):
+        expect(t(f"compare-bar-time-R2,R3,R5-{mode}")).to_be_visible()
+        expect(t(f"compare-bar-success-R1,R2,R3,R5-{mode}")).to_have_attribute("data-value", "100")
+    assert float(t("compare-bar-time-R2,R3,R5-centralized").get_attribute("data-value") or 0) == pytest.approx(284.0)
+
+    # a second mission, started from an uploaded file and assigned to a group of robots
+    t("event-filter").select_option("info")
+    text = RESCUE.read_text().replace('id = "rescue"', 'id = "rescue2"', 1)
+    assert 'id = "rescue2"' in text
+    t("mission-file").set_input_files(files=[{"name": "rescue2.toml", "mimeType": "text/plain", "buffer": text.encode()}])
+    t("mission-robots").fill("R1,R2,R4,R5")  # not R3, whose camera is still covered
+    t("mission-start").click()
+    expect(t("mission-message")).to_contain_text("mission rescue2 started", timeout=30_000)
+    expect(t("mission-rescue2")).to_contain_text("team R1,R2,R4,R5", timeout=30_000)
+
+    def holder() -> str:  # an arm robot holding some of rescue2: another arm robot can take its place
+        claims = get_json(swarm.server.url, "/api/state")["missions"]["rescue2"]["claims"]
+        held = {h for c in claims.values() if c["state"] == "held" for h in c["holders"]}
+        return next((r for r in ("R2", "R1") if r in held), "")
+
+    # take a holder out of service, reassigning its sub-tasks: they are re-auctioned to the others
+    rid = wait_for(holder, 60, "an arm robot holding a sub-task of rescue2")
+    t(f"robot-row-{rid}").click()
+    expect(t("drawer-title")).to_contain_text(rid)
+    expect(t("robot-reassign")).to_be_checked()
+    t("robot-remove").click()
+    expect(t("confirm-text")).to_have_text(f"Remove {rid} from service and reassign its sub-tasks?")
+    t("confirm-ok").click()
+    expect(t(f"removed-badge-{rid}")).to_have_text("removed", timeout=30_000)  # the robot's own LEFT event
+    removed_round = page.locator('[data-testid^="round-"][data-reason="removed"]')
+    expect(removed_round.first).to_be_visible(timeout=60_000)
+    assert removed_round.first.get_attribute("data-winner") not in ("", rid)
+    expect(t(f"robot-mission-{rid}")).not_to_contain_text("rescue2/", timeout=60_000)
+    marker = page.locator('[data-testid^="handover-rescue2-"]')
+    expect(marker.first).to_be_attached(timeout=30_000)
+    t("robot-add").click()
+    expect(t("confirm-text")).to_have_text(f"Add {rid} back into service?")
+    t("confirm-ok").click()
+    expect(t(f"removed-badge-{rid}")).to_have_count(0, timeout=30_000)
+
+    # drain a battery: the active-fault badge, and the robot reports the charge
+    t("robot-row-R4").click()
+    expect(t("drawer-title")).to_contain_text("R4")
+    t("drain-mah").fill("120")
+    t("fault-drain").click()
+    expect(t("confirm-text")).to_have_text("Drain the battery of R4 to 120 mAh?")
+    t("confirm-ok").click()
+    expect(t("fault-badge-R4-battery")).to_have_text("battery drained", timeout=30_000)
+    expect(t("robot-row-R4").locator("td").nth(3)).to_have_text(re.compile(r"^(1[01]\d|120) mAh$"), timeout=30_000)
+
+    # kill R1 from the page: it turns grey and keeps its last values
+    t("robot-row-R1").click()
+    expect(t("drawer-title")).to_contain_text("R1")
+    battery = t("robot-row-R1").locator("td").nth(3).text_content()
+    t("fault-kill").click()
+    expect(t("confirm-text")).to_contain_text("Kill R1?")
+    t("confirm-ok").click()
+    expect(t("robot-row-R1")).to_have_class(re.compile(r"\bsilent\b"), timeout=30_000)
+    expect(t("fault-badge-R1-robot")).to_have_text("killed")
+    assert t("robot-row-R1").locator("td").nth(3).text_content() == battery
+    shot = OUT / "dashboard.png"
+    page.screenshot(path=str(shot), full_page=True)
+    if os.environ.get("UBSWARM_UPDATE_DOCS") == "1":
+        shutil.copyfile(shot, ROOT / "docs" / "dashboard.png")
 
     # dark mode
     t("dark-toggle").click()
     assert "dark" in (page.locator("body").get_attribute("class") or "")
     page.screenshot(path=str(OUT / "dashboard-dark.png"), full_page=True)
 
-    # a robot that goes silent turns grey and keeps its last values
-    battery = t("robot-row-R1").locator("td").nth(3).text_content()
-    swarm.proxies["R1"].stop()
-    expect(t("robot-row-R1")).to_have_class(re.compile(r"\bsilent\b"), timeout=30_000)
-    assert t("robot-row-R1").locator("td").nth(3).text_content() == battery
+    # stop all missions
+    t("stop-all").click()
+    expect(t("confirm-text")).to_have_text("Stop every running mission?")
+    t("confirm-ok").click()
+    expect(t("mission-status-rescue2")).to_have_text("stopped", timeout=60_000)
     assert not errors, errors
     page.close()

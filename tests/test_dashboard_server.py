@@ -9,6 +9,7 @@ import pytest
 
 from ubswarm_mesh.dashboard.server import Dashboard, ServerThread
 from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.mesh.coordinator import REMOVED
 from ubswarm_mesh.mesh.net import open_loopback_mesh
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import (
@@ -16,6 +17,8 @@ from ubswarm_mesh.wire.messages import (
     ClaimState,
     Command,
     DeviceState,
+    Event,
+    EventType,
     HandOver,
     MissionSpec,
     Mode,
@@ -142,6 +145,77 @@ def test_fault_injection_publishes_a_command_on_the_robot_cmd_key(rig: Rig) -> N
     assert any(e["text"] == "dashboard: cover R3/cam" for e in evs)
 
 
+def test_kill_drain_remove_and_add_are_commands_on_the_robot_cmd_key(rig: Rig) -> None:
+    got: list[Command] = []
+    rig.mesh[2].subscribe(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
+    rig.status("R3")
+    wait_for(lambda: "R3" in get_json(rig.base, "/api/state")["robots"], what="R3")
+    for path, body in (("fault", {"action": "drain", "mah": 120}), ("fault", {"action": "kill"}),
+                       ("remove", {"reassign": True}), ("remove", {"reassign": False}), ("add", {})):
+        code, out = post_json(rig.base, f"/api/robots/R3/{path}", body)
+        assert code == 200 and out["ok"], out
+    wait_for(lambda: len(got) == 5, what="five commands")
+    assert [(c.action, dict(c.args)) for c in got] == [
+        (Action.DRAIN_BATTERY, {"mah": "120"}), (Action.KILL, {}), (Action.REMOVE, {"reassign": "1"}),
+        (Action.REMOVE, {"reassign": "0"}), (Action.ADD, {})]
+    r3 = get_json(rig.base, "/api/state")["robots"]["R3"]
+    assert r3["injected"] == {"battery": "drain", "robot": "kill"} and r3["remove_sent"] is False
+    # the badge follows the robot's own word: its LEFT event says it is out of service
+    rig.send(rig.keys.event("R3"), Event("R3", EventType.LEFT, detail=REMOVED + "; its sub-tasks reassigned"))
+    wait_for(lambda: get_json(rig.base, "/api/state")["robots"]["R3"]["removed"], what="R3 removed")
+
+
+def test_firmware_upload_runs_the_flash_commands_for_the_robots_board_and_says_why_it_failed(tmp_path) -> None:
+    import shutil
+    from dataclasses import replace
+
+    from ubswarm_mesh.kb import load_fleet
+
+    from .meshproc import PAPER
+
+    paper = load_fleet(PAPER)
+    fleet = replace(paper, robots=(replace(paper.robots[0], url="/dev/ttyUBSWARM-none", board="uno"), *paper.robots[1:]))
+    rid = fleet.robots[0].id
+    with open_loopback_mesh(1) as mesh:
+        dash = Dashboard(mesh[0], SWARM, fleet=fleet, flash=True)
+        server = ServerThread(dash.app).start()
+        try:
+            assert get_json(server.url, "/api/features")["flash"] == {rid: {"board": "uno", "port": "/dev/ttyUBSWARM-none"}}
+            code, out = post_json(server.url, f"/api/robots/{fleet.robots[1].id}/firmware", {})
+            assert code == 404 and "no serial board" in out["error"], out
+            code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"hex": "not hex"})
+            assert code == 400 and "Intel HEX" in out["error"], out
+            code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"hex": ":00000001FF\n"})
+            assert code == 502 and out["error"].startswith(f"flashing {rid} failed: avrdude"), out
+            if shutil.which("avrdude") is None:
+                assert "avrdude is not installed" in out["error"]
+            evs = [e["text"] for e in get_json(server.url, "/api/state")["events"]]
+            assert any(t.startswith(f"dashboard: flashing {rid}'s uno on /dev/ttyUBSWARM-none") for t in evs)
+        finally:
+            server.stop()
+
+
+def test_compare_results_are_found_in_their_folders_and_a_broken_one_is_skipped(tmp_path) -> None:
+    import json
+
+    good = tmp_path / "ubswarm-compare-rescue"
+    good.mkdir()
+    groups = [{"team": "R2,R3,R5", "mode": "centralized", "fault": "camera", "status": "ok",
+               "completion_time_mean_s": 275.3, "successes": 3, "trials": 3}]
+    (good / "compare.json").write_text(json.dumps({"grid": {"scenario": "rescue"}, "groups": groups}))
+    bad = tmp_path / "broken"
+    bad.mkdir()
+    (bad / "compare.json").write_text("{not json")
+    with open_loopback_mesh(1) as mesh:
+        dash = Dashboard(mesh[0], SWARM, compare_dirs=[tmp_path])
+        server = ServerThread(dash.app).start()
+        try:
+            (res,) = get_json(server.url, "/api/compare")["results"]
+            assert res["name"] == "ubswarm-compare-rescue" and res["scenario"] == "rescue" and res["groups"] == groups
+        finally:
+            server.stop()
+
+
 @pytest.mark.parametrize("path, body, status, words", [
     ("/api/robots/R3/fault", {"action": "melt", "device": "cam"}, 400, "action must be one of cover, fail, restore"),
     ("/api/robots/R3/fault", {"action": "cover", "device": "laser"}, 400, "R3 has no device 'laser'; it has cam"),
@@ -153,6 +227,10 @@ def test_fault_injection_publishes_a_command_on_the_robot_cmd_key(rig: Rig) -> N
     ("/api/missions", {}, 400, "give the mission as"),
     ("/api/missions", {"file": "rescue.toml", "mode": "anarchy"}, 400, "mode must be one of"),
     ("/api/missions/ghost/stop", {}, 404, "no robot knows mission 'ghost'"),
+    ("/api/robots/R3/fault", {"action": "drain", "mah": -5}, 400, "'mah' must be the charge left, a number >= 0"),
+    ("/api/robots/R3/remove", {"reassign": "yes"}, 400, "'reassign' must be true or false"),
+    ("/api/robots/R9/remove", {}, 404, "no robot 'R9'"),
+    ("/api/robots/R3/firmware", {}, 403, "firmware upload is off; start the dashboard with --flash --fleet F"),
 ])
 def test_bad_requests_get_one_clear_error(rig: Rig, path, body, status, words) -> None:
     rig.status("R3")
@@ -256,6 +334,8 @@ def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
     (["--port", "70000"], "--port must be 0..65535"),
     (["--missions", "/nonexistent-dir"], "no such folder"),
     (["--stale", "0"], "--stale must be > 0"),
+    (["--flash"], "--flash needs --fleet FILE"),
+    (["--compare", "/nonexistent-dir"], "--compare /nonexistent-dir: no such folder"),
 ])
 def test_cli_refuses_bad_arguments_with_exit_2(argv, words) -> None:
     import subprocess
