@@ -206,3 +206,47 @@ def test_bid_response_times_are_tracked_in_status(run) -> None:
 
     r.wait(lambda: "auction" in services(), what="auction response times in R5's status")
     assert services()["auction"] >= 0.0
+
+
+def test_a_robot_removed_in_centralized_mode_releases_its_work_and_the_supervisor_plans_without_it(run) -> None:
+    from ubswarm_mesh.mesh.supervisor import Supervisor
+    from ubswarm_mesh.wire.messages import Mode
+
+    r = run(["R1", "R2", "R3", "R4", "R5"], spare=3)
+    sup = Supervisor(r.fleet, r.mesh[len(r.fleet.robots) + 1], r.clock, swarm=r.swarm)
+    sup.start()
+    try:
+        mission = load_mission(RESCUE)
+        r.ctl.start(mission, Mode.CENTRALIZED)
+        r.wait(lambda: held(r, "R3", "navigate"), what="R3 to hold navigate")
+        r.command(Command("R3", Action.REMOVE, args=(("reassign", "1"),)))
+
+        def moved() -> bool:
+            c = r.proxies["R1"].claims.get("rescue", "navigate")
+            return c is not None and c.state != ClaimState.RELEASED and bool(c.holders) and "R3" not in c.holders
+
+        r.wait(moved, what="navigate planned again without R3")
+        assert r.proxies["R3"].coord.removed and not r.proxies["R3"].coord.held()
+        assert r.proxies["R1"].claims.get("rescue", "navigate").holders == ("R5",)  # the other camera robot
+    finally:
+        sup.stop()
+
+
+def test_a_drained_kinematic_battery_reads_its_charge_and_stops_the_wheels() -> None:
+    from ubswarm_mesh.errors import DeviceFailed
+    from ubswarm_mesh.hal.base import BATTERY, WHEELS
+
+    robot = load_fleet(PAPER).robot("R1")
+    hal = KinematicHal(robot, ScaledClock(SPEED, epoch=0.0), seed=0)
+    hal.open()
+    hal.write(WHEELS, (0.1, 0.0))
+    hal.drain(120.0)
+    assert hal.read(BATTERY) == pytest.approx(120.0, abs=1.0)
+    hal.drain(500.0)  # draining never charges
+    assert hal.read(BATTERY) <= 120.0
+    with pytest.raises(ValueError, match=">= 0 mAh"):
+        hal.drain(-1.0)
+    hal.drain(0.0)
+    assert hal.read(WHEELS) == (0.0, 0.0)
+    with pytest.raises(DeviceFailed, match="battery is flat"):
+        hal.write(WHEELS, (0.1, 0.0))
