@@ -865,7 +865,8 @@ class Coordinator:
         for k in sorted(self._handing_over):
             if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
                 out += self._call(*k, self._handover_why.get(k, "sensor_failed"), frozenset({self.rid}), now)
-        self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
+        if len(self._handover_why) > len(self._handing_over):
+            self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
         if fresh:
             out += self._start_jobs(now)
         if now - self._last_republish >= self.p.republish_s:
