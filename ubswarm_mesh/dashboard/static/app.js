@@ -7,7 +7,7 @@ const SVG = "http://www.w3.org/2000/svg";
 
 const view = {
   meta: {}, robots: {}, missions: {}, rounds: [], events: [],
-  seq: 0, selected: null, offset: 0, filter: "info", clockAt: 0,
+  seq: 0, selected: null, offset: 0, filter: "info", clockAt: 0, rate: null, rateFrom: null,
   features: { flash: {}, kill: "command" }, compare: [], compareSel: null,
 };
 const ROBOT_FAULTS = { robot: "killed", battery: "battery drained" };  // injected keys that are not devices
@@ -35,10 +35,21 @@ function colour(id) {
 const fmt = (x, d = 2) => (x === null || x === undefined || Number.isNaN(x)) ? "-" : Number(x).toFixed(d);
 const serverNow = () => Date.now() / 1000 + view.offset;
 // the swarm's mission clock now: the newest status time, moved on at the robots' speed since it came
+// (a simulation paced by its driver says no speed: its rate is measured from the clock's samples)
 function clockNow(speed = 1) {
   const c = view.meta.clock;
   if (c === null || c === undefined) return null;
-  return c + Math.max(0, Date.now() / 1000 - view.clockAt) * speed;
+  return c + Math.max(0, Date.now() / 1000 - view.clockAt) * (view.rate ?? speed);
+}
+
+function sampleRate(meta) {
+  const now = Date.now() / 1000, from = view.rateFrom;
+  if (meta.clock === null || meta.clock === undefined) return;
+  if (!from || meta.clock < from[0]) { view.rateFrom = [meta.clock, now]; return; }
+  if (now - from[1] >= 3) {
+    view.rate = Math.max(0, (meta.clock - from[0]) / (now - from[1]));
+    view.rateFrom = [meta.clock, now];
+  }
 }
 
 // ---------------------------------------------------------------- data in
@@ -52,6 +63,7 @@ function applySnapshot(snap) {
 
 function applyChange(kind, data) {
   if (kind === "meta") {
+    sampleRate(data);
     view.meta = data; view.offset = data.now - Date.now() / 1000; view.clockAt = Date.now() / 1000; dirty.add("header"); dirty.add("missions");
   } else if (kind === "robot") {
     const old = view.robots[data.id];
@@ -125,7 +137,11 @@ function renderHeader() {
   tid("operators").textContent = m.operators ?? 0;
   tid("drops").textContent = m.drops ?? 0;
   const speeds = [...new Set(Object.values(view.robots).filter((r) => r.status && !r.silent).map((r) => r.status.speed))];
-  tid("clock").textContent = speeds.length ? speeds.map((s) => `x${s}`).join(" ") : "-";
+  let clock = speeds.length ? speeds.map((s) => `x${s}`).join(" ") : "-";
+  if (view.rate !== null && speeds.length === 1 && Math.abs(view.rate - speeds[0]) > 0.2 * speeds[0] + 0.5) {
+    clock += ` (runs at x${fmt(view.rate, 1)})`;  // a simulation paced by its driver
+  }
+  tid("clock").textContent = clock;
   const b = tid("live-badge");
   b.textContent = m.live ? "live" : "stale"; b.className = `badge ${m.live ? "live" : "stale"}`;
   document.title = `ubswarm ${m.swarm ?? ""} ${m.live ? "" : "(stale)"}`;
