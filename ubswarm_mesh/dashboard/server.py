@@ -28,6 +28,7 @@ HTTP:
 ``POST /api/robots/<rid>/add``             back in service
 ``POST /api/robots/<rid>/firmware``        build its firmware and upload it to its board (``flash=True`` only)
 ``GET /api/compare``                       the ``compare.json`` results found in ``compare_dirs``
+``GET /api/features``                      what this server can do: robots it can flash, how it kills
 =========================================  ======================================================
 
 Bad requests get a 400 with ``{"error": "..."}`` that says what to change.
