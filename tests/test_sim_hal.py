@@ -197,6 +197,19 @@ def test_power_switch_and_battery(world: World, hal: VirtualHal) -> None:
         hal.set_attributes("power", nonsense=False)
 
 
+def test_drain_drops_the_charge_never_raises_it_and_a_flat_battery_stops_the_wheels(world: World, hal: VirtualHal) -> None:
+    full = hal.read(BATTERY)
+    hal.drain(full / 2)
+    assert hal.read(BATTERY) == pytest.approx(full / 2)
+    hal.drain(full)  # never rises
+    assert hal.read(BATTERY) == pytest.approx(full / 2)
+    with pytest.raises(ValueError, match=">= 0 mAh"):
+        hal.drain(-1.0)
+    hal.drain(0.0)
+    with pytest.raises(DeviceFailed, match="flat"):
+        hal.write(WHEELS, (0.2, 0.0))
+
+
 def test_gripper_and_arm(world: World) -> None:
     dummy = world.add_dummy(0.3, Pose(1.0, 1.0, math.pi / 2))
     # robot facing the dummy's long side from the east, front face 0.03 m away

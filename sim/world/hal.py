@@ -181,6 +181,16 @@ class VirtualHal(Hal):
         with self._lock, self.world.lock:
             self._device(device, "restore").restore()
 
+    def drain(self, to_mah: float = 0.0) -> None:
+        """The battery drops to ``to_mah`` at once (never rises); flat, the wheels stop (an operator's fault)."""
+        if isinstance(to_mah, bool) or not isinstance(to_mah, int | float) or not (math.isfinite(to_mah) and to_mah >= 0):
+            raise ValueError(f"drain the battery to a charge >= 0 mAh, got {to_mah!r}")
+        with self._lock, self.world.lock:
+            self.battery.remaining_mah = min(self.battery.remaining_mah, float(to_mah))
+            if self.battery.empty and self.sim.powered:  # as the robot's own tick does when it runs flat
+                self.sim.powered = False
+                self.sim.set_wheels(0.0, 0.0)
+
     def device_state(self, device: str) -> str:
         with self._lock:
             return str(self._device(device, "get").state)
