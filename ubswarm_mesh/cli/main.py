@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "peer": ("peer", "launch robot proxies (Zenoh peers) from a fleet file"),
     "supervise": ("supervise", "run the optional central supervisor (centralized mode)"),
     "router": ("router", "run a Zenoh router from Python, joining sites (no other binary)"),
+    "relay": ("relay", "a TCP relay that delays, jitters and stalls a link (labs without tc netem)"),
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
