@@ -206,3 +206,20 @@ def test_bid_response_times_are_tracked_in_status(run) -> None:
 
     r.wait(lambda: "auction" in services(), what="auction response times in R5's status")
     assert services()["auction"] >= 0.0
+
+
+def test_queries_of_one_mission_are_answered_with_that_mission_only(run, caplog) -> None:
+    # a catch-up of one mission once got every record each proxy kept, each refused by Zenoh (an error apiece)
+    r = run(["R1", "R2", "R3"])
+    base = load_mission(RESCUE)
+    for mid in ("qa", "qb"):
+        r.ctl.start(replace(base, id=mid))
+        r.wait(lambda mid=mid: r.proxies["R1"].claims.get(mid, "navigate") is not None, what=f"the plan of {mid}")
+        r.ctl.stop(mid)
+    r.wait(lambda: all(set(p.coord.records) >= {"qa", "qb"} for p in r.proxies.values()), what="both records")
+    caplog.set_level("ERROR", logger="ubswarm_mesh.mesh.session")
+    keys = Keys(r.swarm)
+    replies = r.ctl.session.get(keys.record("qa"), timeout=2.0, expected=3)
+    assert sorted(k for k, _ in replies) == [keys.record("qa")] * 3  # one record from each proxy, of qa only
+    assert set(r.ctl.records().keys()) >= {"qa", "qb"}  # the wildcard still gets both
+    assert not [m for m in caplog.messages if "cannot reply" in m], caplog.messages

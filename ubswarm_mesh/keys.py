@@ -91,6 +91,19 @@ class Keys:
         return f"{self.prefix}/alive/*"
 
     # mission/<mid>/...
+    def queried(self, key: str) -> tuple[str | None, str | None]:
+        """The mission and sub-task a query's key expression names literally (``None``: any, a
+        wildcard or no such segment).  A queryable answers only with those: a reply whose key
+        does not match the query's is refused by Zenoh, each one an error and wasted work."""
+        if not key.startswith(self.prefix + "/mission/"):
+            return None, None
+        seg = key[len(self.prefix) + 1:].split("/")
+
+        def literal(i: int) -> str | None:
+            return seg[i] if len(seg) > i and not any(c in seg[i] for c in "*$") else None
+
+        return literal(1), (literal(3) if len(seg) > 3 and seg[2] == "claim" else None)
+
     def spec(self, mid: str) -> str:
         return f"{self.prefix}/mission/{check_name(mid, 'mission id')}/spec"
 

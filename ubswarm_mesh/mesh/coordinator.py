@@ -803,8 +803,11 @@ class Coordinator:
                 since = run.orphan_since.setdefault(st.id, now)
                 if decide and now - since >= self.p.orphan_wait_s:
                     out += self._call(mid, st.id, "crash", dead, now)
-                elif now - since >= self.p.orphan_wait_s and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s:
-                    # an orphan nobody resolves here: perhaps its DONE never reached this robot
+                elif (now - since >= self.p.orphan_wait_s + m.gains.t_out
+                      and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
+                    # an orphan the auctioneer did not resolve within its wait and one call for bids:
+                    # perhaps its DONE never reached this robot (at the wait's end itself, every robot
+                    # asked at once while the auctioneer's call went out)
                     self._asked_spec[mid] = now
                     out.append(CatchUp(mid))
         for k in sorted(self._finished):

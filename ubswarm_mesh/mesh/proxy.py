@@ -11,8 +11,8 @@ queryable, which answers from the coordinator's last immutable
 :class:`~.coordinator.Snapshot` without any lock, so a call for bids never
 waits for a robot's step or its HAL.  One loop thread per proxy handles the
 queue, ticks the coordinator and steps the jobs; one worker thread runs the
-gets (calls for bids, gatherings, catch-ups) and posts their results back
-into the queue.  A *driven* proxy (a lockstep simulator) has no threads: the
+gets (calls for bids, gatherings, confirmations), another the catch-ups, and
+both post their results back into the queue.  A *driven* proxy (a lockstep simulator) has no threads: the
 simulator calls :meth:`step` every tick and gets run inline.
 
 Several proxies may share one session (a gateway): each has its own
@@ -198,6 +198,9 @@ class RobotProxy:
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         self._pool = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"gets-{self.rid}")
+        # catch-ups (three gets that wait for every queryable, up to a second each, after every join)
+        # on a worker of their own: behind one, a crash auction's call waited up to 0.7 s (bench failover)
+        self._catchups = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"catchup-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
@@ -259,8 +262,9 @@ class RobotProxy:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        for pool in (self._pool, self._catchups):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
         for job in list(self._jobs.values()):
             job.behaviour.stop(job.ctx)
         try:
@@ -312,8 +316,9 @@ class RobotProxy:
         with self._lock:
             todo, self._deferred = self._deferred, []
         for fn, args in todo:
-            if self._pool is not None:
-                self._pool.submit(self._guarded, fn, *args)
+            pool = self._catchups if fn == self._catch_up else self._pool
+            if pool is not None:
+                pool.submit(self._guarded, fn, *args)
             else:
                 self._guarded(fn, *args)
 
@@ -666,14 +671,22 @@ class RobotProxy:
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
 
+    # Only what the query's key names: a catch-up of one mission once got every record kept here
+    # (up to 64), each refused by Zenoh as an error, from every proxy at once.
     def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs]
+        mid, _ = self.keys.queried(key)
+        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs
+                if mid in (None, s.mission.id)]
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims]
+        mid, sid = self.keys.queried(key)
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
+                if mid in (None, c.mission) and sid in (None, c.subtask)]
 
     def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records]
+        mid, _ = self.keys.queried(key)
+        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records
+                if mid in (None, r.mission)]
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         topic = key.rsplit("/", 1)[-1]
