@@ -12,7 +12,10 @@ the link comes back C learns it lost its claim and every view converges.  The
 claims event logs of all proxies are checked with the partition and the heal
 as faults (one holder set at a time, settled, nothing lost, no false death).
 The two-site case puts a Zenoh router (``ubswarm router``) on each site and
-one link between the routers.
+one link between the routers.  The slow-link case runs the three-host scenario
+with every link between hosts through an ``ubswarm relay`` in front of the
+dialled host's listener (50 ms each way, ±20 ms jitter, 2 % of chunks stalled
+200 ms as a lost TCP segment is): tc netem is not needed.
 
 Needs root (network namespaces): skipped outside CI without it, failed in CI.
 """
@@ -73,10 +76,20 @@ SITES2 = {
 }
 LAPTOP2_DIALS = ["10.250.1.254", "10.250.1.1", "10.250.1.2"]  # its router for site 2, its site's gateways directly
 SITE2_TOOL_DIALS = ["10.250.2.254", "10.250.2.1"]  # as a laptop of site 2 would: its router and gateway
+# One LAN again, every host's listener behind a relay on port 7448 that the others dial instead:
+RELAY_PORT = 7448
+RELAY_SHAPE = ["--delay", "50ms", "--jitter", "20ms", "--loss", "2%"]
+RELAYED = {
+    "A": ({1: 1}, ["R1", "R2"], []),
+    "B": ({1: 2}, ["R4", "R5"], ["10.250.1.1:7448"]),
+    "C": ({1: 3}, ["R3"], ["10.250.1.1:7448", "10.250.1.2:7448"]),
+}
+LAPTOP_RELAYED = ["10.250.1.1:7448", "10.250.1.2:7448", "10.250.1.3:7448"]
 
 
 def _dial(ips: list[str]) -> list[str]:
-    return [a for ip in ips for a in ("--connect", f"tcp/{ip}:7447")]
+    """``--connect`` options: an address alone is a host's Zenoh listener (port 7447)."""
+    return [a for ip in ips for a in ("--connect", f"tcp/{ip}" if ":" in ip else f"tcp/{ip}:7447")]
 
 
 def gateway_argv(host: str, site: dict = SITE) -> list[str]:
@@ -87,6 +100,11 @@ def gateway_argv(host: str, site: dict = SITE) -> list[str]:
 
 def router_argv(host: str) -> list[str]:
     return ["router", "--config", ROUTER, *_dial(ROUTERS[host][2])]
+
+
+def relay_argv(ip: str) -> list[str]:
+    """The relay in front of the Zenoh listener of the host at ``ip``."""
+    return ["relay", "--listen", f"{ip}:{RELAY_PORT}", "--to", "127.0.0.1:7447", *RELAY_SHAPE]
 
 
 def mission_argv(dials: list[str] = LAPTOP_DIALS) -> list[str]:
@@ -100,7 +118,8 @@ def status_argv(dials: list[str] = LAPTOP_DIALS) -> list[str]:
 def test_readme_shows_the_commands_the_namespace_tests_run() -> None:
     text = README.read_text()
     cmds = [*(gateway_argv(h) for h in SITE), mission_argv(), status_argv(),
-            *(router_argv(h) for h in ROUTERS), *(gateway_argv(h, SITES2) for h in SITES2), mission_argv(LAPTOP2_DIALS)]
+            *(router_argv(h) for h in ROUTERS), *(gateway_argv(h, SITES2) for h in SITES2), mission_argv(LAPTOP2_DIALS),
+            relay_argv("10.250.1.1"), *(gateway_argv(h, RELAYED) for h in ("B", "C")), mission_argv(LAPTOP_RELAYED)]
     for argv in cmds:
         cmd = "ubswarm " + shlex.join(argv)
         assert cmd in text, f"README lacks: {cmd}"
@@ -198,11 +217,23 @@ def start_gateways(lab: Lab, hosts: dict[str, Host], tmp: Path, swarm: str, site
     return procs
 
 
-def tcp_peers(host: Host) -> list[str]:
-    """Remote addresses of the host's established TCP connections (its Zenoh links)."""
+def _addr(col: str) -> tuple[str, int]:
+    ip, _, port = col.rpartition(":")
+    return ip.removeprefix("[").removeprefix("::ffff:").removesuffix("]"), int(port)
+
+
+def tcp_links(host: Host) -> list[tuple[tuple[str, int], tuple[str, int]]]:
+    """(local, remote) of the host's established TCP connections to other hosts (loopback ones are
+    within the host: a relay's own link to its listener)."""
     out = subprocess.run([*host.prefix(), "ss", "-tnH", "state", "established"], capture_output=True, text=True,
                          timeout=30, check=True).stdout
-    return [line.split()[-1].rsplit(":", 1)[0].removeprefix("[::ffff:").removesuffix("]") for line in out.splitlines()]
+    links = [(_addr(line.split()[-2]), _addr(line.split()[-1])) for line in out.splitlines()]
+    return [(loc, rem) for loc, rem in links if not rem[0].startswith("127.") and rem[0] != "::1"]
+
+
+def tcp_peers(host: Host) -> list[str]:
+    """Remote addresses of the host's established TCP connections to other hosts (its Zenoh links)."""
+    return [rem[0] for _, rem in tcp_links(host)]
 
 
 def assert_one_link_per_pair(hosts: dict[str, Host]) -> None:
@@ -238,7 +269,7 @@ def claims_of(status_json: str) -> dict[str, tuple[str, int, tuple[str, ...]]]:
 
 def cut_mid_mission_and_heal(
     lab: Lab, tmp: Path, swarm: str, *, plan: dict, hosts: dict[str, Host], laptop: Host, laptop_dials: list[str],
-    cut, heal, views: dict[str, tuple[Host, list[str]]], routers: dict[str, Proc] | None = None,
+    cut, heal, views: dict[str, tuple[Host, list[str]]], on_links=None,
 ) -> None:
     """Start the plan's gateways, the rescue from the laptop; cut R3 off once it detects; heal; check."""
     clock = ScaledClock(SPEED, epoch=0.0)
@@ -251,6 +282,8 @@ def cut_mid_mission_and_heal(
         # mid-mission: R3 has searched and is detecting (90 mission s, 6 wall s) when it is cut off
         tool.expect(r"navigate\s+done\s+epoch 1 -> R3")
         assert_one_link_per_pair({**hosts, "L": laptop})
+        if on_links is not None:
+            on_links()
         t_cut = clock.now()
         cut()
         m = tool.expect(r"detect\s+held\s+epoch (\d+) -> (\S+)", timeout=90.0)
@@ -329,3 +362,40 @@ def test_two_sites_joined_by_routers_majority_site_goes_on_when_the_link_between
     finally:
         for p in procs:
             p.stop()
+
+
+def test_three_hosts_through_delaying_lossy_relays_reauction_a_cut_hosts_subtask_and_converge(
+    lab: Lab, tmp_path: Path
+) -> None:
+    hosts = make_hosts(lab, RELAYED)
+    laptop = lab.host("L", lans=LAPTOP_AT)
+    relays: dict[str, Proc] = {}
+    try:
+        for k, (name, h) in enumerate(hosts.items()):
+            relays[name] = Proc(f"relay{name}", [*relay_argv(h.ip), "--seed", str(k)], tmp_path / f"relay{name}.log",
+                                prefix=h.prefix())
+            relays[name].expect(f"relay listening on {h.ip}:{RELAY_PORT}")
+
+        def through_relays() -> None:
+            # every link between hosts ends at a relay's port: none bypasses the slow link
+            for name, h in {**hosts, "L": laptop}.items():
+                links = tcp_links(h)
+                assert links, f"host {name} has no links"
+                direct = [(loc, rem) for loc, rem in links if RELAY_PORT not in (loc[1], rem[1])]
+                assert not direct, f"host {name} has links that bypass the relays: {direct}"
+
+        cut_mid_mission_and_heal(
+            lab, tmp_path, "nsr", plan=RELAYED, hosts=hosts, laptop=laptop, laptop_dials=LAPTOP_RELAYED,
+            cut=lambda: lab.cut(hosts["C"]), heal=lambda: lab.heal(hosts["C"]),
+            views={"laptop": (laptop, LAPTOP_RELAYED), "C": (hosts["C"], LAPTOP_RELAYED)}, on_links=through_relays,
+        )
+    finally:
+        for p in relays.values():
+            p.stop()
+    # each relay carried the mesh; together they stalled some of it (the 2 % "lost" chunks)
+    totals = {}
+    for name, p in relays.items():
+        line = p.expect("relay stopped:", timeout=30)
+        totals[name] = dict((k, int(v)) for k, v in (kv.rsplit(" ", 1) for kv in line.split(": ", 1)[1].split(", ")))
+        assert totals[name]["connections"] >= 1 and totals[name]["bytes"] > 10_000, totals
+    assert sum(t["stalled"] for t in totals.values()) > 0, totals
