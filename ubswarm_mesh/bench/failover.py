@@ -323,13 +323,15 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
 class _Child:
     """One child process (a holder's ``ubswarm peer`` or a gateway), its stderr in a log file."""
 
-    def __init__(self, name: str, argv: list[str], log: Path, robots: tuple[str, ...]) -> None:
+    def __init__(self, name: str, argv: list[str], log: Path, robots: tuple[str, ...],
+                 prefix: Sequence[str] = ()) -> None:
+        """``prefix`` runs it somewhere else, e.g. ``("ip", "netns", "exec", ns)``."""
         self.name = name
         self.robots = robots
         self.log = log
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         with open(log, "ab") as err:
-            self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.DEVNULL,
+            self.proc = subprocess.Popen([*prefix, sys.executable, "-m", *argv], stdin=subprocess.DEVNULL,
                                          stdout=subprocess.DEVNULL, stderr=err, env=env)
 
     @property
@@ -452,9 +454,9 @@ class _Run:
     """Spawns the swarm, runs the rounds, tears everything down."""
 
     def __init__(self, layout: Layout, *, lease_s: float, status_hz: float, workdir: Path,
-                 progress: Callable[[str], None], timeout: float, seed: int) -> None:
+                 progress: Callable[[str], None], timeout: float, seed: int, observer_host: str = "127.0.0.1") -> None:
         from ..kb import load_fleet, load_mission
-        from ..mesh.net import free_port, loopback_endpoint
+        from ..mesh.net import free_port
         from ..mesh.session import MeshConfig, open_session
 
         self.layout = layout
@@ -465,7 +467,7 @@ class _Run:
         self.timeout = timeout
         self.rng = random.Random(seed)
         self.swarm = f"fo{secrets.token_hex(4)}"
-        self._free_port, self._ep = free_port, loopback_endpoint
+        self._free_port = free_port
         self.fleet_file = workdir / "fleet.toml"
         self.fleet_file.write_text(fleet_toml(layout, f"failover{len(layout.ids)}"))
         mission_file = workdir / "mission.toml"
@@ -473,7 +475,7 @@ class _Run:
         load_fleet(self.fleet_file)  # validate what we generated
         self.mission = load_mission(mission_file)
         self.ports = {r: free_port() for r in layout.ids}
-        self.observer_ep = loopback_endpoint(free_port())
+        self.observer_ep = f"tcp/{observer_host}:{free_port(observer_host)}"
         self.children: list[_Child] = []
         self.holder_proc: dict[str, _Child] = {}
         self.session = open_session(MeshConfig(listen=(self.observer_ep,), connect=(),
@@ -481,24 +483,32 @@ class _Run:
         self.obs = _Observer(self.session, self.swarm)
         self._round = 0
 
+    def where(self, rid: str) -> tuple[str, tuple[str, ...]]:
+        """The address the process of ``rid`` listens on, and the prefix that runs it there
+        (here: this machine's loopback; ``bench failover --hosts`` puts them on namespaced hosts)."""
+        return "127.0.0.1", ()
+
+    def _endpoint(self, rid: str) -> str:
+        return f"tcp/{self.where(rid)[0]}:{self.ports[rid]}"
+
     def endpoints(self) -> list[str]:
-        return [self._ep(p) for p in self.ports.values()]
+        return [self._endpoint(r) for r in self.ports]
 
     def _connect_args(self) -> list[str]:
         # Only endpoints already listening (children start one after the other).  Listing
         # every endpoint up front (as tests/meshproc.py does) made Zenoh retry the ones not
         # yet up, and those late connects stalled auctions by 0.1-0.4 s some 15 s later;
         # the observer's endpoint alone (gossip for the rest) left peers unseen at N=50.
-        up = [self._ep(self.ports[r]) for c in self.children if c.alive() for r in c.robots]
+        up = [self._endpoint(r) for c in self.children if c.alive() for r in c.robots]
         return [a for ep in [self.observer_ep, *up] for a in ("--connect", ep)]
 
     def spawn_holder(self, rid: str) -> _Child:
         t0 = time.perf_counter()
-        ep = self._ep(self.ports[rid])
+        ep = self._endpoint(rid)
         argv = ["ubswarm_mesh.cli.main", "peer", "--fleet", str(self.fleet_file), "--robot", rid, "--speed", "1",
                 "--status-hz", f"{self.status_hz:g}", "--swarm", self.swarm, "--listen", ep,
                 "--lease", f"{self.lease_s:g}", *self._connect_args()]
-        child = _Child(rid, argv, self.dir / f"{rid}.log", (rid,))
+        child = _Child(rid, argv, self.dir / f"{rid}.log", (rid,), self.where(rid)[1])
         self.children.append(child)
         self.wait_alive((rid,), t0)
         self.holder_proc[rid] = child
@@ -506,11 +516,12 @@ class _Run:
 
     def spawn_gateway(self, i: int, robots: tuple[str, ...]) -> _Child:
         t0 = time.perf_counter()
+        host, prefix = self.where(robots[0])
         argv = ["ubswarm_mesh.bench.failover", "--fleet", str(self.fleet_file), "--swarm", self.swarm,
-                "--lease", f"{self.lease_s:g}", "--status-hz", f"{self.status_hz:g}"]
+                "--lease", f"{self.lease_s:g}", "--status-hz", f"{self.status_hz:g}", "--host", host]
         argv += self._connect_args()
         argv += [a for r in robots for a in ("--robot", f"{r}={self.ports[r]}")]
-        child = _Child(f"gateway{i}", argv, self.dir / f"gateway{i}.log", robots)
+        child = _Child(f"gateway{i}", argv, self.dir / f"gateway{i}.log", robots, prefix)
         self.children.append(child)
         self.wait_alive(robots, t0)
         return child
@@ -782,7 +793,6 @@ def gateway_main(argv: Sequence[str]) -> int:
     from ..clock import ScaledClock
     from ..kb import load_fleet
     from ..mesh.gateway import Gateway
-    from ..mesh.net import loopback_endpoint
     from ..mesh.proxy import ProxyOptions
     from ..mesh.session import MeshConfig, open_session
 
@@ -793,6 +803,7 @@ def gateway_main(argv: Sequence[str]) -> int:
     p.add_argument("--status-hz", type=float, required=True)
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--robot", action="append", required=True, metavar="ID=PORT")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
@@ -800,7 +811,7 @@ def gateway_main(argv: Sequence[str]) -> int:
     fleet = load_fleet(args.fleet)
 
     # one session for the whole gateway, listening on every port the layout gave its robots
-    own = tuple(loopback_endpoint(port) for port in ports.values())
+    own = tuple(f"tcp/{args.host}:{port}" for port in ports.values())
     session = open_session(MeshConfig(listen=own, connect=tuple(args.connect), multicast_scouting=False,
                                       lease_s=args.lease, scouting_delay_s=0.0))
     stop = threading.Event()
@@ -833,9 +844,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up on any one wait after S seconds (120)")
     p.add_argument("--seed", type=int, default=1, help="seed of the injection phases (1)")
     p.add_argument("--keep", action="store_true", help="keep the generated fleet and the processes' logs")
+    p.add_argument("--hosts", type=int, default=1, metavar="H",
+                   help="also run the sensor and crash rounds with the processes spread over H hosts in network "
+                        "namespaces (2..9), beside this host's figures. "
+                        "NEEDS ROOT and iproute2 (1: this host only)")
 
 
-def run(args: argparse.Namespace, progress: Callable[[str], None]) -> FailoverReport:
+def run(args: argparse.Namespace, progress: Callable[[str], None]) -> Any:
+    if getattr(args, "hosts", 1) != 1:
+        from .failover_hosts import run_hosts
+
+        return run_hosts(args, progress)
     return bench_failover(
         args.peers, rounds=args.rounds, warmup=args.warmup, crash_rounds=args.crash_rounds, lease_s=args.lease,
         status_hz=args.status_hz, fanout_s=args.fanout_s, rt_rounds=args.rt_rounds, holders=args.holders,
