@@ -172,6 +172,37 @@ def test_without_quorum_jobs_pause_at_once_and_are_abandoned_after_the_fence() -
     assert of(r3.tick(4.2), fx.StartJob)
 
 
+def test_a_reread_after_a_join_or_heal_asks_only_the_records_of_missions_still_running_here() -> None:
+    # every proxy asking every other for all its records after each join once slowed a crash auction by a second
+    r3 = coord("R3")
+    assert r3.start(0.0)[-1] == fx.CatchUp()  # at start it knows nothing: every record
+    r3.on_spec(SPEC, 0.0)
+    r3.on_spec(MissionSpec(replace(MISSION, id="old")), 0.0)
+    r3.on_spec(MissionSpec(replace(MISSION, id="old"), stopped=True), 0.5)
+    for r in ("R1", "R2", "R4"):
+        r3.on_leave(r, 1.0)
+    r3.tick(1.0)
+    for r in ("R1", "R2", "R4"):
+        r3.on_join(r, 2.0)
+    regained = of(r3.tick(2.0), fx.CatchUp)  # quorum back
+    later = of(r3.tick(2.0 + r3.p.resync_s), fx.CatchUp)  # the joins' own re-read
+    assert regained and later
+    assert all(c.records == ("rescue",) and not c.mission for c in regained + later), regained + later
+
+
+def test_a_non_auctioneer_asks_for_an_orphans_claims_only_after_the_wait_and_one_call() -> None:
+    # at the wait's end itself every robot asked at once, just as the auctioneer's call went out
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r2 = cs["R2"]
+    r2.on_leave("R3", 10.0)  # R3 held navigate and detect; R1 is the auctioneer
+    r2.tick(10.0)
+    wait, t_out = r2.p.orphan_wait_s, MISSION.gains.t_out
+    assert not of(r2.tick(10.0 + wait), fx.CatchUp)
+    assert not of(r2.tick(10.0 + wait + t_out - 0.01), fx.CatchUp)
+    assert of(r2.tick(10.0 + wait + t_out), fx.CatchUp) == [fx.CatchUp("rescue")]
+
+
 def test_a_finish_needs_a_majority_of_acceptances_and_acceptors_report_it_to_crash_auctions() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)

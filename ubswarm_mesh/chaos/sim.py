@@ -238,7 +238,7 @@ class World:
             elif isinstance(e, fx.CallForBids | fx.Confirm | fx.Gather):
                 self._get(rid, e)
             elif isinstance(e, fx.CatchUp):
-                self._catch_up(rid)
+                self._catch_up(rid, e.records)
             elif isinstance(e, fx.Journal) and e.action == "done":
                 self.log(f"{rid} declares {e.subtask} done at epoch {e.epoch}")
                 self.done_commits.setdefault((e.mission, e.subtask), set()).add(e.epoch)
@@ -300,11 +300,12 @@ class World:
         else:
             self._effects(rid, c.on_bids(e.token, tuple(box["replies"].values()), 1.0, self.t))
 
-    def _catch_up(self, rid: str) -> None:
+    def _catch_up(self, rid: str, records: tuple[str, ...] | None = None) -> None:
         for o in self.nodes:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
-                items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *oc.records.values()]
+                recs = [r for m, r in oc.records.items() if records is None or m in records]
+                items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *recs]
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
         self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", rid)

@@ -759,7 +759,7 @@ class Coordinator:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
             self._unfresh_since = None
             self._resyncing = True
-            out.append(CatchUp())
+            out.append(CatchUp(records=self._running()))
         if fresh:
             fresh = not self._resyncing
         elif self._unfresh_since is None:
@@ -772,7 +772,7 @@ class Coordinator:
             self.jobs.clear()
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
-            out.append(CatchUp())
+            out.append(CatchUp(records=self._running()))
             out += self._republish(done_too=True)
         decide = fresh and self.is_auctioneer()
         for mid, run in sorted(self.runs.items()):
@@ -822,6 +822,9 @@ class Coordinator:
         if now - self._last_republish >= self.p.republish_s:
             out += self._republish(done_too=False)
         return out
+
+    def _running(self) -> tuple[str, ...]:
+        return tuple(sorted(mid for mid, r in self.runs.items() if r.active))
 
     def _republish(self, *, done_too: bool) -> list[Effect]:
         self._last_republish = self._now

@@ -118,10 +118,16 @@ class CatchUp:
     """Re-read what others know: running missions' specs, every claim, finished records.
 
     ``mission`` set: only that mission's spec and claims (a claim named a mission
-    this robot has not heard of, or a vetoed crash auction).
+    this robot has not heard of, or a vetoed crash auction).  ``records``: the
+    missions whose records to fetch (``None``: every record; a start, when this
+    robot knows nothing yet).  A re-read after a join or a heal names the
+    missions still running here, the only ones that may have ended elsewhere
+    unseen: every proxy asking every other for all its records (up to 64 each)
+    after each join made a burst that slowed a crash auction by up to a second.
     """
 
     mission: str = ""
+    records: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)

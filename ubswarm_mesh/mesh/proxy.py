@@ -509,7 +509,7 @@ class RobotProxy:
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
-                self._deferred.append((self._catch_up, (e.mission,)))
+                self._deferred.append((self._catch_up, (e.mission, e.records)))
 
     def _publish(self, body: Any) -> None:
         urgent = isinstance(body, Claim | Event)
@@ -589,10 +589,13 @@ class RobotProxy:
         self._q.put(("gathered", (e.token, table)))
         self._prompt = True
 
-    def _catch_up(self, mission: str) -> None:
-        """Fetch running missions' specs, claims and records from whoever knows them."""
+    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
+        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
         k = self.keys
-        sels = [k.spec(mission), k.claims(mission), k.record(mission)] if mission else [k.spec_all, k.claims(), k.records]
+        if mission:
+            sels = [k.spec(mission), k.claims(mission), k.record(mission)]
+        else:
+            sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
         for sel in sels:
             for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
                 env = self._decoder.decode_or_drop(payload, source=key, now=None)
