@@ -62,6 +62,11 @@ the survivors see its liveliness token vanish well before the lease runs
 out (the lease bounds a *silent* peer: a frozen process or a cut cable).
 Timings are wall-clock on a shared machine: rerun before reading much into
 a single run.
+
+``--hosts H`` (needs root and iproute2; exit 2 without them): after all of
+the above, the sensor and crash rounds again with the same processes dealt
+over H hosts in network namespaces, and both sets of take-over figures side
+by side (:mod:`.failover_hosts`).
 """
 
 from __future__ import annotations
