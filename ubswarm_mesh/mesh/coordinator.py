@@ -810,7 +810,7 @@ class Coordinator:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
             self._unfresh_since = None
             self._resyncing = True
-            out.append(CatchUp())
+            out.append(CatchUp(records=self._running()))
         if fresh:
             fresh = not self._resyncing
         elif self._unfresh_since is None:
@@ -823,7 +823,7 @@ class Coordinator:
             self.jobs.clear()
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
-            out.append(CatchUp())
+            out.append(CatchUp(records=self._running()))
             out += self._republish(done_too=True)
         decide = fresh and self.is_auctioneer()
         for mid, run in sorted(self.runs.items()):
@@ -854,8 +854,11 @@ class Coordinator:
                 since = run.orphan_since.setdefault(st.id, now)
                 if decide and now - since >= self.p.orphan_wait_s:
                     out += self._call(mid, st.id, "crash", dead, now)
-                elif now - since >= self.p.orphan_wait_s and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s:
-                    # an orphan nobody resolves here: perhaps its DONE never reached this robot
+                elif (now - since >= self.p.orphan_wait_s + m.gains.t_out
+                      and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
+                    # an orphan the auctioneer did not resolve within its wait and one call for bids:
+                    # perhaps its DONE never reached this robot (at the wait's end itself, every robot
+                    # asked at once while the auctioneer's call went out)
                     self._asked_spec[mid] = now
                     out.append(CatchUp(mid))
         for k in sorted(self._finished):
@@ -872,6 +875,9 @@ class Coordinator:
         if now - self._last_republish >= self.p.republish_s:
             out += self._republish(done_too=False)
         return out
+
+    def _running(self) -> tuple[str, ...]:
+        return tuple(sorted(mid for mid, r in self.runs.items() if r.active))
 
     def _republish(self, *, done_too: bool) -> list[Effect]:
         self._last_republish = self._now
