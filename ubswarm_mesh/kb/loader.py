@@ -11,6 +11,13 @@ Fleet file
 
     [fleet]
     name = "paper"                 # [A-Za-z0-9_-]+
+    operators = ["operator"]       # who may start/stop missions and send commands
+                                   #    (ubswarm mission, dashboard; default ["operator"])
+    routers = ["router"]           # ubswarm router identities            (default ["router"])
+
+    [[gateway]]                    # optional: one process running several robots on one
+    id = "gw1"                     #    session (ubswarm peer --robot G1 --robot G2 ...);
+    robots = ["G1", "G2"]          #    none listed = one gateway "gateway" of every robot
 
     [[robot]]
     id = "R1"                      # [A-Za-z0-9_-]+, unique in the fleet
@@ -92,7 +99,7 @@ from typing import Any, NoReturn
 from ..errors import ConfigError, InvalidNameError
 from ..keys import NAME_RE, check_name
 from .boards import Board, check_devices, get_board
-from .model import Device, DeviceClass, Fleet, Gains, Mission, Pose, Robot, SubTask, WorkType
+from .model import Device, DeviceClass, Fleet, Gains, GatewaySpec, Mission, Pose, Robot, SubTask, WorkType
 
 __all__ = [
     "load_fleet",
@@ -102,9 +109,11 @@ __all__ = [
     "check_mission_against_fleet",
     "fleet_path",
     "load_fleet_for",
+    "IMPLIED_GATEWAY",
 ]
 
 _MISSING: Any = object()
+IMPLIED_GATEWAY = "gateway"  # the gateway of every robot a fleet without [[gateway]] tables implies
 _SERIAL_SCHEMES = ("loop", "socket", "rfc2217", "spy", "hwgrep", "alt")
 _RATE_WORK = {
     "rate_act_ma": WorkType.MANIPULATION,
@@ -322,12 +331,16 @@ def load_fleet(path: str | Path) -> Fleet:
 def parse_fleet(data: Mapping[str, Any], source: str = "<memory>") -> Fleet:
     """Validate an already-parsed fleet document (as tomllib returns it)."""
     top = _Table(source, "", data)
-    top.check_keys(("fleet",), ("robot",))
+    top.check_keys(("fleet",), ("robot", "gateway"))
     head = top.table("fleet")
     assert head is not None
     head.entry = "[fleet]"
-    head.check_keys(("name",))
+    head.check_keys(("name",), ("operators", "routers"))
     name = head.name("name", "fleet name")
+    operators = head.names("operators", "operator id") if "operators" in head.data else ("operator",)
+    routers = head.names("routers", "router id") if "routers" in head.data else ("router",)
+    if not operators:
+        head.fail("operators is empty; list at least one operator id (or remove the key for the default)", "operators")
     robots: list[Robot] = []
     for i, raw in enumerate(top.tables("robot", "robot"), start=1):
         robot = _parse_robot(_Table(source, f"robot #{i}", raw))
@@ -339,7 +352,32 @@ def parse_fleet(data: Mapping[str, Any], source: str = "<memory>") -> Fleet:
         robots.append(robot)
     if not robots:
         top.fail("the fleet has no robot; add at least one [[robot]] table", "robot")
-    return Fleet(name=name, robots=tuple(robots), source=source)
+    ids = {r.id for r in robots}
+    gateways: list[GatewaySpec] = []
+    for i, raw in enumerate(top.tables("gateway", "gateway"), start=1):
+        t = _Table(source, f"gateway #{i}", raw)
+        t.label("id", "gateway")
+        t.check_keys(("id", "robots"))
+        gid = t.name("id", "gateway id")
+        members = t.names("robots", "robot id")
+        if not members:
+            t.fail("robots is empty; list the robots this gateway runs", "robots")
+        unknown = [r for r in members if r not in ids]
+        if unknown:
+            t.fail(f"robot(s) {', '.join(unknown)} not in this fleet; known: {_choices(ids)}", "robots")
+        gateways.append(GatewaySpec(gid, members))
+    seen: dict[str, str] = {"supervisor": "the supervisor"}
+    if not gateways:
+        seen[IMPLIED_GATEWAY] = "the gateway a fleet without [[gateway]] tables implies"
+    for what, names in (("robot", [r.id for r in robots]), ("gateway", [g.id for g in gateways]),
+                        ("operator", operators), ("router", routers)):
+        for n in names:
+            if n in seen:
+                top.fail(f"{what} id {n!r} is already the id of {seen[n]}; every robot, gateway, operator and router "
+                         "needs its own id (it becomes a certificate's name)", what)
+            seen[n] = f"a {what}"
+    return Fleet(name=name, robots=tuple(robots), source=source, operators=operators, routers=routers,
+                 gateways=tuple(gateways))
 
 
 def _parse_robot(t: _Table) -> Robot:

@@ -15,6 +15,7 @@ __all__ = [
     "Device",
     "Pose",
     "Robot",
+    "GatewaySpec",
     "Fleet",
     "SubTask",
     "Gains",
@@ -101,10 +102,22 @@ class Robot:
 
 
 @dataclass(frozen=True, slots=True)
+class GatewaySpec:
+    """A process that runs several robots on one Zenoh session (one certificate for all of them)."""
+
+    id: str
+    robots: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
 class Fleet:
     name: str
     robots: tuple[Robot, ...]
     source: str = "<memory>"
+    # the identities that may send commands and mission specs (one TLS certificate each)
+    operators: tuple[str, ...] = ("operator",)
+    routers: tuple[str, ...] = ("router",)
+    gateways: tuple[GatewaySpec, ...] = ()  # as listed; none listed = one implied gateway of every robot
 
     def robot(self, rid: str) -> Robot:
         for r in self.robots:

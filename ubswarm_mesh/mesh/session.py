@@ -84,6 +84,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from ..errors import ConfigError, MeshError, MeshTimeoutError
+from ..security.tls import TlsSettings, zenoh_settings
 
 if TYPE_CHECKING:  # pragma: no cover
     import zenoh
@@ -169,6 +170,8 @@ class MeshConfig:
     keep_alive: int | None = None
     config_file: str | None = None
     scouting_delay_s: float | None = None
+    # mutual TLS only, and the fleet's ACL (``--secure DIR``, see security/tls.py); applied last
+    tls: TlsSettings | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -242,6 +245,8 @@ class MeshConfig:
             parts.append(f"connect={','.join(self.connect)}")
         if self.config_file:
             parts.append(f"file={self.config_file}")
+        if self.tls is not None:
+            parts.append(f"tls as {self.tls.identity or self.tls.cert}")
         return " ".join(parts)
 
     def to_zenoh_config(self) -> zenoh.Config:
@@ -285,6 +290,14 @@ class MeshConfig:
             put("transport/link/tx/keep_alive", self.keep_alive)
         if self.scouting_delay_s is not None:
             put("scouting/delay", round(self.scouting_delay_s * 1000))
+        if self.tls is not None:
+            try:
+                settings = zenoh_settings(self.tls, json.loads(cfg.get_json("listen/endpoints")),
+                                          json.loads(cfg.get_json("connect/endpoints")))
+            except ValueError as exc:
+                raise MeshError(str(exc)) from exc
+            for key, value in settings.items():
+                put(key, value)
         return cfg
 
 
