@@ -7,6 +7,14 @@ default: peers on loopback, multicast scouting off, every process connecting
 to the rendezvous ports ``tcp/127.0.0.1:7447..7462`` where ``ubswarm peer``
 processes listen (the first free one each), so two terminals on one machine
 find each other with no router and no flags.
+
+``--secure DIR`` (env ``UBSWARM_SECURE``; a PKI ``ubswarm certs`` made) turns
+every link into mutual TLS with the certificate of this process's identity
+and loads the fleet's access-control policy; endpoints become ``tls/``.  The
+identity is ``--identity ID``, else the command's own: the robot (one robot),
+the smallest gateway listing the robots (several), ``supervisor``, the first
+router, or the first operator (every tool).  Without ``--swarm`` the PKI's
+swarm is used.
 """
 
 from __future__ import annotations
@@ -16,12 +24,16 @@ import json
 import os
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 from ..clock import ScaledClock
 from ..keys import check_name
 
-__all__ = ["add_mesh_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of", "BASE_PORT",
-           "RENDEZVOUS", "TOOL_LISTEN", "env_list"]
+__all__ = ["add_mesh_args", "add_secure_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of",
+           "BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "env_list", "tls_of", "ENV_SECURE",
+           "require_commander"]
+
+ENV_SECURE = "UBSWARM_SECURE"
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
@@ -38,6 +50,16 @@ def add_mesh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--lease", type=float, default=None, metavar="S",
                    help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, else 10); "
                         "give every node of a swarm the same")
+    add_secure_args(g)
+
+
+def add_secure_args(g: Any) -> None:
+    g.add_argument("--secure", default=None, metavar="DIR",
+                   help="mutual TLS and the fleet's access control, with the certificates `ubswarm certs` wrote to DIR "
+                        "(env UBSWARM_SECURE); endpoints become tls/")
+    g.add_argument("--identity", default=None, metavar="ID",
+                   help="with --secure: the certificate to use (default: this command's own, e.g. the robot, "
+                        "'supervisor' or the first operator)")
 
 
 def add_speed_arg(p: argparse.ArgumentParser) -> None:
@@ -45,8 +67,50 @@ def add_speed_arg(p: argparse.ArgumentParser) -> None:
                    help="run mission time X times faster than wall time (every process of a run must agree)")
 
 
+def _secure_dir(args: argparse.Namespace) -> str | None:
+    return getattr(args, "secure", None) or os.environ.get(ENV_SECURE) or None
+
+
 def swarm_of(args: argparse.Namespace) -> str:
-    return check_name(args.swarm or os.environ.get("UBSWARM_SWARM") or "default", "swarm name")
+    named = args.swarm or os.environ.get("UBSWARM_SWARM")
+    pki_dir = _secure_dir(args)
+    if pki_dir is not None:
+        from ..security.pki import load_pki
+
+        pki = load_pki(pki_dir)
+        if named and named != pki.swarm:
+            raise ValueError(f"--swarm {named} but the certificates in {pki_dir} are for swarm {pki.swarm!r}; "
+                             f"pass --swarm {pki.swarm} or make a PKI for {named} (ubswarm certs --swarm {named})")
+        return pki.swarm
+    return check_name(named or "default", "swarm name")
+
+
+def tls_of(args: argparse.Namespace, role: str, robots: Sequence[str] = ()) -> Any:
+    """The TlsSettings of ``--secure`` for a process of ``role`` (None without ``--secure``)."""
+    pki_dir = _secure_dir(args)
+    if pki_dir is None:
+        if getattr(args, "identity", None):
+            raise ValueError("--identity only means something with --secure DIR")
+        return None
+    from ..security.identity import pick_identity
+    from ..security.pki import load_pki
+
+    pki = load_pki(pki_dir)
+    swarm_of(args)  # a --swarm that is not the PKI's fails here
+    ident = pick_identity(pki.identities, role, explicit=getattr(args, "identity", None), robots=robots,
+                          where=str(pki.dir))
+    return pki.tls(ident.id)
+
+
+COMMANDERS = ("operator", "supervisor")  # the roles the ACL lets put commands and mission specs
+
+
+def require_commander(cfg: Any, what: str) -> None:
+    """Refuse up front what the ACL would silently drop: ``what`` from an identity that may not command."""
+    tls = cfg.tls
+    if tls is not None and tls.role not in COMMANDERS:
+        raise ValueError(f"{what} needs an operator or the supervisor, but --identity {tls.identity} is a {tls.role}: "
+                         "the access control would drop it; use an operator's identity (the default)")
 
 
 def clock_of(args: argparse.Namespace) -> ScaledClock:
@@ -65,11 +129,13 @@ def env_list(name: str) -> list[str] | None:
 TOOL_LISTEN = ("tcp/127.0.0.1:0",)  # tools dial out; they listen on loopback only
 
 
-def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOOL_LISTEN):  # type: ignore[no-untyped-def]
+def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOOL_LISTEN, role: str = "operator",
+                robots: Sequence[str] = ()):  # type: ignore[no-untyped-def]
     """The MeshConfig for these arguments (see the module docstring for precedence).
 
     Without ``--listen`` (or a json5 file) a tool listens on a random loopback
-    port only: never on every interface.
+    port only: never on every interface.  ``role`` and ``robots`` pick the
+    ``--secure`` identity.
     """
     from ..mesh.session import MeshConfig
 
@@ -85,7 +151,8 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
         if not args.lease > 0:
             raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
         kw["lease_s"] = args.lease
-    cfg = MeshConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), config_file=cfg_file, **kw)
+    cfg = MeshConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), config_file=cfg_file,
+                     tls=tls_of(args, role, robots), **kw)
     if cfg.lease_s is None and cfg.config_file:
         # the lease the json5 file announces (or Zenoh's default): the proxies' take-over waits count on it
         cfg = replace(cfg, lease_s=file_lease_s(cfg))

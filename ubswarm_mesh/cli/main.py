@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "peer": ("peer", "launch robot proxies (Zenoh peers) from a fleet file"),
     "supervise": ("supervise", "run the optional central supervisor (centralized mode)"),
     "router": ("router", "run a Zenoh router from Python, joining sites (no other binary)"),
+    "certs": ("certs", "make the fleet's TLS certificates and access-control policy (for --secure)"),
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),

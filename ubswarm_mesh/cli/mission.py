@@ -17,7 +17,7 @@ import sys
 
 from ..keys import Keys, check_name
 from ..wire.messages import Mode
-from .common import add_mesh_args, add_speed_arg, clock_of, mesh_config, swarm_of
+from .common import add_mesh_args, add_speed_arg, clock_of, mesh_config, require_commander, swarm_of
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -55,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         mission = load_mission(args.file)
         if not args.silence > 0:
             raise ValueError(f"--silence must be > 0 seconds, got {args.silence}")
-        with open_session(mesh_config(args)) as session:
+        cfg = mesh_config(args)
+        require_commander(cfg, "starting a mission")
+        with open_session(cfg) as session:
             ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(args))
             if not ctl.wait_for_peers(timeout=10.0):
                 print("ubswarm mission: warning: no proxy answered yet; announcing anyway", file=sys.stderr)
@@ -79,7 +81,9 @@ def run(args: argparse.Namespace) -> int:
             return 0 if summary["complete"] else 1
     if args.action == "stop":
         mid = check_name(args.mission, "mission id")
-        with open_session(mesh_config(args)) as session:
+        cfg = mesh_config(args)
+        require_commander(cfg, "stopping a mission")
+        with open_session(cfg) as session:
             ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
             if not ctl.stop(mid, timeout=3.0):
                 raise ValueError(f"no proxy knows mission {mid!r}; see 'ubswarm mission status'")
@@ -87,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
             return 0
     if args.action == "rm":
         mid = check_name(args.mission, "mission id")
-        with open_session(mesh_config(args)) as session:
+        cfg = mesh_config(args)
+        require_commander(cfg, "deleting a record")
+        with open_session(cfg) as session:
             ctl = MissionControl(session, Keys(swarm_of(args)), clock_of(argparse.Namespace(speed=1.0)))
             if mid in ctl.specs(timeout=2.0):
                 raise ValueError(f"mission {mid} is still running; stop it first ('ubswarm mission stop {mid}')")

@@ -50,14 +50,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--fence must be > 0 seconds (and at most 3600), got {args.fence}")
     clock = clock_of(args)
     swarm = swarm_of(args)
-    cfg = mesh_config(args, listen_default=())
+    cfg = mesh_config(args, listen_default=(), role="robot", robots=args.robot or fleet.ids)
     # one session for every robot of this process (a gateway): one listener, one set of links
     if cfg.listen or cfg.config_file:
         session = open_session(cfg)
         where = ",".join(cfg.listen) or cfg.config_file
     else:
         session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
-        where = f"tcp/127.0.0.1:{port}"
+        where = f"{'tls' if cfg.tls else 'tcp'}/127.0.0.1:{port}"
     lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
     gw = Gateway(
         fleet, args.robot, session, clock,
@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     gw.start(on_started=lambda p: print(f"peer {p.rid} up ({p.robot.board}, {p.hal.backend})", file=sys.stderr, flush=True))
-    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}; Ctrl-C to stop",
+    secured = f", mutual TLS as {cfg.tls.identity}" if cfg.tls else ""
+    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}{secured}; Ctrl-C to stop",
           file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.5):

@@ -22,7 +22,7 @@ import sys
 import threading
 from typing import Any
 
-from .common import env_list, file_lease_s
+from .common import add_secure_args, env_list, file_lease_s, tls_of
 
 __all__ = ["add_parser", "run", "DEFAULT_LISTEN"]
 
@@ -36,9 +36,11 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="router of another site to dial (repeatable; env UBSWARM_CONNECT); none by default")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="a Zenoh json5 file (env UBSWARM_ZENOH_CONFIG), e.g. deploy/zenoh/router.json5; arguments override it")
+    p.add_argument("--swarm", default=None, help="with --secure: must be the PKI's swarm (default: the PKI's)")
     p.add_argument("--lease", type=float, default=None, metavar="S",
                    help="Zenoh lease in seconds (default: the file's, else 10); the same as every peer's")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout")
+    add_secure_args(p)  # a secure router enforces the fleet's ACL for the peers behind it
 
 
 def _config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -50,7 +52,7 @@ def _config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     if args.lease is not None and not args.lease > 0:
         raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
     return MeshConfig(mode="router", listen=tuple(listen), connect=tuple(connect), config_file=cfg_file,
-                      lease_s=args.lease)
+                      lease_s=args.lease, tls=tls_of(args, "router"))
 
 
 def run(args: argparse.Namespace) -> int:

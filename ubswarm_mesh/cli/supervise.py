@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.fleet)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with open_session(mesh_config(args, listen_default=["tcp/127.0.0.1:0"])) as session:
+    with open_session(mesh_config(args, listen_default=["tcp/127.0.0.1:0"], role="supervisor")) as session:
         sup = Supervisor(fleet, session, clock_of(args), swarm=swarm_of(args))
         sup.start()
         print(f"supervisor up for fleet {fleet.name} ({len(fleet.robots)} robots); Ctrl-C to stop", file=sys.stderr, flush=True)

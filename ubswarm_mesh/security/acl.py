@@ -108,6 +108,15 @@ def acl_policy(swarm: str, ids: Sequence[Identity]) -> dict[str, Any]:
 
 
 def to_json5(policy: dict[str, Any], *, header: str = "") -> str:
-    """The policy as a readable json5 document (json is json5), under a comment header."""
-    lines = [f"// {h}" if h else "//" for h in header.splitlines()]
-    return "\n".join([*lines, json.dumps({"access_control": policy}, indent=2), ""])
+    """The policy as a readable json5 document (a Zenoh config fragment): one rule, subject or policy a line."""
+    out = [f"// {h}" if h else "//" for h in header.splitlines()]
+    out += ["{", "  access_control: {"]
+    for k, v in policy.items():
+        if isinstance(v, list):
+            out.append(f"    {k}: [")
+            out += [f"      {json.dumps(item)}," for item in v]
+            out.append("    ],")
+        else:
+            out.append(f"    {k}: {json.dumps(v)},")
+    out += ["  },", "}", ""]
+    return "\n".join(out)

@@ -31,6 +31,7 @@ from ..errors import ConfigError
 from ..keys import check_name
 from .acl import acl_policy, to_json5
 from .identity import Identity, common_name
+from .tls import TlsSettings
 
 __all__ = ["Pki", "CertReport", "make_pki", "load_pki", "BASE_SANS", "CA_FILE", "ACL_FILE", "MANIFEST"]
 
@@ -68,6 +69,19 @@ class Pki:
 
     def acl(self) -> dict[str, Any]:
         return acl_policy(self.swarm, self.identities)
+
+    def identity(self, ident: str) -> Identity:
+        for i in self.identities:
+            if i.id == ident:
+                return i
+        raise ConfigError(f"no identity {ident!r} in this PKI; known: {', '.join(i.id for i in self.identities)}",
+                          file=str(self.dir))
+
+    def tls(self, ident: str, *, acl: bool = True) -> TlsSettings:
+        """The settings a session running as ``ident`` opens with (``acl=False``: TLS only)."""
+        role = self.identity(ident).role
+        return TlsSettings(str(self.ca), str(self.cert(ident)), str(self.key(ident)), ident, role,
+                           json.dumps(self.acl()) if acl else None)
 
 
 @dataclass

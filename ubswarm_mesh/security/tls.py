@@ -38,6 +38,7 @@ class TlsSettings:
     cert: str
     key: str
     identity: str = ""
+    role: str = ""  # the identity's role (security.identity.ROLES), for a clear error before the ACL drops a put
     acl: str | None = None  # json of the access_control section; None: TLS without ACL (tests only)
 
     def __post_init__(self) -> None:
