@@ -99,7 +99,18 @@ from typing import Any, NoReturn
 from ..errors import ConfigError, InvalidNameError
 from ..keys import NAME_RE, check_name
 from .boards import Board, check_devices, get_board
-from .model import Device, DeviceClass, Fleet, Gains, GatewaySpec, Mission, Pose, Robot, SubTask, WorkType
+from .model import (
+    Device,
+    DeviceClass,
+    Fleet,
+    Gains,
+    GatewaySpec,
+    Mission,
+    Pose,
+    Robot,
+    SubTask,
+    WorkType,
+)
 
 __all__ = [
     "load_fleet",

@@ -20,9 +20,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..errors import ConfigError
-from ..keys import check_name
 from ..kb.loader import IMPLIED_GATEWAY
 from ..kb.model import Fleet
+from ..keys import check_name
 from ..mesh.coordinator import SUPERVISOR_ID
 
 __all__ = ["ROLES", "Identity", "identities", "common_name", "pick_identity"]
