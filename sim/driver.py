@@ -47,7 +47,13 @@ from ubswarm_mesh.kb.model import Fleet, Mission
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.claims import ClaimTable
 from ubswarm_mesh.mesh.control import MissionControl
-from ubswarm_mesh.mesh.net import LoopbackMesh, free_port, loopback_endpoint, open_loopback_mesh
+from ubswarm_mesh.mesh.net import (
+    HARNESS_PREFIX,
+    LoopbackMesh,
+    free_port,
+    loopback_endpoint,
+    open_loopback_mesh,
+)
 from ubswarm_mesh.mesh.proxy import SUPERVISOR_ID, ProxyOptions, RobotProxy
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
 from ubswarm_mesh.mesh.supervisor import Supervisor
@@ -283,6 +289,7 @@ class SimRun:
         sample_s: float = 0.5,
         eventlog_dir: str | Path | None = None,
         barrier_timeout_s: float = 10.0,
+        pki: Any = None,
     ) -> None:
         if mode not in ("decentralized", "centralized"):
             raise ValueError(f"mode {mode!r}: use 'decentralized' or 'centralized'")
@@ -303,7 +310,11 @@ class SimRun:
         self.seed = int(seed)
         self.tick = float(tick)
         self.faults = tuple(sorted(faults, key=lambda f: f.t))
-        self.swarm = swarm or f"sim{secrets.token_hex(4)}"
+        # pki (a security.pki.Pki): every session runs mutual TLS as its own identity under the fleet's ACL
+        self.pki = pki
+        if pki is not None and swarm not in (None, pki.swarm):
+            raise ValueError(f"swarm {swarm!r} is not the PKI's ({pki.swarm!r})")
+        self.swarm = pki.swarm if pki is not None else swarm or f"sim{secrets.token_hex(4)}"
         self.keys = Keys(self.swarm)
         self.sample_s = float(sample_s)
         self.clock = LockstepClock(0.0)
@@ -315,7 +326,9 @@ class SimRun:
         self.world = world
         self.barrier = DeliveryBarrier(barrier_timeout_s)
         self.hals: dict[str, VirtualHal] = {r.id: VirtualHal(world, r, render=render_view) for r in robots}
-        self._mesh: LoopbackMesh | None = open_loopback_mesh(len(robots) + 2)
+        names = [*(r.id for r in robots), SUPERVISOR_ID, "tool"]
+        self._mesh: LoopbackMesh | None = open_loopback_mesh(
+            len(names), tls=None if pki is None else [self._tls(n) for n in names])
         self._extra_inner: list[Any] = []
         self.sessions: dict[str, CountingSession] = {}
         for i, r in enumerate(robots):
@@ -368,12 +381,20 @@ class SimRun:
             raise ValueError(f"a session named {name!r} already exists in this run")
         assert self._mesh is not None
         cfg = MeshConfig(mode="peer", listen=(loopback_endpoint(free_port()),), connect=self._mesh.endpoints,
-                         multicast_scouting=False, scouting_delay_s=0.0)
+                         multicast_scouting=False, scouting_delay_s=0.0,
+                         tls=None if self.pki is None else self._tls(name))
         inner = open_session(cfg)
         self._extra_inner.append(inner)
         s = self.barrier.session(inner, name)
         self.sessions[name] = s
         return s
+
+    def _tls(self, name: str) -> Any:
+        """The TLS settings of session ``name``: its own identity if the PKI has one, else an operator's
+        ("tool" and extra sessions such as a base station act for the operator)."""
+        known = {i.id for i in self.pki.identities}
+        ident = name if name in known else next(i.id for i in self.pki.identities if i.role == "operator")
+        return self.pki.tls(ident, harness=True)
 
     def add_participant(self, obj: Participant, name: str | None = None) -> None:
         """Step ``obj`` every tick, after the robots (in the order added).  Before :meth:`start`."""
@@ -425,7 +446,7 @@ class SimRun:
         fresh liveliness token of every other, the subscriptions declared
         before it are known everywhere and the barrier's counts hold.
         """
-        prefix = f"ubswarm/_sync{secrets.token_hex(4)}"
+        prefix = f"{HARNESS_PREFIX}/sync{secrets.token_hex(4)}"
         inner = {n: s.inner for n, s in self.sessions.items()}
         keys = {n: f"{prefix}/{n}" for n in inner}
         toks = [s.declare_token(keys[n]) for n, s in inner.items()]

@@ -1049,6 +1049,7 @@ def build(
     dummy_mass_g: float | None = None,
     tick: float = 0.1,
     swarm: str | None = None,
+    pki: Any = None,
 ) -> SimRun:
     """A :class:`SimRun` of the rescue: world with the dummy, behaviours, links.  ``faults=None``: the mission's."""
     register_behaviours()
@@ -1066,7 +1067,7 @@ def build(
     if faults is None:
         f = mission_fault(mission)
         faults = (f,) if f is not None else ()
-    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world)
+    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world, pki=pki)
     run.extra["dummy_mass_g"] = mass_g
     attach(run)
     return run

@@ -44,11 +44,16 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mass", type=float, default=None, metavar="G", help="rescue: dummy mass in grams (300, 800, 1200)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="stop after this many simulated seconds (default: the mission's budget)")
+    p.add_argument("--secure", nargs="?", const="", default=None, metavar="DIR",
+                   help="rescue: every peer on mutual TLS as its own identity under the fleet's ACL, with the PKI in "
+                        "DIR (made there first if DIR has none; without DIR a throw-away one)")
 
 
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
     if args.scenario == "mapping":
+        if args.secure is not None:
+            raise UsageError("--secure runs the rescue only; drop it for demo mapping")
         return _mapping(args)
     return _rescue(args)
 
@@ -92,7 +97,6 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
 
 def _rescue(args: argparse.Namespace) -> int:
     from ubswarm_sim import rescue
-    from ubswarm_sim.report import summary, timeline_lines, write_report
 
     fleet, mission = _load(args, "rescue")
     if args.mass is not None and not args.mass > 0:
@@ -102,10 +106,52 @@ def _rescue(args: argparse.Namespace) -> int:
     out = Path(args.out or f"ubswarm-demo-{args.scenario}")
     faults = () if args.no_fault else None
     fault = None if args.no_fault else rescue.mission_fault(mission)
-    err = sys.stderr
     print(f"ubswarm demo rescue: {len(fleet.robots)} robots of fleet {fleet.name!r}, {args.mode}, seed {args.seed}, "
           f"fault: {fault.describe() + f' at {fault.t:.0f} s' if fault else 'none'}; every proxy on the Zenoh mesh",
-          file=err)
+          file=sys.stderr)
+    with _demo_pki(args, fleet) as pki:
+        return _rescue_run(args, fleet, mission, out, faults, pki)
+
+
+def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
+    """The PKI of ``--secure``: DIR's, made in DIR if it has none, or a temporary one; None without it."""
+    import contextlib
+    import tempfile
+
+    from ..security.identity import identities
+    from ..security.pki import MANIFEST, load_pki, make_pki
+
+    @contextlib.contextmanager
+    def pki() -> Any:
+        if args.secure is None:
+            yield None
+            return
+        if args.secure == "":
+            with tempfile.TemporaryDirectory(prefix="ubswarm-demo-pki-") as d:
+                make_pki(d, "demo", fleet.name, identities(fleet))
+                print(f"  mutual TLS: a throw-away PKI for fleet {fleet.name!r} (keep one with --secure DIR)",
+                      file=sys.stderr)
+                yield load_pki(d)
+            return
+        if not (Path(args.secure) / MANIFEST).is_file():
+            make_pki(args.secure, "demo", fleet.name, identities(fleet))
+            print(f"  mutual TLS: made a PKI for fleet {fleet.name!r} in {args.secure}", file=sys.stderr)
+        p = load_pki(args.secure)
+        missing = sorted({r.id for r in fleet.robots} - {i.id for i in p.identities})
+        if missing:
+            raise UsageError(f"the PKI in {args.secure} has no certificate for {', '.join(missing)}; "
+                             f"rerun ubswarm certs --fleet FLEET --out {args.secure}")
+        print(f"  mutual TLS with the PKI in {args.secure} (swarm {p.swarm!r})", file=sys.stderr)
+        yield p
+
+    return pki()
+
+
+def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, faults: Any, pki: Any) -> int:
+    from ubswarm_sim import rescue
+    from ubswarm_sim.report import summary, timeline_lines, write_report
+
+    err = sys.stderr
 
     def progress(run: Any) -> None:
         held = run.recorder.holdings()
@@ -115,7 +161,8 @@ def _rescue(args: argparse.Namespace) -> int:
         )
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
-    with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass) as sim:
+    with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass,
+                      pki=pki) as sim:
         sim.run(max_time=args.max_time, on_progress=progress, progress_every=10.0)
         sim.extra.update(rescue.metrics(sim))
         result = sim.result()

@@ -23,14 +23,18 @@ from contextlib import contextmanager
 from typing import Literal
 
 from ..errors import MeshError
+from ..security.tls import TlsSettings
 from .session import MeshConfig, MeshSession, open_session
 
-__all__ = ["free_port", "loopback_endpoint", "LoopbackMesh", "open_loopback_mesh", "loopback_mesh"]
+__all__ = ["free_port", "loopback_endpoint", "LoopbackMesh", "open_loopback_mesh", "loopback_mesh", "HARNESS_PREFIX"]
 
 log = logging.getLogger(__name__)
 
 Topology = Literal["full", "star"]
 _OPEN_ATTEMPTS = 3  # a port found free can be taken before zenoh binds it
+# the readiness tokens of test and simulation harnesses live here, outside every swarm's keys
+# (a secure harness's ACL allows liveliness tokens under it and nothing else: security/acl.py)
+HARNESS_PREFIX = "ubswarm/_harness"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -88,7 +92,8 @@ class LoopbackMesh:
         self.close()
 
 
-def _open_peer(connect: tuple[str, ...], lease_s: float | None, keep_alive: int | None) -> tuple[MeshSession, str]:
+def _open_peer(connect: tuple[str, ...], lease_s: float | None, keep_alive: int | None,
+               tls: TlsSettings | None = None) -> tuple[MeshSession, str]:
     last: MeshError | None = None
     for _ in range(_OPEN_ATTEMPTS):
         ep = loopback_endpoint(free_port())
@@ -100,6 +105,7 @@ def _open_peer(connect: tuple[str, ...], lease_s: float | None, keep_alive: int 
             lease_s=lease_s,
             keep_alive=keep_alive,
             scouting_delay_s=0.0,  # readiness is awaited by liveliness below
+            tls=tls,
         )
         try:
             return open_session(cfg), ep
@@ -117,21 +123,27 @@ def open_loopback_mesh(
     keep_alive: int | None = None,
     topology: Topology = "full",
     ready_timeout: float = 30.0,
+    tls: Sequence[TlsSettings | None] | None = None,
 ) -> LoopbackMesh:
-    """Open ``n`` connected loopback peers and wait until they all see each other.  Caller closes."""
+    """Open ``n`` connected loopback peers and wait until they all see each other.  Caller closes.
+
+    ``tls``: peer i's mutual-TLS identity (``--secure``); its endpoints are then ``tls/``.
+    """
     if type(n) is not int or n < 1:
         raise ValueError(f"a loopback mesh needs n >= 1 peers, got {n!r}")
     if topology not in ("full", "star"):
         raise ValueError(f"topology must be 'full' or 'star', got {topology!r}")
+    if tls is not None and len(tls) != n:
+        raise ValueError(f"tls needs one entry per peer: {n}, got {len(tls)}")
     sessions: list[MeshSession] = []
     endpoints: list[str] = []
     try:
         for _ in range(n):
             connect = tuple(endpoints) if topology == "full" else tuple(endpoints[:1])
-            s, ep = _open_peer(connect, lease_s, keep_alive)
+            s, ep = _open_peer(connect, lease_s, keep_alive, None if tls is None else tls[len(sessions)])
             sessions.append(s)
             endpoints.append(ep)
-        prefix = f"ubswarm/_mesh{secrets.token_hex(6)}/ready"
+        prefix = f"{HARNESS_PREFIX}/mesh{secrets.token_hex(6)}/ready"
         keys = [f"{prefix}/{i}" for i in range(n)]
         tokens = [s.declare_token(k) for s, k in zip(sessions, keys, strict=True)]
         try:

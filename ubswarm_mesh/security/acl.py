@@ -33,6 +33,8 @@ from typing import Any
 from ..keys import ROBOT_TOPICS, Keys
 from .identity import Identity
 
+HARNESS_PREFIX = "ubswarm/_harness"  # = mesh.net.HARNESS_PREFIX (net imports session, which imports this package)
+
 __all__ = ["READ_MESSAGES", "ALL_MESSAGES", "acl_policy", "to_json5", "writable_by"]
 
 READ_MESSAGES = ("declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query",
@@ -70,17 +72,25 @@ def _rule(rid: str, messages: Sequence[str], key_exprs: Sequence[str], flows: Se
             "key_exprs": list(key_exprs)}
 
 
-def acl_policy(swarm: str, ids: Sequence[Identity]) -> dict[str, Any]:
-    """The ``access_control`` section for a swarm of these identities."""
+def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) -> dict[str, Any]:
+    """The ``access_control`` section for a swarm of these identities.
+
+    ``harness``: also let the fleet declare liveliness tokens under ``ubswarm/_harness/**``
+    (outside every swarm), where the simulator's lockstep barrier (``demo --secure``)
+    and loopback meshes wait for each other; nothing under the swarm's own keys changes.
+    """
     keys = Keys(swarm)
     everything = (keys.all,)
+    readable = (*everything, *((f"{HARNESS_PREFIX}/**",) if harness else ()))
     rules: list[dict[str, Any]] = [
-        _rule("read", READ_MESSAGES, everything),
-        _rule("send-to-fleet", ALL_MESSAGES, everything, flows=("egress",)),
+        _rule("read", READ_MESSAGES, readable),
+        _rule("send-to-fleet", ALL_MESSAGES, readable, flows=("egress",)),
         _rule("command", ("put",), (f"{keys.prefix}/robot/*/cmd", keys.spec_all)),
         _rule("supervisor-token", ("liveliness_token",), (keys.alive("supervisor"),)),
         _rule("forward", ALL_MESSAGES, everything),
     ]
+    if harness:
+        rules.append(_rule("harness", ("liveliness_token",), (f"{HARNESS_PREFIX}/**",)))
     subjects: list[dict[str, Any]] = [{"id": "fleet", "cert_common_names": [i.cn(swarm) for i in ids]}]
     subjects += [{"id": f"{i.role}:{i.id}", "cert_common_names": [i.cn(swarm)]} for i in ids]
 
@@ -88,7 +98,7 @@ def acl_policy(swarm: str, ids: Sequence[Identity]) -> dict[str, Any]:
         return [f"{i.role}:{i.id}" for i in ids if i.role == role]
 
     policies: list[dict[str, Any]] = [
-        {"id": "fleet-reads", "rules": ["read", "send-to-fleet"], "subjects": ["fleet"]},
+        {"id": "fleet-reads", "rules": ["read", "send-to-fleet", *(["harness"] if harness else [])], "subjects": ["fleet"]},
         {"id": "commands", "rules": ["command"], "subjects": sid("supervisor") + sid("operator")},
         {"id": "supervisor", "rules": ["supervisor-token"], "subjects": sid("supervisor")},
     ]

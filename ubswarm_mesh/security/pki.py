@@ -77,11 +77,15 @@ class Pki:
         raise ConfigError(f"no identity {ident!r} in this PKI; known: {', '.join(i.id for i in self.identities)}",
                           file=str(self.dir))
 
-    def tls(self, ident: str, *, acl: bool = True) -> TlsSettings:
-        """The settings a session running as ``ident`` opens with (``acl=False``: TLS only)."""
+    def tls(self, ident: str, *, acl: bool = True, harness: bool = False) -> TlsSettings:
+        """The settings a session running as ``ident`` opens with.
+
+        ``acl=False``: TLS only; ``harness``: the policy plus the simulator's barrier keys (acl.acl_policy).
+        """
         role = self.identity(ident).role
+        policy = acl_policy(self.swarm, self.identities, harness=harness)
         return TlsSettings(str(self.ca), str(self.cert(ident)), str(self.key(ident)), ident, role,
-                           json.dumps(self.acl()) if acl else None)
+                           json.dumps(policy) if acl else None)
 
 
 @dataclass
