@@ -24,7 +24,7 @@ from ubswarm_mesh.cli.main import main
 from ubswarm_mesh.clock import ScaledClock
 from ubswarm_mesh.errors import ConfigError, MeshError
 from ubswarm_mesh.hal.kinematic import KinematicHal
-from ubswarm_mesh.kb import load_fleet, parse_fleet
+from ubswarm_mesh.kb import load_fleet, load_mission, parse_fleet
 from ubswarm_mesh.kb.model import Fleet, GatewaySpec, Mission, SubTask, WorkType
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.control import MissionControl
@@ -329,3 +329,24 @@ def test_secure_commands_refuse_a_wrong_swarm_a_missing_pki_and_a_robot_starting
     mission = Path(__file__).resolve().parent.parent / "sim" / "scenarios" / "rescue.toml"
     assert main(["mission", "start", str(mission), "--secure", pki, "--identity", "R1"]) == 2
     assert "needs an operator or the supervisor" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the rescue, secured
+def test_the_simulated_rescue_runs_the_same_over_mutual_tls_under_the_fleet_policy(tmp_path):
+    from ubswarm_sim import rescue
+    from ubswarm_sim.report import timeline_lines
+
+
+
+    root = Path(__file__).resolve().parent.parent
+    fleet, mission = load_fleet(root / "deploy" / "fleets" / "paper.toml"), load_mission(root / "sim" / "scenarios" / "rescue.toml")
+    make_pki(tmp_path, "demo", fleet.name, identities(fleet))
+    lines = {}
+    for secure in (False, True):
+        with rescue.build(fleet, mission, seed=0, faults=(), pki=load_pki(tmp_path) if secure else None) as sim:
+            if secure:
+                assert all(s.inner.config.tls is not None for s in sim.sessions.values())
+            sim.run(max_time=15.0)
+            lines[secure] = timeline_lines(sim.result())
+    assert any("held" in line for line in lines[False]), lines[False]
+    assert lines[True] == lines[False]

@@ -9,7 +9,9 @@ unless ``--listen`` or a json5 file (``deploy/zenoh/router.json5``) says
 otherwise, and dials only what ``--connect`` (or the file) lists: between two
 sites only one router lists the other.  Prints each peer or router that
 connects or leaves (``--json``: one object per line on stdout).  Runs until
-Ctrl-C or SIGTERM.
+Ctrl-C or SIGTERM.  ``--secure DIR``: mutual TLS as the fleet's router
+identity, enforcing the fleet's access-control policy on the peers behind it
+(they see only the router, so it must).
 """
 
 from __future__ import annotations

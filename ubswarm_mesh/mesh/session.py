@@ -15,6 +15,10 @@ Configuration precedence (as python-can's ``load_config``), highest first:
 4. the default: mode peer, multicast scouting **off**, Zenoh's own defaults
    for the rest (lease 10 s, listen ``tcp/[::]:0``).
 
+``MeshConfig.tls`` (``--secure``) is applied last, over the file: mutual TLS
+only, ``tcp/`` endpoints rewritten to ``tls/``, and the fleet's access
+control (``security/tls.py``).
+
 An empty ``listen``/``connect`` tuple and ``None`` fields mean "not set".
 
 Zenoh-python API facts this layer relies on (checked against eclipse-zenoh
@@ -239,10 +243,11 @@ class MeshConfig:
 
     def describe(self) -> str:
         parts = [f"mode={self.mode or 'peer'}"]
+        shown = (lambda e: e.replace("tcp/", "tls/", 1)) if self.tls is not None else (lambda e: e)
         if self.listen:
-            parts.append(f"listen={','.join(self.listen)}")
+            parts.append(f"listen={','.join(map(shown, self.listen))}")
         if self.connect:
-            parts.append(f"connect={','.join(self.connect)}")
+            parts.append(f"connect={','.join(map(shown, self.connect))}")
         if self.config_file:
             parts.append(f"file={self.config_file}")
         if self.tls is not None:
