@@ -350,3 +350,15 @@ def test_the_simulated_rescue_runs_the_same_over_mutual_tls_under_the_fleet_poli
             lines[secure] = timeline_lines(sim.result())
     assert any("held" in line for line in lines[False]), lines[False]
     assert lines[True] == lines[False]
+
+
+def test_the_failover_bench_fleet_names_a_gateway_per_gateway_process(tmp_path):
+    from ubswarm_mesh.bench.failover import fleet_toml, plan_layout
+
+    layout = plan_layout(20)
+    path = tmp_path / "fleet.toml"
+    path.write_text(fleet_toml(layout, gateways=True))
+    ids = identities(load_fleet(path))
+    for i, robots in enumerate(layout.gateways):
+        assert pick_identity(ids, "robot", robots=robots).id == f"gw{i}"
+    assert pick_identity(ids, "robot", robots=[layout.holders[0]]).id == layout.holders[0]

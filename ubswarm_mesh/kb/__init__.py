@@ -15,6 +15,7 @@ from .boards import (
     pins_for,
 )
 from .loader import (
+    IMPLIED_GATEWAY,
     check_mission_against_fleet,
     fleet_path,
     load_fleet,
@@ -29,6 +30,7 @@ from .model import (
     DeviceClass,
     Fleet,
     Gains,
+    GatewaySpec,
     Mission,
     Pose,
     Robot,
@@ -43,6 +45,7 @@ __all__ = [
     "Device",
     "Pose",
     "Robot",
+    "GatewaySpec",
     "Fleet",
     "SubTask",
     "Gains",
@@ -69,4 +72,5 @@ __all__ = [
     "check_mission_against_fleet",
     "fleet_path",
     "load_fleet_for",
+    "IMPLIED_GATEWAY",
 ]
