@@ -10,9 +10,9 @@ common name <id>.<swarm>, for server and client use, subject alternative
 names <id>.<swarm>, <id>, localhost, 127.0.0.1, ::1 and each --san.  Keys
 are 0600.  Running it again keeps the CA and every certificate still valid
 and adds what is missing (a robot added to the fleet, a new --san).  It also
-writes acl.json5, the policy every --secure process enforces (docs/design.md
-"Access control").  Copy ca.pem and a node's own <id>.pem/<id>.key (and
-acl.json5, pki.json) to each machine; ca.key stays with whoever signs.
+writes acl.json5, the policy every --secure process enforces (derived from
+pki.json; docs/design.md "Access control").  Copy ca.pem, pki.json and a
+node's own <id>.pem/<id>.key to each machine; ca.key stays with whoever signs.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ import threading
 from ..kb import load_fleet
 from ..mesh.gateway import Gateway, open_on_free_port
 from ..mesh.proxy import DEFAULT_LEASE_S, ProxyOptions
+from ..security.tls import secure_endpoint
 from .common import (
     BASE_PORT,
     RENDEZVOUS,
@@ -54,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     # one session for every robot of this process (a gateway): one listener, one set of links
     if cfg.listen or cfg.config_file:
         session = open_session(cfg)
-        where = ",".join(cfg.listen) or cfg.config_file
+        shown = [secure_endpoint(e) if cfg.tls else e for e in cfg.listen]
+        where = ",".join(shown) or cfg.config_file
     else:
         session, port = open_on_free_port(cfg, "127.0.0.1", BASE_PORT, RENDEZVOUS)
         where = f"{'tls' if cfg.tls else 'tcp'}/127.0.0.1:{port}"

@@ -4,8 +4,9 @@ A PKI directory holds::
 
     ca.pem  ca.key            the fleet CA (the key signs; keep it off the robots)
     <id>.pem  <id>.key        one certificate per identity (see .identity), CN <id>.<swarm>
-    acl.json5                 the access-control policy derived from the fleet file
-    pki.json                  the swarm and fleet it was made for, and each identity's role
+    acl.json5                 the access-control policy derived from the fleet file, to read
+    pki.json                  the swarm and fleet it was made for, each identity's role and robots
+                              (what every --secure process derives the policy from)
 
 Keys are EC P-256 (fast to make, accepted by rustls), written 0600.  Each
 leaf certificate serves both ends of a link (server and client auth): a Zenoh
@@ -297,7 +298,8 @@ def make_pki(out: str | os.PathLike[str], swarm: str, fleet_name: str, ids: Sequ
     policy = acl_policy(swarm, ids)
     _write_public(d / ACL_FILE, to_json5(policy, header=(
         f"Zenoh access control for swarm {swarm!r}, fleet {fleet_name!r}: made by ubswarm certs.\n"
-        "Every process started with --secure loads it; edit the fleet file and rerun ubswarm certs to change it.")).encode())
+        "Every process started with --secure enforces this policy, derived again from pki.json (so editing this\n"
+        "copy changes nothing): edit the fleet file and rerun ubswarm certs, then restart the nodes.")).encode())
     manifest = {"swarm": swarm, "fleet": fleet_name,
                 "identities": [{"id": i.id, "role": i.role, "robots": list(i.robots)} for i in ids]}
     _write_public(d / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
