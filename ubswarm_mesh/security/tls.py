@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..errors import ConfigError
+
 __all__ = ["TlsSettings", "secure_endpoint", "zenoh_settings"]
 
 _TCP = re.compile(r"^tcp/")
@@ -45,8 +47,6 @@ class TlsSettings:
         for what in ("ca", "cert", "key"):
             p = Path(getattr(self, what))
             if not p.is_file():
-                from ..errors import ConfigError
-
                 raise ConfigError(f"missing TLS file ({what}); rerun ubswarm certs --fleet F --out {p.parent}",
                                   file=str(p))
             object.__setattr__(self, what, str(p))
