@@ -315,7 +315,10 @@ def test_certs_command_writes_a_pki_and_prints_an_acl_zenoh_loads(tmp_path, caps
     printed = capsys.readouterr().out
     (tmp_path / "acl.json5").write_text(printed)
     cfg = zenoh.Config.from_file(str(tmp_path / "acl.json5"))
-    assert json.loads(cfg.get_json("access_control")) == load_pki(out).acl()  # the file is what nodes enforce
+    enforced = zenoh.Config()
+    enforced.insert_json5("access_control", json.dumps(load_pki(out).acl()))
+    assert json.loads(cfg.get_json("access_control")) == json.loads(enforced.get_json("access_control"))
+    assert json.loads(cfg.get_json("access_control/default_permission")) == "deny"
     assert main(["certs", "--fleet", str(PAPER), "--out", str(out)]) == 0  # the PKI's swarm, no --swarm needed
     assert "kept: R1, R2" in capsys.readouterr().out
 

@@ -92,14 +92,10 @@ def tls_of(args: argparse.Namespace, role: str, robots: Sequence[str] = ()) -> A
         if getattr(args, "identity", None):
             raise ValueError("--identity only means something with --secure DIR")
         return None
-    from ..security.identity import pick_identity
-    from ..security.pki import load_pki
+    from ..security.pki import secure_settings
 
-    pki = load_pki(pki_dir)
-    swarm_of(args)  # a --swarm that is not the PKI's fails here
-    ident = pick_identity(pki.identities, role, explicit=getattr(args, "identity", None), robots=robots,
-                          where=str(pki.dir))
-    return pki.tls(ident.id)
+    return secure_settings(pki_dir, role, identity=getattr(args, "identity", None), robots=robots,
+                           swarm=swarm_of(args))
 
 
 COMMANDERS = ("operator", "supervisor")  # the roles the ACL lets put commands and mission specs

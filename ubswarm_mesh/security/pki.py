@@ -34,7 +34,8 @@ from .acl import acl_policy, to_json5
 from .identity import Identity, common_name
 from .tls import TlsSettings
 
-__all__ = ["Pki", "CertReport", "make_pki", "load_pki", "BASE_SANS", "CA_FILE", "ACL_FILE", "MANIFEST"]
+__all__ = ["Pki", "CertReport", "make_pki", "load_pki", "secure_settings", "BASE_SANS", "CA_FILE", "ACL_FILE",
+           "MANIFEST"]
 
 CA_FILE = "ca.pem"
 CA_KEY = "ca.key"
@@ -335,3 +336,20 @@ def load_pki(path: str | os.PathLike[str]) -> Pki:
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"{MANIFEST} is malformed ({exc}); {hint}", file=str(d)) from exc
     return pki
+
+
+def secure_settings(pki_dir: str | os.PathLike[str], role: str, *, identity: str | None = None,
+                    robots: Sequence[str] = (), swarm: str | None = None) -> TlsSettings:
+    """What ``--secure DIR`` means for a process of ``role``: its identity's TLS settings and the policy.
+
+    ``swarm``: the swarm the caller was told to join; it must be the PKI's.  The identity is
+    ``identity`` if given, else the role's own (:func:`.identity.pick_identity`).
+    """
+    from .identity import pick_identity
+
+    pki = load_pki(pki_dir)
+    if swarm is not None and swarm != pki.swarm:
+        raise ConfigError(f"the certificates are for swarm {pki.swarm!r}, not {swarm!r}; pass --swarm {pki.swarm} "
+                          f"or make a PKI for {swarm} (ubswarm certs --swarm {swarm})", file=str(pki.dir))
+    ident = pick_identity(pki.identities, role, explicit=identity, robots=robots, where=str(pki.dir))
+    return pki.tls(ident.id)
