@@ -7,7 +7,9 @@ loopback and the simulation runs in lockstep, many times faster than real
 time.  Progress goes to stderr; then the timeline (who held which sub-task
 when, the hand-over after the fault, calls for help) and the outcome.  The
 report folder (default ./ubswarm-demo-<scenario>/) gets run.json,
-trajectories.png and utilities.png.  ``demo mapping`` runs the mapping
+trajectories.png and utilities.png.  ``--secure [DIR]``: every peer of the
+rescue on mutual TLS as its own identity (robots, supervisor, the tool as
+operator) under the fleet's access control; without DIR a throw-away PKI.  ``demo mapping`` runs the mapping
 experiment (ubswarm_sim.mapping).
 """
 
