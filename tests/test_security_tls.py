@@ -157,6 +157,7 @@ def test_a_robot_certificate_connects_and_its_own_status_arrives(swarm):
 def test_a_peer_without_a_certificate_a_plain_tcp_peer_and_one_of_another_ca_cannot_connect(swarm, pkis):
     import zenoh
 
+    # client mode: a link that cannot be made is an error at open (a peer would keep retrying quietly)
     fleet, other = pkis
     legit = open_session(MeshConfig(mode="client", connect=(swarm.ep,), tls=fleet.tls("R3")))  # the control
     legit.close()
@@ -290,6 +291,8 @@ def test_a_process_picks_its_own_identity_and_several_robots_need_a_gateway():
         pick_identity(ids, "robot", robots=["R1", "R3"])
     with pytest.raises(ConfigError, match="may not write as robot"):
         pick_identity(ids, "robot", explicit="gw1", robots=["R3"])
+    with pytest.raises(ConfigError, match="no certificate for robot"):
+        pick_identity(ids, "robot", robots=["R9"])
 
 
 def test_a_fleet_file_lists_operators_and_gateways_and_refuses_a_name_used_twice():
@@ -365,3 +368,31 @@ def test_the_failover_bench_fleet_names_a_gateway_per_gateway_process(tmp_path):
     for i, robots in enumerate(layout.gateways):
         assert pick_identity(ids, "robot", robots=robots).id == f"gw{i}"
     assert pick_identity(ids, "robot", robots=[layout.holders[0]]).id == layout.holders[0]
+
+
+@pytest.mark.parametrize(("argv", "identity"), [
+    (["peer", "--fleet", str(PAPER)], "gateway"),
+    (["peer", "--fleet", str(PAPER), "--robot", "R3"], "R3"),
+    (["supervise", "--fleet", str(PAPER)], "supervisor"),
+    (["status"], "operator"), (["watch"], "operator"), (["dashboard"], "operator"),
+    (["mission", "status"], "operator"), (["router"], "router"),
+    (["status", "--identity", "R2"], "R2"),
+])
+def test_every_mesh_command_takes_secure_and_runs_as_its_own_identity(tmp_path, argv, identity):
+    from ubswarm_mesh.cli import peer, router, supervise
+    from ubswarm_mesh.cli.common import mesh_config
+    from ubswarm_mesh.cli.main import build_parser
+
+    make_pki(tmp_path, "lab", "paper", identities(load_fleet(PAPER)))
+    args = build_parser(only=argv[0]).parse_args([*argv, "--secure", str(tmp_path)])
+    made = {"router": lambda: router._config(args), "peer": lambda: peer.session_config(args, load_fleet(PAPER)),
+            "supervise": lambda: supervise.session_config(args)}
+    cfg = made.get(argv[0], lambda: mesh_config(args))()  # the tools call mesh_config(args)
+    assert cfg.tls is not None and cfg.tls.identity == identity
+    z = cfg.to_zenoh_config()
+    assert json.loads(z.get_json("transport/link/protocols")) == ["tls"]
+    assert json.loads(z.get_json("transport/link/tls/enable_mtls")) is True
+    eps = [json.loads(z.get_json(f"{k}/endpoints")) for k in ("connect", "listen")]
+    flat = [e for v in eps for e in (v if isinstance(v, list) else [x for lst in v.values() for x in lst])]
+    assert all(e.startswith("tls/") for e in flat), flat
+    assert json.loads(z.get_json("access_control/default_permission")) == "deny"

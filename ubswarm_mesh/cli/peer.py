@@ -14,9 +14,10 @@ import signal
 import sys
 import threading
 
-from ..kb import load_fleet
+from ..kb import Fleet, load_fleet
 from ..mesh.gateway import Gateway, open_on_free_port
 from ..mesh.proxy import DEFAULT_LEASE_S, ProxyOptions
+from ..mesh.session import MeshConfig
 from ..security.tls import secure_endpoint
 from .common import (
     BASE_PORT,
@@ -41,6 +42,11 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     add_mesh_args(p)
 
 
+def session_config(args: argparse.Namespace, fleet: Fleet) -> MeshConfig:
+    """The session of this process: its robots' identity with --secure (one robot: itself; several: a gateway)."""
+    return mesh_config(args, listen_default=(), role="robot", robots=args.robot or fleet.ids)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..mesh.session import open_session
 
@@ -51,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--fence must be > 0 seconds (and at most 3600), got {args.fence}")
     clock = clock_of(args)
     swarm = swarm_of(args)
-    cfg = mesh_config(args, listen_default=(), role="robot", robots=args.robot or fleet.ids)
+    cfg = session_config(args, fleet)
     # one session for every robot of this process (a gateway): one listener, one set of links
     if cfg.listen or cfg.config_file:
         session = open_session(cfg)

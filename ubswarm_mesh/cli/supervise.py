@@ -22,6 +22,11 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     add_mesh_args(p)
 
 
+def session_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The supervisor's session: it listens on loopback only; with --secure it is the ``supervisor`` identity."""
+    return mesh_config(args, listen_default=["tcp/127.0.0.1:0"], role="supervisor")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..mesh.session import open_session
     from ..mesh.supervisor import Supervisor
@@ -29,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.fleet)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with open_session(mesh_config(args, listen_default=["tcp/127.0.0.1:0"], role="supervisor")) as session:
+    with open_session(session_config(args)) as session:
         sup = Supervisor(fleet, session, clock_of(args), swarm=swarm_of(args))
         sup.start()
         print(f"supervisor up for fleet {fleet.name} ({len(fleet.robots)} robots); Ctrl-C to stop", file=sys.stderr, flush=True)

@@ -81,6 +81,10 @@ def pick_identity(ids: Sequence[Identity], role: str, *, explicit: str | None = 
         return ident
     if role == "robot":
         want = set(robots)
+        unknown = sorted(want - {r for i in ids for r in i.robots})
+        if unknown:
+            raise ConfigError(f"no certificate for robot(s) {', '.join(unknown)}; rerun ubswarm certs --fleet FLEET "
+                              f"--out {where} with the fleet file that lists them", file=where)
         if len(want) == 1 and next(iter(want)) in by_id:
             return by_id[next(iter(want))]
         covering = [i for i in ids if i.role == "gateway" and want <= set(i.robots)]
