@@ -278,6 +278,8 @@ def test_making_the_pki_again_keeps_the_ca_and_adds_only_what_is_missing(tmp_pat
     assert not again.ca_created and again.created == ["R4"] and again.reissued == ["R2"]
     assert "R1" in again.kept
     assert (tmp_path / "ca.pem").read_bytes() == ca and (tmp_path / "R1.pem").read_bytes() == r1
+    (tmp_path / "R3.key").write_bytes((tmp_path / "R1.key").read_bytes())  # a key that is not the certificate's
+    assert make_pki(tmp_path, SWARM, fleet.name, identities(bigger)).reissued == ["R3"]
     with pytest.raises(ConfigError, match="swarm 'sec'"):
         make_pki(tmp_path, "another", fleet.name, identities(fleet))
 

@@ -233,7 +233,15 @@ def _still_good(path: Path, key_path: Path, cn: str, sans: Iterable[str], ca_cer
     except (InvalidSignature, ValueError, TypeError):
         return False
     fresh = cert.not_valid_after_utc > dt.datetime.now(dt.UTC) + dt.timedelta(days=1)
-    return cns == [cn] and fresh and {str(ipaddress.ip_address(s)) if _is_ip(s) else s for s in sans} <= _sans_of(cert)
+    from cryptography.hazmat.primitives import serialization as ser
+
+    try:
+        key = ser.load_pem_private_key(key_path.read_bytes(), password=None)
+    except (ValueError, TypeError):
+        return False
+    pub = ser.PublicFormat.SubjectPublicKeyInfo
+    same_key = key.public_key().public_bytes(ser.Encoding.DER, pub) == cert.public_key().public_bytes(ser.Encoding.DER, pub)
+    return cns == [cn] and fresh and same_key and {str(ipaddress.ip_address(s)) if _is_ip(s) else s for s in sans} <= _sans_of(cert)
 
 
 def _is_ip(s: str) -> bool:
@@ -259,8 +267,9 @@ def make_pki(out: str | os.PathLike[str], swarm: str, fleet_name: str, ids: Sequ
         raise ConfigError(f"--san names unknown identit{'y' if len(unknown) == 1 else 'ies'} {', '.join(unknown)}; "
                           f"known: {', '.join(i.id for i in ids)}")
     d = Path(out)
-    d.mkdir(parents=True, exist_ok=True)
-    os.chmod(d, 0o700)
+    if not d.exists():
+        d.mkdir(parents=True)
+        os.chmod(d, 0o700)  # a directory we make holds keys: its owner's only (an existing one is left as it is)
     report = CertReport(d)
     old = _read_manifest(d)
     if old is not None and old.get("swarm") != swarm:
