@@ -234,6 +234,36 @@ def test_a_router_enforces_the_policy_for_the_clients_behind_it(pkis):
             s.close()
 
 
+def test_a_certificate_whose_identity_left_the_fleet_file_is_denied_everything(pkis):
+    from ubswarm_mesh.security.tls import TlsSettings
+
+    pki = pkis[0]
+    ids = [i for i in pki.identities if i.id != "R3"]  # the fleet file after R3 was removed, certs rerun
+    def without_r3(ident: str) -> TlsSettings:
+        t = pki.tls(ident)
+        return TlsSettings(t.ca, t.cert, t.key, t.identity, t.role, json.dumps(acl_policy(SWARM, ids)))
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    op = open_session(MeshConfig(listen=(ep,), multicast_scouting=False, scouting_delay_s=0.0, tls=without_r3("operator")))
+    r3 = open_session(MeshConfig(mode="client", connect=(ep,), tls=pki.tls("R3")))  # its certificate still passes TLS
+    r1 = open_session(MeshConfig(mode="client", connect=(ep,), tls=without_r3("R1")))
+    try:
+        seen, heard = Seen(op), Seen(r3)
+        old, new = _wire(_status("R3"), "R3"), _wire(_status("R1"), "R1")
+        r3.publish(K.status("R3"), old)
+        r1.publish(K.status("R1"), new)
+        seen.wait_for(K.status("R1"), new, resend=lambda: (r3.publish(K.status("R3"), old), r1.publish(K.status("R1"), new)))
+        op.publish(K.status("R1"), new)  # what the operator sends does not reach R3 either
+        r3.publish(K.status("R3"), old)
+        r1.publish(K.status("R1"), new)
+        seen.wait_for(K.status("R1"), new)
+        assert (K.status("R3"), old) not in seen.samples
+        assert K.status("R1") not in heard.keys()  # R3 hears only itself (a session gets its own puts)
+    finally:
+        for s in (r1, r3, op):
+            s.close()
+
+
 # ------------------------------------------------------------------ the policy and the PKI
 def test_the_policy_denies_by_default_and_gives_each_robot_only_its_own_keys():
     fleet = _fleet()
@@ -390,6 +420,10 @@ def test_every_mesh_command_takes_secure_and_runs_as_its_own_identity(tmp_path, 
     made = {"router": lambda: router._config(args), "peer": lambda: peer.session_config(args, load_fleet(PAPER)),
             "supervise": lambda: supervise.session_config(args)}
     cfg = made.get(argv[0], lambda: mesh_config(args))()  # the tools call mesh_config(args)
+    if argv[0] != "router":
+        from ubswarm_mesh.cli.common import swarm_of
+
+        assert swarm_of(args) == "lab"  # no --swarm: the PKI's
     assert cfg.tls is not None and cfg.tls.identity == identity
     z = cfg.to_zenoh_config()
     assert json.loads(z.get_json("transport/link/protocols")) == ["tls"]
