@@ -7,7 +7,9 @@ loopback and the simulation runs in lockstep, many times faster than real
 time.  Progress goes to stderr; then the timeline (who held which sub-task
 when, the hand-over after the fault, calls for help) and the outcome.  The
 report folder (default ./ubswarm-demo-<scenario>/) gets run.json,
-trajectories.png and utilities.png.  ``demo mapping`` runs the mapping
+trajectories.png and utilities.png.  ``--secure [DIR]``: every peer of the
+rescue on mutual TLS as its own identity (robots, supervisor, the tool as
+operator) under the fleet's access control; without DIR a throw-away PKI.  ``demo mapping`` runs the mapping
 experiment (ubswarm_mesh.cli.demo_mapping).  ``--dashboard`` serves the operator
 dashboard on the running rescue (its URL on stderr), paces the run to
 ``--pace`` times real time (10 by default) so it can be watched, and keeps
@@ -58,6 +60,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="with --dashboard: run at most X times real time (default 10; 0: as fast as it can)")
     p.add_argument("--linger", type=float, default=None, metavar="S",
                    help="with --dashboard: keep serving S seconds after the run (default: until Ctrl-C)")
+    p.add_argument("--secure", nargs="?", const="", default=None, metavar="DIR",
+                   help="rescue: every peer on mutual TLS as its own identity under the fleet's ACL, with the PKI in "
+                        "DIR (made there first if DIR has none; without DIR a throw-away one)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
     if args.scenario == "mapping":
         if args.dashboard:
             raise UsageError("--dashboard works with the rescue demo; run 'ubswarm demo rescue --dashboard'")
+        if args.secure is not None:
+            raise UsageError("--secure runs the rescue only; drop it for demo mapping")
         return _mapping(args)
     with _dashboard(args) as live:
         return _rescue(args, live)
@@ -81,6 +88,9 @@ def _dashboard(args: argparse.Namespace) -> Any:
         if args.pace is not None or args.linger is not None:
             raise UsageError("--pace and --linger go with --dashboard")
         return contextlib.nullcontext(None)
+    if args.secure is not None:
+        raise UsageError("--dashboard does not run over --secure yet (the page's peer has no certificate); "
+                         "drop one of them")
     if not 0 <= args.dashboard_port <= 65535:
         raise UsageError(f"--dashboard-port must be 0..65535, got {args.dashboard_port}")
     require("dashboard", "ubswarm demo --dashboard")
@@ -122,7 +132,6 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
 
 def _rescue(args: argparse.Namespace, live: Any = None) -> int:
     from ubswarm_sim.experiments.rescue import scenario as rescue
-    from ubswarm_sim.run.report import summary, timeline_lines, write_report
 
     fleet, mission = _load(args, "rescue")
     if args.mass is not None and not args.mass > 0:
@@ -132,10 +141,53 @@ def _rescue(args: argparse.Namespace, live: Any = None) -> int:
     out = Path(args.out or f"ubswarm-demo-{args.scenario}")
     faults = () if args.no_fault else None
     fault = None if args.no_fault else rescue.mission_fault(mission)
-    err = sys.stderr
     print(f"ubswarm demo rescue: {len(fleet.robots)} robots of fleet {fleet.name!r}, {args.mode}, seed {args.seed}, "
           f"fault: {fault.describe() + f' at {fault.t:.0f} s' if fault else 'none'}; every proxy on the Zenoh mesh",
-          file=err)
+          file=sys.stderr)
+    with _demo_pki(args, fleet) as pki:
+        return _rescue_run(args, fleet, mission, out, faults, pki, live)
+
+
+def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
+    """The PKI of ``--secure``: DIR's, made in DIR if it has none, or a temporary one; None without it."""
+    import contextlib
+    import tempfile
+
+    from ..security.identity import identities
+    from ..security.pki import MANIFEST, load_pki, make_pki
+
+    @contextlib.contextmanager
+    def pki() -> Any:
+        if args.secure is None:
+            yield None
+            return
+        if args.secure == "":
+            with tempfile.TemporaryDirectory(prefix="ubswarm-demo-pki-") as d:
+                make_pki(d, "demo", fleet.name, identities(fleet))
+                print(f"  mutual TLS: a throw-away PKI for fleet {fleet.name!r} (keep one with --secure DIR)",
+                      file=sys.stderr)
+                yield load_pki(d)
+            return
+        if not (Path(args.secure) / MANIFEST).is_file():
+            make_pki(args.secure, "demo", fleet.name, identities(fleet))
+            print(f"  mutual TLS: made a PKI for fleet {fleet.name!r} in {args.secure}", file=sys.stderr)
+        p = load_pki(args.secure)
+        missing = sorted({r.id for r in fleet.robots} - {i.id for i in p.identities})
+        if missing:
+            raise UsageError(f"the PKI in {args.secure} has no certificate for {', '.join(missing)}; "
+                             f"rerun ubswarm certs --fleet FLEET --out {args.secure}")
+        print(f"  mutual TLS with the PKI in {args.secure} (swarm {p.swarm!r})", file=sys.stderr)
+        yield p
+
+    return pki()
+
+
+def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, faults: Any, pki: Any,
+                live: Any = None) -> int:
+    from ubswarm_sim.experiments.rescue import scenario as rescue
+    from ubswarm_sim.run.report import summary, timeline_lines, write_report
+
+    err = sys.stderr
 
     def progress(run: Any) -> None:
         held = run.recorder.holdings()
@@ -145,7 +197,8 @@ def _rescue(args: argparse.Namespace, live: Any = None) -> int:
         )
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
-    with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass) as sim:
+    with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass,
+                      pki=pki) as sim:
         if args.record:
             from ubswarm_sim.run.recording import record_run
 

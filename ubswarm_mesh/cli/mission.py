@@ -17,7 +17,14 @@ import sys
 
 from ..keys import check_name
 from ..wire.messages import Mode
-from .common import add_mesh_args, add_speed_arg, client_of, clock_of
+from .common import (
+    add_mesh_args,
+    add_speed_arg,
+    client_of,
+    clock_of,
+    mesh_config,
+    require_commander,
+)
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -53,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.silence > 0:
             raise ValueError(f"--silence must be > 0 seconds, got {args.silence}")
         clock_of(args)  # --speed must be > 0
+        require_commander(mesh_config(args), "starting a mission")  # the ACL would drop it silently
         with client_of(args, speed=args.speed) as swarm:
             handle = swarm.start(mission, Mode(args.mode))
             if not handle.robots:
@@ -75,12 +83,14 @@ def run(args: argparse.Namespace) -> int:
             return 0 if summary["complete"] else 1
     if args.action == "stop":
         mid = check_name(args.mission, "mission id")
+        require_commander(mesh_config(args), "stopping a mission")
         with client_of(args) as swarm:
             swarm.stop(mid)
         print(f"mission {mid} stopped", file=sys.stderr)
         return 0
     if args.action == "rm":
         mid = check_name(args.mission, "mission id")
+        require_commander(mesh_config(args), "deleting a record")
         with client_of(args) as swarm:
             n = swarm.forget(mid)
         print(f"record of mission {mid} deleted on {n} robot(s)", file=sys.stderr)

@@ -14,9 +14,10 @@ import signal
 import sys
 import threading
 
-from ..kb import load_fleet
+from ..kb import Fleet, load_fleet
 from ..mesh.gateway import Gateway
 from ..mesh.proxy import DEFAULT_LEASE_S, ProxyOptions
+from ..mesh.session import MeshConfig
 from .common import (
     add_mesh_args,
     add_speed_arg,
@@ -39,6 +40,11 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     add_mesh_args(p)
 
 
+def session_config(args: argparse.Namespace, fleet: Fleet) -> MeshConfig:
+    """The session of this process: its robots' identity with --secure (one robot: itself; several: a gateway)."""
+    return mesh_config(args, listen_default=(), role="robot", robots=args.robot or fleet.ids)
+
+
 def run(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.fleet)
     if not args.status_hz > 0:
@@ -47,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--fence must be > 0 seconds (and at most 3600), got {args.fence}")
     clock = clock_of(args)
     swarm = swarm_of(args)
-    cfg = mesh_config(args, listen_default=())
+    cfg = session_config(args, fleet)
     # one session for every robot of this process (a gateway): one listener, one set of links
     session, where = open_peer_session(cfg)
     lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
@@ -58,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     gw.start(on_started=lambda p: print(f"peer {p.rid} up ({p.robot.board}, {p.hal.backend})", file=sys.stderr, flush=True))
-    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}; Ctrl-C to stop",
+    secured = f", mutual TLS as {cfg.tls.identity}" if cfg.tls else ""
+    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}{secured}; Ctrl-C to stop",
           file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.5):

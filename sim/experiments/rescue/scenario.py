@@ -74,8 +74,11 @@ def build(
     dummy_mass_g: float | None = None,
     tick: float = 0.1,
     swarm: str | None = None,
+    pki: Any = None,
 ) -> SimRun:
-    """A :class:`SimRun` of the rescue: world with the dummy, the behaviours named.  ``faults=None``: the mission's."""
+    """A :class:`SimRun` of the rescue: world with the dummy, the behaviours named.  ``faults=None``: the mission's.
+
+    ``pki`` (a :class:`ubswarm_mesh.security.pki.Pki`): every session on mutual TLS as its own identity."""
     mission = with_behaviours(mission)
     name = mission.param("world") or mission.scenario or "arena"
     world = World.from_layout(str(name), seed, dt=0.02)
@@ -90,7 +93,7 @@ def build(
     if faults is None:
         f = mission_fault(mission)
         faults = (f,) if f is not None else ()
-    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world)
+    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world, pki=pki)
     run.extra["dummy_mass_g"] = mass_g
     run.estimate_pose = lambda rid: estimate_pose(run, rid)
     return run
