@@ -65,11 +65,22 @@ Mission file
     robots = 1                     # robots needed at once, >= 1
     allowed = ["R1", "R5"]         # robot ids allowed                     (default: any)
     announced_at = 12.5            # t_j, optional: absent = initial plan (priority 1)
+    behaviour = "mypkg.mod:patrol" # who carries it out: a name of the process's table, an
+                                   #    entry point of ubswarm.behaviours, or "module:function"
+                                   #    (default: [scenario] behaviours, else "generic")
+
+    [subtask.params]               # free parameters of the behaviour (optional)
+    waypoints = [[1.0, 1.0], [2.0, 1.0]]
 
     [scenario]                     # free simulator parameters
     world = "arena"                # becomes Mission.scenario
     goal = [1.0, 4.0]
     fault = { at = 100, robot = "R3", device = "cam" }
+
+``[subtask.params]`` is stored like ``[scenario]`` (below) in ``SubTask.params``.
+A behaviour named in ``behaviour`` or in ``[scenario] behaviours = { <sid> =
+"<name>" }`` must resolve in this process (its package installed) when the
+file is loaded; a sub-task may not be named in both.
 
 ``[scenario]`` values are stored sorted by key in ``Mission.params`` with lists
 turned into tuples and tables into tuples of ``(key, value)`` pairs sorted by
@@ -480,6 +491,7 @@ def parse_mission(data: Mapping[str, Any], source: str = "<memory>") -> Mission:
         params = _freeze_table(table, table.data)
         if "world" in table.data:
             scenario = table.name("world", "scenario world")
+    _check_behaviours(source, subtasks, table)
     return Mission(
         id=mid,
         task=head.string("task", mid),
@@ -512,7 +524,8 @@ def _parse_subtask(t: _Table, team: tuple[str, ...]) -> SubTask:
     t.label("id", "subtask")
     t.check_keys(
         ("id", "work", "duration_s"),
-        ("location", "after", "requires", "robots", "allowed", "announced_at", *_RATE_WORK),
+        ("location", "after", "requires", "robots", "allowed", "announced_at", "behaviour", "params",
+         *_RATE_WORK),
     )
     sid = t.name("id", "sub-task id")
     work: set[WorkType] = set()
@@ -562,6 +575,11 @@ def _parse_subtask(t: _Table, team: tuple[str, ...]) -> SubTask:
         )
     location = t.vector("location", (2,)) if "location" in t.data else None
     announced = t.number("announced_at", minimum=0.0) if "announced_at" in t.data else None
+    behaviour = t.string("behaviour").strip() if "behaviour" in t.data else None
+    if behaviour == "":
+        t.fail('behaviour is empty; name one (e.g. behaviour = "generic") or remove the key', "behaviour")
+    table = t.table("params")
+    params = _freeze_table(table, table.data) if table is not None else ()
     return SubTask(
         id=sid,
         work=frozenset(work),
@@ -575,6 +593,8 @@ def _parse_subtask(t: _Table, team: tuple[str, ...]) -> SubTask:
         robots=robots,
         allowed=allowed,
         announced_at=announced,
+        behaviour=behaviour,
+        params=params,
     )
 
 
@@ -611,6 +631,32 @@ def _check_ordering(source: str, subtasks: list[SubTask]) -> None:
     for s in subtasks:
         if s.id not in state:
             visit(s.id)
+
+
+def _check_behaviours(source: str, subtasks: list[SubTask], scenario: _Table | None) -> None:
+    """Every behaviour the mission names resolves here (its package is installed)."""
+    from ..errors import BehaviourError
+    from ..mesh.behaviours import factory_named
+
+    named = {s.id: (s.behaviour, f"subtask {s.id} > behaviour") for s in subtasks if s.behaviour}
+    table = scenario.data.get("behaviours") if scenario is not None else None
+    if table is not None:
+        assert scenario is not None
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            scenario.fail('behaviours must be a table of sub-task id = "behaviour name"', "behaviours")
+        for sid, name in table.items():
+            if sid not in {s.id for s in subtasks}:
+                scenario.fail(f"no sub-task {sid!r}; use one of {_choices(s.id for s in subtasks)}",
+                              f"behaviours > {sid}")
+            if sid in named:
+                scenario.fail(f"sub-task {sid} names its behaviour already ({named[sid][0]!r}); "
+                              "name it in one place", f"behaviours > {sid}")
+            named[sid] = (name, f"[scenario] > behaviours > {sid}")
+    for name, entry in named.values():
+        try:
+            factory_named(name)
+        except BehaviourError as err:
+            raise ConfigError(str(err), file=source, entry=entry) from err
 
 
 def _freeze(t: _Table, key: str, value: object) -> object:

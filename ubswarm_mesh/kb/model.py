@@ -135,6 +135,11 @@ class SubTask:
     robots: int = 1  # robots needed at once (e.g. a heavy pull)
     allowed: tuple[str, ...] = ()  # robot ids allowed; empty = any
     announced_at: float | None = None  # t_j; None = part of the initial plan (priority 1)
+    behaviour: str | None = None  # the behaviour that carries it out; None: [scenario] behaviours, else generic
+    params: tuple[tuple[str, object], ...] = ()  # the behaviour's parameters ([subtask.params], sorted)
+
+    def param(self, name: str, default: object = None) -> object:
+        return dict(self.params).get(name, default)
 
 
 @dataclass(frozen=True, slots=True)

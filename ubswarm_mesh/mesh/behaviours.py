@@ -18,8 +18,9 @@ something (a :class:`~ubswarm_mesh.wire.messages.Sighting`, a
 :class:`~ubswarm_mesh.wire.messages.Sync`), ``ctx.rng`` for chance (seeded:
 a run repeats).
 
-Missions choose a behaviour per sub-task with ``[scenario] behaviours =
-{ <sid> = "<name>" }``.  A name is looked up in this process's table
+Missions choose a behaviour per sub-task with ``behaviour = "<name>"`` in
+its ``[[subtask]]`` (its parameters in ``[subtask.params]``, read with
+``ctx.subtask.param``), or with ``[scenario] behaviours = { <sid> = "<name>" }``.  A name is looked up in this process's table
 (:func:`register`, which holds ``generic``), then in the entry-point group
 ``ubswarm.behaviours`` (add your own in your package's ``pyproject.toml``);
 ``"package.module:function"`` names a factory directly.  ``generic``
@@ -380,8 +381,9 @@ def factory_named(name: str) -> BehaviourFactory:
                 obj = getattr(obj, part)
         else:
             raise BehaviourError(
-                f"unknown behaviour {name!r}; known: {', '.join(_known())} (register one in the entry-point "
-                f"group {ENTRY_POINT_GROUP!r}, or name a factory as 'package.module:function')"
+                f"unknown behaviour {name!r}; known: {', '.join(_known())} (install a package that declares it "
+                f"in the entry-point group {ENTRY_POINT_GROUP!r}, e.g. pip install examples/patrol, "
+                f"or name a factory as 'package.module:function')"
             )
     except (ImportError, AttributeError) as exc:
         raise BehaviourError(f"behaviour {name!r} cannot be loaded ({exc}); is its package installed?") from exc
@@ -392,7 +394,9 @@ def factory_named(name: str) -> BehaviourFactory:
 
 
 def name_for(mission: Mission, subtask: SubTask) -> str:
-    """The behaviour name a mission gives a sub-task (``generic`` unless it names one)."""
+    """The behaviour name a mission gives a sub-task: its ``behaviour``, else ``[scenario] behaviours``, else ``generic``."""
+    if subtask.behaviour:
+        return subtask.behaviour
     chosen = mission.param("behaviours") or {}
     if isinstance(chosen, dict):
         return str(chosen.get(subtask.id, "generic"))

@@ -1,0 +1,202 @@
+"""A user package adds a sub-task type: examples/patrol, pip-installed, named by a mission file.
+
+The package is really installed into the test environment (once per module),
+then its ``patrol`` behaviour carries out examples/patrol/patrol.toml in the
+lockstep simulator (pymunk world, ground truth read only to check it) and on
+``ubswarm peer`` processes, decentralized and centralized with ``ubswarm
+supervise``, the patrolling robot's process killed with SIGKILL each time.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from ubswarm_mesh.errors import ConfigError
+from ubswarm_mesh.kb import load_fleet, load_mission
+from ubswarm_mesh.mesh.behaviours import factory_for, factory_named
+from ubswarm_mesh.wire import codec
+from ubswarm_mesh.wire.messages import MissionSpec, Mode
+from ubswarm_sim.run.driver import Fault, SimRun
+
+from .meshproc import ROOT, Swarm
+
+EXAMPLE = ROOT / "examples" / "patrol"
+MISSION = EXAMPLE / "patrol.toml"
+FLEET = EXAMPLE / "fleet.toml"
+REACHABLE = [(1.3, 0.6), (1.3, 1.8)]  # the third waypoint lies behind the arena's obstacle
+OBSTACLE_WEST_FACE_X = 1.7  # obstacle centre (2.0, 1.8), 0.6 x 0.4 m
+ROBOTS = ["P1", "P2", "P3"]
+
+
+@pytest.fixture(scope="module")
+def patrol_pkg():
+    """examples/patrol installed for real (no deps, no build isolation: the venv's setuptools)."""
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", str(EXAMPLE)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    importlib.invalidate_caches()
+    return importlib.import_module("ubswarm_patrol")
+
+
+def _mission_file(tmp_path: Path, behaviour_line: str, extra: str = "") -> Path:
+    text = MISSION.read_text().replace('behaviour = "patrol"', behaviour_line) + extra
+    p = tmp_path / f"m{len(list(tmp_path.glob('*.toml')))}.toml"
+    p.write_text(text)
+    return p
+
+
+def test_the_installed_package_is_an_entry_point_and_a_mission_file_names_it(patrol_pkg) -> None:
+    assert factory_named("patrol") is patrol_pkg.patrol  # the entry point of ubswarm.behaviours
+    assert factory_named("ubswarm_patrol:patrol") is patrol_pkg.patrol  # the package.module:function form
+    m = load_mission(MISSION)
+    st = m.subtask("round")
+    assert st.behaviour == "patrol" and factory_for(m, st) is patrol_pkg.patrol
+    assert st.param("waypoints") == ((1.3, 0.6), (1.3, 1.8), (3.0, 1.8)) and st.param("stop_m") == 0.3
+    # a peer receives the behaviour and its parameters with the mission
+    wire = codec.decode(codec.encode(codec.envelope(MissionSpec(m), "tool", 1, 0.0))).body
+    assert wire.mission == m and wire.mission.subtask("round").behaviour == "patrol"
+
+
+def test_a_behaviour_that_does_not_resolve_is_refused_at_load(patrol_pkg, tmp_path: Path) -> None:
+    bad = _mission_file(tmp_path, 'behaviour = "patorl"')
+    with pytest.raises(ConfigError) as e:
+        load_mission(bad)
+    msg = str(e.value)
+    assert msg.startswith(f"{bad}: subtask round > behaviour: unknown behaviour 'patorl'; known: ")
+    assert "patrol" in msg and "generic" in msg and "pip install" in msg and "'ubswarm.behaviours'" in msg
+    with pytest.raises(ConfigError, match="behaviour 'nopkg_xyz:patrol' cannot be loaded .*is its package installed"):
+        load_mission(_mission_file(tmp_path, 'behaviour = "nopkg_xyz:patrol"'))
+    with pytest.raises(ConfigError, match=r"\[scenario\] > behaviours > round: sub-task round names its behaviour already"):
+        load_mission(_mission_file(tmp_path, 'behaviour = "patrol"', '\nbehaviours = { round = "generic" }\n'))
+    with pytest.raises(ConfigError, match="behaviours > nope: no sub-task 'nope'"):
+        load_mission(_mission_file(tmp_path, "", '\nbehaviours = { nope = "generic" }\n'))
+    # the CLI: one line, exit 2, before it touches the network
+    r = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "mission", "start", str(bad)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2, r.stderr
+    assert "unknown behaviour 'patorl'; known:" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ the simulator
+
+
+def _sim(mode: str, faults: tuple[Fault, ...] = ()):
+    with SimRun(load_fleet(FLEET), load_mission(MISSION), mode=mode, seed=1, faults=faults) as run:
+        return run.run(max_time=150.0)
+
+
+def _walked_the_round(traj) -> None:
+    """Came to each reachable waypoint, and stopped short of the obstacle on the way to the last one."""
+    for wx, wy in REACHABLE:
+        assert min(math.hypot(x - wx, y - wy) for _, x, y, _ in traj) < 0.2, (wx, wy)
+    near = [x for _, x, y, _ in traj if 1.5 < y < 2.1]
+    assert near and max(near) < OBSTACLE_WEST_FACE_X - 0.2  # never touched its west face
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_the_patrol_completes_in_the_simulator_stopping_short_of_the_obstacle(patrol_pkg, mode: str) -> None:
+    res = _sim(mode)
+    assert res.complete and res.barrier["timeouts"] == 0
+    holders = {h for c in res.claims for h in c["holders"]}
+    assert len(holders) == 1
+    _walked_the_round(res.trajectories[holders.pop()])
+
+
+def test_in_the_simulator_a_killed_patroller_is_replaced_and_the_round_completed(patrol_pkg) -> None:
+    first = _sim("decentralized")
+    holder = first.claims[0]["holders"][0]
+    res = _sim("decentralized", (Fault(4.0, holder, "kill"),))
+    assert res.complete
+    start = next(p for t, *p in res.trajectories[holder] if t == 0.0)
+    at_kill = next(p for t, *p in res.trajectories[holder] if t >= 4.0)
+    assert math.dist(start[:2], at_kill[:2]) > 0.3  # it was on its way when it died
+    done = [c for c in res.claims if c["state"] == "done"]
+    assert done and holder not in done[-1]["holders"]
+    _walked_the_round(res.trajectories[done[-1]["holders"][0]])
+
+
+# ------------------------------------------------------------------ ubswarm peer processes
+
+SPEED = 10.0
+LEASE = 3.0
+
+
+@pytest.fixture(scope="module")
+def peers(patrol_pkg, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("patrol")
+    sw = Swarm(tmp, ROBOTS, speed=SPEED, lease=LEASE, swarm=f"pt{tmp.name[-6:].replace('_', '')}", fleet=FLEET)
+    try:
+        for r in ROBOTS:
+            sw.start_robot(r)
+        sw.wait_robots(set(ROBOTS))
+        yield sw
+    finally:
+        sw.close()
+
+
+def _holder(sw: Swarm, mid: str, timeout: float = 60.0) -> str:
+    ctl = sw.tool()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        c = ctl.claims(mid, timeout=0.5).get((mid, "round"))
+        if c is not None and c.state.value == "held" and c.holders:
+            return c.holders[0]
+        time.sleep(0.05)
+    raise AssertionError(f"nobody took {mid}/round")
+
+
+def _patrolling(sw: Swarm, rid: str, timeout: float = 60.0) -> None:
+    """Wait until ``rid`` reports itself 0.3 m away from where it stood (by its odometry)."""
+    start = load_fleet(FLEET).robot(rid).pose
+    ctl = sw.tool()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = ctl.statuses(timeout=0.5).get(rid)
+        if st is not None and math.hypot(st.x - start.x, st.y - start.y) > 0.3:
+            return
+    raise AssertionError(f"{rid} never set off on its patrol")
+
+
+def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
+    for r in ROBOTS:  # the previous run's victim comes back
+        if sw.procs[r].proc.poll() is not None:
+            sw.start_robot(r)
+    sw.wait_robots(set(ROBOTS))
+    ctl = sw.tool()
+    ctl.start(replace(load_mission(MISSION), id=mid), mode)
+    victim = _holder(sw, mid)
+    _patrolling(sw, victim)
+    sw.procs[victim].kill(signal.SIGKILL)
+    summary = ctl.follow(mid, timeout=120.0)
+    assert summary["complete"], summary
+    taker = summary["claims"]["round"]["holders"]
+    assert taker and victim not in taker
+    if mode == Mode.DECENTRALIZED:  # the survivors auctioned it; centralized, the supervisor re-plans
+        assert any(e["what"] == "round" and e["reason"] == "crash" for e in summary["timeline"]), summary["timeline"]
+    # the taker walked the whole round by its own odometry: it reports itself at the last waypoint
+    # (the kinematic body behind `ubswarm peer` has walls at +-5 m and no obstacle in between)
+    st = ctl.statuses(timeout=2.0)[taker[0]]
+    assert math.hypot(st.x - 3.0, st.y - 1.8) < 0.2, st
+
+
+def test_on_peers_decentralized_a_killed_patroller_is_taken_over_and_the_round_completed(peers: Swarm) -> None:
+    _crash_and_complete(peers, "patrol-d", Mode.DECENTRALIZED)
+
+
+def test_on_peers_centralized_a_killed_patroller_is_taken_over_and_the_round_completed(peers: Swarm) -> None:
+    peers.start_supervisor()
+    deadline = time.monotonic() + 30
+    while "supervisor" not in {k.rsplit("/", 1)[-1] for k in peers.session.alive(peers.keys.alive_all, timeout=1.0)}:
+        assert time.monotonic() < deadline, "the supervisor never became alive"
+    _crash_and_complete(peers, "patrol-c", Mode.CENTRALIZED)
