@@ -38,8 +38,9 @@ def test_names_resolve_to_the_table_the_entry_points_and_module_paths() -> None:
     assert factory_named("rescue.pull") is rescue.pull
     assert factory_named("explore") is explore.explore
     assert factory_named("ubswarm_mesh.mesh.behaviours:generic") is generic
-    with pytest.raises(BehaviourError, match=r"unknown behaviour 'patrol'; known: explore, generic, rescue\.detect"):
-        factory_named("patrol")
+    # (examples/patrol adds "patrol" to the list once tests/test_user_behaviours.py installed it)
+    with pytest.raises(BehaviourError, match=r"unknown behaviour 'patorl'; known: explore, generic, (patrol, )?rescue\.detect"):
+        factory_named("patorl")
     with pytest.raises(BehaviourError, match="cannot be loaded"):
         factory_named("ubswarm_mesh.mesh.behaviours:no_such_factory")
     with pytest.raises(BehaviourError, match="not a factory"):

@@ -10,12 +10,12 @@ supervise``, the patrolling robot's process killed with SIGKILL each time.
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -135,7 +135,8 @@ LEASE = 3.0
 @pytest.fixture(scope="module")
 def peers(patrol_pkg, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("patrol")
-    sw = Swarm(tmp, ROBOTS, speed=SPEED, lease=LEASE, swarm=f"pt{tmp.name[-6:].replace('_', '')}", fleet=FLEET)
+    sw = Swarm(tmp, ROBOTS, speed=SPEED, lease=LEASE, swarm=f"pt{tmp.name[-6:].replace('_', '')}", fleet=FLEET,
+               extra_ports=3)
     try:
         for r in ROBOTS:
             sw.start_robot(r)
@@ -169,16 +170,27 @@ def _patrolling(sw: Swarm, rid: str, timeout: float = 60.0) -> None:
 
 
 def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
+    """``ubswarm mission start FILE --mode M --wait --json`` while the patrolling robot is killed."""
     for r in ROBOTS:  # the previous run's victim comes back
         if sw.procs[r].proc.poll() is not None:
             sw.start_robot(r)
     sw.wait_robots(set(ROBOTS))
     ctl = sw.tool()
-    ctl.start(replace(load_mission(MISSION), id=mid), mode)
-    victim = _holder(sw, mid)
-    _patrolling(sw, victim)
-    sw.procs[victim].kill(signal.SIGKILL)
-    summary = ctl.follow(mid, timeout=120.0)
+    file = sw.tmp / f"{mid}.toml"  # the example's mission under its own id (fleet found from the cwd)
+    file.write_text(MISSION.read_text().replace('id = "patrol"', f'id = "{mid}"'))
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "ubswarm_mesh.cli.main", "mission", "start", str(file), "--mode", mode.value,
+         "--wait", "--json", "--timeout", "120", "--speed", str(SPEED), *sw.mesh_args(sw.spare[2])],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        victim = _holder(sw, mid)
+        _patrolling(sw, victim)
+        sw.procs[victim].kill(signal.SIGKILL)
+        out, err = launcher.communicate(timeout=150)
+    finally:
+        launcher.kill()
+    assert launcher.returncode == 0, err
+    summary = json.loads(out)
     assert summary["complete"], summary
     taker = summary["claims"]["round"]["holders"]
     assert taker and victim not in taker
