@@ -12,10 +12,12 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -41,7 +43,8 @@ ROBOTS = ["P1", "P2", "P3"]
 def patrol_pkg():
     """examples/patrol installed for real (no deps, no build isolation: the venv's setuptools)."""
     r = subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", str(EXAMPLE)],
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--no-compile",
+         "--disable-pip-version-check", str(EXAMPLE)],
         capture_output=True, text=True, timeout=300,
     )
     assert r.returncode == 0, r.stderr
@@ -86,6 +89,33 @@ def test_a_behaviour_that_does_not_resolve_is_refused_at_load(patrol_pkg, tmp_pa
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2, r.stderr
     assert "unknown behaviour 'patorl'; known:" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_readme_behaviour_example_runs_a_mission_in_the_simulator(patrol_pkg, tmp_path: Path, monkeypatch) -> None:
+    text = (ROOT / "README.md").read_text()
+    m = re.search(r"<!-- behaviour-example -->\s*```python\n(.*?)```\s*```toml\n(.*?)```\s*```toml\n(.*?)```", text, re.S)
+    assert m, "README lost its behaviour example"
+    code, entry, subtask = m.groups()
+    (tmp_path / "mypkg").mkdir()
+    (tmp_path / "mypkg" / "__init__.py").write_text("")
+    (tmp_path / "mypkg" / "patrol.py").write_text(code)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    ep = tomllib.loads(entry)["project"]["entry-points"]["ubswarm.behaviours"]
+    assert ep == {"patrol": "mypkg.patrol:patrol"}
+    head = '[mission]\nid = "readme"\nbudget_s = 60\n'
+    named = load_mission(_write(tmp_path / "a.toml", head + subtask))
+    assert named.subtask("round").behaviour == "patrol"  # resolves to the installed example's entry point
+    assert named.subtask("round").param("waypoints") == ((1.3, 0.6), (1.3, 1.8))
+    mine = load_mission(_write(tmp_path / "b.toml", head + subtask.replace('"patrol"', f'"{ep["patrol"]}"')
+                               + '[scenario]\nworld = "arena"\n'))
+    with SimRun(load_fleet(FLEET), mine, seed=1) as run:
+        res = run.run(max_time=20.0)
+    assert res.complete  # the snippet's step said done: it had the waypoints
+
+
+def _write(p: Path, text: str) -> Path:
+    p.write_text(text)
+    return p
 
 
 # ------------------------------------------------------------------ the simulator
