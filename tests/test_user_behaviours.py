@@ -84,6 +84,16 @@ def test_a_behaviour_that_does_not_resolve_is_refused_at_load(patrol_pkg, tmp_pa
         load_mission(_mission_file(tmp_path, 'behaviour = "patrol"', '\nbehaviours = { round = "generic" }\n'))
     with pytest.raises(ConfigError, match="behaviours > nope: no sub-task 'nope'"):
         load_mission(_mission_file(tmp_path, "", '\nbehaviours = { nope = "generic" }\n'))
+    # the factory's check(subtask) refuses bad parameters at load too
+    wp = '[subtask.params]\nwaypoints = [[1.3, 0.6], [1.3, 1.8], [3.0, 1.8]]'
+    assert wp in MISSION.read_text()
+    bad_params = tmp_path / "params.toml"
+    bad_params.write_text(MISSION.read_text().replace(wp, "[subtask.params]\nwaypoints = [1.3, 0.6]"))
+    with pytest.raises(ConfigError, match=r"subtask round > params: behaviour 'patrol': waypoint 1.3 is not \[x, y\]"):
+        load_mission(bad_params)
+    bad_params.write_text(MISSION.read_text().replace("stop_m = 0.3", "stop = 0.3"))
+    with pytest.raises(ConfigError, match="patrol has no parameter 'stop'; use stop_m, tol_m, wait_s, waypoints"):
+        load_mission(bad_params)
     # the CLI: one line, exit 2, before it touches the network
     r = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "mission", "start", str(bad)],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)

@@ -80,7 +80,8 @@ Mission file
 ``[subtask.params]`` is stored like ``[scenario]`` (below) in ``SubTask.params``.
 A behaviour named in ``behaviour`` or in ``[scenario] behaviours = { <sid> =
 "<name>" }`` must resolve in this process (its package installed) when the
-file is loaded; a sub-task may not be named in both.
+file is loaded, and passes its factory's ``check(subtask)`` if it has one; a
+sub-task may not be named in both.
 
 ``[scenario]`` values are stored sorted by key in ``Mission.params`` with lists
 turned into tuples and tables into tuples of ``(key, value)`` pairs sorted by
@@ -652,11 +653,20 @@ def _check_behaviours(source: str, subtasks: list[SubTask], scenario: _Table | N
                 scenario.fail(f"sub-task {sid} names its behaviour already ({named[sid][0]!r}); "
                               "name it in one place", f"behaviours > {sid}")
             named[sid] = (name, f"[scenario] > behaviours > {sid}")
-    for name, entry in named.values():
+    for sub in subtasks:
+        if sub.id not in named:
+            continue
+        name, entry = named[sub.id]
         try:
-            factory_named(name)
+            factory = factory_named(name)
         except BehaviourError as err:
             raise ConfigError(str(err), file=source, entry=entry) from err
+        check = getattr(factory, "check", None)  # a factory may check its sub-task's parameters
+        if callable(check):
+            try:
+                check(sub)
+            except BehaviourError as err:
+                raise ConfigError(f"behaviour {name!r}: {err}", file=source, entry=f"subtask {sub.id} > params") from err
 
 
 def _freeze(t: _Table, key: str, value: object) -> object:

@@ -20,7 +20,10 @@ a run repeats).
 
 Missions choose a behaviour per sub-task with ``behaviour = "<name>"`` in
 its ``[[subtask]]`` (its parameters in ``[subtask.params]``, read with
-``ctx.subtask.param``), or with ``[scenario] behaviours = { <sid> = "<name>" }``.  A name is looked up in this process's table
+``ctx.subtask.param``), or with ``[scenario] behaviours = { <sid> = "<name>" }``.
+A factory may carry a ``check(subtask)`` attribute that raises
+:class:`BehaviourError` on bad parameters: the loader calls it, so a mission
+file with bad parameters fails when it is read, not on a robot.  A name is looked up in this process's table
 (:func:`register`, which holds ``generic``), then in the entry-point group
 ``ubswarm.behaviours`` (add your own in your package's ``pyproject.toml``);
 ``"package.module:function"`` names a factory directly.  ``generic``

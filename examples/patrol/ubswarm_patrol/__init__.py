@@ -24,11 +24,11 @@ import math
 
 from ubswarm_mesh.errors import BehaviourError, DeviceFailed, HalError
 from ubswarm_mesh.hal.base import WHEELS
-from ubswarm_mesh.kb.model import DeviceClass
+from ubswarm_mesh.kb.model import DeviceClass, SubTask
 from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
 from ubswarm_mesh.wire.messages import RobotState
 
-__all__ = ["patrol", "waypoints_of"]
+__all__ = ["patrol", "waypoints_of", "check"]
 
 log = logging.getLogger(__name__)
 
@@ -38,35 +38,48 @@ _CLEAR_M = 0.25  # a stopped robot drives on once the way ahead is this much cle
 _AHEAD_RAD = 0.35  # the goal lies "ahead" (where the ranger looks) within this bearing
 
 
-def waypoints_of(ctx: BehaviourContext) -> list[tuple[float, float]]:
+def waypoints_of(st: SubTask) -> list[tuple[float, float]]:
     """The sub-task's ``waypoints`` parameter as (x, y) pairs; BehaviourError if malformed."""
-    raw = ctx.subtask.param("waypoints")
-    where = f"sub-task {ctx.subtask.id} of mission {ctx.mission.id}"
+    raw = st.param("waypoints")
     if not isinstance(raw, tuple | list) or not raw:
-        raise BehaviourError(f"patrol: {where} has no waypoints; add waypoints = [[x, y], ...] to [subtask.params]")
+        raise BehaviourError("patrol needs waypoints; add waypoints = [[x, y], ...] to [subtask.params]")
     out = []
     for p in raw:
         if (not isinstance(p, tuple | list) or len(p) != 2
                 or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in p)):
-            raise BehaviourError(f"patrol: {where}: waypoint {p!r} is not [x, y] in metres")
+            raise BehaviourError(f"waypoint {p!r} is not [x, y] in metres; write waypoints = [[x, y], ...]")
         out.append((float(p[0]), float(p[1])))
     return out
 
 
-def _number(ctx: BehaviourContext, name: str, default: float) -> float:
-    v = ctx.subtask.param(name, default)
+def _number(st: SubTask, name: str, default: float) -> float:
+    v = st.param(name, default)
     if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
-        raise BehaviourError(f"patrol: sub-task {ctx.subtask.id}: {name} = {v!r} must be a number > 0")
+        raise BehaviourError(f"{name} = {v!r} must be a number > 0")
     return float(v)
+
+
+_KNOWN = {"waypoints", "stop_m", "wait_s", "tol_m"}
+
+
+def check(st: SubTask) -> None:
+    """What the loader calls when a mission file names ``patrol``: bad parameters fail at load."""
+    for key, _ in st.params:
+        if key not in _KNOWN:
+            raise BehaviourError(f"patrol has no parameter {key!r}; use {', '.join(sorted(_KNOWN))}")
+    waypoints_of(st)
+    for name in ("stop_m", "wait_s", "tol_m"):
+        _number(st, name, 1.0)
 
 
 class _Patrol:
     def __init__(self, ctx: BehaviourContext) -> None:
         self.ctx = ctx
-        self.points = waypoints_of(ctx)
-        self.stop_m = _number(ctx, "stop_m", 0.3)
-        self.wait_s = _number(ctx, "wait_s", 3.0)
-        self.tol_m = _number(ctx, "tol_m", 0.1)
+        st = ctx.subtask
+        self.points = waypoints_of(st)
+        self.stop_m = _number(st, "stop_m", 0.3)
+        self.wait_s = _number(st, "wait_s", 3.0)
+        self.tol_m = _number(st, "tol_m", 0.1)
         rangers = [d for d in ctx.robot.devices if d.kind in _RANGERS]
         if not rangers:
             raise BehaviourError(f"patrol: robot {ctx.rid} has no range sensor; require one in the sub-task")
@@ -147,3 +160,6 @@ def patrol(ctx: BehaviourContext) -> StepFn:
     p = _Patrol(ctx)
     ctx.on_stop(p.stop)
     return p.step
+
+
+patrol.check = check  # type: ignore[attr-defined]
