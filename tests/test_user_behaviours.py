@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -164,6 +165,19 @@ def test_in_the_simulator_a_killed_patroller_is_replaced_and_the_round_completed
     done = [c for c in res.claims if c["state"] == "done"]
     assert done and holder not in done[-1]["holders"]
     _walked_the_round(res.trajectories[done[-1]["holders"][0]])
+
+
+def test_a_robot_that_cannot_resolve_a_behaviour_says_so_and_keeps_the_sub_task_unstarted(patrol_pkg) -> None:
+    """The README's known limit (no hand-over yet): the launcher's check passed, the robot lacks the package."""
+    m = load_mission(MISSION)
+    m = replace(m, subtasks=(replace(m.subtask("round"), behaviour="not_installed_here"),))
+    with SimRun(load_fleet(FLEET), m, seed=1) as run:
+        res = run.run(max_time=10.0)
+    assert not res.complete
+    errors = [e for e in res.events if e["event"] == "error"]
+    assert errors and "unknown behaviour 'not_installed_here'" in errors[0]["detail"]
+    assert [c["state"] for c in res.claims] == ["held"]
+    assert all(x == res.trajectories[errors[0]["robot"]][0][1] for _, x, _, _ in res.trajectories[errors[0]["robot"]])
 
 
 # ------------------------------------------------------------------ ubswarm peer processes
