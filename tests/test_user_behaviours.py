@@ -182,7 +182,7 @@ def test_a_robot_that_cannot_resolve_a_behaviour_says_so_and_keeps_the_sub_task_
 
 # ------------------------------------------------------------------ ubswarm peer processes
 
-SPEED = 10.0
+SPEED = 5.0  # one round takes about 5 s of wall time: the kill lands mid-round on a loaded machine
 LEASE = 3.0
 
 
