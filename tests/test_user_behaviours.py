@@ -256,10 +256,12 @@ def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
     assert math.hypot(st.x - 3.0, st.y - 1.8) < 0.2, st
 
 
+@pytest.mark.slow
 def test_on_peers_decentralized_a_killed_patroller_is_taken_over_and_the_round_completed(peers: Swarm) -> None:
     _crash_and_complete(peers, "patrol-d", Mode.DECENTRALIZED)
 
 
+@pytest.mark.slow
 def test_on_peers_centralized_a_killed_patroller_is_taken_over_and_the_round_completed(peers: Swarm) -> None:
     peers.start_supervisor()
     deadline = time.monotonic() + 30
