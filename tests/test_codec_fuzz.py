@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from ubswarm_mesh.errors import WireError
 from ubswarm_mesh.kb.model import DeviceClass, Gains, Mission, SubTask, WorkType
+from ubswarm_mesh.limits import FIELD_RANGES, MAX_FLOAT
 from ubswarm_mesh.wire.codec import decode, encode
 from ubswarm_mesh.wire.messages import (
     BODY_TYPES,
@@ -52,9 +53,17 @@ FUZZ = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCh
 names = st.from_regex(r"[A-Za-z0-9_-]{1,12}", fullmatch=True)
 maybe_name = st.one_of(st.just(""), names)
 text = st.text(max_size=20)
-floats = st.floats(allow_nan=False, allow_infinity=False, width=64)
+floats = st.floats(min_value=-MAX_FLOAT, max_value=MAX_FLOAT, allow_nan=False, allow_infinity=False, width=64)
 small = st.integers(min_value=0, max_value=2**40)
-anyint = st.integers(min_value=-(2**63), max_value=2**63 - 1)
+anyint = st.integers(min_value=-(2**63) + 1, max_value=2**63 - 1)
+
+
+def r(field):
+    """Values within the wire range of ``field`` ("Record.field", limits.FIELD_RANGES)."""
+    lo, hi = FIELD_RANGES[field]
+    if isinstance(lo, int) and isinstance(hi, int):
+        return st.integers(min_value=lo, max_value=hi)
+    return st.floats(min_value=lo, max_value=hi, allow_nan=False, allow_infinity=False)
 
 
 def seq(strategy, max_size=4):
@@ -65,7 +74,7 @@ def pairs(values, max_size=4):
     return st.dictionaries(text, values, max_size=max_size).map(lambda d: tuple(d.items()))
 
 
-held = st.builds(HeldClaim, names, names, small)
+held = st.builds(HeldClaim, names, names, r("HeldClaim.epoch"))
 status = st.builds(
     Status,
     robot=names,
@@ -73,28 +82,29 @@ status = st.builds(
     x=floats,
     y=floats,
     theta=floats,
-    battery_mah=floats,
-    slip=floats,
+    battery_mah=r("Status.battery_mah"),
+    slip=r("Status.slip"),
     mode=st.sampled_from(Mode),
     held=seq(held),
     devices=pairs(st.sampled_from(DeviceState)),
     services=pairs(floats),
     dropped=small,
-    speed=floats,
+    speed=r("Status.speed"),
 )
-utility = st.builds(Utility, names, seq(st.builds(UtilityValue, names, names, floats, floats)))
+utility = st.builds(Utility, names, seq(st.builds(UtilityValue, names, names, r("UtilityValue.utility"), r("UtilityValue.fitness"))))
 devices = st.builds(
     Devices,
     names,
-    seq(st.builds(DeviceReport, text, anyint, text, text, st.sampled_from(DeviceState), floats)),
+    seq(st.builds(DeviceReport, text, r("DeviceReport.pin"), text, text, st.sampled_from(DeviceState), r("DeviceReport.current_ma"))),
     scan=small,
 )
 command = st.builds(
-    Command, names, st.sampled_from(Action), maybe_name, maybe_name, small, pairs(text)
+    Command, names, st.sampled_from(Action), maybe_name, maybe_name, r("Command.epoch"), pairs(text)
 )
 event = st.builds(Event, names, st.sampled_from(EventType), maybe_name, maybe_name, text)
-bid = st.builds(Bid, names, names, names, floats, floats, st.booleans(), st.booleans(), small, seq(names))
-claim = st.builds(Claim, names, names, seq(names), floats, small, st.sampled_from(ClaimState))
+bid = st.builds(Bid, names, names, names, r("Bid.utility"), r("Bid.fitness"), st.booleans(), st.booleans(),
+                r("Bid.done_epoch"), seq(names))
+claim = st.builds(Claim, names, names, seq(names), r("Claim.utility"), r("Claim.epoch"), st.sampled_from(ClaimState))
 plain_value = st.recursive(
     st.one_of(text, anyint, floats, st.booleans()),
     lambda inner: st.lists(inner, max_size=3).map(tuple),
@@ -104,47 +114,48 @@ subtask = st.builds(
     SubTask,
     id=names,
     work=st.frozensets(st.sampled_from(WorkType)),
-    duration_s=floats,
-    rate_act_ma=st.none() | floats,
-    rate_servo_ma=st.none() | floats,
-    rate_sens_ma=st.none() | floats,
-    location=st.none() | st.tuples(floats, floats),
+    duration_s=r("SubTask.duration_s"),
+    rate_act_ma=st.none() | r("SubTask.rate_act_ma"),
+    rate_servo_ma=st.none() | r("SubTask.rate_servo_ma"),
+    rate_sens_ma=st.none() | r("SubTask.rate_sens_ma"),
+    location=st.none() | st.tuples(r("SubTask.location"), r("SubTask.location")),
     after=seq(names),
     requires=st.frozensets(st.sampled_from(DeviceClass)),
-    robots=small,
+    robots=r("SubTask.robots"),
     allowed=seq(names),
-    announced_at=st.none() | floats,
+    announced_at=st.none() | r("SubTask.announced_at"),
 )
 mission = st.builds(
     Mission,
     id=names,
     task=text,
     subtasks=seq(subtask, 3),
-    gains=st.builds(Gains, floats, floats, anyint, floats),
-    budget_s=floats,
+    gains=st.builds(Gains, r("Gains.u1"), r("Gains.u2"), r("Gains.K"), r("Gains.t_out")),
+    budget_s=r("Mission.budget_s"),
     robots=seq(names),
     scenario=st.none() | text,
     params=st.dictionaries(names, plain_value, max_size=3).map(lambda d: tuple(sorted(d.items()))),
     source=text,
     fleet=st.none() | text,
 )
-mission_spec = st.builds(MissionSpec, mission, st.sampled_from(Mode), floats, floats, st.booleans())
+mission_spec = st.builds(MissionSpec, mission, st.sampled_from(Mode), floats, r("MissionSpec.speed"), st.booleans())
 progress = st.builds(
-    Progress, names, seq(st.builds(SubtaskProgress, names, floats, st.booleans())), st.booleans()
+    Progress, names, seq(st.builds(SubtaskProgress, names, r("SubtaskProgress.fraction"), st.booleans())), st.booleans()
 )
 round_ = st.builds(
-    Round, names, names, names, text, seq(bid), maybe_name, small, seq(names), floats
+    Round, names, names, names, text, seq(bid), maybe_name, r("Round.epoch"), seq(names), r("Round.latency_ms")
 )
 
 scan = st.builds(
     Scan, names, floats, floats, floats, floats, seq(floats, 9),
-    seq(st.builds(RangeReading, text, floats, floats, floats, floats, floats, floats)), small,
+    seq(st.builds(RangeReading, text, r("RangeReading.range_m"), r("RangeReading.max_range_m"), floats, floats, floats,
+                  r("RangeReading.sigma_m"))), small,
 )
 
 record = st.builds(
     Record, names, text, st.sampled_from(Mode), st.sampled_from(Outcome), floats, floats, seq(names),
-    seq(st.builds(HandOver, floats, names, small, seq(names), st.sampled_from(ClaimState), text, maybe_name)),
-    seq(st.builds(UtilitySample, floats, floats)), maybe_name, floats,
+    seq(st.builds(HandOver, floats, names, r("HandOver.epoch"), seq(names), st.sampled_from(ClaimState), text, maybe_name)),
+    seq(st.builds(UtilitySample, floats, floats)), maybe_name, r("Record.speed"),
 )
 
 BODY_STRATEGIES = {

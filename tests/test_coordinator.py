@@ -208,8 +208,9 @@ def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
 def test_done_is_final_whatever_the_epoch() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 0.5)
     c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R5", 1.0)
-    c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0)
+    c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0, late=True)
     assert c.claims.get("rescue", "grip").state == ClaimState.DONE
 
 
@@ -233,11 +234,11 @@ def test_a_completed_mission_leaves_a_record_and_forget_removes_it() -> None:
     c.on_spec(SPEC, 0.0)
     out = []
     for i, sid in enumerate(MISSION.ids):
-        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i)
+        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i, late=True)
     rec = c.records["rescue"]
     assert rec.outcome == Outcome.COMPLETE and rec.ended_at == 13.0 and len(rec.handovers) == 4
     assert c.runs["rescue"].phase == Phase.COMPLETE
-    c.on_command(Command("R2", Action.FORGET, "rescue"), 20.0)
+    c.on_command(Command("R2", Action.FORGET, "rescue"), 20.0, "tool")
     assert "rescue" not in c.records and "rescue" not in c.runs
 
 
@@ -279,7 +280,7 @@ def test_call_payloads_round_trip() -> None:
 def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission() -> None:
     c = coord("R2")
     for sid in MISSION.ids:
-        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0)
+        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0, late=True)
     c.on_spec(SPEC, 6.0, late=True)
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
 
@@ -287,7 +288,7 @@ def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission()
 def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
-    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R4", 1.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 1.0)
     c.on_done_proposed("rescue", "grip", fx.Call("done", "R5", 1, ("R5",)), 2.0)
     assert c.snapshot().accepted
     c.on_claim(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1", 3.0)  # same epoch, wins on utility
@@ -302,7 +303,7 @@ def test_a_robot_that_missed_the_last_done_ends_the_mission_from_the_record() ->
     other = coord("R4")
     other.on_spec(SPEC, 0.0)
     for sid in MISSION.ids:
-        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0)
+        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0, late=True)
     c.on_record(other.records["rescue"], 20.0)
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
     assert c.held() == [] and c.answerable_claims() == []  # an ended mission is answered by its record

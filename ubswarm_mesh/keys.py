@@ -1,6 +1,8 @@
 """The key-expression schema (docs/design.md "Key expressions"): one place builds and parses keys.
 
-Every key lives under ``ubswarm/<swarm>/``.  Names are ``[A-Za-z0-9_-]+``.
+Every key lives under ``ubswarm/<swarm>/``.  Names are ``[A-Za-z0-9_-]+``, at most
+:data:`~ubswarm_mesh.limits.MAX_NAME` characters.  ``supervisor`` and the operator
+identities (:data:`OPERATOR_IDS`) are reserved: they are not robots.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import re
 from dataclasses import dataclass
 
 from .errors import InvalidNameError
+from .limits import MAX_NAME
 
 __all__ = [
     "ROOT",
@@ -17,19 +20,31 @@ __all__ = [
     "Keys",
     "ParsedKey",
     "parse_key",
+    "SUPERVISOR_ID",
+    "OPERATOR_IDS",
 ]
 
 ROOT = "ubswarm"
-NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
+NAME_RE = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_NAME}}}")
+
+SUPERVISOR_ID = "supervisor"  # alive/supervisor is the supervisor's token; its commands' origin
+# Origins of the tools people drive (``ubswarm mission``/``watch``/``demo`` and the dashboard).
+# Commands and mission specs are taken only from these and the supervisor.
+OPERATOR_IDS = frozenset({"tool", "dashboard"})
 
 ROBOT_TOPICS = ("status", "utility", "devices", "cmd", "event", "scan")
+
+
+def _short(name: object) -> str:
+    text = repr(name)
+    return text if len(text) <= 80 else f"{text[:60]}... ({len(name) if isinstance(name, str) else '?'} characters)"
 
 
 def check_name(name: object, what: str = "name") -> str:
     """Return ``name`` if it is a valid key segment, else raise InvalidNameError."""
     if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         raise InvalidNameError(
-            f"invalid {what} {name!r}: use only letters, digits, '_' and '-' "
+            f"invalid {what} {_short(name)}: use 1 to {MAX_NAME} letters, digits, '_' and '-' "
             "(no '/', '*', '$', '?', '#', spaces or empty names)"
         )
     return name

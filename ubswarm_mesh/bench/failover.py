@@ -85,6 +85,7 @@ from typing import Any
 
 from ..errors import MeshError, MeshTimeoutError
 from ..kb.model import Mission
+from ..mesh.control import TOOL_ID
 from ..mesh.proxy import ProxyOptions
 
 __all__ = [
@@ -422,7 +423,7 @@ class _Observer:
         from ..wire.qos import qos_for
 
         self._seq += 1
-        env = codec.envelope(body, "bench", self._seq, time.time())
+        env = codec.envelope(body, TOOL_ID, self._seq, time.time())  # commands come from an operator
         self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
 
     def command(self, rid: str, action: Any, **args: str) -> None:

@@ -318,7 +318,7 @@ class World:
             self._effects(rid, c.on_spec(body, self.t, late=late))
         elif isinstance(body, Claim):
             try:
-                self._effects(rid, c.on_claim(body, writer, self.t))
+                self._effects(rid, c.on_claim(body, writer, self.t, late=late))
             except ValueError:
                 pass
         elif isinstance(body, Round):

@@ -90,7 +90,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from ..errors import ConfigError, InvalidNameError
-from ..keys import NAME_RE, check_name
+from ..keys import NAME_RE, OPERATOR_IDS, SUPERVISOR_ID, check_name
 from .boards import Board, check_devices, get_board
 from .model import Device, DeviceClass, Fleet, Gains, Mission, Pose, Robot, SubTask, WorkType
 
@@ -349,6 +349,8 @@ def _parse_robot(t: _Table) -> Robot:
         ("url", "slip", "capacity_mah", "pose", "speed_mps", "device"),
     )
     rid = t.name("id", "robot id")
+    if rid == SUPERVISOR_ID or rid in OPERATOR_IDS:
+        t.fail(f"robot id {rid!r} is reserved for the supervisor and the operators' tools; rename the robot", "id")
     board_name = t.string("board")
     try:
         board = get_board(board_name)

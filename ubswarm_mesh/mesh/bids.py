@@ -65,7 +65,8 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         first = call.holders[0] if call.holders else ""
         moved = cur is not None and (cur[0] > e or (cur[0] == e and cur[1] != first) or (cur[2] and cur[0] != e))
         moved = moved or (acc is not None and (acc[0] > e or (acc[0] == e and acc[1][:1] != (first,))))
-        if snap.paused:
+        if snap.paused or (not moved and (cur is None or cur[0] != e)):
+            # stale here, or a claim this robot never saw: abstain rather than vouch for it
             return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=not moved, veto=moved)
     spec = snap.specs.get(mid)

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import Counter, OrderedDict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -47,6 +48,15 @@ from enum import StrEnum
 from .. import auction as rules
 from .. import ruta
 from ..kb.model import Robot
+from ..keys import OPERATOR_IDS, SUPERVISOR_ID
+from ..limits import (
+    MAX_ACTIVE_MISSIONS,
+    MAX_EPOCH,
+    MAX_RECORDS,
+    MAX_SUBTASKS,
+    MAX_UNKNOWN_MISSIONS,
+    UNKNOWN_CATCHUP_S,
+)
 from ..wire.messages import (
     Action,
     Bid,
@@ -68,7 +78,7 @@ from ..wire.messages import (
 )
 from . import allocation
 from .bids import AUCTIONEER_REASONS, Snapshot, bid_from
-from .claims import ClaimTable, auctioneer
+from .claims import ClaimTable, auctioneer, supersedes
 from .effects import (
     Call,
     CallForBids,
@@ -88,9 +98,6 @@ __all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AU
 
 log = logging.getLogger(__name__)
 
-SUPERVISOR_ID = "supervisor"  # reserved: alive/supervisor is the supervisor's token
-MAX_EPOCH = 1 << 53  # epochs past this are refused (they could not advance without overflow)
-MAX_RECORDS = 64  # finished missions kept for queries (oldest forgotten first)
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +208,10 @@ class Coordinator:
         self._asked_spec: dict[str, float] = {}
         self._ended: dict[str, float] = {}
         self._now = 0.0
+        self._unknown: OrderedDict[str, None] = OrderedDict()  # missions with claims, no spec yet
+        self._last_unknown_catchup = -math.inf
+        self._unverified: set[str] = set()  # missions a refused-but-plausible claim said we lag behind on
+        self.evicted: Counter[str] = Counter()  # what bounded tables dropped, by table
 
     # ---------------------------------------------------------------- queries
     def has_quorum(self) -> bool:
@@ -324,6 +335,12 @@ class Coordinator:
             del self.runs[mid]  # announced again after it ended: a new run of that mission
             self.records.pop(mid, None)
             self.claims.forget(mid)
+        if len(spec.mission.subtasks) > MAX_SUBTASKS:
+            raise ValueError(f"mission {mid} has {len(spec.mission.subtasks)} sub-tasks, more than {MAX_SUBTASKS}")
+        if sum(1 for r in self.runs.values() if r.active) >= MAX_ACTIVE_MISSIONS:
+            self.evicted["missions"] += 1
+            raise ValueError(f"{MAX_ACTIVE_MISSIONS} missions already run here; mission {mid} refused")
+        self._unknown.pop(mid, None)
         participating = not spec.mission.robots or self.rid in spec.mission.robots
         phase = Phase.PLANNING if participating else Phase.OBSERVING
         run = _Run(spec, phase, record=RunRecord(spec), planning_since=now)
@@ -393,7 +410,8 @@ class Coordinator:
         while len(self.records) > MAX_RECORDS:
             oldest = min(self.records, key=lambda k: self.records[k].ended_at)
             del self.records[oldest]
-            self.runs.pop(oldest, None)
+            self._drop_mission(oldest)
+            self.evicted["records"] += 1
         log.info("%s: mission %s %s", self.rid, mid, outcome.value)
         return out
 
@@ -424,45 +442,144 @@ class Coordinator:
         if run is not None and run.active:
             return
         self.records.pop(mid, None)
+        self._drop_mission(mid)
+
+    def _drop_mission(self, mid: str) -> None:
+        """Everything kept about a mission, but its record."""
         self.runs.pop(mid, None)
         self.claims.forget(mid)
+        for table in (self.writers, self._accepted):
+            for k in [k for k in table if k[0] == mid]:
+                del table[k]
+        self._ended.pop(mid, None)
+        self._asked_spec.pop(mid, None)
+        self._unknown.pop(mid, None)
 
     def on_round(self, r: Round) -> None:
+        """A round summary (for the record).  Raises ValueError for one no fleet robot ran."""
+        if r.caller not in self.p.fleet:
+            raise ValueError(f"round called by {r.caller}, not a robot of the fleet")
         run = self.runs.get(r.mission)
-        if run is not None and run.record is not None:
+        if run is not None and run.record is not None and r.subtask in run.spec.mission.ids:
             run.record.on_round(r)
 
     # ----------------------------------------------------------------- claims
-    def on_claim(self, claim: Claim, writer: str, now: float) -> list[Effect]:
-        """A claim seen on the wire.  Raises ValueError (and changes nothing) if it is
-        refused (:meth:`refusal` says why)."""
-        why = self.refusal(claim)
+    def on_claim(self, claim: Claim, writer: str, now: float, *, late: bool = False) -> list[Effect]:
+        """A claim seen on the wire, written by ``writer`` (the key's writer segment).
+        ``late``: a catch-up answer, relayed by ``writer`` from what it accepted.  Raises
+        ValueError (and changes nothing) if it is refused (:meth:`refusal`,
+        :meth:`authority` say why)."""
+        why = self.refusal(claim) or self.authority(claim, writer, late=late)
         if why:
             raise ValueError(why)
         out: list[Effect] = []
-        if claim.mission not in self.runs and self._asked_spec.get(claim.mission, -math.inf) < now - 5.0:
-            self._asked_spec[claim.mission] = now
-            out.append(CatchUp(claim.mission))
+        mid = claim.mission
+        if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
+            # claims before their spec (a late joiner, a restart): kept for a few missions only
+            if mid not in self._unknown and len(self._unknown) >= MAX_UNKNOWN_MISSIONS:
+                oldest, _ = self._unknown.popitem(last=False)
+                self._drop_mission(oldest)
+                self.evicted["unknown_missions"] += 1
+            self._unknown[mid] = None
+            self._unknown.move_to_end(mid)
+            if now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
+                self._last_unknown_catchup = now
+                self._note_asked(mid, now)
+                out.append(CatchUp(mid))
         return out + self._apply(claim, writer, now)
 
+    def _note_asked(self, mid: str, now: float) -> None:
+        self._asked_spec[mid] = now
+        while len(self._asked_spec) > MAX_ACTIVE_MISSIONS + MAX_UNKNOWN_MISSIONS:
+            del self._asked_spec[next(iter(self._asked_spec))]
+
     def refusal(self, claim: Claim) -> str:
-        """Why a claim from the wire is refused ('' when it is taken)."""
+        """Why a claim is refused whoever wrote it ('' when its shape is fine)."""
         strangers = [h for h in claim.holders if h not in self.p.fleet]
         if strangers:
             return f"claim names robot(s) not in the fleet: {', '.join(strangers)}"
         if claim.epoch < 1 or claim.epoch > MAX_EPOCH:
             return f"claim epoch {claim.epoch} is outside 1..2^53"
-        if claim.state == ClaimState.HELD and not claim.holders:
-            return "a held claim names no holder"
+        if claim.state != ClaimState.RELEASED and not claim.holders:
+            return f"a {claim.state.value} claim names no holder"
+        if len(set(claim.holders)) != len(claim.holders):
+            return "a claim names a holder twice"
         run = self.runs.get(claim.mission)
         if run is not None:
+            m = run.spec.mission
             try:
-                run.spec.mission.subtask(claim.subtask)
+                st = m.subtask(claim.subtask)
             except KeyError:
                 return f"mission {claim.mission} has no sub-task {claim.subtask}"
+            pool = set(st.allowed or m.robots or self.p.fleet)
+            outside = [h for h in claim.holders if h not in pool]
+            if outside:
+                return f"{', '.join(outside)} may not take {claim.mission}/{claim.subtask}"
             if not run.active and claim.state != ClaimState.DONE:
                 return f"mission {claim.mission} has ended"
         return ""
+
+    def may_auction(self, rid: str) -> bool:
+        """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live)?"""
+        return rid in self.p.fleet and auctioneer((self.live & self.p.fleet) | {rid}) == rid
+
+    def _lagging(self, mid: str) -> None:
+        """A fleet robot's claim could not be checked against the history known here: this robot
+        may have missed claims; re-read that mission's (known missions only: a stranger's
+        flood must not turn into catch-ups)."""
+        if mid in self.runs:
+            self._unverified.add(mid)
+
+    def authority(self, claim: Claim, writer: str, *, late: bool = False) -> str:
+        """Why ``writer`` may not make this claim now ('' when it may).
+
+        A claim is taken from its current holder or the auctioneer, the epoch advancing by
+        exactly one; "done" only from a holder of the claim it finishes (or the auctioneer
+        adopting that finish); in a centralized mission also from the supervisor.  A claim
+        that changes nothing (a republication, an older one) is always taken.  A catch-up
+        answer (``late``) is relayed by a fleet robot and cannot be checked against a
+        history this robot missed; it is taken from any fleet robot.
+        """
+        mid, sid = claim.mission, claim.subtask
+        cur = self.claims.get(mid, sid)
+        run = self.runs.get(mid)
+        e = cur.epoch if cur is not None else 0
+        if writer == SUPERVISOR_ID:
+            if run is None or not run.centralized or not run.active:
+                return "claims come from the supervisor only in a centralized mission"
+            if claim.state == ClaimState.DONE:
+                return "the supervisor does not declare work done"
+            if claim != cur and claim.epoch != e + 1:
+                return f"the supervisor's claim has epoch {claim.epoch}; {e + 1} was due"
+            return ""
+        if writer not in self.p.fleet:
+            return f"claim written by {writer}, not a robot of the fleet"
+        if not supersedes(claim, cur):
+            return ""  # changes nothing here
+        if writer == self.rid:
+            return f"a claim in this robot's own name ({self.rid}) that it did not make"
+        if late:
+            return ""
+        held_by_writer = cur is not None and cur.state == ClaimState.HELD and writer in cur.holders
+        if claim.state == ClaimState.DONE:
+            if cur is None or cur.state != ClaimState.HELD or claim.epoch != e or claim.holders != cur.holders:
+                self._lagging(mid)
+                return (f"done of {mid}/{sid} at epoch {claim.epoch} by {','.join(claim.holders)} does not finish "
+                        f"the claim known here ({cur.state.value + ' at epoch ' + str(e) if cur else 'none'})")
+            if not (writer in claim.holders or self.may_auction(writer)):
+                return f"done of {mid}/{sid} written by {writer}, neither a holder nor the auctioneer"
+            return ""
+        if claim.epoch > e + 1:
+            self._lagging(mid)
+            return f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one"
+        if claim.epoch == e + 1:
+            if held_by_writer or self.may_auction(writer):
+                return ""
+            return f"claim of {mid}/{sid} written by {writer}, neither its holder nor the auctioneer"
+        # the same epoch, decided differently (two auctioneers raced): the total order settles it
+        if writer in claim.holders or self.may_auction(writer):
+            return ""
+        return f"claim of {mid}/{sid} at epoch {e} written by {writer}, neither a holder nor the auctioneer"
 
     def _apply(self, claim: Claim, writer: str, now: float) -> list[Effect]:
         old = self.claims.get(claim.mission, claim.subtask)
@@ -509,24 +626,41 @@ class Coordinator:
         return out
 
     # --------------------------------------------------------------- commands
-    def on_command(self, cmd: Command, now: float) -> list[Effect]:
-        """assign / release / stop / forget (device faults are the host's: they change the view)."""
+    def on_command(self, cmd: Command, now: float, origin: str = "") -> list[Effect]:
+        """assign / release / stop / forget (device faults are the host's: they change the view).
+
+        ``origin`` is the envelope's: commands come only from the supervisor or an operator
+        (``keys.OPERATOR_IDS``), an assign only from the supervisor, for a centralized mission,
+        at the next epoch.  Raises ValueError (changing nothing) otherwise."""
+        if origin != SUPERVISOR_ID and origin not in OPERATOR_IDS:
+            raise ValueError(f"{cmd.action.value} command from {origin or 'nobody'}: commands come only from "
+                             f"the supervisor or an operator ({', '.join(sorted(OPERATOR_IDS))})")
         args = dict(cmd.args)
         if cmd.action == Action.ASSIGN:
+            if origin != SUPERVISOR_ID:
+                raise ValueError(f"assign from {origin}: only the supervisor assigns")
             holders = tuple(h for h in args.get("holders", self.rid).split(",") if h)
-            claim = Claim(cmd.mission, cmd.subtask, holders, float(args.get("utility", "0") or 0), cmd.epoch)
-            why = self.refusal(claim)
+            try:
+                utility = float(args.get("utility", "0") or 0)
+            except ValueError:
+                raise ValueError(f"assign: utility {args.get('utility')!r} is not a number") from None
+            claim = Claim(cmd.mission, cmd.subtask, holders, utility if 0 <= utility <= 1e9 else 0.0, cmd.epoch)
+            if self.rid not in holders:
+                raise ValueError(f"assign to {self.rid} names other holders ({', '.join(holders)})")
+            why = self.refusal(claim) or self.authority(claim, SUPERVISOR_ID)
             if why:
                 raise ValueError(why)
-            out = self._apply(claim, SUPERVISOR_ID, now)
-            if holders and holders[0] == self.rid and self.claims.get(cmd.mission, cmd.subtask) == claim:
-                out.append(Publish(claim))
-            return out
+            # taken here only: the supervisor publishes the claim itself, a robot does not repeat it
+            return self._apply(claim, SUPERVISOR_ID, now)
         if cmd.action == Action.RELEASE:
             k = (cmd.mission, cmd.subtask)
+            out: list[Effect] = []
             if self.jobs.pop(k, None) is not None:
-                return [StopJob(*k, "released")]
-            return []
+                out.append(StopJob(*k, "released"))
+            # hand it over (once: a repeated release of what it no longer holds does nothing)
+            if k not in self._handing_over:
+                out += self._hand_over(*k, "released", now)
+            return out
         if cmd.action == Action.STOP:
             run = self.runs.get(cmd.mission)
             return self._end(cmd.mission, Outcome.STOPPED, now) if run is not None and run.active else []
@@ -593,8 +727,8 @@ class Coordinator:
         if any(h not in self.p.fleet for h in call.holders):
             return []
         cur = self.claims.get(mid, sid)
-        if cur is not None and (cur.epoch > call.epoch or cur.state == ClaimState.DONE):
-            return []
+        if cur is None or cur.epoch != call.epoch or cur.state != ClaimState.HELD or cur.holders != call.holders:
+            return []  # only the finish of the claim known here is remembered (bounded by the claim table)
         self._accepted[(mid, sid)] = (call.epoch, call.holders)
         return []
 
@@ -705,7 +839,7 @@ class Coordinator:
                 self._handing_over.add(k)
             if vetoed:
                 run.orphan_since[sid] = now
-                self._asked_spec[mid] = now
+                self._note_asked(mid, now)
                 log.info("%s: crash auction %s/%s vetoed; re-reading its claims", self.rid, mid, sid)
                 return [CatchUp(mid)]
             log.info("%s: auction %s/%s (%s) decided nothing: %s", self.rid, mid, sid, a.reason,
@@ -770,6 +904,11 @@ class Coordinator:
             for k in list(self.jobs):
                 out.append(StopJob(*k, "fenced"))
             self.jobs.clear()
+        for mid in sorted(self._unverified):
+            if now - self._asked_spec.get(mid, -math.inf) >= self.p.resync_s:
+                self._note_asked(mid, now)
+                out.append(CatchUp(mid))
+        self._unverified.clear()
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
             out.append(CatchUp())
@@ -805,7 +944,7 @@ class Coordinator:
                     out += self._call(mid, st.id, "crash", dead, now)
                 elif now - since >= self.p.orphan_wait_s and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s:
                     # an orphan nobody resolves here: perhaps its DONE never reached this robot
-                    self._asked_spec[mid] = now
+                    self._note_asked(mid, now)
                     out.append(CatchUp(mid))
         for k in sorted(self._finished):
             c = self.claims.get(*k)

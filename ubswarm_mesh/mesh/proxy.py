@@ -34,7 +34,8 @@ from ..clock import Clock
 from ..errors import HalError, UbswarmError
 from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import Keys, parse_key
+from ..keys import OPERATOR_IDS, Keys, parse_key
+from ..limits import MAX_INBOX, MAX_STATUS_HELD, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
@@ -77,17 +78,16 @@ __all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAUL
 log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
+COMMANDERS = frozenset({SUPERVISOR_ID, *OPERATOR_IDS})  # origins whose commands and specs are taken
 
 
-MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
-
-
-def wait_wall_s(clock: Clock, mission_s: float, floor_s: float) -> float:
+def wait_wall_s(clock: Clock, mission_s: float, floor_s: float, cap_s: float = MAX_WAIT_S) -> float:
     """Wall seconds a get may wait for ``mission_s`` of mission time: never below ``floor_s``
-    (a loaded machine answers slowly), never above :data:`MAX_WAIT_S` (a spec that names a
-    huge t_out, or a queryable that never answers, must not hold the robot's worker)."""
-    want = clock.to_wall(mission_s) if mission_s == mission_s else MAX_WAIT_S  # NaN: the cap
-    return min(MAX_WAIT_S, max(floor_s, want))
+    (a loaded machine answers slowly), never above ``cap_s``, the proxy's own bound (a spec
+    that names a huge t_out, or a queryable that never answers, must not hold the robot's
+    worker: a round's deadline is this robot's, not a peer's)."""
+    want = clock.to_wall(mission_s) if mission_s == mission_s else cap_s  # NaN: the cap
+    return min(cap_s, max(floor_s, want))
 
 
 def matches_key(key: str, body: Any) -> bool:
@@ -137,6 +137,7 @@ class ProxyOptions:
     # driven runs only: the orphan wait in mission seconds (no lease: a kill is seen at once)
     driven_orphan_wait_s: float = 2.0
     local: tuple[str, ...] = ()  # robots sharing this proxy's session (a gateway's), itself included
+    max_wait_s: float = MAX_WAIT_S  # wall seconds any get may wait, whatever a mission spec says
 
 
 @dataclass(slots=True)
@@ -191,7 +192,9 @@ class RobotProxy:
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
-        self._q: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._q: queue.Queue[tuple[str, Any]] = queue.Queue()  # network messages bounded by MAX_INBOX
+        self._unknown_budget = UNKNOWN_RATE_HZ  # token bucket: messages of unknown missions decoded
+        self._unknown_at = time.monotonic()
         self._stop = threading.Event()
         self._jobs: dict[tuple[str, str], _Job] = {}
         self._failed_devices: dict[str, DeviceState] = {}
@@ -291,6 +294,11 @@ class RobotProxy:
 
     # ------------------------------------------------------------ receiving
     def _rx(self, key: str, payload: bytes) -> None:
+        if self._q.qsize() >= MAX_INBOX:
+            self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
+            return
+        if self._unknown_mission(key):
+            return
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
         if env is None:
             return
@@ -299,6 +307,22 @@ class RobotProxy:
             return
         self._q.put(("msg", (key, env)))
 
+    def _unknown_mission(self, key: str) -> bool:
+        """Cheap early rejection, before decoding: claims and rounds of missions this robot does
+        not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""
+        parts = key.split("/")
+        if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round") or parts[3] in self.coord.runs:
+            return False
+        now = time.monotonic()
+        self._unknown_budget = min(UNKNOWN_RATE_HZ, self._unknown_budget + (now - self._unknown_at) * UNKNOWN_RATE_HZ)
+        self._unknown_at = now
+        if self._unknown_budget >= 1.0:
+            self._unknown_budget -= 1.0
+            return False
+        self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
+                        f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
+        return True
+
     def _on_join(self, key: str) -> None:
         self._q.put(("join", key.rsplit("/", 1)[-1]))
 
@@ -306,7 +330,7 @@ class RobotProxy:
         self._q.put(("leave", key.rsplit("/", 1)[-1]))
 
     def _wait_s(self, mission_s: float) -> float:
-        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s)
+        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
 
     def _run_deferred(self) -> None:
         with self._lock:
@@ -423,6 +447,10 @@ class RobotProxy:
     def _on_spec(self, env: Envelope, key: str) -> None:
         spec = env.body
         assert isinstance(spec, MissionSpec)
+        # announced by the supervisor or an operator; a catch-up answer relays a fleet robot's copy
+        if env.origin not in (self.coord.p.fleet if self._late else COMMANDERS):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not the supervisor or an operator")
+            return
         speed = float(getattr(self.clock, "speed", 1.0))
         if not spec.stopped and abs(spec.speed - speed) > 1e-9 and not self.opts.driven:
             if self._late:
@@ -431,7 +459,10 @@ class RobotProxy:
                 f"mission {spec.mission.id} runs at speed {spec.speed:g} but this proxy's clock runs at "
                 f"{speed:g}; restart the peer with --speed {spec.speed:g}"
             )
-        self._apply(self.coord.on_spec(spec, self.clock.now(), late=self._late))
+        try:
+            self._apply(self.coord.on_spec(spec, self.clock.now(), late=self._late))
+        except ValueError as exc:
+            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
         self._prompt = True
 
     def _on_claim(self, env: Envelope, key: str) -> None:
@@ -439,13 +470,16 @@ class RobotProxy:
         assert isinstance(claim, Claim)
         writer = parse_key(key).writer or env.origin
         try:
-            self._apply(self.coord.on_claim(claim, writer, self.clock.now()))
+            self._apply(self.coord.on_claim(claim, writer, self.clock.now(), late=self._late))
         except ValueError as exc:
             self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
 
     def _on_round(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Round)
-        self.coord.on_round(env.body)
+        try:
+            self.coord.on_round(env.body)
+        except ValueError as exc:
+            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
 
     def _on_record(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Record)
@@ -456,6 +490,10 @@ class RobotProxy:
         assert isinstance(cmd, Command)
         if cmd.target != self.rid:
             self.drops.drop(key, DropReason.UNEXPECTED, f"command for {cmd.target}")
+            return
+        if cmd.action != Action.PING and env.origin not in COMMANDERS:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{cmd.action.value} command from {env.origin}: commands come "
+                            f"only from the supervisor or an operator ({', '.join(sorted(OPERATOR_IDS))})")
             return
         args = dict(cmd.args)
         now = self.clock.now()
@@ -473,7 +511,7 @@ class RobotProxy:
             self._prompt = True  # a held sub-task may need handing over now
             return
         try:
-            self._apply(self.coord.on_command(cmd, now))
+            self._apply(self.coord.on_command(cmd, now, env.origin))
         except ValueError as exc:
             self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
         self._prompt = True
@@ -714,12 +752,14 @@ class RobotProxy:
 
     def _status(self, battery: float | None = None) -> Status:
         p = self.odometry.pose
-        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held())
+        # bounded: a status must always encode (the codec's item limit), whatever the claims say
+        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held()[:MAX_STATUS_HELD])
         devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
         return Status(
             self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
             self.robot.slip, self.coord.mode(),
-            held, devices, self.interpreter.response_times(), self.drops.total, getattr(self.clock, "speed", 1.0),
+            held, devices, self.interpreter.response_times(), self.drops.total + sum(self.coord.evicted.values()),
+            getattr(self.clock, "speed", 1.0),
         )
 
     def _publish_status(self, battery: float | None = None) -> None:

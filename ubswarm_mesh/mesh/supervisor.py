@@ -21,7 +21,7 @@ from .. import planner
 from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
-from ..keys import Keys
+from ..keys import SUPERVISOR_ID, Keys
 from ..wire.guard import Decoder, DropCounter
 from ..wire.messages import (
     Action,
@@ -38,7 +38,6 @@ from ..wire.messages import (
     Status,
 )
 from .claims import ClaimTable
-from .coordinator import SUPERVISOR_ID
 from .outbox import Outbox
 
 __all__ = ["Supervisor"]
@@ -196,7 +195,11 @@ class Supervisor:
         for sid, holders in sorted(by_sub.items()):
             epoch = self.claims.epoch(mid, sid) + 1
             hs = tuple(holders)
-            self.claims.apply(Claim(mid, sid, hs, utility[sid], epoch))
+            claim = Claim(mid, sid, hs, utility[sid], epoch)
+            self.claims.apply(claim)
+            # the claim is the supervisor's own (claim/<sid>/supervisor): robots take it from it in a
+            # centralized mission, and never repeat an assign as their own claim
+            self.outbox.send(claim, priority=Priority.INTERACTIVE_HIGH)
             for rid in hs:
                 cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(hs)), ("utility", f"{utility[sid]:.6g}")))
                 self._send(self.keys.cmd(rid), cmd)

@@ -55,6 +55,14 @@ import msgpack
 
 from ..errors import DeadlineExpired, InvalidNameError, WireError
 from ..keys import check_name
+from ..limits import (
+    FIELD_RANGES,
+    MAX_FLOAT,
+    MAX_INT_BITS,
+    MAX_MESSAGE_BYTES,
+    MAX_SEQUENCE,
+    MAX_STRING,
+)
 from .messages import (
     BODY_TYPES,
     SCHEMA_VERSION,
@@ -92,9 +100,6 @@ __all__ = [
     "wire_name",
 ]
 
-MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: one sample, one message
-MAX_SEQUENCE = 4096  # elements in any array or map of a body
-MAX_STRING = 1 << 16  # characters in any one string
 MAX_PLAIN_DEPTH = 4  # nesting of arrays inside an ``object`` value
 
 # Fields whose strings become key-expression segments (str or tuple[str, ...] fields).
@@ -216,8 +221,8 @@ class _Int(_Conv):
             if isinstance(v, int) and not isinstance(v, bool):
                 return int(v)
             raise _Invalid(f"expected int, {_got(v)}")
-        if not -(1 << 63) <= v < (1 << 64):
-            raise _Invalid(f"int {v} does not fit in 64 bits")
+        if not -(1 << MAX_INT_BITS) < v < (1 << MAX_INT_BITS):
+            raise _Invalid(f"int {v} does not fit in {MAX_INT_BITS} bits")
         return v
 
     enc = dec = _check
@@ -235,6 +240,8 @@ class _Float(_Conv):
             raise _Invalid(f"expected float, {_got(v)}")
         if not math.isfinite(f):
             raise _Invalid(f"expected a finite float, got {f!r}")
+        if abs(f) > MAX_FLOAT:
+            raise _Invalid(f"float {f!r} is out of range (|x| <= {MAX_FLOAT:g})")
         return f
 
     enc = dec = _check
@@ -457,6 +464,34 @@ class _Plain(_Conv):
         return self._walk(v, 0, False)
 
 
+def _bound(x: float) -> str:
+    return str(x) if isinstance(x, int) and abs(x) < 1e6 else f"{x:g}" if not isinstance(x, int) else f"2^{x.bit_length()}-1" if x & (x + 1) == 0 else f"2^{x.bit_length() - 1}"
+
+
+class _Range(_Conv):
+    """A numeric field with a range of its own (``limits.FIELD_RANGES``); arrays of numbers
+    (a location) are checked item by item."""
+
+    __slots__ = ("inner", "lo", "hi")
+
+    def __init__(self, inner: _Conv, lo: float, hi: float) -> None:
+        self.inner = inner
+        self.lo = lo
+        self.hi = hi
+
+    def _check(self, v: Any) -> Any:
+        for x in v if isinstance(v, tuple | list) else (v,):
+            if x is not None and not self.lo <= x <= self.hi:
+                raise _Invalid(f"{_show(x)} is out of range {_bound(self.lo)}..{_bound(self.hi)}")
+        return v
+
+    def enc(self, v: Any) -> Any:
+        return self._check(self.inner.enc(v))
+
+    def dec(self, v: Any) -> Any:
+        return self._check(self.inner.dec(v))
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class _Field:
     name: str
@@ -567,6 +602,9 @@ def _schema(cls: type) -> _Record:
             f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
         )
         conv = _conv_for(hints[f.name], f.name, empty_ok=f.default == "")
+        bounds = FIELD_RANGES.get(f"{cls.__name__}.{f.name}")
+        if bounds is not None:
+            conv = _Range(conv, *bounds)
         fields.append(_Field(f.name, conv, required=not has_default))
     return _Record(cls, tuple(fields))
 
@@ -580,6 +618,8 @@ _FLOAT = _Float()
 _KIND = _Enum(Kind)
 _CAT = _Enum(Category)
 _PRIO = _Enum(Priority)
+_SEQ = _Range(_INT, *FIELD_RANGES["Envelope.seq"])
+_RATE = _Range(_FLOAT, *FIELD_RANGES["Envelope.rate"])
 
 
 def wire_name(body_type: type) -> str:
@@ -633,7 +673,7 @@ def encode(env: Envelope) -> bytes:
             "cat": _header_field("cat", _CAT, env.category, True),
             "prio": _header_field("prio", _PRIO, env.priority, True),
             "origin": _header_field("origin", _ORIGIN, env.origin, True),
-            "seq": _header_field("seq", _INT, env.seq, True),
+            "seq": _header_field("seq", _SEQ, env.seq, True),
             "ts": _header_field("ts", _FLOAT, env.ts, True),
         }
         if out["seq"] < 0:
@@ -641,7 +681,7 @@ def encode(env: Envelope) -> bytes:
         deadline = (
             None if env.deadline is None else _header_field("deadline", _FLOAT, env.deadline, True)
         )
-        rate = None if env.rate_hz is None else _header_field("rate", _FLOAT, env.rate_hz, True)
+        rate = None if env.rate_hz is None else _header_field("rate", _RATE, env.rate_hz, True)
         _check_timing(env.category, deadline, rate)
         if deadline is not None:
             out["deadline"] = deadline
@@ -716,16 +756,14 @@ def decode(data: bytes | bytearray | memoryview, *, now: float | None = None) ->
         cat = _header_field("cat", _CAT, m["cat"], False)
         prio = _header_field("prio", _PRIO, m["prio"], False)
         origin = _header_field("origin", _ORIGIN, m["origin"], False)
-        seq = _header_field("seq", _INT, m["seq"], False)
-        if seq < 0:
-            raise _Invalid(f"seq: must be >= 0, got {seq}")
+        seq = _header_field("seq", _SEQ, m["seq"], False)
         ts = _header_field("ts", _FLOAT, m["ts"], False)
         deadline = m.get("deadline")
         if deadline is not None:
             deadline = _header_field("deadline", _FLOAT, deadline, False)
         rate = m.get("rate")
         if rate is not None:
-            rate = _header_field("rate", _FLOAT, rate, False)
+            rate = _header_field("rate", _RATE, rate, False)
         _check_timing(cat, deadline, rate)
         if deadline is not None and now is not None and deadline < now:
             raise DeadlineExpired(
