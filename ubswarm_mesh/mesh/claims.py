@@ -57,40 +57,48 @@ class Orphan:
 
 
 class ClaimTable:
-    """Latest claim per (mission, sub-task)."""
+    """Latest claim per (mission, sub-task), grouped by mission (a mission's claims are one lookup)."""
 
     def __init__(self) -> None:
-        self._claims: dict[tuple[str, str], Claim] = {}
+        self._claims: dict[str, dict[str, Claim]] = {}
 
     def apply(self, claim: Claim) -> bool:
         """Apply a claim seen on the wire (or made here); True if it changed the table."""
-        key = (claim.mission, claim.subtask)
-        if supersedes(claim, self._claims.get(key)):
-            self._claims[key] = claim
+        m = self._claims.setdefault(claim.mission, {})
+        if supersedes(claim, m.get(claim.subtask)):
+            m[claim.subtask] = claim
             return True
+        if not m:
+            del self._claims[claim.mission]
         return False
 
     def get(self, mission: str, subtask: str) -> Claim | None:
-        return self._claims.get((mission, subtask))
+        m = self._claims.get(mission)
+        return None if m is None else m.get(subtask)
 
     def epoch(self, mission: str, subtask: str) -> int:
-        c = self._claims.get((mission, subtask))
+        c = self.get(mission, subtask)
         return c.epoch if c else 0
 
     def mission(self, mission: str) -> dict[str, Claim]:
-        return {s: c for (m, s), c in self._claims.items() if m == mission}
+        return dict(self._claims.get(mission, {}))
+
+    def count(self, mission: str) -> int:
+        return len(self._claims.get(mission, ()))
+
+    def missions(self) -> list[str]:
+        return list(self._claims)
 
     def held_by(self, rid: str) -> list[Claim]:
-        return [c for c in self._claims.values() if c.state == ClaimState.HELD and rid in c.holders]
+        return [c for m in self._claims.values() for c in m.values() if c.state == ClaimState.HELD and rid in c.holders]
 
     def done(self, mission: str) -> set[str]:
-        return {s for (m, s), c in self._claims.items() if m == mission and c.state == ClaimState.DONE}
+        return {s for s, c in self._claims.get(mission, {}).items() if c.state == ClaimState.DONE}
 
     def orphans(self, live: set[str]) -> list[Orphan]:
         """HELD claims some of whose holders are not alive, in a stable order."""
         out = []
-        for key in sorted(self._claims):
-            c = self._claims[key]
+        for c in self.all():
             if c.state != ClaimState.HELD:
                 continue
             dead = tuple(h for h in c.holders if h not in live)
@@ -99,8 +107,10 @@ class ClaimTable:
         return out
 
     def forget(self, mission: str) -> None:
-        for key in [k for k in self._claims if k[0] == mission]:
-            del self._claims[key]
+        self._claims.pop(mission, None)
 
     def all(self) -> list[Claim]:
-        return [self._claims[k] for k in sorted(self._claims)]
+        return [m[s] for mid in sorted(self._claims) for m in (self._claims[mid],) for s in sorted(m)]
+
+    def __len__(self) -> int:
+        return sum(len(m) for m in self._claims.values())

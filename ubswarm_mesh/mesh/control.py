@@ -38,6 +38,10 @@ log = logging.getLogger(__name__)
 TOOL_ID = "tool"
 
 
+def _writer(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
 class MissionControl:
     def __init__(self, session: Any, keys: Keys, clock: Clock, origin: str = TOOL_ID) -> None:
         self.session = session
@@ -259,6 +263,8 @@ class MissionControl:
                         start_mission = spec.started_at
                 t_m = self.clock.now() - start_mission
                 entry: dict[str, Any] | None = None
+                if isinstance(body, Claim) and body.state == ClaimState.DONE and _writer(key) not in body.holders:
+                    continue  # done only from a holder (an auctioneer's adoption ends with a record)
                 if isinstance(body, Claim) and body.mission == mid and table.apply(body):
                     entry = {"t": t_m, "what": "claim", "subtask": body.subtask, "state": body.state.value,
                              "epoch": body.epoch, "holders": list(body.holders)}
@@ -282,7 +288,15 @@ class MissionControl:
                     on_change(line)
                 done = table.done(mid)
                 state = {"complete": total is not None and len(done) >= total}
-                if state["complete"] or (until and until({"timeline": timeline, "table": table})):
+                if state["complete"]:
+                    # the robots' own record says so, not only claims anyone could have put
+                    rec = self.records(mid, timeout=1.0).get(mid)
+                    if rec is not None and (spec is None or abs(rec.started_at - spec.started_at) < 1e-6):
+                        record = rec
+                        state = {"complete": rec.outcome.value == "complete"}
+                        break
+                    state = {"complete": False}
+                if until and until({"timeline": timeline, "table": table}):
                     break
         finally:
             for s in subs:

@@ -476,6 +476,8 @@ class Coordinator:
         mid = claim.mission
         if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
             # claims before their spec (a late joiner, a restart): kept for a few missions only
+            if self.claims.get(mid, claim.subtask) is None and self.claims.count(mid) >= MAX_SUBTASKS:
+                raise ValueError(f"{MAX_SUBTASKS} claims of unknown mission {mid} kept already")
             if mid not in self._unknown and len(self._unknown) >= MAX_UNKNOWN_MISSIONS:
                 oldest, _ = self._unknown.popitem(last=False)
                 self._drop_mission(oldest)

@@ -84,6 +84,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from ..errors import ConfigError, MeshError, MeshTimeoutError
+from ..limits import MAX_PUBLISHERS, MAX_TRANSPORT_MESSAGE_BYTES
 
 if TYPE_CHECKING:  # pragma: no cover
     import zenoh
@@ -104,7 +105,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MAX_PUBLISHERS = 512  # publishers kept declared per session (least recently used undeclared first)
 
 ENV_CONNECT = "UBSWARM_CONNECT"
 ENV_LISTEN = "UBSWARM_LISTEN"
@@ -285,6 +285,11 @@ class MeshConfig:
             put("transport/link/tx/keep_alive", self.keep_alive)
         if self.scouting_delay_s is not None:
             put("scouting/delay", round(self.scouting_delay_s * 1000))
+        # Zenoh reassembles a message whole (1 GiB by default) before anything can refuse it:
+        # never take more than the codec does (a config file may lower it further, not raise it)
+        rx_max = json.loads(cfg.get_json("transport/link/rx/max_message_size") or "null")
+        if not isinstance(rx_max, int) or rx_max > MAX_TRANSPORT_MESSAGE_BYTES:
+            put("transport/link/rx/max_message_size", MAX_TRANSPORT_MESSAGE_BYTES)
         return cfg
 
 
