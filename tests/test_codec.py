@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -527,3 +528,30 @@ def test_a_round_won_by_a_team_names_every_winner() -> None:
         encode(env(Round("rescue-1", "pull", "R2", "help", (), "R5,R/2", 3)))
     with pytest.raises(WireError, match="winner"):
         encode(env(Round("rescue-1", "pull", "R2", "help", (), "R5,", 3)))
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda m: m["body"]["mission"]["gains"].update(t_out=1e7), "t_out: 10000000.0 is out of range"),
+    (lambda m: m["body"]["mission"]["gains"].update(u1=-1.0), "u1: -1.0 is out of range"),
+    (lambda m: m["body"]["mission"].update(id="m" * 65), "use 1 to 64 letters"),
+    (lambda m: m["body"].update(speed=0.0), "speed: 0.0 is out of range"),
+    (lambda m: m["body"]["mission"]["subtasks"][0].update(location=[0.0, 1e7]), "location: 10000000.0 is out of range"),
+    (lambda m: m.update(seq=2**63), "fit in 63 bits"),
+    (lambda m: m.update(ts=1e300), "out of range"),
+])
+def test_numbers_and_names_outside_their_ranges_are_refused_at_decode(edit, fragment) -> None:
+    from ubswarm_mesh.kb import load_mission
+
+    from .meshproc import RESCUE
+
+    m = msgpack.unpackb(encode(envelope(MissionSpec(load_mission(RESCUE)), "tool", 1, 0.0)))
+    edit(m)
+    with pytest.raises(WireError, match=re.escape(fragment)):
+        decode(msgpack.packb(m))
+
+
+def test_a_claim_epoch_of_2_to_the_64_minus_1_is_refused_at_decode() -> None:
+    m = msgpack.unpackb(encode(envelope(Claim("m", "s", ("R1",), 1.0, 1), "R1", 1, 0.0)))
+    m["body"]["epoch"] = 2**64 - 1
+    with pytest.raises(WireError, match="epoch"):
+        decode(msgpack.packb(m))

@@ -324,3 +324,77 @@ def test_a_get_waits_between_the_floor_and_the_cap_whatever_t_out_says(t_out, sp
     from ubswarm_mesh.mesh.proxy import wait_wall_s
 
     assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0) == pytest.approx(wall)
+
+
+def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_time() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r4 = cs["R4"]
+    cur = r4.claims.get("rescue", "navigate")  # held by R3 at epoch 1
+    assert cur.holders == ("R3",) and cur.epoch == 1
+    moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
+    with pytest.raises(ValueError, match="neither its holder nor the auctioneer"):
+        r4.on_claim(moved, "R2", 5.0)  # R2 holds nothing here and R1 is live
+    with pytest.raises(ValueError, match="jumps from epoch 1 to 3"):
+        r4.on_claim(replace(moved, epoch=3), "R3", 5.0)
+    with pytest.raises(ValueError, match="own name"):
+        r4.on_claim(replace(moved, holders=("R4",)), "R4", 5.0)
+    with pytest.raises(ValueError, match="not a robot of the fleet"):
+        r4.on_claim(moved, "EVIL", 5.0)
+    assert r4.claims.get("rescue", "navigate") == cur
+    assert of(r4.tick(6.0), fx.CatchUp)  # the jump may mean it missed claims: it re-reads them
+    r4.on_claim(moved, "R3", 7.0)  # the holder hands it over
+    assert r4.claims.get("rescue", "navigate") == moved
+    r4.on_claim(replace(moved, holders=("R2",), epoch=3), "R1", 8.0)  # the auctioneer moves it
+    assert r4.claims.get("rescue", "navigate").holders == ("R2",)
+
+
+def test_done_is_taken_only_from_a_holder_of_the_claim_it_finishes() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r4 = cs["R4"]
+    cur = r4.claims.get("rescue", "navigate")
+    done = replace(cur, state=ClaimState.DONE)
+    with pytest.raises(ValueError, match="neither a holder nor the auctioneer"):
+        r4.on_claim(done, "R2", 5.0)
+    with pytest.raises(ValueError, match="does not finish"):
+        r4.on_claim(replace(done, holders=("R2",)), "R2", 5.0)
+    with pytest.raises(ValueError, match="does not finish"):
+        r4.on_claim(replace(done, epoch=2), "R3", 5.0)
+    with pytest.raises(ValueError, match="no holder"):
+        r4.on_claim(replace(done, holders=()), "R3", 5.0)
+    assert r4.claims.get("rescue", "navigate") == cur
+    r4.on_claim(done, "R3", 6.0)
+    assert r4.claims.get("rescue", "navigate") == done
+
+
+def test_commands_come_only_from_the_supervisor_or_an_operator_and_assign_only_in_centralized_runs() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)
+    release = Command("R3", Action.RELEASE, "rescue", "navigate")
+    for origin in ("EVIL", "R1", ""):
+        with pytest.raises(ValueError, match="only from the supervisor or an operator"):
+            r3.on_command(release, 2.0, origin)
+    assign = Command("R3", Action.ASSIGN, "rescue", "grip", 2, (("holders", "R3"),))
+    with pytest.raises(ValueError, match="only the supervisor assigns"):
+        r3.on_command(assign, 2.0, "tool")
+    with pytest.raises(ValueError, match="centralized"):
+        r3.on_command(assign, 2.0, "supervisor")  # a decentralized mission: no assign, no claim published
+    assert r3.jobs  # still working
+    out = r3.on_command(release, 3.0, "tool")  # an operator's release: stop and hand over, once
+    assert of(out, fx.StopJob) and of(out, fx.CallForBids)
+    assert not of(r3.on_command(release, 3.5, "tool"), fx.CallForBids)
+    assert not of(r3.tick(4.0), fx.StartJob)  # a repeated release does not restart the work
+
+
+def test_claims_of_unknown_missions_are_kept_for_a_few_missions_only() -> None:
+    from ubswarm_mesh.limits import MAX_UNKNOWN_MISSIONS
+
+    c = coord("R2")
+    for i in range(3 * MAX_UNKNOWN_MISSIONS):
+        c.on_claim(Claim(f"x{i}", "s", ("R3",), 1.0, 1), "R1", float(i))
+    assert len(c.claims.missions()) == MAX_UNKNOWN_MISSIONS
+    assert c.evicted["unknown_missions"] == 2 * MAX_UNKNOWN_MISSIONS
+    assert c.claims.get(f"x{3 * MAX_UNKNOWN_MISSIONS - 1}", "s") is not None  # the newest kept

@@ -310,3 +310,19 @@ def test_the_publisher_cache_is_bounded_and_an_evicted_key_still_publishes(loopb
     assert (f"{key_prefix}/k/0", next(iter(a._publishers))[1]) not in a._publishers  # evicted
     a.publish(f"{key_prefix}/k/0", b"again")  # declared anew
     assert got.get(timeout=10) == f"{key_prefix}/k/0"
+
+
+def test_zenoh_refuses_messages_past_the_codec_limit_and_a_file_may_only_lower_it(tmp_path: Path) -> None:
+    import json
+
+    from ubswarm_mesh.limits import MAX_TRANSPORT_MESSAGE_BYTES
+
+    def rx_max(cfg: MeshConfig) -> int:
+        return json.loads(cfg.to_zenoh_config().get_json("transport/link/rx/max_message_size"))
+
+    assert rx_max(MeshConfig()) == MAX_TRANSPORT_MESSAGE_BYTES  # Zenoh's own default is 1 GiB
+    lower, higher = tmp_path / "lower.json5", tmp_path / "higher.json5"
+    lower.write_text('{ transport: { link: { rx: { max_message_size: 65536 } } } }')
+    higher.write_text('{ transport: { link: { rx: { max_message_size: 1073741824 } } } }')
+    assert rx_max(MeshConfig(config_file=str(lower))) == 65536
+    assert rx_max(MeshConfig(config_file=str(higher))) == MAX_TRANSPORT_MESSAGE_BYTES

@@ -708,7 +708,10 @@ class RobotProxy:
         return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs]
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims]
+        parts = key.split("/")  # .../mission/<mid or *>/claim/<sid or *>/*: answer only what was asked
+        mid, sid = (parts[3], parts[5]) if len(parts) == 7 else ("*", "*")
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
+                if mid in ("*", "**", c.mission) and sid in ("*", "**", c.subtask)]
 
     def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records]
