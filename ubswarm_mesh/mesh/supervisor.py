@@ -21,8 +21,8 @@ from .. import planner
 from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
-from ..keys import SUPERVISOR_ID, Keys
-from ..wire.guard import Decoder, DropCounter
+from ..keys import OPERATOR_IDS, SUPERVISOR_ID, Keys
+from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
     Claim,
@@ -84,8 +84,20 @@ class Supervisor:
 
     def _rx(self, key: str, payload: bytes) -> None:
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is not None:
-            self._q.put(("msg", env.body))
+        if env is None:
+            return
+        body = env.body
+        ids = set(self.fleet.ids)
+        if isinstance(body, Claim) and (key.rsplit("/", 1)[-1] not in ids | {SUPERVISOR_ID} or not set(body.holders) <= ids):
+            self.drops.drop(key, DropReason.UNEXPECTED, "a claim written by, or naming, a robot outside the fleet")
+            return
+        if isinstance(body, Status | Devices | Event) and body.robot not in ids:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(body).__name__} of {body.robot}, not a robot of the fleet")
+            return
+        if isinstance(body, MissionSpec) and env.origin not in OPERATOR_IDS:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not an operator")
+            return
+        self._q.put(("msg", body))
 
     def _loop(self) -> None:
         while not self._stop.is_set():
