@@ -43,9 +43,9 @@ def test_rescue_with_the_camera_fault_succeeds(mode: str) -> None:
     if mode == "decentralized":  # by auction: R3 called for bids, R5 won
         rounds = [r for r in res.rounds if r["subtask"] == "detect" and r["reason"] == "sensor_failed"]
         assert rounds and rounds[0]["caller"] == "R3" and rounds[0]["winner"] == "R5"
-    else:  # the supervisor re-planned: no auction, R5 assigned by the supervisor
+    else:  # the supervisor re-planned: no auction, R5 assigned by the supervisor, which wrote the claim
         assert not res.rounds
-        assert detect[-1]["by"] == "R5" and detect[-1]["epoch"] > detect[0]["epoch"]
+        assert detect[-1]["by"] == "supervisor" and detect[-1]["epoch"] > detect[0]["epoch"]
     # the dummy was found by its own camera, close to where it lies
     assert res.extra["detection_error_m"] is not None and res.extra["detection_error_m"] < 0.3
 

@@ -649,6 +649,10 @@ class Coordinator:
             claim = Claim(cmd.mission, cmd.subtask, holders, utility if 0 <= utility <= 1e9 else 0.0, cmd.epoch)
             if self.rid not in holders:
                 raise ValueError(f"assign to {self.rid} names other holders ({', '.join(holders)})")
+            cur = self.claims.get(cmd.mission, cmd.subtask)
+            if cur is not None and cur.epoch == cmd.epoch and cur.holders == holders and self.writers.get(
+                    (cmd.mission, cmd.subtask)) == SUPERVISOR_ID:
+                return []  # the supervisor's own claim of it came first
             why = self.refusal(claim) or self.authority(claim, SUPERVISOR_ID)
             if why:
                 raise ValueError(why)
