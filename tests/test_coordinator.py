@@ -324,6 +324,8 @@ def test_a_get_waits_between_the_floor_and_the_cap_whatever_t_out_says(t_out, sp
     from ubswarm_mesh.mesh.proxy import wait_wall_s
 
     assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0) == pytest.approx(wall)
+    # the cap is the proxy's own configuration (ProxyOptions.max_wait_s), never the spec's
+    assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0, 5.0) == pytest.approx(min(wall, 5.0))
 
 
 def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_time() -> None:
