@@ -63,7 +63,7 @@ class Swarm:
         for i, rid in enumerate(ROBOTS):
             r = self.fleet.robot(rid)
             p = RobotProxy(r, self.mesh[i], KinematicHal(r, self.clock, seed=i), self.clock,
-                           ProxyOptions(swarm="attacks", status_hz=5), fleet=self.fleet)
+                           ProxyOptions(swarm="attacks", status_hz=5, lease_s=1.0), fleet=self.fleet)
             p.start()
             self.proxies[rid] = p
         self.ctl = MissionControl(self.mesh[len(ROBOTS)], self.keys, self.clock)
@@ -354,3 +354,26 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
     # no round was won by a stranger, the auctioneer stayed R1, and every robot counted drops
     assert all(p.coord.auctioneer() == "R1" and p.coord.live == set(ROBOTS) for p in s.proxies.values())
     assert all(s.drops()[r] > before[r] for r in ROBOTS), (before, s.drops())
+
+
+def test_a_crash_is_re_auctioned_by_the_fleet_auctioneer_while_a_stranger_sorts_first(swarm: Swarm) -> None:
+    """A0's token (it sorts before R1) made it the auctioneer, and a real robot's crash was
+    never re-auctioned.  Here R3 stops mid-mission (its token goes at once) and R1 re-auctions."""
+    s, k, m = swarm, swarm.keys, swarm.mission
+    rounds: list[Round] = []
+    sub = s.ctl.session.subscribe(k.rounds("rescue"), lambda key, p: rounds.append(codec.decode(p).body))
+    try:
+        s.ctl.start(m)  # a new run of the same mission
+        r3 = s.proxies["R3"]
+        s.wait(lambda: ("rescue", "navigate") in r3._jobs, "R3 working on navigate")
+        r3.stop()
+        summary = s.ctl.follow(m.id, timeout=120)
+    finally:
+        sub.close()
+    assert summary["complete"], summary
+    crash = [r for r in rounds if r.reason == "crash"]
+    assert crash and {r.caller for r in crash} == {"R1"}, rounds
+    assert {r.subtask for r in crash} >= {"navigate"} and all(r.winner and "R3" not in r.winner for r in crash)
+    assert not {b.robot for r in rounds for b in r.bids} & set(STRANGERS)
+    assert all(b.utility < 1e8 for r in rounds for b in r.bids), rounds  # R4's "bid" on EVIL's key counted for nothing
+    assert summary["claims"]["navigate"]["holders"] != ["R3"]

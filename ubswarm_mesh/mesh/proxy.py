@@ -193,6 +193,8 @@ class RobotProxy:
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
         self._q: queue.Queue[tuple[str, Any]] = queue.Queue()  # network messages bounded by MAX_INBOX
+        self._catchups: set[str] = set()  # missions whose catch-up is queued or running
+        self._catchup_lock = threading.Lock()
         self._unknown_budget = UNKNOWN_RATE_HZ  # token bucket: messages of unknown missions decoded
         self._unknown_at = time.monotonic()
         self._stop = threading.Event()
@@ -542,6 +544,13 @@ class RobotProxy:
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
+                # one pending catch-up per mission (or of all): a flood of claims that ask for
+                # re-reads must not queue gets ahead of the calls for bids
+                if e.mission:
+                    with self._catchup_lock:
+                        if e.mission in self._catchups:
+                            continue
+                        self._catchups.add(e.mission)
                 self._deferred.append((self._catch_up, (e.mission,)))
 
     def _publish(self, body: Any) -> None:
@@ -626,11 +635,15 @@ class RobotProxy:
         """Fetch running missions' specs, claims and records from whoever knows them."""
         k = self.keys
         sels = [k.spec(mission), k.claims(mission), k.record(mission)] if mission else [k.spec_all, k.claims(), k.records]
-        for sel in sels:
-            for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
-                env = self._decoder.decode_or_drop(payload, source=key, now=None)
-                if env is not None and matches_key(key, env.body):
-                    self._q.put(("late", (key, env)))
+        try:
+            for sel in sels:
+                for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
+                    env = self._decoder.decode_or_drop(payload, source=key, now=None)
+                    if env is not None and matches_key(key, env.body):
+                        self._q.put(("late", (key, env)))
+        finally:
+            with self._catchup_lock:
+                self._catchups.discard(mission)
         self._q.put(("caught_up", None))
         self._prompt = True
 
