@@ -30,6 +30,11 @@ Rules (docs/design.md "Coordinator" gives the reasons):
   gathers them and publishes the epoch-1 claims of the whole plan.  Any robot
   that becomes auctioneer while a mission has no claims gathers again, so a
   planner that dies mid-plan is replaced.
+* **Writers.**  A claim from the wire is taken only from its current holder or
+  the auctioneer, one epoch at a time, "done" only from a holder of the claim it
+  finishes (:meth:`Coordinator.authority`); commands only from the supervisor
+  or an operator, an assign only from the supervisor of a centralized mission.
+  Tables fed from the network are bounded (``limits``) and count what they evict.
 * **Convergence.**  Claims merge by :func:`.claims.supersedes` (a total
   order), so any two robots that saw the same claims agree.  After a heal and
   on joins, robots re-read the claims (``CatchUp``) and republish those they
