@@ -239,8 +239,9 @@ def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
 def test_done_is_final_whatever_the_epoch() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 0.5)
     c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R5", 1.0)
-    c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0)
+    c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0, late=True)
     assert c.claims.get("rescue", "grip").state == ClaimState.DONE
 
 
@@ -264,11 +265,11 @@ def test_a_completed_mission_leaves_a_record_and_forget_removes_it() -> None:
     c.on_spec(SPEC, 0.0)
     out = []
     for i, sid in enumerate(MISSION.ids):
-        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i)
+        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i, late=True)
     rec = c.records["rescue"]
     assert rec.outcome == Outcome.COMPLETE and rec.ended_at == 13.0 and len(rec.handovers) == 4
     assert c.runs["rescue"].phase == Phase.COMPLETE
-    c.on_command(Command("R2", Action.FORGET, "rescue"), 20.0)
+    c.on_command(Command("R2", Action.FORGET, "rescue"), 20.0, "tool")
     assert "rescue" not in c.records and "rescue" not in c.runs
 
 
@@ -310,7 +311,7 @@ def test_call_payloads_round_trip() -> None:
 def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission() -> None:
     c = coord("R2")
     for sid in MISSION.ids:
-        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0)
+        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0, late=True)
     c.on_spec(SPEC, 6.0, late=True)
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
 
@@ -318,7 +319,7 @@ def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission()
 def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
-    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R4", 1.0)
+    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 1.0)
     c.on_done_proposed("rescue", "grip", fx.Call("done", "R5", 1, ("R5",)), 2.0)
     assert c.snapshot().accepted
     c.on_claim(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1", 3.0)  # same epoch, wins on utility
@@ -333,7 +334,7 @@ def test_a_robot_that_missed_the_last_done_ends_the_mission_from_the_record() ->
     other = coord("R4")
     other.on_spec(SPEC, 0.0)
     for sid in MISSION.ids:
-        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0)
+        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0, late=True)
     c.on_record(other.records["rescue"], 20.0)
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
     assert c.held() == [] and c.answerable_claims() == []  # an ended mission is answered by its record
@@ -354,6 +355,82 @@ def test_a_get_waits_between_the_floor_and_the_cap_whatever_t_out_says(t_out, sp
     from ubswarm_mesh.mesh.proxy import wait_wall_s
 
     assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0) == pytest.approx(wall)
+    # the cap is the proxy's own configuration (ProxyOptions.max_wait_s), never the spec's
+    assert wait_wall_s(ScaledClock(speed, epoch=0.0), t_out, 1.0, 5.0) == pytest.approx(min(wall, 5.0))
+
+
+def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_time() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r4 = cs["R4"]
+    cur = r4.claims.get("rescue", "navigate")  # held by R3 at epoch 1
+    assert cur.holders == ("R3",) and cur.epoch == 1
+    moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
+    with pytest.raises(ValueError, match="neither its holder nor the auctioneer"):
+        r4.on_claim(moved, "R2", 5.0)  # R2 holds nothing here and R1 is live
+    with pytest.raises(ValueError, match="jumps from epoch 1 to 3"):
+        r4.on_claim(replace(moved, epoch=3), "R3", 5.0)
+    with pytest.raises(ValueError, match="own name"):
+        r4.on_claim(replace(moved, holders=("R4",)), "R4", 5.0)
+    with pytest.raises(ValueError, match="not a robot of the fleet"):
+        r4.on_claim(moved, "EVIL", 5.0)
+    assert r4.claims.get("rescue", "navigate") == cur
+    assert of(r4.tick(6.0), fx.CatchUp)  # the jump may mean it missed claims: it re-reads them
+    r4.on_claim(moved, "R3", 7.0)  # the holder hands it over
+    assert r4.claims.get("rescue", "navigate") == moved
+    r4.on_claim(replace(moved, holders=("R2",), epoch=3), "R1", 8.0)  # the auctioneer moves it
+    assert r4.claims.get("rescue", "navigate").holders == ("R2",)
+
+
+def test_done_is_taken_only_from_a_holder_of_the_claim_it_finishes() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r4 = cs["R4"]
+    cur = r4.claims.get("rescue", "navigate")
+    done = replace(cur, state=ClaimState.DONE)
+    with pytest.raises(ValueError, match="neither a holder nor the auctioneer"):
+        r4.on_claim(done, "R2", 5.0)
+    with pytest.raises(ValueError, match="does not finish"):
+        r4.on_claim(replace(done, holders=("R2",)), "R2", 5.0)
+    with pytest.raises(ValueError, match="does not finish"):
+        r4.on_claim(replace(done, epoch=2), "R3", 5.0)
+    with pytest.raises(ValueError, match="no holder"):
+        r4.on_claim(replace(done, holders=()), "R3", 5.0)
+    assert r4.claims.get("rescue", "navigate") == cur
+    r4.on_claim(done, "R3", 6.0)
+    assert r4.claims.get("rescue", "navigate") == done
+
+
+def test_commands_come_only_from_the_supervisor_or_an_operator_and_assign_only_in_centralized_runs() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    of(r3.tick(1.0), fx.StartJob)
+    release = Command("R3", Action.RELEASE, "rescue", "navigate")
+    for origin in ("EVIL", "R1", ""):
+        with pytest.raises(ValueError, match="only from the supervisor or an operator"):
+            r3.on_command(release, 2.0, origin)
+    assign = Command("R3", Action.ASSIGN, "rescue", "grip", 2, (("holders", "R3"),))
+    with pytest.raises(ValueError, match="only the supervisor assigns"):
+        r3.on_command(assign, 2.0, "tool")
+    with pytest.raises(ValueError, match="centralized"):
+        r3.on_command(assign, 2.0, "supervisor")  # a decentralized mission: no assign, no claim published
+    assert r3.jobs  # still working
+    out = r3.on_command(release, 3.0, "tool")  # an operator's release: stop and hand over, once
+    assert of(out, fx.StopJob) and of(out, fx.CallForBids)
+    assert not of(r3.on_command(release, 3.5, "tool"), fx.CallForBids)
+    assert not of(r3.tick(4.0), fx.StartJob)  # a repeated release does not restart the work
+
+
+def test_claims_of_unknown_missions_are_kept_for_a_few_missions_only() -> None:
+    from ubswarm_mesh.limits import MAX_UNKNOWN_MISSIONS
+
+    c = coord("R2")
+    for i in range(3 * MAX_UNKNOWN_MISSIONS):
+        c.on_claim(Claim(f"x{i}", "s", ("R3",), 1.0, 1), "R1", float(i))
+    assert len(c.claims.missions()) == MAX_UNKNOWN_MISSIONS
+    assert c.evicted["unknown_missions"] == 2 * MAX_UNKNOWN_MISSIONS
+    assert c.claims.get(f"x{3 * MAX_UNKNOWN_MISSIONS - 1}", "s") is not None  # the newest kept
 
 
 def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_when_added() -> None:
@@ -361,7 +438,7 @@ def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_
     planned(cs)
     r3 = cs["R3"]
     of(r3.tick(1.0), fx.StartJob)  # navigate runs
-    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "1"),)), 2.0)
+    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "1"),)), 2.0, "tool")
     events = [e.body for e in of(out, fx.Publish) if type(e.body).__name__ == "Event"]
     assert events[0].event.value == "left" and events[0].detail.startswith("removed by the operator")
     assert [s.subtask for s in of(out, fx.StopJob)] == ["navigate"]
@@ -370,12 +447,12 @@ def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_
     assert all(u.utility == 0.0 and u.fitness == 0.0 for u in r3.utility_message().values)
     assert not bid_from(r3.snapshot(), "rescue", "grip", fx.Call("sensor_failed", "R5"), 2.0).available
     with pytest.raises(ValueError, match="out of service"):
-        r3.on_command(Command("R3", Action.ASSIGN, "rescue", "grip", 9, (("holders", "R3"),)), 2.0)
+        r3.on_command(Command("R3", Action.ASSIGN, "rescue", "grip", 9, (("holders", "R3"),)), 2.0, "tool")
     nav = next(c for c in calls if c.subtask == "navigate")
     won = r3.on_bids(nav.token, bids_for({r: c for r, c in cs.items() if r != "R3"}, nav, 2.0), 1.0, 2.1)
     (claim,) = [e.body for e in of(won, fx.Publish) if isinstance(e.body, Claim)]
     assert "R3" not in claim.holders and claim.holders and claim.epoch == 2
-    out = r3.on_command(Command("R3", Action.ADD), 3.0)
+    out = r3.on_command(Command("R3", Action.ADD), 3.0, "tool")
     assert [e.body.event.value for e in of(out, fx.Publish) if type(e.body).__name__ == "Event"] == ["joined"]
     assert not r3.removed and any(u.fitness > 0 for u in r3.utility_message().values)
 
@@ -385,6 +462,6 @@ def test_a_robot_removed_without_reassigning_keeps_its_work_and_takes_no_more() 
     planned(cs)
     r3 = cs["R3"]
     of(r3.tick(1.0), fx.StartJob)
-    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "0"),)), 2.0)
+    out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "0"),)), 2.0, "tool")
     assert not of(out, fx.StopJob) and not of(out, fx.CallForBids)
     assert r3.jobs and not of(r3.tick(3.0), fx.CallForBids)

@@ -21,8 +21,8 @@ from .. import planner
 from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
-from ..keys import Keys
-from ..wire.guard import Decoder, DropCounter
+from ..keys import OPERATOR_IDS, SUPERVISOR_ID, Keys
+from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
     Claim,
@@ -38,7 +38,7 @@ from ..wire.messages import (
     Status,
 )
 from .claims import ClaimTable
-from .coordinator import ADDED, REMOVED, SUPERVISOR_ID
+from .coordinator import ADDED, REMOVED
 from .outbox import Outbox
 
 __all__ = ["Supervisor"]
@@ -86,8 +86,20 @@ class Supervisor:
 
     def _rx(self, key: str, payload: bytes) -> None:
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is not None:
-            self._q.put(("msg", env.body))
+        if env is None:
+            return
+        body = env.body
+        ids = set(self.fleet.ids)
+        if isinstance(body, Claim) and (key.rsplit("/", 1)[-1] not in ids | {SUPERVISOR_ID} or not set(body.holders) <= ids):
+            self.drops.drop(key, DropReason.UNEXPECTED, "a claim written by, or naming, a robot outside the fleet")
+            return
+        if isinstance(body, Status | Devices | Event) and body.robot not in ids:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(body).__name__} of {body.robot}, not a robot of the fleet")
+            return
+        if isinstance(body, MissionSpec) and env.origin not in OPERATOR_IDS:
+            self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not an operator")
+            return
+        self._q.put(("msg", body))
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -202,7 +214,11 @@ class Supervisor:
         for sid, holders in sorted(by_sub.items()):
             epoch = self.claims.epoch(mid, sid) + 1
             hs = tuple(holders)
-            self.claims.apply(Claim(mid, sid, hs, utility[sid], epoch))
+            claim = Claim(mid, sid, hs, utility[sid], epoch)
+            self.claims.apply(claim)
+            # the claim is the supervisor's own (claim/<sid>/supervisor): robots take it from it in a
+            # centralized mission, and never repeat an assign as their own claim
+            self.outbox.send(claim, priority=Priority.INTERACTIVE_HIGH)
             for rid in hs:
                 cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(hs)), ("utility", f"{utility[sid]:.6g}")))
                 self._send(self.keys.cmd(rid), cmd)

@@ -20,7 +20,8 @@ Rules (``P`` = ``ubswarm/<swarm>``):
   the catch-up answers ``P/mission/*/spec`` and ``P/mission/*/record``;
   declare the liveliness token ``P/alive/R``;
 * the supervisor and the operators may put ``P/robot/*/cmd`` and
-  ``P/mission/*/spec``; the supervisor declares ``P/alive/supervisor``;
+  ``P/mission/*/spec``; the supervisor declares ``P/alive/supervisor`` and
+  puts its centralized claims ``P/mission/*/claim/*/supervisor``;
 * the remote HAL: only operators may query ``P/robot/*/hal/**`` (a deny for
   every other identity but routers, which forward operators' queries; Zenoh
   lets a deny win over an allow) and declare ``P/client/*`` tokens; robot
@@ -92,6 +93,7 @@ def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) ->
         _rule("send-to-fleet", ALL_MESSAGES, readable, flows=("egress",)),
         _rule("command", ("put",), (f"{keys.prefix}/robot/*/cmd", keys.spec_all)),
         _rule("supervisor-token", ("liveliness_token",), (keys.alive("supervisor"),)),
+        _rule("supervisor-claims", ("put",), (f"{keys.prefix}/mission/*/claim/*/supervisor",)),
         _rule("client-token", ("liveliness_token",), (keys.clients_all,)),
         {**_rule("no-hal", ("query",), (f"{keys.prefix}/robot/*/hal/**",)), "permission": "deny"},
         _rule("forward", ALL_MESSAGES, everything),
@@ -107,7 +109,7 @@ def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) ->
     policies: list[dict[str, Any]] = [
         {"id": "fleet-reads", "rules": ["read", "send-to-fleet", *(["harness"] if harness else [])], "subjects": ["fleet"]},
         {"id": "commands", "rules": ["command"], "subjects": sid("supervisor") + sid("operator")},
-        {"id": "supervisor", "rules": ["supervisor-token"], "subjects": sid("supervisor")},
+        {"id": "supervisor", "rules": ["supervisor-token", "supervisor-claims"], "subjects": sid("supervisor")},
         {"id": "hal-clients", "rules": ["client-token"], "subjects": sid("operator")},
         {"id": "no-hal", "rules": ["no-hal"],
          "subjects": [f"{i.role}:{i.id}" for i in ids if i.role not in ("operator", "router")]},
