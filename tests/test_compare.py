@@ -40,12 +40,15 @@ def drawn(path: Path) -> bool:
 
 
 # --------------------------------------------------------------------------- pure parts
-def test_the_shipped_grid_is_the_papers_study_size() -> None:
+def test_the_shipped_grid_is_teams_of_one_to_five_starting_the_pull_with_one_robot() -> None:
     g = cmp.default_grid("rescue")
-    fleet, _mission, mpath, fpath = cmp.resolve(g)
+    fleet, mission, mpath, fpath = cmp.resolve(g)
     specs, notes = cmp.expand(g, fleet, mpath, fpath)
-    assert len(g.teams) >= 4 and set(g.modes) == {"centralized", "decentralized"} and g.trials == 3
-    assert len(specs) == 24 and not notes
+    assert sorted(len(t) for t in g.teams) == [1, 2, 3, 4, 5] and g.floor == 1
+    assert all(cmp.infeasible_reason(fleet, mission, t, g.floor) is None for t in g.teams)
+    assert cmp.infeasible_reason(fleet, mission, ("R5",)) is not None  # the mission's own floor: two pullers
+    assert set(g.modes) == {"centralized", "decentralized"} and g.trials == 3
+    assert len(specs) == 30 and not notes
     assert [s.seed for s in specs[:3]] == [0, 1, 2]  # trial k: seed + k, the same in every setting
     assert {s.seed for s in specs if s.trial == 1} == {1}
 

@@ -66,6 +66,8 @@ __all__ = [
     "team_utility_mean",
     "aggregate",
     "table_lines",
+    "mode_differences",
+    "difference_lines",
     "write_outputs",
 ]
 
@@ -75,7 +77,8 @@ SCENARIOS = ("rescue", "mapping")
 FAULTS = ("none", "camera", "supervisor", "supervisor+camera")
 MODES = ("centralized", "decentralized")
 _DEFAULT_MISSION = {"rescue": "rescue", "mapping": "mapping-exp2"}
-_GRID_KEYS = {"scenario", "mission", "fleet", "teams", "modes", "trials", "faults", "masses", "seed", "max_time"}
+_GRID_KEYS = {"scenario", "mission", "fleet", "teams", "modes", "trials", "faults", "masses", "seed", "max_time",
+              "floor"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +119,7 @@ class Grid:
     mission: str = ""
     fleet: str = ""  # a fleet file; "": the one the mission names
     source: str = "<arguments>"
+    floor: int | None = None  # multi-robot sub-tasks start with at most this many robots; None: the mission's
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -141,6 +145,8 @@ class Grid:
                 raise ValueError(f"dummy mass must be > 0 g, got {m}")
         if self.max_time is not None and not (math.isfinite(self.max_time) and self.max_time > 0):
             raise ValueError(f"max time must be > 0 s, got {self.max_time}")
+        if self.floor is not None and self.floor < 1:
+            raise ValueError(f"floor must be >= 1 robot, got {self.floor}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +165,7 @@ class RunSpec:
     seed: int
     max_time: float | None
     log_level: int = logging.ERROR
+    floor: int | None = None
 
     @property
     def label(self) -> str:
@@ -252,6 +259,7 @@ def parse_grid(data: Mapping[str, Any], source: str = "<memory>", scenario: str 
             faults=tuple(faults), masses=tuple(float(m) for m in masses_raw) or (None,),
             seed=typed("seed", int, 0), max_time=None if max_time is None else float(max_time),
             mission=typed("mission", str, ""), fleet=typed("fleet", str, ""), source=source,
+            floor=typed("floor", int, None),
         )
     except ConfigError:
         raise
@@ -330,17 +338,21 @@ def _check_teams(grid: Grid, fleet: Fleet) -> None:
                                  f"use robots of {', '.join(fleet.ids)}")
 
 
-def team_mission(mission: Mission, team: Sequence[str]) -> Mission:
-    return replace(mission, robots=tuple(team))
+def team_mission(mission: Mission, team: Sequence[str], floor: int | None = None) -> Mission:
+    """The mission restricted to ``team``; with ``floor``, a sub-task needing more robots at once
+    starts with ``floor`` of them and grows by calls for help (the physics decides the team)."""
+    subtasks = mission.subtasks if floor is None else tuple(
+        replace(s, robots=min(s.robots, floor)) for s in mission.subtasks)
+    return replace(mission, robots=tuple(team), subtasks=subtasks)
 
 
-def infeasible_reason(fleet: Fleet, mission: Mission, team: Sequence[str]) -> str | None:
+def infeasible_reason(fleet: Fleet, mission: Mission, team: Sequence[str], floor: int | None = None) -> str | None:
     """Why ``team`` cannot do ``mission`` (a sub-task lacks enough able robots), or None."""
     from ubswarm_mesh.ruta import eligible
 
-    m = team_mission(mission, team)
+    m = team_mission(mission, team, floor)
     robots = [fleet.robot(rid) for rid in team]
-    for s in mission.subtasks:
+    for s in m.subtasks:
         able = [r.id for r in robots if eligible(r, s, m)]
         if len(able) < s.robots:
             needs = ", ".join(sorted(str(k) for k in s.requires)) or "the devices for its work"
@@ -400,7 +412,7 @@ def expand(grid: Grid, fleet: Fleet, mission_path: str, fleet_path: str,
                 for mass in grid.masses:
                     for k in range(grid.trials):
                         runs.append(RunSpec(len(runs), grid.scenario, mission_path, fleet_path, tuple(team), mode,
-                                            plan, mass, k, grid.seed + k, grid.max_time, log_level))
+                                            plan, mass, k, grid.seed + k, grid.max_time, log_level, grid.floor))
     return runs, notes
 
 
@@ -432,7 +444,10 @@ def _rescue_record(spec: RunSpec, fleet: Fleet, mission: Mission) -> dict[str, A
                             dummy_mass_g=spec.mass_g, max_time=spec.max_time)
     s = summary(res)
     end = res.completed_at if res.completed_at is not None else res.sim_time
+    pulls = [c for c in res.claims if c["subtask"] == "pull" and c["state"] in ("held", "done")]
     return {
+        "pullers_start": len(pulls[0]["holders"]) if pulls else 0,
+        "pullers": len(pulls[-1]["holders"]) if pulls else 0,  # how many the team ended with
         "status": "ok",
         "complete": res.complete,
         "success": bool(res.extra.get("success")) and res.complete,
@@ -480,7 +495,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     from ubswarm_mesh.kb.loader import load_fleet, load_mission
 
     fleet = load_fleet(spec.fleet_path)
-    mission = team_mission(load_mission(spec.mission_path), spec.team)
+    mission = team_mission(load_mission(spec.mission_path), spec.team, spec.floor)
     t0 = time.perf_counter()
     rec = _base_record(spec)
     body = _rescue_record(spec, fleet, mission) if spec.scenario == "rescue" else _mapping_record(spec, fleet, mission)
@@ -527,7 +542,7 @@ def run_grid(
     missions: dict[str, Mission] = {}
     for spec in specs:
         mission = missions.setdefault(spec.mission_path, load_mission(spec.mission_path))
-        why = infeasible_reason(fleet, mission, spec.team)
+        why = infeasible_reason(fleet, mission, spec.team, spec.floor)
         if why is None:
             todo.append(spec)
             continue
@@ -596,6 +611,8 @@ def aggregate(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             row["team_utility_mean"] = _mean([float(r["team_utility_mean"]) for r in ok])
             row["pulled_m_mean"] = _mean([float(r["pulled_m"]) for r in ok if r.get("pulled_m") is not None])
             row["pulled_m_sd"] = _sd([float(r["pulled_m"]) for r in ok if r.get("pulled_m") is not None])
+            won = [r for r in ok if r.get("success") and r.get("pullers")]
+            row["pullers_mean"] = _mean([float(r["pullers"]) for r in won])
         if any("coverage" in r for r in ok):
             t90 = [float(r["time_to_90_s"]) for r in ok if r.get("time_to_90_s") is not None]
             werr = [float(r["wall_error_mean_m"]) for r in ok if r.get("wall_error_mean_m") is not None]
@@ -607,6 +624,51 @@ def aggregate(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+# two-sided 95 % quantiles of Student's t, by degrees of freedom (1..30; the normal's beyond)
+_T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042)
+
+
+def mode_differences(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Decentralized minus centralized completion time per (team, fault, mass), paired by seed over the
+    seeds where both modes succeeded: mean and its 95 % confidence interval (Student's t)."""
+    times: dict[tuple[Any, ...], dict[str, dict[int, float]]] = {}
+    for r in records:
+        if r.get("success") and r.get("completion_time_s") is not None:
+            key = (r["team"], r["fault"], r.get("mass_g"))
+            times.setdefault(key, {}).setdefault(r["mode"], {})[int(r["seed"])] = float(r["completion_time_s"])
+    out = []
+    for (team, fault, mass), by in times.items():
+        cen, dec = by.get("centralized", {}), by.get("decentralized", {})
+        seeds = sorted(set(cen) & set(dec))
+        if not seeds:
+            continue
+        d = [dec[k] - cen[k] for k in seeds]
+        mean = statistics.fmean(d)
+        half = None
+        if len(d) > 1:
+            t = _T95[len(d) - 2] if len(d) - 1 <= len(_T95) else 1.96
+            half = t * statistics.stdev(d) / math.sqrt(len(d))
+        out.append({"team": team, "fault": fault, "mass_g": mass, "pairs": len(d),
+                    "centralized_mean_s": round(statistics.fmean(cen[k] for k in seeds), 2),
+                    "decentralized_mean_s": round(statistics.fmean(dec[k] for k in seeds), 2),
+                    "diff_mean_s": round(mean, 2), "diff_ci95_s": None if half is None else round(half, 2)})
+    return out
+
+
+def difference_lines(diffs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The per-mode difference, one line per (team, fault, mass) with both modes successful."""
+    lines = []
+    for d in diffs:
+        mass = "" if d["mass_g"] is None else f" {d['mass_g']:g} g"
+        ci = "" if d["diff_ci95_s"] is None else f" ± {d['diff_ci95_s']:.1f}"
+        lines.append(f"decentralized - centralized, {d['team']} {d['fault']}{mass}: {d['diff_mean_s']:+.1f}{ci} s "
+                     f"(95 % CI, {d['pairs']} seed{'s' if d['pairs'] > 1 else ''} both succeeded; "
+                     f"{d['centralized_mean_s']:.1f} s vs {d['decentralized_mean_s']:.1f} s)")
+    return lines
+
+
 def _pm(mean: float | None, sd: float | None, fmt: str = ".1f") -> str:
     if mean is None:
         return "-"
@@ -616,7 +678,8 @@ def _pm(mean: float | None, sd: float | None, fmt: str = ".1f") -> str:
 def table_lines(rows: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
     """The comparison table in the paper's form, one line per row (plus header and notes)."""
     if scenario == "rescue":
-        head = ("team", "mode", "fault", "mass", "team utility", "completion (s)", "pulled (m)", "success", "trials")
+        head = ("team", "mode", "fault", "mass", "team utility", "completion (s)", "pulled (m)", "pullers", "success",
+                "trials")
     else:
         head = ("team", "mode", "fault", "time to 90 % (s)", "wall error mean/max (cm)", "coverage", "success",
                 "trials")
@@ -630,7 +693,7 @@ def table_lines(rows: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
             note = f"{r['team']}: {r['status']}: {r['reason']}"
             if note not in why:
                 why.append(note)
-            cells = (f"{r['status']} [{why.index(note) + 1}]", "-", "-")
+            cells = (f"{r['status']} [{why.index(note) + 1}]", "-", "-", *(("-",) if scenario == "rescue" else ()))
             mass = "-" if r["mass_g"] is None else f"{r['mass_g']:g} g"
             body.append((*common, *((mass,) if scenario == "rescue" else ()), *cells, k_n, str(r["trials"])))
             continue
@@ -640,8 +703,9 @@ def table_lines(rows: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
             comp = _pm(r["completion_time_mean_s"], r["completion_time_sd_s"])
             if r["completed"] and r["completed"] < r["trials"]:
                 comp += f" (of {r['completed']})"
+            pullers = "-" if r.get("pullers_mean") is None else f"{r['pullers_mean']:.3g}"
             body.append((*common, mass, util, comp, _pm(r.get("pulled_m_mean"), r.get("pulled_m_sd"), ".2f"),
-                         k_n, str(r["trials"])))
+                         pullers, k_n, str(r["trials"])))
         else:
             t90 = _pm(r.get("time_to_90_mean_s"), r.get("time_to_90_sd_s"))
             we = ("-" if r.get("wall_error_mean_m") is None
@@ -759,6 +823,18 @@ def plot_quality(rows: Sequence[Mapping[str, Any]], scenario: str, path: str | P
     plt.close(fig)
 
 
+def plot_pullers(rows: Sequence[Mapping[str, Any]], path: str | Path) -> None:
+    """Rescue: how many pullers the successful runs ended with, per team, mode and mass."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.6 * len(_series(rows)[0]) + 3), 4.8), dpi=110)
+    _bars(ax, rows, lambda r: r.get("pullers_mean"), None, lambda r: f"{r['successes']}/{r['trials']}")
+    ax.set_ylabel("pullers at the end, mean of successful trials")
+    ax.set_title("rescue: pullers the team grew to (label: successful trials)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def write_outputs(out: str | Path, grid: Grid, records: Sequence[Mapping[str, Any]],
                   rows: Sequence[Mapping[str, Any]], notes: Sequence[str] = (), wall_s: float | None = None,
                   jobs: int | None = None) -> dict[str, str]:
@@ -771,10 +847,13 @@ def write_outputs(out: str | Path, grid: Grid, records: Sequence[Mapping[str, An
     paths = {"json": str(folder / "compare.json"), "time": str(folder / "time.png"),
              "quality": str(folder / second)}
     doc = {"grid": _grid_dict(grid), "notes": list(notes), "wall_s": wall_s, "jobs": jobs,
-           "groups": list(rows), "runs": list(records)}
+           "groups": list(rows), "differences": mode_differences(records), "runs": list(records)}
     Path(paths["json"]).write_text(json.dumps(doc, indent=1, default=str), encoding="utf-8")
     plot_time(rows, grid.scenario, paths["time"])
     plot_quality(rows, grid.scenario, paths["quality"])
+    if grid.scenario == "rescue":
+        paths["pullers"] = str(folder / "pullers.png")
+        plot_pullers(rows, paths["pullers"])
     return paths
 
 

@@ -4,7 +4,9 @@
 dummy masses) of the rescue, each run in its own process, ``--jobs`` at a time
 (default: one per core), and prints the paper's table: team, mode, fault,
 mass, team utility (time-weighted mean over the run), completion time (mean
-± sd over the successful trials), pulled distance, success k/n, trials.
+± sd over the successful trials), pulled distance, pullers the successful
+runs ended with, success k/n, trials; then, where both modes succeeded on the
+same seeds, decentralized minus centralized time with its 95 % interval.
 ``ubswarm compare mapping`` does the same for the mapping experiment: time to
 90 % coverage, wall-point error, coverage.
 
@@ -16,7 +18,7 @@ that cannot do the mission is reported as infeasible, not run.  Faults:
 supervisor dies at 100 s, centralized runs only; the proxies go on
 decentralized).  Progress goes to stderr; the report folder (default
 ./ubswarm-compare-<scenario>/) gets compare.json (every run and the
-aggregated rows) and two PNGs.
+aggregated rows) and PNGs (time, success and, for the rescue, pullers).
 """
 
 from __future__ import annotations
@@ -45,7 +47,11 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="team compositions, each a comma-separated list of robot ids, e.g. R1,R2,R5 R3,R5")
     p.add_argument("--modes", metavar="LIST", default=None,
                    help="comma-separated: centralized,decentralized (default: both)")
-    p.add_argument("--trials", type=int, metavar="N", default=None, help="trials per setting (default 3)")
+    p.add_argument("--trials", "--seeds", dest="trials", type=int, metavar="N", default=None,
+                   help="trials per setting, trial k on seed + k - 1, so --seeds 10 is a 10-seed sweep (default 3)")
+    p.add_argument("--floor", type=int, metavar="N", default=None,
+                   help="multi-robot sub-tasks start with at most N robots and grow by calls for help "
+                        "(default: the grid's; 0 keeps the mission's)")
     p.add_argument("--faults", metavar="LIST", default=None,
                    help="comma-separated: none,camera,supervisor,supervisor+camera "
                         "(the supervisor ones only in centralized mode)")
@@ -111,6 +117,10 @@ def grid_from_args(args: argparse.Namespace) -> Any:
         if any(not m > 0 for m in masses):
             raise UsageError(f"--masses {args.masses!r}: every mass must be > 0 g")
         changes["masses"] = masses
+    if args.floor is not None:
+        if args.floor < 0:
+            raise UsageError(f"--floor must be >= 1 robot (0: the mission's own), got {args.floor}")
+        changes["floor"] = args.floor or None
     if args.seed is not None:
         changes["seed"] = args.seed
     if args.max_time is not None:
@@ -126,7 +136,7 @@ def grid_from_args(args: argparse.Namespace) -> Any:
 
 def _flags_given(args: argparse.Namespace) -> bool:
     return any(getattr(args, k) is not None for k in ("teams", "modes", "trials", "faults", "masses", "camera_at", "supervisor_at",
-                                                       "seed", "max_time", "mission", "fleet"))
+                                                       "seed", "max_time", "mission", "fleet", "floor"))
 
 
 def _outcome(rec: dict[str, Any]) -> str:
@@ -184,9 +194,12 @@ def run(args: argparse.Namespace) -> int:
     errors = sum(1 for r in records if r["status"] == "error")
     if args.json:
         print(json.dumps({"scenario": grid.scenario, "wall_s": round(wall, 2), "jobs": jobs, "notes": notes,
-                          "groups": rows, "runs": records, "report": paths}, indent=1, default=str))
+                          "groups": rows, "differences": cmp.mode_differences(records), "runs": records,
+                          "report": paths}, indent=1, default=str))
     else:
         for line in cmp.table_lines(rows, grid.scenario):
+            print(line)
+        for line in cmp.difference_lines(cmp.mode_differences(records)):
             print(line)
         for n in notes:
             print(f"note: {n}")

@@ -188,7 +188,7 @@ class Coordinator:
         self.cut_off = False
         self._inflight: dict[int, _Auction] = {}
         self._handing_over: set[tuple[str, str]] = set()
-        self._helping: set[tuple[str, str]] = set()
+        self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
         self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
         self._confirming: dict[int, tuple[str, str]] = {}
@@ -560,7 +560,7 @@ class Coordinator:
         """The job finished: the first holder asks a majority to confirm before declaring done."""
         k = (mid, sid)
         self.jobs.pop(k, None)
-        self._helping.discard(k)
+        self._helping = {h for h in self._helping if h[0] != k}
         c = self.claims.get(mid, sid)
         if c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
             return []
@@ -624,18 +624,21 @@ class Coordinator:
 
     def on_job_failed(self, mid: str, sid: str, device: str, now: float) -> list[Effect]:
         self.jobs.pop((mid, sid), None)
-        self._helping.discard((mid, sid))
+        self._helping = {h for h in self._helping if h[0] != (mid, sid)}
         out: list[Effect] = [Publish(Event(self.rid, EventType.SENSOR_FAILED, mid, sid, device))]
         return out + self._hand_over(mid, sid, "sensor_failed", now)
 
     def on_job_stuck(self, mid: str, sid: str, now: float) -> list[Effect]:
-        """No encoder progress: call for one more robot (once per job)."""
+        """No encoder progress: call for one more robot (once per holder set).  Centralized, the
+        ``help`` event is the call: the supervisor adds the fittest free robot."""
         run = self.runs.get(mid)
         k = (mid, sid)
-        if run is None or run.centralized or k in self._helping or k not in self.jobs:
+        c = self.claims.get(mid, sid)
+        if run is None or k not in self.jobs or c is None or (k, c.holders) in self._helping:
             return []
-        self._helping.add(k)
-        return [Publish(Event(self.rid, EventType.HELP, mid, sid, "no encoder progress"))] + self.call_for_help(mid, sid, now)
+        self._helping.add((k, c.holders))
+        out: list[Effect] = [Publish(Event(self.rid, EventType.HELP, mid, sid, "no encoder progress"))]
+        return out if run.centralized else out + self.call_for_help(mid, sid, now)
 
     def call_for_help(self, mid: str, sid: str, now: float) -> list[Effect]:
         return self._call(mid, sid, "help", frozenset({self.rid}), now, add=True)

@@ -17,7 +17,8 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from .. import planner
+from .. import auction as rules
+from .. import planner, ruta
 from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
@@ -25,6 +26,7 @@ from ..keys import Keys
 from ..wire.guard import Decoder, DropCounter
 from ..wire.messages import (
     Action,
+    Bid,
     Claim,
     ClaimState,
     Command,
@@ -132,7 +134,9 @@ class Supervisor:
             bad = {d.name for d in body.devices if d.state != DeviceState.OK}
             self._failed_dev[body.robot] = bad
         elif isinstance(body, Event):
-            if body.event == EventType.SENSOR_FAILED:
+            if body.event == EventType.HELP and body.mission in self._missions:
+                self._help(body.mission, body.subtask, body.robot)
+            elif body.event == EventType.SENSOR_FAILED:
                 self._failed_dev.setdefault(body.robot, set()).add(body.detail)
                 if body.mission in self._missions:
                     self._dirty.add(body.mission)
@@ -194,13 +198,40 @@ class Supervisor:
             by_sub.setdefault(a.subtask, []).append(a.robot)
             utility[a.subtask] = max(utility.get(a.subtask, 0.0), a.utility)
         for sid, holders in sorted(by_sub.items()):
-            epoch = self.claims.epoch(mid, sid) + 1
-            hs = tuple(holders)
-            self.claims.apply(Claim(mid, sid, hs, utility[sid], epoch))
-            for rid in hs:
-                cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(hs)), ("utility", f"{utility[sid]:.6g}")))
-                self._send(self.keys.cmd(rid), cmd)
+            self._assign(mid, sid, tuple(holders), utility[sid])
         log.info("supervisor: planned %s: %s", mid, {s: h for s, h in by_sub.items()})
+
+    def _help(self, mid: str, sid: str, caller: str) -> None:
+        """A holder's call for help: add the fittest free robot to the sub-task's holders (the
+        rule of the decentralized help auction: :func:`..ruta.fitness` times the priority, among
+        live robots holding no unfinished sub-task; nobody fit, nobody added)."""
+        spec = self._missions[mid]
+        c = self.claims.get(mid, sid)
+        if c is None or c.state != ClaimState.HELD or caller not in c.holders:
+            return  # stale: the sub-task moved on since the call
+        m = spec.mission
+        st = m.subtask(sid)
+        busy = {h for c2 in self.claims.all() if c2.state == ClaimState.HELD for h in c2.holders}
+        t = max(0.0, self.clock.now() - spec.started_at)
+        bids = []
+        for r in self.fleet.robots:
+            if r.id not in self._live or r.id in busy or (m.robots and r.id not in m.robots):
+                continue
+            f = ruta.fitness(self._robot_view(r), st, m)
+            bids.append(Bid(r.id, mid, sid, f * ruta.priority(t, st.announced_at, m.gains.u1), f))
+        best = rules.decide(bids)
+        if best is None:
+            log.info("supervisor: %s asks help on %s/%s; no free robot is fit", caller, mid, sid)
+            return
+        self._assign(mid, sid, c.holders + (best.robot,), max(c.utility, best.utility))
+        log.info("supervisor: %s asks help on %s/%s; adding %s", caller, mid, sid, best.robot)
+
+    def _assign(self, mid: str, sid: str, holders: tuple[str, ...], utility: float) -> None:
+        epoch = self.claims.epoch(mid, sid) + 1
+        self.claims.apply(Claim(mid, sid, holders, utility, epoch))
+        for rid in holders:
+            cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(holders)), ("utility", f"{utility:.6g}")))
+            self._send(self.keys.cmd(rid), cmd)
 
     def _send(self, key: str, body: Any) -> None:
         self.outbox.send_to(key, body, priority=Priority.INTERACTIVE_HIGH)

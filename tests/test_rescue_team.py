@@ -1,0 +1,70 @@
+"""Physics decides the team: the pull starts with one robot and grows by calls for help, in both modes.
+
+Grip-and-pull runs of the rescue (the dummy's place known from the mission) on the real mesh:
+Zenoh peers on loopback, pymunk bodies behind the VirtualHal.  They pin the shape of the mass
+sweep, not its numbers: one robot pulls 300 g; 1200 g is too heavy for two and moves once a
+third is added, by the decentralized help auction and by the supervisor alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from ubswarm_mesh.kb import load_fleet, load_mission
+from ubswarm_mesh.kb.model import Mission
+from ubswarm_sim.experiments.rescue import scenario as rescue
+from ubswarm_sim.run import compare as cmp
+
+FLEET = "deploy/fleets/paper.toml"
+MISSION = "sim/scenarios/rescue.toml"
+
+
+def grip_and_pull(team: tuple[str, ...]) -> Mission:
+    """Grip and pull only, by ``team``, the pull starting with one robot (the floor dropped)."""
+    m = load_mission(MISSION)
+    grip = replace(m.subtask("grip"), after=())
+    m = replace(m, id="pull", subtasks=(grip, m.subtask("pull")))
+    return cmp.team_mission(m, team, floor=1)
+
+
+def pull_holders(res: object) -> list[list[str]]:
+    return [c["holders"] for c in res.claims if c["subtask"] == "pull" and c["state"] == "held"]  # type: ignore[attr-defined]
+
+
+@pytest.fixture(scope="module")
+def fleet():  # type: ignore[no-untyped-def]
+    return load_fleet(FLEET)
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_one_robot_pulls_300_g_alone_in_both_modes(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode=mode, seed=0, faults=(), dummy_mass_g=300,
+                            max_time=200.0)
+    assert res.complete and res.extra["success"], res.extra
+    assert pull_holders(res)[-1] == ["R5"]
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(),
+                            dummy_mass_g=1200, max_time=400.0)
+    assert res.complete and res.extra["success"], res.extra
+    holders = pull_holders(res)
+    assert len(holders[0]) == 1 and len(holders[-1]) == 3, holders  # started alone, grew to three
+    helps = [e for e in res.events if e["event"] == "help" and e["subtask"] == "pull"]
+    assert len(helps) >= 2  # each growth answered a puller whose encoders showed no progress
+    help_rounds = [r for r in res.rounds if r["subtask"] == "pull" and r["reason"] == "help"]
+    if mode == "centralized":  # no auction ran: the supervisor added the robots
+        assert not help_rounds
+    else:  # the help auction answered
+        assert len(help_rounds) >= 2
+
+
+def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=0, faults=(),
+                            dummy_mass_g=1200, max_time=150.0)
+    assert not res.complete and not res.extra["success"]
+    assert res.extra["pulled_m"] < 1.0
+    assert len(pull_holders(res)[-1]) == 2  # it did grow to both, and both stalled
