@@ -132,12 +132,29 @@ def test_aggregate_counts_successes_and_keeps_infeasible_rows() -> None:
     assert any("infeasible [1]" in ln for ln in lines) and lines[-1].startswith("[1] B: infeasible")
 
 
+def test_mode_difference_is_paired_by_seed_with_a_95_percent_interval() -> None:
+    def rec(mode: str, seed: int, t: float | None) -> dict[str, object]:
+        return {"team": "A", "mode": mode, "fault": "none", "mass_g": 300.0, "seed": seed, "status": "ok",
+                "success": t is not None, "completion_time_s": t}
+
+    records = [rec("centralized", 0, 200.0), rec("decentralized", 0, 210.0),
+               rec("centralized", 1, 250.0), rec("decentralized", 1, 270.0),
+               rec("centralized", 2, 300.0), rec("decentralized", 2, None),  # unpaired: left out
+               rec("decentralized", 3, 999.0)]
+    (d,) = cmp.mode_differences(records)
+    assert d["pairs"] == 2 and d["diff_mean_s"] == pytest.approx(15.0)
+    assert d["diff_ci95_s"] == pytest.approx(12.706 * 7.0711 / 2 ** 0.5, rel=1e-3)  # t(1) * sd / sqrt(n)
+    (line,) = cmp.difference_lines([d])
+    assert "+15.0 ± 63.5 s" in line and "2 seeds" in line
+
+
 # --------------------------------------------------------------------------- the command
 @pytest.mark.parametrize("args, words", [
     (["--teams", "R1,R9"], "R9"),
     (["--teams", ""], "empty team"),
     (["--teams", "R1,,R2"], "empty robot name"),
     (["--trials", "0"], "--trials"),
+    (["--floor", "-1"], "--floor"),
     (["--faults", "flood"], "flood"),
     (["--supervisor-at", "-1"], "--supervisor-at"),
     (["--modes", "sideways"], "sideways"),
@@ -187,10 +204,11 @@ def test_compare_rescue_tiny_grid_prints_the_table_and_writes_json_and_pngs(tmp_
         if r["success"]:  # a real rescue: the dummy was pulled its 2.5 m (or into the goal) after search, detection and grip
             assert (r["pulled_m"] >= 2.5 or r["dummy_in_goal"]) and r["pulled_m"] > 2.0 and r["completion_time_s"] > 100
             assert f"{r['completion_time_s']:.1f} ± 0.0" in row
+            assert r["pullers"] >= 2 and group["pullers_mean"] == r["pullers"]  # the mission's floor: two
         else:
             assert r["completion_time_s"] is None
     assert any(r["success"] for r in ran)
-    assert drawn(out / "time.png") and drawn(out / "success.png")
+    assert drawn(out / "time.png") and drawn(out / "success.png") and drawn(out / "pullers.png")
 
 
 @pytest.mark.slow
