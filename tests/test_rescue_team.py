@@ -8,12 +8,30 @@ third is added, by the decentralized help auction and by the supervisor alike.
 
 from __future__ import annotations
 
+import queue
+import secrets
+import time
 from dataclasses import replace
 
 import pytest
 
+from ubswarm_mesh import ruta
+from ubswarm_mesh.clock import ManualClock
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.kb.model import Mission
+from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.mesh.supervisor import Supervisor
+from ubswarm_mesh.wire.guard import Decoder, DropCounter
+from ubswarm_mesh.wire.messages import (
+    Claim,
+    Command,
+    Event,
+    EventType,
+    MissionSpec,
+    Mode,
+    RobotState,
+    Status,
+)
 from ubswarm_sim.experiments.rescue import scenario as rescue
 from ubswarm_sim.run import compare as cmp
 
@@ -68,3 +86,44 @@ def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untype
     assert not res.complete and not res.extra["success"]
     assert res.extra["pulled_m"] < 1.0
     assert len(pull_holders(res)[-1]) == 2  # it did grow to both, and both stalled
+
+
+def test_the_supervisor_answers_help_with_the_fittest_free_robot(loopback_mesh, fleet) -> None:  # type: ignore[no-untyped-def]
+    """A real session each for the supervisor and a listener; the supervisor's inputs are put on its
+    queue as its subscribers would.  R2 is next to the dummy but holds the grip, R4 has no arm."""
+    mesh = loopback_mesh(2)
+    swarm = "t" + secrets.token_hex(4)
+    sup = Supervisor(fleet, mesh[0], ManualClock(10.0), swarm=swarm, driven=True)
+    got: queue.Queue[Command] = queue.Queue()
+    dec = Decoder(DropCounter(clock=time.monotonic))
+    mesh[1].subscribe(Keys(swarm).robots("cmd"), lambda k, p: got.put(dec.decode_or_drop(p, source=k, now=None).body))
+    sup.start()
+    m = replace(load_mission(MISSION), robots=("R1", "R2", "R4", "R5"))
+    where = {"R1": (1.0, 1.0), "R2": (4.0, 4.0), "R4": (4.1, 3.9), "R5": (4.2, 3.6)}
+    for rid, (x, y) in where.items():
+        sup._q.put(("join", rid))
+        sup._q.put(("msg", Status(rid, RobotState.IDLE, x, y, 0.0, 2000.0, 1.0)))
+    sup._q.put(("msg", MissionSpec(m, Mode.CENTRALIZED)))
+    sup.step()
+    for sid, holders in (("navigate", ("R5",)), ("detect", ("R5",)), ("grip", ("R2",)), ("pull", ("R5",))):
+        sup._q.put(("msg", Claim(m.id, sid, holders, 1.0, 50)))
+    sup._q.put(("msg", Event("R1", EventType.HELP, m.id, "pull", "no encoder progress")))  # not a holder: stale
+    sup.step()
+    sup._q.put(("msg", Event("R5", EventType.HELP, m.id, "pull", "no encoder progress")))
+    sup.step()
+    deadline = time.monotonic() + 30.0
+    sent: list[Command] = []
+    while len([c for c in sent if c.epoch == 51]) < 2 and time.monotonic() < deadline:
+        try:
+            sent.append(got.get(timeout=1.0))
+        except queue.Empty:
+            pass
+    grown = [c for c in sent if c.subtask == "pull" and c.epoch == 51]
+    assert sorted(c.target for c in grown) == ["R1", "R5"], sent  # the caller keeps it, R1 joins
+    assert all(dict(c.args)["holders"] == "R5,R1" for c in grown)
+    assert not [c for c in sent if c.epoch > 51]  # the stale call added nobody
+    pull = m.subtask("pull")
+    views = {r.id: sup._robot_view(r) for r in fleet.robots}
+    assert ruta.fitness(views["R2"], pull, m) > ruta.fitness(views["R1"], pull, m) > 0  # R2 fitter, but busy
+    assert ruta.fitness(views["R4"], pull, m) == 0
+    sup.stop()
