@@ -80,6 +80,16 @@ def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, 
         assert len(help_rounds) >= 2
 
 
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_800_g_takes_two_pullers_and_a_free_third_is_not_added(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    """Waiting for a helper to grip is not being stuck: no call for a robot the pull does not need."""
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(), dummy_mass_g=800,
+                            max_time=300.0)
+    assert res.complete and res.extra["success"], res.extra
+    assert len(pull_holders(res)[-1]) == 2
+    assert len([e for e in res.events if e["event"] == "help"]) == 1
+
+
 def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untyped-def]
     res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=0, faults=(),
                             dummy_mass_g=1200, max_time=150.0)

@@ -715,6 +715,8 @@ class PullBehaviour(_Base):
                 self.paused = True
                 self._publish_estimate(link)  # where the helper should go: the body has moved
             _drive(ctx, 0.0, 0.0)  # every co-holder must have gripped first (the sync)
+            if self.check is not None:
+                self.check = (now, self.progress)  # waiting is not being stuck: the window starts again
             return Step(self._frac(link), RobotState.WORKING)
         self.paused = False
         if self.start is None:
