@@ -1,0 +1,139 @@
+"""Physics decides the team: the pull starts with one robot and grows by calls for help, in both modes.
+
+Grip-and-pull runs of the rescue (the dummy's place known from the mission) on the real mesh:
+Zenoh peers on loopback, pymunk bodies behind the VirtualHal.  They pin the shape of the mass
+sweep, not its numbers: one robot pulls 300 g; 1200 g is too heavy for two and moves once a
+third is added, by the decentralized help auction and by the supervisor alike.
+"""
+
+from __future__ import annotations
+
+import queue
+import secrets
+import time
+from dataclasses import replace
+
+import pytest
+
+from ubswarm_mesh import ruta
+from ubswarm_mesh.clock import ManualClock
+from ubswarm_mesh.kb import load_fleet, load_mission
+from ubswarm_mesh.kb.model import Mission
+from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.mesh.supervisor import Supervisor
+from ubswarm_mesh.wire.guard import Decoder, DropCounter
+from ubswarm_mesh.wire.messages import (
+    Claim,
+    Command,
+    Event,
+    EventType,
+    MissionSpec,
+    Mode,
+    RobotState,
+    Status,
+)
+from ubswarm_sim.experiments.rescue import scenario as rescue
+from ubswarm_sim.run import compare as cmp
+
+FLEET = "deploy/fleets/paper.toml"
+MISSION = "sim/scenarios/rescue.toml"
+
+
+def grip_and_pull(team: tuple[str, ...]) -> Mission:
+    """Grip and pull only, by ``team``, the pull starting with one robot (the floor dropped)."""
+    m = load_mission(MISSION)
+    grip = replace(m.subtask("grip"), after=())
+    m = replace(m, id="pull", subtasks=(grip, m.subtask("pull")))
+    return cmp.team_mission(m, team, floor=1)
+
+
+def pull_holders(res: object) -> list[list[str]]:
+    return [c["holders"] for c in res.claims if c["subtask"] == "pull" and c["state"] == "held"]  # type: ignore[attr-defined]
+
+
+@pytest.fixture(scope="module")
+def fleet():  # type: ignore[no-untyped-def]
+    return load_fleet(FLEET)
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_one_robot_pulls_300_g_alone_in_both_modes(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode=mode, seed=0, faults=(), dummy_mass_g=300,
+                            max_time=200.0)
+    assert res.complete and res.extra["success"], res.extra
+    assert pull_holders(res)[-1] == ["R5"]
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(),
+                            dummy_mass_g=1200, max_time=400.0)
+    assert res.complete and res.extra["success"], res.extra
+    holders = pull_holders(res)
+    assert len(holders[0]) == 1 and len(holders[-1]) == 3, holders  # started alone, grew to three
+    helps = [e for e in res.events if e["event"] == "help" and e["subtask"] == "pull"]
+    assert len(helps) >= 2  # each growth answered a puller whose encoders showed no progress
+    help_rounds = [r for r in res.rounds if r["subtask"] == "pull" and r["reason"] == "help"]
+    if mode == "centralized":  # no auction ran: the supervisor added the robots
+        assert not help_rounds
+    else:  # the help auction answered
+        assert len(help_rounds) >= 2
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_800_g_takes_two_pullers_and_a_free_third_is_not_added(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+    """Waiting for a helper to grip is not being stuck: no call for a robot the pull does not need."""
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(), dummy_mass_g=800,
+                            max_time=300.0)
+    assert res.complete and res.extra["success"], res.extra
+    assert len(pull_holders(res)[-1]) == 2
+    assert len([e for e in res.events if e["event"] == "help"]) == 1
+
+
+def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=0, faults=(),
+                            dummy_mass_g=1200, max_time=150.0)
+    assert not res.complete and not res.extra["success"]
+    assert res.extra["pulled_m"] < 1.0
+    assert len(pull_holders(res)[-1]) == 2  # it did grow to both, and both stalled
+
+
+def test_the_supervisor_answers_help_with_the_fittest_free_robot(loopback_mesh, fleet) -> None:  # type: ignore[no-untyped-def]
+    """A real session each for the supervisor and a listener; the supervisor's inputs are put on its
+    queue as its subscribers would.  R2 is next to the dummy but holds the grip, R4 has no arm."""
+    mesh = loopback_mesh(2)
+    swarm = "t" + secrets.token_hex(4)
+    sup = Supervisor(fleet, mesh[0], ManualClock(10.0), swarm=swarm, driven=True)
+    got: queue.Queue[Command] = queue.Queue()
+    dec = Decoder(DropCounter(clock=time.monotonic))
+    mesh[1].subscribe(Keys(swarm).robots("cmd"), lambda k, p: got.put(dec.decode_or_drop(p, source=k, now=None).body))
+    sup.start()
+    m = replace(load_mission(MISSION), robots=("R1", "R2", "R4", "R5"))
+    where = {"R1": (1.0, 1.0), "R2": (4.0, 4.0), "R4": (4.1, 3.9), "R5": (4.2, 3.6)}
+    for rid, (x, y) in where.items():
+        sup._q.put(("join", rid))
+        sup._q.put(("msg", Status(rid, RobotState.IDLE, x, y, 0.0, 2000.0, 1.0)))
+    sup._q.put(("msg", MissionSpec(m, Mode.CENTRALIZED)))
+    sup.step()
+    for sid, holders in (("navigate", ("R5",)), ("detect", ("R5",)), ("grip", ("R2",)), ("pull", ("R5",))):
+        sup._q.put(("msg", Claim(m.id, sid, holders, 1.0, 50)))
+    sup._q.put(("msg", Event("R1", EventType.HELP, m.id, "pull", "no encoder progress")))  # not a holder: stale
+    sup.step()
+    sup._q.put(("msg", Event("R5", EventType.HELP, m.id, "pull", "no encoder progress")))
+    sup.step()
+    deadline = time.monotonic() + 30.0
+    sent: list[Command] = []
+    while len([c for c in sent if c.epoch == 51]) < 2 and time.monotonic() < deadline:
+        try:
+            sent.append(got.get(timeout=1.0))
+        except queue.Empty:
+            pass
+    grown = [c for c in sent if c.subtask == "pull" and c.epoch == 51]
+    assert sorted(c.target for c in grown) == ["R1", "R5"], sent  # the caller keeps it, R1 joins
+    assert all(dict(c.args)["holders"] == "R5,R1" for c in grown)
+    assert not [c for c in sent if c.epoch > 51]  # the stale call added nobody
+    pull = m.subtask("pull")
+    views = {r.id: sup._robot_view(r) for r in fleet.robots}
+    assert ruta.fitness(views["R2"], pull, m) > ruta.fitness(views["R1"], pull, m) > 0  # R2 fitter, but busy
+    assert ruta.fitness(views["R4"], pull, m) == 0
+    sup.stop()
