@@ -413,7 +413,7 @@ def expand(grid: Grid, fleet: Fleet, mission_path: str, fleet_path: str,
                 for mass in grid.masses:
                     for k in range(grid.trials):
                         runs.append(RunSpec(len(runs), grid.scenario, mission_path, fleet_path, tuple(team), mode,
-                                            plan, mass, k, grid.seed + k, grid.max_time, log_level, grid.floor))
+                                            plan, mass, k, grid.seed + k, grid.max_time, log_level, floor=grid.floor))
     return runs, notes
 
 
