@@ -4,26 +4,34 @@ The package is installed (not editable) from a copy of this checkout into a new
 virtual environment with pip's cache, once per module; the tests then run that
 venv's ``ubswarm`` and Python, never this one's.  They check that none of the
 simulator's packages came along, that every ``ubswarm_mesh`` module imports
-without them, that a kinematic proxy comes up on the mesh (seen from this
-process through a real Zenoh session), and that the commands needing the
+without them, that a kinematic proxy and a serial proxy (the real firmware in
+simavr behind a pty, started by this process) come up on the mesh (seen from
+this process through a real Zenoh session), and that the commands needing the
 simulator say so in one line and exit 2.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import venv
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from tests.firmware_tools import build_firmware_and_sim
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
+from ubswarm_mesh.serial.simboard import SimBoard
+from ubswarm_mesh.wire import codec
+from ubswarm_mesh.wire.messages import Status
 
 pytestmark = pytest.mark.slow
 
@@ -59,6 +67,33 @@ kind = "servo"
 model = "Parallax continuous-rotation servo"
 pins = [6]
 current_ma = 150
+"""
+
+# the real firmware in simavr behind a pty (started by this process); the gateway's proxy opens the pty
+SERIAL_FLEET = """\
+[fleet]
+name = "gwserial"
+
+[[robot]]
+id = "S1"
+board = "uno"
+url = "{url}"
+battery_mah = 2400
+capacity_mah = 2500
+
+[[robot.device]]
+name = "front_us"
+kind = "ultrasonic"
+model = "PING)))"
+pins = ["D7"]
+current_ma = 30
+
+[[robot.device]]
+name = "side_sonar"
+kind = "sonar"
+model = "MaxBotix LV-EZ"
+pins = ["A1"]
+current_ma = 3
 """
 
 
@@ -104,60 +139,110 @@ def test_gateway_install_has_no_simulator_packages(gateway: GatewayVenv) -> None
     assert "eclipse-zenoh" in freeze and "ubswarm-mesh" in freeze, freeze
 
 
-def test_every_ubswarm_mesh_module_imports_without_the_sim_extra(gateway: GatewayVenv) -> None:
+def test_every_ubswarm_mesh_module_of_the_checkout_is_installed_and_imports_without_the_sim_extra(
+    gateway: GatewayVenv,
+) -> None:
+    # the checkout's modules, found on the source tree (a package left out of pyproject's list is missing)
+    want = sorted(p.relative_to(ROOT).with_suffix("").as_posix().replace("/", ".").removesuffix(".__init__")
+                  for p in (ROOT / "ubswarm_mesh").rglob("*.py"))
     code = f"""
-import importlib, pkgutil, sys
+import importlib, json, pkgutil, sys
 import ubswarm_mesh
 assert "site-packages" in ubswarm_mesh.__file__, ubswarm_mesh.__file__
-names = [m.name for m in pkgutil.walk_packages(ubswarm_mesh.__path__, "ubswarm_mesh.")]
+names = ["ubswarm_mesh"] + [m.name for m in pkgutil.walk_packages(ubswarm_mesh.__path__, "ubswarm_mesh.")]
 for name in names:
     importlib.import_module(name)
-loaded = sorted(m for m in {SIM_MODULES!r} if m in sys.modules)
-print(len(names), "modules;", "loaded:", loaded)
+print(json.dumps({{"names": sorted(names), "loaded": sorted(m for m in {SIM_MODULES!r} if m in sys.modules)}}))
 """
     proc = gateway.run(str(gateway.python), "-c", code)
     assert proc.returncode == 0, proc.stderr
-    count = int(proc.stdout.split()[0])
-    assert count > 40, proc.stdout
-    assert proc.stdout.strip().endswith("loaded: []"), proc.stdout
+    got = json.loads(proc.stdout)
+    assert sorted(set(want) - set(got["names"])) == [], "modules of the checkout missing from the install"
+    assert len(got["names"]) > 40 and got["loaded"] == [], got
+
+
+class GatewayPeer:
+    """``ubswarm peer`` of the gateway venv for one robot, up (its line on stderr) and seen alive through a real session."""
+
+    def __init__(self, gateway: GatewayVenv, fleet: Path, rid: str, swarm: str, backend: str) -> None:
+        self.keys = Keys(swarm)
+        port = free_port()
+        self.proc = subprocess.Popen(
+            [str(gateway.ubswarm), "peer", "--fleet", str(fleet), "--robot", rid, "--swarm", swarm,
+             "--listen", loopback_endpoint(port), "--lease", "2"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            cwd=gateway.root, env=_clean_env(),
+        )
+        self.session: Any = None
+        try:
+            assert self.proc.stderr is not None
+            seen: list[str] = []
+            for line in self.proc.stderr:
+                seen.append(line)
+                if f"peer {rid} up (uno, {backend})" in line:
+                    break
+            else:
+                pytest.fail(f"the gateway proxy exited {self.proc.wait()} before coming up:\n{''.join(seen)}")
+            # it is on the mesh: this process sees its liveliness token through a real session
+            self.session = open_session(MeshConfig(listen=(loopback_endpoint(free_port()),),
+                                                   connect=(loopback_endpoint(port),), multicast_scouting=False))
+            self.session.wait_alive(self.keys.alive_all, [self.keys.alive(rid)], timeout=30.0)
+        except BaseException:
+            self.stop()
+            raise
+
+    def stop(self) -> int:
+        """SIGTERM; the exit code (killed after 20 s)."""
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        return self.proc.returncode
 
 
 def test_kinematic_proxy_comes_up_on_the_mesh_from_the_gateway_install(gateway: GatewayVenv, tmp_path: Path) -> None:
     fleet = tmp_path / "gw.toml"
     fleet.write_text(FLEET)
-    port = free_port()
-    swarm = "gwinstall"
-    proc = subprocess.Popen(
-        [str(gateway.ubswarm), "peer", "--fleet", str(fleet), "--robot", "R1", "--swarm", swarm,
-         "--listen", loopback_endpoint(port), "--lease", "2"],
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        cwd=gateway.root, env=_clean_env(),
-    )
-    session = None
-    try:
-        assert proc.stderr is not None
-        seen: list[str] = []
-        for line in proc.stderr:
-            seen.append(line)
-            if "peer R1 up (uno, kinematic)" in line:
-                break
-        else:
-            pytest.fail(f"the gateway proxy exited {proc.wait()} before coming up:\n{''.join(seen)}")
-        # it is on the mesh: this process sees its liveliness token through a real session
-        session = open_session(MeshConfig(listen=(loopback_endpoint(free_port()),),
-                                          connect=(loopback_endpoint(port),), multicast_scouting=False))
-        session.wait_alive(Keys(swarm).alive_all, [Keys(swarm).alive("R1")], timeout=30.0)
-    finally:
-        if session is not None:
-            session.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
+    peer = GatewayPeer(gateway, fleet, "R1", "gwinstall", "kinematic")
+    assert peer.stop() == 0
+
+
+def test_serial_proxy_on_the_firmware_in_simavr_comes_up_on_the_mesh_from_the_gateway_install(
+    gateway: GatewayVenv, tmp_path: Path
+) -> None:
+    elf, sim = build_firmware_and_sim()  # cached per session (the serial tests build the same)
+    link = tmp_path / "uno0"
+    fleet = tmp_path / "serial.toml"
+    fleet.write_text(SERIAL_FLEET.format(url=link))
+    with SimBoard(elf=elf, sim=sim, link=link, uid="5e71a1b0a2d00002") as board:
+        board.attach(7, "ultrasonic", 1.0)
+        peer = GatewayPeer(gateway, fleet, "S1", "gwserial", "serial")
+        try:
+            # the board's scan went over the pty: S1's status says its ranger works and the absent sonar does not
+            got: list[Status] = []
+            ok = threading.Event()
+
+            def on_status(key: str, payload: bytes) -> None:
+                body = codec.decode(payload).body
+                if isinstance(body, Status) and body.robot == "S1":
+                    got.append(body)
+                    ok.set()
+
+            sub = peer.session.subscribe(peer.keys.status("S1"), on_status)
             try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
-    assert proc.returncode == 0
+                assert ok.wait(30), "no status from the gateway's serial proxy S1"
+            finally:
+                sub.close()
+            assert {n: s.value for n, s in got[-1].devices} == {"front_us": "ok", "side_sonar": "absent"}
+        finally:
+            code = peer.stop()
+    assert code == 0
 
 
 @pytest.mark.parametrize(
