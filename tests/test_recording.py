@@ -9,6 +9,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -23,7 +24,7 @@ from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.net import free_port
 from ubswarm_mesh.mesh.outbox import Outbox
 from ubswarm_mesh.recording import format as fmt
-from ubswarm_mesh.recording.recorder import MeshRecorder
+from ubswarm_mesh.recording.recorder import MAX_QUEUE, MeshRecorder
 from ubswarm_mesh.recording.replay import Replayer
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import Category, Priority, RobotState, Status
@@ -103,7 +104,7 @@ def test_replay_into_a_live_watch_status_and_recorder_shows_the_recorded_robots(
     port = free_port()
     mesh = ["--swarm", swarm, "--connect", f"tcp/127.0.0.1:{port}"]
     again = tmp_path / "again.mcap"
-    recorder = popen("record", "-o", str(again), *mesh)
+    recorder = popen("record", "-o", str(again), "--json", *mesh)
     player = None
     try:
         player = popen("replay", str(demo_recording), "--speed", "4", "--hold", "--swarm", swarm,
@@ -127,7 +128,7 @@ def test_replay_into_a_live_watch_status_and_recorder_shows_the_recorded_robots(
         assert second.returncode == 2 and "has live robots (R1, R2, R3, R4, R5)" in second.stderr, second.stderr
     finally:
         recorder.send_signal(signal.SIGTERM)
-        _, rec_err = recorder.communicate(timeout=60)
+        rec_out, rec_err = recorder.communicate(timeout=60)
         if player is not None:
             player.send_signal(signal.SIGTERM)
             _, err = player.communicate(timeout=60)
@@ -135,6 +136,9 @@ def test_replay_into_a_live_watch_status_and_recorder_shows_the_recorded_robots(
     assert re.search(r"replayed \d+ messages and 5 token changes", err)
     assert recorder.returncode == 0, rec_err
     assert re.search(r"recorded \d+ messages and \d+ token changes", rec_err)
+    summary = json.loads(rec_out)
+    assert (summary["dropped"], summary["dropped_tokens"], summary["max_queue"]) == (0, 0, MAX_QUEUE)
+    assert "DROPPED" not in rec_err
     again_rec = fmt.read(again)
     items = list(again_rec.items())
     assert again_rec.complete, again_rec.problem  # SIGTERM closed it: summary and footer written
@@ -182,6 +186,59 @@ def test_replay_republishes_the_recorded_bytes_in_order_and_keeps_foreign_ones_v
     assert all(k.startswith(f"{target.prefix}/") for k, _ in got)
     assert alive == [(target.alive("R7"), True), (target.alive("R7"), False)]
     assert recording.complete
+
+
+class _HeldWriter(fmt.RecordingWriter):
+    """The real file writer, held at its first message until the test lets it go: a writer that fell behind."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.holding = threading.Event()
+        self.release = threading.Event()
+
+    def sample(self, key: str, payload: bytes, t_ns: int) -> None:
+        self.holding.set()
+        self.release.wait(120)
+        super().sample(key, payload, t_ns)
+
+
+def test_a_recorder_whose_writer_is_held_drops_and_counts_what_exceeds_its_bound_instead_of_queueing_it(
+    loopback_mesh, tmp_path: Path
+) -> None:
+    a, b = loopback_mesh(2)
+    keys = Keys(f"t{secrets.token_hex(4)}")
+    path = tmp_path / "held.mcap"
+    writer = _HeldWriter(path, keyexpr=keys.all)
+    rec = MeshRecorder(b, writer, keys.all, max_queue=5).start()
+    qos = qos_for(Category.SIMPLE, Priority.DATA)  # reliable: every message reaches the recorder
+    tok = None
+    try:
+        _declared(b, a)
+        a.publish(keys.event("R7"), msgpack.packb({"i": 0}), qos)
+        assert writer.holding.wait(30), "the recorder never handed its first message to the writer"
+        for i in range(1, 30):  # 1..5 fill the queue, 6..29 find it full
+            a.publish(keys.event("R7"), msgpack.packb({"i": i}), qos)
+        _wait(lambda: rec.dropped >= 24)
+        tok = a.declare_token(keys.alive("R7"))  # a token change finds the queue full too
+        _wait(lambda: rec.dropped_tokens >= 1)
+        assert (rec.backlog, rec.dropped, rec.dropped_tokens, rec.stats.samples) == (5, 24, 1, 0)
+    finally:
+        writer.release.set()
+        rec.stop()
+        if tok is not None:
+            tok.close()
+    items = list(fmt.read(path).items())
+    assert [msgpack.unpackb(it.payload)["i"] for it in items] == list(range(6))  # the first six, in order
+    assert (rec.dropped, rec.dropped_tokens) == (24, 1)
+    with pytest.raises(ValueError, match="max_queue"):
+        MeshRecorder(b, writer, keys.all, max_queue=0)
+
+
+def test_record_refuses_a_max_queue_below_one_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", "-o", str(tmp_path / "x.mcap"), "--max-queue", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--max-queue must be >= 1" in err and err.strip().count("\n") == 0
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_replay_keeps_the_recorded_gaps_scaled_by_speed(tmp_path: Path, loopback_mesh) -> None:

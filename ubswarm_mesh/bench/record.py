@@ -16,7 +16,8 @@
 4. **Recorder**: the same publisher to a recorder process pinned to one core
    (``MeshRecorder`` + the JSON writer, then ``--raw``); the rate is messages
    over the time from the first received to the file closed, and the loss is
-   what was published but is not in the file.
+   what was published but is not in the file (with the recorder's default
+   queue bound, what it dropped while the writer was that far behind counts).
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ class RecordBenchReport:
         for name in ("json", "raw"):
             r = z[f"recorder_{name}"]
             lines.append(f"  {f'recorder ({name}) end to end':<34}{r['rate']:>10.0f}{r['lost']:>8}"
-                         f"{r['rate'] / z['raw']['rate']:>9.2f}{_offered(r):>10.0f}   queue peak {r['max_backlog']}")
+                         f"{r['rate'] / z['raw']['rate']:>9.2f}{_offered(r):>10.0f}   queue peak {r['max_backlog']}, "
+                         f"dropped {r['dropped']} (bound {r['max_queue']})")
         for name in ("json", "raw"):
             lines.append(f"  {f'writer alone ({name}), no network':<34}{w[name]['rate']:>10.0f}{'-':>8}{'':>9}")
         lines.append(f"  offered: the publisher process's own put rate in that phase (a phase cannot go faster); "
@@ -217,7 +219,7 @@ def _child(a: dict[str, Any]) -> None:
         rec = MeshRecorder(s, RecordingWriter(a["out"], keyexpr=sel, raw=a["raw"]), sel, tokens=False).start()
         tok = s.declare_token(ready)
         deadline = time.monotonic() + a["timeout"]
-        while rec.stats.samples < n and time.monotonic() < deadline:
+        while rec.stats.samples + rec.dropped < n and time.monotonic() < deadline:
             time.sleep(0.005)
         tok.close()
         rec.stop()
@@ -226,6 +228,7 @@ def _child(a: dict[str, Any]) -> None:
         with open(a["out"], "rb") as f:
             in_file = make_reader(f).get_summary().statistics.message_count
         _say({"received": rec.stats.samples, "in_file": in_file, "max_backlog": rec.max_backlog,
+              "dropped": rec.dropped, "max_queue": rec.max_queue,
               "seconds": (end_ns - (rec.stats.first_ns or end_ns)) / 1e9})
     s.close()
 

@@ -4,7 +4,9 @@ Subscribes to KEYEXPR (default: the whole swarm, ubswarm/<swarm>/**) and to the
 liveliness tokens under it, and writes each message as JSON with a JSON Schema
 per message type, one channel per key; anything JSON cannot carry exactly is
 kept verbatim (msgpack).  Progress on stderr; Ctrl-C or SIGTERM closes the file
-cleanly (a recorder killed outright leaves every finished chunk readable).
+cleanly (a recorder killed outright leaves every finished chunk readable).  When
+the file writer falls --max-queue items behind, what arrives is dropped and
+counted (in the progress, the summary and --json) instead of growing in memory.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from typing import Any
 
 from ..keys import Keys
 from .common import add_mesh_args, mesh_config, swarm_of
@@ -32,6 +35,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from", dest="source", metavar="RECORDING", default=None,
                    help="instead of the mesh, re-encode this recording into FILE (e.g. a --raw one as JSON for viewers)")
     p.add_argument("--no-tokens", action="store_true", help="do not record liveliness tokens (robots appearing and vanishing)")
+    p.add_argument("--max-queue", type=int, default=None, metavar="N",
+                   help="messages waiting for the file writer at most; beyond, new ones are dropped and counted "
+                        "(default 100000, about 25 MB)")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
     p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
     add_mesh_args(p)
@@ -40,10 +46,13 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..mesh.session import open_session
     from ..recording.format import RecordingWriter
-    from ..recording.recorder import MeshRecorder
+    from ..recording.recorder import MAX_QUEUE, MeshRecorder
 
     keys = Keys(swarm_of(args))
     sel = args.keyexpr or keys.all
+    max_queue = MAX_QUEUE if args.max_queue is None else args.max_queue
+    if max_queue < 1:
+        raise UsageError(f"--max-queue must be >= 1 (messages waiting for the writer), got {max_queue}")
     if args.count is not None and args.count < 1:
         raise UsageError("--count must be >= 1")
     if args.duration is not None and not args.duration > 0:
@@ -66,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         parts = sel.split("/")
         info = {"swarm": parts[1]} if len(parts) > 2 and parts[0] == "ubswarm" and "*" not in parts[1] else {}
         writer = RecordingWriter(args.output, keyexpr=sel, raw=args.raw, info=info)
-        rec = MeshRecorder(session, writer, sel, tokens=not args.no_tokens).start()
+        rec = MeshRecorder(session, writer, sel, tokens=not args.no_tokens, max_queue=max_queue).start()
         print(f"recording {sel} into {args.output} (Ctrl-C to stop)", file=err, flush=True)
         t0 = time.monotonic()
         deadline = None if args.duration is None else t0 + args.duration
@@ -84,17 +93,17 @@ def run(args: argparse.Namespace) -> int:
                 if now - last >= 2.0:
                     rate = (st.samples - last_n) / (now - last)
                     print(f"  [{now - t0:6.1f} s] {st.samples} messages ({rate:.0f}/s), {st.tokens} token changes, "
-                          f"{_size(args.output)}", file=err, flush=True)
+                          f"{_size(args.output)}{_dropped(rec)}", file=err, flush=True)
                     last, last_n = now, st.samples
         except KeyboardInterrupt:
             pass
         rec.stop()
     st = rec.stats
     summary = {"file": args.output, "keyexpr": sel, "seconds": round(time.monotonic() - t0, 3), "bytes": os.path.getsize(args.output),
-               **st.as_dict()}
+               **st.as_dict(), "dropped": rec.dropped, "dropped_tokens": rec.dropped_tokens, "max_queue": max_queue}
     types = ", ".join(f"{k} {v}" for k, v in summary["by_type"].items()) or "nothing"
     print(f"recorded {st.samples} messages and {st.tokens} token changes in {summary['seconds']:.1f} s into {args.output} "
-          f"({_size(args.output)}): {types}", file=err, flush=True)
+          f"({_size(args.output)}): {types}{_dropped(rec)}", file=err, flush=True)
     if args.json:
         print(json.dumps(summary, indent=1))
     return 0
@@ -125,6 +134,13 @@ def _convert(args: argparse.Namespace) -> int:
         print(json.dumps({"file": args.output, "from": args.source, "bytes": os.path.getsize(args.output), **st.as_dict()},
                          indent=1))
     return 0
+
+
+def _dropped(rec: Any) -> str:
+    if not (rec.dropped or rec.dropped_tokens):
+        return ""
+    return (f"; DROPPED {rec.dropped} messages and {rec.dropped_tokens} token changes (the writer fell "
+            f"--max-queue {rec.max_queue} behind; raise it, or record --raw, which writes faster)")
 
 
 def _size(path: str) -> str:
