@@ -93,6 +93,7 @@ class Swarm:
         self.ports = {r: free_port() for r in robots}
         self.spare = [free_port() for _ in range(extra_ports)]
         self.procs: dict[str, Proc] = {}
+        self.env: dict[str, dict[str, str]] = {}  # a robot's whole environment, when not this process's
         self.clock = ScaledClock(speed, epoch=0.0)
         self.keys = Keys(swarm)
         self.session = None
@@ -110,7 +111,7 @@ class Swarm:
     def start_robot(self, rid: str) -> Proc:
         argv = ["peer", "--fleet", str(self.fleet), "--robot", rid, "--speed", str(self.speed),
                 "--eventlog", str(self.eventlog), "--status-hz", "4", *self.mesh_args(self.ports[rid])]
-        p = Proc(rid, argv, self.tmp / f"{rid}.log")
+        p = Proc(rid, argv, self.tmp / f"{rid}.log", env=self.env.get(rid))
         self.procs[rid] = p
         p.expect(f"peer {rid} up")
         return p

@@ -4,7 +4,8 @@ The package is really installed into the test environment (once per module),
 then its ``patrol`` behaviour carries out examples/patrol/patrol.toml in the
 lockstep simulator (pymunk world, ground truth read only to check it) and on
 ``ubswarm peer`` processes, decentralized and centralized with ``ubswarm
-supervise``, the patrolling robot's process killed with SIGKILL each time.
+supervise``, the patrolling robot's process killed with SIGKILL each time; and
+robots whose machine lacks the behaviour's package hand the round over.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import os
 import re
 import signal
 import subprocess
@@ -27,7 +29,7 @@ from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.mesh.behaviours import factory_for, factory_named
 from ubswarm_mesh.wire import codec
-from ubswarm_mesh.wire.messages import MissionSpec, Mode
+from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, EventType, MissionSpec, Mode, Round
 from ubswarm_sim.run.driver import Fault, SimRun
 
 from .meshproc import ROOT, Swarm
@@ -167,17 +169,22 @@ def test_in_the_simulator_a_killed_patroller_is_replaced_and_the_round_completed
     _walked_the_round(res.trajectories[done[-1]["holders"][0]])
 
 
-def test_a_robot_that_cannot_resolve_a_behaviour_says_so_and_keeps_the_sub_task_unstarted(patrol_pkg) -> None:
-    """The README's known limit (no hand-over yet): the launcher's check passed, the robot lacks the package."""
+def test_in_the_simulator_when_no_robot_can_load_the_behaviour_each_tries_once_and_the_round_ends_released(
+    patrol_pkg,
+) -> None:
+    """The launcher's check passed, every robot lacks the package: each says so once and hands it on; nobody moves."""
     m = load_mission(MISSION)
     m = replace(m, subtasks=(replace(m.subtask("round"), behaviour="not_installed_here"),))
     with SimRun(load_fleet(FLEET), m, seed=1) as run:
-        res = run.run(max_time=10.0)
+        res = run.run(max_time=40.0)
     assert not res.complete
     errors = [e for e in res.events if e["event"] == "error"]
-    assert errors and "unknown behaviour 'not_installed_here'" in errors[0]["detail"]
-    assert [c["state"] for c in res.claims] == ["held"]
-    assert all(x == res.trajectories[errors[0]["robot"]][0][1] for _, x, _, _ in res.trajectories[errors[0]["robot"]])
+    assert sorted(e["robot"] for e in errors) == ROBOTS, errors
+    assert all("unknown behaviour 'not_installed_here'" in e["detail"] and e["subtask"] == "round" for e in errors)
+    assert res.claims[-1]["state"] == "released" and not res.claims[-1]["holders"], res.claims
+    assert sum(1 for c in res.claims if c["state"] == "held") == len(ROBOTS)  # one holder after another
+    for rid in ROBOTS:
+        assert all(x == res.trajectories[rid][0][1] for _, x, _, _ in res.trajectories[rid])
 
 
 # ------------------------------------------------------------------ ubswarm peer processes
@@ -186,11 +193,25 @@ SPEED = 5.0  # one round takes about 5 s of wall time: the kill lands mid-round 
 LEASE = 3.0
 
 
+# a package only P3's machine has: the mission names its behaviour by module (P1 and P2 cannot import it)
+ELSEWHERE = "ubswarm_patrol_elsewhere"
+ONLY_ON = "P3"
+
+
+def _with_path(path: Path) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(path), os.environ.get("PYTHONPATH")) if p)}
+
+
 @pytest.fixture(scope="module")
 def peers(patrol_pkg, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("patrol")
     sw = Swarm(tmp, ROBOTS, speed=SPEED, lease=LEASE, swarm=f"pt{tmp.name[-6:].replace('_', '')}", fleet=FLEET,
                extra_ports=3)
+    elsewhere = tmp / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / f"{ELSEWHERE}.py").write_text("from ubswarm_patrol import patrol  # noqa: F401\n")
+    sw.env[ONLY_ON] = _with_path(elsewhere)
+    sw.elsewhere = elsewhere  # type: ignore[attr-defined]
     try:
         for r in ROBOTS:
             sw.start_robot(r)
@@ -254,6 +275,55 @@ def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
     # (the kinematic body behind `ubswarm peer` has walls at +-5 m and no obstacle in between)
     st = ctl.statuses(timeout=2.0)[taker[0]]
     assert math.hypot(st.x - 3.0, st.y - 1.8) < 0.2, st
+
+
+@pytest.mark.slow
+def test_on_peers_robots_lacking_the_behaviours_package_hand_the_round_over_and_bid_for_it_no_more(
+    peers: Swarm,
+) -> None:
+    """The launcher's machine and P3's have the behaviour's package, P1's and P2's not: the nearer robots
+    win the round first, each says it cannot run it, hands it over and no longer bids; P3 walks it."""
+    sw = peers
+    for r in ROBOTS:
+        if sw.procs[r].proc.poll() is not None:
+            sw.start_robot(r)
+    sw.wait_robots(set(ROBOTS))
+    mid = "patrol-x"
+    file = sw.tmp / f"{mid}.toml"
+    file.write_text(MISSION.read_text().replace('id = "patrol"', f'id = "{mid}"')
+                    .replace('behaviour = "patrol"', f'behaviour = "{ELSEWHERE}:patrol"'))
+    heard: list = []
+    sw.tool()
+    sub = sw.session.subscribe(sw.keys.all, lambda k, p: heard.append(codec.decode(p).body))
+    try:
+        launcher = subprocess.run(
+            [sys.executable, "-m", "ubswarm_mesh.cli.main", "mission", "start", str(file), "--wait", "--json",
+             "--timeout", "120", "--speed", str(SPEED), *sw.mesh_args(sw.spare[2])],
+            capture_output=True, text=True, cwd=ROOT, env=_with_path(sw.elsewhere), timeout=180)  # type: ignore[attr-defined]
+    finally:
+        sub.close()
+    assert launcher.returncode == 0, launcher.stderr
+    summary = json.loads(launcher.stdout)
+    assert summary["complete"], summary
+    assert summary["claims"]["round"]["holders"] == [ONLY_ON]
+    mine = [b for b in heard if getattr(b, "mission", None) == mid]
+    errors = [b for b in mine if isinstance(b, Event) and b.event == EventType.ERROR]
+    failed = [e.robot for e in errors]
+    assert failed and ONLY_ON not in failed and len(set(failed)) == len(failed), failed  # each said so once
+    assert all(f"behaviour '{ELSEWHERE}:patrol' cannot be loaded" in e.detail for e in errors), errors
+    rounds = [b for b in mine if isinstance(b, Round) and b.reason == "behaviour_missing"]
+    assert sorted(r.caller for r in rounds) == sorted(failed), rounds  # each handed it over
+    assert rounds[-1].winner == ONLY_ON
+    for r in rounds:  # a robot that could not run it bids for it no more (fitness 0, unavailable)
+        gave_up = failed[:failed.index(r.caller) + 1]
+        assert not [b.robot for b in r.bids if b.robot in gave_up and (b.available or b.fitness > 0)], r.bids
+    claims = [b for b in mine if isinstance(b, Claim) and b.state == ClaimState.HELD]
+    for rid in failed:  # held in one epoch only (the plan's or a hand-over's), never again after saying so
+        assert len({c.epoch for c in claims if rid in c.holders}) == 1, [(c.epoch, c.holders) for c in claims]
+    statuses = sw.tool().statuses(timeout=2.0)
+    for rid in failed:  # it never set off
+        start = load_fleet(FLEET).robot(rid).pose
+        assert math.hypot(statuses[rid].x - start.x, statuses[rid].y - start.y) < 0.05, statuses[rid]
 
 
 @pytest.mark.slow

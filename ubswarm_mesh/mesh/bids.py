@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from .. import ruta
 from ..kb.model import Robot
 from ..wire.messages import Bid, MissionSpec, RobotState
+from .behaviours import name_for
 from .effects import Call
 
 __all__ = ["Snapshot", "bid_from", "AUCTIONEER_REASONS"]
@@ -35,6 +36,7 @@ class Snapshot:
     auctioneer: str | None = None  # whom this robot takes for the auctioneer
     accepted: Mapping[tuple[str, str], tuple[int, tuple[str, ...]]] = field(default_factory=dict)  # finishes accepted
     removed: bool = False  # out of service (the operator's remove)
+    unrunnable: frozenset[str] = frozenset()  # behaviours this machine cannot load
 
 
 AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
@@ -77,7 +79,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         st = m.subtask(sid)
     except KeyError:
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
-    f = ruta.fitness(snap.view, st, m)
+    f = 0.0 if snap.unrunnable and name_for(m, st) in snap.unrunnable else ruta.fitness(snap.view, st, m)
     u = f * ruta.priority(t_now - spec.started_at, st.announced_at, m.gains.u1)
     ok = (
         f > 0

@@ -67,6 +67,7 @@ from ..wire.messages import (
     UtilityValue,
 )
 from . import allocation
+from .behaviours import name_for
 from .bids import AUCTIONEER_REASONS, Snapshot, bid_from
 from .claims import ClaimTable, auctioneer
 from .effects import (
@@ -194,6 +195,7 @@ class Coordinator:
         self._handing_over: set[tuple[str, str]] = set()
         self._handover_why: dict[tuple[str, str], str] = {}  # the reason a hand-over's retries give
         self.removed = False  # out of service (the operator's remove): bids for nothing, is given nothing
+        self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[str, str]] = set()
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
@@ -241,7 +243,8 @@ class Coordinator:
         current = {(c.mission, c.subtask): (c.epoch, c.holders[0] if c.holders else "", c.state == ClaimState.DONE)
                    for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
-                        frozenset(self.live), current, self.auctioneer(), dict(self._accepted), self.removed)
+                        frozenset(self.live), current, self.auctioneer(), dict(self._accepted), self.removed,
+                        frozenset(self.unrunnable))
 
     def robot_state(self) -> RobotState:
         """What the protocol has this robot doing (the host adds its jobs' own states)."""
@@ -353,7 +356,7 @@ class Coordinator:
         m = spec.mission
         out = {}
         for st in m.subtasks:
-            f = 0.0 if self.removed else ruta.fitness(self.view, st, m)
+            f = 0.0 if self.removed or name_for(m, st) in self.unrunnable else ruta.fitness(self.view, st, m)
             out[st.id] = (f * ruta.priority(now - spec.started_at, st.announced_at, m.gains.u1), f)
         return out
 
@@ -678,6 +681,18 @@ class Coordinator:
         out: list[Effect] = [Publish(Event(self.rid, EventType.SENSOR_FAILED, mid, sid, device))]
         return out + self._hand_over(mid, sid, "sensor_failed", now)
 
+    def on_behaviour_missing(self, mid: str, sid: str, detail: str, now: float) -> list[Effect]:
+        """The job could not start: this machine cannot load the sub-task's behaviour (its package is
+        not installed here).  Say so, bid for none of that behaviour's sub-tasks again, hand this one over."""
+        self.jobs.pop((mid, sid), None)
+        self._helping.discard((mid, sid))
+        out: list[Effect] = [Publish(Event(self.rid, EventType.ERROR, mid, sid, detail[:500]))]
+        run = self.runs.get(mid)
+        if run is not None:
+            self.unrunnable.add(name_for(run.spec.mission, run.spec.mission.subtask(sid)))
+            out += self.on_view(self.view, now)  # its fitness for them is 0 now: the others hear it
+        return out + self._hand_over(mid, sid, "behaviour_missing", now)
+
     def on_job_stuck(self, mid: str, sid: str, now: float) -> list[Effect]:
         """No encoder progress: call for one more robot (once per job)."""
         run = self.runs.get(mid)
@@ -911,6 +926,9 @@ class Coordinator:
             if not ruta.eligible(self.view, st, m):
                 # a device it needs failed since it was given to us: hand it on now
                 out += self._hand_over(c.mission, c.subtask, "sensor_failed", now)
+                continue
+            if name_for(m, st) in self.unrunnable:  # given to us anyway (a supervisor, an old plan)
+                out += self._hand_over(c.mission, c.subtask, "behaviour_missing", now)
                 continue
             if all(d in self.claims.done(c.mission) for d in st.after):
                 self.jobs[k] = c.epoch

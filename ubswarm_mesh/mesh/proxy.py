@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from ..clock import Clock
-from ..errors import HalError, UbswarmError
+from ..errors import BehaviourError, HalError, UbswarmError
 from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
 from ..keys import Keys, parse_key
@@ -597,9 +597,15 @@ class RobotProxy:
             return
         m = run.spec.mission
         st = m.subtask(e.subtask)
+        try:
+            factory = factory_for(m, st)
+        except BehaviourError as exc:  # the launcher's machine has the behaviour's package, this one has not
+            log.error("%s: cannot start %s/%s, handing it over: %s", self.rid, e.mission, e.subtask, exc)
+            self._apply(self.coord.on_behaviour_missing(e.mission, e.subtask, str(exc), self.clock.now()))
+            return
         ctx = BehaviourContext(self.robot, self.hal, self.clock, m, st, self.odometry, self.outbox,
                                self.behaviour_memory(e.mission), e.holders, self.clock.now() - run.spec.started_at)
-        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, factory_for(m, st)(ctx))
+        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, factory(ctx))
 
     def _journal(self, e: fx.Journal) -> None:
         ev = self._events

@@ -273,7 +273,7 @@ class Round:
     mission: str
     subtask: str
     caller: str
-    reason: str  # "sensor_failed", "crash", "join", "help", "initial"
+    reason: str  # "sensor_failed", "behaviour_missing", "crash", "join", "help", "initial", ...
     bids: tuple[Bid, ...]
     winner: str  # "" when nobody was fit
     epoch: int
