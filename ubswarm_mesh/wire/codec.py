@@ -581,6 +581,90 @@ def _schema(cls: type) -> _Record:
     return _Record(cls, tuple(fields))
 
 
+# --------------------------------------------------------------------------- specialised converters
+# Each record type also gets a straight-line encoder and decoder, compiled once from its
+# converters above (so from the same type hints).  They only *accept*: any value they are
+# not sure of raises _Slow, and the caller then runs the generic converters on the whole
+# message, which give the one error message or the same result.  Scalars, enums, names
+# and nested records are inlined; every other field calls its generic converter.
+
+
+class _Slow(Exception):
+    """Internal: the specialised path declines; the generic converters decide."""
+
+
+_MISSING = object()
+_NAMES_KEPT = 1024  # valid names remembered per name field (check_name is a regex)
+
+
+def _check_src(conv: _Conv, x: str, a: str, ns: dict[str, Any], enc: bool, pad: str) -> list[str]:
+    """Lines that check ``x`` against ``conv`` and assign its wire (enc) or record (dec) form to ``a``."""
+    i = len(ns)
+    t = type(conv)
+    if t is _Str:
+        ns[f"c{i}"] = conv
+        lines = [f"if {x}.__class__ is not str or len({x}) > {MAX_STRING}: raise _Slow"]
+        if conv.name is not None:
+            ns[f"ok{i}"] = ok = set()
+            lines += [f"if {x} not in ok{i}:", f"    c{i}._check({x})",
+                      f"    if len(ok{i}) < {_NAMES_KEPT}: ok{i}.add({x})"]
+            del ok
+        lines.append(f"{a} = {x}")
+    elif t is _Int:
+        lines = [f"if {x}.__class__ is not int or not {-(1 << 63)} <= {x} < {1 << 64}: raise _Slow", f"{a} = {x}"]
+    elif t is _Float:
+        lines = [f"if {x}.__class__ is not float:", f"    if {x}.__class__ is not int: raise _Slow",
+                 f"    {x} = float({x})", f"if not isfinite({x}): raise _Slow", f"{a} = {x}"]
+    elif t is _Bool:
+        lines = [f"if {x}.__class__ is not bool: raise _Slow", f"{a} = {x}"]
+    elif t is _Enum and enc:
+        ns[f"e{i}"] = conv.cls
+        lines = [f"if {x}.__class__ is not e{i}: raise _Slow", f"{a} = {x}._value_"]
+    elif t is _Enum:
+        ns[f"e{i}"], ns[f"r{i}"] = conv.by_value, conv.raw
+        lines = [f"{a} = e{i}.get({x}) if {x}.__class__ is r{i} else None", f"if {a} is None: raise _Slow"]
+    elif t is _Optional:
+        inner = _check_src(conv.inner, x, a, ns, enc, "")
+        lines = [f"if {x} is None: {a} = None", "else:", *("    " + s for s in inner)]
+    elif t is _Record:
+        ns[f"f{i}"] = _compiled(conv.cls)[0 if enc else 1]
+        lines = [f"{a} = f{i}({x})"]
+    else:
+        ns[f"c{i}"] = conv
+        lines = [f"{a} = c{i}.{'enc' if enc else 'dec'}({x})"]
+    return [pad + s for s in lines]
+
+
+@cache
+def _compiled(cls: type) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
+    """``cls``'s specialised (encoder, decoder): record -> map, map -> record; both raise _Slow."""
+    rec = _schema(cls)
+    dc = {f.name: f for f in dataclasses.fields(cls)}
+    ns: dict[str, Any] = {"_Slow": _Slow, "isfinite": math.isfinite, "_MISSING": _MISSING, "cls": cls,
+                          "names": frozenset(rec.by_name)}
+    enc = ["def enc(v):", "    if v.__class__ is not cls: raise _Slow"]
+    dec = ["def dec(v):", "    if v.__class__ is not dict or not v.keys() <= names: raise _Slow"]
+    positional = all(f.init and not f.kw_only for f in dc.values())
+    args = []
+    for k, f in enumerate(rec.fields):
+        enc.append(f"    x = v.{f.name}")
+        enc += _check_src(f.conv, "x", f"a{k}", ns, True, "    ")
+        dec.append(f"    x = v.get({f.name!r}, _MISSING)")
+        body = _check_src(f.conv, "x", f"a{k}", ns, False, "        ")
+        if f.required:
+            dec += ["    if x is _MISSING: raise _Slow", *(s[4:] for s in body)]
+        else:
+            d = dc[f.name]
+            ns[f"d{k}"] = d.default if d.default is not dataclasses.MISSING else d.default_factory
+            call = "" if d.default is not dataclasses.MISSING else "()"
+            dec += [f"    if x is _MISSING: a{k} = d{k}{call}", "    else:", *body]
+        args.append(f"a{k}" if positional else f"{f.name}=a{k}")
+    enc.append("    return {" + ", ".join(f"{f.name!r}: a{k}" for k, f in enumerate(rec.fields)) + "}")
+    dec.append(f"    return cls({', '.join(args)})")
+    exec("\n".join(enc + dec), ns)  # noqa: S102 - source built above from the record's converters
+    return ns["enc"], ns["dec"]
+
+
 # --------------------------------------------------------------------------- envelope
 
 _STR = _Str(None, False)
@@ -626,38 +710,85 @@ def _check_timing(cat: Category, deadline: Any, rate: Any) -> None:
         raise _Invalid(f"rate is only for stream messages, not {cat.value}")
 
 
+_KINDS = {m.value: m for m in Kind}
+_CATS = {m.value: m for m in Category}
+_PRIOS = {m.value: m for m in Priority}
+_ORIGINS_OK: set[str] = set()
+_HEADER_SET = frozenset(_HEADER_KEYS)
+_HEADER_REQUIRED = frozenset(("v", "type", "kind", "cat", "prio", "origin", "seq", "ts", "body"))
+
+
+def _fast_origin(origin: Any) -> str:
+    if origin.__class__ is not str:
+        raise _Slow
+    if origin not in _ORIGINS_OK:  # a str of a valid name once it is in the set
+        _ORIGIN._check(origin)
+        if len(_ORIGINS_OK) < _NAMES_KEPT:
+            _ORIGINS_OK.add(origin)
+    return origin
+
+
+def _fast_float(x: Any) -> float:
+    if x.__class__ is not float:
+        if x.__class__ is not int:
+            raise _Slow
+        x = float(x)
+    if not math.isfinite(x):
+        raise _Slow
+    return x
+
+
+def _fast_encode(env: Envelope) -> dict[str, Any]:
+    """The map :func:`encode` packs, by the specialised path (raises _Slow or _Invalid to decline)."""
+    body, cat = env.body, env.category
+    name = _TYPE_NAMES.get(body.__class__)
+    seq, deadline, rate = env.seq, env.deadline, env.rate_hz
+    if (name is None or env.version != SCHEMA_VERSION or env.kind.__class__ is not Kind or cat.__class__ is not Category
+            or env.priority.__class__ is not Priority or seq.__class__ is not int or not 0 <= seq < 1 << 64):
+        raise _Slow
+    out = {"v": SCHEMA_VERSION, "type": name, "kind": env.kind._value_, "cat": cat._value_,
+           "prio": env.priority._value_, "origin": _fast_origin(env.origin), "seq": seq, "ts": _fast_float(env.ts)}
+    if deadline is not None:
+        out["deadline"] = deadline = _fast_float(deadline)
+    if rate is not None:
+        out["rate"] = rate = _fast_float(rate)
+    _check_timing(cat, deadline, rate)
+    out["body"] = _compiled(body.__class__)[0](body)
+    return out
+
+
+def _fast_decode(m: Any, now: float | None) -> Envelope:
+    """The envelope of an unpacked message, by the specialised path (raises _Slow or _Invalid to decline)."""
+    if m.__class__ is not dict or not _HEADER_REQUIRED <= m.keys() <= _HEADER_SET:
+        raise _Slow
+    tname, seq = m["type"], m["seq"]
+    body_cls = BODY_TYPES.get(tname) if tname.__class__ is str else None
+    kind, cat, prio = _KINDS.get(m["kind"]), _CATS.get(m["cat"]), _PRIOS.get(m["prio"])
+    if (body_cls is None or m["v"].__class__ is not int or m["v"] != SCHEMA_VERSION or kind is None or cat is None
+            or prio is None or m["kind"].__class__ is not str or m["cat"].__class__ is not str
+            or m["prio"].__class__ is not int or seq.__class__ is not int or not 0 <= seq < 1 << 64):
+        raise _Slow
+    deadline, rate = m.get("deadline"), m.get("rate")
+    if deadline is not None:
+        deadline = _fast_float(deadline)
+        if now is not None and deadline < now:
+            raise _Slow  # expired: the generic path raises DeadlineExpired
+    if rate is not None:
+        rate = _fast_float(rate)
+    _check_timing(cat, deadline, rate)
+    return Envelope(body=_compiled(body_cls)[1](m["body"]), origin=_fast_origin(m["origin"]), seq=seq, ts=_fast_float(m["ts"]),
+                    kind=kind, category=cat, priority=prio, deadline=deadline, rate_hz=rate, version=SCHEMA_VERSION)
+
+
 def encode(env: Envelope) -> bytes:
     """Validate ``env`` and pack it; WireError says what is wrong with it."""
     if type(env) is not Envelope:
         raise WireError(f"encode takes an Envelope, {_got(env)}")
     try:
-        name = wire_name(type(env.body))
-        if env.version != SCHEMA_VERSION:
-            raise _Invalid(
-                f"this codec writes schema version {SCHEMA_VERSION}, not {env.version!r}"
-            )
-        out: dict[str, Any] = {
-            "v": SCHEMA_VERSION,
-            "type": name,
-            "kind": _header_field("kind", _KIND, env.kind, True),
-            "cat": _header_field("cat", _CAT, env.category, True),
-            "prio": _header_field("prio", _PRIO, env.priority, True),
-            "origin": _header_field("origin", _ORIGIN, env.origin, True),
-            "seq": _header_field("seq", _INT, env.seq, True),
-            "ts": _header_field("ts", _FLOAT, env.ts, True),
-        }
-        if out["seq"] < 0:
-            raise _Invalid(f"seq: must be >= 0, got {env.seq}")
-        deadline = (
-            None if env.deadline is None else _header_field("deadline", _FLOAT, env.deadline, True)
-        )
-        rate = None if env.rate_hz is None else _header_field("rate", _FLOAT, env.rate_hz, True)
-        _check_timing(env.category, deadline, rate)
-        if deadline is not None:
-            out["deadline"] = deadline
-        if rate is not None:
-            out["rate"] = rate
-        out["body"] = _header_field("body", _schema(type(env.body)), env.body, True)
+        try:
+            out = _fast_encode(env)
+        except Exception:  # declined: the generic converters decide (and word any error)
+            out = _encode_map(env)
         data = msgpack.packb(out, use_bin_type=True)
     except _Invalid as e:
         raise WireError(f"cannot encode message: {e.where()}: {e.problem}") from None
@@ -667,6 +798,38 @@ def encode(env: Envelope) -> bytes:
             "split it or send less"
         )
     return data
+
+
+def _encode_map(env: Envelope) -> dict[str, Any]:
+    """The map :func:`encode` packs, by the generic converters; raises _Invalid."""
+    name = wire_name(type(env.body))
+    if env.version != SCHEMA_VERSION:
+        raise _Invalid(
+            f"this codec writes schema version {SCHEMA_VERSION}, not {env.version!r}"
+        )
+    out: dict[str, Any] = {
+        "v": SCHEMA_VERSION,
+        "type": name,
+        "kind": _header_field("kind", _KIND, env.kind, True),
+        "cat": _header_field("cat", _CAT, env.category, True),
+        "prio": _header_field("prio", _PRIO, env.priority, True),
+        "origin": _header_field("origin", _ORIGIN, env.origin, True),
+        "seq": _header_field("seq", _INT, env.seq, True),
+        "ts": _header_field("ts", _FLOAT, env.ts, True),
+    }
+    if out["seq"] < 0:
+        raise _Invalid(f"seq: must be >= 0, got {env.seq}")
+    deadline = (
+        None if env.deadline is None else _header_field("deadline", _FLOAT, env.deadline, True)
+    )
+    rate = None if env.rate_hz is None else _header_field("rate", _FLOAT, env.rate_hz, True)
+    _check_timing(env.category, deadline, rate)
+    if deadline is not None:
+        out["deadline"] = deadline
+    if rate is not None:
+        out["rate"] = rate
+    out["body"] = _header_field("body", _schema(type(env.body)), env.body, True)
+    return out
 
 
 def _unpack(data: Any) -> Any:
@@ -696,6 +859,14 @@ def decode(data: bytes | bytearray | memoryview, *, now: float | None = None) ->
     the header is validated first, the body of an expired message is not.
     """
     m = _unpack(data)
+    try:
+        return _fast_decode(m, now)
+    except Exception:  # declined: the generic converters decide (and word any error)
+        return _decode_map(m, now)
+
+
+def _decode_map(m: Any, now: float | None) -> Envelope:
+    """The envelope of an unpacked message, by the generic converters; raises WireError."""
     if type(m) is not dict:
         raise WireError(f"message: expected a map, {_got(m)}")
     try:
