@@ -119,6 +119,26 @@ def test_orphans_are_reauctioned_only_after_the_orphan_wait_and_by_the_auctionee
     assert not of(cs["R2"].tick(20.0), fx.CallForBids)
 
 
+def test_the_next_deadline_is_where_an_orphans_wait_and_the_fence_end() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r1, r3 = cs["R1"], cs["R3"]
+    r1.tick(9.0)  # the re-read after the joins is done: no timer left
+    assert r1.next_deadline(9.0) is None
+    r1.on_leave("R3", 10.0)
+    r1.tick(10.0)
+    assert r1.next_deadline(10.0) == 15.0  # the orphan wait (5 s) from the leave
+    assert not of(r1.tick(14.999), fx.CallForBids)
+    assert of(r1.tick(15.0), fx.CallForBids)  # a host ticking at the deadline calls at once
+    assert r1.next_deadline(15.0) == 15.0 + MISSION.gains.t_out  # only future timers
+    r3.tick(9.0)
+    for r in ("R1", "R2", "R4"):
+        r3.on_leave(r, 10.0)
+    r3.tick(10.0)
+    assert r3.jobs and r3.next_deadline(10.0) == 11.0  # the fence (1 s)
+    assert of(r3.tick(11.0), fx.StopJob)
+
+
 def test_a_crash_auction_is_vetoed_by_a_bidder_that_still_sees_the_holder() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)

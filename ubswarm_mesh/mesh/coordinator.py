@@ -876,6 +876,21 @@ class Coordinator:
             out += self._republish(done_too=False)
         return out
 
+    def next_deadline(self, now: float) -> float | None:
+        """The earliest time after ``now`` at which :meth:`tick` has a timer to act on (an
+        orphan's wait, the fencing delay, a re-sync), so a host can tick then rather than at
+        its next period; None when no such timer runs.  Periodic timers are left to the period."""
+        at = []
+        if self.jobs and self._unfresh_since is not None:
+            at.append(self._unfresh_since + self.p.fence_s)
+        if self._resync_at is not None:
+            at.append(self._resync_at)
+        for run in self.runs.values():
+            if run.active and not run.centralized:
+                for since in run.orphan_since.values():
+                    at += (since + self.p.orphan_wait_s, since + self.p.orphan_wait_s + run.spec.mission.gains.t_out)
+        return min((t for t in at if t > now), default=None)
+
     def _running(self) -> tuple[str, ...]:
         return tuple(sorted(mid for mid, r in self.runs.items() if r.active))
 

@@ -22,6 +22,7 @@ liveliness token, outbox (sequence numbers) and keys.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -82,6 +83,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
 
+
+_TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
 
 MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
 
@@ -469,9 +472,9 @@ class RobotProxy:
 
     def _loop(self) -> None:
         period = self.opts.tick_s
-        next_tick = time.monotonic()
+        next_tick = timer = time.monotonic()
         while not self._stop.is_set():
-            timeout = max(0.0, next_tick - time.monotonic())
+            timeout = max(0.0, min(next_tick, timer) - time.monotonic())
             try:
                 kind, item = self._q.get(timeout=timeout)
                 with self._lock:
@@ -480,10 +483,22 @@ class RobotProxy:
                 self._run_deferred()
             except queue.Empty:
                 pass
-            if time.monotonic() >= next_tick or self._prompt:
+            t = time.monotonic()
+            if t >= next_tick or t >= timer or self._prompt:
                 self._prompt = False
-                next_tick = time.monotonic() + period
+                next_tick = t + period
                 self.step()
+            timer = self._timer_at()
+
+    def _timer_at(self) -> float:
+        """Monotonic time of the coordinator's next timer (an orphan's wait ends, a fence), so
+        a crashed holder's work is called for at its deadline, not at the next tick after it."""
+        with self._lock:
+            now = self.clock.now()
+            at = self.coord.next_deadline(now)
+        if at is None:
+            return math.inf
+        return time.monotonic() + self.clock.to_wall(at - now) + _TIMER_SLACK_S
 
     # ------------------------------------------------------------- handlers
 
