@@ -100,6 +100,7 @@ def test_small_run_reports_every_figure() -> None:
     assert sensor["winners"] == ["g00"]  # the fittest bidder, never the failed holder
     assert crash["total"]["n"] == 1 and crash["winners"] == ["g00"]
     assert 0 < crash["total"]["p50_ms"] < 60_000
+    assert crash["call"]["n"] == 1 and 0 < crash["call"]["p50_ms"] < crash["total"]["p50_ms"]  # kill -> call, then the auction
     fan = rep["fanout"]
     assert fan["robots"] == 3 and not fan["silent"] and fan["received"] > 0 and fan["lost"] >= 0
     for proc in ("one_proxy", "gateway"):

@@ -305,7 +305,10 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
     ct = crash.get("total", {})
     bound = (lease_s + FENCE_S) * 1000.0 + CRASH_SLACK_MS
     p99 = ct.get("p99_ms")
-    figs.append(Figure("crash takeover p50", ct.get("p50_ms"), "ms", "-", None, f"{ct.get('n', 0)} kill -9 rounds"))
+    call = crash.get("call", {})
+    figs.append(Figure("crash takeover p50", ct.get("p50_ms"), "ms", "-", None,
+                       f"{ct.get('n', 0)} kill -9 rounds; kill -> call for bids p50/p99 "
+                       f"{call.get('p50_ms')}/{call.get('p99_ms')} ms, the rest the auction"))
     figs.append(Figure("crash takeover p99", p99, "ms", f"<= lease + fence + {CRASH_SLACK_MS:g} = {bound:g} ms",
                        None if p99 is None else p99 <= bound,
                        "" if p99 is None else f"margin {bound - p99:.1f} ms under the bound"))
@@ -471,6 +474,11 @@ class _Observer:
         if not got:
             raise MeshTimeoutError(f"{what} not seen within {timeout:g} s")
         return got
+
+    def within(self, pred: Callable[[], Any], timeout: float) -> Any:
+        """``pred()`` once it is true, or None after ``timeout`` seconds."""
+        with self._cond:
+            return self._cond.wait_for(pred, timeout) or None
 
     def first_claim(self, since: int, pred: Callable[[Any], bool]) -> _Seen | None:
         return next((s for s in self.claims[since:] if pred(s.body)), None)
@@ -673,17 +681,20 @@ class _Run:
     def crash_round(self, holder: str) -> dict[str, Any]:
         m, spec = self._new_mission("c", holder)
         time.sleep(self.rng.uniform(0.0, TICK_S))
-        mark = len(self.obs.claims)
+        mark, rmark = len(self.obs.claims), len(self.obs.rounds)
         proc = self.holder_proc[holder]
         t0 = time.perf_counter()
         proc.kill9()
         new = self._takeover(m, holder, mark)
+        # the crash auction's round summary, published with its claim
+        rnd = self.obs.within(lambda: next((r for r in self.obs.rounds[rmark:] if r.body.mission == m.id), None), 2.0)
         self._stop(spec)
         self.children.remove(proc)
         self.ports[holder] = self._free_port()  # a fresh port: the old one may linger
         self.spawn_holder(holder)
-        return {"mission": m.id, "holder": holder, "winner": ",".join(new.body.holders),
-                "total_ms": (new.t - t0) * 1e3}
+        total = (new.t - t0) * 1e3
+        return {"mission": m.id, "holder": holder, "winner": ",".join(new.body.holders), "total_ms": total,
+                "call_ms": None if rnd is None else total - rnd.body.latency_ms}  # kill -> the call for bids
 
     def fanout(self, seconds: float) -> dict[str, Any]:
         # Every mission is stopped by now; a fresh status of each robot tells which still
@@ -760,7 +771,9 @@ def _rounds(run: _Run, layout: Layout, warmup: int, rounds: int, crash_rounds: i
     for i in range(crash_rounds):
         row = run.crash_round(layout.holders[i % len(layout.holders)])
         crash_rows.append(row)
-        progress(f"{tag}crash round {i + 1}/{crash_rounds}: kill -9 {row['holder']} -> {row['winner']} in {row['total_ms']:.1f} ms")
+        call = "" if row["call_ms"] is None else f" (call for bids at {row['call_ms']:.1f} ms)"
+        progress(f"{tag}crash round {i + 1}/{crash_rounds}: kill -9 {row['holder']} -> {row['winner']} in "
+                 f"{row['total_ms']:.1f} ms{call}")
     return sensor_rows, crash_rows
 
 
@@ -856,6 +869,7 @@ def bench_failover(
         "winners": sorted({r["winner"] for r in sensor_rows}),
     }
     crash = {"total": latency_stats([r["total_ms"] for r in crash_rows]),
+             "call": latency_stats([r["call_ms"] for r in crash_rows if r["call_ms"] is not None]),
              "winners": sorted({r["winner"] for r in crash_rows})}
     figs = _figures(peers, raw, sensor, crash, fan, mem, lease_s, status_hz) + _tls_figures(peers, sensor, crash, tls)
     lay = {"holders": list(layout.holders), "gateways": [list(g) for g in layout.gateways]}
