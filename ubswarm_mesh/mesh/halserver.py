@@ -308,18 +308,20 @@ class HalServer:
     # ------------------------------------------------------------ the rules
     def handle(self, req: HalRequest) -> HalReply:
         """Serve one decoded request: the reply, an error code and message on failure."""
-        base = HalReply(self.rid, req.device, req.op)
         try:
-            return self._serve(req, base)
+            return self._serve(req)
         except HalError as exc:
             holder = exc.holder if isinstance(exc, DeviceBusy) else ""
-            return _err(base, code_for(exc), str(exc), holder)
+            return _err(self._base(req), code_for(exc), str(exc), holder)
         except (ValueError, TypeError) as exc:  # the request's value or attributes are wrong
-            return _err(base, HalCode.BAD_REQUEST, f"{self.rid}: {req.op.value} {req.device}: {exc}")
+            return _err(self._base(req), HalCode.BAD_REQUEST, f"{self.rid}: {req.op.value} {req.device}: {exc}")
         except UbswarmError as exc:
-            return _err(base, HalCode.HAL_ERROR, f"{self.rid}: {req.op.value} {req.device}: {exc}")
+            return _err(self._base(req), HalCode.HAL_ERROR, f"{self.rid}: {req.op.value} {req.device}: {exc}")
 
-    def _serve(self, req: HalRequest, base: HalReply) -> HalReply:
+    def _base(self, req: HalRequest) -> HalReply:
+        return HalReply(self.rid, req.device, req.op)
+
+    def _serve(self, req: HalRequest) -> HalReply:
         dev, op, hal = req.device, req.op, self.hal
         if dev not in self._devices:
             raise NoSuchDevice(
@@ -330,6 +332,7 @@ class HalServer:
             self._check_writable(dev, req.client, op, now)
         if op is HalOp.READ:
             return HalReply(self.rid, dev, op, value=plain_value(hal.read(dev)))
+        base = self._base(req)
         if op is HalOp.WRITE:
             hal.write(dev, _writable(req.value))
             return base
