@@ -11,7 +11,8 @@ plain MessagePack (str, int, float, bool, nil, arrays, maps), so
 ``msgpack.unpackb(data)`` in any tool reads every message.
 
 Bodies are (de)serialised generically from the dataclass type hints, so a new
-message record needs no codec code.  Supported field types and their wire form:
+message record needs no codec code (a specialised encoder and decoder per type,
+compiled from the same converters, takes the common case; see below).  Supported field types and their wire form:
 
 ==============================  ==============================================
 ``str`` ``int`` ``float`` ``bool``  the same (ints are accepted for floats; bool
