@@ -12,6 +12,7 @@ read the fields by name.
 from __future__ import annotations
 
 import json
+import math
 from functools import cache
 from typing import Any
 
@@ -38,9 +39,16 @@ def _of(conv: Any) -> dict[str, Any]:
     if isinstance(conv, c._Bool):
         return {"type": "boolean"}
     if isinstance(conv, c._Int):
-        return {"type": "integer", "minimum": -(1 << 63), "maximum": (1 << 64) - 1}
+        return {"type": "integer", "minimum": -(1 << c.MAX_INT_BITS) + 1, "maximum": (1 << c.MAX_INT_BITS) - 1}
     if isinstance(conv, c._Float):
-        return {"type": "number"}
+        return {"type": "number", "minimum": -c.MAX_FLOAT, "maximum": c.MAX_FLOAT}
+    if isinstance(conv, c._Range):  # a field's own range, on the number or on each item of an array
+        inner = _of(conv.inner)
+        target = inner.get("items", inner) if inner.get("type") == "array" else inner
+        for t in target.get("anyOf", [target]):
+            if t.get("type") in ("integer", "number"):
+                t.update({k: v for k, v in (("minimum", conv.lo), ("maximum", conv.hi)) if math.isfinite(v)})
+        return inner
     if isinstance(conv, c._Enum):
         values = [m.value for m in conv.cls]  # type: ignore[attr-defined]
         return {"type": "string" if conv.raw is str else "integer", "enum": values, "title": conv.cls.__name__}
