@@ -333,6 +333,11 @@ class PoseEKF:
             raise ConfigError(f"slip must be >= 0, got {slip}", entry="PoseEKF.set_slip")
         self._slip = float(slip)
 
+    def widen(self, var: Sequence[float]) -> None:
+        """Add ``var`` (x, y, theta variances) to the covariance: the estimate is known to be off
+        by more than it believes (e.g. a run of readings gated out against a known map)."""
+        self._kf.P = self._kf.P + np.diag(np.asarray(var, dtype=np.float64))
+
     # --- prediction ----------------------------------------------------------
     def predict(self, d_left_ticks: int, d_right_ticks: int) -> Pose:
         m = self.odo.metres_per_tick

@@ -127,8 +127,19 @@ def metrics(run: SimRun) -> dict[str, Any]:
     det = [e for e in run.recorder.team
            if e["type"] == "sighting" and e["subtask"] == "detect" and e["basis"] == SightingBasis.ESTIMATE.value]
     est_err = math.hypot(det[-1]["x"] - start[0], det[-1]["y"] - start[1]) if det else None
+    est_pose, dead_pose = [], []
+    for rid in run.proxies:
+        lk = link(run, rid)
+        if lk is None:
+            continue
+        t = run.world.truth_pose(rid)
+        est_pose.append(math.hypot(lk.odo.x - t.x, lk.odo.y - t.y))
+        dead_pose.append(math.hypot(lk.dead.x - t.x, lk.dead.y - t.y))
     return {
         "dummy_mass_g": run.extra.get("dummy_mass_g"),
+        # the worst robot's position error at the end: re-localised estimate, odometry alone
+        "pose_error_m": round(max(est_pose), 3) if est_pose else None,
+        "odometry_error_m": round(max(dead_pose), 3) if dead_pose else None,
         "pulled_m": round(pulled, 3),
         "pull_m": pull_m,
         "dummy_in_goal": in_goal,

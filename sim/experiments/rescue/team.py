@@ -6,28 +6,40 @@ what the team said (the typed :class:`~ubswarm_mesh.wire.messages.Sighting`
 and :class:`~ubswarm_mesh.wire.messages.Sync` messages and the pull's
 claims, from ``ctx.team`` in the order they arrived) into its view, and says
 this robot's part through the robot's outbox.  Its pose estimate is wheel
-odometry corrected by the robot's known slip factor.
+odometry (corrected by the robot's known slip factor) re-localised with its
+range sensors against the arena's plan, the walls and fixed obstacles of the
+mission's world file (:mod:`ubswarm_sim.estimation.localiser`); without a
+plan it is odometry alone.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 from typing import Any
 
-from ubswarm_mesh.errors import ConfigError
+from ubswarm_mesh.errors import ConfigError, HalError
 from ubswarm_mesh.hal.base import WHEELS
 from ubswarm_mesh.kb.model import DeviceClass, Mission
 from ubswarm_mesh.mesh.behaviours import BehaviourContext, Odometry
 from ubswarm_mesh.wire.messages import Claim, ClaimState, Sighting, SightingBasis, Sync, SyncKind
 
+from ...estimation.ekf import OdometryParams
+from ...estimation.localiser import RANGERS, PlanLocaliser, plan_map, range_sensors
 from ...world.camera import CameraParams
+from ...world.world import load_layout
+
+log = logging.getLogger(__name__)
 
 __all__ = ["RescueLink", "link_of", "link_in", "DUMMY_SIZE_M", "scenario_pair"]
 
 #: what the rescuers are told of the dummy (length, width in m) unless [scenario] dummy_size_m says
 DUMMY_SIZE_M = (0.40, 0.15)
 _STORE_KEY = "rescue"
+# a range reading for re-localisation after this much travel or turn, at most every few steps
+RELOC_M, RELOC_RAD, RELOC_STEPS = 0.04, 0.1, 3
+ODO_DIST_NOISE, ODO_SLIP = 0.003, 0.01  # how far the robot distrusts its encoders (EKF process noise)
 
 
 def scenario_pair(mission: Mission, what: str, value: Any) -> tuple[float, float]:
@@ -71,17 +83,31 @@ class RescueLink:
         self.dummy_size = scenario_pair(mission, "dummy_size_m", size) if size is not None else DUMMY_SIZE_M
         self._heard = 0  # how much of the team log is folded in
         attrs = hal.get_attributes(WHEELS)
-        # The robot knows its own slip factor (fleet file): it divides the encoders' over-reading.
-        tpr = float(attrs.get("ticks_per_rev", 64)) * robot.slip
         self.length_m = float(attrs.get("length_m", 0.2))
         self.reach_m = float(attrs.get("reach_m", 0.05))
-        self.odo = Odometry(robot.pose, tpr, float(attrs.get("wheel_radius_m", 0.033)),
-                            float(attrs.get("wheel_base_m", 0.14)))
         self.ranger = next((d.name for d in robot.devices
-                            if d.kind in (DeviceClass.ULTRASONIC, DeviceClass.INFRARED, DeviceClass.SONAR)
-                            and "left" not in d.name and "right" not in d.name), None)
+                            if d.kind in RANGERS and "left" not in d.name and "right" not in d.name), None)
+        self.odo = self._localiser(attrs, ctx)
+        # dead reckoning alone, for the report's comparison (behaviours steer by self.odo)
+        self.dead = Odometry(robot.pose, self.odo.ekf.odo.ticks_per_rev, self.odo.ekf.odo.wheel_radius,
+                             self.odo.ekf.odo.wheel_base)
+        self._reloc_from: tuple[float, float, float, int] | None = None
+        self._steps = 0
         self.camera = next((d.name for d in robot.devices if d.kind is DeviceClass.CAMERA), None)
         self.cam_params = self._camera_params() if self.camera else None
+
+    def _localiser(self, wheels: dict[str, Any], ctx: BehaviourContext) -> PlanLocaliser:
+        # The robot knows its own slip factor (fleet file): it divides the encoders' over-reading.
+        odo = OdometryParams(int(wheels.get("ticks_per_rev", 64)),
+                             float(wheels.get("wheel_radius_m", 0.033)) / self.robot.slip,
+                             float(wheels.get("wheel_base_m", 0.14)), dist_noise=ODO_DIST_NOISE, slip=ODO_SLIP)
+        plan = None
+        world = self.mission.param("world") or self.mission.scenario or "arena"  # as scenario.build picks it
+        try:
+            plan = plan_map(load_layout(str(world)))
+        except ConfigError as exc:
+            log.warning("%s: no plan of world %r to re-localise against (%s): odometry only", self.rid, world, exc)
+        return PlanLocaliser(self.robot.pose, odo, plan, range_sensors(self.robot, self.hal))
 
     def _camera_params(self) -> CameraParams:
         assert self.camera is not None
@@ -138,9 +164,30 @@ class RescueLink:
 
     # -- what the robot senses
     def read_ticks(self, ctx: BehaviourContext) -> None:
+        """Fold in the encoders; after enough travel, one range reading per ranger against the plan.
+        The proxy's odometry (its status pose) follows the corrected estimate."""
         ticks = ctx.read_ticks()
-        if ticks is not None:
-            self.odo.update(ticks)
+        if ticks is None:
+            return
+        o = self.odo
+        o.update(ticks)
+        self.dead.update(ticks)
+        self._steps += 1
+        ref = self._reloc_from
+        if o.can_correct and (ref is None or (
+                self._steps - ref[3] >= RELOC_STEPS
+                and (math.hypot(o.x - ref[0], o.y - ref[1]) >= RELOC_M or abs(_wrap(o.theta - ref[2])) >= RELOC_RAD))):
+            self._reloc_from = (o.x, o.y, o.theta, self._steps)
+            for name in list(o.sensors):
+                try:
+                    reading = float(self.hal.read(name))
+                except HalError as exc:  # a failed ranger: steer by the rest, never fail the sub-task for it
+                    log.debug("%s: %s out of re-localisation: %s", self.rid, name, exc)
+                    del o.sensors[name]
+                    continue
+                o.correct(name, reading)
+        odo = ctx.odometry
+        odo.x, odo.y, odo.theta = o.x, o.y, o.theta
 
     def front_range(self) -> float | None:
         """Front range (m), a zero reading repeated as the paper did; None without a ranger."""
@@ -178,6 +225,10 @@ class RescueLink:
         o = self.odo
         h = 0.5 * self.length_m
         return o.x + h * math.cos(o.theta), o.y + h * math.sin(o.theta)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def link_of(ctx: BehaviourContext) -> RescueLink:
