@@ -22,7 +22,8 @@ def ubswarm(*args: str) -> subprocess.CompletedProcess[str]:
 
 @pytest.mark.slow
 def test_bench_sim_smoke_produces_every_figure() -> None:
-    p = ubswarm("bench", "sim", "--max-time", "30", "--trials", "1", "--teams", "R1,R2,R3", "R2,R3,R5", "--json")
+    p = ubswarm("bench", "sim", "--max-time", "30", "--trials", "1", "--teams", "R1,R2,R3", "R2,R3,R5",
+                "--sweep", "5", "--json")
     assert p.returncode == 0, p.stderr[-3000:]
     doc = json.loads(p.stdout)
     rtf, grid, targets = doc["rtf"], doc["grid"], doc["targets"]
@@ -36,10 +37,14 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     assert set(targets) == {"real-time factor", "4-run grid wall time"}
     for t in targets.values():
         assert isinstance(t["pass"], bool) and t["value"] > 0
-    assert targets["real-time factor"]["target"] == 50 and targets["4-run grid wall time"]["target"] == 180
+    sweep = doc["sweep"]  # 2 teams x 2 modes x {none, camera} per seed: seeds 0 and 1, five runs
+    assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (5, "0-1", "none,camera", 0)
+    assert sweep["wall_s"] > 0 and "seed sweep: 5 runs" in p.stderr
+    assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
     assert "five-robot rescue" in p.stderr  # progress
 
 
-def test_bench_sim_refuses_bad_input() -> None:
-    p = ubswarm("bench", "sim", "--trials", "0")
-    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and "--trials" in p.stderr, p.stderr
+@pytest.mark.parametrize("flag", ["--trials", "--sweep"])
+def test_bench_sim_refuses_bad_input(flag: str) -> None:
+    p = ubswarm("bench", "sim", flag, "0")
+    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and flag in p.stderr, p.stderr

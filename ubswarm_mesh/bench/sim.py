@@ -13,6 +13,11 @@
    ``sim/grids/compare-rescue.toml`` (4 teams x 2 modes x 3 trials = 24
    runs, camera fault), each run in its own process, one per core.  Target:
    under 3 minutes on this 2-core machine.
+3. With ``--sweep N``: **wall time of an N-run seed sweep** (the same four
+   teams x both modes x {no fault, camera fault}, trial k on seed k, the
+   first N runs of that grid), processes one per core, with its success over
+   the runs: the figure behind the README's seed-sweep results.  Off by
+   default (``--sweep 200`` is the figure the README keeps).
 
 Smaller runs for a smoke test: ``--max-time`` (simulated seconds per run),
 ``--trials``, ``--teams``.
@@ -32,7 +37,7 @@ from typing import Any
 
 __all__ = ["RTF_TARGET", "GRID_TARGET_S", "SimBenchReport", "measure_rtf", "bench_sim", "add_arguments", "run"]
 
-RTF_TARGET = 50.0
+RTF_TARGET = 150.0  # issue 12: the five-robot rescue on one core
 GRID_TARGET_S = 180.0
 
 
@@ -41,9 +46,11 @@ class SimBenchReport:
     rtf: dict[str, Any]
     grid: dict[str, Any]
     targets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    sweep: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"rtf": dict(self.rtf), "grid": dict(self.grid), "targets": dict(self.targets)}
+        return {"rtf": dict(self.rtf), "grid": dict(self.grid), "targets": dict(self.targets),
+                "sweep": None if self.sweep is None else dict(self.sweep)}
 
     def table(self) -> str:
         r, g = self.rtf, self.grid
@@ -65,6 +72,14 @@ class SimBenchReport:
             f"   wall {g['wall_s']:.1f} s ({g['wall_s'] / max(1, g['runs']):.2f} s per run; mean run "
             f"{g['run_wall_mean_s']:.2f} s in its process); {g['successes']}/{g['runs']} successful",
         ]
+        w = self.sweep
+        if w is not None:
+            lines += [
+                f"3. seed sweep: {w['runs']} runs (seeds {w['seeds']}, {w['teams']} teams x {w['modes']} modes x "
+                f"faults {w['faults']}), {w['jobs']} processes at a time:",
+                f"   wall {w['wall_s']:.1f} s ({w['wall_s'] / max(1, w['runs']):.2f} s per run); "
+                f"{w['successes']}/{w['runs']} successful, {w['errors']} errors",
+            ]
         for name, t in self.targets.items():
             lines.append(f"target {name}: {t['value']:.1f} {t['unit']} vs {t['op']} {t['target']:g}: "
                          f"{'PASS' if t['pass'] else 'FAIL'}")
@@ -141,7 +156,9 @@ def measure_rtf(cpus: Sequence[int] = (0,), seed: int = 0, max_time: float | Non
 
 
 def _grid_wall(trials: int | None, teams: Sequence[str] | None, max_time: float | None, jobs: int,
-               progress: Callable[[str], None]) -> dict[str, Any]:
+               progress: Callable[[str], None], *, sweep: int | None = None) -> dict[str, Any]:
+    """Run the default grid (or, with ``sweep``, the first ``sweep`` runs of its seed sweep) and time it."""
+    import math
     from dataclasses import replace
 
     from ubswarm_sim.run import compare as cmp
@@ -154,12 +171,19 @@ def _grid_wall(trials: int | None, teams: Sequence[str] | None, max_time: float 
         changes["teams"] = tuple(cmp.parse_team(t, "--teams") for t in teams)
     if max_time is not None:
         changes["max_time"] = max_time
+    if sweep is not None:
+        faults = (cmp.FaultPlan("none"), *(f for f in grid.faults if f.name == "camera"))
+        per_seed = len(changes.get("teams", grid.teams)) * len(grid.modes) * len(faults)
+        changes.update(faults=faults, trials=math.ceil(sweep / per_seed), seed=0)
     grid = replace(grid, **changes)
     fleet, _m, mpath, fpath = cmp.resolve(grid)
     specs, _notes = cmp.expand(grid, fleet, mpath, fpath)
+    what = "grid"
+    if sweep is not None:
+        specs, what = sorted(specs, key=lambda s: (s.trial, s.index))[:sweep], "sweep"
 
     def tick(done: int, total: int, rec: dict[str, Any], elapsed: float) -> None:
-        progress(f"  grid: {done}/{total} runs, {elapsed:.0f} s")
+        progress(f"  {what}: {done}/{total} runs, {elapsed:.0f} s")
 
     t0 = time.perf_counter()
     records = cmp.run_grid(specs, fleet, jobs=jobs, progress=tick)
@@ -172,6 +196,7 @@ def _grid_wall(trials: int | None, teams: Sequence[str] | None, max_time: float 
         "errors": sum(1 for r in records if r["status"] == "error"),
         "run_wall_mean_s": round(sum(r["process_wall_s"] for r in ran) / len(ran), 3) if ran else 0.0,
         "max_time_s": grid.max_time,
+        "seeds": f"{min(s.seed for s in specs)}-{max(s.seed for s in specs)}" if specs else "-",
     }
 
 
@@ -182,6 +207,7 @@ def bench_sim(
     trials: int | None = None,
     teams: Sequence[str] | None = None,
     jobs: int | None = None,
+    sweep: int | None = None,
     progress: Callable[[str], None] = lambda _m: None,
 ) -> SimBenchReport:
     jobs = jobs or os.cpu_count() or 1
@@ -191,6 +217,8 @@ def bench_sim(
         raise ValueError(f"--max-time must be > 0 s, got {max_time}")
     if trials is not None and trials < 1:
         raise ValueError(f"--trials must be >= 1, got {trials}")
+    if sweep is not None and sweep < 1:
+        raise ValueError(f"--sweep must be >= 1 runs, got {sweep}")
     progress("bench sim: five-robot rescue in one process pinned to one CPU ...")
     cpu = sorted(os.sched_getaffinity(0))[-1] if hasattr(os, "sched_getaffinity") else 0
     ctx = multiprocessing.get_context("spawn")  # a fresh process: Zenoh's threads start on the pinned CPU
@@ -200,13 +228,17 @@ def bench_sim(
              f"physics only {rtf['physics_only_rtf']:.0f}x")
     progress(f"bench sim: compare grid, {jobs} processes at a time ...")
     grid = _grid_wall(trials, teams, max_time, jobs, progress)
+    swept = None
+    if sweep is not None:
+        progress(f"bench sim: seed sweep of {sweep} runs, {jobs} processes at a time ...")
+        swept = _grid_wall(None, teams, max_time, jobs, progress, sweep=sweep)
     targets = {
         "real-time factor": {"value": rtf["rtf"], "unit": "x", "op": ">=", "target": RTF_TARGET,
                              "pass": rtf["rtf"] >= RTF_TARGET},
         f"{grid['runs']}-run grid wall time": {"value": grid["wall_s"], "unit": "s", "op": "<",
                                                 "target": GRID_TARGET_S, "pass": grid["wall_s"] < GRID_TARGET_S},
     }
-    return SimBenchReport(rtf, grid, targets)
+    return SimBenchReport(rtf, grid, targets, swept)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -217,6 +249,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--teams", nargs="+", default=None, metavar="TEAM",
                    help="grid teams, e.g. R1,R2,R3 (default: the 4 teams of compare-rescue.toml)")
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="grid runs at once (default: cores)")
+    p.add_argument("--sweep", type=int, default=None, metavar="N",
+                   help="also time an N-run seed sweep (teams x modes x {none, camera}, trial k on seed k; "
+                        "the README's figure is --sweep 200); default: off")
 
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SimBenchReport:
@@ -224,4 +259,4 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SimBenchRe
 
     require("sim", "ubswarm bench sim")
     return bench_sim(seed=args.seed, max_time=args.max_time, trials=args.trials, teams=args.teams,
-                     jobs=args.jobs, progress=progress)
+                     jobs=args.jobs, sweep=args.sweep, progress=progress)

@@ -406,17 +406,20 @@ class RobotProxy:
         self._run_deferred()
         if self.opts.driven:
             with self._lock:  # inline gets posted their results: handle them in this tick
-                self._drain()
-                self._refresh_answers()
+                if self._drain():  # nothing handled: the coordinator and the answers are as they were
+                    self._refresh_answers()
             self._run_deferred()
 
-    def _drain(self) -> None:
+    def _drain(self) -> int:
+        """Handle everything queued; returns how many items."""
+        n = 0
         while True:
             try:
                 kind, item = self._q.get_nowait()
             except queue.Empty:
-                return
+                return n
             self._handle(kind, item)
+            n += 1
 
     def _handle(self, kind: str, item: Any) -> None:
         now = self.clock.now()
