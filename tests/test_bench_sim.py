@@ -23,7 +23,7 @@ def ubswarm(*args: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.slow
 def test_bench_sim_smoke_produces_every_figure() -> None:
     p = ubswarm("bench", "sim", "--max-time", "30", "--trials", "1", "--teams", "R1,R2,R3", "R2,R3,R5",
-                "--sweep", "5", "--json")
+                "--sweep", "9", "--json")
     assert p.returncode == 0, p.stderr[-3000:]
     doc = json.loads(p.stdout)
     rtf, grid, targets = doc["rtf"], doc["grid"], doc["targets"]
@@ -37,9 +37,9 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     assert set(targets) == {"real-time factor", "4-run grid wall time"}
     for t in targets.values():
         assert isinstance(t["pass"], bool) and t["value"] > 0
-    sweep = doc["sweep"]  # 2 teams x 2 modes x {none, camera} per seed: seeds 0 and 1, five runs
-    assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (5, "0-1", "none,camera", 0)
-    assert sweep["wall_s"] > 0 and "seed sweep: 5 runs" in p.stderr
+    sweep = doc["sweep"]  # 2 teams x 2 modes x {none, camera} = 8 runs per seed: all of seed 0, one of seed 1
+    assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (9, "0-1", "none,camera", 0)
+    assert sweep["wall_s"] > 0 and "seed sweep: 9 runs" in p.stderr
     assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
     assert "five-robot rescue" in p.stderr  # progress
 

@@ -49,6 +49,8 @@ def test_rescue_with_the_camera_fault_succeeds(mode: str) -> None:
         assert detect[-1]["by"] == "R5" and detect[-1]["epoch"] > detect[0]["epoch"]
     # the dummy was found by its own camera, close to where it lies
     assert res.extra["detection_error_m"] is not None and res.extra["detection_error_m"] < 0.3
+    # every robot re-localised against the arena's walls: its end position within 20 cm of the truth
+    assert res.extra["pose_error_m"] is not None and res.extra["pose_error_m"] < 0.2, res.extra
 
 
 @pytest.mark.slow
