@@ -39,7 +39,7 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
         assert isinstance(t["pass"], bool) and t["value"] > 0
     sweep = doc["sweep"]  # 2 teams x 2 modes x {none, camera} = 8 runs per seed: all of seed 0, one of seed 1
     assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (9, "0-1", "none,camera", 0)
-    assert sweep["wall_s"] > 0 and "seed sweep: 9 runs" in p.stderr
+    assert sweep["wall_s"] > 0 and "seed sweep of 9 runs" in p.stderr
     assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
     assert "five-robot rescue" in p.stderr  # progress
 
