@@ -88,6 +88,7 @@ class RescueLink:
         self.ranger = next((d.name for d in robot.devices
                             if d.kind in RANGERS and "left" not in d.name and "right" not in d.name), None)
         self.odo = self._localiser(attrs, ctx)
+        self.gripper = next((d.name for d in robot.devices if d.kind in (DeviceClass.GRIPPER, DeviceClass.ARM)), None)
         # dead reckoning alone, for the report's comparison (behaviours steer by self.odo)
         self.dead = Odometry(robot.pose, self.odo.ekf.odo.ticks_per_rev, self.odo.ekf.odo.wheel_radius,
                              self.odo.ekf.odo.wheel_base)
@@ -164,7 +165,8 @@ class RescueLink:
 
     # -- what the robot senses
     def read_ticks(self, ctx: BehaviourContext) -> None:
-        """Fold in the encoders; after enough travel, one range reading per ranger against the plan.
+        """Fold in the encoders; after enough travel, one range reading per ranger against the plan
+        (none while the gripper holds the dummy).
         The proxy's odometry (its status pose) follows the corrected estimate."""
         ticks = ctx.read_ticks()
         if ticks is None:
@@ -178,7 +180,7 @@ class RescueLink:
                 self._steps - ref[3] >= RELOC_STEPS
                 and (math.hypot(o.x - ref[0], o.y - ref[1]) >= RELOC_M or abs(_wrap(o.theta - ref[2])) >= RELOC_RAD))):
             self._reloc_from = (o.x, o.y, o.theta, self._steps)
-            for name in list(o.sensors):
+            for name in [] if self._holding() else list(o.sensors):
                 try:
                     reading = float(self.hal.read(name))
                 except HalError as exc:  # a failed ranger: steer by the rest, never fail the sub-task for it
@@ -188,6 +190,16 @@ class RescueLink:
                 o.correct(name, reading)
         odo = ctx.odometry
         odo.x, odo.y, odo.theta = o.x, o.y, o.theta
+
+    def _holding(self) -> bool:
+        """Gripping the dummy: the ranger sees the body and the wheels skid under its weight, where a
+        reading that fits a wall near a wrong estimate would make it worse; odometry alone meanwhile."""
+        if self.gripper is None:
+            return False
+        try:
+            return self.hal.read(self.gripper) is True
+        except HalError:
+            return False
 
     def front_range(self) -> float | None:
         """Front range (m), a zero reading repeated as the paper did; None without a ranger."""
