@@ -39,6 +39,7 @@ DUMMY_SIZE_M = (0.40, 0.15)
 _STORE_KEY = "rescue"
 # a range reading for re-localisation after this much travel or turn, at most every few steps
 RELOC_M, RELOC_RAD, RELOC_STEPS = 0.04, 0.1, 3
+OFF_PLAN_NEAR_M = 0.6  # an echo this near the dummy's estimate or a parked teammate is not the plan
 ODO_DIST_NOISE, ODO_SLIP = 0.003, 0.01  # how far the robot distrusts its encoders (EKF process noise)
 
 
@@ -187,9 +188,21 @@ class RescueLink:
                     log.debug("%s: %s out of re-localisation: %s", self.rid, name, exc)
                     del o.sensors[name]
                     continue
-                o.correct(name, reading)
+                if not self._off_plan_echo(o.sensors[name], reading):
+                    o.correct(name, reading)
         odo = ctx.odometry
         odo.x, odo.y, odo.theta = o.x, o.y, o.theta
+
+    def _off_plan_echo(self, sensor: Any, reading: float) -> bool:
+        """Does the echo come from near what the plan does not show: the dummy where the team
+        believes it is, or a teammate standing where it said?"""
+        ox, oy, ang = sensor.ray((self.odo.x, self.odo.y, self.odo.theta))
+        ex, ey = ox + reading * math.cos(ang), oy + reading * math.sin(ang)
+        near = [*self.parked.values()]
+        est = self.estimate()
+        if est is not None:
+            near.append(est)
+        return any(math.hypot(ex - px, ey - py) < OFF_PLAN_NEAR_M for px, py in near)
 
     def _holding(self) -> bool:
         """Gripping the dummy: the ranger sees the body and the wheels skid under its weight, where a
