@@ -27,7 +27,7 @@ from ubswarm_mesh.mesh.coordinator import Params
 
 from .meshproc import PAPER, RESCUE, ROOT
 
-BATCH = 500
+BATCH = 250
 PAPER_FLEET = load_fleet(PAPER)
 RESCUE_MISSION = load_mission(RESCUE)
 
@@ -38,7 +38,7 @@ def paper(*faults: Fault, seed: int = 1, loss: float = 0.0) -> Schedule:
     return replace(s, net=replace(s.net, loss=loss))
 
 
-@pytest.mark.parametrize("first", [i * BATCH for i in range(4)], ids=lambda f: f"seeds{f}-{f + BATCH - 1}")
+@pytest.mark.parametrize("first", [i * BATCH for i in range(8)], ids=lambda f: f"seeds{f}-{f + BATCH - 1}")
 def test_seeded_schedules_keep_every_invariant(first: int) -> None:
     bad = {}
     for seed in range(first, first + BATCH):
