@@ -473,7 +473,7 @@ def test_urls_accepted(tmp_path: Path, url: str) -> None:
 
 def test_bad_names(tmp_path: Path) -> None:
     path = fleet_with(tmp_path, 'id = "R1"', 'id = "R/1"')
-    fails(load_fleet, path, "robot #1 > id", "invalid robot id 'R/1'", "use only letters, digits")
+    fails(load_fleet, path, "robot #1 > id", "invalid robot id 'R/1'", "use 1 to 64 letters, digits")
     path = fleet_with(tmp_path, 'name = "wheel"', 'name = "wheel left"')
     fails(load_fleet, path, "robot R1 > device #1 > name", "invalid device name")
     path = fleet_with(tmp_path, 'name = "lab"', 'name = "lab*"')

@@ -223,6 +223,7 @@ class Coordinator:
         self._now = 0.0
         self._unknown: OrderedDict[str, None] = OrderedDict()  # missions with claims, no spec yet
         self._last_unknown_catchup = -math.inf
+        self._lag_unknown = ""  # the latest unknown mission a fleet robot's refused claim named
         self._unverified: set[str] = set()  # missions a refused-but-plausible claim said we lag behind on
         self.evicted: Counter[str] = Counter()  # what bounded tables dropped, by table
 
@@ -545,6 +546,8 @@ class Coordinator:
         flood must not turn into catch-ups)."""
         if mid in self.runs:
             self._unverified.add(mid)
+        else:  # a mission unknown here (a restart that missed its spec and record): one slot, rate-limited
+            self._lag_unknown = mid
 
     def authority(self, claim: Claim, writer: str, *, late: bool = False) -> str:
         """Why ``writer`` may not make this claim now ('' when it may).
@@ -988,6 +991,12 @@ class Coordinator:
                 self._note_asked(mid, now)
                 out.append(CatchUp(mid))
         self._unverified.clear()
+        if self._lag_unknown and now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
+            # e.g. a done claim of a mission that ended while this robot was down: fetch its record
+            self._last_unknown_catchup = now
+            self._note_asked(self._lag_unknown, now)
+            out.append(CatchUp(self._lag_unknown, records=(self._lag_unknown,)))
+            self._lag_unknown = ""
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
             out.append(CatchUp(records=self._running()))
