@@ -47,6 +47,11 @@ def test_hosts_out_of_range_is_exit_2() -> None:
     assert done.returncode == 2 and "--hosts must be 1 (this host only) or 2..9" in done.stderr, done.stderr
 
 
+def test_hosts_with_secure_is_refused_with_exit_2() -> None:
+    done = subprocess.run([*CMD, "--hosts", "3", "--secure"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 2 and "--hosts and --secure do not run together yet" in done.stderr, done.stderr
+
+
 @pytest.mark.slow
 def test_small_hosts_run_reports_one_host_and_three_hosts_side_by_side() -> None:
     require_netns()

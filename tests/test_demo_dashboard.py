@@ -65,6 +65,7 @@ def test_demo_dashboard_serves_the_run_takes_a_kill_and_lingers_until_ctrl_c(tmp
     (["--dashboard", "--linger", "-2"], "--linger must be >= 0 seconds"),
     (["--dashboard", "--dashboard-port", "70000"], "--dashboard-port must be 0..65535"),
     (["mapping", "--dashboard"], "--dashboard works with the rescue demo"),
+    (["--dashboard", "--secure"], "--dashboard does not run over --secure yet"),
 ])
 def test_demo_dashboard_refuses_bad_arguments_with_exit_2(argv: list[str], words: str) -> None:
     out = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "demo", *argv],
