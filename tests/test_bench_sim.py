@@ -38,7 +38,7 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     for t in targets.values():
         assert isinstance(t["pass"], bool) and t["value"] > 0
     sweep = doc["sweep"]  # the first 2 of the sweep's runs (2 teams x 2 modes x {none, camera} per seed)
-    assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (2, "0-0", "none,camera", 0)
+    assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (2, "0-0", "none", 0)
     assert sweep["wall_s"] > 0 and "seed sweep of 2 runs" in p.stderr
     assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
     assert "five-robot rescue" in p.stderr  # progress

@@ -138,12 +138,16 @@ def test_joining_robot_takes_what_nobody_could(run, tmp_path) -> None:
     r.ctl.start(mission)
     r.wait(lambda: r.proxies["R2"].claims.get("rescue", "navigate") is not None, what="the initial plan")
     assert r.proxies["R2"].claims.get("rescue", "grip") is None
+    rounds: list[Round] = []  # heard from before R1 joins: its round may come before follow() listens
+    sub = r.ctl.session.subscribe(Keys(r.swarm).rounds(mission.id),
+                                  lambda _k, p: rounds.append(codec.decode(p).body))
     r.add("R1")
     summary = r.ctl.follow(mission.id, timeout=120)
+    sub.close()
     assert summary["complete"], summary
     assert summary["claims"]["grip"]["holders"] == ["R1"]
-    joins = [e for e in summary["timeline"] if e["what"] == "round" and e["subtask"] == "grip"]
-    assert joins and joins[-1]["winner"] == "R1"
+    joins = [b for b in rounds if b.subtask == "grip"]
+    assert joins and joins[-1].winner == "R1"
 
 
 def test_call_for_help_adds_a_robot(run) -> None:

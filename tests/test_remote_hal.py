@@ -242,12 +242,13 @@ def test_a_read_the_robot_answers_after_its_deadline_is_dropped_and_counted_by_b
 
 
 def test_a_reply_reaching_the_client_after_its_deadline_is_dropped_and_counted(one: One) -> None:
-    # a robot on a slow link: a real queryable that answers correctly, but 0.3 s late
+    # a robot on a slow link: a real queryable that answers correctly, 0.2 s after the 1 s budget (the
+    # client listens for stragglers up to twice the budget, so a loaded machine still hears it)
     keys = one.keys
 
     def slow(key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         env = codec.decode(payload or b"")
-        time.sleep(0.3)
+        time.sleep(1.2)
         body = HalReply("R7", "front_us", HalOp.READ, value=1.0)
         return [(key, codec.encode(codec.envelope(body, "R7", 1, one.clock.now(), kind=Kind.REQUEST_REPLY,
                                                   deadline=env.deadline)))]
@@ -255,8 +256,8 @@ def test_a_reply_reaching_the_client_after_its_deadline_is_dropped_and_counted(o
     decl = one.mesh[2].queryable(keys.hal("R7", "front_us"), slow)
     try:
         with RemoteHal(one.mesh[1], keys) as hal:
-            with pytest.raises(HalTimeoutError, match="came after its 200 ms deadline and was dropped"):
-                hal.read("R7", "front_us", budget_s=0.2)
+            with pytest.raises(HalTimeoutError, match="came after its 1000 ms deadline and was dropped"):
+                hal.read("R7", "front_us", budget_s=1.0)
             assert hal.late == 1
             assert hal.drops.snapshot().count(reason=DropReason.EXPIRED) == 1
     finally:
