@@ -247,14 +247,19 @@ def test_a_reply_reaching_the_client_after_its_deadline_is_dropped_and_counted(o
     keys = one.keys
 
     def slow(key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        if key.endswith("/probe"):
+            return [(key, b"up")]  # the declaration has reached the client's peer
         env = codec.decode(payload or b"")
         time.sleep(1.2)
         body = HalReply("R7", "front_us", HalOp.READ, value=1.0)
         return [(key, codec.encode(codec.envelope(body, "R7", 1, one.clock.now(), kind=Kind.REQUEST_REPLY,
                                                   deadline=env.deadline)))]
 
-    decl = one.mesh[2].queryable(keys.hal("R7", "front_us"), slow)
+    decl = one.mesh[2].queryable(keys.hal_queryable("R7"), slow)
     try:
+        deadline = time.monotonic() + 30.0
+        while not one.mesh[1].get(keys.hal("R7", "probe"), timeout=1.0):
+            assert time.monotonic() < deadline, "the slow robot's queryable never became reachable"
         with RemoteHal(one.mesh[1], keys) as hal:
             with pytest.raises(HalTimeoutError, match="came after its 1000 ms deadline and was dropped"):
                 hal.read("R7", "front_us", budget_s=1.0)
