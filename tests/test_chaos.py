@@ -4,9 +4,12 @@ the paper's partition and cut-off cases, replays, and proof that the checker bit
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 import pytest
@@ -38,13 +41,22 @@ def paper(*faults: Fault, seed: int = 1, loss: float = 0.0) -> Schedule:
     return replace(s, net=replace(s.net, loss=loss))
 
 
+def violations_of(seed: int) -> tuple[int, list[str]]:
+    """One seed's violations, as text (what a worker process sends back)."""
+    return seed, [str(v) for v in run_seed(seed).violations]
+
+
+@pytest.fixture(scope="module")
+def workers() -> Iterator[ProcessPoolExecutor]:
+    """The machine's cores for the seed batches (a seed is pure computation, one process each);
+    spawned, not forked: the test process holds Zenoh's threads."""
+    with ProcessPoolExecutor(max(1, os.cpu_count() or 1), mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool
+
+
 @pytest.mark.parametrize("first", [i * BATCH for i in range(8)], ids=lambda f: f"seeds{f}-{f + BATCH - 1}")
-def test_seeded_schedules_keep_every_invariant(first: int) -> None:
-    bad = {}
-    for seed in range(first, first + BATCH):
-        out = run_seed(seed)
-        if not out.ok:
-            bad[seed] = [str(v) for v in out.violations]
+def test_seeded_schedules_keep_every_invariant(first: int, workers: ProcessPoolExecutor) -> None:
+    bad = dict(b for b in workers.map(violations_of, range(first, first + BATCH), chunksize=25) if b[1])
     assert not bad, f"replay with `ubswarm chaos SEED`: {bad}"
 
 

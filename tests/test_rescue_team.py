@@ -90,6 +90,27 @@ def test_800_g_takes_two_pullers_and_a_free_third_is_not_added(fleet, mode: str)
     assert len([e for e in res.events if e["event"] == "help"]) == 1
 
 
+def pull_seconds(res: object) -> float:
+    """How long the team pulled: from the last grip of the pull (its team ready) to the pull's done."""
+    done = next(c["t"] for c in res.claims if c["subtask"] == "pull" and c["state"] == "done")  # type: ignore[attr-defined]
+    grips = [e["t"] for e in res.team if e["type"] == "sync" and e["subtask"] == "pull"  # type: ignore[attr-defined]
+             and e["kind"] == "gripped" and e["t"] <= done]
+    return done - max(grips)
+
+
+def test_a_second_puller_does_not_pull_300_g_faster_than_one(fleet) -> None:  # type: ignore[no-untyped-def]
+    """Beyond the need, pullers add nothing: the wheels' speed, not their number, bounds the pull."""
+    one = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode="decentralized", seed=0, faults=(),
+                            dummy_mass_g=300, max_time=200.0)
+    m = load_mission(MISSION)
+    m = replace(m, id="pull", subtasks=(replace(m.subtask("grip"), after=()), m.subtask("pull")))
+    two = rescue.run_rescue(fleet, cmp.team_mission(m, ("R1", "R5")), mode="decentralized", seed=0, faults=(),
+                            dummy_mass_g=300, max_time=300.0)
+    assert one.extra["success"] and two.extra["success"], (one.extra, two.extra)
+    assert len(pull_holders(one)[-1]) == 1 and len(pull_holders(two)[-1]) == 2
+    assert pull_seconds(two) >= 0.9 * pull_seconds(one), (pull_seconds(one), pull_seconds(two))
+
+
 def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untyped-def]
     res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=0, faults=(),
                             dummy_mass_g=1200, max_time=150.0)

@@ -90,6 +90,7 @@ RING_M = 1.0  # robots circle the dummy at this distance to reach their slot
 SLOT_DEG = (0.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 SLOT_TRIES = 2  # missed grips at one slot before moving to a free one
 PULL_MARGIN_M = 0.05  # pull this much beyond pull_m by the encoders: their error must not fall short
+LOOKAHEAD_M = 0.6  # a pull drifted off its line steers back to it this far ahead
 CORRIDOR_M = 0.6  # half-width of the dummy's way to the goal, which a robot done with its part leaves
 CLEAR_S = 25.0  # at most this long to step out of it
 
@@ -591,11 +592,17 @@ class _Approach:
     def _goto_stage(self, ctx: BehaviourContext, link: RescueLink, now: float, est: tuple[float, float], a: float,
                     stage: tuple[float, float]) -> None:
         o = link.odo
-        if now < self.avoid_until:  # detour: turn away, then drive on
-            _drive(ctx, 0.0 if now < self.avoid_until - 2.0 else 0.7 * ctx.robot.speed_mps,
-                   self.avoid_turn if now < self.avoid_until - 2.0 else 0.0)
+        if now < self.avoid_until - 2.0:  # detour: turn away, then drive on ...
+            _drive(ctx, 0.0, self.avoid_turn)
             return
         r = link.front_range()
+        if now < self.avoid_until:
+            if r is not None and r < 0.2:  # ... unless it is still ahead: pushing on, the wheels
+                self.avoid_until = now + 1.3 + 2.0  # would skid and the encoders count the skid
+                _drive(ctx, 0.0, self.avoid_turn)
+            else:
+                _drive(ctx, 0.7 * ctx.robot.speed_mps, 0.0)
+            return
         # something ahead nearer than the body can be: a teammate or an obstacle, go round it
         if r is not None and r < 0.3 and r < math.hypot(est[0] - o.x, est[1] - o.y) - 0.4:
             side = _wrap(math.atan2(stage[1] - o.y, stage[0] - o.x) - o.theta)
@@ -682,8 +689,7 @@ class PullBehaviour(_Base):
         """The body's position now: where it was gripped plus how far this robot moved it."""
         if self.start is None or self.grip_est is None:
             return
-        o = link.odo
-        x, y = self.grip_est[0] + o.x - self.start[0], self.grip_est[1] + o.y - self.start[1]
+        x, y = self._body(link)
         last = link.estimate()
         if last is not None and math.hypot(x - last[0], y - last[1]) < 0.05:
             return  # it has not moved: nothing new to say
@@ -720,8 +726,7 @@ class PullBehaviour(_Base):
             return Step(self._frac(link), RobotState.WORKING)
         self.paused = False
         if self.start is None:
-            o = link.odo
-            self.start = (o.x, o.y)
+            self.start = link.front_point()
             gx, gy = link.goal
             est = _dummy_estimate(ctx, link)
             self.grip_est = est
@@ -729,13 +734,14 @@ class PullBehaviour(_Base):
             self.u = ((gx - est[0]) / d, (gy - est[1]) / d)
             self.check = (now, 0.0)
         o = link.odo
-        self.progress = (o.x - self.start[0]) * self.u[0] + (o.y - self.start[1]) * self.u[1]
+        gx, gy = link.front_point()
+        self.progress = (gx - self.start[0]) * self.u[0] + (gy - self.start[1]) * self.u[1]
         pulled = link.synced.get(f"{ctx.subtask.id}:pulled", set())
         if self.progress >= link.pull_m + PULL_MARGIN_M and link.rid not in pulled:
             link.sync(ctx.subtask.id, SyncKind.PULLED)
             pulled.add(link.rid)
             link.synced[f"{ctx.subtask.id}:pulled"] = pulled
-        if pulled and ctx.holders and ctx.holders[0] == link.rid:
+        if ctx.holders and ctx.holders[0] == link.rid and self._pulled_enough(ctx, pulled):
             _drive(ctx, 0.0, 0.0)  # the first holder declares the pull done for the team
             return Step(1.0, RobotState.IDLE, done=True)
         dx, dy = self._heading(ctx, link)
@@ -779,15 +785,30 @@ class PullBehaviour(_Base):
         self.synced, self.start, self.stuck_runs = False, None, 0
         return True
 
+    def _pulled_enough(self, ctx: BehaviourContext, pulled: set[str]) -> bool:
+        """Two pullers (one if it pulls alone) say they pulled far enough: a puller's estimate of
+        the body's motion errs (its wheels skid, the team turns), two err less than the most
+        optimistic one.  Or this one has and the body no longer moves (against a wall, say)."""
+        if not pulled:
+            return False
+        if len(pulled & set(ctx.holders)) >= min(2, len(ctx.holders)):
+            return True
+        return ctx.robot.id in pulled and self.stuck_runs >= self.REPLACE_AFTER
+
+    def _body(self, link: RescueLink) -> tuple[float, float]:
+        """Where the body is now: where it was gripped, moved as this robot's gripper moved (not its
+        centre: the team turning about the body swings a puller's centre round the gripper)."""
+        assert self.start is not None and self.grip_est is not None
+        gx, gy = link.front_point()
+        return self.grip_est[0] + gx - self.start[0], self.grip_est[1] + gy - self.start[1]
+
     def _heading(self, ctx: BehaviourContext, link: RescueLink) -> tuple[float, float]:
         """Where to pull now: along the way to the goal, or round the nearest teammate parked on it.
 
         Every puller reckons it from the same parked positions (the mesh) and its own share of
         the body's motion, so they bend together.
         """
-        assert self.start is not None and self.grip_est is not None
-        o = link.odo
-        bx, by = self.grip_est[0] + o.x - self.start[0], self.grip_est[1] + o.y - self.start[1]
+        bx, by = self._body(link)
         ux, uy = self.u
         nx, ny = -uy, ux
         ahead = []
@@ -798,7 +819,12 @@ class PullBehaviour(_Base):
             if -0.1 < along < link.pull_m + 0.5 and abs(across) < CORRIDOR_M:
                 ahead.append((along, across))
         if not ahead:
-            return ux, uy
+            # back to the line from where it was gripped to the goal, aiming LOOKAHEAD_M along it
+            gx, gy = self.grip_est
+            off = (bx - gx) * nx + (by - gy) * ny
+            vx, vy = LOOKAHEAD_M * ux - off * nx, LOOKAHEAD_M * uy - off * ny
+            d = math.hypot(vx, vy) or 1.0
+            return vx / d, vy / d
         along, across = min(ahead)
         side = -1.0 if across > 0 else 1.0
         # be beside it (a margin for where it says it is) half a metre before reaching it
