@@ -24,7 +24,9 @@ them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
   until it reads back that it holds.  A slot missed twice, or a staging point
   not reached in time (an obstacle, a teammate on it), gives way to the next
   slot no teammate holds (the syncs carry each puller's slot).  A robot whose
-  wheels turn no encoder ticks is wedged: it backs off and turns; wedged where
+  wheels turn no encoder ticks is wedged: it backs off and turns (a detour round
+  what the front ranger sees stops while it is still ahead, where the wheels
+  would skid and the encoders count the skid); wedged where
   the body should be, it tries its jaws first (its odometry may have drifted).
   A robot with a camera keeps looking on its way: its own fresh sightings beat
   an older estimate.  On the grip it publishes the body's position as measured
@@ -32,11 +34,16 @@ them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
 * **pull**: grip (if not yet), publish a ``Sync`` ``gripped`` with its slot,
   wait for every co-holder's, then pull towards the goal: the end puller backs
   towards it, side pullers face it and tow, their bodies swinging away from the
-  end (so no two lock into each other), pulling ``PULL_MARGIN_M`` beyond
-  ``pull_m`` by their encoders.  Teammates parked on the way (each behaviour
-  that ends says where it stands: a ``Sync`` ``parked``) are passed round.
-  Progress is the distance travelled along the pull direction by the robot's
-  own encoders; no progress for 5 s is ``Step(stuck=True)``: the proxy calls for
+  end (so no two lock into each other), each steering back to the line from
+  the grip to the goal when the team has drifted off it.  Teammates parked on
+  the way (each behaviour that ends says where it stands: a ``Sync``
+  ``parked``) are passed round.  Progress is the distance the robot's gripper
+  (where the body is held) travelled along the pull direction by its own
+  estimate; a puller ``PULL_MARGIN_M`` beyond ``pull_m`` says so (a ``Sync``
+  ``pulled``) and the first holder ends the pull once two pullers have (one
+  pulling alone), or once it has and the body no longer moves: a single
+  puller's estimate errs as its wheels skid and the team turns.  No progress
+  for 5 s is ``Step(stuck=True)``: the proxy calls for
   help and the auction sends one more robot.  Stuck for longer, the last robot
   to grip lets go (a ``Sync`` ``released``) and grips again at a free slot.  Skid, stalls
   and crowding come from the physics, nothing is scripted.
