@@ -113,3 +113,16 @@ def test_rescue_mission_fault_and_behaviours_come_from_the_mission_file() -> Non
     named = dict(rescue.with_behaviours(m).param("behaviours"))  # type: ignore[arg-type]
     assert named == {"navigate": "rescue.search", "detect": "rescue.detect", "grip": "rescue.grip",
                      "pull": "rescue.pull"}
+
+
+@pytest.mark.parametrize(("team", "seed", "was"), [
+    (("R2", "R3", "R5"), 7, "the team turned about the body and the pull ended 2.40 m out"),
+    (("R2", "R3", "R5"), 6, "a helper drove on into an obstacle, its odometry went 1 m off, it never gripped"),
+], ids=["seed7-pull-ended-short", "seed6-never-gripped"])
+def test_seed_sweep_runs_that_once_failed_pull_the_dummy_the_whole_way(team: tuple[str, ...], seed: int,
+                                                                        was: str) -> None:
+    from ubswarm_sim.run.compare import team_mission
+
+    res = rescue.run_rescue(load_fleet(FLEET), team_mission(load_mission(MISSION), team), mode="decentralized",
+                            seed=seed, faults=())
+    assert res.complete and res.extra["success"], (was, res.extra)  # success: pulled pull_m, or in the goal
