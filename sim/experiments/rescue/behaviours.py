@@ -690,7 +690,6 @@ class PullBehaviour(_Base):
         self.paused = False
         self.grip_est: tuple[float, float] | None = None
         self.stuck_runs = 0
-        self.regrips = 0
 
     def _publish_estimate(self, link: RescueLink) -> None:
         """The body's position now: where it was gripped plus how far this robot moved it."""
@@ -775,11 +774,12 @@ class PullBehaviour(_Base):
 
     def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str) -> bool:
         """Stuck with co-pullers all gripping: the last to grip may be locked into a teammate; it
-        lets go and grips again at a free slot (a few times at most).  True if it did."""
+        lets go and grips again at a free slot.  Each puller does so a few times at most, then the
+        one who gripped before it is next (the lock may be theirs).  True if it did."""
         others = [h for h in ctx.holders if h != link.rid]
-        if not others or self.regrips >= self.MAX_REGRIPS or not link.grip_order or link.grip_order[-1] != link.rid:
+        order = [r for r in link.grip_order if r in ctx.holders and link.regrips.get(r, 0) < self.MAX_REGRIPS]
+        if not others or not order or order[-1] != link.rid:
             return False
-        self.regrips += 1
         old = link.slots.pop(link.rid, 0)
         ctx.hal.write(dev, "open")
         link.sync(ctx.subtask.id, SyncKind.RELEASED)

@@ -79,6 +79,7 @@ class RescueLink:
         self.slots: dict[str, int] = {}  # robot -> slot it gripped at (from the syncs; own included)
         self.parked: dict[str, tuple[float, float]] = {}  # teammates standing still, where they say
         self.grip_order: list[str] = []  # who gripped, in the order their syncs came
+        self.regrips: dict[str, int] = {}  # robot -> how often it let go to grip elsewhere (its syncs; own included)
         self.pull_holders: tuple[str, ...] = ()
         size = mission.param("dummy_size_m")
         self.dummy_size = scenario_pair(mission, "dummy_size_m", size) if size is not None else DUMMY_SIZE_M
@@ -145,6 +146,7 @@ class RescueLink:
             self.synced.get(s.subtask, set()).discard(rid)
             self.slots.pop(rid, None)
             self.grip_order = [r for r in self.grip_order if r != rid]
+            self.regrips[rid] = self.regrips.get(rid, 0) + 1
         elif k is SyncKind.PARKED:
             self.parked[rid] = (s.x, s.y)
         elif k is SyncKind.MOVING:
