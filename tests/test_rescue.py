@@ -126,3 +126,14 @@ def test_seed_sweep_runs_that_once_failed_pull_the_dummy_the_whole_way(team: tup
     res = rescue.run_rescue(load_fleet(FLEET), team_mission(load_mission(MISSION), team), mode="decentralized",
                             seed=seed, faults=())
     assert res.complete and res.extra["success"], (was, res.extra)  # success: pulled pull_m, or in the goal
+
+
+def test_at_300_g_seed_0_decentralized_finishes_within_five_seconds_of_centralized() -> None:
+    """The seed that once made decentralized 259 s slower (one tick's shift of the random draws,
+    then dead reckoning lost the body): the auction's cost is now that tick, not minutes."""
+    fleet, mission = load_fleet(FLEET), load_mission(MISSION)
+    t = {mode: rescue.run_rescue(fleet, mission, mode=mode, seed=0, faults=(), dummy_mass_g=300)
+         for mode in ("centralized", "decentralized")}
+    assert all(r.complete and r.extra["success"] for r in t.values()), {m: r.extra for m, r in t.items()}
+    gap = t["decentralized"].completed_at - t["centralized"].completed_at  # type: ignore[operator]
+    assert abs(gap) <= 5.0, (t["centralized"].completed_at, t["decentralized"].completed_at)
