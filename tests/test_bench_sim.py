@@ -48,3 +48,20 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
 def test_bench_sim_refuses_bad_input(flag: str) -> None:
     p = ubswarm("bench", "sim", flag, "0")
     assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and flag in p.stderr, p.stderr
+
+
+def test_bench_sim_help_describes_the_shipped_grid_as_its_file_says() -> None:
+    import tomllib
+
+    from ubswarm_mesh.bench.sim import describe, grid_summary
+
+    path = Path(__file__).resolve().parents[1] / "sim" / "grids" / "compare-rescue.toml"
+    g = tomllib.loads(path.read_text())["compare"]
+    summary = grid_summary()
+    runs = len(g["teams"]) * len(g["modes"]) * g["trials"] * len(g["masses"]) * len(g["faults"])
+    assert summary.startswith(f"{len(g['teams'])} teams x {len(g['modes'])} modes x {g['trials']} trials")
+    assert f"= {runs} runs" in summary and f"floor {g['floor']}" in summary
+    assert summary in describe() and "{" not in describe().replace("{no fault, camera fault}", "")
+    two = grid_summary({"teams": ["R1", "R2"], "modes": ["centralized"], "trials": 2, "masses": [300, 800],
+                        "faults": ["none", "camera"]})
+    assert two == "2 teams x 1 modes x 2 trials x 2 masses x 2 faults = 16 runs, fault: none, camera"

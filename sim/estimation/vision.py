@@ -99,27 +99,36 @@ def _floor_maps(params: CameraParams) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return fx, fy, area, steps
 
 
-def _side_means(gray: np.ndarray, seg: np.ndarray, off: float) -> tuple[float, float, np.ndarray]:
-    """Mean grey at ``off`` px on each side of a segment, and the seed points of side +."""
-    x1, y1, x2, y2 = (float(v) for v in seg)
-    d = np.array([x2 - x1, y2 - y1])
-    n = float(np.hypot(*d))
-    if n < 1e-6:
-        return 0.0, 0.0, np.empty((0, 2))
-    d /= n
-    normal = np.array([-d[1], d[0]])
-    t = np.linspace(0.15, 0.85, 5)[:, None]
-    pts = np.array([x1, y1]) + t * (n * d)
+def _side_means(gray: np.ndarray, segs: np.ndarray, off: float) -> list[tuple[float, float, np.ndarray]]:
+    """For each segment: the mean grey at ``off`` px on its brighter and its darker side (5
+    points each, 15 % to 85 % along it) and the seed points of the brighter; (0, 0, no seeds)
+    for a degenerate segment.  All segments at once."""
+    x1, y1, x2, y2 = (segs[:, k].astype(np.float64) for k in range(4))
+    dx, dy = x2 - x1, y2 - y1
+    n = np.hypot(dx, dy)
+    ok = n >= 1e-6
+    safe = np.where(ok, n, 1.0)
+    ux, uy = dx / safe, dy / safe
+    t = np.linspace(0.15, 0.85, 5)[None, :]
+    px = x1[:, None] + t * (n * ux)[:, None]  # (S, 5)
+    py = y1[:, None] + t * (n * uy)[:, None]
     h, w = gray.shape
-    out = []
+    sides = []
     for sgn in (1.0, -1.0):
-        p = pts + sgn * off * normal
-        c = np.clip(np.round(p).astype(int), [0, 0], [w - 1, h - 1])
-        out.append((float(gray[c[:, 1], c[:, 0]].mean()), c))
-    (m_plus, c_plus), (m_minus, c_minus) = out
-    if m_plus >= m_minus:
-        return m_plus, m_minus, c_plus
-    return m_minus, m_plus, c_minus
+        cx = np.clip(np.round(px + sgn * off * -uy[:, None]).astype(int), 0, w - 1)
+        cy = np.clip(np.round(py + sgn * off * ux[:, None]).astype(int), 0, h - 1)
+        sides.append((gray[cy, cx].mean(axis=1), np.stack([cx, cy], axis=2)))
+    (m_plus, c_plus), (m_minus, c_minus) = sides
+    none = np.empty((0, 2), dtype=int)
+    out = []
+    for i, good in enumerate(ok.tolist()):
+        if not good:
+            out.append((0.0, 0.0, none))
+        elif m_plus[i] >= m_minus[i]:
+            out.append((float(m_plus[i]), float(m_minus[i]), c_plus[i]))
+        else:
+            out.append((float(m_minus[i]), float(m_plus[i]), c_minus[i]))
+    return out
 
 
 def detect_stripe(
@@ -143,8 +152,7 @@ def detect_stripe(
         return None
     segs = lines.reshape(-1, 4)
     seeds_by_len: list[tuple[float, float, float, np.ndarray]] = []
-    for seg in segs:
-        bright, dark, seeds = _side_means(gray, seg, 1.5)
+    for seg, (bright, dark, seeds) in zip(segs, _side_means(gray, segs, 1.5), strict=True):
         if len(seeds) and bright >= det.min_side_ratio * max(dark, 1.0):
             length = float(np.hypot(seg[2] - seg[0], seg[3] - seg[1]))
             seeds_by_len.append((length, bright, dark, seeds))

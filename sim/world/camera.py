@@ -19,6 +19,7 @@ floor region in front of the robot.  :meth:`CameraParams.pixel_to_floor` and
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -248,6 +249,8 @@ class CameraParams:
 # --- rendering -------------------------------------------------------------
 def _clip_near(poly: np.ndarray) -> np.ndarray:
     """Sutherland-Hodgman clip of an (N, 3) optical-frame polygon to z >= near."""
+    if poly[:, 2].min() >= _NEAR:
+        return poly  # wholly in front (most faces)
     out: list[np.ndarray] = []
     n = len(poly)
     for i in range(n):
@@ -273,12 +276,38 @@ def _fill(img: np.ndarray, params: CameraParams, face_oc: np.ndarray, color: BGR
         return
     uv = _project(params, clipped)
     lim = 8.0 * (params.width + params.height)  # keep fixed-point coordinates in range
-    if (uv[:, 0].max() < -1 or uv[:, 0].min() > params.width or uv[:, 1].max() < -1
-            or uv[:, 1].min() > params.height):
+    (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+    if umax < -1 or umin > params.width or vmax < -1 or vmin > params.height:
         return
     uv = np.clip(uv, -lim, lim)
     pts = np.round(uv * _SCALE).astype(np.int32).reshape(-1, 1, 2)
     cv2.fillPoly(img, [pts], color, lineType=cv2.LINE_AA, shift=_SHIFT)
+
+
+def _fill_all(img: np.ndarray, params: CameraParams, faces: Sequence[tuple[np.ndarray, BGR]]) -> None:
+    """:func:`_fill` of every face in order, the faces wholly in front of the near plane
+    projected and bounded in one pass (most frames have no face to clip)."""
+    if not faces:
+        return
+    lens = [len(f) for f, _ in faces]
+    starts = np.cumsum([0, *lens[:-1]])
+    verts = np.concatenate([f for f, _ in faces])
+    lim = 8.0 * (params.width + params.height)
+    with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera: their faces go to _fill
+        uv = _project(params, verts)
+        pts = np.round(np.clip(uv, -lim, lim) * _SCALE).astype(np.int32)
+    front = (np.minimum.reduceat(verts[:, 2], starts) >= _NEAR).tolist()
+    behind = (np.maximum.reduceat(verts[:, 2], starts) < _NEAR).tolist()  # what _fill would clip away
+    umin, vmin = np.minimum.reduceat(uv, starts).T.tolist()
+    umax, vmax = np.maximum.reduceat(uv, starts).T.tolist()
+    for i, (face, color) in enumerate(faces):
+        if behind[i]:
+            continue
+        if not front[i]:
+            _fill(img, params, face, color)
+        elif not (umax[i] < -1 or umin[i] > params.width or vmax[i] < -1 or vmin[i] > params.height):
+            a = starts[i]
+            cv2.fillPoly(img, [pts[a:a + lens[i]].reshape(-1, 1, 2)], color, lineType=cv2.LINE_AA, shift=_SHIFT)
 
 
 def _world_to_rel(params: CameraParams, cam: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
@@ -294,16 +323,15 @@ def _faces(params: CameraParams, rel: np.ndarray, height: float) -> list[np.ndar
     h0 = -params.mount_height
     if height <= 0.0:
         return [params.to_camera(np.column_stack([rel, np.full(len(rel), h0)]))]
-    faces: list[tuple[float, np.ndarray]] = []
     n = len(rel)
-    for i in range(n):
-        a, b = rel[i], rel[(i + 1) % n]
-        quad = np.array([[a[0], a[1], h0], [b[0], b[1], h0], [b[0], b[1], h0 + height],
-                         [a[0], a[1], h0 + height]])
-        mid = (a + b) / 2.0
-        faces.append((float(np.hypot(*mid)), params.to_camera(quad)))
-    faces.sort(key=lambda t: -t[0])
-    out = [f for _, f in faces]
+    nxt = np.roll(rel, -1, axis=0)  # edge i runs from rel[i] to rel[i + 1]
+    low, high = np.full((n, 1), h0), np.full((n, 1), h0 + height)
+    quads = np.stack([np.hstack([rel, low]), np.hstack([nxt, low]), np.hstack([nxt, high]),
+                      np.hstack([rel, high])], axis=1)  # (n, 4, 3)
+    mid = (rel + nxt) / 2.0
+    far_first = np.argsort(-np.hypot(mid[:, 0], mid[:, 1]), kind="stable")
+    oc = params.to_camera(quads.reshape(-1, 3)).reshape(n, 4, 3)
+    out = [oc[i] for i in far_first.tolist()]
     if height < params.mount_height:  # the top is seen from above
         out.append(params.to_camera(np.column_stack([rel, np.full(n, h0 + height)])))
     return out
@@ -361,11 +389,33 @@ def render_view(
         else:
             items.append((1, -float(np.hypot(rel[:, 0], rel[:, 1]).min()), d, rel))
     items.sort(key=lambda t: (t[0], t[1]))
-    for _, _, d, rel in items:
-        for face in _faces(params, rel, d.height):
-            _fill(img, params, face, d.color)
+    _fill_all(img, params, [(face, d.color) for _, _, d, rel in items for face in _faces(params, rel, d.height)])
 
     return _lighting(img, params, rng)
+
+
+@functools.lru_cache(maxsize=8)
+def _shading_basis(w: int, h: int) -> np.ndarray:
+    """(20, h * w): the bicubic upsampling of each of the 4 x 5 coarse shading cells, so a
+    frame's shading is one product (resizing is linear) instead of a resize per frame."""
+    basis = np.zeros((20, h * w), dtype=np.float32)
+    for k in range(20):
+        cell = np.zeros((4, 5), dtype=np.float32)
+        cell.flat[k] = 1.0
+        basis[k] = cv2.resize(cell, (w, h), interpolation=cv2.INTER_CUBIC).ravel()
+    basis.setflags(write=False)
+    return basis
+
+
+@functools.lru_cache(maxsize=1)
+def _gauss_table() -> np.ndarray:
+    """Standard normal quantiles at 65,536 equally likely levels: a uniform 16-bit draw through
+    this table is a normal draw (tails cut at 4.3 sigma), at a third of the cost of drawing it."""
+    from scipy.special import ndtri
+
+    table = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
+    table.setflags(write=False)
+    return table
 
 
 def _lighting(img: np.ndarray, params: CameraParams, rng: np.random.Generator) -> np.ndarray:
@@ -377,10 +427,12 @@ def _lighting(img: np.ndarray, params: CameraParams, rng: np.random.Generator) -
     ramp_y = np.linspace(-0.5, 0.5, h, dtype=np.float32)
     field_ = gain * (1.0 + gx * ramp_x[None, :] + gy * ramp_y[:, None])
     if params.shading > 0:
-        coarse = rng.standard_normal(size=(4, 5), dtype=np.float32) * np.float32(params.shading)
-        field_ = field_ * (1.0 + cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC))
-    out = img.astype(np.float32) * field_[:, :, None]
+        coarse = rng.standard_normal(size=20, dtype=np.float32) * np.float32(params.shading)
+        field_ = field_ * (1.0 + (coarse @ _shading_basis(w, h)).reshape(h, w))
+    out = np.multiply(img, field_[:, :, None], dtype=np.float32)
     if params.pixel_noise > 0:
-        noise = rng.standard_normal(size=out.shape, dtype=np.float32)
-        out += noise * np.float32(params.pixel_noise)
-    return np.clip(out, 0, 255).astype(np.uint8)
+        noise = np.take(_gauss_table(), rng.integers(0, 1 << 16, size=out.shape, dtype=np.uint16))
+        noise *= np.float32(params.pixel_noise)
+        out += noise
+    np.clip(out, 0, 255, out=out)
+    return out.astype(np.uint8)

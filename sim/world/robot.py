@@ -167,6 +167,12 @@ class Dummy:
         return (float(a.x), float(a.y)), (float(b.x), float(b.y))
 
 
+# the properties' own setters: pymunk's typing mixin adds a Python call to every attribute set,
+# and these two are set at every physics sub-step of every robot
+_set_velocity = pymunk.Body.velocity.fset
+_set_max_force = pymunk.Constraint.max_force.fset
+
+
 class SimRobot:
     """One differential-drive robot: body, traction joints, gripper, attached devices."""
 
@@ -316,13 +322,13 @@ class SimRobot:
         a = self._track()
         ca, sa = math.cos(a), math.sin(a)
         v = self._v / self.slip
-        self.control.velocity = (v * ca, v * sa)
+        _set_velocity(self.control, (v * ca, v * sa))
         # Servo torque-speed line, capped by tyre grip.
         vel = self.body.velocity
         speed = abs(vel.x * ca + vel.y * sa)
         p = self.params
         force = p.stall_force_n * max(0.2, 1.0 - speed / p.free_speed_mps)
-        self.pivot.max_force = min(force, self._grip_limit)
+        _set_max_force(self.pivot, min(force, self._grip_limit))
 
     def _tick(self, dt: float, sub_dt: float) -> None:
         """After a control tick: publish wheel travel, measure load, run devices, drain power."""

@@ -3,21 +3,21 @@
 1. **Real-time factor** of the five-robot rescue of ``sim/scenarios/rescue.toml``
    (decentralized, the camera fault at 100 s), every proxy its own Zenoh peer
    on loopback, in one process pinned to one CPU (pinned before Zenoh starts,
-   so its threads share that CPU too).  Target: at least 50x.  Baseline, in
+   so its threads share that CPU too).  Target: at least 150x.  Baseline, in
    the same process on the same CPU: the same world (robots and dummy, the
    seed's layout) stepped alone at the same control tick with the wheels
    driven, no proxies, no mesh, no cameras: the ratio of the two rates is the
    cost of the mesh, the proxies and the behaviours.  The run's own time split
    (physics, proxies with their behaviours, barrier wait, delivery) is shown.
-2. **Wall time of a compare grid** the size of the paper's study: the grid of
-   ``sim/grids/compare-rescue.toml`` (4 teams x 2 modes x 3 trials = 24
-   runs, camera fault), each run in its own process, one per core.  Target:
-   under 3 minutes on this 2-core machine.
-3. With ``--sweep N``: **wall time of an N-run seed sweep** (the same four
-   teams x both modes x {no fault, camera fault}, trial k on seed k, the
-   first N runs of that grid), processes one per core, with its success over
-   the runs: the figure behind the README's seed-sweep results.  Off by
-   default (``--sweep 200`` is the figure the README keeps).
+2. **Wall time of a compare grid**: the grid of ``sim/grids/compare-rescue.toml``,
+   each run in its own process, one per core.  Target: under 3 minutes on this
+   2-core machine.  The grid today:
+   {grid}.
+3. With ``--sweep N``: **wall time of an N-run seed sweep** (the grid's teams x
+   its modes x {{no fault, camera fault}}, trial k on seed k, the first N runs
+   of that grid), processes one per core, with its success over the runs: the
+   figure behind the README's seed-sweep results.  Off by default
+   (``--sweep 200`` is the figure the README keeps).
 
 Smaller runs for a smoke test: ``--max-time`` (simulated seconds per run),
 ``--trials``, ``--teams``.
@@ -241,13 +241,49 @@ def bench_sim(
     return SimBenchReport(rtf, grid, targets, swept)
 
 
+def _grid_file() -> dict[str, Any]:
+    """The ``[compare]`` table of the shipped rescue grid, read as text (no simulator import)."""
+    import tomllib
+    from importlib import resources
+
+    try:
+        res = resources.files("ubswarm_sim").joinpath("grids", "compare-rescue.toml")
+        return dict(tomllib.loads(res.read_text(encoding="utf-8")).get("compare", {}))
+    except (ModuleNotFoundError, OSError, tomllib.TOMLDecodeError):
+        return {}
+
+
+def grid_summary(table: dict[str, Any] | None = None) -> str:
+    """The shipped grid in words, e.g. ``5 teams x 2 modes x 3 trials = 30 runs, fault: none, floor 1``."""
+    g = _grid_file() if table is None else table
+    if not g:
+        return "the simulator is not installed"
+    teams, modes, trials = len(g.get("teams", ())), len(g.get("modes", ())), int(g.get("trials", 1))
+    masses, faults = g.get("masses", [800]), g.get("faults", ["none"])
+    runs = teams * modes * trials * max(1, len(masses)) * max(1, len(faults))
+    out = f"{teams} teams x {modes} modes x {trials} trials"
+    if len(masses) > 1:
+        out += f" x {len(masses)} masses"
+    if len(faults) > 1:
+        out += f" x {len(faults)} faults"
+    out += f" = {runs} runs, fault: {', '.join(faults)}"
+    if "floor" in g:
+        out += f", floor {g['floor']} (a pull starts with {g['floor']} and grows by calls for help)"
+    return out
+
+
+def describe() -> str:
+    """This bench's ``--help`` text, with the shipped grid as it is now."""
+    return (__doc__ or "").format(grid=grid_summary())
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the timed rescue and of trial 1 (0)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="simulated seconds per run at most (default: each run goes to its end)")
     p.add_argument("--trials", type=int, default=None, metavar="N", help="trials per grid setting (default 3)")
     p.add_argument("--teams", nargs="+", default=None, metavar="TEAM",
-                   help="grid teams, e.g. R1,R2,R3 (default: the 4 teams of compare-rescue.toml)")
+                   help="grid teams, e.g. R1,R2,R3 (default: the teams of compare-rescue.toml)")
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="grid runs at once (default: cores)")
     p.add_argument("--sweep", type=int, default=None, metavar="N",
                    help="also time an N-run seed sweep (teams x modes x {none, camera}, trial k on seed k; "

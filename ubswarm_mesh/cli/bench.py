@@ -48,7 +48,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
         mod = _load(module)
         if mod is None:
             continue
-        bp = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip(),
+        describe = getattr(mod, "describe", None)  # a help text that reads what it describes
+        text = describe() if callable(describe) else mod.__doc__
+        bp = sub.add_parser(name, help=help_, description=(text or help_).strip(),
                             formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(bp)
         bp.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -43,12 +43,14 @@ Rules (docs/design.md "Coordinator" gives the reasons):
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import Counter, OrderedDict
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
+from typing import Any
 
 from .. import auction as rules
 from .. import ruta
@@ -103,6 +105,17 @@ __all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AU
            "MAX_EPOCH", "SUPERVISOR_ID"]
 
 log = logging.getLogger(__name__)
+
+def _changes(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Marks a call that may change what the snapshot and the answers show: it bumps ``version``."""
+
+    @functools.wraps(fn)
+    def call(self: Coordinator, *args: Any, **kw: Any) -> Any:
+        self.version += 1
+        return fn(self, *args, **kw)
+
+    return call
+
 
 # the detail of the LEFT / JOINED event a robot publishes when the operator removes or adds it
 REMOVED = "removed by the operator"
@@ -226,6 +239,9 @@ class Coordinator:
         self._lag_unknown = ""  # the latest unknown mission a fleet robot's refused claim named
         self._unverified: set[str] = set()  # missions a refused-but-plausible claim said we lag behind on
         self.evicted: Counter[str] = Counter()  # what bounded tables dropped, by table
+        # bumped by every call that may change snapshot(), known_specs(), answerable_claims() or
+        # records: a host rebuilds what its queryables answer with only when it moved
+        self.version = 0
 
     # ---------------------------------------------------------------- queries
     def has_quorum(self) -> bool:
@@ -240,6 +256,7 @@ class Coordinator:
         """Jobs stand still: no quorum, or quorum just regained and the claims not yet re-read."""
         return self._unfresh_since is not None or self._resyncing
 
+    @_changes
     def on_caught_up(self, now: float) -> list[Effect]:
         """The host handed over everything a CatchUp fetched: work may go on."""
         if self._resyncing:
@@ -295,10 +312,12 @@ class Coordinator:
         return [r.spec for _, r in sorted(self.runs.items()) if r.active]
 
     # ------------------------------------------------------------- membership
+    @_changes
     def start(self, now: float) -> list[Effect]:
         self._now = now
         return [Publish(Event(self.rid, EventType.JOINED)), CatchUp()]
 
+    @_changes
     def on_join(self, rid: str, now: float) -> list[Effect]:
         if rid not in self.p.fleet or rid == self.rid:
             return []
@@ -313,6 +332,7 @@ class Coordinator:
             self._resync_at = now + self.p.resync_s
         return out
 
+    @_changes
     def on_leave(self, rid: str, now: float) -> list[Effect]:
         if rid not in self.live or rid == self.rid:
             return []
@@ -324,6 +344,7 @@ class Coordinator:
             log.warning("%s: every peer vanished; assuming this robot was cut off", self.rid)
         return out
 
+    @_changes
     def on_transport(self, isolated: bool, now: float, local: frozenset[str] = frozenset()) -> list[Effect]:
         """This robot's session lost (or regained) every link to other processes.  ``local``:
         the robots sharing the session (a gateway); when they are a majority themselves,
@@ -339,6 +360,7 @@ class Coordinator:
         return []
 
     # --------------------------------------------------------------- missions
+    @_changes
     def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False) -> list[Effect]:
         mid = spec.mission.id
         run = self.runs.get(mid)
@@ -382,6 +404,7 @@ class Coordinator:
             out[st.id] = (f * ruta.priority(now - spec.started_at, st.announced_at, m.gains.u1), f)
         return out
 
+    @_changes
     def on_gathered(self, token: int, table: Mapping[str, Mapping[str, tuple[float, float]]], now: float) -> list[Effect]:
         """The utilities every robot shared, for the initial plan (auctioneer only)."""
         run = next((r for r in self.runs.values() if r.gathering == token), None)
@@ -430,6 +453,7 @@ class Coordinator:
         log.info("%s: mission %s %s", self.rid, mid, outcome.value)
         return out
 
+    @_changes
     def on_record(self, rec: Record, now: float | None = None) -> list[Effect]:
         """A record another robot kept.  A run still active here that the others saw end
         (this robot missed its last DONE) ends too; otherwise the record is kept as it is."""
@@ -452,6 +476,7 @@ class Coordinator:
         known here (an ended mission's outcome is its record)."""
         return [c for c in self.claims.all() if (r := self.runs.get(c.mission)) is None or r.active]
 
+    @_changes
     def forget(self, mid: str) -> None:
         run = self.runs.get(mid)
         if run is not None and run.active:
@@ -470,6 +495,7 @@ class Coordinator:
         self._asked_spec.pop(mid, None)
         self._unknown.pop(mid, None)
 
+    @_changes
     def on_round(self, r: Round) -> None:
         """A round summary (for the record).  Raises ValueError for one no fleet robot ran."""
         if r.caller not in self.p.fleet:
@@ -479,6 +505,7 @@ class Coordinator:
             run.record.on_round(r)
 
     # ----------------------------------------------------------------- claims
+    @_changes
     def on_claim(self, claim: Claim, writer: str, now: float, *, late: bool = False) -> list[Effect]:
         """A claim seen on the wire, written by ``writer`` (the key's writer segment).
         ``late``: a catch-up answer, relayed by ``writer`` from what it accepted.  Raises
@@ -645,6 +672,7 @@ class Coordinator:
         return out
 
     # --------------------------------------------------------------- commands
+    @_changes
     def on_command(self, cmd: Command, now: float, origin: str = "") -> list[Effect]:
         """assign / release / stop / forget (device faults are the host's: they change the view).
 
@@ -734,6 +762,7 @@ class Coordinator:
             out += self._hand_over(c.mission, c.subtask, "removed", now)
         return out
 
+    @_changes
     def supervisor_left(self, now: float) -> None:
         for run in self.runs.values():
             if run.centralized and run.active:
@@ -741,6 +770,7 @@ class Coordinator:
                 run.spec = replace(run.spec, mode=Mode.DECENTRALIZED)
 
     # ---------------------------------------------------------------- the robot
+    @_changes
     def on_view(self, view: Robot, now: float) -> list[Effect]:
         """The robot as it is now (battery, pose, healthy devices): utilities follow it."""
         self.view = view
@@ -756,6 +786,7 @@ class Coordinator:
             out.append(Publish(self.utility_message()))
         return out
 
+    @_changes
     def on_job_done(self, mid: str, sid: str, now: float) -> list[Effect]:
         """The job finished: the first holder asks a majority to confirm before declaring done."""
         k = (mid, sid)
@@ -784,6 +815,7 @@ class Coordinator:
         call = Call("done", self.rid, self._finished[k], c.holders if c else (self.rid,))
         return [Confirm(self._token, k[0], k[1], call, expected, m.gains.t_out)]
 
+    @_changes
     def on_done_proposed(self, mid: str, sid: str, call: Call, now: float) -> list[Effect]:
         """This robot accepted another's confirmation of a finish.  It keeps the acceptance
         (not a claim): a later crash auction that reaches it learns of the finish, so a finish
@@ -798,6 +830,7 @@ class Coordinator:
         self._accepted[(mid, sid)] = (call.epoch, call.holders)
         return []
 
+    @_changes
     def on_confirmed(self, token: int, bids: Iterable[Bid], now: float) -> list[Effect]:
         k = self._confirming.pop(token, None)
         if k is None or k not in self._finished:
@@ -822,12 +855,14 @@ class Coordinator:
         out += [Publish(done), Publish(Event(self.rid, EventType.SUBTASK_DONE, mid, sid))]
         return out
 
+    @_changes
     def on_job_failed(self, mid: str, sid: str, device: str, now: float) -> list[Effect]:
         self.jobs.pop((mid, sid), None)
         self._helping = {h for h in self._helping if h[0] != (mid, sid)}
         out: list[Effect] = [Publish(Event(self.rid, EventType.SENSOR_FAILED, mid, sid, device))]
         return out + self._hand_over(mid, sid, "sensor_failed", now)
 
+    @_changes
     def on_behaviour_missing(self, mid: str, sid: str, detail: str, now: float) -> list[Effect]:
         """The job could not start: this machine cannot load the sub-task's behaviour (its package is
         not installed here).  Say so, bid for none of that behaviour's sub-tasks again, hand this one over."""
@@ -840,6 +875,7 @@ class Coordinator:
             out += self.on_view(self.view, now)  # its fitness for them is 0 now: the others hear it
         return out + self._hand_over(mid, sid, "behaviour_missing", now)
 
+    @_changes
     def on_job_stuck(self, mid: str, sid: str, now: float) -> list[Effect]:
         """No encoder progress: call for one more robot (once per holder set).  Centralized, the
         ``help`` event is the call: the supervisor adds the fittest free robot."""
@@ -852,6 +888,7 @@ class Coordinator:
         out: list[Effect] = [Publish(Event(self.rid, EventType.HELP, mid, sid, "no encoder progress"))]
         return out if run.centralized else out + self.call_for_help(mid, sid, now)
 
+    @_changes
     def call_for_help(self, mid: str, sid: str, now: float) -> list[Effect]:
         return self._call(mid, sid, "help", frozenset({self.rid}), now, add=True)
 
@@ -884,6 +921,7 @@ class Coordinator:
         call = Call(reason, self.rid, dead=exclude if reason == "crash" else frozenset())
         return [CallForBids(self._token, mid, sid, call, expected, m.gains.t_out)]
 
+    @_changes
     def on_bids(self, token: int, bids: Iterable[Bid], latency_ms: float, now: float) -> list[Effect]:
         a = self._inflight.pop(token, None)
         if a is None:
@@ -966,6 +1004,7 @@ class Coordinator:
             elif now - at > self.p.request_expiry_s + 4 * max((r.spec.mission.gains.t_out for r in self.runs.values()), default=0.0):
                 # its answer never came back (a host that lost it): forget it so it can be asked again
                 del self._asked_at[token]
+                self.version += 1
                 a = self._inflight.pop(token, None)
                 if a is not None and a.own:
                     self._handing_over.add((a.mission, a.subtask))
@@ -975,11 +1014,13 @@ class Coordinator:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
             self._unfresh_since = None
             self._resyncing = True
+            self.version += 1
             out.append(CatchUp(records=self._running()))
         if fresh:
             fresh = not self._resyncing
         elif self._unfresh_since is None:
             self._unfresh_since = now
+            self.version += 1
             if self.jobs:
                 log.warning("%s: no quorum (%d of %d needed); pausing its work", self.rid, self.p.quorum, len(self.p.fleet))
         elif self.jobs and now - self._unfresh_since >= self.p.fence_s:
@@ -1050,6 +1091,8 @@ class Coordinator:
             out += self._start_jobs(now)
         if now - self._last_republish >= self.p.republish_s:
             out += self._republish(done_too=False)
+        if out:  # what tick changes without effects is bumped where it changes
+            self.version += 1
         return out
 
     def next_deadline(self, now: float) -> float | None:

@@ -250,6 +250,7 @@ class RobotProxy:
         )
         self.coord.on_view(self._view(), clock.now())
         self._answers = _Answers(self.coord.snapshot())
+        self._answers_of: tuple[int, tuple[tuple[str, str], ...]] | None = None  # (coordinator version, jobs) built from
         self.hal_server = HalServer(
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
@@ -436,8 +437,8 @@ class RobotProxy:
         self._run_deferred()
         if self.opts.driven:
             with self._lock:  # inline gets posted their results: handle them in this tick
-                if self._drain():  # nothing handled: the coordinator and the answers are as they were
-                    self._refresh_answers()
+                self._drain()
+                self._refresh_answers()
             self._run_deferred()
 
     def _drain(self) -> int:
@@ -816,6 +817,10 @@ class RobotProxy:
 
     def _refresh_answers(self) -> None:
         c = self.coord
+        built = (c.version, tuple(self._jobs))
+        if built == self._answers_of:
+            return  # nothing they are made of changed since the last build
+        self._answers_of = built
         in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
         self._answers = _Answers(
             c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
