@@ -150,3 +150,26 @@ def test_bad_frame_shape_is_refused() -> None:
         Drawable.segment((0, 0), (1, 0), 0.0, WHITE)
     with pytest.raises(ConfigError):
         Drawable.polygon([(0, 0), (1, 0)], WHITE)
+
+
+def test_pixel_noise_is_independent_normal_noise_of_the_set_sigma() -> None:
+    import cv2
+
+    from ubswarm_sim.world import camera
+
+    p = CameraParams(light_jitter=0.0, shading=0.0, pixel_noise=6.0)
+    rng = np.random.default_rng(7)
+    frames = np.stack([render_view([], (0.0, 0.0, 0.0), p, rng).astype(float) for _ in range(8)])
+    noise = frames - np.asarray(p.floor_color, dtype=float)  # a bare floor: all that varies is noise
+    # (the conversion to 8 bits truncates: half a grey level down on average)
+    assert abs(noise.mean() + 0.5) < 0.1 and abs(noise.std() - 6.0) < 0.15
+    k = float(((noise - noise.mean()) ** 4).mean() / noise.var() ** 2)
+    assert abs(k - 3.0) < 0.2  # normal, not uniform (1.8) nor heavy-tailed
+    flat = noise.reshape(8, -1)
+    assert abs(np.corrcoef(flat[0], flat[1])[0, 1]) < 0.02  # a fresh draw every frame
+    assert abs(np.corrcoef(flat[0, :-1], flat[0, 1:])[0, 1]) < 0.02  # and every pixel channel
+    # the shading field is the bicubic resize of its coarse cells, as one product
+    coarse = rng.standard_normal((4, 5)).astype(np.float32)
+    want = cv2.resize(coarse, (p.width, p.height), interpolation=cv2.INTER_CUBIC)
+    got = (coarse.ravel() @ camera._shading_basis(p.width, p.height)).reshape(p.height, p.width)
+    assert np.allclose(got, want, atol=1e-5)

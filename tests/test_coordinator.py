@@ -485,3 +485,55 @@ def test_a_robot_removed_without_reassigning_keeps_its_work_and_takes_no_more() 
     out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "0"),)), 2.0, "tool")
     assert not of(out, fx.StopJob) and not of(out, fx.CallForBids)
     assert r3.jobs and not of(r3.tick(3.0), fx.CallForBids)
+
+
+def test_the_version_moves_whenever_the_snapshot_or_the_answers_change() -> None:
+    """A host rebuilds its query answers only when ``version`` moved: after every call, an
+    unchanged version must mean an unchanged snapshot, specs, claims and records."""
+    cs = {r: coord(r) for r in sorted(IDS)}
+
+    def state(c: Coordinator):
+        return c.snapshot(), c.known_specs(), c.answerable_claims(), dict(c.records)
+
+    seen = {r: (c.version, state(c)) for r, c in cs.items()}
+    moved = 0
+
+    def check() -> None:
+        nonlocal moved
+        for r, c in cs.items():
+            now = (c.version, state(c))
+            if now[0] == seen[r][0]:
+                assert now[1] == seen[r][1], f"{r}: the answers changed but the version did not"
+            moved += now[0] != seen[r][0]
+            seen[r] = now
+
+    def deliver(writer: str, effects, t: float) -> None:
+        for claim in (e.body for e in of(effects, fx.Publish) if isinstance(e.body, Claim)):
+            for c in cs.values():
+                try:
+                    c.on_claim(claim, writer, t)
+                except ValueError:
+                    pass
+                check()
+
+    deliver("R1", planned(cs), 0.5)
+    check()
+    t = 0.5
+    for k in range(60):
+        t += 0.1
+        for r, c in cs.items():
+            out = c.tick(t)
+            check()
+            deliver(r, out, t)
+            if k % 5 == 0:
+                c.on_view(replace(c.view, battery_mah=c.view.battery_mah - k), t)
+                check()
+        if k == 30:
+            for c in cs.values():
+                c.on_leave("R4", t)  # an orphan, an auction call by the auctioneer
+                check()
+    assert moved > 20
+    held = next(cl for cl in cs["R1"].claims.all() if cl.state == ClaimState.HELD)
+    before = cs["R2"].version
+    cs["R2"].on_claim(cs["R2"].claims.get(held.mission, held.subtask), cs["R2"].writers[(held.mission, held.subtask)], t)
+    assert cs["R2"].version == before  # a re-publication changes nothing: no rebuild

@@ -115,6 +115,9 @@ class DeliveryBarrier:
         self._pending = 0
         self._late = itertools.count(1 << 40)  # deliveries nobody announced go last
         self._match: dict[tuple[str, str], bool] = {}
+        # (key, liveliness, excluded session) -> the subscriptions a message there reaches;
+        # forgotten whenever a subscription comes or goes
+        self._targets: dict[tuple[str, bool, str | None], list[_Sub]] = {}
 
     def session(self, inner: MeshSession, name: str) -> CountingSession:
         return CountingSession(inner, self, name)
@@ -131,11 +134,15 @@ class DeliveryBarrier:
         """Under the lock: announce one message on ``key`` to every matching subscription."""
         self._pubseq += 1
         self._seq_of.setdefault((key, tag), self._pubseq)
-        for sub in self._subs.values():
-            if sub.liveliness == liveliness and sub.session != exclude and self._matches(sub.keyexpr, key):
-                sub.outstanding += 1
-                self._pending += 1
-                self.stats.expected += 1
+        subs = self._targets.get((key, liveliness, exclude))
+        if subs is None:
+            subs = self._targets[(key, liveliness, exclude)] = [
+                sub for sub in self._subs.values()
+                if sub.liveliness == liveliness and sub.session != exclude and self._matches(sub.keyexpr, key)]
+        for sub in subs:
+            sub.outstanding += 1
+        self._pending += len(subs)
+        self.stats.expected += len(subs)
 
     def _deliver(self, sub_id: int, key: str, tag: Any, args: tuple[Any, ...]) -> None:
         """On a zenoh thread: hold one delivery for the next flush."""
@@ -157,6 +164,7 @@ class DeliveryBarrier:
     def _drop_sub(self, sub_id: int) -> None:
         with self._cond:
             sub = self._subs.pop(sub_id, None)
+            self._targets.clear()
             if sub is not None and sub.outstanding:
                 self._pending -= sub.outstanding
                 if self._pending <= 0:
@@ -203,6 +211,7 @@ class DeliveryBarrier:
         with self._cond:
             sub = _Sub(next(self._ids), session, keyexpr, callback, liveliness)
             self._subs[sub.id] = sub
+            self._targets.clear()
             return sub
 
     def _token(self, session: str, key: str) -> int:
@@ -236,6 +245,7 @@ class DeliveryBarrier:
             for sub in [s for s in self._subs.values() if s.session == session]:
                 del self._subs[sub.id]
                 self._pending -= sub.outstanding
+            self._targets.clear()
             self._held = [h for h in self._held if h.order[1] in self._subs]
             if self._pending <= 0:
                 self._pending = 0

@@ -250,17 +250,18 @@ class CameraParams:
 def _clip_near(poly: np.ndarray) -> np.ndarray:
     """Sutherland-Hodgman clip of an (N, 3) optical-frame polygon to z >= near."""
     if poly[:, 2].min() >= _NEAR:
-        return poly  # wholly in front (most faces)
-    out: list[np.ndarray] = []
-    n = len(poly)
+        return poly  # wholly in front
+    pts = poly.tolist()  # a handful of points: plain floats beat small arrays
+    out: list[list[float]] = []
+    n = len(pts)
     for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
+        a, b = pts[i], pts[(i + 1) % n]
         ina, inb = a[2] >= _NEAR, b[2] >= _NEAR
         if ina:
             out.append(a)
         if ina != inb:
             t = (_NEAR - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
+            out.append([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])])
     return np.asarray(out) if out else np.empty((0, 3))
 
 
@@ -284,14 +285,14 @@ def _fill(img: np.ndarray, params: CameraParams, face_oc: np.ndarray, color: BGR
     cv2.fillPoly(img, [pts], color, lineType=cv2.LINE_AA, shift=_SHIFT)
 
 
-def _fill_all(img: np.ndarray, params: CameraParams, faces: Sequence[tuple[np.ndarray, BGR]]) -> None:
-    """:func:`_fill` of every face in order, the faces wholly in front of the near plane
-    projected and bounded in one pass (most frames have no face to clip)."""
-    if not faces:
+def _fill_all(img: np.ndarray, params: CameraParams, verts: np.ndarray, lens: Sequence[int],
+              colors: Sequence[BGR]) -> None:
+    """:func:`_fill` of every face in order (face ``i``: the next ``lens[i]`` rows of the
+    optical-frame ``verts``), the faces wholly in front of the near plane projected and
+    bounded in one pass (most faces need no clipping)."""
+    if not lens:
         return
-    lens = [len(f) for f, _ in faces]
     starts = np.cumsum([0, *lens[:-1]])
-    verts = np.concatenate([f for f, _ in faces])
     lim = 8.0 * (params.width + params.height)
     with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera: their faces go to _fill
         uv = _project(params, verts)
@@ -300,14 +301,50 @@ def _fill_all(img: np.ndarray, params: CameraParams, faces: Sequence[tuple[np.nd
     behind = (np.maximum.reduceat(verts[:, 2], starts) < _NEAR).tolist()  # what _fill would clip away
     umin, vmin = np.minimum.reduceat(uv, starts).T.tolist()
     umax, vmax = np.maximum.reduceat(uv, starts).T.tolist()
-    for i, (face, color) in enumerate(faces):
+    for i, a in enumerate(starts.tolist()):
         if behind[i]:
             continue
         if not front[i]:
-            _fill(img, params, face, color)
+            _fill(img, params, verts[a:a + lens[i]], colors[i])
         elif not (umax[i] < -1 or umin[i] > params.width or vmax[i] < -1 or vmin[i] > params.height):
-            a = starts[i]
-            cv2.fillPoly(img, [pts[a:a + lens[i]].reshape(-1, 1, 2)], color, lineType=cv2.LINE_AA, shift=_SHIFT)
+            cv2.fillPoly(img, [pts[a:a + lens[i]].reshape(-1, 1, 2)], colors[i], lineType=cv2.LINE_AA, shift=_SHIFT)
+
+
+def _scene(params: CameraParams, items: Sequence[tuple[np.ndarray, float, BGR]]
+           ) -> tuple[np.ndarray, list[int], list[BGR]]:
+    """The faces of ``items`` (footprint relative to the camera, height, colour) in painting
+    order, as :func:`_fill_all` takes them: a flat footprint is one face; a prism its sides,
+    far first, then its top when the camera looks down on it.  One pass over all vertices."""
+    h0 = -params.mount_height
+    n_of = [len(rel) for rel, _, _ in items]
+    rel = np.concatenate([r for r, _, _ in items])
+    start = np.cumsum([0, *n_of[:-1]])
+    nxt_idx = np.arange(len(rel)) + 1  # edge k runs from vertex k to the next of its footprint
+    ends = start + np.asarray(n_of) - 1
+    nxt_idx[ends] = start
+    nxt = rel[nxt_idx]
+    height = np.repeat([hgt for _, hgt, _ in items], n_of)
+    low, high = np.full(len(rel), h0), h0 + height
+    quads = np.stack([np.column_stack([rel, low]), np.column_stack([nxt, low]), np.column_stack([nxt, high]),
+                      np.column_stack([rel, high])], axis=1)  # (N, 4, 3): the side above each edge
+    mid = (rel + nxt) / 2.0
+    far = -np.hypot(mid[:, 0], mid[:, 1])
+    oc_quads = params.to_camera(quads.reshape(-1, 3)).reshape(-1, 4, 3)
+    oc_tops = params.to_camera(np.column_stack([rel, high]))
+    parts: list[np.ndarray] = []
+    lens: list[int] = []
+    colors: list[BGR] = []
+    for (_, hgt, color), a, n in zip(items, start.tolist(), n_of, strict=True):
+        if hgt > 0.0:
+            order = a + np.argsort(far[a:a + n], kind="stable")
+            parts.append(oc_quads[order].reshape(-1, 3))
+            lens += [4] * n
+            colors += [color] * n
+        if hgt <= 0.0 or hgt < params.mount_height:  # a flat footprint; a prism's top, seen from above
+            parts.append(oc_tops[a:a + n])
+            lens.append(n)
+            colors.append(color)
+    return np.concatenate(parts), lens, colors
 
 
 def _world_to_rel(params: CameraParams, cam: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
@@ -316,25 +353,6 @@ def _world_to_rel(params: CameraParams, cam: tuple[float, float, float], xy: np.
     c, s = math.cos(th), math.sin(th)
     dx, dy = xy[:, 0] - cx, xy[:, 1] - cy
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
-
-
-def _faces(params: CameraParams, rel: np.ndarray, height: float) -> list[np.ndarray]:
-    """Faces (optical frame) of a footprint ``rel`` extruded to ``height``, far first."""
-    h0 = -params.mount_height
-    if height <= 0.0:
-        return [params.to_camera(np.column_stack([rel, np.full(len(rel), h0)]))]
-    n = len(rel)
-    nxt = np.roll(rel, -1, axis=0)  # edge i runs from rel[i] to rel[i + 1]
-    low, high = np.full((n, 1), h0), np.full((n, 1), h0 + height)
-    quads = np.stack([np.hstack([rel, low]), np.hstack([nxt, low]), np.hstack([nxt, high]),
-                      np.hstack([rel, high])], axis=1)  # (n, 4, 3)
-    mid = (rel + nxt) / 2.0
-    far_first = np.argsort(-np.hypot(mid[:, 0], mid[:, 1]), kind="stable")
-    oc = params.to_camera(quads.reshape(-1, 3)).reshape(n, 4, 3)
-    out = [oc[i] for i in far_first.tolist()]
-    if height < params.mount_height:  # the top is seen from above
-        out.append(params.to_camera(np.column_stack([rel, np.full(n, h0 + height)])))
-    return out
 
 
 def _grout(img: np.ndarray, params: CameraParams, cam: tuple[float, float, float]) -> None:
@@ -378,18 +396,26 @@ def render_view(
         _grout(img, params, cam)
 
     reach = params.max_distance + 0.5
-    items: list[tuple[int, float, Drawable, np.ndarray]] = []
-    for i, d in enumerate(drawables):
-        rel = _world_to_rel(params, cam, d.outline())
-        if rel[:, 0].max() < 0.0 or rel[:, 0].min() > reach:
-            continue
-        # flat things first in the order given (a stripe over a body), then prisms far to near
-        if d.height <= 0:
-            items.append((0, float(i), d, rel))
-        else:
-            items.append((1, -float(np.hypot(rel[:, 0], rel[:, 1]).min()), d, rel))
-    items.sort(key=lambda t: (t[0], t[1]))
-    _fill_all(img, params, [(face, d.color) for _, _, d, rel in items for face in _faces(params, rel, d.height)])
+    ds = list(drawables)
+    if ds:
+        outlines = [d.outline() for d in ds]
+        n_of = [len(o) for o in outlines]
+        start = np.cumsum([0, *n_of[:-1]])
+        rel = _world_to_rel(params, cam, np.concatenate(outlines))
+        ahead = np.maximum.reduceat(rel[:, 0], start).tolist()
+        behind = np.minimum.reduceat(rel[:, 0], start).tolist()
+        nearest = np.minimum.reduceat(np.hypot(rel[:, 0], rel[:, 1]), start).tolist()
+        items: list[tuple[int, float, np.ndarray, float, BGR]] = []
+        for i, d in enumerate(ds):
+            if ahead[i] < 0.0 or behind[i] > reach:
+                continue
+            a = int(start[i])
+            # flat things first in the order given (a stripe over a body), then prisms far to near
+            key = (0, float(i)) if d.height <= 0 else (1, -nearest[i])
+            items.append((*key, rel[a:a + n_of[i]], d.height, d.color))
+        items.sort(key=lambda t: (t[0], t[1]))
+        if items:
+            _fill_all(img, params, *_scene(params, [(r, hgt, c) for _, _, r, hgt, c in items]))
 
     return _lighting(img, params, rng)
 

@@ -505,12 +505,13 @@ class Coordinator:
             run.record.on_round(r)
 
     # ----------------------------------------------------------------- claims
-    @_changes
     def on_claim(self, claim: Claim, writer: str, now: float, *, late: bool = False) -> list[Effect]:
         """A claim seen on the wire, written by ``writer`` (the key's writer segment).
         ``late``: a catch-up answer, relayed by ``writer`` from what it accepted.  Raises
         ValueError (and changes nothing) if it is refused (:meth:`refusal`,
         :meth:`authority` say why)."""
+        if supersedes(claim, self.claims.get(claim.mission, claim.subtask)):
+            self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
         why = self.refusal(claim) or self.authority(claim, writer, late=late)
         if why:
             raise ValueError(why)
