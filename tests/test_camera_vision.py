@@ -153,10 +153,6 @@ def test_bad_frame_shape_is_refused() -> None:
 
 
 def test_pixel_noise_is_independent_normal_noise_of_the_set_sigma() -> None:
-    import cv2
-
-    from ubswarm_sim.world import camera
-
     p = CameraParams(light_jitter=0.0, shading=0.0, pixel_noise=6.0)
     rng = np.random.default_rng(7)
     frames = np.stack([render_view([], (0.0, 0.0, 0.0), p, rng).astype(float) for _ in range(8)])
@@ -168,8 +164,3 @@ def test_pixel_noise_is_independent_normal_noise_of_the_set_sigma() -> None:
     flat = noise.reshape(8, -1)
     assert abs(np.corrcoef(flat[0], flat[1])[0, 1]) < 0.02  # a fresh draw every frame
     assert abs(np.corrcoef(flat[0, :-1], flat[0, 1:])[0, 1]) < 0.02  # and every pixel channel
-    # the shading field is the bicubic resize of its coarse cells, as one product
-    coarse = rng.standard_normal((4, 5)).astype(np.float32)
-    want = cv2.resize(coarse, (p.width, p.height), interpolation=cv2.INTER_CUBIC)
-    got = (coarse.ravel() @ camera._shading_basis(p.width, p.height)).reshape(p.height, p.width)
-    assert np.allclose(got, want, atol=1e-5)

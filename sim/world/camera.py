@@ -19,7 +19,6 @@ floor region in front of the robot.  :meth:`CameraParams.pixel_to_floor` and
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -420,30 +419,6 @@ def render_view(
     return _lighting(img, params, rng)
 
 
-@functools.lru_cache(maxsize=8)
-def _shading_basis(w: int, h: int) -> np.ndarray:
-    """(20, h * w): the bicubic upsampling of each of the 4 x 5 coarse shading cells, so a
-    frame's shading is one product (resizing is linear) instead of a resize per frame."""
-    basis = np.zeros((20, h * w), dtype=np.float32)
-    for k in range(20):
-        cell = np.zeros((4, 5), dtype=np.float32)
-        cell.flat[k] = 1.0
-        basis[k] = cv2.resize(cell, (w, h), interpolation=cv2.INTER_CUBIC).ravel()
-    basis.setflags(write=False)
-    return basis
-
-
-@functools.lru_cache(maxsize=1)
-def _gauss_table() -> np.ndarray:
-    """Standard normal quantiles at 65,536 equally likely levels: a uniform 16-bit draw through
-    this table is a normal draw (tails cut at 4.3 sigma), at a third of the cost of drawing it."""
-    from scipy.special import ndtri
-
-    table = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
-    table.setflags(write=False)
-    return table
-
-
 def _lighting(img: np.ndarray, params: CameraParams, rng: np.random.Generator) -> np.ndarray:
     h, w = img.shape[:2]
     j = params.light_jitter
@@ -453,11 +428,11 @@ def _lighting(img: np.ndarray, params: CameraParams, rng: np.random.Generator) -
     ramp_y = np.linspace(-0.5, 0.5, h, dtype=np.float32)
     field_ = gain * (1.0 + gx * ramp_x[None, :] + gy * ramp_y[:, None])
     if params.shading > 0:
-        coarse = rng.standard_normal(size=20, dtype=np.float32) * np.float32(params.shading)
-        field_ = field_ * (1.0 + (coarse @ _shading_basis(w, h)).reshape(h, w))
-    out = np.multiply(img, field_[:, :, None], dtype=np.float32)
+        coarse = rng.standard_normal(size=(4, 5), dtype=np.float32) * np.float32(params.shading)
+        field_ = field_ * (1.0 + cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC))
+    out = np.multiply(img, field_[:, :, None])  # in the field's precision (float64: the gradient's draws)
     if params.pixel_noise > 0:
-        noise = np.take(_gauss_table(), rng.integers(0, 1 << 16, size=out.shape, dtype=np.uint16))
+        noise = rng.standard_normal(size=out.shape, dtype=np.float32)
         noise *= np.float32(params.pixel_noise)
         out += noise
     np.clip(out, 0, 255, out=out)
