@@ -1090,10 +1090,10 @@ class Coordinator:
             self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
         if fresh:
             out += self._start_jobs(now)
-        if now - self._last_republish >= self.p.republish_s:
-            out += self._republish(done_too=False)
         if out:  # what tick changes without effects is bumped where it changes
             self.version += 1
+        if now - self._last_republish >= self.p.republish_s:
+            out += self._republish(done_too=False)  # re-publishing changes nothing here
         return out
 
     def next_deadline(self, now: float) -> float | None:
