@@ -165,7 +165,8 @@ class _Job:
 
 @dataclass(frozen=True, slots=True)
 class _Answers:
-    """What the queryables answer with, rebuilt after each batch (read without a lock)."""
+    """What the queryables answer with (read without a lock), rebuilt after a batch when the
+    coordinator's version or the jobs moved."""
 
     snap: Snapshot
     specs: tuple[MissionSpec, ...] = ()
