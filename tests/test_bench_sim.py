@@ -53,7 +53,7 @@ def test_bench_sim_refuses_bad_input(flag: str) -> None:
 def test_bench_sim_help_describes_the_shipped_grid_as_its_file_says() -> None:
     import tomllib
 
-    from ubswarm_mesh.bench.sim import describe, grid_summary
+    from ubswarm_mesh.bench.sim import describe, grid_summary, sweep_summary
 
     path = Path(__file__).resolve().parents[1] / "sim" / "grids" / "compare-rescue.toml"
     g = tomllib.loads(path.read_text())["compare"]
@@ -61,7 +61,11 @@ def test_bench_sim_help_describes_the_shipped_grid_as_its_file_says() -> None:
     runs = len(g["teams"]) * len(g["modes"]) * g["trials"] * len(g["masses"]) * len(g["faults"])
     assert summary.startswith(f"{len(g['teams'])} teams x {len(g['modes'])} modes x {g['trials']} trials")
     assert f"= {runs} runs" in summary and f"floor {g['floor']}" in summary
-    assert summary in describe() and "{" not in describe().replace("{no fault, camera fault}", "")
+    assert summary in describe() and "{" not in describe().replace("{none, plus camera when the grid lists it}", "")
     two = grid_summary({"teams": ["R1", "R2"], "modes": ["centralized"], "trials": 2, "masses": [300, 800],
                         "faults": ["none", "camera"]})
     assert two == "2 teams x 1 modes x 2 trials x 2 masses x 2 faults = 16 runs, fault: none, camera"
+    sweep = "faults none, camera" if "camera" in g["faults"] else "faults none ="
+    assert sweep in sweep_summary() and sweep_summary() in describe()
+    assert sweep_summary({"teams": ["R1"], "modes": ["centralized", "decentralized"], "faults": ["supervisor"]}) == (
+        "1 teams x 2 modes x faults none = 2 runs a seed")  # the sweep takes no fault but the camera's

@@ -14,10 +14,11 @@
    2-core machine.  The grid today:
    {grid}.
 3. With ``--sweep N``: **wall time of an N-run seed sweep** (the grid's teams x
-   its modes x {{no fault, camera fault}}, trial k on seed k, the first N runs
-   of that grid), processes one per core, with its success over the runs: the
-   figure behind the README's seed-sweep results.  Off by default
-   (``--sweep 200`` is the figure the README keeps).
+   its modes x faults {{none, plus camera when the grid lists it}}, trial k on
+   seed k, the first N runs of that grid), processes one per core, with its
+   success over the runs: the figure behind the README's seed-sweep results.
+   Off by default (``--sweep 200`` is the figure the README keeps).  With the
+   grid today: {sweep}.
 
 Smaller runs for a smoke test: ``--max-time`` (simulated seconds per run),
 ``--trials``, ``--teams``.
@@ -272,9 +273,20 @@ def grid_summary(table: dict[str, Any] | None = None) -> str:
     return out
 
 
+def sweep_summary(table: dict[str, Any] | None = None) -> str:
+    """What one seed of ``--sweep`` runs with the shipped grid, e.g. ``5 teams x 2 modes x faults none = 10 runs a seed``."""
+    g = _grid_file() if table is None else table
+    if not g:
+        return "the simulator is not installed"
+    faults = ["none", *(["camera"] if "camera" in g.get("faults", ()) else [])]
+    teams, modes = len(g.get("teams", ())), len(g.get("modes", ()))
+    per_seed = teams * modes * len(faults) * max(1, len(g.get("masses", [800])))
+    return f"{teams} teams x {modes} modes x faults {', '.join(faults)} = {per_seed} runs a seed"
+
+
 def describe() -> str:
     """This bench's ``--help`` text, with the shipped grid as it is now."""
-    return (__doc__ or "").format(grid=grid_summary())
+    return (__doc__ or "").format(grid=grid_summary(), sweep=sweep_summary())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -286,7 +298,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="grid teams, e.g. R1,R2,R3 (default: the teams of compare-rescue.toml)")
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="grid runs at once (default: cores)")
     p.add_argument("--sweep", type=int, default=None, metavar="N",
-                   help="also time an N-run seed sweep (teams x modes x {none, camera}, trial k on seed k; "
+                   help="also time an N-run seed sweep (teams x modes x faults, trial k on seed k; "
                         "the README's figure is --sweep 200); default: off")
 
 
