@@ -137,3 +137,15 @@ def test_at_300_g_seed_0_decentralized_finishes_within_five_seconds_of_centraliz
     assert all(r.complete and r.extra["success"] for r in t.values()), {m: r.extra for m, r in t.items()}
     gap = t["decentralized"].completed_at - t["centralized"].completed_at  # type: ignore[operator]
     assert abs(gap) <= 5.0, (t["centralized"].completed_at, t["decentralized"].completed_at)
+
+
+def test_a_stuck_team_regrips_last_gripper_first_then_the_one_before_it() -> None:
+    nxt = behaviours.next_to_regrip
+    order, holders = ["R5", "R2", "R1"], ("R5", "R2", "R1")
+    assert nxt(order, holders, {}, 2) == "R1"
+    assert nxt(order, holders, {"R1": 1}, 2) == "R1"
+    assert nxt(order, holders, {"R1": 2}, 2) == "R2"  # R1 tried its share: the lock may be R2's
+    assert nxt(order, holders, {"R1": 2, "R2": 2}, 2) == "R5"
+    assert nxt(order, holders, {"R1": 2, "R2": 2, "R5": 2}, 2) is None
+    assert nxt(["R3", *order], holders, {}, 2) == "R1"  # who gripped but does not pull is not asked
+    assert nxt(["R5", "R2", "R1", "R3"], holders, {}, 2) == "R1"

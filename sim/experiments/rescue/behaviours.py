@@ -60,6 +60,7 @@ from __future__ import annotations
 import logging
 import math
 import statistics
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -669,6 +670,14 @@ class GripBehaviour(_Base):
                 log.debug("%s: opening the gripper: %s", ctx.robot.id, exc)
 
 
+def next_to_regrip(grip_order: Sequence[str], holders: Sequence[str], regrips: Mapping[str, int],
+                   most: int) -> str | None:
+    """Of a stuck team all gripping, who lets go to grip elsewhere: the last holder to have gripped
+    among those that let go fewer than ``most`` times (None when every one has)."""
+    order = [r for r in grip_order if r in holders and regrips.get(r, 0) < most]
+    return order[-1] if order else None
+
+
 class PullBehaviour(_Base):
     """pull: grip, sync with the co-holders, pull towards the goal by the encoders' progress."""
 
@@ -776,10 +785,10 @@ class PullBehaviour(_Base):
         """Stuck with co-pullers all gripping: the last to grip may be locked into a teammate; it
         lets go and grips again at a free slot.  Each puller does so a few times at most, then the
         one who gripped before it is next (the lock may be theirs).  True if it did."""
-        others = [h for h in ctx.holders if h != link.rid]
-        order = [r for r in link.grip_order if r in ctx.holders and link.regrips.get(r, 0) < self.MAX_REGRIPS]
-        if not others or not order or order[-1] != link.rid:
+        if len(ctx.holders) < 2 or next_to_regrip(link.grip_order, ctx.holders, link.regrips,
+                                                  self.MAX_REGRIPS) != link.rid:
             return False
+        others = [h for h in ctx.holders if h != link.rid]
         old = link.slots.pop(link.rid, 0)
         ctx.hal.write(dev, "open")
         link.sync(ctx.subtask.id, SyncKind.RELEASED)
