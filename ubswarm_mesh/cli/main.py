@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 from ..errors import UbswarmError
@@ -81,7 +84,30 @@ def _load(module: str):  # type: ignore[no-untyped-def]
         raise
 
 
+#: after Ctrl-C, how long a command may take to close down before the process exits regardless
+INTERRUPT_GRACE_S = 15.0
+
+
+def _exit_if_stuck_after_interrupt() -> None:
+    """Ctrl-C raises KeyboardInterrupt as usual, and also arms a timer: a command whose shutdown
+    blocks (a session's close waiting on a peer, a thread that does not end) still exits, 130."""
+    def on_sigint(signum: int, frame: object) -> None:
+        def force() -> None:
+            logging.getLogger(__name__).warning("still closing down %.0f s after Ctrl-C: exiting now",
+                                                INTERRUPT_GRACE_S)
+            logging.shutdown()
+            os._exit(130)
+        timer = threading.Timer(INTERRUPT_GRACE_S, force)
+        timer.daemon = True
+        timer.start()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if argv is None and threading.current_thread() is threading.main_thread():
+        _exit_if_stuck_after_interrupt()  # the command line itself, not a caller's main(argv)
     argv = list(sys.argv[1:] if argv is None else argv)
     # Only import the chosen command's module (fast --help of one command).
     first = next((a for a in argv if not a.startswith("-")), None)
