@@ -252,10 +252,13 @@ class SerialHal(Hal):
         self._poll_stop.set()  # not joined: it may be waiting for the lock this close holds
         try:
             if self.link.is_up:
-                for name, (pins, kind) in self._served.items():
-                    if kind == Kind.SERVO:
-                        for pin in pins:
-                            self._request(Msg.CLOSE, pin_body(pin), "close", name)
+                try:
+                    for name, (pins, kind) in self._served.items():
+                        if kind == Kind.SERVO:
+                            for pin in pins:
+                                self._request(Msg.CLOSE, pin_body(pin), "close", name)
+                except HalError as exc:  # the board went while closing: nothing left to stop
+                    log.info("%s: servos not stopped on close: %s", self.robot.id, exc)
         finally:
             self.link.close()
 
