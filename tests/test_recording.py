@@ -65,11 +65,15 @@ def test_recorded_demo_opens_with_the_mcap_reader_and_every_message_fits_its_jso
         assert summary is not None and summary.statistics is not None
         names = {s.name for s in summary.schemas.values()}
         assert {"ubswarm.status", "ubswarm.claim", "ubswarm.mission_spec", "ubswarm.utility", "ubswarm.liveliness"} <= names
-        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-        validators = {s.id: jsonschema.Draft202012Validator(json.loads(s.data)) for s in summary.schemas.values()}
+        fox = {c.id for c in summary.channels.values() if c.metadata.get("ubswarm") == "foxglove"}  # test_foxglove_mcap
+        mesh = [summary.schemas[c.schema_id] for c in summary.channels.values() if c.id not in fox]
+        assert {s.encoding for s in mesh} == {"jsonschema"}
+        validators = {s.id: jsonschema.Draft202012Validator(json.loads(s.data)) for s in mesh}
         by_type: Counter[str] = Counter()
         status_robots, alive = set(), set()
         for schema, channel, message in reader.iter_messages():
+            if channel.id in fox:
+                continue
             assert channel.message_encoding == "json" and schema is not None  # nothing fell back to msgpack
             data = json.loads(message.data)
             validators[schema.id].validate(data)
@@ -82,7 +86,8 @@ def test_recorded_demo_opens_with_the_mcap_reader_and_every_message_fits_its_jso
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert status_robots == ROBOTS and alive == ROBOTS
     assert by_type["ubswarm.claim"] > 0 and by_type["ubswarm.mission_spec"] == 1
-    assert sum(by_type.values()) == summary.statistics.message_count
+    assert sum(by_type.values()) == summary.statistics.message_count - sum(
+        summary.statistics.channel_message_counts.get(c, 0) for c in fox)
     assert meta["ubswarm"]["clock"] == "mission" and meta["ubswarm"]["format"] == "ubswarm-recording"
 
 

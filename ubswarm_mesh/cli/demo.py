@@ -52,6 +52,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", metavar="FILE", default=None,
                    help="also record every message of the run into this MCAP file (mapping: one per experiment, "
                         "FILE's name + the experiment); see `ubswarm replay`")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="with --record: leave the Foxglove channels (3D scene, poses, log) out of the file")
     p.add_argument("--dashboard", action="store_true",
                    help="rescue: serve the operator dashboard on the running demo (prints its URL)")
     p.add_argument("--dashboard-port", type=int, default=8470, metavar="P",
@@ -202,7 +204,7 @@ def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, f
         if args.record:
             from ubswarm_sim.run.recording import record_run
 
-            record_run(sim, args.record)
+            record_run(sim, args.record, foxglove=not args.no_foxglove)
         if live is not None:
             try:
                 live.attach(sim)

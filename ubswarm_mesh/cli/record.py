@@ -34,6 +34,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="keep every message as its MessagePack bytes only (faster; replays the same, but viewers see no fields)")
     p.add_argument("--from", dest="source", metavar="RECORDING", default=None,
                    help="instead of the mesh, re-encode this recording into FILE (e.g. a --raw one as JSON for viewers)")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="leave out the Foxglove channels (3D scene, poses, log, plots) written beside the raw ones")
     p.add_argument("--no-tokens", action="store_true", help="do not record liveliness tokens (robots appearing and vanishing)")
     p.add_argument("--max-queue", type=int, default=None, metavar="N",
                    help="messages waiting for the file writer at most; beyond, new ones are dropped and counted "
@@ -45,7 +47,6 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..mesh.session import open_session
-    from ..recording.format import RecordingWriter
     from ..recording.recorder import MAX_QUEUE, MeshRecorder
 
     keys = Keys(swarm_of(args))
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     with open_session(cfg) as session:
         parts = sel.split("/")
         info = {"swarm": parts[1]} if len(parts) > 2 and parts[0] == "ubswarm" and "*" not in parts[1] else {}
-        writer = RecordingWriter(args.output, keyexpr=sel, raw=args.raw, info=info)
+        writer = _writer(args)(args.output, keyexpr=sel, raw=args.raw, info=info)
         rec = MeshRecorder(session, writer, sel, tokens=not args.no_tokens, max_queue=max_queue).start()
         print(f"recording {sel} into {args.output} (Ctrl-C to stop)", file=err, flush=True)
         t0 = time.monotonic()
@@ -111,12 +112,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _convert(args: argparse.Namespace) -> int:
     """Re-encode a recording: the same items, times and metadata, JSON (or --raw) channels."""
-    from ..recording.format import RecordingWriter, read
+    from ..recording.format import read
 
     src = read(args.source)
     keep = {k: v for k, v in src.info.items() if k not in ("format", "version", "keyexpr", "clock", "encoding")}
-    w = RecordingWriter(args.output, keyexpr=src.info.get("keyexpr", "?"), clock=src.info.get("clock", "wall"),
-                        raw=args.raw, info=keep)
+    w = _writer(args)(args.output, keyexpr=src.info.get("keyexpr", "?"), clock=src.info.get("clock", "wall"),
+                      raw=args.raw, info=keep)
     try:
         for it in src.items():
             if it.payload is not None:
@@ -134,6 +135,17 @@ def _convert(args: argparse.Namespace) -> int:
         print(json.dumps({"file": args.output, "from": args.source, "bytes": os.path.getsize(args.output), **st.as_dict()},
                          indent=1))
     return 0
+
+
+def _writer(args: argparse.Namespace) -> Any:
+    """The writer class: with the Foxglove channels unless --no-foxglove."""
+    if args.no_foxglove:
+        from ..recording.format import RecordingWriter
+
+        return RecordingWriter
+    from ..foxglove.record import FoxgloveRecordingWriter
+
+    return FoxgloveRecordingWriter
 
 
 def _dropped(rec: Any) -> str:

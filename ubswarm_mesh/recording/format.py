@@ -116,6 +116,7 @@ class RecordingWriter:
         self._chunk_t0: int | None = None
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
+        self._other_schemas: dict[tuple[str, str, bytes], int] = {}
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self.stats = RecordingStats()
         self._closed = False
@@ -184,6 +185,22 @@ class RecordingWriter:
         self._time(t_ns)
         self.stats.tokens += 1
         self._w.add_message(self._channel(key, "liveliness"), t_ns, _ALIVE[bool(alive)], t_ns, 0)
+
+    # ---------------------------------------------------------------- other channels
+    def add_channel(self, topic: str, schema: tuple[str, str, bytes], message_encoding: str,
+                    metadata: dict[str, str]) -> int:
+        """A channel that is not a mesh key (e.g. the Foxglove ones, :mod:`ubswarm_mesh.foxglove.record`):
+        ``schema`` is (name, encoding, data); give ``metadata`` a ``ubswarm`` kind other than the
+        reader's own ("message", "liveliness", "raw"), so :meth:`Recording.items` leaves it out."""
+        sid = self._other_schemas.get(schema)
+        if sid is None:
+            sid = self._other_schemas[schema] = self._w.register_schema(*schema)
+        return self._w.register_channel(topic, message_encoding, sid, metadata)
+
+    def add_message(self, channel_id: int, data: bytes, t_ns: int) -> None:
+        """One message on a channel of :meth:`add_channel` (not counted in :attr:`stats`)."""
+        self._time(t_ns)
+        self._w.add_message(channel_id, t_ns, data, t_ns, 0)
 
     def flush(self) -> None:
         """Push what finished chunks are buffered to the OS (a killed process keeps them)."""
@@ -305,6 +322,8 @@ class Recording:
                     else:
                         yield Item(rec.log_time, key, payload=bytes(rec.data))
                 elif isinstance(rec, Channel):
+                    if rec.metadata.get("ubswarm") not in (None, "message", "liveliness", "raw"):
+                        continue  # a channel made from the mesh (Foxglove's): not replayed
                     if rec.metadata.get("ubswarm") == "liveliness":
                         channels[rec.id] = (rec.topic, "liveliness")
                     elif rec.message_encoding in ("json", "msgpack"):
