@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hal": ("hal", "read, write, set or lock one device of a remote robot (remote HAL)"),
     "record": ("record", "record every message on the mesh into an MCAP file"),
     "replay": ("replay", "republish a recording so tools see the run again"),
+    "foxglove": ("foxglove", "serve the swarm live to Foxglove (a Foxglove WebSocket server on loopback)"),
     "boards": ("boards", "list detected serial boards"),
     "flash": ("flash", "build the firmware and upload it to a board (avrdude)"),
     "compare": ("compare", "centralized vs decentralized runs: table and plot"),

@@ -1,0 +1,163 @@
+"""``ubswarm foxglove`` on a live swarm, seen by a plain WebSocket client speaking the SDK's subprotocol.
+
+Five kinematic robot proxies (``ubswarm peer``, one process) run the rescue
+mission on a loopback mesh; ``ubswarm foxglove`` (another process) joins it and
+serves Foxglove's WebSocket protocol on 127.0.0.1.  The client (the
+``websockets`` package, subprotocol ``foxglove.sdk.v1``) gets ``serverInfo``,
+then ``advertise`` with a ``foxglove.SceneUpdate`` channel; it subscribes and
+decodes the binary message frames with the advertised protobuf schema into the
+entities of all five robots, moving and with their state, and reads log lines.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ubswarm_mesh.clock import ScaledClock
+from ubswarm_mesh.kb import load_mission
+from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.mesh.control import MissionControl
+from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
+from ubswarm_mesh.mesh.session import MeshConfig, open_session
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "deploy" / "fleets" / "paper.toml"
+RESCUE = ROOT / "sim" / "scenarios" / "rescue.toml"
+ROBOTS = {"R1", "R2", "R3", "R4", "R5"}
+SPEED = 4.0
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+def _proc(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+    out = open(log, "wb")  # noqa: SIM115 - closed with the process (the test's tmp dir)
+    return subprocess.Popen([sys.executable, "-m", "ubswarm_mesh.cli.main", *argv], cwd=ROOT, stdout=out,
+                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _wait_for(log: Path, text: str, proc: subprocess.Popen[bytes], timeout: float = 90.0) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in log.read_text(errors="replace"):
+        assert proc.poll() is None, f"{proc.args} ended ({proc.returncode}):\n{log.read_text()[-3000:]}"
+        assert time.monotonic() < deadline, f"never saw {text!r} in {log}:\n{log.read_text()[-3000:]}"
+        time.sleep(0.1)
+
+
+def _protobuf_class(name: str, fds: bytes) -> Any:
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(fds).file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+@pytest.fixture
+def live(tmp_path: Path):  # type: ignore[no-untyped-def]
+    swarm = f"fx{tmp_path.name[-8:].replace('_', '')}"
+    robots_port, tool_port, fox_port, ws_port = free_port(), free_port(), free_port(), free_port()
+    mesh = ["--swarm", swarm, "--lease", "2"]
+    robots = _proc(["peer", "--fleet", str(PAPER), "--speed", str(SPEED), "--status-hz", "4",
+                    "--listen", loopback_endpoint(robots_port), *mesh], tmp_path / "peer.log")
+    fox = _proc(["foxglove", "--port", str(ws_port), "--listen", loopback_endpoint(fox_port),
+                 "--connect", loopback_endpoint(robots_port), *mesh], tmp_path / "foxglove.log")
+    session = None
+    try:
+        _wait_for(tmp_path / "foxglove.log", "Foxglove WebSocket server", fox)
+        session = open_session(MeshConfig(listen=(loopback_endpoint(tool_port),), lease_s=2.0,
+                                          connect=(loopback_endpoint(robots_port), loopback_endpoint(fox_port))))
+        ctl = MissionControl(session, Keys(swarm), ScaledClock(SPEED, epoch=0.0))
+        deadline = time.monotonic() + 90
+        while not ROBOTS <= ctl.robots(timeout=1.0):
+            assert robots.poll() is None, (tmp_path / "peer.log").read_text()[-3000:]
+            assert time.monotonic() < deadline, f"robots never alive: {(tmp_path / 'peer.log').read_text()[-3000:]}"
+        ctl.start(load_mission(RESCUE))
+        yield f"ws://127.0.0.1:{ws_port}", tmp_path
+    finally:
+        if session is not None:
+            session.close()
+        _stop(fox)
+        _stop(robots)
+
+
+def test_a_websocket_client_sees_five_moving_robots_with_their_state_and_log_lines(live) -> None:  # type: ignore[no-untyped-def]
+    from websockets.sync.client import connect
+
+    url, tmp = live
+    with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=30, max_size=None) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        info = json.loads(ws.recv(timeout=30))
+        assert info["op"] == "serverInfo" and info["name"].startswith("ubswarm ")
+        channels: dict[int, dict[str, Any]] = {}
+        subs: dict[int, dict[str, Any]] = {}
+        classes: dict[int, Any] = {}
+        entities: dict[str, list[tuple[str, float, float]]] = {}  # robot -> (state, x, y) as received
+        logs: list[str] = []
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            moved = {r for r, seen in entities.items() if len({(round(x, 2), round(y, 2)) for _, x, y in seen}) > 1}
+            if set(entities) == ROBOTS and moved and logs:
+                break
+            msg = ws.recv(timeout=60)
+            if isinstance(msg, str):
+                m = json.loads(msg)
+                if m["op"] == "advertise":
+                    new = []
+                    for ch in m["channels"]:
+                        channels[ch["id"]] = ch
+                        if ch["topic"] in ("/robots", "/log"):
+                            sid = len(subs) + 1
+                            subs[sid] = ch
+                            new.append({"id": sid, "channelId": ch["id"]})
+                            classes[sid] = _protobuf_class(ch["schemaName"], base64.b64decode(ch["schema"]))
+                    if new:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                continue
+            assert msg[0] == 0x01, f"unexpected binary opcode {msg[0]}"  # message data
+            sid, _log_time = struct.unpack_from("<IQ", msg, 1)
+            decoded = classes[sid].FromString(msg[13:])
+            if subs[sid]["topic"] == "/robots":
+                for e in decoded.entities:
+                    state = {kv.key: kv.value for kv in e.metadata}["state"]
+                    pos = e.cubes[0].pose.position
+                    entities.setdefault(e.id, []).append((state, pos.x, pos.y))
+                    assert e.frame_id == "world" and e.texts[0].text.startswith(f"{e.id} {state}")
+            else:
+                logs.append(decoded.message)
+    assert {ch["topic"] for ch in channels.values()} >= {"/robots", "/tf", "/log"}
+    scene = [ch for ch in channels.values() if ch["topic"] == "/robots"][0]
+    assert scene["schemaName"] == "foxglove.SceneUpdate" and scene["encoding"] == "protobuf"
+    assert set(entities) == ROBOTS, f"robots seen: {sorted(entities)}; see {tmp}"
+    assert moved, f"no robot moved: {entities}"
+    assert all(s in {"idle", "reasoning", "auctioning", "navigating", "working", "failed", "gone"}
+               for seen in entities.values() for s, _, _ in seen)
+    assert logs and all(line for line in logs)
+
+
+def test_foxglove_refuses_a_bad_port_with_one_line_and_exit_2() -> None:
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "foxglove", "--port", "70000"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and "--port must be 0..65535" in p.stderr
