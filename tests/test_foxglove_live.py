@@ -103,31 +103,27 @@ def live(tmp_path: Path):  # type: ignore[no-untyped-def]
         _stop(robots)
 
 
-def test_a_websocket_client_sees_five_moving_robots_with_their_state_and_log_lines(live) -> None:  # type: ignore[no-untyped-def]
+def watch(url: str, done: Any, timeout: float = 180.0) -> dict[str, Any]:
+    """Connect to ``url`` as a Foxglove client, subscribe to /robots and /log, decode until ``done(seen)``."""
     from websockets.sync.client import connect
 
-    url, tmp = live
+    seen: dict[str, Any] = {"channels": {}, "entities": {}, "logs": [], "info": None}
     with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=30, max_size=None) as ws:
         assert ws.subprotocol == SUBPROTOCOL
-        info = json.loads(ws.recv(timeout=30))
-        assert info["op"] == "serverInfo" and info["name"].startswith("ubswarm ")
-        channels: dict[int, dict[str, Any]] = {}
+        seen["info"] = info = json.loads(ws.recv(timeout=30))
+        assert info["op"] == "serverInfo" and info["name"].startswith("ubswarm")
         subs: dict[int, dict[str, Any]] = {}
         classes: dict[int, Any] = {}
-        entities: dict[str, list[tuple[str, float, float]]] = {}  # robot -> (state, x, y) as received
-        logs: list[str] = []
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            moved = {r for r, seen in entities.items() if len({(round(x, 2), round(y, 2)) for _, x, y in seen}) > 1}
-            if set(entities) == ROBOTS and moved and logs:
-                break
+        deadline = time.monotonic() + timeout
+        while not done(seen):
+            assert time.monotonic() < deadline, f"not done after {timeout} s: {sorted(seen['entities'])}"
             msg = ws.recv(timeout=60)
             if isinstance(msg, str):
                 m = json.loads(msg)
                 if m["op"] == "advertise":
                     new = []
                     for ch in m["channels"]:
-                        channels[ch["id"]] = ch
+                        seen["channels"][ch["id"]] = ch
                         if ch["topic"] in ("/robots", "/log"):
                             sid = len(subs) + 1
                             subs[sid] = ch
@@ -143,18 +139,62 @@ def test_a_websocket_client_sees_five_moving_robots_with_their_state_and_log_lin
                 for e in decoded.entities:
                     state = {kv.key: kv.value for kv in e.metadata}["state"]
                     pos = e.cubes[0].pose.position
-                    entities.setdefault(e.id, []).append((state, pos.x, pos.y))
+                    seen["entities"].setdefault(e.id, []).append((state, pos.x, pos.y))
                     assert e.frame_id == "world" and e.texts[0].text.startswith(f"{e.id} {state}")
             else:
-                logs.append(decoded.message)
-    assert {ch["topic"] for ch in channels.values()} >= {"/robots", "/tf", "/log"}
-    scene = [ch for ch in channels.values() if ch["topic"] == "/robots"][0]
+                seen["logs"].append(decoded.message)
+    seen["topics"] = {ch["topic"] for ch in seen["channels"].values()}
+    return seen
+
+
+def moved(seen: dict[str, Any]) -> set[str]:
+    return {r for r, pts in seen["entities"].items() if len({(round(x, 2), round(y, 2)) for _, x, y in pts}) > 1}
+
+
+def test_a_websocket_client_sees_five_moving_robots_with_their_state_and_log_lines(live) -> None:  # type: ignore[no-untyped-def]
+    url, tmp = live
+    seen = watch(url, lambda s: set(s["entities"]) == ROBOTS and moved(s) and s["logs"])
+    assert seen["topics"] >= {"/robots", "/tf", "/log"}
+    scene = [ch for ch in seen["channels"].values() if ch["topic"] == "/robots"][0]
     assert scene["schemaName"] == "foxglove.SceneUpdate" and scene["encoding"] == "protobuf"
-    assert set(entities) == ROBOTS, f"robots seen: {sorted(entities)}; see {tmp}"
-    assert moved, f"no robot moved: {entities}"
+    assert set(seen["entities"]) == ROBOTS and moved(seen), f"see {tmp}"
     assert all(s in {"idle", "reasoning", "auctioning", "navigating", "working", "failed", "gone"}
-               for seen in entities.values() for s, _, _ in seen)
-    assert logs and all(line for line in logs)
+               for pts in seen["entities"].values() for s, _, _ in pts)
+    assert all(line for line in seen["logs"])
+    assert "/sim/truth/tf" not in seen["topics"]  # a real swarm has no simulator truth
+
+
+def test_demo_foxglove_serves_the_run_with_its_arena_and_the_simulator_s_truth(tmp_path: Path) -> None:
+    port = free_port()
+    demo = _proc(["demo", "--no-fault", "--max-time", "60", "--foxglove", "--foxglove-port", str(port), "--pace", "4",
+                  "--linger", "60", "--out", str(tmp_path / "report")], tmp_path / "demo.log")
+    try:
+        _wait_for(tmp_path / "demo.log", "Foxglove WebSocket server of swarm", demo)
+        seen = watch(f"ws://127.0.0.1:{port}", lambda s: set(s["entities"]) == ROBOTS and moved(s)
+                     and {"/arena", "/sim/truth/tf", "/sim/truth/scene"} <= {c["topic"] for c in s["channels"].values()})
+    finally:
+        _stop(demo)
+    truth = [c for c in seen["channels"].values() if c["topic"] == "/sim/truth/tf"][0]
+    assert truth["schemaName"] == "foxglove.FrameTransform"
+
+
+def test_replay_foxglove_serves_a_recorded_run(tmp_path: Path) -> None:
+    rec = tmp_path / "run.mcap"
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "demo", "--no-fault", "--max-time", "15",
+                        "--record", str(rec), "--out", str(tmp_path / "report")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode in (0, 1), p.stderr[-2000:]
+    port = free_port()
+    swarm = f"rp{tmp_path.name[-8:].replace('_', '')}"
+    player = _proc(["replay", str(rec), "--hold", "--foxglove", "--foxglove-port", str(port), "--swarm", swarm,
+                    "--listen", loopback_endpoint(free_port())], tmp_path / "replay.log")
+    try:
+        _wait_for(tmp_path / "replay.log", "Foxglove WebSocket server on", player)
+        seen = watch(f"ws://127.0.0.1:{port}", lambda s: set(s["entities"]) == ROBOTS and s["logs"])
+    finally:
+        _stop(player)
+    assert seen["topics"] >= {"/robots", "/tf", "/log", "/battery"}
+    assert not seen["topics"] & {"/sim/truth/tf", "/arena"}  # replay republishes the raw channels only
 
 
 def test_foxglove_refuses_a_bad_port_with_one_line_and_exit_2() -> None:

@@ -58,10 +58,14 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="rescue: serve the operator dashboard on the running demo (prints its URL)")
     p.add_argument("--dashboard-port", type=int, default=8470, metavar="P",
                    help="the dashboard's HTTP port on 127.0.0.1 (default 8470; 0: any free port)")
+    p.add_argument("--foxglove", action="store_true",
+                   help="rescue: serve the run live to Foxglove (a Foxglove WebSocket server on 127.0.0.1; prints its URL)")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="P",
+                   help="with --foxglove: the WebSocket port on 127.0.0.1 (default 8765; 0: any free port)")
     p.add_argument("--pace", type=float, default=None, metavar="X",
-                   help="with --dashboard: run at most X times real time (default 10; 0: as fast as it can)")
+                   help="with --dashboard or --foxglove: run at most X times real time (default 10; 0: as fast as it can)")
     p.add_argument("--linger", type=float, default=None, metavar="S",
-                   help="with --dashboard: keep serving S seconds after the run (default: until Ctrl-C)")
+                   help="with --dashboard or --foxglove: keep serving S seconds after the run (default: until Ctrl-C)")
     p.add_argument("--secure", nargs="?", const="", default=None, metavar="DIR",
                    help="rescue: every peer on mutual TLS as its own identity under the fleet's ACL, with the PKI in "
                         "DIR (made there first if DIR has none; without DIR a throw-away one)")
@@ -70,13 +74,13 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
     if args.scenario == "mapping":
-        if args.dashboard:
-            raise UsageError("--dashboard works with the rescue demo; run 'ubswarm demo rescue --dashboard'")
+        if args.dashboard or args.foxglove:
+            raise UsageError("--dashboard and --foxglove work with the rescue demo; run 'ubswarm demo rescue --dashboard'")
         if args.secure is not None:
             raise UsageError("--secure runs the rescue only; drop it for demo mapping")
         return _mapping(args)
-    with _dashboard(args) as live:
-        return _rescue(args, live)
+    with _dashboard(args) as live, _foxglove(args, live) as fox:
+        return _rescue(args, live, fox)
 
 
 def _dashboard(args: argparse.Namespace) -> Any:
@@ -87,8 +91,8 @@ def _dashboard(args: argparse.Namespace) -> Any:
     if args.linger is not None and not args.linger >= 0:
         raise UsageError(f"--linger must be >= 0 seconds, got {args.linger}")
     if not args.dashboard:
-        if args.pace is not None or args.linger is not None:
-            raise UsageError("--pace and --linger go with --dashboard")
+        if (args.pace is not None or args.linger is not None) and not args.foxglove:
+            raise UsageError("--pace and --linger go with --dashboard or --foxglove")
         return contextlib.nullcontext(None)
     if args.secure is not None:
         raise UsageError("--dashboard does not run over --secure yet (the page's peer has no certificate); "
@@ -101,6 +105,21 @@ def _dashboard(args: argparse.Namespace) -> Any:
 
     return SimDashboard(port=args.dashboard_port, pace=pace, mission_dirs=default_mission_dirs(),
                         compare_dirs=default_compare_dirs())
+
+
+def _foxglove(args: argparse.Namespace, live: Any) -> Any:
+    """The Foxglove server that will serve this run (attached once the run is built), or nothing;
+    it paces the run unless the dashboard does."""
+    if not args.foxglove:
+        return contextlib.nullcontext(None)
+    if args.secure is not None:
+        raise UsageError("--foxglove does not run over --secure yet (its peer has no certificate); drop one of them")
+    from ..foxglove.live import SimFoxglove
+    from .foxglove import check_server_args
+
+    check_server_args("127.0.0.1", args.foxglove_port, "--foxglove-port")
+    pace = 10.0 if args.pace is None else args.pace
+    return SimFoxglove(port=args.foxglove_port, pace=0.0 if live is not None else pace)
 
 
 def _mapping(args: argparse.Namespace) -> int:
@@ -132,7 +151,7 @@ def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
     return fleet, mission
 
 
-def _rescue(args: argparse.Namespace, live: Any = None) -> int:
+def _rescue(args: argparse.Namespace, live: Any = None, fox: Any = None) -> int:
     from ubswarm_sim.experiments.rescue import scenario as rescue
 
     fleet, mission = _load(args, "rescue")
@@ -147,7 +166,7 @@ def _rescue(args: argparse.Namespace, live: Any = None) -> int:
           f"fault: {fault.describe() + f' at {fault.t:.0f} s' if fault else 'none'}; every proxy on the Zenoh mesh",
           file=sys.stderr)
     with _demo_pki(args, fleet) as pki:
-        return _rescue_run(args, fleet, mission, out, faults, pki, live)
+        return _rescue_run(args, fleet, mission, out, faults, pki, live, fox)
 
 
 def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
@@ -185,7 +204,7 @@ def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
 
 
 def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, faults: Any, pki: Any,
-                live: Any = None) -> int:
+                live: Any = None, fox: Any = None) -> int:
     from ubswarm_sim.experiments.rescue import scenario as rescue
     from ubswarm_sim.run.report import summary, timeline_lines, write_report
 
@@ -213,8 +232,17 @@ def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, f
                                  "is the port taken? try --dashboard-port 0") from exc
             print(f"dashboard of swarm {sim.keys.swarm} on {live.url} (the run goes at {live.pace:g}x real time)",
                   file=err, flush=True)
+        if fox is not None:
+            try:
+                fox.attach(sim)
+            except Exception as exc:
+                raise UsageError(f"cannot serve Foxglove on port {args.foxglove_port}: {exc}; "
+                                 "is the port taken? try --foxglove-port 0") from exc
+            print(f"Foxglove WebSocket server of swarm {sim.keys.swarm} on {fox.url} (in Foxglove: Open connection, "
+                  "Foxglove WebSocket)", file=err, flush=True)
+        untils = [u.until for u in (live, fox) if u is not None]
         sim.run(max_time=args.max_time, on_progress=progress, progress_every=10.0,
-                until=live.until if live is not None else None)
+                until=(lambda run: any([u(run) for u in untils])) if untils else None)
         sim.extra.update(rescue.metrics(sim))
         result = sim.result()
         layout = sim.world.layout
@@ -239,8 +267,10 @@ def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, f
         print(f"report: {out}/ (run.json, trajectories.png, utilities.png)")
         if args.record:
             print(f"recording: {args.record} (ubswarm replay {args.record})")
-    if live is not None:
-        print(f"dashboard still on {live.url}: " + ("Ctrl-C to end" if args.linger is None else f"for {args.linger:g} s"),
-              file=err, flush=True)
-        live.linger(args.linger)
+    for what, u in (("dashboard", live), ("Foxglove", fox)):
+        if u is not None:
+            print(f"{what} still on {u.url}: " + ("Ctrl-C to end" if args.linger is None else f"for {args.linger:g} s"),
+                  file=err, flush=True)
+    if live is not None or fox is not None:
+        (live or fox).linger(args.linger)
     return 0 if s.get("success") else 1

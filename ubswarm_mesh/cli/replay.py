@@ -28,6 +28,10 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold", action="store_true",
                    help="after the last message, keep the robots' tokens and answers until Ctrl-C (for `ubswarm status`)")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also serve the replayed run live to Foxglove (a WebSocket server on 127.0.0.1, as `ubswarm foxglove`)")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="P",
+                   help="with --foxglove: the WebSocket port on 127.0.0.1 (default 8765; 0: any free port)")
     add_mesh_args(p)  # --swarm: replay into this swarm (default: the recorded one)
 
 
@@ -52,7 +56,17 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     player = Replayer(session, rec, speed=args.speed, swarm=swarm)
+    fox = feed = None
     try:
+        if args.foxglove:  # fed by this session's own puts and tokens: the raw channels only, as replayed
+            from ..foxglove.live import MeshFeed
+            from .foxglove import start_server
+
+            fox = start_server("127.0.0.1", args.foxglove_port, f"ubswarm replay {target or ''}".strip(),
+                               "--foxglove-port")
+            feed = MeshFeed(session, fox, f"ubswarm/{target}/**" if target else rec.info.get("keyexpr", "ubswarm/**")).start()
+            print(f"Foxglove WebSocket server on {fox.url} (in Foxglove: Open connection, Foxglove WebSocket)",
+                  file=err, flush=True)
         if target:
             try:
                 live = session.alive(f"ubswarm/{target}/alive/*", timeout=1.0)
@@ -89,6 +103,10 @@ def run(args: argparse.Namespace) -> int:
                               "recorded_s": round(st.t_s, 3), "wall_s": round(wall, 3), "max_lag_s": round(st.max_lag_s, 3),
                               "complete": rec.complete, "problem": rec.problem}, indent=1))
     finally:
+        if feed is not None:
+            feed.close()
+        if fox is not None:
+            fox.close()
         player.close()
         session.close()
     return 0
