@@ -197,7 +197,26 @@ def test_replay_foxglove_serves_a_recorded_run(tmp_path: Path) -> None:
     assert not seen["topics"] & {"/sim/truth/tf", "/arena"}  # replay republishes the raw channels only
 
 
-def test_foxglove_refuses_a_bad_port_with_one_line_and_exit_2() -> None:
-    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "foxglove", "--port", "70000"], cwd=ROOT,
+@pytest.mark.parametrize("argv, words", [
+    (["foxglove", "--port", "70000"], "--port must be 0..65535"),
+    (["foxglove", "--duration", "0"], "--duration must be > 0 seconds"),
+    (["demo", "--foxglove", "--foxglove-port", "70000"], "--foxglove-port must be 0..65535"),
+    (["demo", "mapping", "--foxglove"], "--foxglove works with the rescue demo"),
+    (["demo", "--foxglove", "--secure"], "--foxglove does not run over --secure yet"),
+])
+def test_bad_foxglove_arguments_are_one_line_and_exit_2(argv: list[str], words: str) -> None:
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", *argv], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and "--port must be 0..65535" in p.stderr
+    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and words in p.stderr, p.stderr
+
+
+def test_a_taken_port_is_one_clear_error(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "foxglove", "--port", str(port),
+                            "--duration", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and f"cannot serve Foxglove on 127.0.0.1:{port}" in p.stderr and "--port 0" in p.stderr

@@ -74,8 +74,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     require("sim", f"ubswarm demo {args.scenario}")
     if args.scenario == "mapping":
-        if args.dashboard or args.foxglove:
-            raise UsageError("--dashboard and --foxglove work with the rescue demo; run 'ubswarm demo rescue --dashboard'")
+        for flag in ("dashboard", "foxglove"):
+            if getattr(args, flag):
+                raise UsageError(f"--{flag} works with the rescue demo; run 'ubswarm demo rescue --{flag}'")
         if args.secure is not None:
             raise UsageError("--secure runs the rescue only; drop it for demo mapping")
         return _mapping(args)
