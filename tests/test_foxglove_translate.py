@@ -148,3 +148,40 @@ def test_undecodable_samples_are_skipped_and_counted() -> None:
     assert tr.sample("k", b"\xc1not msgpack", T) == []
     assert tr.sample("k", b"\x81\xa1a\x01", T) == []  # msgpack, but no ubswarm envelope
     assert tr.stats.skipped == 2 and tr.stats.out == 0
+
+
+def test_the_layout_has_the_four_panels_and_names_only_topics_and_paths_the_translator_makes() -> None:
+    from pathlib import Path
+
+    from ubswarm_mesh.kb import load_mission
+
+    root = Path(__file__).resolve().parent.parent
+    layout = json.loads((root / "docs" / "foxglove-layout.json").read_text())
+    conf = layout["configById"]
+
+    def leaves(node: Any) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(conf)
+    assert {k.split("!")[0] for k in conf} == {"3D", "Log", "Plot", "RawMessages"}
+    three_d = conf["3D!ubswarm"]
+    assert set(three_d["topics"]) <= set(TOPICS) and three_d["followTf"] == "world"
+    assert conf["Log!ubswarm"]["topicToRender"] == "/log"
+    assert conf["RawMessages!ubswarm"]["topicPath"] in TOPICS
+    # every Plot path resolves in what the translator publishes for the shipped rescue mission's robots
+    subtasks = [s.id for s in load_mission(root / "sim" / "scenarios" / "rescue.toml").subtasks]
+    tr = Translator()
+    last: dict[str, Any] = {}
+    for rid in ("R1", "R2", "R3", "R4", "R5"):
+        util = Utility(rid, tuple(UtilityValue("rescue", s, 1.0, 1.0) for s in subtasks))
+        for o in tr.sample("k", wire(status(rid), rid), T) + tr.sample("k", wire(util, rid), T):
+            if TOPICS[o.topic].encoding == "json":
+                last[o.topic] = json.loads(o.data)
+    plots = [p["value"] for k, c in conf.items() if k.startswith("Plot!") for p in c["paths"]]
+    assert any(p.startswith("/battery.") for p in plots) and any(p.startswith("/utilities.") for p in plots)
+    for path in plots:
+        topic, *fields = path.split(".")
+        value: Any = last[topic]
+        for f in fields:
+            value = value[f]
+        assert isinstance(value, float), path
