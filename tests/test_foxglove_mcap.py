@@ -5,7 +5,8 @@ leaves them out; replay never republishes them.
 
 The node packages (tests/foxglove_node/package.json, pinned) are installed with npm into a cache
 folder this module controls (``$UBSWARM_NODE_CACHE`` or ~/.cache/ubswarm-tests/foxglove-node-<hash>),
-once; without node or npm the node test skips, except under CI=true, where it fails.
+once; node and npm come from Debian's packages (installed by the test when it runs as root and they
+are missing); without them the node test skips, except under CI=true, where it fails.
 """
 
 from __future__ import annotations
@@ -173,6 +174,11 @@ def test_demo_record_no_foxglove_writes_raw_channels_only(tmp_path: Path) -> Non
 def node_reader() -> Path:
     """The folder with tests/foxglove_node's packages installed (npm, once per package.json)."""
     node, npm = shutil.which("node"), shutil.which("npm")
+    if (node is None or npm is None) and os.geteuid() == 0 and shutil.which("apt-get"):
+        env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+        subprocess.run(["apt-get", "update", "-qq"], check=True, env=env)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "nodejs", "npm"], check=True, env=env)
+        node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
         why = "node and npm are needed for the @mcap/core reader (apt-get install nodejs npm)"
         if os.environ.get("CI") == "true":

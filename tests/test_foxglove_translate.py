@@ -110,6 +110,11 @@ def test_events_claims_and_utilities_become_log_lines_and_json_topics_with_their
     got = by_topic(tr.sample("k", wire(Claim("rescue", "pull", ("R1", "R4"), 7.5, 2), "R1"), T))
     assert got["/log"][0]["message"].startswith("claim rescue/pull: held epoch 2 by R1,R4")
     assert got["/claims"][0]["body"]["holders"] == ["R1", "R4"]
+    # the same holding written again (by another holder): on /claims, not in the log again
+    again = by_topic(tr.sample("k", wire(Claim("rescue", "pull", ("R1", "R4"), 7.5, 2), "R4"), T))
+    assert "/log" not in again and again["/claims"][0]["origin"] == "R4"
+    moved = by_topic(tr.sample("k", wire(Claim("rescue", "pull", ("R2", "R4"), 7.0, 3), "R2"), T))
+    assert moved["/log"][0]["message"].startswith("claim rescue/pull: held epoch 3 by R2,R4")
     got = by_topic(tr.sample("k", wire(Utility("R2", (UtilityValue("rescue", "search", 3.5, 1.0),)), "R2"), T))
     assert got["/utilities"] == [{"R2": {"search": 3.5}}]
     assert set(JSON_SCHEMAS) == {t.schema for t in TOPICS.values() if t.schema.startswith("ubswarm.foxglove.")}

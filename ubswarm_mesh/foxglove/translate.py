@@ -17,7 +17,8 @@ Topics (:data:`TOPICS`):
 * ``/sightings`` (``foxglove.SceneUpdate``): where robots saw the target (the dummy).
 * ``/arena`` (``foxglove.SceneUpdate``): walls, obstacles and the goal zone,
   when the run knows its layout (:meth:`Translator.arena`).
-* ``/log`` (``foxglove.Log``): events, claims and auction rounds as log lines.
+* ``/log`` (``foxglove.Log``): events, auction rounds and every change of a
+  sub-task's claim (state, epoch, holders) as log lines.
 * ``/events``, ``/claims``, ``/rounds`` (JSON): those messages as recorded on
   the raw channels (envelope and body), with the same JSON Schemas.
 * ``/battery``, ``/utilities`` (JSON): every robot's battery (mAh) and its
@@ -163,6 +164,7 @@ class Translator:
     def __init__(self) -> None:
         self._robots: dict[str, _Robot] = {}
         self._utilities: dict[str, dict[str, float]] = {}
+        self._claims: dict[tuple[str, str], tuple[str, int, tuple[str, ...]]] = {}  # last logged, per sub-task
         self.stats = TranslatorStats()
 
     # ------------------------------------------------------------------ inputs
@@ -267,6 +269,11 @@ class Translator:
         return [Out("/log", self._log(t_ns, level, origin, text), t_ns), *_raw_json("/events", payload, t_ns)]
 
     def _claim(self, c: Claim, origin: str, payload: bytes, t_ns: int) -> list[Out]:
+        """Every claim on /claims; on /log only a change of a sub-task's holding (every writer republishes it)."""
+        now = (c.state.value, c.epoch, c.holders)
+        if self._claims.get((c.mission, c.subtask)) == now:
+            return _raw_json("/claims", payload, t_ns)
+        self._claims[(c.mission, c.subtask)] = now
         text = (f"claim {c.mission}/{c.subtask}: {c.state.value} epoch {c.epoch} by {','.join(c.holders) or '-'} "
                 f"(utility {c.utility:.3g})")
         return [Out("/log", self._log(t_ns, 2, origin, text), t_ns), *_raw_json("/claims", payload, t_ns)]
