@@ -184,17 +184,31 @@ def test_replay_foxglove_serves_a_recorded_run(tmp_path: Path) -> None:
                         "--record", str(rec), "--out", str(tmp_path / "report")], cwd=ROOT, capture_output=True,
                        text=True, timeout=300)
     assert p.returncode in (0, 1), p.stderr[-2000:]
-    port = free_port()
+    port, replay_port = free_port(), free_port()
     swarm = f"rp{tmp_path.name[-8:].replace('_', '')}"
-    player = _proc(["replay", str(rec), "--hold", "--foxglove", "--foxglove-port", str(port), "--swarm", swarm,
-                    "--listen", loopback_endpoint(free_port())], tmp_path / "replay.log")
+    player = _proc(["replay", str(rec), "--speed", "0.5", "--hold", "--foxglove", "--foxglove-port", str(port), "--swarm", swarm,
+                    "--listen", loopback_endpoint(replay_port)], tmp_path / "replay.log")
+    live_rec = tmp_path / "live.mcap"
+    recorder = None
     try:
         _wait_for(tmp_path / "replay.log", "Foxglove WebSocket server on", player)
         seen = watch(f"ws://127.0.0.1:{port}", lambda s: set(s["entities"]) == ROBOTS and s["logs"])
+        # `ubswarm record` on the live (replayed: 30 s at half speed) mesh writes the Foxglove channels too
+        recorder = _proc(["record", "-o", str(live_rec), "--duration", "6", "--swarm", swarm,
+                          "--connect", loopback_endpoint(replay_port)], tmp_path / "record.log")
+        assert recorder.wait(timeout=120) == 0, (tmp_path / "record.log").read_text()[-2000:]
     finally:
+        if recorder is not None:
+            _stop(recorder)
         _stop(player)
     assert seen["topics"] >= {"/robots", "/tf", "/log", "/battery"}
     assert not seen["topics"] & {"/sim/truth/tf", "/arena"}  # replay republishes the raw channels only
+    from mcap.reader import make_reader
+
+    with open(live_rec, "rb") as f:
+        topics = {ch.topic: ch.metadata.get("ubswarm") for _, ch, _ in make_reader(f).iter_messages()}
+    assert topics.get("/robots") == topics.get("/tf") == "foxglove"
+    assert any(t.startswith(f"ubswarm/{swarm}/robot/") for t in topics)
 
 
 @pytest.mark.parametrize("argv, words", [

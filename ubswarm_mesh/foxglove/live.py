@@ -55,19 +55,28 @@ class FoxgloveServer:
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
 
+    def advertise(self, topics: list[str]) -> None:
+        """Advertise these channels now (a viewer can subscribe before their first message)."""
+        with self._lock:
+            for t in topics:
+                self._channel(t)
+
     def put(self, outs: list[Out]) -> None:
-        """Log each message on its topic's channel (advertised on first use)."""
+        """Log each message on its topic's channel (advertised on first use if not before)."""
         with self._lock:
             for o in outs:
-                ch = self._channels.get(o.topic)
-                if ch is None:
-                    name, enc, data = schema_of(o.topic)
-                    ch = self._channels[o.topic] = self._fg.Channel(
-                        o.topic, schema=self._fg.Schema(name=name, encoding=enc, data=data),
-                        message_encoding=TOPICS[o.topic].encoding, context=self.context,
-                        metadata={"ubswarm": "foxglove", "source": TOPICS[o.topic].source})
-                ch.log(o.data, log_time=o.t_ns)
+                self._channel(o.topic).log(o.data, log_time=o.t_ns)
                 self.sent += 1
+
+    def _channel(self, topic: str) -> Any:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, enc, data = schema_of(topic)
+            ch = self._channels[topic] = self._fg.Channel(
+                topic, schema=self._fg.Schema(name=name, encoding=enc, data=data),
+                message_encoding=TOPICS[topic].encoding, context=self.context,
+                metadata={"ubswarm": "foxglove", "source": TOPICS[topic].source})
+        return ch
 
     def close(self) -> None:
         with self._lock:
@@ -94,7 +103,11 @@ class MeshFeed:
         self._decls: list[Any] = []
         self._thread: threading.Thread | None = None
 
-    def start(self) -> MeshFeed:
+    def start(self, *, simulator: bool = False) -> MeshFeed:
+        """Advertise the channels this feed fills (the simulator's too when ``simulator``), then subscribe."""
+        self.server.advertise([t for t, v in TOPICS.items() if v.source == "mesh"
+                               or (v.source == "layout" and self.layout is not None)
+                               or (v.source == "simulator" and simulator)])
         self._thread = threading.Thread(target=self._drain, name="ubswarm-foxglove", daemon=True)
         self._thread.start()
         put, size, now, cap = self._q.put, self._q.qsize, self.now_ns, self.max_queue
@@ -189,7 +202,7 @@ class SimFoxglove:
         self.server = FoxgloveServer(host=self.host, port=self.port, name=f"ubswarm {run.keys.swarm}")
         self.session = open_session(MeshConfig(mode="peer", connect=endpoints, multicast_scouting=False,
                                                scouting_delay_s=0.0))
-        self.feed = MeshFeed(self.session, self.server, run.keys.all, layout=run.world.layout).start()
+        self.feed = MeshFeed(self.session, self.server, run.keys.all, layout=run.world.layout).start(simulator=True)
         return self
 
     def until(self, run: Any) -> bool:
