@@ -164,6 +164,26 @@ def test_a_websocket_client_sees_five_moving_robots_with_their_state_and_log_lin
     assert "/sim/truth/tf" not in seen["topics"]  # a real swarm has no simulator truth
 
 
+def test_foxglove_secure_joins_a_mutual_tls_mesh_as_the_operator(tmp_path: Path) -> None:
+    pki = tmp_path / "pki"
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "certs", "--fleet", str(PAPER), "--out", str(pki),
+                        "--swarm", f"fs{tmp_path.name[-8:].replace('_', '')}"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    robots_port, ws_port = free_port(), free_port()
+    robots = _proc(["peer", "--fleet", str(PAPER), "--secure", str(pki), "--listen", loopback_endpoint(robots_port)],
+                   tmp_path / "peer.log")
+    fox = _proc(["foxglove", "--secure", str(pki), "--port", str(ws_port), "--connect", loopback_endpoint(robots_port)],
+                tmp_path / "foxglove.log")
+    try:
+        _wait_for(tmp_path / "foxglove.log", "Foxglove WebSocket server", fox)
+        seen = watch(f"ws://127.0.0.1:{ws_port}", lambda s: set(s["entities"]) == ROBOTS, timeout=120)
+    finally:
+        _stop(fox)
+        _stop(robots)
+    assert set(seen["entities"]) == ROBOTS
+
+
 def test_demo_foxglove_serves_the_run_with_its_arena_and_the_simulator_s_truth(tmp_path: Path) -> None:
     port = free_port()
     demo = _proc(["demo", "--no-fault", "--max-time", "60", "--foxglove", "--foxglove-port", str(port), "--pace", "4",
