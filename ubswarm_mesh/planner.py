@@ -1,4 +1,4 @@
-"""Algorithm 1 (SPEC section 3): centralized planning with a growing robot ordering.
+"""Algorithm 1 (of the UBSwarm paper): centralized planning with a growing robot ordering.
 
 Pure, no I/O.  :func:`plan` works in *stages*.  A stage takes the *ready*
 sub-tasks (every ``after`` sub-task already assigned) and the *free* robots
@@ -52,9 +52,9 @@ Rules of a stage:
 The robot ordering grows with the robots a stage calls in (robots that
 receive their first sub-task), each one a trial.  Newcomers join in the
 order of the grow key: with ``grow="best"`` (the default) a robot's single
-best (utility, fitness) over the unassigned sub-tasks, SPEC's "take the
+best (utility, fitness) over the unassigned sub-tasks, Algorithm 1's "take the
 remaining robot with the highest utility" read as the highest single
-utility_ij; with ``grow="sum"`` its utility for the task as SPEC defines
+utility_ij; with ``grow="sum"`` its utility for the task as the paper defines
 it, the sum of eq. 6 over the unassigned sub-tasks (ties: summed fitness).
 Ties go to the smaller robot id.  After ``Mission.gains.K`` trials no robot
 joins any more: when a stage would call in more newcomers than trials are

@@ -1,4 +1,4 @@
-"""RUTA: Robot Utility-based Task Assignment (SPEC section 3, equations 1-6).
+"""RUTA: Robot Utility-based Task Assignment (equations 1-6 of the UBSwarm paper, Robotics 2016, 5, 22).
 
 Pure functions, no I/O.  Scalar functions work on one robot and one sub-task;
 :func:`utility_matrix` computes the same numbers for robots x sub-tasks at
@@ -42,7 +42,7 @@ do that work, and the rate floor would otherwise rank it highest).
 
 Cost of a sub-task for a robot is the charge it uses, in mAh: the sum of its
 rates times ``ts`` plus the robot's wheel-servo draw times the travel time.
-A plan's cost is the sum of its sub-tasks' costs (SPEC: minimise cost).
+A plan's cost is the sum of its sub-tasks' costs (the lower, the better).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Find the rescue dummy's white stripe in a camera frame (SPEC section 4).
+"""Find the rescue dummy's white stripe in a camera frame.
 
 As the paper did: edge detection (``cv2.Canny``) then a probabilistic Hough
 transform (``cv2.HoughLinesP``).  Each Hough segment is only a seed; it

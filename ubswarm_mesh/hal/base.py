@@ -1,4 +1,4 @@
-"""The hardware abstraction layer: seven operations over any board (SPEC section 2).
+"""The hardware abstraction layer: seven operations over any board (as in the UBSwarm paper, Robotics 2016, 5, 22).
 
 ``Open``, ``Close``, ``Read``, ``Write``, ``Get attributes``, ``Set attributes``
 and ``Lock``.  Each reports failure by raising a :class:`~ubswarm_mesh.errors.HalError`

@@ -61,7 +61,7 @@ SCHEMA_VERSION = 1
 
 
 class Kind(StrEnum):
-    """SPEC message kinds."""
+    """Message kinds: command, document, event, request-reply (as in the UBSwarm paper)."""
 
     COMMAND = "command"
     DOCUMENT = "document"
@@ -70,7 +70,7 @@ class Kind(StrEnum):
 
 
 class Category(StrEnum):
-    """SPEC message categories: simple (small, low delay), realtime (deadline), stream (rate)."""
+    """Message categories: simple (small, low delay), realtime (deadline), stream (rate)."""
 
     SIMPLE = "simple"
     REALTIME = "realtime"

@@ -1,4 +1,4 @@
-"""The mapping experiment (SPEC section 4): robots explore a building, a base station maps it.
+"""The mapping experiment: robots explore a building, a base station maps it.
 
 ``explore``      a robot's side: pose EKF on its own map, rangers, frontier exploration
                  (the ``explore`` behaviour)

@@ -1,4 +1,4 @@
-"""The mapping experiment (SPEC section 4): robots explore a building, a base station maps it.
+"""The mapping experiment: robots explore a building, a base station maps it.
 
 Each robot holds one or more ``explore_*`` sub-tasks (a region around the
 sub-task's location) and runs the ``explore`` behaviour (:func:`explore`):

@@ -1,4 +1,4 @@
-"""The human-rescue experiment (SPEC section 4): search, detect, grip and pull a dummy to the goal.
+"""The human-rescue experiment: search, detect, grip and pull a dummy to the goal.
 
 ``behaviours``  the four behaviour factories (entry points ``rescue.*`` of ``ubswarm.behaviours``)
 ``team``        a robot's view of its team: sightings, grips, pulls, who stands where

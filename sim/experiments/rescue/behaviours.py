@@ -1,4 +1,4 @@
-"""The rescue behaviours (SPEC section 4): search, detect, grip and pull, each a behaviour factory.
+"""The rescue behaviours: search, detect, grip and pull, each a behaviour factory.
 
 Sub-tasks of ``sim/scenarios/rescue.toml`` and the behaviours that carry
 them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
