@@ -28,9 +28,9 @@ def ubswarm(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess[s
 
 
 def readme_example() -> str:
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "keys.md").read_text()
     m = re.search(r"<!-- subscribe-example -->\s*```python\n(.*?)```", text, re.S)
-    assert m, "README lost its subscribe example"
+    assert m, "docs/keys.md lost its subscribe example"
     return m.group(1)
 
 

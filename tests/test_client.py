@@ -211,9 +211,9 @@ def test_fault_injector_and_mission_launcher_examples_hand_over_and_print_the_re
 
 
 def readme_snippets() -> dict[str, str]:
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "scripting.md").read_text()
     found = dict(re.findall(r"<!-- script-example: (\w+) -->\s*```python\n(.*?)```", text, re.S))
-    assert set(found) == {"robots", "mission", "fault", "events"}, "README lost a Script-the-swarm snippet"
+    assert set(found) == {"robots", "mission", "fault", "events"}, "docs/scripting.md lost a Script-the-swarm snippet"
     return found
 
 

@@ -53,7 +53,7 @@ LAPTOP = "deploy/zenoh/laptop.json5"
 ROUTER = "deploy/zenoh/router.json5"
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"
-README = ROOT / "README.md"
+README = ROOT / "docs" / "deployment.md"  # its "From one laptop to two sites"
 
 # The site plans of the README: host -> ({LAN: host number}, robots, addresses it dials), in start order.
 # One LAN, three gateways and a laptop:

@@ -87,9 +87,9 @@ def test_recorded_demo_opens_with_the_mcap_reader_and_every_message_fits_its_jso
 
 
 def test_readme_snippet_reads_the_recorded_demo(demo_recording: Path) -> None:
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "recording.md").read_text()
     m = re.search(r"<!-- mcap-example -->\s*```python\n(.*?)```", text, re.S)
-    assert m, "README lost its mcap reader example"
+    assert m, "docs/recording.md lost its mcap reader example"
     p = subprocess.run([sys.executable, "-c", m.group(1)], cwd=demo_recording.parent, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 0, p.stderr

@@ -105,9 +105,9 @@ def test_a_behaviour_that_does_not_resolve_is_refused_at_load(patrol_pkg, tmp_pa
 
 
 def test_the_readme_behaviour_example_runs_a_mission_in_the_simulator(patrol_pkg, tmp_path: Path, monkeypatch) -> None:
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "behaviours.md").read_text()
     m = re.search(r"<!-- behaviour-example -->\s*```python\n(.*?)```\s*```toml\n(.*?)```\s*```toml\n(.*?)```", text, re.S)
-    assert m, "README lost its behaviour example"
+    assert m, "docs/behaviours.md lost its behaviour example"
     code, entry, subtask = m.groups()
     (tmp_path / "mypkg").mkdir()
     (tmp_path / "mypkg" / "__init__.py").write_text("")

@@ -26,8 +26,8 @@ SECTIONS = [
 HEADER = """# Python API reference
 
 Generated from the docstrings by `python tools/gen_api.py`; do not edit by hand
-(`tests/test_api_docs.py` fails when this file is out of date). The README's
-"Script the swarm" shows the API in use; `examples/` has whole scripts.
+(`tests/test_api_docs.py` fails when this file is out of date). [Script the swarm](scripting.md)
+shows the API in use; `examples/` has whole scripts.
 """
 
 

@@ -16,8 +16,8 @@
 3. With ``--sweep N``: **wall time of an N-run seed sweep** (the grid's teams x
    its modes x faults {{none, plus camera when the grid lists it}}, trial k on
    seed k, the first N runs of that grid), processes one per core, with its
-   success over the runs: the figure behind the README's seed-sweep results.
-   Off by default (``--sweep 200`` is the figure the README keeps).  With the
+   success over the runs: the figure behind docs/benchmarks.md's seed sweep.
+   Off by default (``--sweep 200`` is the figure docs/benchmarks.md keeps).  With the
    grid today: {sweep}.
 
 Smaller runs for a smoke test: ``--max-time`` (simulated seconds per run),
@@ -299,7 +299,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="grid runs at once (default: cores)")
     p.add_argument("--sweep", type=int, default=None, metavar="N",
                    help="also time an N-run seed sweep (teams x modes x faults, trial k on seed k; "
-                        "the README's figure is --sweep 200); default: off")
+                        "docs/benchmarks.md's figure is --sweep 200); default: off")
 
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SimBenchReport:
