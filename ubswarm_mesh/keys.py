@@ -7,47 +7,49 @@ identities (:data:`OPERATOR_IDS`) are reserved: they are not robots.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
+from typing import Any
 
 from .errors import InvalidNameError
-from .limits import MAX_NAME
+from .names import NAME_RE, OPERATOR_IDS, SUPERVISOR_ID, check_name
+from .wire.messages import (
+    Bid,
+    Claim,
+    Command,
+    Devices,
+    Event,
+    MissionSpec,
+    Progress,
+    Record,
+    Round,
+    Scan,
+    Sighting,
+    Status,
+    Sync,
+    Utility,
+)
 
 __all__ = [
     "ROOT",
+    "HARNESS_PREFIX",
     "NAME_RE",
     "check_name",
     "Keys",
     "ParsedKey",
     "parse_key",
+    "matches_key",
+    "swarm_of_key",
+    "rename_swarm",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
 
 ROOT = "ubswarm"
-NAME_RE = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_NAME}}}")
-
-SUPERVISOR_ID = "supervisor"  # alive/supervisor is the supervisor's token; its commands' origin
-# Origins of the tools people drive (``ubswarm mission``/``watch``/``demo`` and the dashboard).
-# Commands and mission specs are taken only from these and the supervisor.
-OPERATOR_IDS = frozenset({"tool", "dashboard"})
+# Outside every swarm: the readiness tokens of the simulator's lockstep barrier and the loopback
+# meshes (a secure harness's ACL allows liveliness tokens under it and nothing else there).
+HARNESS_PREFIX = f"{ROOT}/_harness"
 
 ROBOT_TOPICS = ("status", "utility", "devices", "cmd", "event", "scan", "team")
-
-
-def _short(name: object) -> str:
-    text = repr(name)
-    return text if len(text) <= 80 else f"{text[:60]}... ({len(name) if isinstance(name, str) else '?'} characters)"
-
-
-def check_name(name: object, what: str = "name") -> str:
-    """Return ``name`` if it is a valid key segment, else raise InvalidNameError."""
-    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-        raise InvalidNameError(
-            f"invalid {what} {_short(name)}: use 1 to {MAX_NAME} letters, digits, '_' and '-' "
-            "(no '/', '*', '$', '?', '#', spaces or empty names)"
-        )
-    return name
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +68,18 @@ class Keys:
     @property
     def all(self) -> str:
         return f"{self.prefix}/**"
+
+    def expand(self, keyexpr: str) -> str:
+        """A key expression as given by a user: absolute (``ubswarm/...``) as it is, else
+        relative to this swarm (``robot/*/status`` -> ``ubswarm/<swarm>/robot/*/status``).
+        InvalidNameError if it cannot be one."""
+        if not isinstance(keyexpr, str) or not keyexpr.strip():
+            raise InvalidNameError(f"a key expression is a non-empty string like 'robot/*/status', got {keyexpr!r}")
+        sel = keyexpr if keyexpr == ROOT or keyexpr.startswith(f"{ROOT}/") else f"{self.prefix}/{keyexpr}"
+        if any(not p for p in sel.split("/")) or any(c in sel for c in " ?#"):
+            raise InvalidNameError(f"invalid key expression {keyexpr!r}: no empty segments, spaces, '?' or '#' "
+                                   "(e.g. 'robot/*/status', 'mission/rescue/**')")
+        return sel
 
     # robot/<rid>/...
     def robot(self, rid: str, topic: str) -> str:
@@ -101,6 +115,10 @@ class Keys:
             raise ValueError(f"unknown robot topic {topic!r}")
         return f"{self.prefix}/robot/*/{topic}"
 
+    def robot_all(self, rid: str) -> str:
+        """Every topic of one robot (not its HAL: one segment only)."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
+
     # robot/<rid>/hal/<device>: the remote HAL (request-reply)
     def hal(self, rid: str, device: str) -> str:
         """Where a client asks one device of ``rid`` (a get; the robot's proxy answers)."""
@@ -109,6 +127,11 @@ class Keys:
     def hal_queryable(self, rid: str) -> str:
         """What one proxy declares: every device of its robot."""
         return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/hal/*"
+
+    @property
+    def hal_all(self) -> str:
+        """Every device of every robot (what an ACL keeps from all but operators)."""
+        return f"{self.prefix}/robot/*/hal/**"
 
     def parse_hal(self, key: str) -> tuple[str, str] | None:
         """(robot, device) of a concrete remote-HAL key of this swarm, else None."""
@@ -173,6 +196,18 @@ class Keys:
 
     def progress(self, mid: str) -> str:
         return f"{self.prefix}/mission/{check_name(mid, 'mission id')}/progress"
+
+    @property
+    def progress_all(self) -> str:
+        return f"{self.prefix}/mission/*/progress"
+
+    def claims_by(self, writer: str) -> str:
+        """Every claim ``writer`` may write, of any mission and sub-task."""
+        return f"{self.prefix}/mission/*/claim/*/{check_name(writer, 'writer id')}"
+
+    def rounds_by(self, writer: str) -> str:
+        """Every auction round ``writer`` may publish, of any mission and sub-task."""
+        return f"{self.prefix}/mission/*/round/*/{check_name(writer, 'writer id')}"
 
     def round(self, mid: str, sid: str, writer: str) -> str:
         return (
@@ -269,3 +304,57 @@ def parse_key(key: str) -> ParsedKey:
         case ["auction", mid, sid, rid]:
             return ParsedKey(swarm, "auction", robot=rid, mission=mid, subtask=sid)
     raise ValueError(f"not a key of the ubswarm schema: {key!r}")
+
+
+# What a body must say to be taken on a robot topic: its type (the robot segment names its ``robot``).
+_ROBOT_BODIES: dict[str, type | tuple[type, ...]] = {
+    "status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan, "team": (Sighting, Sync),
+}
+
+
+def matches_key(key: str, body: Any) -> bool:
+    """A message is only taken on the key it belongs to: a claim on its own (mission,
+    sub-task) claim key, a spec on its mission's spec key, a command on its target's cmd
+    key, a robot's own records on that robot's keys, a round on its caller's round key,
+    a bid on its bidder's auction key.  Who wrote a claim (its writer segment) is for the
+    reader to weigh; it is not checked here."""
+    try:
+        pk = parse_key(key)
+    except ValueError:
+        return False
+    match pk.kind:
+        case "spec":
+            return isinstance(body, MissionSpec) and body.mission.id == pk.mission
+        case "claim":
+            return isinstance(body, Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
+        case "robot" if pk.topic == "cmd":
+            return isinstance(body, Command) and body.target == pk.robot
+        case "robot":
+            return isinstance(body, _ROBOT_BODIES[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
+        case "round":
+            return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
+        case "progress":
+            return isinstance(body, Progress) and body.mission == pk.mission
+        case "record":
+            return isinstance(body, Record) and body.mission == pk.mission
+        case "auction":
+            return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
+    return False
+
+
+def swarm_of_key(keyexpr: str) -> str | None:
+    """The swarm a key (or key expression) is under, if it names one literally, else None."""
+    parts = str(keyexpr).split("/")
+    if len(parts) < 2 or parts[0] != ROOT or not NAME_RE.fullmatch(parts[1]):
+        return None
+    return parts[1]
+
+
+def rename_swarm(key: str, swarm: str | None) -> str:
+    """``key`` with its swarm segment replaced by ``swarm`` (unchanged when None or not a ubswarm key)."""
+    if swarm is None:
+        return key
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT:
+        return key
+    return f"{ROOT}/{check_name(swarm, 'swarm name')}/{parts[2]}"

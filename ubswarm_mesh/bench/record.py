@@ -235,12 +235,12 @@ def _child(a: dict[str, Any]) -> None:
 
 def _phase(role: str, items: list[tuple[str, bytes]], n: int, cpus: list[int], tmp: Path, **extra: Any) -> dict[str, Any]:
     """One Zenoh phase: the publisher process against a ``role`` process, the mix renamed into a fresh swarm."""
+    from ..keys import rename_swarm
     from ..mesh.net import free_port
-    from ..recording.replay import rename
 
     swarm = f"bench{secrets.token_hex(3)}"
     items_path = tmp / f"items-{swarm}.msgpack"
-    items_path.write_bytes(msgpack.packb([[rename(k, swarm), p] for k, p in items]))
+    items_path.write_bytes(msgpack.packb([[rename_swarm(k, swarm), p] for k, p in items]))
     p_pub, p_sub = free_port(), free_port()
     ep = lambda port: f"tcp/127.0.0.1:{port}"  # noqa: E731
     common = {"swarm": swarm, "n": n, "timeout": 600.0}

@@ -20,7 +20,7 @@ import threading
 import time
 from typing import Any
 
-from ..keys import Keys
+from ..keys import Keys, swarm_of_key
 from .common import add_mesh_args, mesh_config, swarm_of
 from .main import UsageError
 
@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     err = sys.stderr
     with open_session(cfg) as session:
-        parts = sel.split("/")
-        info = {"swarm": parts[1]} if len(parts) > 2 and parts[0] == "ubswarm" and "*" not in parts[1] else {}
+        swarm = swarm_of_key(sel)
+        info = {"swarm": swarm} if swarm is not None else {}
         writer = RecordingWriter(args.output, keyexpr=sel, raw=args.raw, info=info)
         rec = MeshRecorder(session, writer, sel, tokens=not args.no_tokens, max_queue=max_queue).start()
         print(f"recording {sel} into {args.output} (Ctrl-C to stop)", file=err, flush=True)

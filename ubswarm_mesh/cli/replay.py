@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     from ..errors import MeshError
-    from ..keys import check_name
+    from ..keys import Keys, check_name, parse_key
     from ..recording.format import read
     from ..recording.replay import Replayer
 
@@ -55,11 +55,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if target:
             try:
-                live = session.alive(f"ubswarm/{target}/alive/*", timeout=1.0)
+                live = session.alive(Keys(target).alive_all, timeout=1.0)
             except MeshError:
                 live = set()
             if live:
-                names = ", ".join(sorted(k.rsplit("/", 1)[-1] for k in live))
+                names = ", ".join(sorted(str(parse_key(k).robot) for k in live))
                 raise UsageError(f"swarm {target!r} has live robots ({names}); replaying into it would mix two runs: "
                                  "give another --swarm NAME")
         shown = f"swarm '{target}'" if target else f"the recorded keys ({rec.info.get('keyexpr', '?')})"

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from ..clock import ScaledClock
-from ..errors import MeshTimeoutError, RequestError
+from ..errors import InvalidNameError, MeshTimeoutError, RequestError
 from ..kb.model import Mission
-from ..keys import ROOT, Keys, check_name
+from ..keys import SUPERVISOR_ID, Keys, check_name, parse_key
 from ..mesh.connect import resolve_connection, swarm_name
 from ..mesh.control import MissionControl
 from ..mesh.session import MeshConfig, MeshSession, open_session
@@ -203,8 +203,8 @@ class Swarm:
 
         def presence(present: bool) -> Callable[[str], None]:
             def on(key: str) -> None:
-                rid = key.rsplit("/", 1)[-1]
-                if rid != "supervisor":
+                rid = parse_key(key).robot
+                if rid is not None and rid != SUPERVISOR_ID:
                     self._table.presence(rid, present)
             return on
 
@@ -423,11 +423,7 @@ class Swarm:
 
     def selector(self, keyexpr: str) -> str:
         """The full key expression ``events`` subscribes to for ``keyexpr``."""
-        if not isinstance(keyexpr, str) or not keyexpr.strip():
-            raise RequestError(f"a key expression is a non-empty string like 'robot/*/status', got {keyexpr!r}")
-        sel = keyexpr if keyexpr == ROOT or keyexpr.startswith(f"{ROOT}/") else f"{self.keys.prefix}/{keyexpr}"
-        parts = sel.split("/")
-        if any(not p for p in parts) or any(c in sel for c in " ?#"):
-            raise RequestError(f"invalid key expression {keyexpr!r}: no empty segments, spaces, '?' or '#' "
-                               "(e.g. 'robot/*/status', 'mission/rescue/**')")
-        return sel
+        try:
+            return self.keys.expand(keyexpr)
+        except InvalidNameError as exc:
+            raise RequestError(str(exc)) from None

@@ -109,7 +109,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from ..errors import ConfigError, InvalidNameError
-from ..keys import NAME_RE, OPERATOR_IDS, SUPERVISOR_ID, check_name
+from ..names import NAME_RE, OPERATOR_IDS, SUPERVISOR_ID, check_name
 from .boards import Board, check_devices, get_board
 from .model import (
     Device,

@@ -23,6 +23,7 @@ from contextlib import contextmanager
 from typing import Literal
 
 from ..errors import MeshError
+from ..keys import HARNESS_PREFIX  # the harnesses' readiness tokens: outside every swarm
 from ..security.tls import TlsSettings
 from .session import MeshConfig, MeshSession, open_session
 
@@ -32,9 +33,6 @@ log = logging.getLogger(__name__)
 
 Topology = Literal["full", "star"]
 _OPEN_ATTEMPTS = 3  # a port found free can be taken before zenoh binds it
-# the readiness tokens of test and simulation harnesses live here, outside every swarm's keys
-# (a secure harness's ACL allows liveliness tokens under it and nothing else: security/acl.py)
-HARNESS_PREFIX = "ubswarm/_harness"
 
 
 def free_port(host: str = "127.0.0.1") -> int:

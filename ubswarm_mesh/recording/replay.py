@@ -20,24 +20,14 @@ from typing import Any
 
 import msgpack
 
-from ..keys import ROOT, check_name
+from ..keys import Keys, check_name, rename_swarm, swarm_of_key
 from ..wire.messages import Category, Priority
 from ..wire.qos import QosSpec, qos_for
 from .format import Recording
 
-__all__ = ["ReplayStats", "Replayer", "rename"]
+__all__ = ["ReplayStats", "Replayer"]
 
 log = logging.getLogger(__name__)
-
-
-def rename(key: str, swarm: str | None) -> str:
-    """``key`` with its swarm segment replaced by ``swarm`` (unchanged when None or not a ubswarm key)."""
-    if swarm is None:
-        return key
-    parts = key.split("/", 2)
-    if len(parts) < 3 or parts[0] != ROOT:
-        return key
-    return f"{ROOT}/{swarm}/{parts[2]}"
 
 
 def _qos(payload: bytes) -> QosSpec | None:
@@ -82,10 +72,10 @@ class Replayer:
         return [(k, v) for k, v in list(self._latest.items()) if q.intersects(zenoh.KeyExpr(k))]
 
     def _serve(self, key: str) -> None:
-        parts = key.split("/", 2)
-        if len(parts) < 3 or parts[0] != ROOT or parts[1] in self._queryables:
+        swarm = swarm_of_key(key)
+        if swarm is None or swarm in self._queryables:
             return
-        self._queryables[parts[1]] = self.session.queryable(f"{ROOT}/{parts[1]}/**", self._answer)
+        self._queryables[swarm] = self.session.queryable(Keys(swarm).all, self._answer)
 
     # ---------------------------------------------------------------- running
     def run(self, stop: threading.Event | None = None, on_progress: Callable[[ReplayStats], None] | None = None,
@@ -108,7 +98,7 @@ class Replayer:
                 st.max_lag_s = max(st.max_lag_s, -delay)
                 if stop.is_set():
                     break
-            key = rename(item.key, self.swarm)
+            key = rename_swarm(item.key, self.swarm)
             if item.payload is not None:
                 if self.answer_queries:
                     self._serve(key)

@@ -35,10 +35,8 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from ..keys import ROBOT_TOPICS, Keys
+from ..keys import HARNESS_PREFIX, ROBOT_TOPICS, SUPERVISOR_ID, Keys
 from .identity import Identity
-
-HARNESS_PREFIX = "ubswarm/_harness"  # = mesh.net.HARNESS_PREFIX (net imports session, which imports this package)
 
 __all__ = ["READ_MESSAGES", "ALL_MESSAGES", "acl_policy", "to_json5", "writable_by"]
 
@@ -52,21 +50,20 @@ ANSWERED_TOPICS = ("status", "utility", "devices")  # what a proxy's robot/<rid>
 
 def writable_by(keys: Keys, rid: str) -> dict[str, tuple[str, ...]]:
     """What robot ``rid`` (or a gateway running it) may send, by message type."""
-    p = keys.prefix
     return {
         "put": (
-            *(f"{p}/robot/{rid}/{t}" for t in OWN_TOPICS),
-            f"{p}/mission/*/claim/*/{rid}",
-            f"{p}/mission/*/round/*/{rid}",
-            f"{p}/mission/*/progress",
-            f"{p}/mission/*/record",
+            *(keys.robot(rid, t) for t in OWN_TOPICS),
+            keys.claims_by(rid),
+            keys.rounds_by(rid),
+            keys.progress_all,
+            keys.records,
         ),
         "reply": (
-            f"{p}/auction/*/*/{rid}",
-            *(f"{p}/robot/{rid}/{t}" for t in ANSWERED_TOPICS),
-            f"{p}/mission/*/claim/*/{rid}",
-            f"{p}/mission/*/spec",
-            f"{p}/mission/*/record",
+            keys.auction_queryable(rid),
+            *(keys.robot(rid, t) for t in ANSWERED_TOPICS),
+            keys.claims_by(rid),
+            keys.spec_all,
+            keys.records,
             keys.hal_queryable(rid),
         ),
         "liveliness_token": (keys.alive(rid),),
@@ -91,11 +88,11 @@ def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) ->
     rules: list[dict[str, Any]] = [
         _rule("read", READ_MESSAGES, readable),
         _rule("send-to-fleet", ALL_MESSAGES, readable, flows=("egress",)),
-        _rule("command", ("put",), (f"{keys.prefix}/robot/*/cmd", keys.spec_all)),
-        _rule("supervisor-token", ("liveliness_token",), (keys.alive("supervisor"),)),
-        _rule("supervisor-claims", ("put",), (f"{keys.prefix}/mission/*/claim/*/supervisor",)),
+        _rule("command", ("put",), (keys.robots("cmd"), keys.spec_all)),
+        _rule("supervisor-token", ("liveliness_token",), (keys.alive(SUPERVISOR_ID),)),
+        _rule("supervisor-claims", ("put",), (keys.claims_by(SUPERVISOR_ID),)),
         _rule("client-token", ("liveliness_token",), (keys.clients_all,)),
-        {**_rule("no-hal", ("query",), (f"{keys.prefix}/robot/*/hal/**",)), "permission": "deny"},
+        {**_rule("no-hal", ("query",), (keys.hal_all,)), "permission": "deny"},
         _rule("forward", ALL_MESSAGES, everything),
     ]
     if harness:

@@ -22,8 +22,7 @@ from dataclasses import dataclass
 from ..errors import ConfigError
 from ..kb.loader import IMPLIED_GATEWAY
 from ..kb.model import Fleet
-from ..keys import check_name
-from ..mesh.coordinator import SUPERVISOR_ID
+from ..keys import SUPERVISOR_ID, check_name
 
 __all__ = ["ROLES", "Identity", "identities", "common_name", "pick_identity"]
 

@@ -31,7 +31,7 @@ nested dataclass record         a map of its fields
 A field with a default may be left out of a map (it decodes to the default),
 so adding a defaulted field stays readable by older senders; unknown fields
 are refused.  String fields that go into key expressions (robot, mission and
-sub-task ids: see ``NAME_FIELDS``) must pass :func:`ubswarm_mesh.keys.check_name`;
+sub-task ids: see ``NAME_FIELDS``) must pass :func:`ubswarm_mesh.names.check_name`;
 they may be empty only where the record's default is ``""`` (e.g.
 ``Command.mission``) or where empty means "nobody" (``Round.winner``, which
 names several robots joined by commas when a team won).
@@ -55,7 +55,6 @@ from typing import Any
 import msgpack
 
 from ..errors import DeadlineExpired, InvalidNameError, WireError
-from ..keys import check_name
 from ..limits import (
     FIELD_RANGES,
     MAX_FLOAT,
@@ -64,6 +63,7 @@ from ..limits import (
     MAX_SEQUENCE,
     MAX_STRING,
 )
+from ..names import check_name
 from .messages import (
     BODY_TYPES,
     SCHEMA_VERSION,

@@ -16,7 +16,7 @@ import math
 from functools import cache
 from typing import Any
 
-from ..keys import NAME_RE
+from ..names import NAME_RE
 from . import codec
 from .messages import BODY_TYPES, SCHEMA_VERSION, Category, Kind, Priority
 

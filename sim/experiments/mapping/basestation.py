@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ubswarm_mesh.clock import Clock
-from ubswarm_mesh.keys import Keys, parse_key
+from ubswarm_mesh.keys import Keys, matches_key
 from ubswarm_mesh.wire.guard import Decoder, DropCounter, DropReason
 from ubswarm_mesh.wire.messages import Scan
 
@@ -56,14 +56,6 @@ def insert_beam(mapper: Mapper, pose: tuple[float, float, float], sensor: RangeS
     for off in (-0.8 * half_cone, 0.0, 0.8 * half_cone):
         mapper.insert_ray(ox, oy, ang + off, reach, reach, robot=robot)
     return True
-
-
-def _scan_matches(key: str, body: Any) -> bool:
-    try:
-        pk = parse_key(key)
-    except ValueError:
-        return False
-    return pk.kind == "robot" and pk.topic == "scan" and isinstance(body, Scan) and body.robot == pk.robot
 
 
 class BaseStation:
@@ -112,7 +104,7 @@ class BaseStation:
         env = self._decoder.decode_or_drop(payload, source=key, now=None)
         if env is None:
             return
-        if not _scan_matches(key, env.body):
+        if not (isinstance(env.body, Scan) and matches_key(key, env.body)):
             self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
             return
         assert isinstance(env.body, Scan)
