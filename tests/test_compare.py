@@ -92,7 +92,7 @@ def test_supervisor_fault_only_in_centralized_runs() -> None:
     assert len(specs) == 8 and len(notes) == 1 and "centralized" in notes[0]
     mission = load_mission(MISSION)
     both, note = cmp.faults_for(plans[2], fleet, mission, ("R1", "R2", "R3"))
-    assert [(f.t, f.robot, f.action, f.device) for f in both] == [
+    assert [(f.t, f.robot, f.kind, f.device) for f in both] == [
         (60.0, "supervisor", "kill", ""), (100.0, "R3", "cover", "cam")] and not note
     moved, _ = cmp.faults_for(cmp.FaultPlan("camera"), fleet, mission, ("R1", "R2", "R5"))
     assert [(f.robot, f.device) for f in moved] == [("R5", "cam")]  # R3 not in the team: its camera robot

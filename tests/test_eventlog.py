@@ -53,7 +53,7 @@ GOOD = [
     claim(22.5, "R2", "pull", 2),
     ev(40, "R3", "done", "m", "nav", 2),
 ]
-GOOD_FAULTS = [Fault(20, "R1", FaultKind.CRASH), Fault(5, "R3", FaultKind.DEVICE, "camera covered")]
+GOOD_FAULTS = [Fault(20, "R1", FaultKind.CRASH), Fault(5, "R3", FaultKind.DEVICE, detail="camera covered")]
 
 
 def test_good_log_passes_every_check():

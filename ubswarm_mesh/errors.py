@@ -26,7 +26,8 @@
      │     mission or robot, a mode or speed the swarm does not take (also a ValueError)
      ├── MeshError              a Zenoh-level operation failed (translated at the edge)
      │    └── MeshTimeoutError  (also TimeoutError)
-     └── RecordingError         a recording (MCAP file) cannot be written or read (also a ValueError)
+     ├── RecordingError         a recording (MCAP file) cannot be written or read (also a ValueError)
+     └── FaultError             a fault to inject, or one that happened, is invalid (also a ValueError)
 
 Foreign exceptions (zenoh, serial, tomllib, msgpack) are translated once, at
 the boundary where they occur, and chained with ``from``.
@@ -55,6 +56,7 @@ __all__ = [
     "MeshError",
     "MeshTimeoutError",
     "RecordingError",
+    "FaultError",
 ]
 
 
@@ -164,3 +166,7 @@ class MeshTimeoutError(MeshError, TimeoutError):
 
 class RecordingError(UbswarmError, ValueError):
     """A recording (an MCAP file of ``ubswarm record``) cannot be written or read (names the file and why)."""
+
+
+class FaultError(UbswarmError, ValueError):
+    """A fault (what to inject, or what happened: :class:`ubswarm_mesh.faults.Fault`) is invalid."""

@@ -22,7 +22,7 @@ participants, supervisor, recorder); wait at the barrier until everything
 published in the tick has reached every subscriber of the run.  With a fixed
 seed a run repeats exactly: same claims timeline, same trajectories.
 
-Faults are ``Fault(t, robot, action, device)``: ``cover`` / ``fail`` /
+Faults are ``ubswarm_mesh.faults.Fault(t, robot, kind, device)``: ``cover`` / ``fail`` /
 ``restore`` a device (sent as a Command on the robot's ``cmd`` key like a user
 would, or straight into the HAL with ``via="hal"``), ``kill`` a proxy (its
 session is closed abruptly, a crash), or ``kill`` the ``supervisor``.
@@ -40,9 +40,10 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 from ubswarm_mesh.clock import ManualClock
+from ubswarm_mesh.faults import INJECTED_KINDS, Fault, FaultKind
 from ubswarm_mesh.kb.model import Fleet, Mission
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.control import MissionControl
@@ -71,7 +72,6 @@ from .recorder import Recorder
 __all__ = [
     "LockstepClock",
     "Fault",
-    "FAULT_ACTIONS",
     "Participant",
     "RunResult",
     "SimRun",
@@ -79,8 +79,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FAULT_ACTIONS = ("cover", "fail", "restore", "kill")
-_CMD = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "restore": Action.RESTORE_DEVICE}
+_CMD = {FaultKind.COVER: Action.COVER_DEVICE, FaultKind.FAIL: Action.FAIL_DEVICE, FaultKind.RESTORE: Action.RESTORE_DEVICE}
 
 
 class LockstepClock(ManualClock):
@@ -99,30 +98,6 @@ class Participant(Protocol):
     """Anything the driver steps once per tick (after the robots, before the supervisor)."""
 
     def step(self) -> None: ...
-
-
-@dataclass(frozen=True, slots=True)
-class Fault:
-    """At mission time ``t``: ``action`` on ``robot`` (a robot id, or ``supervisor`` for kill)."""
-
-    t: float
-    robot: str
-    action: str
-    device: str = ""
-    via: Literal["command", "hal"] = "command"
-
-    def __post_init__(self) -> None:
-        if self.action not in FAULT_ACTIONS:
-            raise ValueError(f"fault action {self.action!r}: use one of {', '.join(FAULT_ACTIONS)}")
-        if self.action != "kill" and not self.device:
-            raise ValueError(f"fault {self.action} on {self.robot}: name the device (e.g. device='cam')")
-        if self.via not in ("command", "hal"):
-            raise ValueError(f"fault via {self.via!r}: use 'command' or 'hal'")
-        if not (math.isfinite(self.t) and self.t >= 0):
-            raise ValueError(f"fault time must be >= 0 s, got {self.t!r}")
-
-    def describe(self) -> str:
-        return f"{self.action} {self.robot}" + (f".{self.device}" if self.device else "")
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,7 +193,9 @@ class SimRun:
         for f in faults:
             if f.robot not in known:
                 raise ValueError(f"fault {f.describe()}: no robot {f.robot!r} in this run; robots are {', '.join(sorted(known))}")
-            if f.robot == SUPERVISOR_ID and (f.action != "kill" or mode != "centralized"):
+            if f.kind not in INJECTED_KINDS:
+                raise ValueError(f"fault {f.describe()}: a simulated run injects {', '.join(INJECTED_KINDS)} only")
+            if f.robot == SUPERVISOR_ID and (f.kind is not FaultKind.KILL or mode != "centralized"):
                 raise ValueError("only 'kill supervisor' is a supervisor fault, and only in centralized mode")
         self.fleet = fleet
         self.mission = mission
@@ -448,14 +425,14 @@ class SimRun:
     def inject(self, f: Fault) -> None:
         """Apply a fault now (also used by the schedule)."""
         log.info("t=%.1f s: fault %s", self.now, f.describe())
-        self._applied.append({"t": round(self.now, 6), "robot": f.robot, "action": f.action,
+        self._applied.append({"t": round(self.now, 6), "robot": f.robot, "action": f.kind.value,
                               "device": f.device, "via": f.via})
-        if f.action == "kill":
+        if f.kind is FaultKind.KILL:
             self.kill(f.robot)
         elif f.via == "hal":
-            getattr(self.hals[f.robot], f.action)(f.device)
+            getattr(self.hals[f.robot], f.kind.value)(f.device)
         else:
-            self.control.command(Command(f.robot, _CMD[f.action], args=(("device", f.device),)))
+            self.control.command(Command(f.robot, _CMD[f.kind], args=(("device", f.device),)))
 
     def kill(self, who: str) -> None:
         """Crash a proxy (or the supervisor): its session closes abruptly, nothing is said."""

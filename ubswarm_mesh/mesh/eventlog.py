@@ -46,6 +46,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from ..errors import EventLogError, InvalidNameError
+from ..faults import Fault, FaultKind  # the one fault type; re-exported for the checkers' callers
 from ..keys import check_name
 
 __all__ = [
@@ -281,37 +282,6 @@ def merge_logs(paths: Iterable[str | os.PathLike[str]]) -> tuple[ClaimEvent, ...
 
 
 # --------------------------------------------------------------------------- faults and reports
-
-
-class FaultKind(StrEnum):
-    CRASH = "crash"  # the proxy process died (kill -9): down until RESTART
-    RESTART = "restart"
-    PARTITION = "partition"  # the proxy is cut off from every other: until HEAL
-    HEAL = "heal"
-    DEVICE = "device"  # a sensor failed or was covered: the proxy lives on
-
-
-@dataclass(frozen=True, slots=True)
-class Fault:
-    t: float
-    robot: str
-    kind: FaultKind
-    detail: str = ""
-
-    def __post_init__(self) -> None:
-        if type(self.t) not in (int, float) or not math.isfinite(self.t):
-            raise EventLogError(f"fault: t must be a finite number, got {self.t!r}")
-        try:
-            object.__setattr__(self, "kind", FaultKind(self.kind))
-        except ValueError:
-            raise EventLogError(
-                f"fault: unknown kind {self.kind!r}; one of "
-                + ", ".join(k.value for k in FaultKind)
-            ) from None
-        try:
-            check_name(self.robot, "robot id")
-        except InvalidNameError as e:
-            raise EventLogError(f"fault: {e}") from None
 
 
 class ViolationKind(StrEnum):

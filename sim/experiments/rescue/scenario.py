@@ -15,10 +15,11 @@ from dataclasses import replace
 from typing import Any
 
 from ubswarm_mesh.errors import ConfigError
+from ubswarm_mesh.faults import Fault
 from ubswarm_mesh.kb.model import Fleet, Mission, Pose
 from ubswarm_mesh.wire.messages import SightingBasis
 
-from ...run.driver import Fault, RunResult, SimRun
+from ...run.driver import RunResult, SimRun
 from ...world.world import World
 from .team import RescueLink, link_in, scenario_pair
 
