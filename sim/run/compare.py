@@ -44,7 +44,7 @@ from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb.model import DeviceClass, Fleet, Mission
 
 if TYPE_CHECKING:
-    from .driver import Fault
+    from ubswarm_mesh.faults import Fault
 
 __all__ = [
     "SCENARIOS",
@@ -300,34 +300,15 @@ def default_grid(scenario: str) -> Grid:
 # ------------------------------------------------------------------------- expansion
 def resolve(grid: Grid, cwd: Path | None = None) -> tuple[Fleet, Mission, str, str]:
     """Load the grid's mission and fleet: ``(fleet, mission, mission_path, fleet_path)``, absolute paths."""
-    from ubswarm_mesh.kb.loader import (
-        check_mission_against_fleet,
-        fleet_path,
-        load_fleet,
-        load_mission,
-    )
+    from ubswarm_mesh.kb.loader import resolve as resolve_mission
 
-    name = grid.mission or _DEFAULT_MISSION[grid.scenario]
-    if name.endswith(".toml") or "/" in name:
-        mpath = Path(name).resolve()
-    else:
-        res = resources.files("ubswarm_sim").joinpath("scenarios", f"{name}.toml")
-        if not res.is_file():
-            raise ConfigError(f"no scenario {name!r} in sim/scenarios; name a mission file (path ending in .toml)",
-                              file=grid.source, entry="[compare] mission")
-        mpath = Path(str(res)).resolve()
-    mission = load_mission(mpath)
-    if grid.fleet:
-        fpath = Path(grid.fleet).resolve()
-    else:
-        found = fleet_path(mission, cwd or Path.cwd())  # the mission's folder and above, then cwd
-        if found is None:
-            raise ConfigError("the mission names no fleet; give a fleet file ([compare] fleet or --fleet)",
-                              file=str(mpath), entry="[mission]")
-        fpath = Path(found).resolve()
-    fleet = load_fleet(fpath)
-    check_mission_against_fleet(mission, fleet)
-    return fleet, mission, str(mpath), str(fpath)
+    try:
+        r = resolve_mission(grid.mission or _DEFAULT_MISSION[grid.scenario], grid.fleet or None, cwd=cwd)
+    except ConfigError as err:
+        if err.file is None:  # the scenario name the grid gives is not shipped
+            raise ConfigError(err.reason, file=grid.source, entry="[compare] mission") from None
+        raise
+    return r.fleet, r.mission, str(r.mission_path), str(r.fleet_path)
 
 
 def _check_teams(grid: Grid, fleet: Fleet) -> None:
@@ -365,7 +346,7 @@ def infeasible_reason(fleet: Fleet, mission: Mission, team: Sequence[str], floor
 
 def _camera_fault(plan: FaultPlan, fleet: Fleet, mission: Mission, team: Sequence[str]) -> Fault | None:
     """The cover fault the camera setting means for this team, or None if no robot of it has a camera."""
-    from .driver import Fault
+    from ubswarm_mesh.faults import Fault
 
     raw = mission.param("fault")
     given = dict(raw) if isinstance(raw, Mapping) else {}
@@ -381,7 +362,7 @@ def _camera_fault(plan: FaultPlan, fleet: Fleet, mission: Mission, team: Sequenc
 
 def faults_for(plan: FaultPlan, fleet: Fleet, mission: Mission, team: Sequence[str]) -> tuple[list[Fault], str]:
     """The driver faults of a setting for this team, and a note when a part cannot apply."""
-    from .driver import Fault
+    from ubswarm_mesh.faults import Fault
 
     out: list[Fault] = []
     note = ""

@@ -22,7 +22,6 @@ import argparse
 import contextlib
 import json
 import sys
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -108,26 +107,13 @@ def _mapping(args: argparse.Namespace) -> int:
 
 
 def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
-    from ..kb.loader import check_mission_against_fleet, load_fleet, load_fleet_for, load_mission
+    import ubswarm_sim
 
-    if args.mission:
-        mission = load_mission(args.mission)
-    else:
-        res = resources.files("ubswarm_sim").joinpath("scenarios", f"{scenario}.toml")
-        with resources.as_file(res) as path:
-            mission = load_mission(path)
-    if args.fleet:
-        fleet = load_fleet(args.fleet)
-        check_mission_against_fleet(mission, fleet)
-    else:
-        import ubswarm_sim
+    from ..kb.loader import resolve
 
-        root = Path(ubswarm_sim.__file__).resolve().parent.parent  # the repository (editable install)
-        try:
-            fleet = load_fleet_for(mission, cwd=Path.cwd())
-        except (OSError, ValueError):
-            fleet = load_fleet_for(mission, cwd=root)
-    return fleet, mission
+    root = Path(ubswarm_sim.__file__).resolve().parent.parent  # the repository (editable install)
+    r = resolve(Path(args.mission) if args.mission else scenario, args.fleet, roots=(root,))
+    return r.fleet, r.mission
 
 
 def _rescue(args: argparse.Namespace, live: Any = None) -> int:

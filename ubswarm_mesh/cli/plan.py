@@ -43,18 +43,16 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..kb.loader import check_mission_against_fleet, load_fleet, load_fleet_for, load_mission
+    from pathlib import Path
+
+    from ..kb.loader import resolve
     from ..planner import plan, replan
 
     at = float(args.at)
     if not math.isfinite(at) or at < 0:
         raise UsageError(f"--at must be a number of seconds >= 0, got {args.at!r}")
-    mission = load_mission(args.mission)
-    if args.fleet:
-        fleet = load_fleet(args.fleet)
-        check_mission_against_fleet(mission, fleet)
-    else:
-        fleet = load_fleet_for(mission)
+    both = resolve(Path(args.mission), args.fleet)
+    fleet, mission = both.fleet, both.mission
     unknown = [r for r in args.fail if r not in fleet.ids]
     if unknown:
         raise UsageError(f"--fail {unknown[0]}: no such robot in fleet {fleet.name!r}; "

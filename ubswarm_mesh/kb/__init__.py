@@ -23,6 +23,7 @@ from .loader import (
     load_mission,
     parse_fleet,
     parse_mission,
+    resolve,
 )
 from .model import (
     WORK_DEVICES,
@@ -69,6 +70,7 @@ __all__ = [
     "load_mission",
     "parse_fleet",
     "parse_mission",
+    "resolve",
     "check_mission_against_fleet",
     "fleet_path",
     "load_fleet_for",

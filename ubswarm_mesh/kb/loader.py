@@ -104,7 +104,8 @@ from __future__ import annotations
 
 import difflib
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -132,6 +133,8 @@ __all__ = [
     "check_mission_against_fleet",
     "fleet_path",
     "load_fleet_for",
+    "resolve",
+    "Resolved",
     "IMPLIED_GATEWAY",
 ]
 
@@ -786,8 +789,9 @@ def check_mission_against_fleet(mission: Mission, fleet: Fleet) -> None:
         )
 
 
-def fleet_path(mission: Mission, cwd: str | Path | None = None) -> Path | None:
-    """The fleet file ``mission`` names, resolved (see the module docstring); None if it names none.
+def fleet_path(mission: Mission, cwd: str | Path | None = None, roots: Sequence[str | Path] = ()) -> Path | None:
+    """The fleet file ``mission`` names, resolved (see the module docstring), else in ``roots``
+    in turn; None if it names none.
 
     Raises ConfigError if it names a file that cannot be found.
     """
@@ -799,7 +803,7 @@ def fleet_path(mission: Mission, cwd: str | Path | None = None) -> Path | None:
     else:
         here = Path(mission.source).resolve().parent if mission.source != "<memory>" else None
         bases = [here, *here.parents] if here is not None else []
-        candidates = [b / wanted for b in [*bases, Path(cwd) if cwd else Path.cwd()]]
+        candidates = [b / wanted for b in [*bases, Path(cwd) if cwd else Path.cwd(), *map(Path, roots)]]
     for c in candidates:
         if c.is_file():
             return c
@@ -823,3 +827,71 @@ def load_fleet_for(mission: Mission, cwd: str | Path | None = None) -> Fleet:
     fleet = load_fleet(path)
     check_mission_against_fleet(mission, fleet)
     return fleet
+
+
+@dataclass(frozen=True, slots=True)
+class Resolved:
+    """A mission and the fleet it runs on, checked against each other, and where each was read."""
+
+    fleet: Fleet
+    mission: Mission
+    mission_path: Path | None  # absolute; None: an in-memory mission
+    fleet_path: Path | None  # absolute; None: an in-memory fleet
+
+
+SCENARIO_PACKAGE = "ubswarm_sim"  # the simulator ships named missions in its scenarios/ folder
+
+
+def _shipped(name: str) -> Path:
+    from importlib import resources
+
+    try:
+        folder = resources.files(SCENARIO_PACKAGE).joinpath("scenarios")
+    except ModuleNotFoundError:
+        raise ConfigError(f"no scenario {name!r}: the simulator is not installed (pip install 'ubswarm-mesh[sim]'); "
+                          "name a mission file (a path ending in .toml)") from None
+    res = folder.joinpath(f"{name}.toml")
+    if not res.is_file():
+        known = sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+        raise ConfigError(f"no scenario {name!r} shipped with the simulator (one of {', '.join(known)}); "
+                          "name a mission file (a path ending in .toml)")
+    return Path(str(res)).resolve()
+
+
+def resolve(
+    mission: Mission | str | Path,
+    fleet: Fleet | str | Path | None = None,
+    *,
+    cwd: str | Path | None = None,
+    roots: Sequence[str | Path] = (),
+) -> Resolved:
+    """The one rule for which mission runs on which fleet (every command that takes both).
+
+    ``mission``: a Mission, a mission file (a Path, or a string with a ``/`` or ending in
+    ``.toml``) or the name of a scenario the simulator ships (``rescue``, ``mapping-exp1``).
+    ``fleet``: a Fleet, a fleet file, or None: the fleet file the mission names, looked for next
+    to the mission and in every folder above it, then in ``cwd`` (default: the working
+    directory), then in ``roots``.  The mission is always checked against the fleet.
+    """
+    if isinstance(mission, Mission):
+        mpath = None if mission.source == "<memory>" else Path(mission.source).resolve()
+    elif isinstance(mission, Path) or mission.endswith(".toml") or "/" in mission:
+        mpath = Path(mission).resolve()
+        mission = load_mission(mpath)
+    else:
+        mpath = _shipped(mission)
+        mission = load_mission(mpath)
+    if isinstance(fleet, Fleet):
+        fpath = None if fleet.source == "<memory>" else Path(fleet.source).resolve()
+    else:
+        if fleet is not None:
+            fpath = Path(fleet).resolve()
+        else:
+            found = fleet_path(mission, cwd, roots)
+            if found is None:
+                raise ConfigError('the mission names no fleet; add fleet = "deploy/fleets/<name>.toml" or give a fleet file',
+                                  file=mission.source, entry="[mission]")
+            fpath = found.resolve()
+        fleet = load_fleet(fpath)
+    check_mission_against_fleet(mission, fleet)
+    return Resolved(fleet, mission, mpath, fpath)

@@ -276,25 +276,7 @@ EXPERIMENTS = ("mapping-exp1", "mapping-exp2")
 def load_experiment(name_or_path: str, fleet_file: str | None) -> tuple[Fleet, Mission]:
     """A shipped experiment (``mapping-exp1``, ``mapping-exp2``) or a mission file, with its fleet
     (``fleet_file``, else the one the mission names)."""
-    from importlib import resources
+    from ubswarm_mesh.kb.loader import resolve
 
-    from ubswarm_mesh.kb.loader import (
-        check_mission_against_fleet,
-        load_fleet,
-        load_fleet_for,
-        load_mission,
-    )
-
-    if name_or_path in EXPERIMENTS:
-        with resources.as_file(resources.files("ubswarm_sim").joinpath("scenarios", f"{name_or_path}.toml")) as p:
-            mission = load_mission(p)
-    else:
-        mission = load_mission(name_or_path)
-    if fleet_file:
-        fleet = load_fleet(fleet_file)
-        check_mission_against_fleet(mission, fleet)
-        return fleet, mission
-    try:
-        return load_fleet_for(mission, cwd=Path.cwd()), mission
-    except (OSError, ValueError):  # not in the repository: the mission's own folder and above
-        return load_fleet_for(mission, cwd=Path(mission.source).resolve().parent), mission
+    r = resolve(name_or_path if name_or_path in EXPERIMENTS else Path(name_or_path), fleet_file or None)
+    return r.fleet, r.mission
