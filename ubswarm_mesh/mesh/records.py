@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..wire.messages import (
+    CallReason,
     Claim,
     ClaimState,
     HandOver,
@@ -47,7 +48,7 @@ class RunRecord:
 
     def on_claim(self, t: float, claim: Claim, writer: str, table: dict[str, Claim]) -> None:
         rnd = self.rounds.get((claim.subtask, claim.epoch))
-        reason = rnd.reason if rnd else ("initial" if claim.epoch == 1 else "")
+        reason = rnd.reason if rnd else (CallReason.INITIAL.value if claim.epoch == 1 else "")  # a plain str on the wire
         self.handovers.append(HandOver(t, claim.subtask, claim.epoch, claim.holders, claim.state, reason, rnd.caller if rnd else writer))
         team = sum(c.utility for c in table.values() if c.state in (ClaimState.HELD, ClaimState.DONE))
         self.utility.append(UtilitySample(t, team))

@@ -21,6 +21,7 @@ __all__ = [
     "RobotState",
     "DeviceState",
     "Mode",
+    "CallReason",
     "Envelope",
     "HeldClaim",
     "Status",
@@ -268,12 +269,25 @@ class Progress:
     complete: bool = False
 
 
+class CallReason(StrEnum):
+    """Why a call for bids (an auction round) is made: a Call, a Round and a HandOver carry it."""
+
+    CRASH = "crash"  # the auctioneer: a sub-task's holders died
+    UNASSIGNED = "unassigned"  # the auctioneer: nobody holds a sub-task that is due
+    PLAN = "plan"  # the auctioneer gathers every robot's bids for the first plan
+    DONE = "done"  # a holder asks the others to confirm its finish
+    HELP = "help"  # a holder calls for an extra robot
+    SENSOR_FAILED = "sensor_failed"  # a holder hands over: a device its sub-task needs failed
+    BEHAVIOUR_MISSING = "behaviour_missing"  # a holder hands over: it cannot load the behaviour
+    INITIAL = "initial"  # a HandOver only: the first claim of a sub-task, made by the plan
+
+
 @dataclass(frozen=True, slots=True)
 class Round:
     mission: str
     subtask: str
     caller: str
-    reason: str  # "sensor_failed", "behaviour_missing", "crash", "join", "help", "initial", ...
+    reason: str  # a CallReason's value (a plain str on the wire: a newer peer's reason still decodes)
     bids: tuple[Bid, ...]
     winner: str  # "" when nobody was fit
     epoch: int
@@ -373,7 +387,7 @@ class HandOver:
     epoch: int
     holders: tuple[str, ...]
     state: ClaimState
-    reason: str = ""  # the round's reason when an auction made it ("initial" for the first plan)
+    reason: str = ""  # the round's CallReason when an auction made it (INITIAL for the first plan)
     caller: str = ""  # who ran that round (or wrote the claim)
 
 
