@@ -7,13 +7,14 @@ import pytest
 from tests.test_kb import FLEET, MISSION
 from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb import load_fleet, load_mission, resolve
+from ubswarm_sim.scenarios import FOLDER
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_a_shipped_scenario_by_name_runs_on_the_fleet_it_names(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # found next to the mission's folder and above, not through cwd
-    r = resolve("rescue")
+    r = resolve("rescue", scenarios=FOLDER)
     assert r.mission.id == "rescue" and r.mission_path == (ROOT / "sim" / "scenarios" / "rescue.toml").resolve()
     assert r.fleet_path == (ROOT / "deploy" / "fleets" / "paper.toml").resolve() and r.fleet.name == "paper"
 
@@ -45,7 +46,9 @@ def test_given_values_and_files_are_taken_as_they_are_and_always_checked(tmp_pat
         resolve(tmp_path / "m.toml", other)
 
 
-def test_an_unknown_scenario_name_lists_the_shipped_ones():
-    with pytest.raises(ConfigError, match=r"no scenario 'nosuch' shipped with the simulator \(one of mapping-exp1, "
+def test_an_unknown_scenario_name_lists_the_shipped_ones_and_a_bare_name_needs_a_folder():
+    with pytest.raises(ConfigError, match=r"no scenario 'nosuch' in .*scenarios \(one of mapping-exp1, "
                                           r"mapping-exp2, rescue\); name a mission file"):
-        resolve("nosuch")
+        resolve("nosuch", scenarios=FOLDER)
+    with pytest.raises(ConfigError, match="'rescue' is not a mission file"):
+        resolve("rescue")

@@ -302,8 +302,11 @@ def resolve(grid: Grid, cwd: Path | None = None) -> tuple[Fleet, Mission, str, s
     """Load the grid's mission and fleet: ``(fleet, mission, mission_path, fleet_path)``, absolute paths."""
     from ubswarm_mesh.kb.loader import resolve as resolve_mission
 
+    from ..scenarios import FOLDER
+
     try:
-        r = resolve_mission(grid.mission or _DEFAULT_MISSION[grid.scenario], grid.fleet or None, cwd=cwd)
+        r = resolve_mission(grid.mission or _DEFAULT_MISSION[grid.scenario], grid.fleet or None, cwd=cwd,
+                            scenarios=FOLDER)
     except ConfigError as err:
         if err.file is None:  # the scenario name the grid gives is not shipped
             raise ConfigError(err.reason, file=grid.source, entry="[compare] mission") from None

@@ -108,11 +108,12 @@ def _mapping(args: argparse.Namespace) -> int:
 
 def _load(args: argparse.Namespace, scenario: str) -> tuple[Any, Any]:
     import ubswarm_sim
+    from ubswarm_sim.scenarios import FOLDER
 
     from ..kb.loader import resolve
 
     root = Path(ubswarm_sim.__file__).resolve().parent.parent  # the repository (editable install)
-    r = resolve(Path(args.mission) if args.mission else scenario, args.fleet, roots=(root,))
+    r = resolve(Path(args.mission) if args.mission else scenario, args.fleet, roots=(root,), scenarios=FOLDER)
     return r.fleet, r.mission
 
 

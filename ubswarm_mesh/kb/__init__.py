@@ -16,6 +16,7 @@ from .boards import (
 )
 from .loader import (
     IMPLIED_GATEWAY,
+    Resolved,
     check_mission_against_fleet,
     fleet_path,
     load_fleet,
@@ -70,6 +71,7 @@ __all__ = [
     "load_mission",
     "parse_fleet",
     "parse_mission",
+    "Resolved",
     "resolve",
     "check_mission_against_fleet",
     "fleet_path",

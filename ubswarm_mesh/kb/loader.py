@@ -839,23 +839,16 @@ class Resolved:
     fleet_path: Path | None  # absolute; None: an in-memory fleet
 
 
-SCENARIO_PACKAGE = "ubswarm_sim"  # the simulator ships named missions in its scenarios/ folder
-
-
-def _shipped(name: str) -> Path:
-    from importlib import resources
-
-    try:
-        folder = resources.files(SCENARIO_PACKAGE).joinpath("scenarios")
-    except ModuleNotFoundError:
-        raise ConfigError(f"no scenario {name!r}: the simulator is not installed (pip install 'ubswarm-mesh[sim]'); "
-                          "name a mission file (a path ending in .toml)") from None
-    res = folder.joinpath(f"{name}.toml")
-    if not res.is_file():
-        known = sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
-        raise ConfigError(f"no scenario {name!r} shipped with the simulator (one of {', '.join(known)}); "
+def _named(name: str, scenarios: str | Path | None) -> Path:
+    if scenarios is None:
+        raise ConfigError(f"{name!r} is not a mission file; name one (a path ending in .toml)")
+    folder = Path(scenarios)
+    path = folder / f"{name}.toml"
+    if not path.is_file():
+        known = sorted(p.stem for p in folder.glob("*.toml"))
+        raise ConfigError(f"no scenario {name!r} in {folder} (one of {', '.join(known)}); "
                           "name a mission file (a path ending in .toml)")
-    return Path(str(res)).resolve()
+    return path.resolve()
 
 
 def resolve(
@@ -864,11 +857,13 @@ def resolve(
     *,
     cwd: str | Path | None = None,
     roots: Sequence[str | Path] = (),
+    scenarios: str | Path | None = None,
 ) -> Resolved:
     """The one rule for which mission runs on which fleet (every command that takes both).
 
     ``mission``: a Mission, a mission file (a Path, or a string with a ``/`` or ending in
-    ``.toml``) or the name of a scenario the simulator ships (``rescue``, ``mapping-exp1``).
+    ``.toml``) or the name of a mission in the folder ``scenarios`` (the simulator's commands
+    pass its own, ``ubswarm_sim.scenarios.FOLDER``: ``rescue``, ``mapping-exp1``, ...).
     ``fleet``: a Fleet, a fleet file, or None: the fleet file the mission names, looked for next
     to the mission and in every folder above it, then in ``cwd`` (default: the working
     directory), then in ``roots``.  The mission is always checked against the fleet.
@@ -879,7 +874,7 @@ def resolve(
         mpath = Path(mission).resolve()
         mission = load_mission(mpath)
     else:
-        mpath = _shipped(mission)
+        mpath = _named(mission, scenarios)
         mission = load_mission(mpath)
     if isinstance(fleet, Fleet):
         fpath = None if fleet.source == "<memory>" else Path(fleet.source).resolve()

@@ -278,5 +278,8 @@ def load_experiment(name_or_path: str, fleet_file: str | None) -> tuple[Fleet, M
     (``fleet_file``, else the one the mission names)."""
     from ubswarm_mesh.kb.loader import resolve
 
-    r = resolve(name_or_path if name_or_path in EXPERIMENTS else Path(name_or_path), fleet_file or None)
+    from ...scenarios import FOLDER
+
+    r = resolve(name_or_path if name_or_path in EXPERIMENTS else Path(name_or_path), fleet_file or None,
+                scenarios=FOLDER)
     return r.fleet, r.mission
