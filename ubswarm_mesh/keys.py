@@ -32,6 +32,9 @@ from .wire.messages import (
 __all__ = [
     "ROOT",
     "HARNESS_PREFIX",
+    "HARNESS_ALL",
+    "ALL_SWARMS",
+    "bench_key",
     "NAME_RE",
     "check_name",
     "Keys",
@@ -48,6 +51,8 @@ ROOT = "ubswarm"
 # Outside every swarm: the readiness tokens of the simulator's lockstep barrier and the loopback
 # meshes (a secure harness's ACL allows liveliness tokens under it and nothing else there).
 HARNESS_PREFIX = f"{ROOT}/_harness"
+HARNESS_ALL = f"{HARNESS_PREFIX}/**"
+ALL_SWARMS = f"{ROOT}/**"  # every key of every swarm (a recording's default when it names none)
 
 ROBOT_TOPICS = ("status", "utility", "devices", "cmd", "event", "scan", "team")
 
@@ -80,6 +85,11 @@ class Keys:
             raise InvalidNameError(f"invalid key expression {keyexpr!r}: no empty segments, spaces, '?' or '#' "
                                    "(e.g. 'robot/*/status', 'mission/rescue/**')")
         return sel
+
+    def bench(self, *segments: str) -> str:
+        """A benchmark's own key in this swarm, beside the schema: ``_bench/<segment>/...``
+        (each a name, or ``*``); no robot reads it."""
+        return f"{self.prefix}/_bench/{_segments(segments)}"
 
     # robot/<rid>/...
     def robot(self, rid: str, topic: str) -> str:
@@ -304,6 +314,17 @@ def parse_key(key: str) -> ParsedKey:
         case ["auction", mid, sid, rid]:
             return ParsedKey(swarm, "auction", robot=rid, mission=mid, subtask=sid)
     raise ValueError(f"not a key of the ubswarm schema: {key!r}")
+
+
+def _segments(segments: tuple[str, ...]) -> str:
+    if not segments:
+        raise ValueError("a benchmark key needs at least one segment")
+    return "/".join(s if s == "*" else check_name(s, "key segment") for s in segments)
+
+
+def bench_key(*segments: str) -> str:
+    """A benchmark's key outside every swarm: ``ubswarm/_bench/<segment>/...`` (each a name, or ``*``)."""
+    return f"{ROOT}/_bench/{_segments(segments)}"
 
 
 # What a body must say to be taken on a robot topic: its type (the robot segment names its ``robot``).

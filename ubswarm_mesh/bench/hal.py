@@ -120,7 +120,7 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> HalBenchRe
     r0 = robots[0].id
     sample = HalReply(r0, sensor[r0], HalOp.READ, value=1.234567)
     reply = codec.encode(codec.envelope(sample, r0, 1, clock.now(), deadline=clock.now() + 1.0))
-    raw_key, ready = f"{keys.prefix}/_bench/raw", f"{keys.prefix}/_bench/ready"
+    raw_key, ready = keys.bench("raw"), keys.bench("ready")
     with ExitStack() as stack:
         if args.inproc:
             client, proxies = _in_process(stack, fleet, robots, keys, clock, raw_key, reply, ready, progress)

@@ -102,12 +102,13 @@ def _mix(max_time: float | None, tmp: Path, progress: Callable[[str], None]) -> 
     from ubswarm_sim.experiments.rescue import scenario as rescue
     from ubswarm_sim.run.recording import record_run
 
-    from ..kb.loader import load_fleet_for, load_mission
+    from ..kb.loader import resolve
+    from ..keys import ALL_SWARMS
     from ..recording import format as fmt
 
     root = Path(__file__).resolve().parents[2]
-    mission = load_mission(root / "sim" / "scenarios" / "rescue.toml")
-    fleet = load_fleet_for(mission, cwd=root)
+    both = resolve(root / "sim" / "scenarios" / "rescue.toml", cwd=root)
+    fleet, mission = both.fleet, both.mission
     path = tmp / "mix.mcap"
     progress("bench record: the rescue with the recorder attached (the message mix) ...")
     with rescue.build(fleet, mission, seed=0) as run:
@@ -117,7 +118,7 @@ def _mix(max_time: float | None, tmp: Path, progress: Callable[[str], None]) -> 
     stats = rec.recorder.stats
     timed = [(it.t_ns, it.key, it.payload) for it in fmt.read(path).items() if it.payload is not None]
     raw_path = tmp / "mix-raw.mcap"
-    w = fmt.RecordingWriter(raw_path, keyexpr="ubswarm/**", raw=True)
+    w = fmt.RecordingWriter(raw_path, keyexpr=ALL_SWARMS, raw=True)
     for t, k, p in timed:
         w.sample(k, p, t)  # the recorded times: the same chunks as a live recorder's
     w.close()
@@ -136,11 +137,12 @@ def _mix(max_time: float | None, tmp: Path, progress: Callable[[str], None]) -> 
 
 
 def _writer(items: list[tuple[str, bytes]], n: int, tmp: Path) -> dict[str, Any]:
+    from ..keys import ALL_SWARMS
     from ..recording import format as fmt
 
     out = {}
     for name in ("json", "raw"):
-        w = fmt.RecordingWriter(tmp / f"writer-{name}.mcap", keyexpr="ubswarm/**", raw=name == "raw")
+        w = fmt.RecordingWriter(tmp / f"writer-{name}.mcap", keyexpr=ALL_SWARMS, raw=name == "raw")
         m = len(items)
         t0 = time.perf_counter()
         for i in range(n):
@@ -169,6 +171,7 @@ def _say(obj: dict[str, Any]) -> None:
 
 def _child(a: dict[str, Any]) -> None:
     """One side of a Zenoh phase, in its own process (``a["role"]``: publisher, counter, recorder)."""
+    from ..keys import Keys
     from ..mesh.session import MeshConfig, open_session
     from ..wire.messages import Category, Priority
     from ..wire.qos import qos_for
@@ -178,11 +181,12 @@ def _child(a: dict[str, Any]) -> None:
     cfg = MeshConfig(mode="peer", listen=(a["listen"],), connect=tuple(a["connect"]), multicast_scouting=False,
                      scouting_delay_s=0.0)
     s = open_session(cfg)
-    ready = f"ubswarm/{a['swarm']}/_bench/ready"
+    keys = Keys(a["swarm"])
+    ready = keys.bench("ready")
     if a["role"] == "publisher":
         with open(a["items"], "rb") as f:
             items = msgpack.unpackb(f.read())
-        s.wait_alive(ready.rsplit("/", 1)[0] + "/*", [ready], timeout=60.0)
+        s.wait_alive(keys.bench("*"), [ready], timeout=60.0)
         qos = qos_for(Category.SIMPLE, Priority.DATA)  # reliable and blocking: the sender drops nothing
         n, m = a["n"], len(items)
         pub = s.publish
@@ -195,7 +199,7 @@ def _child(a: dict[str, Any]) -> None:
         sys.stdin.read()  # stay up until the parent has the other side's answer
         s.close()
         return
-    sel = f"ubswarm/{a['swarm']}/**"
+    sel = keys.all
     n = a["n"]
     state = {"count": 0, "first": None, "last": None}
     if a["role"] == "counter":

@@ -31,6 +31,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from ..keys import bench_key
 from ..mesh.net import open_loopback_mesh
 
 __all__ = ["query_roundtrip", "session_rss", "roundtrip_report"]
@@ -74,25 +75,24 @@ def query_roundtrip(
     mesh = open_loopback_mesh(n_peers)
     ready_s = time.perf_counter() - t_open
     try:
-        prefix = "ubswarm/_bench/rt"
         reply = b"r" * payload_size
-        keys = [f"{prefix}/{i}" for i in range(1, n_peers - stragglers)]
+        keys = [bench_key("rt", str(i)) for i in range(1, n_peers - stragglers)]
         for key, s in zip(keys, mesh[1:], strict=False):
             s.queryable(key, lambda _k, _p, key=key: [(key, reply)])
         for i in range(n_peers - stragglers, n_peers):
-            mesh[i].queryable(f"{prefix}/{i}", lambda _k, _p: release.wait(timeout * 4) and [])
-        ready = [f"ubswarm/_bench/ready/{i}" for i in range(1, n_peers)]
+            mesh[i].queryable(bench_key("rt", str(i)), lambda _k, _p: release.wait(timeout * 4) and [])
+        ready = [bench_key("ready", str(i)) for i in range(1, n_peers)]
         for key, s in zip(ready, mesh[1:], strict=True):
             s.declare_token(key)  # after the queryable: seeing it means the queryable is known
         asker = mesh[0]
-        asker.wait_alive("ubswarm/_bench/ready/*", ready, timeout=30.0)
+        asker.wait_alive(bench_key("ready", "*"), ready, timeout=30.0)
         expected = set(keys) if early else None
         payload = b"q" * payload_size
         samples: list[float] = []
         complete = 0
         for i in range(warmup + rounds):
             t0 = time.perf_counter()
-            replies = asker.get(f"{prefix}/*", payload, timeout=timeout, expected=expected)
+            replies = asker.get(bench_key("rt", "*"), payload, timeout=timeout, expected=expected)
             dt = time.perf_counter() - t0
             if i >= warmup:
                 samples.append(dt)

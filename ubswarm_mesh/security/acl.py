@@ -35,7 +35,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from ..keys import HARNESS_PREFIX, ROBOT_TOPICS, SUPERVISOR_ID, Keys
+from ..keys import HARNESS_ALL, ROBOT_TOPICS, SUPERVISOR_ID, Keys
 from .identity import Identity
 
 __all__ = ["READ_MESSAGES", "ALL_MESSAGES", "acl_policy", "to_json5", "writable_by"]
@@ -84,7 +84,7 @@ def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) ->
     """
     keys = Keys(swarm)
     everything = (keys.all,)
-    readable = (*everything, *((f"{HARNESS_PREFIX}/**",) if harness else ()))
+    readable = (*everything, *((HARNESS_ALL,) if harness else ()))
     rules: list[dict[str, Any]] = [
         _rule("read", READ_MESSAGES, readable),
         _rule("send-to-fleet", ALL_MESSAGES, readable, flows=("egress",)),
@@ -96,7 +96,7 @@ def acl_policy(swarm: str, ids: Sequence[Identity], *, harness: bool = False) ->
         _rule("forward", ALL_MESSAGES, everything),
     ]
     if harness:
-        rules.append(_rule("harness", ("liveliness_token",), (f"{HARNESS_PREFIX}/**",)))
+        rules.append(_rule("harness", ("liveliness_token",), (HARNESS_ALL,)))
     subjects: list[dict[str, Any]] = [{"id": "fleet", "cert_common_names": [i.cn(swarm) for i in ids]}]
     subjects += [{"id": f"{i.role}:{i.id}", "cert_common_names": [i.cn(swarm)]} for i in ids]
 
