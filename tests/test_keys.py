@@ -78,3 +78,16 @@ def test_the_acl_allows_a_robot_exactly_its_own_keys():
     assert rules["supervisor-claims"] == ["ubswarm/demo/mission/*/claim/*/supervisor"]
     assert rules["no-hal"] == ["ubswarm/demo/robot/*/hal/**"]
     assert rules["command"] == ["ubswarm/demo/robot/*/cmd", "ubswarm/demo/mission/*/spec"]
+
+
+def test_who_a_token_stands_for_and_a_foreign_one_is_nobody():
+    assert K.alive_id(K.alive("R1")) == "R1" and K.alive_id(K.alive("supervisor")) == "supervisor"
+    assert K.client_id(K.client("tool-1")) == "tool-1"
+    for foreign in (Keys("other").alive("R1"), K.client("R1"), "ubswarm/demo/alive/a.b", "ubswarm/demo/alive", "x"):
+        assert K.alive_id(foreign) is None
+    assert K.client_id(K.alive("R1")) is None
+
+
+def test_wildcards_over_robots():
+    assert K.robots_all == "ubswarm/demo/robot/*/*" and K.robot_all("R1") == "ubswarm/demo/robot/R1/*"
+    assert K.hal_all == "ubswarm/demo/robot/*/hal/**" and K.progress_all == "ubswarm/demo/mission/*/progress"

@@ -125,6 +125,11 @@ class Keys:
             raise ValueError(f"unknown robot topic {topic!r}")
         return f"{self.prefix}/robot/*/{topic}"
 
+    @property
+    def robots_all(self) -> str:
+        """Every topic of every robot (not their HALs)."""
+        return f"{self.prefix}/robot/*/*"
+
     def robot_all(self, rid: str) -> str:
         """Every topic of one robot (not its HAL: one segment only)."""
         return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
@@ -168,6 +173,21 @@ class Keys:
     @property
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/*"
+
+    def alive_id(self, key: str) -> str | None:
+        """Who a liveliness token of this swarm stands for (a robot, ``supervisor``); None if
+        ``key`` is no such token (a foreign or malformed one is ignored, never an error)."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[0] != ROOT or parts[1] != self.swarm or parts[2] != "alive":
+            return None
+        return parts[3] if NAME_RE.fullmatch(parts[3]) else None
+
+    def client_id(self, key: str) -> str | None:
+        """The tool a ``client/<cid>`` token of this swarm stands for; None if it is no such token."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[0] != ROOT or parts[1] != self.swarm or parts[2] != "client":
+            return None
+        return parts[3] if NAME_RE.fullmatch(parts[3]) else None
 
     # mission/<mid>/...
     def queried(self, key: str) -> tuple[str | None, str | None]:

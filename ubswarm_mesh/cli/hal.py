@@ -29,7 +29,7 @@ import time
 from typing import Any
 
 from ..errors import DeviceBusy, DeviceFailed, HalError, HalTimeoutError, MeshTimeoutError
-from ..keys import Keys, check_name, parse_key
+from ..keys import Keys, check_name
 from .common import add_mesh_args, mesh_config, swarm_of
 from .main import UsageError
 
@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             session.wait_alive(keys.alive_all, {keys.alive(args.robot)}, timeout=args.wait)
         except MeshTimeoutError:
-            alive = sorted(str(parse_key(k).robot) for k in session.alive(keys.alive_all, timeout=1.0)) or ["none"]
+            alive = sorted(filter(None, map(keys.alive_id, session.alive(keys.alive_all, timeout=1.0)))) or ["none"]
             raise UsageError(f"no robot {args.robot!r} on swarm {keys.swarm!r} within {args.wait:g} s "
                              f"(alive: {', '.join(r for r in alive if r != 'supervisor')}); check the id and --swarm") from None
         with RemoteHal(session, keys, client=inherited, token=inherited is None) as hal:

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     from ..errors import MeshError
-    from ..keys import Keys, check_name, parse_key
+    from ..keys import Keys, check_name
     from ..recording.format import read
     from ..recording.replay import Replayer
 
@@ -54,12 +54,13 @@ def run(args: argparse.Namespace) -> int:
     player = Replayer(session, rec, speed=args.speed, swarm=swarm)
     try:
         if target:
+            keys = Keys(target)
             try:
-                live = session.alive(Keys(target).alive_all, timeout=1.0)
+                live = session.alive(keys.alive_all, timeout=1.0)
             except MeshError:
                 live = set()
             if live:
-                names = ", ".join(sorted(str(parse_key(k).robot) for k in live))
+                names = ", ".join(sorted(filter(None, map(keys.alive_id, live))))
                 raise UsageError(f"swarm {target!r} has live robots ({names}); replaying into it would mix two runs: "
                                  "give another --swarm NAME")
         shown = f"swarm '{target}'" if target else f"the recorded keys ({rec.info.get('keyexpr', '?')})"

@@ -30,7 +30,7 @@ from typing import Any
 from ..clock import ScaledClock
 from ..errors import InvalidNameError, MeshTimeoutError, RequestError
 from ..kb.model import Mission
-from ..keys import SUPERVISOR_ID, Keys, check_name, parse_key
+from ..keys import SUPERVISOR_ID, Keys, check_name
 from ..mesh.connect import resolve_connection, swarm_name
 from ..mesh.control import MissionControl
 from ..mesh.session import MeshConfig, MeshSession, open_session
@@ -203,7 +203,7 @@ class Swarm:
 
         def presence(present: bool) -> Callable[[str], None]:
             def on(key: str) -> None:
-                rid = parse_key(key).robot
+                rid = self.keys.alive_id(key)
                 if rid is not None and rid != SUPERVISOR_ID:
                     self._table.presence(rid, present)
             return on
