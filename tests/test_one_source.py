@@ -3,7 +3,8 @@
 The scan reads every module of the package and the simulator (syntax trees, docstrings left out) for what
 building or splitting a key looks like: a string with a key segment (``.../robot/...``,
 ``ubswarm/...``), an f-string that starts from a ``prefix``, a ``split("/")`` or
-``rsplit("/")``.  A module that must do so for now is listed in ``PENDING`` with why.
+``rsplit("/")``.  A module that must do so for now is listed in ``PENDING`` with why, and a
+line that splits something else (a URL, an endpoint) in ``NOT_KEYS``.
 """
 
 from __future__ import annotations
@@ -21,16 +22,24 @@ SEGMENT = re.compile(r"(^|/)(robot|mission|alive|client|auction|claim|round)/|^u
 # moves it onto keys.py (a module that no longer needs its entry may keep it until then).
 PENDING = {
     "ubswarm_mesh/mesh/proxy.py": "the proxy's queryable, drop labels and liveliness ids (core)",
+    "ubswarm_mesh/mesh/exchange.py": "the proxy's network side: drop labels and liveliness ids (core)",
     "ubswarm_mesh/mesh/supervisor.py": "liveliness ids and a claim's writer (core)",
     "ubswarm_mesh/mesh/control.py": "liveliness ids (core)",
     "ubswarm_mesh/mesh/halclient.py": "liveliness ids (core)",
     "ubswarm_mesh/dashboard/server.py": "catch-up selectors, liveliness ids, _belongs (dashboard)",
     "ubswarm_mesh/bench/failover.py": "its subscription and status filter (perf)",
+    "ubswarm_mesh/foxglove/translate.py": "a liveliness token's id (foxglove)",
 }
-NOT_KEYS = {
-    "ubswarm_mesh/wire/jsonschema.py": "a JSON-schema $id 'ubswarm/<type>' names a schema, not a key",
-    "ubswarm_mesh/kb/loader.py": "splits a board's socket:// URL, no key",
-}
+# Lines that split or spell something else than a key: (module, a piece of the line, why).
+NOT_KEYS = [
+    ("ubswarm_mesh/wire/jsonschema.py", '"$id": f"ubswarm/{type_name}"', "a JSON-schema $id names a schema"),
+    ("ubswarm_mesh/kb/loader.py", 'rest.split("/", 1)', "a board's socket:// URL"),
+    ("ubswarm_mesh/mesh/connect.py", '.split("/", 1)[-1]', "a Zenoh endpoint, tcp/<host>:<port>"),
+]
+
+
+def _exempt(rel: str, line: str) -> bool:
+    return any(rel == m and piece in line for m, piece, _ in NOT_KEYS)
 
 
 def _docstrings(tree: ast.AST) -> set[int]:
@@ -73,9 +82,10 @@ def test_keys_are_built_and_split_only_in_keys_py():
     bad = []
     for path in sorted(p for d in SCANNED for p in (ROOT / d).rglob("*.py")):
         rel = path.relative_to(ROOT).as_posix()
-        if rel in HOME or rel in PENDING or rel in NOT_KEYS:
+        if rel in HOME or rel in PENDING:
             continue
-        bad += offences(path)
+        lines = path.read_text().splitlines()
+        bad += [o for o in offences(path) if not _exempt(rel, lines[int(o.split(":")[1]) - 1])]
     assert not bad, "build and split keys with ubswarm_mesh.keys:\n" + "\n".join(bad)
 
 
