@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     from ..errors import MeshError
-    from ..keys import check_name
+    from ..keys import ALL_SWARMS, Keys, check_name
     from ..recording.format import read
     from ..recording.replay import Replayer
 
@@ -64,16 +64,17 @@ def run(args: argparse.Namespace) -> int:
 
             fox = start_server("127.0.0.1", args.foxglove_port, f"ubswarm replay {target or ''}".strip(),
                                "--foxglove-port")
-            feed = MeshFeed(session, fox, f"ubswarm/{target}/**" if target else rec.info.get("keyexpr", "ubswarm/**")).start()
+            feed = MeshFeed(session, fox, Keys(target).all if target else rec.info.get("keyexpr", ALL_SWARMS)).start()
             print(f"Foxglove WebSocket server on {fox.url} (in Foxglove: Open connection, Foxglove WebSocket)",
                   file=err, flush=True)
         if target:
+            keys = Keys(target)
             try:
-                live = session.alive(f"ubswarm/{target}/alive/*", timeout=1.0)
+                live = session.alive(keys.alive_all, timeout=1.0)
             except MeshError:
                 live = set()
             if live:
-                names = ", ".join(sorted(k.rsplit("/", 1)[-1] for k in live))
+                names = ", ".join(sorted(filter(None, map(keys.alive_id, live))))
                 raise UsageError(f"swarm {target!r} has live robots ({names}); replaying into it would mix two runs: "
                                  "give another --swarm NAME")
         shown = f"swarm '{target}'" if target else f"the recorded keys ({rec.info.get('keyexpr', '?')})"

@@ -39,6 +39,7 @@ from typing import Any
 
 import msgpack
 
+from ..keys import Keys, swarm_of_key
 from ..wire import codec
 from ..wire.jsonschema import schema_bytes
 from ..wire.messages import (
@@ -197,10 +198,10 @@ class Translator:
 
     def token(self, key: str, alive: bool, t_ns: int) -> list[Out]:
         """A robot's liveliness token (``.../alive/<rid>``) appeared or vanished."""
-        parts = key.split("/")
-        if len(parts) < 2 or parts[-2] != "alive":
+        swarm = swarm_of_key(key)
+        rid = None if swarm is None else Keys(swarm).alive_id(key)
+        if rid is None:
             return []
-        rid = parts[-1]
         r = self._robots.setdefault(rid, _Robot())
         r.alive = bool(alive)
         out = [Out("/log", self._log(t_ns, 2 if alive else 3, rid, f"{rid} {'joined the mesh' if alive else 'left the mesh'}"), t_ns)]
