@@ -82,7 +82,7 @@ class Proc:
 class Swarm:
     """Proxies of a fleet, one process each, plus a tool session in this process."""
 
-    def __init__(self, tmp: Path, robots: list[str], *, speed: float, lease: float = 1.0,
+    def __init__(self, tmp: Path, robots: list[str], *, speed: float, lease: float | None = 1.0,
                  swarm: str = "t", fleet: Path = PAPER, extra_ports: int = 2) -> None:
         self.tmp = tmp
         self.speed = speed
@@ -103,7 +103,9 @@ class Swarm:
         return [loopback_endpoint(p) for p in ports if p != exclude]
 
     def mesh_args(self, port: int) -> list[str]:
-        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port), "--lease", str(self.lease)]
+        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port)]
+        if self.lease is not None:  # None: no --lease, the processes' default
+            out += ["--lease", str(self.lease)]
         for ep in self.endpoints(exclude=port):
             out += ["--connect", ep]
         return out

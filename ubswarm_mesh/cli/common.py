@@ -52,7 +52,7 @@ def add_mesh_args(p: argparse.ArgumentParser, *, lease: bool = True) -> None:
     if lease:
         g.add_argument("--lease", type=float, default=None, metavar="S",
                        help="seconds after which a silent peer is declared gone (Zenoh lease; default: the --config file's, "
-                            "else 10); give every node of a swarm the same")
+                            "else 1 when every endpoint is on loopback, else 10); give every node of a swarm the same")
     add_secure_args(g)
 
 

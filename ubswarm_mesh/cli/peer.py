@@ -65,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     gw.start(on_started=lambda p: print(f"peer {p.rid} up ({p.robot.board}, {p.hal.backend})", file=sys.stderr, flush=True))
     secured = f", mutual TLS as {cfg.tls.identity}" if cfg.tls else ""
-    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, listening on {where}{secured}; Ctrl-C to stop",
+    # the lease and the take-over wait it gives (lease + fence: a crashed robot's work is re-auctioned then)
+    print(f"{len(gw.proxies)} proxies on swarm '{swarm}' at speed {clock.speed:g}, lease {lease:g} s, "
+          f"take-over after {lease + args.fence:g} s, listening on {where}{secured}; Ctrl-C to stop",
           file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.5):

@@ -8,6 +8,13 @@ file, then the embedded default: peers on loopback, multicast scouting off,
 every process connecting to the rendezvous ports ``tcp/127.0.0.1:7447..7462``
 where ``ubswarm peer`` processes listen (the first free one each), so two
 terminals on one machine find each other with no router and no flags.
+
+The lease: ``--lease`` if given, else the json5 file's, else
+:data:`LOOPBACK_LEASE_S` (1 s) when every endpoint is on loopback (the
+embedded default: nothing on loopback is silent for a second unless it froze),
+else Zenoh's 10 s.  The proxies' take-over waits are this lease plus the fence,
+so the two-terminal tour's kill -9 is taken over in about 2 s, not 11 s.
+The deploy/ files announce a LAN-sized lease (5 s) of their own.
 """
 
 from __future__ import annotations
@@ -20,12 +27,14 @@ from dataclasses import replace
 from ..keys import check_name
 from .session import MeshConfig
 
-__all__ = ["BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "ENV_SWARM", "swarm_name", "resolve_connection", "file_lease_s"]
+__all__ = ["BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "ENV_SWARM", "LOOPBACK_LEASE_S", "swarm_name", "resolve_connection",
+           "file_lease_s"]
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
 TOOL_LISTEN = ("tcp/127.0.0.1:0",)  # tools dial out; they listen on loopback only
 ENV_SWARM = "UBSWARM_SWARM"
+LOOPBACK_LEASE_S = 1.0  # the lease announced when every endpoint is on loopback and no file or --lease says otherwise
 
 
 def swarm_name(swarm: str | None = None, environ: Mapping[str, str] | None = None) -> str:
@@ -60,7 +69,21 @@ def resolve_connection(
         cfg = replace(cfg, listen=tuple(listen_default))
     if cfg.lease_s is None and cfg.config_file:
         cfg = replace(cfg, lease_s=file_lease_s(cfg))
+    if cfg.lease_s is None and _on_loopback_only(cfg):
+        cfg = replace(cfg, lease_s=LOOPBACK_LEASE_S)
     return cfg
+
+
+def _on_loopback_only(cfg: MeshConfig) -> bool:
+    """Every listen and connect endpoint is on a loopback address (and there is at least one)."""
+    eps = (*cfg.listen, *cfg.connect)
+
+    def loopback(ep: str) -> bool:
+        addr = ep.split("#", 1)[0].split("/", 1)[-1]
+        host = addr.rsplit(":", 1)[0].strip("[]").lower()
+        return host == "localhost" or host == "::1" or host.startswith("127.")
+
+    return bool(eps) and all(loopback(e) for e in eps)
 
 
 def file_lease_s(cfg: MeshConfig) -> float:
