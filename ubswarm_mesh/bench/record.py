@@ -30,7 +30,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,13 +69,16 @@ class RecordBenchReport:
             f"  {'zenoh raw delivery (baseline)':<34}{z['raw']['rate']:>10.0f}{z['raw']['lost']:>8}{1.0:>9.2f}"
             f"{_offered(z['raw']):>10.0f}",
         ]
-        for name in ("json", "raw"):
+        for name in ("json", "raw", "json_plain"):
             r = z[f"recorder_{name}"]
             lines.append(f"  {f'recorder ({name}) end to end':<34}{r['rate']:>10.0f}{r['lost']:>8}"
                          f"{r['rate'] / z['raw']['rate']:>9.2f}{_offered(r):>10.0f}   queue peak {r['max_backlog']}, "
                          f"dropped {r['dropped']} (bound {r['max_queue']})")
-        for name in ("json", "raw"):
+        for name in ("json", "raw", "json_plain"):
             lines.append(f"  {f'writer alone ({name}), no network':<34}{w[name]['rate']:>10.0f}{'-':>8}{'':>9}")
+        lines.append("  json_plain: the stdlib encoder and mcap's add_message, the JSON path before orjson and the "
+                     f"one-pack write (x{j_speedup(z, w):.2f} end to end, x{w['json']['rate'] / w['json_plain']['rate']:.2f} "
+                     "writer alone, this run)")
         lines.append(f"  offered: the publisher process's own put rate in that phase (a phase cannot go faster); "
                      f"load average {self.params['load_average'][0]:.1f} before, {self.params['load_average_after'][0]:.1f} after")
         j = z["recorder_json"]
@@ -85,6 +89,11 @@ class RecordBenchReport:
                      f"(payloads on the wire: {mix['wire_mb_per_robot_hour']:.2f} MB; "
                      f"{mix['messages_per_robot_hour']:.0f} messages per robot-hour)")
         return "\n".join(lines)
+
+
+def j_speedup(z: dict[str, Any], _w: dict[str, Any]) -> float:
+    plain = z["recorder_json_plain"]["rate"]
+    return z["recorder_json"]["rate"] / plain if plain > 0 else 0.0
 
 
 def _offered(phase: dict[str, Any]) -> float:
@@ -139,17 +148,32 @@ def _writer(items: list[tuple[str, bytes]], n: int, tmp: Path) -> dict[str, Any]
     from ..recording import format as fmt
 
     out = {}
-    for name in ("json", "raw"):
-        w = fmt.RecordingWriter(tmp / f"writer-{name}.mcap", keyexpr="ubswarm/**", raw=name == "raw")
-        m = len(items)
-        t0 = time.perf_counter()
-        for i in range(n):
-            k, p = items[i % m]
-            w.sample(k, p, i)
-        w.close()
-        dt = time.perf_counter() - t0
+    for name in ("json", "raw", "json_plain"):
+        with _plain(name.endswith("_plain")):
+            w = fmt.RecordingWriter(tmp / f"writer-{name}.mcap", keyexpr="ubswarm/**", raw=name == "raw")
+            m = len(items)
+            t0 = time.perf_counter()
+            for i in range(n):
+                k, p = items[i % m]
+                w.sample(k, p, i)
+            w.close()
+            dt = time.perf_counter() - t0
         out[name] = {"rate": round(n / dt, 1), "seconds": round(dt, 3)}
     return out
+
+
+@contextmanager
+def _plain(on: bool) -> Iterator[None]:
+    """With ``on``: the writer's plain paths (stdlib json, mcap's add_message), the baseline of its fast ones."""
+    from ..recording import format as fmt
+
+    saved = fmt._orjson_dumps, fmt._fast_add_message
+    if on:
+        fmt._orjson_dumps, fmt._fast_add_message = None, lambda w: None
+    try:
+        yield
+    finally:
+        fmt._orjson_dumps, fmt._fast_add_message = saved
 
 
 # ------------------------------------------------------------------ Zenoh phases (child processes)
@@ -216,7 +240,9 @@ def _child(a: dict[str, Any]) -> None:
         from ..recording.format import RecordingWriter
         from ..recording.recorder import MeshRecorder
 
-        rec = MeshRecorder(s, RecordingWriter(a["out"], keyexpr=sel, raw=a["raw"]), sel, tokens=False).start()
+        with _plain(a.get("plain", False)):
+            writer = RecordingWriter(a["out"], keyexpr=sel, raw=a["raw"])
+        rec = MeshRecorder(s, writer, sel, tokens=False).start()
         tok = s.declare_token(ready)
         deadline = time.monotonic() + a["timeout"]
         while rec.stats.samples + rec.dropped < n and time.monotonic() < deadline:
@@ -285,13 +311,15 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> RecordBenc
         zen: dict[str, Any] = {}
         for label, role, extra in (("raw", "counter", {}),
                                    ("recorder_json", "recorder", {"raw": False}),
-                                   ("recorder_raw", "recorder", {"raw": True})):
+                                   ("recorder_raw", "recorder", {"raw": True}),
+                                   ("recorder_json_plain", "recorder", {"raw": False, "plain": True})):
             progress(f"bench record: zenoh phase {label}, {args.messages} messages ...")
             if role == "recorder":
                 extra = {**extra, "out": str(tmp / f"{label}.mcap")}
             zen[label] = _phase(role, items, args.messages, cpus, tmp, **extra)
         zen["publisher_rate"] = round(min(r["publisher"]["published"] / r["publisher"]["seconds"]
-                                          for r in (zen["raw"], zen["recorder_json"], zen["recorder_raw"])), 1)
+                                          for r in (zen["raw"], zen["recorder_json"], zen["recorder_raw"],
+                                                    zen["recorder_json_plain"])), 1)
     params["load_average_after"] = list(os.getloadavg())
     return RecordBenchReport(params, {"cpu": cpus[-1], "mix": mix, "writer": writer, "zenoh": zen})
 

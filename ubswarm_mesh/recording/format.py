@@ -27,9 +27,11 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import IO, Any
 
@@ -56,7 +58,30 @@ LIVELINESS_SCHEMA = {
     "required": ["alive"],
     "additionalProperties": False,
 }
-_ENCODE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_STD_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+# a float64 NaN or infinity in msgpack (0xcb, then exponent all ones): orjson would write it as null
+_NON_FINITE = re.compile(rb"\xcb[\x7f\xff][\xf0-\xff]")
+
+
+def _encode_json(obj: Any, payload: bytes) -> bytes:
+    """``obj`` (decoded from ``payload``) as compact JSON bytes; raises as ``json`` would on NaN or a non-str key.
+
+    orjson is about 10x the stdlib here; a payload that may hold a NaN or
+    infinity (orjson writes null for those), or anything orjson refuses, goes
+    through the stdlib encoder, which raises, so such a message is kept raw.
+    """
+    if _orjson_dumps is not None and _NON_FINITE.search(payload) is None:
+        try:
+            return _orjson_dumps(obj)
+        except TypeError:
+            pass
+    return _STD_JSON(obj).encode()
+
+
+try:
+    from orjson import dumps as _orjson_dumps
+except ImportError:  # pragma: no cover - a dependency; the stdlib still writes the same JSON, slower
+    _orjson_dumps = None
 _ALIVE = (b'{"alive":false}', b'{"alive":true}')
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -110,6 +135,7 @@ class RecordingWriter:
         self._raw = raw
         # mcap ends a chunk by size only; this ends one after chunk_span_s of recorded time too
         self._cut = getattr(self._w, "_Writer__finalize_chunk", None)
+        self._add = _fast_add_message(self._w) or (lambda cid, t, data, seq: self._w.add_message(cid, t, data, t, seq))
         if self._cut is None:
             log.warning("this mcap version cannot end a chunk early; a killed recorder may lose up to %d bytes", chunk_size)
         self._span_ns = int(chunk_span_s * 1e9)
@@ -167,7 +193,7 @@ class RecordingWriter:
                 obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
                 tname = obj.get("type") if type(obj) is dict else None
                 if tname in BODY_TYPES and self._pack(obj) == payload:
-                    data, what = _ENCODE_JSON(obj).encode(), tname
+                    data, what = _encode_json(obj, payload), tname
                     s = obj.get("seq")
                     seq = s if type(s) is int and 0 <= s < 1 << 32 else 0
             except Exception:  # noqa: BLE001 - msgpack and json raise several types; the bytes are kept verbatim
@@ -177,13 +203,13 @@ class RecordingWriter:
             st.by_type["raw"] += 1
         else:
             st.by_type[what] += 1
-        self._w.add_message(self._channel(key, what), t_ns, data, t_ns, seq)
+        self._add(self._channel(key, what), t_ns, data, seq)
 
     def token(self, key: str, alive: bool, t_ns: int) -> None:
         """A liveliness token on ``key`` appeared (``alive``) or vanished."""
         self._time(t_ns)
         self.stats.tokens += 1
-        self._w.add_message(self._channel(key, "liveliness"), t_ns, _ALIVE[bool(alive)], t_ns, 0)
+        self._add(self._channel(key, "liveliness"), t_ns, _ALIVE[bool(alive)], 0)
 
     def flush(self) -> None:
         """Push what finished chunks are buffered to the OS (a killed process keeps them)."""
@@ -202,6 +228,52 @@ class RecordingWriter:
         finally:
             if self._file is not None:
                 self._file.close()
+
+
+def _fast_add_message(w: Any) -> Any:
+    """``add(channel, t_ns, data, seq)``: ``w.add_message(channel, t_ns, data, t_ns, seq)`` in one struct pack.
+
+    mcap's own add_message builds a Message and writes it field by field (about
+    half the JSON recorder's time); this writes the very same bytes, statistics
+    and chunk index.  None when this mcap's internals are not the ones it
+    knows (then add_message is used): the tests compare both files byte for byte.
+    """
+    import struct
+
+    from mcap.opcode import Opcode
+    from mcap.records import MessageIndex
+
+    st = getattr(w, "_Writer__statistics", None)
+    cb = getattr(w, "_Writer__chunk_builder", None)
+    fin = getattr(w, "_Writer__maybe_finalize_chunk", None)
+    rw = getattr(cb, "record_writer", None)
+    if st is None or fin is None or not hasattr(cb, "message_indices") or not isinstance(getattr(rw, "_buffer", None), BytesIO):
+        return None
+    head, opcode = struct.Struct("<BQHIQQ").pack, int(Opcode.MESSAGE)
+    counts, indices = st.channel_message_counts, cb.message_indices
+
+    def add(cid: int, t: int, data: bytes, seq: int) -> None:
+        if st.message_count == 0 or t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        counts[cid] += 1
+        st.message_count += 1
+        if cb.num_messages == 0 or t < cb.message_start_time:
+            cb.message_start_time = t
+        if t > cb.message_end_time:
+            cb.message_end_time = t
+        buf = rw._buffer  # replaced when a chunk ends
+        idx = indices.get(cid)
+        if idx is None:
+            idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
+        idx.records.append((t, buf.tell()))
+        cb.num_messages += 1
+        buf.write(head(opcode, 22 + len(data), cid, seq, t, t))
+        buf.write(data)
+        fin()
+
+    return add
 
 
 # -------------------------------------------------------------------- reading
