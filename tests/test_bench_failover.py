@@ -39,7 +39,7 @@ def test_layout_puts_holders_alone_and_the_rest_in_gateways() -> None:
     assert [len(g) for g in plan_layout(50).gateways] == [10, 10, 10, 10, 7]
     small = plan_layout(3)
     assert len(small.holders) == 1 and len(small.bidders) == 2
-    for bad in (2, 51):
+    for bad in (2, 201):
         with pytest.raises(ValueError, match="--peers"):
             plan_layout(bad)
 
@@ -73,9 +73,9 @@ def test_seq_losses_and_stats() -> None:
 
 
 def test_bad_peers_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "failover", "--peers", "51"]) == 2
+    assert main(["bench", "failover", "--peers", "201"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--peers must be 3..50" in err[0]
+    assert len(err) == 1 and "--peers must be 3..200" in err[0]
 
 
 def test_small_run_reports_every_figure() -> None:

@@ -89,9 +89,11 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from ..clock import ScaledClock
 from ..errors import MeshError, MeshTimeoutError
 from ..kb.model import Mission
 from ..mesh.control import TOOL_ID
+from ..mesh.outbox import Outbox
 from ..mesh.proxy import ProxyOptions
 
 __all__ = [
@@ -107,11 +109,13 @@ __all__ = [
     "FailoverReport",
     "bench_failover",
     "gateway_main",
-    "add_arguments",
-    "run",
+    "failover_of_args",
 ]
 
-MAX_PEERS = 50
+MAX_PEERS = 200
+SESSION_PER_PEER_UP_TO = 50  # the raw round trip: one session per peer up to this N, else one per process
+ROBOT_MIB = 10.0  # RSS per robot in a gateway of 10, target at N = 200
+RATIO_AT = (20, 200)  # the sizes the take-over ratio target is set for
 DEVICE = "cam"
 SUBTASK = "watch"
 RATIO_TARGET = 3.0  # takeover p99 / raw round-trip p99, at N = 20
@@ -289,7 +293,7 @@ class FailoverReport:
 def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], crash: Mapping[str, Any],
              fanout: Mapping[str, Any], memory: Mapping[str, Any], lease_s: float, status_hz: float) -> tuple[Figure, ...]:
     figs = [Figure("raw round trip median", raw.get("median_ms"), "ms", "baseline", None,
-                   f"{raw.get('replies_per_get')} replies per get"),
+                   f"{raw.get('replies_per_get')} replies per get over {raw.get('sessions', peers)} sessions"),
             Figure("raw round trip p99", raw.get("p99_ms"), "ms", "baseline", None,
                    f"{raw.get('rounds')} gets, max {raw.get('max_ms')} ms")]
     tot = sensor.get("total", {})
@@ -300,9 +304,14 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
     ratio = None
     if tot.get("p99_ms") is not None and raw.get("p99_ms"):
         ratio = round(tot["p99_ms"] / raw["p99_ms"], 2)
-    figs.append(Figure("takeover p99 / raw p99", ratio, "x", f"<= {RATIO_TARGET:g} (at N=20)",
-                       None if ratio is None else ratio <= RATIO_TARGET,
-                       "" if peers == 20 else f"the target is set at N=20; this run has N={peers}"))
+    figs.append(Figure("takeover p99 / raw p99", ratio, "x", f"<= {RATIO_TARGET:g} (at N=20 and N=200)",
+                       None if ratio is None or peers not in RATIO_AT else ratio <= RATIO_TARGET,
+                       "" if peers in RATIO_AT else f"the target is set at N=20 and N=200; this run has N={peers}"))
+    crash_ratio = None
+    if crash.get("total", {}).get("p99_ms") is not None and raw.get("p99_ms"):
+        crash_ratio = round(crash["total"]["p99_ms"] / raw["p99_ms"], 2)
+    figs.append(Figure("crash takeover p99 / raw p99", crash_ratio, "x", "-", None,
+                       "no target: a crash waits lease + fence first (its own bound below)"))
     ct = crash.get("total", {})
     bound = (lease_s + FENCE_S) * 1000.0 + CRASH_SLACK_MS
     p99 = ct.get("p99_ms")
@@ -332,6 +341,10 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
                        f"VmRSS {gw.get('VmRSS')} MiB at the end, "
                        f"{memory.get('at_start', {}).get('gateway', {}).get('VmRSS')} MiB once up"
                        + ("" if n_gw == GATEWAY_SIZE else f"; the target is for {GATEWAY_SIZE} proxies")))
+    per_robot = None if gw.get("VmRSS") is None or not n_gw else round(gw["VmRSS"] / n_gw, 2)
+    figs.append(Figure("memory per robot in a gateway", per_robot, "MiB", f"<= {ROBOT_MIB:g} MiB (at N=200)",
+                       None if per_robot is None or peers != 200 or n_gw != GATEWAY_SIZE else per_robot <= ROBOT_MIB,
+                       f"VmRSS of the {n_gw}-proxy gateway at the end / {n_gw}"))
     return tuple(figs)
 
 
@@ -424,7 +437,8 @@ class _Observer:
         self.status: dict[str, _Seen] = {}
         self.watch: set[str] = set()  # robots whose status is decoded outside fan-out
         self.fanout: _Fanout | None = None
-        self._seq = 0
+        # commands and specs come from an operator, numbered without gaps like every other origin's
+        self.outbox = Outbox(session, self.keys, TOOL_ID, ScaledClock(1.0, epoch=0.0))
         self._sub = session.subscribe(f"{self.keys.prefix}/**", self._rx)
 
     def _rx(self, key: str, payload: bytes) -> None:
@@ -456,18 +470,13 @@ class _Observer:
                 return
             self._cond.notify_all()
 
-    def send(self, key: str, body: Any) -> None:
-        from ..wire import codec
-        from ..wire.qos import qos_for
-
-        self._seq += 1
-        env = codec.envelope(body, TOOL_ID, self._seq, time.time())  # commands come from an operator
-        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
+    def send(self, body: Any) -> None:
+        self.outbox.send(body)
 
     def command(self, rid: str, action: Any, **args: str) -> None:
         from ..wire.messages import Command
 
-        self.send(self.keys.cmd(rid), Command(rid, action, args=tuple(sorted(args.items()))))
+        self.outbox.send_to(self.keys.cmd(rid), Command(rid, action, args=tuple(sorted(args.items()))))
 
     def wait(self, pred: Callable[[], Any], timeout: float, what: str) -> Any:
         with self._cond:
@@ -528,6 +537,7 @@ class _Run:
         self.observer_ep = f"tcp/{observer_host}:{free_port(observer_host)}"
         self.children: list[_Child] = []
         self.holder_proc: dict[str, _Child] = {}
+        self.gateway_args: dict[int, list[str]] = {}  # more arguments of gateway i's process
         self.session = open_session(MeshConfig(listen=(self.observer_ep,), connect=(),
                                                multicast_scouting=False, lease_s=lease_s,
                                                tls=None if self.pki is None else self.pki.tls("operator")))
@@ -578,6 +588,7 @@ class _Run:
         argv += self._connect_args()
         argv += [a for r in robots for a in ("--robot", f"{r}={self.ports[r]}")]
         argv += self._secure_args(f"gw{i}")
+        argv += self.gateway_args.get(i, [])
         child = _Child(f"gateway{i}", argv, self.dir / f"gateway{i}.log", robots, prefix)
         self.children.append(child)
         self.wait_alive(robots, t0)
@@ -626,7 +637,7 @@ class _Run:
         m = round_mission(self.mission, f"{kind}{self._round:03d}", holder, self.layout)
         mark = len(self.obs.claims)
         spec = MissionSpec(m, started_at=time.time())
-        self.obs.send(self.obs.keys.spec(m.id), spec)
+        self.obs.send(spec)
         self.obs.wait(lambda: self.obs.first_claim(mark, lambda c: c.mission == m.id and c.state == ClaimState.HELD), self.timeout,
                       f"the initial claim of mission {m.id}")
         first = self.obs.first_claim(mark, lambda c: c.mission == m.id)
@@ -642,7 +653,7 @@ class _Run:
         return m, spec
 
     def _stop(self, spec: Any) -> None:
-        self.obs.send(self.obs.keys.spec(spec.mission.id), replace(spec, stopped=True))
+        self.obs.send(replace(spec, stopped=True))
 
     def _takeover(self, m: Mission, holder: str, mark: int) -> _Seen:
         from ..wire.messages import ClaimState
@@ -842,7 +853,10 @@ def bench_failover(
         try:
             run.start()
             progress(f"raw query round trip among {peers} peers, {rt_rounds} gets ...")
-            raw = query_roundtrip(peers, rt_rounds)
+            # beyond SESSION_PER_PEER_UP_TO, N sessions in this one process would measure this process, not
+            # Zenoh: the baseline then has the swarm's own shape, N queryables over one session per process
+            procs = len(layout.holders) + len(layout.gateways) + 1
+            raw = query_roundtrip(peers, rt_rounds, sessions=None if peers <= SESSION_PER_PEER_UP_TO else procs)
             progress(f"  median {raw['median_ms']} ms, p99 {raw['p99_ms']} ms")
             sensor_rows, crash_rows = _rounds(run, layout, warmup, rounds, crash_rounds, progress)
             progress(f"status fan-out: {peers} proxies at {status_hz:g} Hz for {fanout_s:g} s ...")
@@ -904,7 +918,11 @@ def gateway_main(argv: Sequence[str]) -> int:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
     p.add_argument("--secure", default=None, metavar="DIR")
     p.add_argument("--identity", default=None)
+    p.add_argument("--tracemalloc", default=None, metavar="DIR",
+                   help="trace allocations; on SIGUSR1 dump a snapshot to DIR/snap-<k>.tm (bench soak --tracemalloc)")
     args = p.parse_args(argv)
+    if args.tracemalloc:
+        _trace_on_sigusr1(Path(args.tracemalloc))
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
     ports = dict((r, int(port)) for r, _, port in (x.partition("=") for x in args.robot))
@@ -926,7 +944,8 @@ def gateway_main(argv: Sequence[str]) -> int:
     gw.start()
     sys.stderr.write(f"gateway up: {len(gw.proxies)} proxies\n")
     try:
-        stop.wait()
+        while not stop.wait(0.5):  # a timed wait: signal handlers (SIGUSR1) run in this thread
+            pass
     except KeyboardInterrupt:
         pass
     finally:
@@ -934,37 +953,24 @@ def gateway_main(argv: Sequence[str]) -> int:
     return 0
 
 
-# ------------------------------------------------------------------ CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--peers", type=int, default=20, metavar="N", help=f"robot proxies, 3..{MAX_PEERS} (20)")
-    p.add_argument("--rounds", type=int, default=30, metavar="R", help="timed sensor-failure rounds (30)")
-    p.add_argument("--warmup", type=int, default=2, help="untimed sensor rounds first (2)")
-    p.add_argument("--crash-rounds", type=int, default=10, metavar="C", help="kill -9 rounds (10)")
-    p.add_argument("--lease", type=float, default=1.0, metavar="S", help="Zenoh lease of every peer, seconds (1)")
-    p.add_argument("--status-hz", type=float, default=10.0, metavar="HZ", help="status rate of every proxy (10)")
-    p.add_argument("--fanout-s", type=float, default=5.0, metavar="T", help="seconds of status counted (5)")
-    p.add_argument("--rt-rounds", type=int, default=300, help="gets timed for the raw round trip (300)")
-    p.add_argument("--holders", type=int, default=3, help="holder processes, one robot each (3)")
-    p.add_argument("--per-gateway", type=int, default=GATEWAY_SIZE, help=f"proxies per gateway process ({GATEWAY_SIZE})")
-    p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up on any one wait after S seconds (120)")
-    p.add_argument("--seed", type=int, default=1, help="seed of the injection phases (1)")
-    p.add_argument("--keep", action="store_true", help="keep the generated fleet and the processes' logs")
-    p.add_argument("--hosts", type=int, default=1, metavar="H",
-                   help="also run the sensor and crash rounds with the processes spread over H hosts in network "
-                        "namespaces (2..9), beside this host's figures. "
-                        "NEEDS ROOT and iproute2 (1: this host only)")
-    p.add_argument("--secure", action="store_true",
-                   help="then run the same rounds on mutual TLS under the fleet's ACL and report the ratio "
-                        f"(target <= {TLS_RATIO_TARGET:g}x at N=20)")
+def _trace_on_sigusr1(out: Path) -> None:
+    import tracemalloc
+
+    tracemalloc.start(8)
+    out.mkdir(parents=True, exist_ok=True)
+    count = [0]
+
+    def dump(*_: object) -> None:
+        count[0] += 1
+        tmp = out / f"snap-{count[0]}.tm.part"
+        tracemalloc.take_snapshot().dump(str(tmp))
+        tmp.rename(out / f"snap-{count[0]}.tm")  # whole or absent: the bench waits for the name
+
+    signal.signal(signal.SIGUSR1, dump)
 
 
-def run(args: argparse.Namespace, progress: Callable[[str], None]) -> Any:
-    if getattr(args, "hosts", 1) != 1:
-        if args.secure:
-            raise ValueError("--hosts and --secure do not run together yet; run one, then the other")
-        from .failover_hosts import run_hosts
-
-        return run_hosts(args, progress)
+def failover_of_args(args: argparse.Namespace, progress: Callable[[str], None]) -> FailoverReport:
+    """:func:`bench_failover` with the options of ``ubswarm bench failover`` (one host)."""
     return bench_failover(
         args.peers, rounds=args.rounds, warmup=args.warmup, crash_rounds=args.crash_rounds, lease_s=args.lease,
         status_hz=args.status_hz, fanout_s=args.fanout_s, rt_rounds=args.rt_rounds, holders=args.holders,

@@ -42,6 +42,7 @@ from .failover import (
     FailoverReport,
     Layout,
     _Run,
+    failover_of_args,
     latency_stats,
     plan_layout,
 )
@@ -139,14 +140,13 @@ def _check(args: argparse.Namespace) -> None:
 def run_hosts(args: argparse.Namespace, progress: Callable[[str], None]) -> HostsReport:
     """One host's full bench, then the rounds over ``args.hosts`` namespaced hosts."""
     from ..netlab import Lab
-    from .failover import run as run_single
 
     _check(args)
     plan_layout(args.peers, args.holders, args.per_gateway)  # bad sizes fail before anything runs
     t0 = time.perf_counter()
     single_args = argparse.Namespace(**{**vars(args), "hosts": 1})
     progress("-- one host (loopback) --")
-    single = run_single(single_args, progress)
+    single = failover_of_args(single_args, progress)
     progress(f"-- {args.hosts} namespaced hosts --")
     with Lab() as lab:
         hosts = [lab.host(f"h{k + 1}", lans={LAN: k + 1}) for k in range(args.hosts)]

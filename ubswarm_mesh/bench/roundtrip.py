@@ -57,11 +57,15 @@ def query_roundtrip(
     timeout: float = 5.0,
     warmup: int = 20,
     stragglers: int = 0,
+    sessions: int | None = None,
 ) -> dict[str, Any]:
     """Median/p99 of a get from peer 0 answered by the ``n_peers - 1`` other peers.
 
     ``stragglers`` of those peers hold every query until the bench ends; the
-    others' keys are the ``expected`` set.
+    others' keys are the ``expected`` set.  ``sessions``: the answering
+    queryables dealt round-robin over this many sessions (the asker's
+    included) instead of one session each, as gateways host many robots on
+    one session (``bench failover --peers 200``).
     """
     if n_peers < 2:
         raise ValueError(f"a round trip needs at least 2 peers, got {n_peers}")
@@ -69,21 +73,25 @@ def query_roundtrip(
         raise ValueError(f"stragglers must leave at least one answering peer, got {stragglers}")
     if rounds < 1 or warmup < 0:
         raise ValueError(f"rounds must be >= 1 and warmup >= 0, got {rounds}, {warmup}")
+    n_sessions = n_peers if sessions is None else sessions
+    if not 2 <= n_sessions <= n_peers:
+        raise ValueError(f"sessions must be 2..{n_peers}, got {sessions}")
     release = threading.Event()
     t_open = time.perf_counter()
-    mesh = open_loopback_mesh(n_peers)
+    mesh = open_loopback_mesh(n_sessions)
     ready_s = time.perf_counter() - t_open
+    at = [mesh[1 + (i - 1) % (n_sessions - 1)] for i in range(n_peers)]  # peer i's session (i >= 1)
     try:
         prefix = "ubswarm/_bench/rt"
         reply = b"r" * payload_size
         keys = [f"{prefix}/{i}" for i in range(1, n_peers - stragglers)]
-        for key, s in zip(keys, mesh[1:], strict=False):
-            s.queryable(key, lambda _k, _p, key=key: [(key, reply)])
+        for i, key in enumerate(keys, start=1):
+            at[i].queryable(key, lambda _k, _p, key=key: [(key, reply)])
         for i in range(n_peers - stragglers, n_peers):
-            mesh[i].queryable(f"{prefix}/{i}", lambda _k, _p: release.wait(timeout * 4) and [])
+            at[i].queryable(f"{prefix}/{i}", lambda _k, _p: release.wait(timeout * 4) and [])
         ready = [f"ubswarm/_bench/ready/{i}" for i in range(1, n_peers)]
-        for key, s in zip(ready, mesh[1:], strict=True):
-            s.declare_token(key)  # after the queryable: seeing it means the queryable is known
+        for i, key in enumerate(ready, start=1):
+            at[i].declare_token(key)  # after the queryable: seeing it means the queryable is known
         asker = mesh[0]
         asker.wait_alive("ubswarm/_bench/ready/*", ready, timeout=30.0)
         expected = set(keys) if early else None
@@ -103,6 +111,7 @@ def query_roundtrip(
     return {
         "bench": "query_roundtrip",
         "peers": n_peers,
+        "sessions": n_sessions,
         "replies_per_get": len(keys),
         "stragglers": stragglers,
         "early_return": early,

@@ -20,8 +20,10 @@ __all__ = ["BENCHES", "add_parser", "run"]
 BENCHES: dict[str, tuple[str, str]] = {
     "plan": ("ubswarm_mesh.bench.plan",
              "time the utility matrix and Algorithm 1; team utility vs the optimum"),
-    "failover": ("ubswarm_mesh.bench.failover",
+    "failover": ("ubswarm_mesh.bench.failover_cmd",
                  "takeover latency (sensor failure, kill -9) vs the raw round trip; status loss; memory"),
+    "soak": ("ubswarm_mesh.bench.soak",
+             "RSS of one proxy and of a 10-proxy gateway over minutes of a 50-robot swarm at 10 Hz status"),
     "sim": ("ubswarm_mesh.bench.sim", "real-time factor of the five-robot rescue on the mesh; wall time of a 24-run grid"),
     "chaos": ("ubswarm_mesh.bench.chaos", "seeded fault schedules of the coordinator: schedules/min, violations"),
     "dashboard": ("ubswarm_mesh.bench.dashboard",
