@@ -565,7 +565,9 @@ class _Run:
         # every endpoint up front (as tests/meshproc.py does) made Zenoh retry the ones not
         # yet up, and those late connects stalled auctions by 0.1-0.4 s some 15 s later;
         # the observer's endpoint alone (gossip for the rest) left peers unseen at N=50.
-        up = [self._endpoint(r) for c in self.children if c.alive() for r in c.robots]
+        # One endpoint per process: a gateway's session listens on all its robots' ports, and dialling
+        # each of them opened links Zenoh closes as duplicates (and retries), 10x the churn at N=200.
+        up = [self._endpoint(c.robots[0]) for c in self.children if c.alive()]
         return [a for ep in [self.observer_ep, *up] for a in ("--connect", ep)]
 
     def spawn_holder(self, rid: str) -> _Child:
@@ -759,6 +761,9 @@ class _Run:
 
     def close(self) -> None:
         self.obs.close()
+        for c in self.children:  # all at once: one by one, 20 gateways outlast a Ctrl-C's grace
+            if c.alive():
+                c.proc.terminate()
         for c in self.children:
             c.stop()
         try:
