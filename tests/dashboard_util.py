@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import os
 import queue
 import threading
 import time
@@ -11,15 +12,24 @@ import urllib.error
 import urllib.request
 from typing import Any
 
+from ubswarm_mesh.dashboard.access import ENV_TOKEN
+
+# The dashboards these tests start (in this process, or as commands that inherit the environment) use this
+# fixed token, and the helpers below send it as a script would.
+TOKEN = os.environ.setdefault(ENV_TOKEN, "test-token-0123456789")
+AUTH = {"authorization": f"Bearer {TOKEN}"}
+
 
 def get_json(base: str, path: str) -> Any:
-    with urllib.request.urlopen(base + path, timeout=10) as r:
+    with urllib.request.urlopen(urllib.request.Request(base + path, headers=AUTH), timeout=10) as r:
         return json.loads(r.read())
 
 
 def post_json(base: str, path: str, body: Any) -> tuple[int, Any]:
+    """A command as the dashboard's own page sends it: JSON, with its Origin (and the token)."""
     data = body if isinstance(body, bytes) else json.dumps(body).encode()
-    req = urllib.request.Request(base + path, data=data, method="POST", headers={"content-type": "application/json"})
+    req = urllib.request.Request(base + path, data=data, method="POST",
+                                 headers={"content-type": "application/json", "origin": base, **AUTH})
     try:
         with urllib.request.urlopen(req, timeout=30) as r:
             return r.status, json.loads(r.read())
@@ -43,7 +53,7 @@ class SseClient:
 
     def __init__(self, host: str, port: int, on_event=None) -> None:
         self.conn = http.client.HTTPConnection(host, port, timeout=60)
-        self.conn.request("GET", "/api/stream", headers={"accept": "text/event-stream"})
+        self.conn.request("GET", "/api/stream", headers={"accept": "text/event-stream", **AUTH})
         self.resp = self.conn.getresponse()
         assert self.resp.status == 200, self.resp.status
         self.events: queue.Queue[tuple[int | None, str, Any]] = queue.Queue()

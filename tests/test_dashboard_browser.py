@@ -34,11 +34,11 @@ from ubswarm_mesh.kb import load_fleet
 from ubswarm_mesh.mesh.net import open_loopback_mesh
 from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
 
-from .dashboard_util import get_json, wait_for
+from .dashboard_util import get_json, post_json, wait_for
 from .meshproc import PAPER, RESCUE, ROOT
 
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 SPEED = 10.0
 SWARM = "dashweb"
@@ -137,7 +137,9 @@ def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands
     page = browser.new_page(viewport={"width": 1440, "height": 1100}, color_scheme="light")
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(swarm.server.url + "/")
+    page.on("console", lambda m: errors.append(m.text) if "Content Security Policy" in m.text else None)
+    page.goto(swarm.server.login_url(swarm.dash.token))  # the URL the dashboard prints: it logs the page in
+    assert page.url == swarm.server.url + "/"  # and the token leaves the address bar
     t = page.get_by_test_id
 
     # five robots, live
@@ -270,3 +272,79 @@ def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands
     expect(t("mission-status-rescue2")).to_have_text("stopped", timeout=60_000)
     assert not errors, errors
     page.close()
+
+
+ATTACK_PAGE = """<!doctype html><html><body>
+<iframe name="sink" id="sink"></iframe>
+<form id="f" method="POST" enctype="text/plain" target="sink" action="DASH/api/stop-all">
+<input name='{"x":"' value='"}'></form>
+<script>
+const dash = "DASH";
+const drain = JSON.stringify({action: "drain", mah: 0});
+const tries = [
+  fetch(dash + "/api/robots/R2/fault", {method: "POST", mode: "no-cors", credentials: "include",
+                                        headers: {"content-type": "text/plain"}, body: drain}),
+  fetch(dash + "/api/stop-all", {method: "POST", mode: "no-cors", credentials: "include",
+                                 headers: {"content-type": "application/json"}, body: "{}"}),
+  fetch(dash + "/api/missions", {method: "POST", mode: "no-cors", credentials: "include",
+                                 body: JSON.stringify({file: "rescue.toml"})}),
+];
+for (const path of ["/api/stop-all", "/api/robots/R2/fault"]) {
+  tries.push(new Promise((done) => { const i = new Image(); i.onload = i.onerror = done; i.src = dash + path; }));
+}
+tries.push(new Promise((done) => { document.getElementById("sink").onload = done; document.getElementById("f").submit(); }));
+Promise.allSettled(tries).then(() => { document.title = "tried"; });
+</script></body></html>"""
+
+
+def test_a_hostile_page_on_another_origin_cannot_command_the_swarm(browser, swarm: Swarm) -> None:
+    """The report's attack, by a real browser whose operator is logged in: fetch no-cors, a form, images."""
+    import http.server
+    import threading
+
+    code, out = post_json(swarm.server.url, "/api/missions", {"file": "rescue.toml"})
+    assert code == 200, out
+    wait_for(lambda: get_json(swarm.server.url, "/api/state")["missions"].get("rescue", {}).get("status") == "running",
+             60, "the rescue running")
+    page_html = ATTACK_PAGE.replace("DASH", swarm.server.url).encode()
+
+    class Evil(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 - the stdlib's name
+            self.send_response(200)
+            self.send_header("content-type", "text/html")
+            self.end_headers()
+            self.wfile.write(page_html)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Evil)
+    threading.Thread(target=evil.serve_forever, daemon=True).start()
+    context = browser.new_context()
+    try:
+        page = context.new_page()
+        page.goto(swarm.server.login_url(swarm.dash.token))  # the operator is logged in: the cookie is set
+        page.wait_for_selector('[data-testid^="robot-row-"]', timeout=30_000)
+        refused0 = swarm.dash.refused_total
+        def commands() -> list[str]:  # what the swarm logged of commands: missions stopped, faults, the dashboard's
+            evs = get_json(swarm.server.url, "/api/state")["events"]
+            return [e["text"] for e in evs if "stopped" in e["text"] or "dashboard:" in e["text"] or "drain" in e["text"]]
+        commands0 = commands()
+        attack = context.new_page()  # then visits another origin's page (another port: the same site)
+        attack.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+        attack.wait_for_function("document.title === 'tried'", timeout=30_000)
+        wait_for(lambda: swarm.dash.refused_total - refused0 >= 6, 30, "six refusals")
+        tried = swarm.dash.refused[-(swarm.dash.refused_total - refused0):]
+        assert len(tried) == 6, tried
+        assert {status for status, *_ in tried} <= {401, 403}, tried
+        assert all(reason and "\n" not in reason for *_, reason in tried)
+        assert sorted(path for _, _, path, _ in tried) == sorted(
+            ["/api/robots/R2/fault", "/api/stop-all", "/api/missions", "/api/stop-all", "/api/robots/R2/fault",
+             "/api/stop-all"]), tried
+    finally:
+        context.close()
+        evil.shutdown()
+    snap = get_json(swarm.server.url, "/api/state")
+    assert snap["missions"]["rescue"]["status"] == "running"  # not stopped
+    assert commands() == commands0  # no command went out
+    assert all(r["status"]["battery_mah"] > 0 for r in snap["robots"].values() if r.get("status")), snap["robots"]

@@ -28,7 +28,7 @@ from ubswarm_mesh.wire.messages import (
     Status,
 )
 
-from .dashboard_util import SseClient, get_json, post_json, wait_for
+from .dashboard_util import AUTH, SseClient, get_json, post_json, wait_for
 from .meshproc import RESCUE
 
 SWARM = "dashsrv"
@@ -80,7 +80,7 @@ def test_snapshot_shows_robots_published_on_the_mesh(rig: Rig) -> None:
     page = rig.server  # the page and its module are served from the package
     import urllib.request
 
-    html = urllib.request.urlopen(page.url + "/", timeout=10).read().decode()
+    html = urllib.request.urlopen(urllib.request.Request(page.url + "/", headers=AUTH), timeout=10).read().decode()
     assert 'data-testid="robot-table"' in html
     js = urllib.request.urlopen(page.url + "/static/app.js", timeout=10).read().decode()
     assert "EventSource" in js
@@ -181,12 +181,22 @@ def test_firmware_upload_runs_the_flash_commands_for_the_robots_board_and_says_w
         server = ServerThread(dash.app).start()
         try:
             assert get_json(server.url, "/api/features")["flash"] == {rid: {"board": "uno", "port": "/dev/ttyUBSWARM-none"}}
-            code, out = post_json(server.url, f"/api/robots/{fleet.robots[1].id}/firmware", {})
+            code, out = post_json(server.url, f"/api/robots/{fleet.robots[1].id}/firmware/prepare", {})
             assert code == 404 and "no serial board" in out["error"], out
-            code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"hex": "not hex"})
+            code, out = post_json(server.url, f"/api/robots/{rid}/firmware/prepare", {"hex": "not hex"})
             assert code == 400 and "Intel HEX" in out["error"], out
+            # no upload without the confirmation the page asked about: none, a made-up one, another robot's
             code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"hex": ":00000001FF\n"})
+            assert code == 403 and "needs its confirmation" in out["error"], out
+            code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"confirm": "made-up"})
+            assert code == 403 and "needs its confirmation" in out["error"], out
+            code, prep = post_json(server.url, f"/api/robots/{rid}/firmware/prepare", {"hex": ":00000001FF\n"})
+            assert code == 200 and prep["robot"] == rid and "uno on /dev/ttyUBSWARM-none" in prep["question"], prep
+            assert not any("flashing" in e["text"] for e in get_json(server.url, "/api/state")["events"])
+            code, out = post_json(server.url, f"/api/robots/{rid}/firmware", {"confirm": prep["confirm"]})
             assert code == 502 and out["error"].startswith(f"flashing {rid} failed: avrdude"), out
+            code, again = post_json(server.url, f"/api/robots/{rid}/firmware", {"confirm": prep["confirm"]})
+            assert code == 403 and "needs its confirmation" in again["error"], again  # a code works once
             if shutil.which("avrdude") is None:
                 assert "avrdude is not installed" in out["error"]
             evs = [e["text"] for e in get_json(server.url, "/api/state")["events"]]
@@ -311,7 +321,7 @@ def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         try:
             line = proc.stderr.readline()
-            m = re.search(r"on (http://127\.0\.0\.1:\d+)/", line)
+            m = re.search(r"on (http://127\.0\.0\.1:\d+)/\?token=", line)
             assert m, line
             seq = 0
             def robots():

@@ -40,7 +40,7 @@ from ..wire.messages import DeviceState, Mode, RobotState, Status
 
 __all__ = ["add_arguments", "run", "DashboardBenchReport"]
 
-_URL_RE = re.compile(r"on http://([0-9.]+):([0-9]+)/")
+_URL_RE = re.compile(r"on http://([0-9.]+):([0-9]+)/\?token=(\S+)")
 
 
 @dataclass
@@ -70,9 +70,10 @@ class DashboardBenchReport:
 
 
 class _Client:
-    def __init__(self, host: str, port: int) -> None:
+    def __init__(self, host: str, port: int, token: str) -> None:
         self.conn = http.client.HTTPConnection(host, port, timeout=60)
-        self.conn.request("GET", "/api/stream", headers={"accept": "text/event-stream"})
+        self.conn.request("GET", "/api/stream", headers={"accept": "text/event-stream",
+                                                         "authorization": f"Bearer {token}"})
         self.resp = self.conn.getresponse()
         if self.resp.status != 200:
             raise RuntimeError(f"/api/stream answered HTTP {self.resp.status}")
@@ -157,7 +158,7 @@ def measure(robots: int, rate_hz: float, clients: int, duration_s: float, warmup
     pub_threads: list[threading.Thread] = []
     try:
         assert proc.stderr is not None
-        host = port = None
+        host = port = token = None
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             line = proc.stderr.readline()
@@ -165,7 +166,7 @@ def measure(robots: int, rate_hz: float, clients: int, duration_s: float, warmup
                 break
             m = _URL_RE.search(line)
             if m:
-                host, port = m.group(1), int(m.group(2))
+                host, port, token = m.group(1), int(m.group(2)), m.group(3)
                 break
         if port is None:
             raise RuntimeError(f"the dashboard process did not start (exit code {proc.poll()})")
@@ -202,7 +203,7 @@ def measure(robots: int, rate_hz: float, clients: int, duration_s: float, warmup
         deadline = time.monotonic() + 60
         while True:
             conn = http.client.HTTPConnection(host, port, timeout=10)
-            conn.request("GET", "/api/state")
+            conn.request("GET", "/api/state", headers={"authorization": f"Bearer {token}"})
             n = len(json.loads(conn.getresponse().read())["robots"])
             conn.close()
             if n >= robots:
@@ -210,7 +211,7 @@ def measure(robots: int, rate_hz: float, clients: int, duration_s: float, warmup
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only {n} of {robots} robots reached the dashboard in 60 s")
             time.sleep(0.2)
-        cl = [_Client(host, port) for _ in range(clients)]
+        cl = [_Client(host, port, token) for _ in range(clients)]
         progress(f"{clients} SSE clients connected; warming up {warmup_s:g} s ...")
         time.sleep(warmup_s)
         for c in cl:

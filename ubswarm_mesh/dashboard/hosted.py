@@ -46,7 +46,8 @@ class SimDashboard:
 
     @property
     def url(self) -> str:
-        return f"{self.server.url}/"
+        """The operator's URL, with the token that logs the browser in."""
+        return self.server.login_url(self.dash.token)
 
     def attach(self, run: Any) -> SimDashboard:
         """Join ``run``'s mesh and serve; raises MeshError when the port cannot be had."""

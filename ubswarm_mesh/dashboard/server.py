@@ -26,12 +26,21 @@ HTTP:
                                            goes to its ``kill`` hook instead)
 ``POST /api/robots/<rid>/remove``          ``{"reassign": true}``: out of service, its sub-tasks re-auctioned
 ``POST /api/robots/<rid>/add``             back in service
-``POST /api/robots/<rid>/firmware``        build its firmware and upload it to its board (``flash=True`` only)
+``POST /api/robots/<rid>/firmware/prepare`` ``{"hex": text}`` or ``{}`` (its own build): what would be flashed, and a
+                                           one-use ``confirm`` code (2 minutes) the page asks the operator about
+``POST /api/robots/<rid>/firmware``        ``{"confirm": code}``: build its firmware and upload it to its board
+                                           (``flash=True`` only)
 ``GET /api/compare``                       the ``compare.json`` results found in ``compare_dirs``
 ``GET /api/features``                      what this server can do: robots it can flash, how it kills
 =========================================  ======================================================
 
 Bad requests get a 400 with ``{"error": "..."}`` that says what to change.
+
+Every request first passes :class:`~.access.Access` (the operator's token, the
+dashboard's own origin for commands, the hosts it serves; 401 or 403 with a
+one-line ``error`` otherwise, counted in ``refused`` and logged), and every
+response carries the security headers (:data:`~.access.SECURITY_HEADERS`).
+``GET /?token=T`` sets the session cookie and redirects to ``/``.
 """
 
 from __future__ import annotations
@@ -40,6 +49,8 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
+import secrets
 import threading
 import time
 import tomllib
@@ -55,6 +66,7 @@ from ..wire import codec
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import Action, Command, Envelope, Mode
 from ..wire.qos import qos_for
+from .access import ENV_TOKEN, SECURITY_HEADERS, Access, Refusal, cookie_name, new_token
 from .fanout import ClientQueue, Fanout
 from .state import Change, SwarmState
 
@@ -68,6 +80,7 @@ FAULT_ACTIONS = {"cover": Action.COVER_DEVICE, "fail": Action.FAIL_DEVICE, "rest
                  "drain": Action.DRAIN_BATTERY, "kill": Action.KILL}
 DEVICE_ACTIONS = frozenset({"cover", "fail", "restore"})
 _MAX_TOML = 256 * 1024
+FIRMWARE_CONFIRM_S = 120.0  # how long a firmware confirmation code stays good
 
 
 class _BadRequest(UbswarmError, ValueError):
@@ -87,6 +100,10 @@ class Dashboard:
     ``compare_dirs``: folders searched for ``compare.json`` results; ``fleet``
     with ``flash=True``: robots whose fleet entry names a serial board can be
     flashed from the page (``ubswarm flash``'s commands, run here).
+
+    ``token``: the operator's token (default: ``UBSWARM_DASHBOARD_TOKEN``, else
+    a fresh random one, in :attr:`token`); ``bind_host`` and ``allow_hosts``:
+    the ``Host`` names it serves besides loopback (see :mod:`.access`).
     """
 
     def __init__(
@@ -105,6 +122,9 @@ class Dashboard:
         compare_dirs: Sequence[str | Path] = (),
         fleet: Any = None,
         flash: bool = False,
+        token: str | None = None,
+        bind_host: str = "127.0.0.1",
+        allow_hosts: Sequence[str] = (),
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed!r}")
@@ -120,6 +140,11 @@ class Dashboard:
         self.fleet = fleet
         self.flash = flash
         self._flashing: set[str] = set()
+        self._confirms: dict[str, tuple[str, str | None, float]] = {}  # code -> (robot, hex or None, expires)
+        self.token = token or os.environ.get(ENV_TOKEN) or new_token()
+        self.access = Access(self.token, bind_host=bind_host, allow_hosts=allow_hosts)
+        self.refused: list[tuple[int, str, str, str]] = []  # (status, method, path, reason), the latest 100
+        self.refused_total = 0
         self.state = SwarmState(swarm, stale_s=stale_s)
         self.fanout = Fanout(coalesce_s)
         self.drops = DropCounter(time.monotonic)
@@ -420,10 +445,7 @@ class Dashboard:
         return {r.id: {"board": r.board, "port": r.url} for r in self.fleet.robots
                 if r.url != "virtual" and "://" not in r.url and r.board in SUPPORTED}
 
-    async def upload_firmware(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
-        from ..serial.flashing import assignments_header, avrdude_command, make_command
-        from ..serial.simboard import firmware_dir
-
+    def _flash_target(self, rid: str) -> dict[str, str]:
         check_name(rid, "robot id")
         if not self.flash:
             raise _BadRequest("firmware upload is off; start the dashboard with --flash --fleet F on the machine "
@@ -434,14 +456,40 @@ class Dashboard:
                               f"(flashable: {', '.join(self.flashable()) or 'none'})", 404)
         if rid in self._flashing:
             raise _BadRequest(f"{rid}'s board is being flashed already; wait for it", 409)
+        return target
+
+    def prepare_firmware(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+        """Step one of an upload: what would be flashed where, and the code its confirmation returns."""
+        target = self._flash_target(rid)
+        hex_text = body.get("hex")
+        if hex_text is not None and (not isinstance(hex_text, str) or not hex_text.startswith(":")):
+            raise _BadRequest("'hex' must be the text of an Intel HEX file (lines starting with ':')")
+        now = time.monotonic()
+        self._confirms = {c: v for c, v in self._confirms.items() if v[2] > now}
+        code = secrets.token_urlsafe(16)
+        self._confirms[code] = (rid, hex_text, now + FIRMWARE_CONFIRM_S)
+        image = f"the uploaded HEX file ({len(hex_text)} bytes)" if hex_text is not None else "its own build"
+        return {"confirm": code, "robot": rid, **target, "expires_s": FIRMWARE_CONFIRM_S,
+                "question": f"Upload {image} to {rid}'s {target['board']} on {target['port']}? The board resets."}
+
+    async def upload_firmware(self, rid: str, body: dict[str, Any]) -> dict[str, Any]:
+        """Step two: the upload, for the confirmation code :meth:`prepare_firmware` returned (used once)."""
+        from ..serial.flashing import assignments_header, avrdude_command, make_command
+        from ..serial.simboard import firmware_dir
+
+        target = self._flash_target(rid)
+        code = body.get("confirm")
+        pending = self._confirms.pop(code, None) if isinstance(code, str) else None
+        if pending is None or pending[0] != rid or pending[2] <= time.monotonic():
+            raise _BadRequest(f"flashing {rid} needs its confirmation: POST /api/robots/{rid}/firmware/prepare, "
+                              "confirm in the page, then send {'confirm': <the code it returned>} within "
+                              f"{FIRMWARE_CONFIRM_S:g} s", 403)
+        hex_text = pending[1]
         robot = self.fleet.robot(rid)
         fw = firmware_dir()
         build = fw / "build" / rid
-        hex_text = body.get("hex")
         steps: list[list[str]] = []
         if hex_text is not None:
-            if not isinstance(hex_text, str) or not hex_text.startswith(":"):
-                raise _BadRequest("'hex' must be the text of an Intel HEX file (lines starting with ':')")
             hex_file = build / "uploaded.hex"
         else:
             steps.append(make_command(fw, build, build / "assignments.h"))
@@ -488,6 +536,7 @@ class Dashboard:
         self.state.drops = self.drops.total
         snap = self.state.snapshot(time.time())
         snap["seq"] = self.fanout.seq
+        snap["refused"] = self.refused_total
         return snap
 
     async def _stream(self, client: ClientQueue, wake: asyncio.Event) -> AsyncIterator[dict[str, Any]]:
@@ -568,6 +617,9 @@ class Dashboard:
         async def firmware(request: Request) -> Any:
             return await self.upload_firmware(request.path_params["rid"], await body_of(request))
 
+        async def firmware_prepare(request: Request) -> Any:
+            return self.prepare_firmware(request.path_params["rid"], await body_of(request))
+
         async def compare(request: Request) -> Any:
             return {"results": await asyncio.to_thread(self.compare_results)}
 
@@ -603,13 +655,81 @@ class Dashboard:
             Route("/api/robots/{rid}/remove", handler(remove), methods=["POST"]),
             Route("/api/robots/{rid}/add", handler(add), methods=["POST"]),
             Route("/api/robots/{rid}/firmware", handler(firmware), methods=["POST"]),
+            Route("/api/robots/{rid}/firmware/prepare", handler(firmware_prepare), methods=["POST"]),
             Route("/api/compare", handler(compare)),
             Route("/api/features", handler(features)),
             Mount("/static", StaticFiles(directory=STATIC), name="static"),
         ]
         app = Starlette(routes=routes, lifespan=lifespan)
         app.state.on_stop = self.close_streams
-        return app
+        return _Guarded(app, self)
+
+    # ------------------------------------------------------------------ access
+    def refuse(self, method: str, path: str, refusal: Refusal) -> None:
+        """Count and log one refused request (the latest 100 kept in :attr:`refused`)."""
+        self.refused_total += 1
+        self.refused.append((refusal.status, method, path, refusal.reason))
+        del self.refused[:-100]
+        log.warning("dashboard: refused %s %s (%d): %s", method, path, refusal.status, refusal.reason)
+
+
+class _Guarded:
+    """The ASGI app behind :class:`~.access.Access`: refusals answered here, security headers on every reply."""
+
+    def __init__(self, app: Any, dash: Dashboard) -> None:
+        self.app, self.dash = app, dash
+        self.state = app.state
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        from http.cookies import CookieError, SimpleCookie
+        from urllib.parse import parse_qs
+
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
+        cookies: dict[str, str] = {}
+        with contextlib.suppress(CookieError):
+            jar = SimpleCookie(headers.get("cookie", ""))
+            cookies = {k: m.value for k, m in jar.items()}
+        server = scope.get("server") or (None, None)
+        port, scheme = server[1], scope.get("scheme", "http")
+        method, path = scope["method"], scope["path"]
+        access = self.dash.access
+        query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+        if path == "/" and "token" in query and method in ("GET", "HEAD"):
+            given = query["token"][-1]
+            refusal = access.check(method, "/static/", headers, {}, scheme, port)  # the Host rule only
+            if refusal is None and not access.token_ok(given):
+                refusal = Refusal(401, "a wrong token in the URL: open the URL the dashboard printed")
+            if refusal is None:  # log in: the cookie, then the page without the token in the address bar
+                secure = "; Secure" if scheme == "https" else ""
+                cookie = f"{cookie_name(port)}={given}; HttpOnly; SameSite=Strict; Path=/{secure}"
+                return await _reply(send, 303, b"", [(b"location", b"/"), (b"set-cookie", cookie.encode())])
+        else:
+            refusal = access.check(method, path, headers, cookies, scheme, port)
+        if refusal is not None:
+            self.dash.refuse(method, path, refusal)
+            import json
+
+            body = json.dumps({"error": refusal.reason}).encode()
+            return await _reply(send, refusal.status, body, [(b"content-type", b"application/json")])
+
+        async def send_with_headers(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                message = dict(message)
+                message["headers"] = [*message.get("headers", ()), *_SECURITY]
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+_SECURITY = [(k.encode(), v.encode()) for k, v in SECURITY_HEADERS]
+
+
+async def _reply(send: Any, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:
+    await send({"type": "http.response.start", "status": status,
+                "headers": [*headers, (b"content-length", str(len(body)).encode()), *_SECURITY]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def _run_steps(steps: list[list[str]], build: Path, hex_file: Path, hex_text: str | None,
@@ -660,12 +780,15 @@ class ServerThread:
     """uvicorn serving ``app`` on a thread of its own (tests, benches, the demo): ``start()``, ``stop()``."""
 
     def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0,
-                 on_stop: Callable[[], None] | None = None) -> None:
+                 on_stop: Callable[[], None] | None = None, *, tls: tuple[str, str] | None = None) -> None:
+        """``tls``: (certificate, key) PEM files: serve HTTPS (the operator's certificate with ``--secure``)."""
         import uvicorn
 
         self.host = host
+        self.scheme = "https" if tls else "http"
+        ssl = {"ssl_certfile": tls[0], "ssl_keyfile": tls[1]} if tls else {}
         self._config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on",
-                                      timeout_graceful_shutdown=1)
+                                      timeout_graceful_shutdown=1, **ssl)
         self.server = uvicorn.Server(self._config)
         self._thread = threading.Thread(target=self.server.run, name="dashboard-http", daemon=True)
         self.port = port
@@ -686,7 +809,13 @@ class ServerThread:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        shown = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+        shown = f"[{shown}]" if ":" in shown else shown
+        return f"{self.scheme}://{shown}:{self.port}"
+
+    def login_url(self, token: str) -> str:
+        """The URL an operator opens: it sets the session cookie (see :mod:`.access`)."""
+        return f"{self.url}/?token={token}"
 
     def wait(self) -> None:
         """Block until the server ends (Ctrl-C raises KeyboardInterrupt here)."""

@@ -580,14 +580,15 @@ async function membership(rid, add) {
 
 async function uploadFirmware(rid) {
   const file = tid("firmware-file").files[0];
-  const t = view.features.flash[rid];
-  if (!(await confirmAction(`Upload ${file ? file.name : "its own build"} to ${rid}'s ${t.board} on ${t.port}? The board resets.`))) return;
   const out = tid("firmware-log");
-  out.hidden = false; out.textContent = "flashing…";
   try {
-    const r = await post(`/api/robots/${rid}/firmware`, file ? { hex: await file.text() } : {});
+    // two steps: the server says what it would flash and returns a one-use code; only the confirmed code flashes
+    const prep = await post(`/api/robots/${rid}/firmware/prepare`, file ? { hex: await file.text() } : {});
+    if (!(await confirmAction(prep.question))) return;
+    out.hidden = false; out.textContent = "flashing…";
+    const r = await post(`/api/robots/${rid}/firmware`, { confirm: prep.confirm });
     out.textContent = r.log; say(`${rid} flashed`);
-  } catch (e) { out.textContent = e.message; say(e.message, true); }
+  } catch (e) { out.hidden = false; out.textContent = e.message; say(e.message, true); }
 }
 
 async function stopMission(mid) {
