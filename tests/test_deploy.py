@@ -98,10 +98,22 @@ def test_a_proxy_takes_its_lease_from_the_config_file() -> None:
 
     p = argparse.ArgumentParser()
     add_mesh_args(p)
-    cfg = mesh_config(p.parse_args(["--config", str(ZENOH / "gateway.json5")]))
+    cfg = mesh_config(p.parse_args(["--config", str(ZENOH / "gateway.json5"), "--insecure"]))
     assert cfg.lease_s == 5.0
-    cfg = mesh_config(p.parse_args(["--config", str(ZENOH / "gateway.json5"), "--lease", "2"]))
+    cfg = mesh_config(p.parse_args(["--config", str(ZENOH / "gateway.json5"), "--lease", "2", "--insecure"]))
     assert cfg.lease_s == 2.0
+
+
+@pytest.mark.parametrize("name", ["gateway.json5", "laptop.json5", "peer-lan.json5"])
+def test_a_shipped_lan_config_refuses_clear_text_without_secure_or_insecure(name: str) -> None:
+    import argparse
+
+    from ubswarm_mesh.cli.common import add_mesh_args, mesh_config
+
+    p = argparse.ArgumentParser()
+    add_mesh_args(p)
+    with pytest.raises(ValueError, match=r"clear text.*--secure DIR.*--insecure"):
+        mesh_config(p.parse_args(["--config", str(ZENOH / name)]))
 
 
 # ------------------------------------------------------------------ ubswarm router
@@ -174,6 +186,7 @@ def test_unit_runs_ubswarm_peer_restarts_on_failure_and_logs_to_the_journal() ->
     svc = {k: v[-1] for k, v in _unit()["Service"].items()}
     argv = shlex.split(svc["ExecStart"])
     assert argv[0].endswith("/ubswarm") and argv[1] == "peer" and "--fleet" in argv
+    assert argv[argv.index("--secure") + 1] == "/etc/ubswarm/pki"  # a gateway's links leave the machine: TLS
     assert svc["Restart"] == "on-failure"
     assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
     assert svc["KillSignal"] == "SIGTERM"
@@ -221,6 +234,16 @@ def test_unit_exec_start_brings_the_gateway_up_and_stops_cleanly_on_sigterm(tmp_
     etc.mkdir()
     shutil.copy(ZENOH / "gateway.json5", etc / "gateway.json5")
     shutil.copy(PAPER, etc / "lab.toml")
+    # the certificates as an operator installs them: one node's bundle, unpacked into /etc/ubswarm/pki
+    import tarfile
+
+    from ubswarm_mesh.cli.main import main
+    from ubswarm_mesh.security.pki import load_pki
+
+    assert main(["certs", "--fleet", str(PAPER), "--out", str(tmp_path / "pki"), "--swarm", "svc",
+                 "--bundle", "gateway", str(tmp_path / "gw.tar")]) == 0
+    with tarfile.open(tmp_path / "gw.tar") as tar:
+        tar.extractall(etc / "pki", filter="data")
     port = free_port()
     (etc / "lab.env").write_text(
         f"UBSWARM_SWARM=svc\nUBSWARM_LISTEN=tcp/127.0.0.1:{port}\nUBSWARM_ARGS=--robot R1 --robot R2\n")
@@ -249,7 +272,8 @@ def test_unit_exec_start_brings_the_gateway_up_and_stops_cleanly_on_sigterm(tmp_
             pytest.fail(f"the service's command exited {proc.wait()}:\n{''.join(up)}")
         assert any("peer R1 up" in ln for ln in up) and any("peer R2 up" in ln for ln in up), up
         session = open_session(MeshConfig(listen=(loopback_endpoint(free_port()),),
-                                          connect=(f"tcp/127.0.0.1:{port}",)))
+                                          connect=(f"tcp/127.0.0.1:{port}",),
+                                          tls=load_pki(tmp_path / "pki").tls("operator")))
         k = Keys("svc")
         session.wait_alive(k.alive_all, [k.alive("R1"), k.alive("R2")], timeout=30.0)
     finally:

@@ -2,6 +2,7 @@
 
   ubswarm certs --fleet deploy/fleets/paper.toml --out pki/ [--swarm S] [--san R1=10.0.0.11]
   ubswarm certs --fleet deploy/fleets/paper.toml --print-acl
+  ubswarm certs --out pki/ --bundle R1 R1.tar
 
 Writes to DIR a fleet CA (ca.pem, ca.key) and, for every identity the fleet
 file names (each robot, each [[gateway]] or the implied gateway of every
@@ -13,6 +14,8 @@ and adds what is missing (a robot added to the fleet, a new --san).  It also
 writes acl.json5, the policy every --secure process enforces (derived from
 pki.json; docs/design.md "Access control").  Copy ca.pem, pki.json and a
 node's own <id>.pem/<id>.key to each machine; ca.key stays with whoever signs.
+``--bundle ID OUT.tar`` packs exactly those four files for node ID (0600):
+copy the tar to the machine and unpack it into the directory its --secure names.
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                         "certificate without ID= (repeatable): the addresses other nodes dial it at")
     p.add_argument("--print-acl", action="store_true",
                    help="print the access-control policy (json5) on stdout; with --fleet and no --out nothing is written")
+    p.add_argument("--bundle", nargs=2, default=None, metavar=("ID", "OUT.tar"),
+                   help="write OUT.tar with what node ID needs from --out DIR (ca.pem, pki.json, ID.pem, ID.key; "
+                        "0600), to copy to that machine")
     p.add_argument("--json", action="store_true", help="report what was made as JSON")
 
 
@@ -69,6 +75,10 @@ def run(args: argparse.Namespace) -> int:
     from ..security.identity import identities
     from ..security.pki import load_pki, make_pki
 
+    if args.bundle is not None and args.out is None:
+        raise UsageError("--bundle ID OUT.tar needs --out DIR: the PKI directory ubswarm certs made (or makes, with --fleet)")
+    if args.bundle is not None and args.fleet is None:
+        return _bundle(args)
     if args.fleet is None and not (args.print_acl and args.out):
         raise UsageError("give --fleet FILE (and --out DIR to write certificates), or --print-acl --out DIR")
     if args.fleet is None:
@@ -84,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
               end="")
         return 0
     rep = make_pki(args.out, swarm, fleet.name, ids, sans=_sans(args.san))
+    if args.bundle is not None:
+        return _bundle(args)
     if args.print_acl:
         print(load_pki(args.out).acl_file.read_text(), end="")
         return 0
@@ -98,4 +110,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"  access control: {rep.dir / 'acl.json5'}")
     print(f"next: ubswarm peer --fleet {args.fleet} --secure {rep.dir}   (and --secure {rep.dir} on every other command)",
           file=sys.stderr)
+    return 0
+
+
+def _bundle(args: argparse.Namespace) -> int:
+    from ..security.pki import write_bundle
+
+    ident, tar = args.bundle
+    names = write_bundle(args.out, ident, tar)
+    if args.json:
+        print(json.dumps({"bundle": tar, "identity": ident, "files": names}))
+    else:
+        print(f"{tar}: {', '.join(names)} for {ident}; on that machine: mkdir -p DIR && tar -xf {Path(tar).name} "
+              "-C DIR, then --secure DIR")
     return 0

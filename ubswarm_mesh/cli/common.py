@@ -6,6 +6,10 @@ then the environment (``UBSWARM_SWARM``, ``UBSWARM_CONNECT``,
 ``UBSWARM_LISTEN``, ``UBSWARM_ZENOH_CONFIG``), then the Zenoh json5 file, then
 peers on loopback dialling the rendezvous ports ``tcp/127.0.0.1:7447..7462``.
 
+Plain text stays on this machine: without ``--secure``, a command whose
+listen or connect endpoints leave loopback, or whose config enables
+multicast scouting, refuses to start (exit 2) unless given ``--insecure``.
+
 ``--secure DIR`` (env ``UBSWARM_SECURE``; a PKI ``ubswarm certs`` made) turns
 every link into mutual TLS with the certificate of this process's identity
 and loads the fleet's access-control policy; endpoints become ``tls/``.  The
@@ -29,13 +33,15 @@ from ..mesh.connect import (
     RENDEZVOUS,
     TOOL_LISTEN,
     file_lease_s,
+    plain_exposure,
     resolve_connection,
     swarm_name,
 )
+from .main import UsageError
 
 __all__ = ["add_mesh_args", "add_secure_args", "add_speed_arg", "mesh_config", "file_lease_s", "swarm_of", "clock_of",
            "BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "env_list", "client_of", "open_peer_session", "tls_of",
-           "ENV_SECURE", "require_commander"]
+           "ENV_SECURE", "require_commander", "check_plain"]
 
 ENV_SECURE = "UBSWARM_SECURE"
 
@@ -63,6 +69,9 @@ def add_secure_args(g: Any) -> None:
     g.add_argument("--identity", default=None, metavar="ID",
                    help="with --secure: the certificate to use (default: this command's own, e.g. the robot, "
                         "'supervisor' or the first operator)")
+    g.add_argument("--insecure", action="store_true",
+                   help="accept clear text beyond this machine on purpose: endpoints off loopback or multicast "
+                        "scouting without --secure (anyone on the network can read and command the swarm)")
 
 
 def add_speed_arg(p: argparse.ArgumentParser) -> None:
@@ -136,7 +145,24 @@ def mesh_config(args: argparse.Namespace, *, listen_default: Sequence[str] = TOO
     cfg = resolve_connection(connect=args.connect, listen=args.listen, config_file=args.config,
                              lease_s=getattr(args, "lease", None), listen_default=listen_default)
     tls = tls_of(args, role, robots)
-    return cfg if tls is None else replace(cfg, tls=tls)
+    cfg = cfg if tls is None else replace(cfg, tls=tls)
+    check_plain(cfg, args)
+    return cfg
+
+
+def check_plain(cfg: Any, args: argparse.Namespace) -> None:
+    """Refuse (UsageError, exit 2) a plain-text config that leaves this machine, unless ``--insecure``."""
+    insecure = bool(getattr(args, "insecure", False))
+    if cfg.tls is not None:
+        if insecure:
+            raise UsageError("--secure and --insecure contradict each other; give one of them")
+        return
+    if insecure:
+        return
+    where = plain_exposure(cfg)
+    if where is not None:
+        raise UsageError(f"{where} would carry the swarm in clear text beyond this machine; "
+                         "use --secure DIR (certificates from `ubswarm certs`), or --insecure to accept clear text")
 
 
 def client_of(args: argparse.Namespace, **kw):  # type: ignore[no-untyped-def]

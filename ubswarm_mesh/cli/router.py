@@ -11,7 +11,8 @@ sites only one router lists the other.  Prints each peer or router that
 connects or leaves (``--json``: one object per line on stdout).  Runs until
 Ctrl-C or SIGTERM.  ``--secure DIR``: mutual TLS as the fleet's router
 identity, enforcing the fleet's access-control policy on the peers behind it
-(they see only the router, so it must).
+(they see only the router, so it must).  Without it, a router that listens
+beyond loopback (the default) needs ``--insecure``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import sys
 import threading
 from typing import Any
 
-from .common import add_secure_args, env_list, file_lease_s, tls_of
+from .common import add_secure_args, check_plain, env_list, file_lease_s, tls_of
 
 __all__ = ["add_parser", "run", "DEFAULT_LISTEN"]
 
@@ -53,8 +54,10 @@ def _config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     connect = args.connect or env_list("UBSWARM_CONNECT") or ()
     if args.lease is not None and not args.lease > 0:
         raise ValueError(f"--lease must be > 0 seconds, got {args.lease}")
-    return MeshConfig(mode="router", listen=tuple(listen), connect=tuple(connect), config_file=cfg_file,
-                      lease_s=args.lease, tls=tls_of(args, "router"))
+    cfg = MeshConfig(mode="router", listen=tuple(listen), connect=tuple(connect), config_file=cfg_file,
+                     lease_s=args.lease, tls=tls_of(args, "router"))
+    check_plain(cfg, args)
+    return cfg
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,15 +12,18 @@ terminals on one machine find each other with no router and no flags.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
+from typing import Any
 
 from ..keys import check_name
 from .session import MeshConfig
 
-__all__ = ["BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "ENV_SWARM", "swarm_name", "resolve_connection", "file_lease_s"]
+__all__ = ["BASE_PORT", "RENDEZVOUS", "TOOL_LISTEN", "ENV_SWARM", "swarm_name", "resolve_connection", "file_lease_s",
+           "is_loopback_endpoint", "plain_exposure"]
 
 BASE_PORT = 7447
 RENDEZVOUS = 16  # ports scanned from BASE_PORT
@@ -71,3 +74,52 @@ def file_lease_s(cfg: MeshConfig) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"{cfg.config_file}: transport/link/tx/lease must be a number of milliseconds, got {raw}") from None
     return ms / 1000.0
+
+
+# ------------------------------------------------------------------ plain text beyond loopback
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` stays on this machine: a unix socket, or a host in 127.0.0.0/8, ``::1`` or
+    ``localhost``.  A wildcard (``0.0.0.0``, ``[::]``) listens on every interface: not loopback."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    host = addr[1:addr.find("]")] if addr.startswith("[") else addr.rsplit(":", 1)[0]
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve anywhere
+
+
+def _endpoints(raw: Any) -> list[str]:
+    """A Zenoh endpoint list, flat (a file may give one list per mode: {"peer": [...], "router": [...]})."""
+    if isinstance(raw, dict):
+        return [str(e) for eps in raw.values() for e in (eps or ())]
+    return [str(e) for e in raw or ()]
+
+
+def plain_exposure(cfg: MeshConfig) -> str | None:
+    """What would carry the swarm off this machine in clear text under ``cfg`` (None: nothing, it stays on loopback).
+
+    Read from the Zenoh config the session would open with (its file included): every listen and connect
+    endpoint must be loopback, and multicast scouting off.  Not asked of a ``--secure`` config.
+    """
+    z = cfg.to_zenoh_config()
+
+    def get(key: str) -> Any:
+        try:
+            return json.loads(z.get_json(key))
+        except (TypeError, ValueError):
+            return None
+
+    for what, key in (("listening on", "listen/endpoints"), ("connecting to", "connect/endpoints")):
+        for ep in _endpoints(get(key)):
+            if not is_loopback_endpoint(ep):
+                return f"{what} {ep}"
+    if get("scouting/multicast/enabled") is True:
+        return "multicast scouting (the Zenoh config enables it)"
+    return None

@@ -34,8 +34,8 @@ from .acl import acl_policy, to_json5
 from .identity import Identity, common_name
 from .tls import TlsSettings
 
-__all__ = ["Pki", "CertReport", "make_pki", "load_pki", "secure_settings", "BASE_SANS", "CA_FILE", "ACL_FILE",
-           "MANIFEST"]
+__all__ = ["Pki", "CertReport", "make_pki", "load_pki", "secure_settings", "write_bundle", "BASE_SANS", "CA_FILE",
+           "ACL_FILE", "MANIFEST"]
 
 CA_FILE = "ca.pem"
 CA_KEY = "ca.key"
@@ -362,3 +362,29 @@ def secure_settings(pki_dir: str | os.PathLike[str], role: str, *, identity: str
                           f"or make a PKI for {swarm} (ubswarm certs --swarm {swarm})", file=str(pki.dir))
     ident = pick_identity(pki.identities, role, explicit=identity, robots=robots, where=str(pki.dir))
     return pki.tls(ident.id)
+
+
+def write_bundle(pki_dir: str | os.PathLike[str], ident: str, out: str | os.PathLike[str]) -> list[str]:
+    """Write ``out``, a tar of exactly what node ``ident`` needs: the CA certificate, pki.json, its own
+    certificate and key (each 0600; never the CA's key).  Returns the member names.  Unpack it into
+    the directory ``--secure`` names on that machine."""
+    import io
+    import tarfile
+
+    pki = load_pki(pki_dir)
+    pki.identity(ident)  # ConfigError naming the known ones
+    files = [pki.ca, pki.dir / MANIFEST, pki.cert(ident), pki.key(ident)]
+    for f in files:
+        if not f.is_file():
+            raise ConfigError(f"{f.name} is missing; rerun ubswarm certs --fleet F --out {pki.dir}", file=str(pki.dir))
+    target = Path(out)
+    tmp = target.with_name(target.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # it holds a private key
+    with os.fdopen(fd, "wb") as fh, tarfile.open(fileobj=fh, mode="w") as tar:
+        for f in files:
+            data = f.read_bytes()
+            info = tarfile.TarInfo(f.name)
+            info.size, info.mode, info.mtime = len(data), 0o600, int(f.stat().st_mtime)
+            tar.addfile(info, io.BytesIO(data))
+    os.replace(tmp, target)
+    return [f.name for f in files]
