@@ -187,6 +187,84 @@ def test_a_lock_held_by_a_process_killed_with_kill_9_is_released_when_its_sessio
         holder.wait(timeout=10)
 
 
+def test_a_strangers_hour_long_lock_without_a_client_token_does_not_wedge_a_robot(peers: Peers) -> None:
+    """The report's attack: 3,600 s locks on a working robot's wheels from a session that never declared
+    ``client/<cid>``, then gone.  Refused; so is an hour from a client with a token (leases are capped)."""
+    stranger = open_session(MeshConfig(listen=(loopback_endpoint(free_port()),), connect=(peers.endpoint,)))
+    try:
+        no_token = RemoteHal(stranger, peers.keys, client="stranger", token=False)
+        for lease in (3600.0, 30.0):
+            with pytest.raises(InvalidHalRequest, match=r"no live client token ubswarm/\S+/client/stranger"):
+                no_token.lock("R1", "wheels", lease)
+        with RemoteHal(stranger, peers.keys) as hal, pytest.raises(InvalidHalRequest, match="at most 60 seconds"):
+            hal.lock("R1", "wheels", 3600.0)
+    finally:
+        stranger.close()
+    # R1 goes on with its sub-task: nobody holds its wheels, and a write from a tool is refused as before
+    assert [(h.mission, h.subtask) for h in peers.ctl.statuses(2.0)["R1"].held] == [("halwatch", "watch")]
+    refused = peers.hal_cmd("R1", "write", "wheels", "0.1,0.0")
+    assert refused.returncode == 1 and "in use by sub-task halwatch/watch" in refused.stderr, refused.stderr
+    assert "locked by" not in refused.stderr
+    with open(peers.peer.log) as f:
+        assert "a remote client holds the lock" not in f.read()
+
+
+def _lan_address() -> str | None:
+    """An address of this machine off loopback (the one its default route leaves by), if it has one."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.123", 9))  # no packet is sent: this only picks the route
+            ip = s.getsockname()[0]
+        except OSError:
+            return None
+    return None if ip.startswith("127.") else ip
+
+
+@pytest.mark.parametrize("insecure", [False, True])
+def test_in_plain_mode_hal_writes_come_only_from_this_machine_unless_the_robot_runs_insecure(insecure: bool) -> None:
+    """A Zenoh query carries no origin a robot could trust (its source info is the asker's to fill in), so
+    the robot refuses every write and lock while one of its links leaves loopback: here a link to a
+    stranger listening on the machine's LAN address."""
+    ip = _lan_address()
+    if ip is None:
+        pytest.skip("this machine has no address off loopback")
+    fleet = load_fleet(PAPER)
+    clock = ScaledClock(1.0, epoch=0.0)
+    keys = Keys(f"halplain{os.getpid()}{int(insecure)}")
+    lan = f"tcp/{ip}:{free_port()}"
+    stranger = open_session(MeshConfig(listen=(lan,)))
+    robot_session = open_session(MeshConfig(listen=(loopback_endpoint(free_port()),), connect=(lan,)))
+    r = fleet.robot("R2")
+    proxy = RobotProxy(r, robot_session, KinematicHal(r, clock), clock,
+                       ProxyOptions(swarm=keys.swarm, insecure=insecure), fleet=fleet)
+    proxy.start()
+    try:
+        stranger.wait_alive(keys.alive_all, {keys.alive("R2")}, timeout=30)
+        assert any(ip in a for a in robot_session.link_addresses())
+        with RemoteHal(stranger, keys) as hal:
+            assert hal.read("R2", "front_us") > 0  # reads stay open
+            if insecure:
+                hal.write("R2", "wheels", (0.0, 0.0))
+                assert hal.lock("R2", "arm", 5.0) == 5.0
+            else:
+                for op in (lambda: hal.write("R2", "wheels", (0.1, 0.0)), lambda: hal.lock("R2", "arm", 5.0),
+                           lambda: hal.set("R2", "arm", speed=1)):
+                    with pytest.raises(InvalidHalRequest, match=r"clear text with a link off this machine.*--secure"):
+                        op()
+            held = proxy.hal_server.locks.held(time.monotonic())
+            assert set(held) == ({"arm"} if insecure else set()), held
+        deadline = time.monotonic() + 30  # the client's token went with it: so did its lock
+        while proxy.hal_server.locks.held(time.monotonic()):
+            assert time.monotonic() < deadline, "the lock outlived its client's token"
+            time.sleep(0.05)
+    finally:
+        proxy.stop()
+        robot_session.close()
+        stranger.close()
+
+
 # --------------------------------------------------------------- in-process kinematic proxy
 class One:
     def __init__(self) -> None:
@@ -380,6 +458,8 @@ def test_a_lock_lapses_after_its_lease_unless_renewed_and_ends_with_its_owner() 
     assert t.drop_owner("b") == ["arm"] and t.holder("arm", now=109.5) is None
     with pytest.raises(ValueError, match="lease"):
         t.acquire("arm", "a", 0.0, now=110.0)
+    with pytest.raises(ValueError, match="at most 60 seconds"):
+        t.acquire("arm", "a", 3600.0, now=110.0)
 
 
 def test_a_running_subtask_uses_the_drive_and_the_classes_it_requires() -> None:

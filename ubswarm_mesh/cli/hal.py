@@ -123,8 +123,11 @@ def _check(args: argparse.Namespace) -> None:
         raise UsageError("lock runs a command while it holds the lock: `ubswarm hal R1 lock wheel_left --lease 5 -- COMMAND`")
     if args.op in ("read", "get", "open", "close") and args.args:
         raise UsageError(f"{args.op} takes no value (got {' '.join(args.args)})")
-    if not 0 < args.lock_lease <= 3600:
-        raise UsageError(f"--lease must be > 0 and at most 3600 seconds, got {args.lock_lease:g}")
+    from ..mesh.halserver import MAX_LEASE_S
+
+    if not 0 < args.lock_lease <= MAX_LEASE_S:
+        raise UsageError(f"--lease must be > 0 and at most {MAX_LEASE_S:g} seconds (it is renewed while the command "
+                         f"runs), got {args.lock_lease:g}")
     if not 0 < args.budget <= 60000:
         raise UsageError(f"--budget must be > 0 and at most 60000 ms, got {args.budget:g}")
 

@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     lease = cfg.lease_s if cfg.lease_s is not None else DEFAULT_LEASE_S
     gw = Gateway(
         fleet, args.robot, session, clock,
-        ProxyOptions(swarm=swarm, status_hz=args.status_hz, lease_s=lease, fence_s=args.fence), eventlog_dir=args.eventlog,
+        ProxyOptions(swarm=swarm, status_hz=args.status_hz, lease_s=lease, fence_s=args.fence, insecure=args.insecure),
+        eventlog_dir=args.eventlog,
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

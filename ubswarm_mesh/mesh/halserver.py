@@ -9,10 +9,17 @@ HAL's error tree (:data:`CODES`).  Rules, all decided here:
   that the HAL made later than that is not sent, and counted (``late``) and
   logged as an expired drop.  The asker drops and counts a reply that reaches
   it after its own deadline.
-* **Locks** have an owner (the asker's client id) and a lease in wall seconds,
-  renewed by locking again; a lock ends when its lease lapses, on unlock or
-  close, or when the owner's liveliness token ``client/<cid>`` goes away (a
-  killed tool), so no tool can wedge a robot.
+* **Locks** have an owner: a lock is granted only to a client whose
+  liveliness token ``client/<cid>`` is live, and ``cid`` is the lock's
+  holder (a :class:`~.halclient.RemoteHal` declares it).  The lease, in wall
+  seconds, is at most :data:`MAX_LEASE_S` and renewed by locking again; a
+  lock ends when its lease lapses, on unlock or close, or when the owner's
+  token goes away (a killed tool), so no tool can wedge a robot.
+* **Who may change a device.**  With ``--secure`` the access control lets
+  only operators ask for writes and locks.  In plain mode the caller says
+  ``writes_from()``: a reason to refuse every write and lock now (the proxy
+  refuses while any of its session's links leaves this machine, unless the
+  robot was started with ``--insecure``), or None.
 * **Writes** (write, set, close) to a device in use by the robot's current
   sub-task are refused (``busy``) unless the asker holds the device's lock;
   so are writes to a device another client has locked.  While a client holds
@@ -61,12 +68,14 @@ __all__ = [
     "error_for",
     "devices_in_use",
     "plain_value",
+    "LOCKING",
 ]
 
 log = logging.getLogger(__name__)
 
-MAX_LEASE_S = 3600.0  # a lock lasts at most this long without renewal
+MAX_LEASE_S = 60.0  # a lock lasts at most this long without renewal (renew it to keep it)
 WRITES = frozenset({HalOp.WRITE, HalOp.SET, HalOp.CLOSE})
+LOCKING = WRITES | {HalOp.LOCK}  # what changes a device or who may: refused from strangers
 _DRIVE = frozenset({DeviceClass.SERVO, DeviceClass.ENCODER})
 _POWERED = frozenset({DeviceClass.ULTRASONIC, DeviceClass.SONAR, DeviceClass.INFRARED, DeviceClass.CAMERA})
 
@@ -166,7 +175,8 @@ class LockTable:
     def acquire(self, device: str, owner: str, lease_s: float, now: float) -> HalLock:
         """Take or renew ``device``'s lock; DeviceBusy if another owner holds it."""
         if not (isinstance(lease_s, float | int) and 0 < lease_s <= MAX_LEASE_S):
-            raise ValueError(f"lock lease must be > 0 and at most {MAX_LEASE_S:g} seconds, got {lease_s!r}")
+            raise ValueError(f"lock lease must be > 0 and at most {MAX_LEASE_S:g} seconds (renew it to hold it "
+                             f"longer), got {lease_s!r}")
         with self._mutex:
             lk = self._live(device, now)
             if lk is not None and lk.owner != owner:
@@ -228,6 +238,8 @@ class HalServer:
         monotonic: Callable[[], float] = time.monotonic,
         on_served: Callable[[float], None] | None = None,
         state_of: Callable[[str], str] = lambda _device: "ok",
+        client_alive: Callable[[str], bool] | None = None,
+        writes_from: Callable[[], str | None] | None = None,
     ) -> None:
         self.robot = robot
         self.rid = robot.id
@@ -242,6 +254,10 @@ class HalServer:
         self._devices = frozenset({d.name for d in robot.devices} | {WHEELS, BATTERY})
         self._on_served = on_served  # ms per answered request (the proxy's service times)
         self._state_of = state_of  # a device's state as the robot last saw it (its scans, its failures)
+        # live client tokens: told by the liveliness watch; ``client_alive`` asks the mesh for one not yet told
+        self._clients: set[str] = set()
+        self._client_alive = client_alive
+        self._writes_from = writes_from
         self._counts_lock = threading.Lock()
         self.served = 0  # requests answered (errors included)
         self.late = 0  # replies not sent: the HAL made them after the asker's budget
@@ -295,10 +311,27 @@ class HalServer:
         if self._on_served is not None:
             self._on_served(elapsed_ms)
 
+    def client_joined(self, cid: str) -> None:
+        """The client's liveliness token appeared: it may hold locks."""
+        with self._counts_lock:
+            self._clients.add(cid)
+
     def client_left(self, cid: str) -> None:
         """The client's liveliness token went away: its locks end."""
+        with self._counts_lock:
+            self._clients.discard(cid)
         for dev in self.locks.drop_owner(cid):
             log.info("%s: lock on %s released: its holder %s went away", self.rid, dev, cid)
+
+    def _has_token(self, cid: str) -> bool:
+        with self._counts_lock:
+            if cid in self._clients:
+                return True
+        if self._client_alive is None or not self._client_alive(cid):  # the watch may not have told us yet
+            return False
+        with self._counts_lock:
+            self._clients.add(cid)
+        return True
 
     def overridden(self) -> frozenset[str]:
         """Devices the running sub-tasks use that a client holds the lock of (the proxy pauses them)."""
@@ -328,6 +361,10 @@ class HalServer:
                 f"{self.rid} has no device {dev!r}; devices: {', '.join(sorted(self._devices))}", op=op.value, device=dev
             )
         now = self._now()
+        if op in LOCKING and self._writes_from is not None:
+            why = self._writes_from()
+            if why is not None:
+                raise ValueError(f"{op.value} refused: {why}")
         if op in WRITES:
             self._check_writable(dev, req.client, op, now)
         if op is HalOp.READ:
@@ -359,6 +396,9 @@ class HalServer:
             released = self.locks.release(dev, req.client, now)
             return _ok(base, value="released" if released else "")
         if op is HalOp.LOCK:
+            if not self._has_token(req.client):
+                raise ValueError(f"lock refused: no live client token {self.keys.client(req.client)}; a lock belongs "
+                                 "to a client whose token is live (RemoteHal declares it), and ends with it")
             lk = self.locks.acquire(dev, req.client, req.lease_s, now)
             return _ok(base, holder=lk.owner, lease_s=lk.lease_s)
         if op is HalOp.UNLOCK:

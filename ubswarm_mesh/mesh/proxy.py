@@ -73,6 +73,7 @@ from .coordinator import (
     Snapshot,
     bid_from,
 )
+from .connect import is_loopback_endpoint
 from .eventlog import EventLogWriter
 from .halserver import HalServer, devices_in_use
 from .interpreter import Interpreter
@@ -151,6 +152,8 @@ class ProxyOptions:
     local: tuple[str, ...] = ()  # robots sharing this proxy's session (a gateway's), itself included
     seed: int = 0  # the run's seed: with the robot id it seeds the behaviours' random stream
     max_wait_s: float = MAX_WAIT_S  # wall seconds any get may wait, whatever a mission spec says
+    # plain mode: accept remote-HAL writes and locks while links leave this machine (--insecure)
+    insecure: bool = False
 
 
 @dataclass(slots=True)
@@ -257,6 +260,8 @@ class RobotProxy:
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
             on_served=lambda ms: self.interpreter.record("hal", ms),
             state_of=lambda dev: str(self._failed_devices.get(dev, DeviceState.OK)),
+            client_alive=lambda cid: bool(self.session.alive(self.keys.client(cid), timeout=1.0)),
+            writes_from=self._hal_writes_refused,
         )
         self._overridden: frozenset[str] = frozenset()
 
@@ -276,8 +281,8 @@ class RobotProxy:
         d.append(s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot))
         d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
         # a remote-HAL client's locks end with its session (its liveliness token)
-        d.append(s.watch_liveliness(k.clients_all, lambda key: None,
-                                    lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=False))
+        d.append(s.watch_liveliness(k.clients_all, lambda key: self.hal_server.client_joined(key.rsplit("/", 1)[-1]),
+                                    lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=True))
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
         d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
@@ -758,6 +763,18 @@ class RobotProxy:
                 self._catchup_pending.discard(mission)
         self._q.put(("caught_up", None))
         self._prompt = True
+
+    def _hal_writes_refused(self) -> str | None:
+        """Plain mode, without --insecure: no remote-HAL write or lock while a link leaves this machine
+        (a Zenoh query names no origin we could trust; off loopback, anyone on the network could send it)."""
+        if self.opts.insecure or getattr(getattr(self.session, "config", None), "tls", None) is not None:
+            return None
+        links = getattr(self.session, "link_addresses", None)
+        off = [a for a in (links() if links is not None else ()) if not is_loopback_endpoint(a)]
+        if off:
+            return (f"{self.rid} runs in clear text with a link off this machine ({off[0]}); remote-HAL writes come "
+                    "only from this machine's processes unless it runs --secure DIR (operators only) or --insecure")
+        return None
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:

@@ -846,6 +846,15 @@ class MeshSession:
         except z.ZError as exc:
             raise self._fail("reading session info", exc) from exc
 
+    def link_addresses(self) -> list[str]:
+        """The remote end of every link this session has now, e.g. ``tcp/127.0.0.1:40312``
+        (``SessionInfo.links()``: a link's ``dst`` is the other side)."""
+        z = _zenoh()
+        try:
+            return [str(link.dst) for link in self._live().info.links()]
+        except z.ZError as exc:
+            raise self._fail("reading session links", exc) from exc
+
     def watch_transports(
         self, on_change: Callable[[TransportChange], Any], history: bool = True
     ) -> Declaration:
