@@ -117,6 +117,8 @@ def plain_exposure(cfg: MeshConfig) -> str | None:
             return None
 
     for what, key in (("listening on", "listen/endpoints"), ("connecting to", "connect/endpoints")):
+        if key.startswith("listen") and not cfg.listen and not cfg.config_file:
+            continue  # none given: the caller listens on a loopback port it picks (``ubswarm peer``'s rendezvous)
         for ep in _endpoints(get(key)):
             if not is_loopback_endpoint(ep):
                 return f"{what} {ep}"
