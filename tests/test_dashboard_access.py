@@ -195,3 +195,46 @@ def test_cli_prints_the_url_with_a_random_token_or_the_given_one() -> None:
                 proc.kill()
                 proc.wait()
     assert len(tokens[0]) >= 24 and tokens[1] == "scripted-token-42"
+
+
+def test_with_secure_the_dashboard_serves_https_with_the_operators_certificate(tmp_path) -> None:
+    import re
+    import signal
+    import ssl
+    import subprocess
+    import sys
+
+    from ubswarm_mesh.cli.main import main
+
+    from .meshproc import PAPER, ROOT
+
+    pki = tmp_path / "pki"
+    assert main(["certs", "--fleet", str(PAPER), "--out", str(pki)]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "ubswarm_mesh.cli.main", "dashboard", "--port", "0",
+                             "--secure", str(pki)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        line = proc.stderr.readline()
+        m = re.search(r"on https://127\.0\.0\.1:(\d+)/\?token=(\S+) ", line)
+        assert m, line
+        port, token = int(m.group(1)), m.group(2)
+        ctx = ssl.create_default_context(cafile=str(pki / "ca.pem"))  # the fleet CA vouches for the operator
+        conn = http.client.HTTPSConnection("127.0.0.1", port, timeout=10, context=ctx)
+        conn.request("GET", f"/?token={token}")
+        r = conn.getresponse()
+        r.read()
+        assert r.status == 303 and "; Secure" in r.getheader("set-cookie")
+        cert = conn.sock.getpeercert()
+        assert dict(x[0] for x in cert["subject"])["commonName"].startswith("operator.")
+        conn.close()
+        plain = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        with pytest.raises((ConnectionError, http.client.HTTPException, OSError)):
+            plain.request("GET", "/api/state", headers={"authorization": f"Bearer {token}"})
+            plain.getresponse().read()
+        plain.close()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
