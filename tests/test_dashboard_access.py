@@ -32,6 +32,7 @@ class Rig:
         self.mesh = open_loopback_mesh(2)
         self.keys = Keys(SWARM)
         self.heard: list[str] = []
+        self.envelopes: list = []
         self._lock = threading.Lock()
         self.sub = self.mesh[1].subscribe(f"{self.keys.prefix}/robot/*/cmd", self._hear)
         self.specs = self.mesh[1].subscribe(f"{self.keys.prefix}/mission/**", self._hear)
@@ -45,6 +46,7 @@ class Rig:
     def _hear(self, key: str, payload: bytes) -> None:
         with self._lock:
             self.heard.append(key)
+            self.envelopes.append(codec.decode(payload))
 
     def request(self, method: str, path: str, body: bytes | None = None, **headers: str) -> tuple[int, dict, dict]:
         conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
@@ -238,3 +240,16 @@ def test_with_secure_the_dashboard_serves_https_with_the_operators_certificate(t
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_everything_the_dashboard_sends_is_one_origin_with_one_sequence(rig: Rig) -> None:
+    """Commands and mission specs go through one Outbox: origin ``dashboard``, numbered 1, 2, 3, ... without a gap."""
+    for body in ({"action": "cover", "device": "cam"}, {"action": "restore", "device": "cam"}):
+        assert post_json(rig.server.url, "/api/robots/R2/fault", body)[0] == 200
+    code, out = post_json(rig.server.url, "/api/missions", {"file": "rescue.toml"})
+    assert code == 200, out
+    assert post_json(rig.server.url, "/api/robots/R2/remove", {"reassign": False})[0] == 200
+    wait_for(lambda: len(rig.envelopes) >= 4, what="four messages from the dashboard")
+    mine = [e for e in rig.envelopes if e.origin == "dashboard"]
+    assert len(mine) == len(rig.envelopes) >= 4
+    assert sorted(e.seq for e in mine) == list(range(1, len(mine) + 1)), [e.seq for e in mine]

@@ -127,6 +127,28 @@ def test_claims_make_swimlanes_with_a_handover_labelled_by_its_round() -> None:
     assert st.apply(f"{K}/claim", env(Claim("rescue", "navigate", ("R3",), 0.9, 1), ts=111.0), 1.0) == []
 
 
+def test_claims_are_ordered_as_the_robots_order_them_done_is_final() -> None:
+    """The dashboard believes what ``claims.supersedes`` says: a DONE claim is never replaced, not even by a
+    later epoch's hold; at one epoch a higher-utility claim wins."""
+    from ubswarm_mesh.mesh.claims import supersedes
+
+    st = SwarmState("s")
+    st.apply(f"{K}/spec", env(MissionSpec(mission(), started_at=100.0)), 1.0)
+    done = Claim("rescue", "navigate", ("R3",), 0.9, 1, ClaimState.DONE)
+    later = Claim("rescue", "navigate", ("R5",), 0.7, 2)
+    assert not supersedes(later, done)  # the rule itself
+    st.apply(f"{K}/claim", env(done, ts=101.0), 1.0)
+    assert st.apply(f"{K}/claim", env(later, ts=102.0), 1.0) == []
+    assert st.snapshot(1.0)["missions"]["rescue"]["claims"]["navigate"] == {
+        "holders": ["R3"], "epoch": 1, "state": "done", "utility": 0.9}
+    a, b = Claim("rescue", "detect", ("R2",), 0.5, 3), Claim("rescue", "detect", ("R4",), 0.8, 3)
+    st.apply(f"{K}/claim", env(a, ts=103.0), 1.0)
+    st.apply(f"{K}/claim", env(b, ts=104.0), 1.0)
+    assert st.apply(f"{K}/claim", env(a, ts=105.0), 1.0) == []  # the lower one again: no change
+    assert st.snapshot(1.0)["missions"]["rescue"]["claims"]["detect"]["holders"] == (
+        ["R4"] if supersedes(b, a) else ["R2"])
+
+
 def test_mission_done_when_every_subtask_is_done_and_asks_for_its_record() -> None:
     st = SwarmState("s")
     st.apply(f"{K}/spec", env(MissionSpec(mission(), started_at=0.0)), 1.0)

@@ -62,10 +62,8 @@ from typing import Any
 from ..clock import ScaledClock
 from ..errors import ConfigError, MeshError, UbswarmError
 from ..keys import Keys, check_name
-from ..wire import codec
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import Action, Command, Envelope, Mode
-from ..wire.qos import qos_for
 from .access import ENV_TOKEN, SECURITY_HEADERS, Access, Refusal, cookie_name, new_token
 from .fanout import ClientQueue, Fanout
 from .state import Change, SwarmState
@@ -153,8 +151,9 @@ class Dashboard:
         self._decls: list[Any] = []
         self._tasks: list[asyncio.Task[Any]] = []
         self._flush_handle: asyncio.TimerHandle | None = None
-        self._seq = 0
-        self._controls: dict[float, Any] = {}
+        # the one MissionControl commands go through, and the clock speed it was made for (-1: ``clock``'s)
+        self._ctl: Any = None
+        self._ctl_speed: float | None = None
         self._closing = False
         self.app = self._build_app()
 
@@ -280,24 +279,29 @@ class Dashboard:
 
     # ------------------------------------------------------------------ commands
     def _control(self) -> Any:
+        """The MissionControl on the robots' clock.  Every message of origin ``dashboard`` goes through its
+        Outbox, so the origin has one sequence: a new clock speed gets a new control whose Outbox
+        goes on from the last number."""
         from ..mesh.control import MissionControl
+        from ..mesh.outbox import Outbox
 
         if self.clock is not None:
-            ctl = self._controls.get(-1.0)
-            if ctl is None:
-                ctl = self._controls[-1.0] = MissionControl(self.session, self.keys, self.clock, origin=DASHBOARD_ID)
-            return ctl
-        speeds = self.state.speeds()
-        if len(speeds) > 1:
-            raise _BadRequest(
-                f"the robots run at different clock speeds ({', '.join(f'{s:g}' for s in sorted(speeds))}); "
-                "restart them with one --speed", 409)
-        speed = next(iter(speeds)) if speeds else self.speed
-        ctl = self._controls.get(speed)
-        if ctl is None:
-            ctl = self._controls[speed] = MissionControl(
-                self.session, self.keys, ScaledClock(speed, epoch=0.0), origin=DASHBOARD_ID)
-        return ctl
+            speed, clock = -1.0, self.clock
+        else:
+            speeds = self.state.speeds()
+            if len(speeds) > 1:
+                raise _BadRequest(
+                    f"the robots run at different clock speeds ({', '.join(f'{s:g}' for s in sorted(speeds))}); "
+                    "restart them with one --speed", 409)
+            speed = next(iter(speeds)) if speeds else self.speed
+            clock = None
+        if self._ctl is None or self._ctl_speed != speed:
+            clock = clock or ScaledClock(speed, epoch=0.0)
+            first = self._ctl.outbox.seq if self._ctl is not None else 0
+            ctl = MissionControl(self.session, self.keys, clock, origin=DASHBOARD_ID)
+            ctl.outbox = Outbox(self.session, self.keys, DASHBOARD_ID, clock, first_seq=first)
+            self._ctl, self._ctl_speed = ctl, speed
+        return self._ctl
 
     def mission_files(self) -> dict[str, Path]:
         out: dict[str, Path] = {}
@@ -374,10 +378,7 @@ class Dashboard:
         return {"ok": True, "stopped": stopped}
 
     def _send(self, rid: str, action: Action, args: tuple[tuple[str, str], ...] = ()) -> None:
-        self._seq += 1
-        clock = self._control().clock
-        env = codec.envelope(Command(rid, action, args=args), DASHBOARD_ID, self._seq, clock.now())
-        self.session.publish(self.keys.cmd(rid), codec.encode(env), qos_for(env.category, env.priority))
+        self._control().command(Command(rid, action, args=args))
 
     def _known(self, rid: str) -> Any:
         check_name(rid, "robot id")

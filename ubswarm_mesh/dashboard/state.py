@@ -32,6 +32,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..mesh.claims import supersedes
 from ..mesh.coordinator import ADDED, REMOVED
 from ..wire.messages import (
     Claim,
@@ -62,7 +63,6 @@ _EVENT_SEVERITY = {
     EventType.BOARD_LOST: "warn",
 }
 _COMMON_KINDS = frozenset({"motor", "encoder", "servo", "button"})  # every robot has them: not its type
-_STATE_RANK = {ClaimState.DONE: 2, ClaimState.HELD: 1, ClaimState.RELEASED: 0}
 
 
 def severity_of(event: EventType) -> str:
@@ -80,17 +80,6 @@ class Change:
 
 def _num(x: float) -> float | None:
     return None if not math.isfinite(x) else round(float(x), 4)
-
-
-def _newer(new: Claim, old: dict[str, Any] | None) -> bool:
-    if old is None:
-        return True
-    if new.epoch != old["epoch"]:
-        return new.epoch > old["epoch"]
-    rank_new, rank_old = _STATE_RANK[new.state], _STATE_RANK[ClaimState(old["state"])]
-    if rank_new != rank_old:
-        return rank_new > rank_old
-    return list(new.holders) != old["holders"] and new.utility > old["utility"]
 
 
 @dataclass(slots=True)
@@ -155,6 +144,7 @@ class _Mission:
     status: str = "running"  # running, done, stopped
     subtasks: list[dict[str, Any]] = field(default_factory=list)
     claims: dict[str, dict[str, Any]] = field(default_factory=dict)
+    believed: dict[str, Claim] = field(default_factory=dict)  # sub-task -> the claim shown (ordered by supersedes)
     lanes: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     progress: dict[str, float] = field(default_factory=dict)
     scenario: dict[str, Any] = field(default_factory=dict)
@@ -371,9 +361,9 @@ class SwarmState:
 
     def _claim(self, c: Claim, ts: float) -> list[Change]:
         m = self._mission(c.mission)
-        old = m.claims.get(c.subtask)
-        if not _newer(c, old):
+        if not supersedes(c, m.believed.get(c.subtask)):  # the robots' own order: DONE is final, then epochs
             return []
+        m.believed[c.subtask] = c
         m.claims[c.subtask] = {"holders": list(c.holders), "epoch": c.epoch, "state": c.state.value,
                                "utility": _num(c.utility) or 0.0}
         lane = m.lanes.setdefault(c.subtask, [])

@@ -66,6 +66,7 @@ from ..wire.messages import (
 )
 from . import effects as fx
 from .behaviours import BehaviourContext, Odometry, RobotMemory, StepFn, behaviour_rng, factory_for
+from .connect import is_loopback_endpoint
 from .coordinator import (
     SUPERVISOR_ID,
     Coordinator,
@@ -73,7 +74,6 @@ from .coordinator import (
     Snapshot,
     bid_from,
 )
-from .connect import is_loopback_endpoint
 from .eventlog import EventLogWriter
 from .halserver import HalServer, devices_in_use
 from .interpreter import Interpreter
