@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             session.wait_alive(keys.alive_all, {keys.alive(args.robot)}, timeout=args.wait)
         except MeshTimeoutError:
-            alive = sorted(k.rsplit("/", 1)[-1] for k in session.alive(keys.alive_all, timeout=1.0)) or ["none"]
+            alive = sorted(filter(None, map(keys.alive_id, session.alive(keys.alive_all, timeout=1.0)))) or ["none"]
             raise UsageError(f"no robot {args.robot!r} on swarm {keys.swarm!r} within {args.wait:g} s "
                              f"(alive: {', '.join(r for r in alive if r != 'supervisor')}); check the id and --swarm") from None
         with RemoteHal(session, keys, client=inherited, token=inherited is None) as hal:

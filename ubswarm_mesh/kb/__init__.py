@@ -16,6 +16,7 @@ from .boards import (
 )
 from .loader import (
     IMPLIED_GATEWAY,
+    Resolved,
     check_mission_against_fleet,
     fleet_path,
     load_fleet,
@@ -23,6 +24,7 @@ from .loader import (
     load_mission,
     parse_fleet,
     parse_mission,
+    resolve,
 )
 from .model import (
     WORK_DEVICES,
@@ -69,6 +71,8 @@ __all__ = [
     "load_mission",
     "parse_fleet",
     "parse_mission",
+    "Resolved",
+    "resolve",
     "check_mission_against_fleet",
     "fleet_path",
     "load_fleet_for",
