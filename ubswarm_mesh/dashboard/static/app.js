@@ -160,6 +160,9 @@ function age(r) {
   return a < 60 ? `${a.toFixed(1)} s ago` : `${Math.floor(a / 60)} min ago`;
 }
 
+// one <tr> per robot, kept across renders (its cells are rebuilt): a row being clicked is never swapped out
+const robotRows = new Map();
+
 function renderRobots() {
   const body = $("tbody", tid("robot-table"));
   const rows = Object.values(view.robots).sort((a, b) => a.id.localeCompare(b.id, undefined, { numeric: true }));
@@ -170,10 +173,13 @@ function renderRobots() {
     const nDev = (s.devices || []).length || r.devices.length;
     const devs = `${nDev - Object.keys(r.faults || {}).length}/${nDev} ok `;
     const held = (s.held || []).map(([m, st]) => `${m}/${st}`).join(" ");
-    return el("tr", {
-      "data-testid": `robot-row-${r.id}`, class: [r.silent && "silent", view.selected === r.id && "selected"].filter(Boolean).join(" "),
-      onclick: () => select(r.id),
-    },
+    let tr = robotRows.get(r.id);
+    if (!tr) {
+      tr = el("tr", { "data-testid": `robot-row-${r.id}`, onclick: () => select(r.id) });
+      robotRows.set(r.id, tr);
+    }
+    tr.className = [r.silent && "silent", view.selected === r.id && "selected"].filter(Boolean).join(" ");
+    tr.replaceChildren(
       el("td", { text: r.id }), el("td", { text: r.type }),
       el("td", { class: `state-${s.state}`, "data-testid": `robot-state-${r.id}`, text: s.state ?? "-" }),
       el("td", { text: s.battery_mah === undefined ? "-" : `${fmt(s.battery_mah, 0)} mAh` }),
@@ -187,6 +193,7 @@ function renderRobots() {
       el("td", { "data-testid": `robot-mission-${r.id}`, text: held || "-" }),
       el("td", { "data-testid": `robot-seen-${r.id}`, text: age(r) }),
     );
+    return tr;
   }));
 }
 
@@ -243,7 +250,7 @@ function renderDrawer() {
     el("div", { class: "actions" }, el("b", { text: "faults" }),
       el("button", { class: "danger", "data-testid": "fault-kill", onclick: () => fault(r.id, "kill"), text: "kill" }),
       el("button", { class: "danger", "data-testid": "fault-drain", onclick: () => fault(r.id, "drain"), text: "drain battery" }),
-      el("label", {}, "to ", el("input", { "data-testid": "drain-mah", type: "number", min: 0, step: 50, value: 0, size: 5, style: "width:5em" }), " mAh")),
+      el("label", {}, "to ", el("input", { "data-testid": "drain-mah", type: "number", min: 0, step: 50, value: 0, size: 5, class: "narrow" }), " mAh")),
     el("div", { class: "actions" }, el("b", { text: "service" }),
       r.removed || r.remove_sent
         ? el("button", { "data-testid": "robot-add", onclick: () => membership(r.id, true), text: "add back" })
@@ -498,7 +505,7 @@ function renderCompare() {
   box.replaceChildren(
     el("p", { class: "compare-legend", "data-testid": "compare-title" },
       `${res.name}: ${res.scenario}, ${groups.length} groups, faults ${faults.join(", ")} `,
-      ...MODES.map((m) => el("span", {}, el("i", { class: "", style: `background:${m === "centralized" ? "#1f77b4" : "#d62728"}` }), m))),
+      ...MODES.map((m) => el("span", {}, el("i", { class: `swatch-${m}` }), m))),
     ...figs);
 }
 
