@@ -79,13 +79,7 @@ def resolve_connection(
 def _on_loopback_only(cfg: MeshConfig) -> bool:
     """Every listen and connect endpoint is on a loopback address (and there is at least one)."""
     eps = (*cfg.listen, *cfg.connect)
-
-    def loopback(ep: str) -> bool:
-        addr = ep.split("#", 1)[0].split("/", 1)[-1]
-        host = addr.rsplit(":", 1)[0].strip("[]").lower()
-        return host == "localhost" or host == "::1" or host.startswith("127.")
-
-    return bool(eps) and all(loopback(e) for e in eps)
+    return bool(eps) and all(is_loopback_endpoint(e) for e in eps)
 
 
 def file_lease_s(cfg: MeshConfig) -> float:
