@@ -145,3 +145,22 @@ class Swarm:
             p.stop()
         if self.session is not None:
             self.session.close()
+
+
+#: a command given Ctrl-C closes down within this many seconds, or the test fails: past it, the
+#: CLI's backstop ends the process and prints where each thread was stuck (into the failure)
+CLOSE_WITHIN_S = 5.0
+
+
+def interrupt_env() -> dict[str, str]:
+    """The environment for a child that a test will Ctrl-C: its backstop fires at CLOSE_WITHIN_S, and
+    a crash on the way out prints every thread's stack too."""
+    return dict(os.environ, UBSWARM_INTERRUPT_GRACE_S=str(CLOSE_WITHIN_S), PYTHONFAULTHANDLER="1")
+
+
+def assert_closed_on_its_own(code: int, stderr: str) -> None:
+    """After Ctrl-C: the command itself returned 130; the backstop did not have to end it."""
+    from ubswarm_mesh.cli.main import BACKSTOP_MESSAGE
+
+    assert BACKSTOP_MESSAGE not in stderr, f"still closing down {CLOSE_WITHIN_S} s after Ctrl-C:\n{stderr}"
+    assert code == 130 and "ubswarm: interrupted" in stderr, f"exit {code}:\n{stderr}"

@@ -302,13 +302,14 @@ def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
     import subprocess
     import sys
 
-    from .meshproc import ROOT
+    from .meshproc import ROOT, assert_closed_on_its_own, interrupt_env
 
     with open_loopback_mesh(1) as mesh:
         proc = subprocess.Popen(
             [sys.executable, "-m", "ubswarm_mesh.cli.main", "dashboard", "--swarm", "clidash", "--port", "0",
              "--connect", mesh.endpoints[0]],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+            env=interrupt_env())
         try:
             line = proc.stderr.readline()
             m = re.search(r"on (http://127\.0\.0\.1:\d+)/", line)
@@ -323,7 +324,8 @@ def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
             wait_for(robots, what="R1 through the CLI's dashboard", every=0.2)
             assert "rescue.toml" in get_json(m.group(1), "/api/mission-files")["files"]
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=30) in (0, 130)
+            code = proc.wait(timeout=60)
+            assert_closed_on_its_own(code, line + proc.stderr.read())
         finally:
             if proc.poll() is None:
                 proc.kill()

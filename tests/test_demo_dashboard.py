@@ -13,14 +13,15 @@ from pathlib import Path
 import pytest
 
 from .dashboard_util import get_json, post_json, wait_for
-from .meshproc import ROOT
+from .meshproc import ROOT, assert_closed_on_its_own, interrupt_env
 
 
 def test_demo_dashboard_serves_the_run_takes_a_kill_and_lingers_until_ctrl_c(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, "-m", "ubswarm_mesh.cli.main", "demo", "--dashboard", "--dashboard-port", "0",
          "--pace", "20", "--max-time", "60", "--out", str(tmp_path / "report")],
-        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=interrupt_env())
     lines: list[str] = []
     got_url = threading.Event()
     lingering = threading.Event()
@@ -51,7 +52,9 @@ def test_demo_dashboard_serves_the_run_takes_a_kill_and_lingers_until_ctrl_c(tmp
         progress = [ln for ln in lines if re.match(r"\s+\[\s*\d+\.\d s\]", ln)]
         assert "R4:" in progress[0] and "R4:" not in progress[-1]  # the driver stepped R4 no more
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 130
+        code = proc.wait(timeout=60)
+        reader.join(timeout=30)
+        assert_closed_on_its_own(code, "".join(lines))
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -10,6 +10,7 @@ line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
 import os
@@ -84,20 +85,40 @@ def _load(module: str):  # type: ignore[no-untyped-def]
         raise
 
 
-#: after Ctrl-C, how long a command may take to close down before the process exits regardless
+#: after Ctrl-C, how long a command may take to close down before the backstop ends the process;
+#: ``UBSWARM_INTERRUPT_GRACE_S`` overrides it (tests hold commands to a tighter bound)
 INTERRUPT_GRACE_S = 15.0
+#: what the backstop prints when it fires: a shutdown that blocked, a bug (tests look for it)
+BACKSTOP_MESSAGE = "after Ctrl-C: exiting now"
+
+
+def _grace_s() -> float:
+    raw = os.environ.get("UBSWARM_INTERRUPT_GRACE_S")
+    if raw is None:
+        return INTERRUPT_GRACE_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if not value > 0:
+        raise UsageError(f"UBSWARM_INTERRUPT_GRACE_S must be a number of seconds > 0, got {raw!r}")
+    return value
 
 
 def _exit_if_stuck_after_interrupt() -> None:
-    """Ctrl-C raises KeyboardInterrupt as usual, and also arms a timer: a command whose shutdown
-    blocks (a session's close waiting on a peer, a thread that does not end) still exits, 130."""
+    """Ctrl-C raises KeyboardInterrupt as usual, and also arms a backstop: a command whose shutdown
+    blocks (a bug: every command closes within a few seconds) still ends, 130, after printing where
+    each thread was stuck, so the bug can be found."""
+    grace = _grace_s()
+
     def on_sigint(signum: int, frame: object) -> None:
         def force() -> None:
-            logging.getLogger(__name__).warning("still closing down %.0f s after Ctrl-C: exiting now",
-                                                INTERRUPT_GRACE_S)
+            logging.getLogger(__name__).error("still closing down %g s %s; where each thread was:",
+                                              grace, BACKSTOP_MESSAGE)
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
             logging.shutdown()
             os._exit(130)
-        timer = threading.Timer(INTERRUPT_GRACE_S, force)
+        timer = threading.Timer(grace, force)
         timer.daemon = True
         timer.start()
         raise KeyboardInterrupt
@@ -107,7 +128,11 @@ def _exit_if_stuck_after_interrupt() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     if argv is None and threading.current_thread() is threading.main_thread():
-        _exit_if_stuck_after_interrupt()  # the command line itself, not a caller's main(argv)
+        try:
+            _exit_if_stuck_after_interrupt()  # the command line itself, not a caller's main(argv)
+        except UsageError as exc:
+            print(f"ubswarm: error: {exc}", file=sys.stderr)
+            return 2
     argv = list(sys.argv[1:] if argv is None else argv)
     # Only import the chosen command's module (fast --help of one command).
     first = next((a for a in argv if not a.startswith("-")), None)

@@ -667,15 +667,22 @@ class ServerThread:
         self._config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on",
                                       timeout_graceful_shutdown=1)
         self.server = uvicorn.Server(self._config)
-        self._thread = threading.Thread(target=self.server.run, name="dashboard-http", daemon=True)
+        self._done = threading.Event()  # set when the server has shut down (see wait())
+        self._thread = threading.Thread(target=self._serve, name="dashboard-http", daemon=True)
         self.port = port
         self._on_stop = on_stop or getattr(getattr(app, "state", None), "on_stop", None)
+
+    def _serve(self) -> None:
+        try:
+            self.server.run()
+        finally:
+            self._done.set()
 
     def start(self, timeout: float = 30.0) -> ServerThread:
         self._thread.start()
         deadline = time.monotonic() + timeout
         while not self.server.started:
-            if not self._thread.is_alive():
+            if self._done.is_set():
                 raise MeshError(f"the dashboard server did not start on {self.host}:{self.port}; see the log")
             if time.monotonic() > deadline:
                 raise MeshError(f"the dashboard server did not start within {timeout} s")
@@ -689,12 +696,17 @@ class ServerThread:
         return f"http://{self.host}:{self.port}"
 
     def wait(self) -> None:
-        """Block until the server ends (Ctrl-C raises KeyboardInterrupt here)."""
-        while self._thread.is_alive():
-            self._thread.join(timeout=0.5)
+        """Block until the server ends (Ctrl-C raises KeyboardInterrupt here).
+
+        On an event, not ``Thread.join``: a KeyboardInterrupt that lands inside ``join`` marks the
+        thread as ended while it still runs (CPython 3.11), so ``stop`` would not wait for the
+        server's shutdown, and the session and then the interpreter were torn down under it."""
+        while not self._done.wait(0.5):
+            pass
 
     def stop(self) -> None:
         if self._on_stop is not None:
             self._on_stop()
         self.server.should_exit = True
-        self._thread.join(timeout=10)
+        if not self._done.wait(10):
+            log.warning("dashboard: the HTTP server is still shutting down after 10 s")
