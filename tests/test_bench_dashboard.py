@@ -22,7 +22,8 @@ def test_bench_dashboard_reports_latency_events_and_server_cpu_as_json() -> None
     assert lat["n"] > 0 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert len(rep["events_per_client"]) == 2 and min(rep["events_per_client"]) > 0
     assert rep["published"] > 0 and rep["resyncs"] == 0
-    assert rep["server_cpu_share"] >= 0 and "measuring" in out.stderr
+    # the server did work while measured (status in, SSE out), and no more than the machine's cores allow
+    assert 0 < rep["server_cpu_share"] <= rep["cpus"] and "measuring" in out.stderr
 
 
 def test_bench_dashboard_refuses_bad_arguments() -> None:

@@ -102,7 +102,10 @@ def test_small_run_reports_every_figure() -> None:
     assert 0 < crash["total"]["p50_ms"] < 60_000
     assert crash["call"]["n"] == 1 and 0 < crash["call"]["p50_ms"] < crash["total"]["p50_ms"]  # kill -> call, then the auction
     fan = rep["fanout"]
-    assert fan["robots"] == 3 and not fan["silent"] and fan["received"] > 0 and fan["lost"] >= 0
+    assert fan["robots"] == 3 and not fan["silent"] and fan["received"] > 0
+    # the figure is the fan-out's losses, robot by robot, and most statuses arrived (loopback)
+    lost = next(f for f in rep["figures"] if f["name"] == "status messages lost")
+    assert lost["value"] == fan["lost"] == sum(fan["lost_by_robot"].values()) < fan["received"]
     for proc in ("one_proxy", "gateway"):
         assert rep["memory"][proc]["VmHWM"] >= rep["memory"][proc]["VmRSS"] > 10.0
     assert rep["memory"]["gateway"]["proxies"] == 2

@@ -82,9 +82,23 @@ def test_a_holder_cut_off_link_by_link_takes_nobody_s_work() -> None:
     world.run()
     checker.finish(world)
     assert checker.violations == []
-    won = [line for line in world.trace if "R3 publishes" in line and " e" in line and " e1 " not in line
-           and float(line.split()[0]) < 80.0 and "done" not in line]
-    assert won == []  # R3 created no epoch while being cut off
+
+    def published(rid: str, t0: float, t1: float) -> set[tuple[str, int, str]]:
+        """(sub-task, epoch, holders) of the claims ``rid`` published in [t0, t1): "t RID publishes SUB STATE eN H"."""
+        out = set()
+        for line in world.trace:
+            f = line.split()
+            if len(f) == 7 and f[1] == rid and f[2] == "publishes" and t0 <= float(f[0]) < t1:
+                out.add((f[3], int(f[5].removeprefix("e")), f[6]))
+        return out
+
+    before, cut = published("R3", 0.0, 20.0), published("R3", 20.0, 80.0)
+    assert cut, "R3 published nothing while cut off: nothing to check"
+    # R3 created no epoch and took no sub-task while being cut off: it only repeated what it held
+    assert cut <= before, cut - before
+    assert {(sub, ep) for sub, ep, _ in cut} == {("detect", 1), ("navigate", 1)}
+    # while the connected side did move its work on (a new epoch is seen in the same trace)
+    assert {("detect", 2, "R5"), ("navigate", 2, "R5")} <= published("R5", 20.0, 80.0)
 
 
 def test_the_auctioneer_killed_while_planning_is_replaced() -> None:

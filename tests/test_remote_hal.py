@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -44,7 +45,7 @@ from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
 from ubswarm_mesh.mesh.session import MeshConfig, open_session
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.guard import DropReason
-from ubswarm_mesh.wire.messages import HalCode, HalOp, HalReply, HalRequest, Kind
+from ubswarm_mesh.wire.messages import HalCode, HalOp, HalReply, HalRequest, Kind, Status
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -222,6 +223,7 @@ def test_a_read_the_robot_answers_after_its_deadline_is_dropped_and_counted_by_b
             release.wait(5)
 
     before = one.proxy.drops.snapshot().count(reason=DropReason.EXPIRED)
+    served_before = one.proxy.interpreter.describe()["hal"]["calls"]
     with RemoteHal(one.mesh[1], one.keys) as hal:
         assert hal.read("R1", "front_us") > 0  # in time: answered
         t = threading.Thread(target=hold_the_board)
@@ -238,7 +240,24 @@ def test_a_read_the_robot_answers_after_its_deadline_is_dropped_and_counted_by_b
             time.sleep(0.02)
         assert one.proxy.drops.snapshot().count(reason=DropReason.EXPIRED) == before + 1
         assert hal.read("R1", "front_us") > 0  # and goes on answering
-    assert dict(one.proxy.interpreter.response_times())["hal"] >= 0.0  # in its status's service times
+    # the two answered reads are timed among the robot's services (the dropped one is not), and its
+    # status carries that service time
+    assert one.proxy.interpreter.describe()["hal"]["calls"] == served_before + 2
+    statuses: queue.Queue[Status] = queue.Queue()
+    sub = one.mesh[1].subscribe(one.keys.status("R1"), lambda _k, p: statuses.put(codec.decode(p).body))
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            left = deadline - time.monotonic()
+            assert left > 0, "no status of R1 carried the remote HAL's service time"
+            try:
+                st = statuses.get(timeout=left)
+            except queue.Empty:
+                continue
+            if dict(st.services).get("hal", 0.0) > 0.0:
+                break
+    finally:
+        sub.close()
 
 
 def test_a_reply_reaching_the_client_after_its_deadline_is_dropped_and_counted(one: One) -> None:

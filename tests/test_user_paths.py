@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -121,11 +122,20 @@ def test_robot_killed_while_the_plan_is_made_is_replaced(tmp_path) -> None:
     try:
         ctl = sw.tool()
         mission = load_mission(RESCUE)
-        ctl.start(mission)
-        sw.procs["R3"].kill()  # during the initial plan (the gathering takes longer than this)
-        summary = ctl.follow(mission.id, timeout=240.0)
+        spec = ctl.start(mission)
+        sw.procs["R3"].kill()
+        killed_at = sw.clock.now()  # on the mission clock (the records' too); the kill -9 is done by now
+        assert sw.procs["R3"].proc.wait(timeout=30) == -signal.SIGKILL  # R3 really died
+        summary = ctl.follow(mission.id, timeout=240.0, started_at=spec.started_at)
         assert summary["complete"], summary
-        assert all("R3" not in c["holders"] or c["state"] == "done" for c in summary["claims"].values())
+        record = ctl.records(mission.id, timeout=5.0)[mission.id]
+        initial = [h for h in record.handovers if h.reason == "initial"]
+        assert initial, record.handovers
+        # the plan was still being made when R3 died: its first claims came after the kill
+        assert min(h.t for h in initial) > killed_at, (killed_at, initial)
+        # and R3, dead from before the plan, holds nothing: its part went to others
+        assert all("R3" not in c["holders"] for c in summary["claims"].values()), summary["claims"]
+        assert all("R3" not in h.holders for h in record.handovers if h.state.value == "done"), record.handovers
     finally:
         sw.close()
 
