@@ -123,23 +123,11 @@ class Swarm:
         self.mesh.close()
 
 
-@pytest.fixture(scope="module")
-def swarm() -> Iterator[Swarm]:
-    s = Swarm()
-    yield s
-    s.close()
-
-
-def state(s: Swarm) -> dict[str, Any]:
-    """What the attacks must not change: every robot's claims, missions, live set and auctioneer."""
-    return {rid: (tuple(p.claims.all()), tuple(sorted(p.coord.runs)), frozenset(p.coord.live), p.coord.auctioneer())
-            for rid, p in s.proxies.items()}
-
-
-def test_stranger_tokens_and_bidders_count_for_nothing(swarm: Swarm) -> None:
-    """Tokens of robots outside the fleet (one sorting before R1), bids at 1e8 and 1e300, a bid in
-    another robot's name, utilities for the plan: stay declared for the whole module."""
-    s, k = swarm, swarm.keys
+def arm_strangers(s: Swarm) -> None:
+    """What every attack below runs against: tokens of robots outside the fleet (one sorting before
+    R1), bids at 1e8 and 1e300, a bid in another robot's name, utilities for the plan, and a
+    queryable that never answers; declared until the swarm closes."""
+    k = s.keys
     for rid in STRANGERS:
         s.declare(s.evil.liveliness().declare_token(k.alive(rid)))
 
@@ -164,8 +152,32 @@ def test_stranger_tokens_and_bidders_count_for_nothing(swarm: Swarm) -> None:
     s.wait(lambda: set(STRANGERS) <= {x.rsplit("/", 1)[-1] for x in s.ctl.session.alive(k.alive_all, timeout=0.5)},
            "the strangers' tokens")
     # liveliness is handled in order: a fleet robot's own later token change would show; the
-    # strangers' were seen by the tool, so give the proxies' loops the same chance, then check
+    # strangers' were seen by the tool, so give the proxies' loops the same chance
     s.wait(lambda: all(p._q.empty() for p in s.proxies.values()), "the proxies' queues")
+
+
+@pytest.fixture
+def swarm() -> Iterator[Swarm]:
+    """A fresh swarm per test, the strangers already there: no test depends on another's traces
+    (each passes alone and in any order)."""
+    s = Swarm()
+    try:
+        arm_strangers(s)
+        yield s
+    finally:
+        s.close()
+
+
+def state(s: Swarm) -> dict[str, Any]:
+    """What the attacks must not change: every robot's claims, missions, live set and auctioneer."""
+    return {rid: (tuple(p.claims.all()), tuple(sorted(p.coord.runs)), frozenset(p.coord.live), p.coord.auctioneer())
+            for rid, p in s.proxies.items()}
+
+
+def test_stranger_tokens_and_bidders_count_for_nothing(swarm: Swarm) -> None:
+    """The strangers' tokens and answers (:func:`arm_strangers`) are on the mesh: no robot counts them."""
+    s = swarm
+    assert set(STRANGERS) <= {x.rsplit("/", 1)[-1] for x in s.ctl.session.alive(s.keys.alive_all, timeout=0.5)}
     for p in s.proxies.values():
         assert p.coord.live == set(ROBOTS) and p.coord.auctioneer() == "R1"
 
@@ -303,11 +315,10 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
         s.put(k.claim("rescue", sid, "R4"), Claim("rescue", sid, ("R4",), 1.0, 1, ClaimState.DONE), "R4")
     spec = s.ctl.start(m)
     stop = threading.Event()
+    harassed: list[tuple[str, int]] = []  # (grip's holder, epoch) of each round of forgeries sent
 
     def harass() -> None:
-        n = 0
         while not stop.wait(0.5):  # a release every 0.5 s made grip restart until 788 s instead of 203 s
-            n += 1
             for p in s.proxies.values():
                 c = p.claims.get("rescue", "grip")
                 if c is None or c.state != ClaimState.HELD:
@@ -328,6 +339,7 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
                 # "done" in a non-holder's name, and in the holder's name at another epoch
                 s.put(k.claim("rescue", "grip", other), Claim("rescue", "grip", (other,), 1.0, e, ClaimState.DONE), other)
                 s.put(k.claim("rescue", "grip", h), Claim("rescue", "grip", c.holders, 1.0, e + 6, ClaimState.DONE), h)
+                harassed.append((h, e))
                 break
 
     t = threading.Thread(target=harass, daemon=True)
@@ -338,6 +350,9 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
         stop.set()
         t.join()
     assert summary["complete"] and summary["outcome"] == "complete", summary
+    # the harassment happened, round after round, aimed at grip's real holder: grip is held from the
+    # plan through navigate, detect and its own 40 s (190 mission s, some 5 wall s at 40x: ~10 rounds)
+    assert len(harassed) >= 3, harassed
     # the tool did not believe the forged claims: the robots really worked that long
     assert summary["mission_s"] >= max(st.duration_s for st in m.subtasks), summary["mission_s"]
     # every robot ends with the same table: each sub-task held once, at epoch 1, done by its holders
@@ -346,6 +361,7 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
     table = s.proxies["R1"].claims.mission("rescue")
     assert {c.state for c in table.values()} == {ClaimState.DONE}
     assert table["grip"].epoch == 1, table  # grip never moved: no release, assign or claim took
+    assert set(harassed) == {(h, 1) for h in table["grip"].holders}, harassed
     assert not {h for c in table.values() for h in c.holders} & set(STRANGERS)
     rec = s.proxies["R1"].coord.records["rescue"]
     grip = [h for h in rec.handovers if h.subtask == "grip"]
@@ -363,7 +379,7 @@ def test_a_crash_is_re_auctioned_by_the_fleet_auctioneer_while_a_stranger_sorts_
     rounds: list[Round] = []
     sub = s.ctl.session.subscribe(k.rounds("rescue"), lambda key, p: rounds.append(codec.decode(p).body))
     try:
-        s.ctl.start(m)  # a new run of the same mission
+        s.ctl.start(m)
         r3 = s.proxies["R3"]
         s.wait(lambda: ("rescue", "navigate") in r3._jobs, "R3 working on navigate")
         r3.stop()
