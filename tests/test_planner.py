@@ -1,6 +1,6 @@
 """Algorithm 1: schedules respect budget, battery, ordering, team needs; replan on a fault;
-a stage's assignment is the optimum (checked by brute force and against
-linear_sum_assignment); plans stop only when nothing ready fits anyone; K and the grow key."""
+a stage's assignment is the optimum (checked by brute force, and by scipy's MILP solver where
+brute force cannot go); plans stop only when nothing ready fits anyone; K and the grow key."""
 
 from __future__ import annotations
 
@@ -398,18 +398,64 @@ def test_one_stage_plan_is_the_optimum_found_by_brute_force(sc: tuple[Fleet, Mis
     assert p.team_utility == pytest.approx(utility, rel=1e-9, abs=1e-12)
 
 
-def test_one_subtask_per_robot_plans_equal_linear_sum_assignment() -> None:
-    from scipy.optimize import linear_sum_assignment
+def milp_optimum(fleet: Fleet, m: Mission) -> tuple[int, float]:
+    """The best (slots filled, utility) of the same one-stage problem as :func:`brute_force`, by
+    scipy's MILP solver (HiGHS), not by the planner's matching: binary x per robot and sub-task that
+    fits (scalar ruta), binary y per sub-task (done by exactly its ``robots``, or by none).  Two
+    solves: the most slots, then the most utility among those."""
+    import numpy as np
+    from scipy.optimize import Bounds, LinearConstraint, milp
 
+    robots, subs = fleet.robots, m.subtasks
+    pairs = [(i, j) for i, r in enumerate(robots) for j, s in enumerate(subs) if _fits_alone(r, s, m)]
+    if not pairs:
+        return 0, 0.0
+    n_x, n_y = len(pairs), len(subs)
+    u = np.array([ruta.utility(robots[i], subs[j], m) for i, j in pairs])
+    per_robot = np.zeros((len(robots), n_x + n_y))
+    per_subtask = np.zeros((n_y, n_x + n_y))
+    for e, (i, j) in enumerate(pairs):
+        per_robot[i, e] = 1.0
+        per_subtask[j, e] = 1.0
+    for j, sub in enumerate(subs):
+        per_subtask[j, n_x + j] = -float(sub.robots)
+    slots = np.concatenate([np.ones(n_x), np.zeros(n_y)])
+    rules = [LinearConstraint(per_robot, -np.inf, 1.0), LinearConstraint(per_subtask, 0.0, 0.0)]
+    exact = {"mip_rel_gap": 0.0}
+
+    def solve(objective: np.ndarray, extra: list[LinearConstraint]) -> np.ndarray:
+        res = milp(-objective, constraints=rules + extra, integrality=np.ones(n_x + n_y),
+                   bounds=Bounds(0.0, 1.0), options=exact)
+        assert res.success, res.message
+        return res.x[:n_x] > 0.5
+
+    filled = int(solve(slots, []).sum())
+    best = solve(np.concatenate([u, np.zeros(n_y)]), [LinearConstraint(slots, filled, np.inf)])
+    assert int(best.sum()) == filled
+    return filled, math.fsum(u[best])
+
+
+@settings(max_examples=60, deadline=None)
+@given(sc=one_stage())
+def test_the_milp_optimum_is_the_brute_force_one(sc: tuple[Fleet, Mission]) -> None:
+    # the MILP below checks the planner at sizes brute force cannot reach; here it earns that trust
+    fleet, m = sc
+    filled, utility = brute_force(fleet, m)
+    got = milp_optimum(fleet, m)
+    assert got[0] == filled and got[1] == pytest.approx(utility, rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_one_subtask_per_robot_plan_at_100_robots_and_20_subtasks_is_the_milp_optimum(seed: int) -> None:
     from ubswarm_mesh.bench.plan import make_fleet, make_mission
 
-    for seed in (1, 2, 3):
-        fleet, m = make_fleet(60, seed), make_mission(15, seed + 1, 60)
-        u = ruta.utility_matrix(fleet, m).utility
-        r, c = linear_sum_assignment(u, maximize=True)
-        p = plan(fleet, m)
-        assert p.complete and p.team_size == 15 and p.stages == 1
-        assert p.team_utility == pytest.approx(float(u[r, c].sum()), rel=1e-12)
+    fleet, m = make_fleet(100, seed), make_mission(20, seed + 1, 100)
+    p = plan(fleet, m)
+    check_invariants(p, fleet, m)
+    filled, utility = milp_optimum(fleet, m)
+    assert p.stages == 1 and len(p.assignments) == filled == 20
+    # HiGHS stops within its own tolerances (1e-6 or so): closer than that is the same optimum
+    assert p.team_utility == pytest.approx(utility, rel=1e-6)
 
 
 def test_a_subtask_waits_for_its_best_robot_rather_than_go_to_an_idle_weaker_one() -> None:
