@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -124,3 +125,39 @@ def spawn_peer() -> Iterator[Callable[..., ChildPeer]]:
 @pytest.fixture
 def key_prefix() -> str:
     return f"ubswarm/t{secrets.token_hex(6)}"
+
+
+# ----------------------------------------------------------------- the unit layer (./dev test --quick)
+#: modules of pure logic, run in this process (no peers, no child processes beyond a compiler or an
+#: import check): their tests get the ``unit`` marker, and ``./dev test --quick`` runs only those.
+#: A module not listed runs in the full suite only (``./dev test``, what CI runs).
+UNIT_LAYER = frozenset({
+    "test_api_docs", "test_auction", "test_behaviours", "test_bench_plan", "test_boards",
+    "test_camera_vision", "test_cli_plan", "test_client_views", "test_codec", "test_codec_fast",
+    "test_codec_fuzz", "test_coordinator", "test_dashboard_state", "test_ekf", "test_eventlog",
+    "test_examples_load", "test_guard", "test_kb", "test_localiser", "test_mapper", "test_matching",
+    "test_packages", "test_planner", "test_qos", "test_ruta", "test_serial_e2e", "test_serial_framing",
+    "test_serial_protocol", "test_sim_hal", "test_skeleton", "test_wire_jsonschema",
+})
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    here = Path(__file__).resolve().parent
+    gone = sorted(m for m in UNIT_LAYER if not (here / f"{m}.py").is_file())
+    if gone:
+        raise pytest.UsageError(f"tests/conftest.py UNIT_LAYER names modules that do not exist: {gone}; "
+                                "drop or rename them there")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.stem in UNIT_LAYER and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.unit)
+
+
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """With ``-m unit`` alone (``--quick``), the other modules are not even imported."""
+    if (config.getoption("markexpr", "") == "unit" and collection_path.suffix == ".py"
+            and collection_path.name.startswith("test_") and collection_path.stem not in UNIT_LAYER):
+        return True
+    return None
