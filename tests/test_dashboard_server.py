@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 
 import pytest
 
@@ -294,6 +294,39 @@ def test_silent_robot_turns_silent_in_the_snapshot(rig: Rig) -> None:
     snap = wait_for(lambda: (s := get_json(rig.base, "/api/state")) and s["robots"]["R4"]["silent"] and s,
                     timeout=20, what="R4 to turn silent after 2 s")
     assert snap["robots"]["R4"]["status"]["battery_mah"] == 1000.0 and snap["meta"]["live"] is False
+
+
+def test_ctrl_c_in_wait_leaves_stop_waiting_for_the_servers_shutdown() -> None:
+    """Ctrl-C lands in ``wait()``; ``stop()`` then returns only once the server has shut down (a
+    KeyboardInterrupt inside Thread.join marked the thread ended while it still ran, and the CLI
+    closed the session and the interpreter under a live server)."""
+    import asyncio
+    import contextlib
+    import signal
+    import threading
+
+    from starlette.applications import Starlette
+
+    shut_down = threading.Event()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: Starlette) -> AsyncIterator[None]:
+        yield
+        await asyncio.sleep(0.5)  # a shutdown that takes a while (undeclaring, ending the pages' streams)
+        shut_down.set()
+
+    server = ServerThread(Starlette(lifespan=lifespan)).start()
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    ctrl_c = threading.Timer(0.3, signal.pthread_kill, (threading.main_thread().ident, signal.SIGINT))
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ctrl_c.start()
+            server.wait()
+    finally:
+        ctrl_c.cancel()
+        signal.signal(signal.SIGINT, previous)
+        server.stop()
+    assert shut_down.is_set()
 
 
 def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
