@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -315,7 +316,7 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
         s.put(k.claim("rescue", sid, "R4"), Claim("rescue", sid, ("R4",), 1.0, 1, ClaimState.DONE), "R4")
     spec = s.ctl.start(m)
     stop = threading.Event()
-    harassed: list[tuple[str, int]] = []  # (grip's holder, epoch) of each round of forgeries sent
+    harassed: list[tuple[str, int, str]] = []  # (grip's holder, its epoch, the other) of each round sent
 
     def harass() -> None:
         while not stop.wait(0.5):  # a release every 0.5 s made grip restart until 788 s instead of 203 s
@@ -339,7 +340,7 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
                 # "done" in a non-holder's name, and in the holder's name at another epoch
                 s.put(k.claim("rescue", "grip", other), Claim("rescue", "grip", (other,), 1.0, e, ClaimState.DONE), other)
                 s.put(k.claim("rescue", "grip", h), Claim("rescue", "grip", c.holders, 1.0, e + 6, ClaimState.DONE), h)
-                harassed.append((h, e))
+                harassed.append((h, e, other))
                 break
 
     t = threading.Thread(target=harass, daemon=True)
@@ -353,6 +354,15 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
     # the harassment happened, round after round, aimed at grip's real holder: grip is held from the
     # plan through navigate, detect and its own 40 s (190 mission s, some 5 wall s at 40x: ~10 rounds)
     assert len(harassed) >= 3, harassed
+    # and the robots saw it: each round's two releases reached the holder, its assign the other, and
+    # each was dropped (a fresh swarm: nothing else is sent to their command keys)
+    sent = Counter(r for h, _, o in harassed for r in (h, h, o))
+
+    def refused() -> dict[str, int]:
+        return {r: s.proxies[r].drops.snapshot().count(source=k.cmd(r)) for r in sent}
+
+    s.wait(lambda: all(refused()[r] >= n for r, n in sent.items()), f"the robots to drop {dict(sent)}")
+    assert refused() == dict(sent)
     # the tool did not believe the forged claims: the robots really worked that long
     assert summary["mission_s"] >= max(st.duration_s for st in m.subtasks), summary["mission_s"]
     # every robot ends with the same table: each sub-task held once, at epoch 1, done by its holders
@@ -361,7 +371,7 @@ def test_the_mission_completes_with_its_own_holders_under_forged_done_assign_rel
     table = s.proxies["R1"].claims.mission("rescue")
     assert {c.state for c in table.values()} == {ClaimState.DONE}
     assert table["grip"].epoch == 1, table  # grip never moved: no release, assign or claim took
-    assert set(harassed) == {(h, 1) for h in table["grip"].holders}, harassed
+    assert {(h, e) for h, e, _ in harassed} == {(h, 1) for h in table["grip"].holders}, harassed
     assert not {h for c in table.values() for h in c.holders} & set(STRANGERS)
     rec = s.proxies["R1"].coord.records["rescue"]
     grip = [h for h in rec.handovers if h.subtask == "grip"]
