@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 
 import pytest
 
@@ -306,19 +306,53 @@ def test_silent_robot_turns_silent_in_the_snapshot(rig: Rig) -> None:
     assert snap["robots"]["R4"]["status"]["battery_mah"] == 1000.0 and snap["meta"]["live"] is False
 
 
+def test_ctrl_c_in_wait_leaves_stop_waiting_for_the_servers_shutdown() -> None:
+    """Ctrl-C lands in ``wait()``; ``stop()`` then returns only once the server has shut down (a
+    KeyboardInterrupt inside Thread.join marked the thread ended while it still ran, and the CLI
+    closed the session and the interpreter under a live server)."""
+    import asyncio
+    import contextlib
+    import signal
+    import threading
+
+    from starlette.applications import Starlette
+
+    shut_down = threading.Event()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: Starlette) -> AsyncIterator[None]:
+        yield
+        await asyncio.sleep(0.5)  # a shutdown that takes a while (undeclaring, ending the pages' streams)
+        shut_down.set()
+
+    server = ServerThread(Starlette(lifespan=lifespan)).start()
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    ctrl_c = threading.Timer(0.3, signal.pthread_kill, (threading.main_thread().ident, signal.SIGINT))
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ctrl_c.start()
+            server.wait()
+    finally:
+        ctrl_c.cancel()
+        signal.signal(signal.SIGINT, previous)
+        server.stop()
+    assert shut_down.is_set()
+
+
 def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
     import re
     import signal
     import subprocess
     import sys
 
-    from .meshproc import ROOT
+    from .meshproc import ROOT, assert_closed_on_its_own, interrupt_env
 
     with open_loopback_mesh(1) as mesh:
         proc = subprocess.Popen(
             [sys.executable, "-m", "ubswarm_mesh.cli.main", "dashboard", "--swarm", "clidash", "--port", "0",
              "--connect", mesh.endpoints[0]],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+            env=interrupt_env())
         try:
             line = proc.stderr.readline()
             m = re.search(r"on (http://127\.0\.0\.1:\d+)/\?token=", line)
@@ -333,7 +367,8 @@ def test_cli_serves_the_dashboard_and_stops_on_ctrl_c() -> None:
             wait_for(robots, what="R1 through the CLI's dashboard", every=0.2)
             assert "rescue.toml" in get_json(m.group(1), "/api/mission-files")["files"]
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=30) in (0, 130)
+            code = proc.wait(timeout=60)
+            assert_closed_on_its_own(code, line + proc.stderr.read())
         finally:
             if proc.poll() is None:
                 proc.kill()
