@@ -14,13 +14,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
-from ubswarm_mesh.errors import ConfigError
+from ubswarm_mesh.errors import ConfigError, HalError
 from ubswarm_mesh.kb.model import Fleet, Mission, Pose
+from ubswarm_mesh.mesh.behaviours import BehaviourContext
 from ubswarm_mesh.wire.messages import SightingBasis
 
 from ...run.driver import Fault, RunResult, SimRun
 from ...world.world import World
-from .team import RescueLink, link_in, scenario_pair
+from .team import RescueLink, link_in, scenario_pair, store_link
 
 __all__ = [
     "BEHAVIOURS",
@@ -28,6 +29,7 @@ __all__ = [
     "mission_fault",
     "build",
     "link",
+    "ParkedSensing",
     "estimate_pose",
     "metrics",
     "run_rescue",
@@ -95,8 +97,39 @@ def build(
         faults = (f,) if f is not None else ()
     run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world, pki=pki)
     run.extra["dummy_mass_g"] = mass_g
+    run.add_participant(ParkedSensing(run), "parked-sensing")
     run.estimate_pose = lambda rid: estimate_pose(run, rid)
     return run
+
+
+class ParkedSensing:
+    """What each robot's own software does while no rescue sub-task runs on it: it reads its
+    encoders and re-localises with its rangers (through its own HAL, as its behaviours do), so a
+    teammate pushing a parked robot does not leave it lost.  Stepped by the run after the
+    proxies; a robot whose behaviour read its encoders this tick is left alone."""
+
+    def __init__(self, run: SimRun) -> None:
+        self.run = run
+        self._ctx: dict[str, BehaviourContext] = {}
+
+    def step(self) -> None:
+        run, mid = self.run, self.run.mission.id
+        for rid, p in run.proxies.items():
+            if not run.alive(rid):
+                continue
+            ctx = self._ctx.get(rid)
+            if ctx is None:
+                mem = p.behaviour_memory(mid)
+                ctx = self._ctx[rid] = BehaviourContext(p.robot, p.hal, p.clock, run.mission, run.mission.subtasks[0],
+                                                        p.odometry, p.outbox, mem, (), 0.0)
+            lk = link_in(ctx.store) or store_link(ctx)
+            if lk.read_at is not None and lk.read_at >= p.clock.now():
+                continue  # a sub-task's behaviour read them this tick
+            lk.catch_up()
+            try:
+                lk.read_ticks(ctx, parked=True)
+            except HalError:
+                pass  # a failed encoder or ranger: the sub-task that needs it will say so
 
 
 def link(run: SimRun, rid: str) -> RescueLink | None:

@@ -32,13 +32,14 @@ from ...world.world import load_layout
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RescueLink", "link_of", "link_in", "DUMMY_SIZE_M", "scenario_pair"]
+__all__ = ["RescueLink", "link_of", "link_in", "store_link", "DUMMY_SIZE_M", "scenario_pair"]
 
 #: what the rescuers are told of the dummy (length, width in m) unless [scenario] dummy_size_m says
 DUMMY_SIZE_M = (0.40, 0.15)
 _STORE_KEY = "rescue"
 # a range reading for re-localisation after this much travel or turn, at most every few steps
 RELOC_M, RELOC_RAD, RELOC_STEPS = 0.04, 0.1, 3
+PARKED_RELOC_S = 1.0  # a parked robot re-localises this often even when its encoders show nothing (a side push)
 OFF_PLAN_NEAR_M = 0.6  # an echo this near the dummy's estimate or a parked teammate is not the plan
 ODO_DIST_NOISE, ODO_SLIP = 0.003, 0.01  # how far the robot distrusts its encoders (EKF process noise)
 
@@ -96,6 +97,8 @@ class RescueLink:
                              self.odo.ekf.odo.wheel_base)
         self._reloc_from: tuple[float, float, float, int] | None = None
         self._steps = 0
+        self.read_at: float | None = None  # mission-clock time of the latest encoder read
+        self._parked_reloc_at = -1e9
         self.camera = next((d.name for d in robot.devices if d.kind is DeviceClass.CAMERA), None)
         self.cam_params = self._camera_params() if self.camera else None
 
@@ -167,10 +170,13 @@ class RescueLink:
         self.outbox.send(Sync(self.rid, self.mission.id, subtask, kind, slot, _mm(x), _mm(y)))
 
     # -- what the robot senses
-    def read_ticks(self, ctx: BehaviourContext) -> None:
+    def read_ticks(self, ctx: BehaviourContext, *, parked: bool = False) -> None:
         """Fold in the encoders; after enough travel, one range reading per ranger against the plan
-        (none while the gripper holds the dummy).
-        The proxy's odometry (its status pose) follows the corrected estimate."""
+        (none while the gripper holds the dummy).  ``parked`` (no sub-task running): also every
+        ``PARKED_RELOC_S`` without travel, as a teammate may push the robot sideways, which the
+        encoders cannot see.  The proxy's odometry (its status pose) follows the corrected estimate."""
+        now = ctx.clock.now()
+        self.read_at = now
         ticks = ctx.read_ticks()
         if ticks is None:
             return
@@ -179,7 +185,10 @@ class RescueLink:
         self.dead.update(ticks)
         self._steps += 1
         ref = self._reloc_from
-        if o.can_correct and (ref is None or (
+        due = parked and now - self._parked_reloc_at >= PARKED_RELOC_S
+        if due:
+            self._parked_reloc_at = now
+        if o.can_correct and (ref is None or due or (
                 self._steps - ref[3] >= RELOC_STEPS
                 and (math.hypot(o.x - ref[0], o.y - ref[1]) >= RELOC_M or abs(_wrap(o.theta - ref[2])) >= RELOC_RAD))):
             self._reloc_from = (o.x, o.y, o.theta, self._steps)
@@ -260,10 +269,14 @@ def _wrap(a: float) -> float:
 
 def link_of(ctx: BehaviourContext) -> RescueLink:
     """The robot's link for this mission (made on first use), up to date with the team log."""
-    link = ctx.store.get(_STORE_KEY)
-    if link is None:
-        link = ctx.store[_STORE_KEY] = RescueLink(ctx)
+    link = link_in(ctx.store) or store_link(ctx)
     link.catch_up()
+    return link
+
+
+def store_link(ctx: BehaviourContext) -> RescueLink:
+    """A new link for the robot of ``ctx``, kept in its behaviour memory."""
+    link = ctx.store[_STORE_KEY] = RescueLink(ctx)
     return link
 
 
