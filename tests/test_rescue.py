@@ -128,6 +128,76 @@ def test_seed_sweep_runs_that_once_failed_pull_the_dummy_the_whole_way(team: tup
     assert res.complete and res.extra["success"], (was, res.extra)  # success: pulled pull_m, or in the goal
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(("team", "mode", "seed", "was"), [
+    (("R1", "R2", "R3", "R5"), "centralized", 11,
+     "the searching R3 pushed the idle R5 1.5 m; an idle robot read no encoders, R5 never gripped"),
+    (("R1", "R2", "R3", "R4", "R5"), "centralized", 11, "the same push of the idle R5"),
+    (("R1", "R2", "R3", "R5"), "decentralized", 11,
+     "the helper R2 turned in place against what wedged it, for ever; the pull waited for its grip"),
+    (("R1", "R2", "R3", "R4", "R5"), "decentralized", 11, "the same wedged turn of R2"),
+    (("R1", "R2", "R3", "R5"), "decentralized", 14, "the same wedged turn of R2"),
+], ids=["seed11-cen-idle-pushed", "seed11-cen5-idle-pushed", "seed11-dec-wedged-turn", "seed11-dec5-wedged-turn",
+        "seed14-dec-wedged-turn"])
+def test_seeds_10_to_19_runs_that_once_failed_pull_the_dummy_home(team: tuple[str, ...], mode: str, seed: int,
+                                                                 was: str) -> None:
+    """The pull starting with one robot (the sweep's floor 1), 800 g, no fault."""
+    from ubswarm_sim.run.compare import team_mission
+
+    res = rescue.run_rescue(load_fleet(FLEET), team_mission(load_mission(MISSION), team, floor=1), mode=mode,
+                            seed=seed, faults=())
+    assert res.complete and res.extra["success"] and res.extra["dummy_in_goal"], (was, res.extra)
+
+
+class _WedgedHal:
+    """Wheels that take commands and go nowhere (the robot is wedged), a gripper that stays open."""
+
+    def __init__(self) -> None:
+        self.wheels: list[tuple[float, float]] = []
+
+    def write(self, dev: str, value: object) -> None:
+        if dev == "wheels":
+            self.wheels.append(value)  # type: ignore[arg-type]
+
+    def read(self, dev: str) -> object:
+        return False
+
+
+def test_an_approach_whose_turn_is_blocked_misses_and_backs_off_instead_of_turning_for_ever() -> None:
+    """Seeds 11 and 14: a helper aiming at the body turned against what wedged it until the run's end."""
+    hal = _WedgedHal()
+    ctx = SimpleNamespace(notes={}, hal=hal, robot=SimpleNamespace(speed_mps=0.2))
+    link = SimpleNamespace(rid="R2", slots={"R5": 0}, goal=(1.7, 4.0), odo=SimpleNamespace(x=4.3, y=3.35, theta=2.0),
+                           estimate=lambda: (4.2, 4.0), front_range=lambda: 0.5)
+    ap = behaviours._Approach(1)
+    ap.placed, ap.phase, ap.face = True, "aim", 1.4
+    t, phases = 100.0, []
+    while t < 100.0 + 3 * behaviours.STALL_S:
+        ap.step(ctx, link, t, "gripper")  # type: ignore[arg-type]
+        phases.append(ap.phase)
+        t += 0.1
+        if ap.phase == "back":
+            break
+    assert any(abs(w) >= 0.3 for _v, w in hal.wheels)  # it did try to turn
+    assert "back" in phases and ap.attempts == 1  # then counted a miss and backed off
+    first_back = phases.index("back")
+    assert 0.1 * first_back >= behaviours.STALL_S - 0.2  # not before the stall window
+
+
+def test_a_pull_waits_for_a_helper_that_has_not_gripped_a_bounded_time() -> None:
+    wait = behaviours.pull_waits_for
+    holders, w = ("R5", "R2"), 60.0
+    assert wait(holders, {"R5"}, 0.0, w, pulled_before=True) == {"R2"}
+    assert wait(holders, {"R5"}, 59.9, w, pulled_before=True) == {"R2"}
+    assert wait(holders, {"R5"}, 60.0, w, pulled_before=True) == frozenset()  # a helper on its way: wait_s
+    assert wait(holders, {"R5"}, 60.0, w, pulled_before=False) == {"R2"}  # the team's first grips: longer
+    assert wait(holders, {"R5"}, 120.0, w, pulled_before=False) == frozenset()
+    assert wait(holders, {"R5", "R2"}, 0.0, w, pulled_before=False) == frozenset()  # all gripped: pull
+    assert wait(("R5", "R2", "R1"), {"R5", "R1", "R3"}, 5.0, w, pulled_before=True) == {"R2"}
+    for waited in (0.0, 1.0, 10.0, 100.0, 1000.0):  # bounded: never waits past twice wait_s
+        assert not wait(holders, set(), waited, w, pulled_before=False) or waited < 2 * w
+
+
 def test_at_300_g_seed_0_decentralized_finishes_within_five_seconds_of_centralized() -> None:
     """The seed that once made decentralized 259 s slower (one tick's shift of the random draws,
     then dead reckoning lost the body): the auction's cost is now that tick, not minutes."""

@@ -79,8 +79,13 @@ class SimBenchReport:
                 f"3. seed sweep: {w['runs']} runs (seeds {w['seeds']}, {w['teams']} teams x {w['modes']} modes x "
                 f"faults {w['faults']}), {w['jobs']} processes at a time:",
                 f"   wall {w['wall_s']:.1f} s ({w['wall_s'] / max(1, w['runs']):.2f} s per run); "
-                f"{w['successes']}/{w['runs']} successful, {w['errors']} errors",
+                f"{w['successes']}/{w['runs']} successful, {w['errors']} errors, {w['in_goal']} in the goal zone; "
+                f"teams of two or more: {w['able_successes']}/{w['able_runs']} successful, "
+                f"{w['able_in_goal']} in the goal zone",
             ]
+            lines += [f"   failed: {f['team']} {f['mode']} fault {f['fault']} seed {f['seed']} "
+                      f"(pulled {f['pulled_m']} m, status {f['status']})"
+                      for f in w.get("failed", ()) if len(str(f['team']).split(",")) >= 2]
         for name, t in self.targets.items():
             lines.append(f"target {name}: {t['value']:.1f} {t['unit']} vs {t['op']} {t['target']:g}: "
                          f"{'PASS' if t['pass'] else 'FAIL'}")
@@ -190,7 +195,14 @@ def _grid_wall(trials: int | None, teams: Sequence[str] | None, max_time: float 
     records = cmp.run_grid(specs, fleet, jobs=jobs, progress=tick)
     wall = time.perf_counter() - t0
     ran = [r for r in records if r["status"] == "ok"]
+    # teams able to pull 800 g: two or more pullers (the sweep's one-robot team cannot, by its physics)
+    able = [r for r in records if len(str(r.get("team", "")).split(",")) >= 2]
     return {
+        "in_goal": sum(1 for r in records if r.get("dummy_in_goal")),
+        "able_runs": len(able), "able_successes": sum(1 for r in able if r.get("success")),
+        "able_in_goal": sum(1 for r in able if r.get("dummy_in_goal")),
+        "failed": [{k: r.get(k) for k in ("team", "mode", "fault", "seed", "pulled_m", "dummy_in_goal", "status")}
+                   for r in records if not r.get("success")],
         "teams": len(grid.teams), "modes": len(grid.modes), "trials": grid.trials,
         "faults": ",".join(f.name for f in grid.faults), "runs": len(records), "jobs": min(jobs, len(specs)),
         "wall_s": round(wall, 2), "successes": sum(1 for r in records if r.get("success")),

@@ -60,7 +60,7 @@ from __future__ import annotations
 import logging
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Set
 
 import numpy as np
 
@@ -82,6 +82,8 @@ __all__ = [
     "DetectBehaviour",
     "GripBehaviour",
     "PullBehaviour",
+    "next_to_regrip",
+    "pull_waits_for",
 ]
 
 log = logging.getLogger(__name__)
@@ -557,6 +559,12 @@ class _Approach:
             _drive(ctx, -0.08, 0.0)
             if now >= self.back_until:
                 self.phase = "goto"
+        elif self.phase in ("face", "sweep", "aim") and self.unstick.watch(ctx, link, now):
+            # turning in place and the heading does not change: wedged against a teammate, the body
+            # or an obstacle, it would turn for ever; back off and stage again (a miss at this slot)
+            self.unstick.until = -1.0  # the miss backs off: no recovery of its own
+            self._missed(link, now, "the turn is blocked")
+            return False
         elif self.phase == "face" and SLOT_DEG[self.slot % len(SLOT_DEG)] not in (0.0, 180.0):
             # a long side: aim at the centre, the side is long enough for the estimate's error
             self.face = math.atan2(est[1] - o.y, est[0] - o.x)
@@ -678,6 +686,21 @@ def next_to_regrip(grip_order: Sequence[str], holders: Sequence[str], regrips: M
     return order[-1] if order else None
 
 
+def pull_waits_for(holders: Sequence[str], synced: Set[str], waited_s: float, wait_s: float, *,
+                   pulled_before: bool) -> frozenset[str]:
+    """The co-holders a puller that has gripped still waits for before it pulls (none: pull).
+
+    Every holder that has not said it grips, for ``wait_s`` after the team last changed if the
+    pull had begun (a helper on its way), twice that if not (the team's first grips; the other
+    may have further to come).  A helper that has not gripped by then is wedged on its way: the
+    others pull without it and it joins when it grips.  The wait always ends: it is bounded by
+    the time since the holders last changed, and they change only when a call for help adds a
+    free robot, of which there are finitely many."""
+    if waited_s >= (1.0 if pulled_before else 2.0) * wait_s:
+        return frozenset()
+    return frozenset(holders) - set(synced)
+
+
 class PullBehaviour(_Base):
     """pull: grip, sync with the co-holders, pull towards the goal by the encoders' progress."""
 
@@ -728,10 +751,10 @@ class PullBehaviour(_Base):
             self.synced = True
         if ctx.holders != self.holders:
             self.holders, self.waiting_since = ctx.holders, now
-        ready = set(ctx.holders) <= link.synced.get(ctx.subtask.id, set())
-        helper_late = self.start is not None and self.waiting_since is not None \
-            and now - self.waiting_since >= self.HELPER_WAIT_S
-        if not ready and not helper_late:
+        synced = link.synced.get(ctx.subtask.id, set())
+        ready = set(ctx.holders) <= synced
+        waited = 0.0 if self.waiting_since is None else now - self.waiting_since
+        if pull_waits_for(ctx.holders, synced, waited, self.HELPER_WAIT_S, pulled_before=self.start is not None):
             if self.start is not None and not self.paused:
                 self.paused = True
                 self._publish_estimate(link)  # where the helper should go: the body has moved
