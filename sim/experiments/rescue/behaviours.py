@@ -752,7 +752,6 @@ class PullBehaviour(_Base):
         if ctx.holders != self.holders:
             self.holders, self.waiting_since = ctx.holders, now
         synced = link.synced.get(ctx.subtask.id, set())
-        ready = set(ctx.holders) <= synced
         waited = 0.0 if self.waiting_since is None else now - self.waiting_since
         if pull_waits_for(ctx.holders, synced, waited, self.HELPER_WAIT_S, pulled_before=self.start is not None):
             if self.start is not None and not self.paused:
@@ -800,18 +799,21 @@ class PullBehaviour(_Base):
             self.stuck_runs = self.stuck_runs + 1 if stuck else 0
             if stuck:
                 self._publish_estimate(link)
-            if self.stuck_runs >= self.REPLACE_AFTER and ready and self._replace(ctx, link, now, dev):
+            gripping = [h for h in ctx.holders if h in synced]  # a helper not yet gripped is not in the lock
+            if self.stuck_runs >= self.REPLACE_AFTER and self._replace(ctx, link, now, dev, gripping):
                 return Step(self._frac(link), RobotState.NAVIGATING, stuck=True)
         return Step(self._frac(link), RobotState.WORKING, stuck=stuck)
 
-    def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str) -> bool:
-        """Stuck with co-pullers all gripping: the last to grip may be locked into a teammate; it
-        lets go and grips again at a free slot.  Each puller does so a few times at most, then the
-        one who gripped before it is next (the lock may be theirs).  True if it did."""
-        if len(ctx.holders) < 2 or next_to_regrip(link.grip_order, ctx.holders, link.regrips,
-                                                  self.MAX_REGRIPS) != link.rid:
+    def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str,
+                 gripping: Sequence[str]) -> bool:
+        """Stuck, pulling with co-pullers that grip (``gripping``, this robot among them; a helper
+        still on its way is no part of it): the last to grip may be locked into a teammate; it lets
+        go and grips again at a free slot.  Each puller does so a few times at most, then the one
+        who gripped before it is next (the lock may be theirs).  True if it did."""
+        if len(gripping) < 2 or next_to_regrip(link.grip_order, gripping, link.regrips,
+                                               self.MAX_REGRIPS) != link.rid:
             return False
-        others = [h for h in ctx.holders if h != link.rid]
+        others = [h for h in gripping if h != link.rid]
         old = link.slots.pop(link.rid, 0)
         ctx.hal.write(dev, "open")
         link.sync(ctx.subtask.id, SyncKind.RELEASED)
