@@ -737,6 +737,13 @@ class PullBehaviour(_Base):
     def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         dev = _gripper(ctx)
         if not self.synced:
+            pulled = link.synced.get(f"{ctx.subtask.id}:pulled", set())
+            if ctx.holders and ctx.holders[0] == link.rid and self.start is None and self.approach is not None \
+                    and len(pulled & set(ctx.holders)) >= min(2, len(ctx.holders)):
+                # the first holder, gripping again elsewhere, while the others pulled it far enough:
+                # it declares the pull done (only the first holder can)
+                _drive(ctx, 0.0, 0.0)
+                return Step(1.0, RobotState.IDLE, done=True)
             if not _holding(ctx, dev):
                 if self.approach is None:
                     idx = ctx.holders.index(link.rid) if link.rid in ctx.holders else 0
