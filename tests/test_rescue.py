@@ -6,26 +6,16 @@ behind the VirtualHal, and the behaviours see only what the HAL reports.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
 
 from ubswarm_mesh.kb import load_fleet, load_mission
-from ubswarm_mesh.kb.model import Mission
 from ubswarm_sim.experiments.rescue import behaviours
 from ubswarm_sim.experiments.rescue import scenario as rescue
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"
-
-
-def grip_and_pull(robots: tuple[str, ...]) -> Mission:
-    """Only grip and pull (the dummy's place known from the mission), by ``robots``."""
-    m = load_mission(MISSION)
-    grip = replace(m.subtask("grip"), after=())
-    pull = replace(m.subtask("pull"), robots=len(robots))
-    return replace(m, id="pull", subtasks=(grip, pull), robots=robots)
 
 
 @pytest.mark.slow
@@ -49,38 +39,27 @@ def test_rescue_with_the_camera_fault_succeeds(mode: str) -> None:
         assert detect[-1]["by"] == "supervisor" and detect[-1]["epoch"] > detect[0]["epoch"]
     # the dummy was found by its own camera, close to where it lies
     assert res.extra["detection_error_m"] is not None and res.extra["detection_error_m"] < 0.3
-    # every robot re-localised against the arena's walls: its end position within 20 cm of the truth
-    assert res.extra["pose_error_m"] is not None and res.extra["pose_error_m"] < 0.2, res.extra
+    # every robot ends nearer the truth than the staging distance it grips from (further off, it
+    # would miss the body): a bound from the approach's geometry, not from a measured run
+    assert res.extra["pose_error_m"] is not None and res.extra["pose_error_m"] < behaviours.STAGE_M, res.extra
 
 
 @pytest.mark.slow
 def test_centralized_without_fault_both_pullers_grip_sync_and_pull() -> None:
     """Seed 0 used to fail: R5 gripped at its side slot close to the goal end and R2, the other
-    puller, crept at the end slot into R5 (and the estimate's error) for ever, never syncing."""
+    puller, crept at the end slot into R5 (and the estimate's error) for ever, never syncing.
+    (How many pull this seed is not the point: the team may grow when two lock; the number the
+    mass needs is tested over seeds in test_rescue_team.)"""
     res = rescue.run_rescue(load_fleet(FLEET), load_mission(MISSION), mode="centralized", seed=0, faults=())
     assert res.complete and res.extra["success"], res.extra
     pull = [c for c in res.claims if c["subtask"] == "pull" and c["state"] == "held"]
     holders = set(pull[-1]["holders"])
-    assert len(holders) == 2
+    assert len(holders) >= 2 and {"R2", "R5"} <= holders  # the mission's two pullers among them
     gripped = [e for e in res.team if e["type"] == "sync" and e["kind"] == "gripped"]
     assert {e["robot"] for e in gripped} == holders  # every puller gripped and said so before the pull
     slots = {e["robot"]: e["slot"] for e in gripped}
     assert len(set(slots.values())) == len(slots) and min(slots.values()) >= 0  # at different slots
     assert [e for e in res.events if e["event"] == "subtask_done" and e["subtask"] == "pull"]
-
-
-@pytest.mark.slow
-def test_a_1200_g_dummy_is_not_pulled_by_one_robot_but_is_by_three() -> None:
-    fleet = load_fleet(FLEET)
-    alone = rescue.run_rescue(fleet, grip_and_pull(("R5",)), seed=2, faults=(), dummy_mass_g=1200, max_time=90.0)
-    assert not alone.complete
-    assert abs(alone.extra["pulled_m"]) < 0.2  # it gripped and stalled
-    help_calls = [e for e in alone.events if e["event"] == "help"]
-    assert help_calls and help_calls[0]["robot"] == "R5"  # no encoder progress: it called for help
-    three = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), seed=2, faults=(),
-                              dummy_mass_g=1200, max_time=240.0)
-    assert three.complete and three.extra["success"], three.extra
-    assert three.extra["pulled_m"] >= 2.5
 
 
 def test_a_robot_done_with_its_part_steps_off_the_dummys_way_to_the_goal() -> None:
@@ -198,18 +177,30 @@ def test_a_pull_waits_for_a_helper_that_has_not_gripped_a_bounded_time() -> None
         assert not wait(holders, set(), waited, w, pulled_before=False) or waited < 2 * w
 
 
-def test_at_300_g_seed_0_decentralized_finishes_within_five_seconds_of_centralized() -> None:
-    """The seed that once made decentralized 259 s slower (one tick's shift of the random draws,
-    then dead reckoning lost the body): the auction's cost is now that tick, not minutes."""
+@pytest.mark.slow
+@pytest.mark.timeout(1200)  # six whole missions
+def test_at_300_g_the_two_modes_finish_within_noise_of_each_other_over_seeds() -> None:
+    """The paper's shape: decentralized costs no more than the seeds' own spread.  Paired by seed
+    over seeds 0-2 (seed 0 once made decentralized 259 s slower: one tick's shift of the random
+    draws, then dead reckoning lost the body), the difference's 95 % interval (Student's t)
+    reaches zero.  Each mode also pulls every seed home."""
+    from ubswarm_sim.run.compare import mode_differences
+
     fleet, mission = load_fleet(FLEET), load_mission(MISSION)
-    t = {mode: rescue.run_rescue(fleet, mission, mode=mode, seed=0, faults=(), dummy_mass_g=300)
-         for mode in ("centralized", "decentralized")}
-    assert all(r.complete and r.extra["success"] for r in t.values()), {m: r.extra for m, r in t.items()}
-    gap = t["decentralized"].completed_at - t["centralized"].completed_at  # type: ignore[operator]
-    assert abs(gap) <= 5.0, (t["centralized"].completed_at, t["decentralized"].completed_at)
+    records = []
+    for seed in (0, 1, 2):
+        for mode in ("centralized", "decentralized"):
+            r = rescue.run_rescue(fleet, mission, mode=mode, seed=seed, faults=(), dummy_mass_g=300)
+            assert r.complete and r.extra["success"], (seed, mode, r.extra)
+            records.append({"team": "all", "fault": "none", "mass_g": 300, "mode": mode, "seed": seed,
+                            "success": True, "completion_time_s": r.completed_at})
+    (d,) = mode_differences(records)
+    assert d["pairs"] == 3
+    assert abs(d["diff_mean_s"]) <= d["diff_ci95_s"], d  # within the noise of the seeds
 
 
 def test_a_stuck_team_regrips_last_gripper_first_then_the_one_before_it() -> None:
+    """The rule ends: each puller lets go at most ``most`` times, then it is never asked again."""
     nxt = behaviours.next_to_regrip
     order, holders = ["R5", "R2", "R1"], ("R5", "R2", "R1")
     assert nxt(order, holders, {}, 2) == "R1"
@@ -219,3 +210,11 @@ def test_a_stuck_team_regrips_last_gripper_first_then_the_one_before_it() -> Non
     assert nxt(order, holders, {"R1": 2, "R2": 2, "R5": 2}, 2) is None
     assert nxt(["R3", *order], holders, {}, 2) == "R1"  # who gripped but does not pull is not asked
     assert nxt(["R5", "R2", "R1", "R3"], holders, {}, 2) == "R1"
+    assert nxt(order, ("R5", "R2"), {}, 2) == "R2"  # R1 has not gripped again: the lock is the others'
+    # played out: whoever it names lets go once more; the rule names nobody after len(holders) * most turns
+    counts: dict[str, int] = {}
+    for _turn in range(len(holders) * 2):
+        who = nxt(order, holders, counts, 2)
+        assert who is not None
+        counts[who] = counts.get(who, 0) + 1
+    assert nxt(order, holders, counts, 2) is None

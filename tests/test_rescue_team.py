@@ -2,14 +2,20 @@
 
 Grip-and-pull runs of the rescue (the dummy's place known from the mission) on the real mesh:
 Zenoh peers on loopback, pymunk bodies behind the VirtualHal.  They pin the shape of the mass
-sweep, not its numbers: one robot pulls 300 g; 1200 g is too heavy for two and moves once a
-third is added, by the decentralized help auction and by the supervisor alike.
+sweep, not its numbers, each claim over at least three seeds: one robot pulls 300 g; 800 g takes
+two; 1200 g is too heavy for one or two and moves once a third is added, by the decentralized help
+auction and by the supervisor alike; a second puller does not speed a 300 g pull (the wheels'
+speed bounds it); the two modes finish within noise of each other.  Thresholds come from the
+claim (not pulled: not a tenth of the way) or the physics (no pull outruns its wheels), never
+from a measured run.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import secrets
+import statistics
 import time
 from dataclasses import replace
 
@@ -32,11 +38,15 @@ from ubswarm_mesh.wire.messages import (
     RobotState,
     Status,
 )
+from ubswarm_sim.experiments.rescue import behaviours
 from ubswarm_sim.experiments.rescue import scenario as rescue
 from ubswarm_sim.run import compare as cmp
 
 FLEET = "deploy/fleets/paper.toml"
 MISSION = "sim/scenarios/rescue.toml"
+SEEDS = (0, 1, 2)  # every shape claim holds on each of these, in both modes where it names them
+# modes and seeds for the longer claims: each seed and each mode at least once
+MIXED = [("decentralized", 0), ("centralized", 0), ("decentralized", 1), ("centralized", 2)]
 
 
 def grip_and_pull(team: tuple[str, ...]) -> Mission:
@@ -56,17 +66,29 @@ def fleet():  # type: ignore[no-untyped-def]
     return load_fleet(FLEET)
 
 
+@pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
-def test_one_robot_pulls_300_g_alone_in_both_modes(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
-    res = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode=mode, seed=0, faults=(), dummy_mass_g=300,
+def test_one_robot_pulls_300_g_alone_in_both_modes(fleet, mode: str, seed: int) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode=mode, seed=seed, faults=(), dummy_mass_g=300,
                             max_time=200.0)
-    assert res.complete and res.extra["success"], res.extra
+    assert res.complete and res.extra["success"] and res.extra["dummy_in_goal"], res.extra
     assert pull_holders(res)[-1] == ["R5"]
+    assert not [e for e in res.events if e["event"] == "help"]  # it never needed help
 
 
-@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
-def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
-    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(),
+@pytest.mark.parametrize("seed", SEEDS)
+def test_1200_g_is_not_pulled_by_one_robot(fleet, seed: int) -> None:  # type: ignore[no-untyped-def]
+    alone = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode="decentralized", seed=seed, faults=(),
+                              dummy_mass_g=1200, max_time=90.0)
+    assert not alone.complete
+    assert abs(alone.extra["pulled_m"]) < 0.1 * alone.extra["pull_m"]  # it gripped and stalled
+    help_calls = [e for e in alone.events if e["event"] == "help"]
+    assert help_calls and help_calls[0]["robot"] == "R5"  # no encoder progress: it called for help
+
+
+@pytest.mark.parametrize(("mode", "seed"), MIXED)
+def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, mode: str, seed: int) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=seed, faults=(),
                             dummy_mass_g=1200, max_time=400.0)
     assert res.complete and res.extra["success"], res.extra
     holders = pull_holders(res)
@@ -80,10 +102,10 @@ def test_1200_g_grows_the_pull_from_one_robot_to_three_by_calls_for_help(fleet, 
         assert len(help_rounds) >= 2
 
 
-@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
-def test_800_g_takes_two_pullers_and_a_free_third_is_not_added(fleet, mode: str) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize(("mode", "seed"), MIXED)
+def test_800_g_takes_two_pullers_and_a_free_third_is_not_added(fleet, mode: str, seed: int) -> None:  # type: ignore[no-untyped-def]
     """Waiting for a helper to grip is not being stuck: no call for a robot the pull does not need."""
-    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=0, faults=(), dummy_mass_g=800,
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R2", "R5")), mode=mode, seed=seed, faults=(), dummy_mass_g=800,
                             max_time=300.0)
     assert res.complete and res.extra["success"], res.extra
     assert len(pull_holders(res)[-1]) == 2
@@ -98,24 +120,45 @@ def pull_seconds(res: object) -> float:
     return done - max(grips)
 
 
+def _t95(n: int) -> float:
+    """Student's t at 97.5 % for ``n`` paired samples (n - 1 degrees of freedom)."""
+    return {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776}.get(n, 2.571 if n <= 6 else 1.96)
+
+
+def _ci(d: list[float]) -> tuple[float, float]:
+    """Mean of paired differences and the half-width of its 95 % confidence interval."""
+    return statistics.fmean(d), _t95(len(d)) * statistics.stdev(d) / math.sqrt(len(d))
+
+
 def test_a_second_puller_does_not_pull_300_g_faster_than_one(fleet) -> None:  # type: ignore[no-untyped-def]
-    """Beyond the need, pullers add nothing: the wheels' speed, not their number, bounds the pull."""
-    one = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode="decentralized", seed=0, faults=(),
-                            dummy_mass_g=300, max_time=200.0)
+    """Beyond the need, pullers add nothing: the wheels' speed, not their number, bounds the pull.
+
+    Over three seeds: no pull is faster than its wheels allow (pull_m at the pull's speed), and two
+    pullers are not faster than one beyond the seeds' noise (the paired difference's 95 % interval
+    reaches zero or above)."""
     m = load_mission(MISSION)
     m = replace(m, id="pull", subtasks=(replace(m.subtask("grip"), after=()), m.subtask("pull")))
-    two = rescue.run_rescue(fleet, cmp.team_mission(m, ("R1", "R5")), mode="decentralized", seed=0, faults=(),
-                            dummy_mass_g=300, max_time=300.0)
-    assert one.extra["success"] and two.extra["success"], (one.extra, two.extra)
-    assert len(pull_holders(one)[-1]) == 1 and len(pull_holders(two)[-1]) == 2
-    assert pull_seconds(two) >= 0.9 * pull_seconds(one), (pull_seconds(one), pull_seconds(two))
+    fastest = float(m.param("pull_m", 2.5)) / behaviours.PullBehaviour.SPEED  # type: ignore[arg-type]
+    d = []
+    for seed in SEEDS:
+        one = rescue.run_rescue(fleet, grip_and_pull(("R5",)), mode="decentralized", seed=seed, faults=(),
+                                dummy_mass_g=300, max_time=200.0)
+        two = rescue.run_rescue(fleet, cmp.team_mission(m, ("R1", "R5")), mode="decentralized", seed=seed, faults=(),
+                                dummy_mass_g=300, max_time=300.0)
+        assert one.extra["success"] and two.extra["success"], (seed, one.extra, two.extra)
+        assert len(pull_holders(one)[-1]) == 1 and len(pull_holders(two)[-1]) == 2
+        assert min(pull_seconds(one), pull_seconds(two)) >= fastest, (seed, pull_seconds(one), pull_seconds(two))
+        d.append(pull_seconds(two) - pull_seconds(one))
+    mean, half = _ci(d)
+    assert mean + half >= 0.0, d  # two pullers are not faster than one beyond the noise
 
 
-def test_two_robots_cannot_pull_1200_g(fleet) -> None:  # type: ignore[no-untyped-def]
-    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=0, faults=(),
+@pytest.mark.parametrize("seed", SEEDS)
+def test_two_robots_cannot_pull_1200_g(fleet, seed: int) -> None:  # type: ignore[no-untyped-def]
+    res = rescue.run_rescue(fleet, grip_and_pull(("R1", "R5")), mode="centralized", seed=seed, faults=(),
                             dummy_mass_g=1200, max_time=150.0)
     assert not res.complete and not res.extra["success"]
-    assert res.extra["pulled_m"] < 1.0
+    assert abs(res.extra["pulled_m"]) < 0.1 * res.extra["pull_m"]
     assert len(pull_holders(res)[-1]) == 2  # it did grow to both, and both stalled
 
 
