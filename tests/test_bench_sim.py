@@ -40,6 +40,9 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     sweep = doc["sweep"]  # the first 2 of the sweep's runs (2 teams x 2 modes x {none, camera} per seed)
     assert (sweep["runs"], sweep["seeds"], sweep["faults"], sweep["errors"]) == (2, "0-0", "none", 0)
     assert sweep["wall_s"] > 0 and "seed sweep of 2 runs" in p.stderr
+    # both teams can pull their mass (two or more pullers); 30 s is too short for any to succeed
+    assert (sweep["able_runs"], sweep["able_successes"], sweep["in_goal"]) == (2, 0, 0)
+    assert len(sweep["failed"]) == sweep["runs"] - sweep["successes"] == 2
     assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
     assert "five-robot rescue" in p.stderr  # progress
 
