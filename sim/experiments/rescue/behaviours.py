@@ -60,7 +60,7 @@ from __future__ import annotations
 import logging
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Set
 
 import numpy as np
 
@@ -82,6 +82,8 @@ __all__ = [
     "DetectBehaviour",
     "GripBehaviour",
     "PullBehaviour",
+    "next_to_regrip",
+    "pull_waits_for",
 ]
 
 log = logging.getLogger(__name__)
@@ -557,6 +559,12 @@ class _Approach:
             _drive(ctx, -0.08, 0.0)
             if now >= self.back_until:
                 self.phase = "goto"
+        elif self.phase in ("face", "sweep", "aim") and self.unstick.watch(ctx, link, now):
+            # turning in place and the heading does not change: wedged against a teammate, the body
+            # or an obstacle, it would turn for ever; back off and stage again (a miss at this slot)
+            self.unstick.until = -1.0  # the miss backs off: no recovery of its own
+            self._missed(link, now, "the turn is blocked")
+            return False
         elif self.phase == "face" and SLOT_DEG[self.slot % len(SLOT_DEG)] not in (0.0, 180.0):
             # a long side: aim at the centre, the side is long enough for the estimate's error
             self.face = math.atan2(est[1] - o.y, est[0] - o.x)
@@ -678,6 +686,21 @@ def next_to_regrip(grip_order: Sequence[str], holders: Sequence[str], regrips: M
     return order[-1] if order else None
 
 
+def pull_waits_for(holders: Sequence[str], synced: Set[str], waited_s: float, wait_s: float, *,
+                   pulled_before: bool) -> frozenset[str]:
+    """The co-holders a puller that has gripped still waits for before it pulls (none: pull).
+
+    Every holder that has not said it grips, for ``wait_s`` after the team last changed if the
+    pull had begun (a helper on its way), twice that if not (the team's first grips; the other
+    may have further to come).  A helper that has not gripped by then is wedged on its way: the
+    others pull without it and it joins when it grips.  The wait always ends: it is bounded by
+    the time since the holders last changed, and they change only when a call for help adds a
+    free robot, of which there are finitely many."""
+    if waited_s >= (1.0 if pulled_before else 2.0) * wait_s:
+        return frozenset()
+    return frozenset(holders) - set(synced)
+
+
 class PullBehaviour(_Base):
     """pull: grip, sync with the co-holders, pull towards the goal by the encoders' progress."""
 
@@ -714,6 +737,13 @@ class PullBehaviour(_Base):
     def _step(self, ctx: BehaviourContext, link: RescueLink, now: float) -> Step:
         dev = _gripper(ctx)
         if not self.synced:
+            pulled = link.synced.get(f"{ctx.subtask.id}:pulled", set())
+            if ctx.holders and ctx.holders[0] == link.rid and self.start is None and self.approach is not None \
+                    and len(pulled & set(ctx.holders)) >= min(2, len(ctx.holders)):
+                # the first holder, gripping again elsewhere, while the others pulled it far enough:
+                # it declares the pull done (only the first holder can)
+                _drive(ctx, 0.0, 0.0)
+                return Step(1.0, RobotState.IDLE, done=True)
             if not _holding(ctx, dev):
                 if self.approach is None:
                     idx = ctx.holders.index(link.rid) if link.rid in ctx.holders else 0
@@ -728,10 +758,9 @@ class PullBehaviour(_Base):
             self.synced = True
         if ctx.holders != self.holders:
             self.holders, self.waiting_since = ctx.holders, now
-        ready = set(ctx.holders) <= link.synced.get(ctx.subtask.id, set())
-        helper_late = self.start is not None and self.waiting_since is not None \
-            and now - self.waiting_since >= self.HELPER_WAIT_S
-        if not ready and not helper_late:
+        synced = link.synced.get(ctx.subtask.id, set())
+        waited = 0.0 if self.waiting_since is None else now - self.waiting_since
+        if pull_waits_for(ctx.holders, synced, waited, self.HELPER_WAIT_S, pulled_before=self.start is not None):
             if self.start is not None and not self.paused:
                 self.paused = True
                 self._publish_estimate(link)  # where the helper should go: the body has moved
@@ -777,18 +806,21 @@ class PullBehaviour(_Base):
             self.stuck_runs = self.stuck_runs + 1 if stuck else 0
             if stuck:
                 self._publish_estimate(link)
-            if self.stuck_runs >= self.REPLACE_AFTER and ready and self._replace(ctx, link, now, dev):
+            gripping = [h for h in ctx.holders if h in synced]  # a helper not yet gripped is not in the lock
+            if self.stuck_runs >= self.REPLACE_AFTER and self._replace(ctx, link, now, dev, gripping):
                 return Step(self._frac(link), RobotState.NAVIGATING, stuck=True)
         return Step(self._frac(link), RobotState.WORKING, stuck=stuck)
 
-    def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str) -> bool:
-        """Stuck with co-pullers all gripping: the last to grip may be locked into a teammate; it
-        lets go and grips again at a free slot.  Each puller does so a few times at most, then the
-        one who gripped before it is next (the lock may be theirs).  True if it did."""
-        if len(ctx.holders) < 2 or next_to_regrip(link.grip_order, ctx.holders, link.regrips,
-                                                  self.MAX_REGRIPS) != link.rid:
+    def _replace(self, ctx: BehaviourContext, link: RescueLink, now: float, dev: str,
+                 gripping: Sequence[str]) -> bool:
+        """Stuck, pulling with co-pullers that grip (``gripping``, this robot among them; a helper
+        still on its way is no part of it): the last to grip may be locked into a teammate; it lets
+        go and grips again at a free slot.  Each puller does so a few times at most, then the one
+        who gripped before it is next (the lock may be theirs).  True if it did."""
+        if len(gripping) < 2 or next_to_regrip(link.grip_order, gripping, link.regrips,
+                                               self.MAX_REGRIPS) != link.rid:
             return False
-        others = [h for h in ctx.holders if h != link.rid]
+        others = [h for h in gripping if h != link.rid]
         old = link.slots.pop(link.rid, 0)
         ctx.hal.write(dev, "open")
         link.sync(ctx.subtask.id, SyncKind.RELEASED)
