@@ -28,6 +28,18 @@ MISSION = load_mission(RESCUE)
 SPEC = MissionSpec(MISSION)
 
 
+
+def acts(effects: list) -> list:
+    """What the effects do, but for log lines."""
+    return [e for e in effects if not isinstance(e, fx.Log)]
+
+
+def refused(effects: list, match: str) -> None:
+    """The input was refused (one Refused effect whose detail matches) and did nothing else."""
+    import re
+    assert [type(e) for e in effects] == [fx.Refused], effects
+    assert re.search(match, effects[0].detail), effects[0].detail
+
 def coord(rid: str, live=IDS, **kw) -> Coordinator:
     c = Coordinator(FLEET.robot(rid), Params(IDS, fence_s=1.0, orphan_wait_s=5.0, **kw))
     for r in live:
@@ -45,17 +57,27 @@ def bids_for(cs: dict[str, Coordinator], e: fx.CallForBids, t: float) -> list[Bi
 
 def planned(cs: dict[str, Coordinator], t: float = 0.5) -> list:
     """Everyone gets the spec; the auctioneer gathers and publishes the plan to all."""
+    PLAN_STARTS.clear()
     for c in cs.values():
         c.on_spec(SPEC, 0.0)
     auct = cs["R1"]
     (g,) = of(auct.tick(t), fx.Gather)
     table = {r: dict(c.runs["rescue"].utilities) for r, c in cs.items()}
     out = auct.on_gathered(g.token, table, t)
+    PLAN_STARTS[id(auct)] = of(out, fx.StartJob)
     for claim in (e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)):
         for r, c in cs.items():
             if r != "R1":
-                c.on_claim(claim, "R1", t)
+                PLAN_STARTS.setdefault(id(c), []).extend(of(c.on_claim(claim, "R1", t), fx.StartJob))
     return out
+
+
+PLAN_STARTS: dict[int, list] = {}  # the jobs the plan's claims started (a job starts as its claim is applied)
+
+
+def starts(c: Coordinator, t: float) -> list:
+    """The jobs ``c`` started: when the plan reached it, or at its tick at ``t``."""
+    return PLAN_STARTS.pop(id(c), []) + of(c.tick(t), fx.StartJob)
 
 
 def test_params_refuse_an_orphan_wait_no_longer_than_the_fence() -> None:
@@ -83,7 +105,7 @@ def test_a_plan_from_fewer_answers_than_a_majority_is_not_made() -> None:
     r1.on_spec(SPEC, 0.0)
     (g,) = of(r1.tick(1.0), fx.Gather)
     two = {"R1": dict(r1.runs["rescue"].utilities), "R3": {s: (1.0, 1.0) for s in MISSION.ids}}
-    assert r1.on_gathered(g.token, two, 100.0) == []  # t_out long past, still no plan
+    assert acts(r1.on_gathered(g.token, two, 100.0)) == []  # t_out long past, still no plan
     assert r1.runs["rescue"].phase == Phase.PLANNING
 
 
@@ -120,11 +142,11 @@ def test_orphans_are_reauctioned_only_after_the_orphan_wait_and_by_the_auctionee
 
 
 def test_the_next_deadline_is_where_an_orphans_wait_and_the_fence_end() -> None:
-    cs = {r: coord(r) for r in FLEET.ids}
+    cs = {r: coord(r, republish_s=100.0) for r in FLEET.ids}
     planned(cs)
     r1, r3 = cs["R1"], cs["R3"]
-    r1.tick(9.0)  # the re-read after the joins is done: no timer left
-    assert r1.next_deadline(9.0) is None
+    r1.tick(9.0)  # the re-read after the joins is done: only the republication is left
+    assert r1.next_deadline(9.0) == 109.0
     r1.on_leave("R3", 10.0)
     r1.tick(10.0)
     assert r1.next_deadline(10.0) == 15.0  # the orphan wait (5 s) from the leave
@@ -164,7 +186,7 @@ def test_a_crash_auction_with_fewer_than_a_majority_of_answers_makes_no_epoch() 
     for c in cs.values():
         c.on_leave("R3", 10.0)
     bids = bids_for({"R2": cs["R2"]}, call, 20.0)  # only R2 answered: R1 + R2 is 2 of 5
-    assert r1.on_bids(call.token, bids, 1.0, 20.0) == []
+    assert acts(r1.on_bids(call.token, bids, 1.0, 20.0)) == []
     bids = bids_for({r: cs[r] for r in ("R1", "R2", "R5")}, call, 20.0)
     (again, *_) = [c for c in of(r1.tick(30.0), fx.CallForBids) if c.subtask == call.subtask]
     out = r1.on_bids(again.token, bids, 1.0, 30.0)
@@ -176,7 +198,7 @@ def test_without_quorum_jobs_pause_at_once_and_are_abandoned_after_the_fence() -
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    (start,) = of(r3.tick(1.0), fx.StartJob)
+    (start,) = starts(r3, 1.0)
     assert start.subtask == "navigate" and not r3.paused
     for r in ("R1", "R2", "R4"):
         r3.on_leave(r, 2.0)  # R3 and R5 alone: 2 of 5
@@ -227,13 +249,13 @@ def test_a_finish_needs_a_majority_of_acceptances_and_acceptors_report_it_to_cra
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    of(r3.tick(1.0), fx.StartJob)
+    starts(r3, 1.0)
     (conf,) = of(r3.on_job_done("rescue", "navigate", 50.0), fx.Confirm)
     assert conf.call.reason == "done" and conf.call.epoch == 1 and conf.call.holders == ("R3",)
     one = bid_from(cs["R4"].snapshot(), "rescue", "navigate", conf.call, 50.0)
     assert one.available and not one.veto
     cs["R4"].on_done_proposed("rescue", "navigate", conf.call, 50.0)
-    assert r3.on_confirmed(conf.token, [one], 50.1) == []  # R3 + R4: not a majority
+    assert acts(r3.on_confirmed(conf.token, [one], 50.1)) == []  # R3 + R4: not a majority
     assert r3.claims.get("rescue", "navigate").state == ClaimState.HELD
     # R3 is cut off; the others re-auction navigate: R4's acceptance turns the auction into the finish
     r1 = cs["R1"]
@@ -275,8 +297,7 @@ def test_bad_claims_are_refused_and_change_nothing(claim, why) -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
     before = tuple(c.claims.all())
-    with pytest.raises(ValueError, match=why):
-        c.on_claim(claim, "X", 1.0)
+    refused(c.on_claim(claim, "X", 1.0), why)
     assert tuple(c.claims.all()) == before
 
 
@@ -297,7 +318,7 @@ def test_a_stop_ends_the_mission_with_a_stopped_record_and_stops_jobs() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    of(r3.tick(1.0), fx.StartJob)
+    starts(r3, 1.0)
     out = r3.on_spec(replace(SPEC, stopped=True), 5.0)
     assert [s.subtask for s in of(out, fx.StopJob)] == ["navigate"]
     assert r3.records["rescue"].outcome == Outcome.STOPPED
@@ -308,7 +329,7 @@ def test_bids_come_from_the_snapshot_and_a_busy_robot_declines_help() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r5 = cs["R5"]
-    of(r5.tick(1.0), fx.StartJob)
+    starts(r5, 1.0)
     snap = r5.snapshot()
     r5.on_leave("R1", 2.0)  # later changes do not touch an existing snapshot
     assert "R1" in snap.live
@@ -386,14 +407,10 @@ def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_
     cur = r4.claims.get("rescue", "navigate")  # held by R3 at epoch 1
     assert cur.holders == ("R3",) and cur.epoch == 1
     moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
-    with pytest.raises(ValueError, match="neither its holder nor the auctioneer"):
-        r4.on_claim(moved, "R2", 5.0)  # R2 holds nothing here and R1 is live
-    with pytest.raises(ValueError, match="jumps from epoch 1 to 3"):
-        r4.on_claim(replace(moved, epoch=3), "R3", 5.0)
-    with pytest.raises(ValueError, match="own name"):
-        r4.on_claim(replace(moved, holders=("R4",)), "R4", 5.0)
-    with pytest.raises(ValueError, match="not a robot of the fleet"):
-        r4.on_claim(moved, "EVIL", 5.0)
+    refused(r4.on_claim(moved, "R2", 5.0), "neither its holder nor the auctioneer")  # R2 holds nothing here and R1 is live
+    refused(r4.on_claim(replace(moved, epoch=3), "R3", 5.0), "jumps from epoch 1 to 3")
+    refused(r4.on_claim(replace(moved, holders=("R4",)), "R4", 5.0), "own name")
+    refused(r4.on_claim(moved, "EVIL", 5.0), "not a robot of the fleet")
     assert r4.claims.get("rescue", "navigate") == cur
     assert of(r4.tick(6.0), fx.CatchUp)  # the jump may mean it missed claims: it re-reads them
     r4.on_claim(moved, "R3", 7.0)  # the holder hands it over
@@ -408,14 +425,10 @@ def test_done_is_taken_only_from_a_holder_of_the_claim_it_finishes() -> None:
     r4 = cs["R4"]
     cur = r4.claims.get("rescue", "navigate")
     done = replace(cur, state=ClaimState.DONE)
-    with pytest.raises(ValueError, match="neither a holder nor the auctioneer"):
-        r4.on_claim(done, "R2", 5.0)
-    with pytest.raises(ValueError, match="does not finish"):
-        r4.on_claim(replace(done, holders=("R2",)), "R2", 5.0)
-    with pytest.raises(ValueError, match="does not finish"):
-        r4.on_claim(replace(done, epoch=2), "R3", 5.0)
-    with pytest.raises(ValueError, match="no holder"):
-        r4.on_claim(replace(done, holders=()), "R3", 5.0)
+    refused(r4.on_claim(done, "R2", 5.0), "neither a holder nor the auctioneer")
+    refused(r4.on_claim(replace(done, holders=("R2",)), "R2", 5.0), "does not finish")
+    refused(r4.on_claim(replace(done, epoch=2), "R3", 5.0), "does not finish")
+    refused(r4.on_claim(replace(done, holders=()), "R3", 5.0), "no holder")
     assert r4.claims.get("rescue", "navigate") == cur
     r4.on_claim(done, "R3", 6.0)
     assert r4.claims.get("rescue", "navigate") == done
@@ -425,16 +438,13 @@ def test_commands_come_only_from_the_supervisor_or_an_operator_and_assign_only_i
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    of(r3.tick(1.0), fx.StartJob)
+    starts(r3, 1.0)
     release = Command("R3", Action.RELEASE, "rescue", "navigate")
     for origin in ("EVIL", "R1", ""):
-        with pytest.raises(ValueError, match="only from the supervisor or an operator"):
-            r3.on_command(release, 2.0, origin)
+        refused(r3.on_command(release, 2.0, origin), "only from the supervisor or an operator")
     assign = Command("R3", Action.ASSIGN, "rescue", "grip", 2, (("holders", "R3"),))
-    with pytest.raises(ValueError, match="only the supervisor assigns"):
-        r3.on_command(assign, 2.0, "tool")
-    with pytest.raises(ValueError, match="centralized"):
-        r3.on_command(assign, 2.0, "supervisor")  # a decentralized mission: no assign, no claim published
+    refused(r3.on_command(assign, 2.0, "tool"), "only the supervisor assigns")
+    refused(r3.on_command(assign, 2.0, "supervisor"), "centralized")  # a decentralized mission: no assign, no claim published
     assert r3.jobs  # still working
     out = r3.on_command(release, 3.0, "tool")  # an operator's release: stop and hand over, once
     assert of(out, fx.StopJob) and of(out, fx.CallForBids)
@@ -457,7 +467,7 @@ def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    of(r3.tick(1.0), fx.StartJob)  # navigate runs
+    starts(r3, 1.0)  # navigate runs
     out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "1"),)), 2.0, "tool")
     events = [e.body for e in of(out, fx.Publish) if type(e.body).__name__ == "Event"]
     assert events[0].event.value == "left" and events[0].detail.startswith("removed by the operator")
@@ -466,8 +476,7 @@ def test_a_removed_robot_auctions_what_it_holds_bids_for_nothing_and_comes_back_
     assert {c.subtask for c in calls} == {"navigate", "detect"} and {c.call.reason for c in calls} == {"removed"}
     assert all(u.utility == 0.0 and u.fitness == 0.0 for u in r3.utility_message().values)
     assert not bid_from(r3.snapshot(), "rescue", "grip", fx.Call("sensor_failed", "R5"), 2.0).available
-    with pytest.raises(ValueError, match="out of service"):
-        r3.on_command(Command("R3", Action.ASSIGN, "rescue", "grip", 9, (("holders", "R3"),)), 2.0, "tool")
+    refused(r3.on_command(Command("R3", Action.ASSIGN, "rescue", "grip", 9, (("holders", "R3"),)), 2.0, "tool"), "out of service")
     nav = next(c for c in calls if c.subtask == "navigate")
     won = r3.on_bids(nav.token, bids_for({r: c for r, c in cs.items() if r != "R3"}, nav, 2.0), 1.0, 2.1)
     (claim,) = [e.body for e in of(won, fx.Publish) if isinstance(e.body, Claim)]
@@ -481,7 +490,7 @@ def test_a_robot_removed_without_reassigning_keeps_its_work_and_takes_no_more() 
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
-    of(r3.tick(1.0), fx.StartJob)
+    starts(r3, 1.0)
     out = r3.on_command(Command("R3", Action.REMOVE, args=(("reassign", "0"),)), 2.0, "tool")
     assert not of(out, fx.StopJob) and not of(out, fx.CallForBids)
     assert r3.jobs and not of(r3.tick(3.0), fx.CallForBids)
@@ -510,10 +519,7 @@ def test_the_version_moves_whenever_the_snapshot_or_the_answers_change() -> None
     def deliver(writer: str, effects, t: float) -> None:
         for claim in (e.body for e in of(effects, fx.Publish) if isinstance(e.body, Claim)):
             for c in cs.values():
-                try:
-                    c.on_claim(claim, writer, t)
-                except ValueError:
-                    pass
+                c.on_claim(claim, writer, t)
                 check()
 
     deliver("R1", planned(cs), 0.5)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import heapq
 import random
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -180,6 +181,7 @@ class World:
         self.completions = 0
         self.messages = 0
         self.faults_injected = 0
+        self.refusals: Counter[fx.Refusal] = Counter()  # inputs a coordinator refused, by reason
         self._side: tuple[Any, set[str]] | None = None
 
     def _fresh(self, r: Robot) -> _Node:
@@ -238,7 +240,9 @@ class World:
             elif isinstance(e, fx.CallForBids | fx.Confirm | fx.Gather):
                 self._get(rid, e)
             elif isinstance(e, fx.CatchUp):
-                self._catch_up(rid, e.records)
+                self._catch_up(rid, e.mission, e.records)
+            elif isinstance(e, fx.Refused):
+                self.refusals[e.reason] += 1
             elif isinstance(e, fx.Journal) and e.action == "done":
                 self.log(f"{rid} declares {e.subtask} done at epoch {e.epoch}")
                 self.done_commits.setdefault((e.mission, e.subtask), set()).add(e.epoch)
@@ -300,7 +304,7 @@ class World:
         else:
             self._effects(rid, c.on_bids(e.token, tuple(box["replies"].values()), 1.0, self.t))
 
-    def _catch_up(self, rid: str, records: tuple[str, ...] | None = None) -> None:
+    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None) -> None:
         for o in self.nodes:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
@@ -308,7 +312,7 @@ class World:
                 items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *recs]
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
-        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", rid)
+        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", (rid, mission))
 
     def _deliver(self, rid: str, writer: str, body: Any, late: bool) -> None:
         node = self.nodes[rid]
@@ -318,12 +322,9 @@ class World:
         if isinstance(body, MissionSpec):
             self._effects(rid, c.on_spec(body, self.t, late=late))
         elif isinstance(body, Claim):
-            try:
-                self._effects(rid, c.on_claim(body, writer, self.t, late=late))
-            except ValueError:
-                pass
+            self._effects(rid, c.on_claim(body, writer, self.t, late=late))
         elif isinstance(body, Round):
-            c.on_round(body)
+            self._effects(rid, c.on_round(body, self.t))
         elif isinstance(body, Record):
             self._effects(rid, c.on_record(body, self.t))
 
@@ -428,9 +429,10 @@ class World:
         elif kind == "fault":
             self._fault(item)
         elif kind == "caughtup":
-            node = self.nodes[item]
+            rid, mission = item
+            node = self.nodes[rid]
             if node.alive and not node.frozen:
-                self._effects(item, node.coord.on_caught_up(self.t))
+                self._effects(rid, node.coord.on_caught_up(self.t, mission))
         elif kind == "thaw":
             node = self.nodes[item]
             if node.alive:

@@ -11,6 +11,7 @@ carrying the effect's ``token``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum, StrEnum
 from typing import Any
 
 from ..keys import NAME_RE
@@ -26,6 +27,14 @@ __all__ = [
     "StartJob",
     "StopJob",
     "Journal",
+    "Refusal",
+    "Refused",
+    "LogLevel",
+    "Log",
+    "StopWheels",
+    "HostCommand",
+    "PublishDevices",
+    "refusals",
 ]
 
 
@@ -161,4 +170,80 @@ class Journal:
     holders: tuple[str, ...] = ()
 
 
-Effect = Publish | CallForBids | Confirm | Gather | CatchUp | StartJob | StopJob | Journal
+class Refusal(StrEnum):
+    """Why the coordinator refused an input (the host counts refusals by reason)."""
+
+    STRANGER = "stranger"  # a robot (holder, writer, caller) that is not in the fleet
+    MALFORMED = "malformed"  # an epoch out of range, no holder, a holder twice, no such sub-task, a bad argument
+    NOT_ALLOWED = "not_allowed"  # a holder the mission or sub-task does not allow
+    ENDED = "ended"  # a claim of a mission that ended
+    NOT_WRITER = "not_writer"  # written by neither the holder nor the auctioneer (or in this robot's name)
+    LAGGING = "lagging"  # cannot be checked against the history known here (a re-read follows)
+    SUPERVISOR = "supervisor"  # what the supervisor may not do (decentralized, done, wrong epoch, assign)
+    ORIGIN = "origin"  # a spec or command from someone who may not send it
+    TARGET = "target"  # a command for another robot
+    OUT_OF_SERVICE = "out_of_service"  # an assign to a robot the operator removed
+    FULL = "full"  # a bounded table is full (missions, sub-tasks, claims of unknown missions)
+    SPEED = "speed"  # a mission running at another clock speed than this robot's
+
+
+@dataclass(frozen=True, slots=True)
+class Refused:
+    """The input was refused and changed nothing: the host drops it and counts it by ``reason``.
+    ``report``: also worth an error event (a mistake an operator must fix, not a stray message)."""
+
+    reason: Refusal
+    detail: str
+    report: bool = False
+
+
+class LogLevel(IntEnum):
+    """The standard logging levels, so the core need not import logging."""
+
+    DEBUG = 10
+    INFO = 20
+    WARNING = 30
+    ERROR = 40
+
+
+@dataclass(frozen=True, slots=True)
+class Log:
+    """A line for the host's log (the core does not log): ``fmt % args``, formatted only if logged."""
+
+    level: LogLevel
+    fmt: str
+    args: tuple[Any, ...] = ()
+
+    @property
+    def text(self) -> str:
+        return self.fmt % self.args if self.args else self.fmt
+
+
+@dataclass(frozen=True, slots=True)
+class StopWheels:
+    """Stand still now (the jobs pause: no quorum, or someone else drives)."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class HostCommand:
+    """An operator's command the host carries out itself: a device fault injected, restored, a
+    battery drained (on the HAL), or a kill (the process).  ``args``: the command's arguments."""
+
+    action: Any  # wire.messages.Action
+    args: tuple[tuple[str, str], ...] = ()
+    origin: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class PublishDevices:
+    """Publish this robot's device inventory (the host scans; the coordinator's ``failed`` marks health)."""
+
+
+def refusals(effects: list[Effect]) -> list[Refused]:
+    """The refusals among ``effects``."""
+    return [e for e in effects if isinstance(e, Refused)]
+
+
+Effect = Publish | CallForBids | Confirm | Gather | CatchUp | StartJob | StopJob | Journal | Refused | Log | StopWheels | HostCommand | PublishDevices

@@ -26,6 +26,7 @@ import math
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -35,7 +36,7 @@ from ..clock import Clock
 from ..errors import BehaviourError, HalError, UbswarmError
 from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import OPERATOR_IDS, Keys, parse_key
+from ..keys import Keys, parse_key
 from ..limits import MAX_INBOX, MAX_STATUS_HELD, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
@@ -81,9 +82,9 @@ from .outbox import Outbox
 __all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S", "MAX_WAIT_S", "wait_wall_s"]
 
 log = logging.getLogger(__name__)
+coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coordinator says (its Log effects)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
-COMMANDERS = frozenset({SUPERVISOR_ID, *OPERATOR_IDS})  # origins whose commands and specs are taken
 
 
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
@@ -208,8 +209,6 @@ class RobotProxy:
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
         self._q: queue.Queue[tuple[str, Any]] = queue.Queue()  # network messages bounded by MAX_INBOX
-        self._catchup_pending: set[str] = set()  # missions whose catch-up is queued or running
-        self._catchup_lock = threading.Lock()
         self._unknown_budget = UNKNOWN_RATE_HZ  # token bucket: messages of unknown missions decoded
         self._unknown_at = time.monotonic()
         self._stop = threading.Event()
@@ -217,7 +216,7 @@ class RobotProxy:
         self._jobs: dict[tuple[str, str], _Job] = {}
         self._memories: dict[str, RobotMemory] = {}  # mission -> what its behaviours keep and heard
         self._mem_lock = threading.Lock()
-        self._failed_devices: dict[str, DeviceState] = {}
+        self.refusals: Counter[fx.Refusal] = Counter()  # inputs the coordinator refused, by reason
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         self._pool = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"gets-{self.rid}")
@@ -225,9 +224,9 @@ class RobotProxy:
         # on a worker of their own: behind one, a crash auction's call waited up to 0.7 s (bench failover)
         self._catchups = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"catchup-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
+        self._scanned: tuple[DeviceInfo, ...] | None = None
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
-        self._paused = False
         self._prompt = False
         self._decls: list[Any] = []
         self._late = False  # the message being handled came from a catch-up query
@@ -256,9 +255,8 @@ class RobotProxy:
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
             on_served=lambda ms: self.interpreter.record("hal", ms),
-            state_of=lambda dev: str(self._failed_devices.get(dev, DeviceState.OK)),
+            state_of=lambda dev: str(self.coord.failed.get(dev, DeviceState.OK)),
         )
-        self._overridden: frozenset[str] = frozenset()
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
@@ -471,7 +469,7 @@ class RobotProxy:
                 self._prompt = True
             elif kind == "leave":
                 if item == SUPERVISOR_ID:
-                    c.supervisor_left(now)
+                    self._apply(c.supervisor_left(now))
                 else:
                     self._apply(c.on_leave(item, now))
                 self._prompt = True
@@ -484,7 +482,7 @@ class RobotProxy:
             elif kind == "done_proposed":
                 self._apply(c.on_done_proposed(*item, now))
             elif kind == "caught_up":
-                self._apply(c.on_caught_up(now))
+                self._apply(c.on_caught_up(now, item))
             elif kind == "confirmed":
                 token, bids = item
                 self._apply(c.on_confirmed(token, bids, now))
@@ -535,90 +533,54 @@ class RobotProxy:
     # ------------------------------------------------------------- handlers
 
     def _on_spec(self, env: Envelope, key: str) -> None:
-        spec = env.body
-        assert isinstance(spec, MissionSpec)
-        # announced by the supervisor or an operator; a catch-up answer relays a fleet robot's copy
-        if env.origin not in (self.coord.p.fleet if self._late else COMMANDERS):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not the supervisor or an operator")
-            return
-        speed = float(getattr(self.clock, "speed", 1.0))
-        if not spec.stopped and abs(spec.speed - speed) > 1e-9 and not self.opts.driven:
-            if self._late:
-                return
-            raise UbswarmError(
-                f"mission {spec.mission.id} runs at speed {spec.speed:g} but this proxy's clock runs at "
-                f"{speed:g}; restart the peer with --speed {spec.speed:g}"
-            )
-        try:
-            self._apply(self.coord.on_spec(spec, self.clock.now(), late=self._late))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        assert isinstance(env.body, MissionSpec)
+        speed = None if self.opts.driven else float(getattr(self.clock, "speed", 1.0))
+        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed), key)
         self._prompt = True
 
     def _on_claim(self, env: Envelope, key: str) -> None:
-        claim = env.body
-        assert isinstance(claim, Claim)
+        assert isinstance(env.body, Claim)
         writer = parse_key(key).writer or env.origin
-        try:
-            self._apply(self.coord.on_claim(claim, writer, self.clock.now(), late=self._late))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        self._apply(self.coord.on_claim(env.body, writer, self.clock.now(), late=self._late), key)
 
     def _on_round(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Round)
-        try:
-            self.coord.on_round(env.body)
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        self._apply(self.coord.on_round(env.body, self.clock.now()), key)
 
     def _on_record(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Record)
-        self._apply(self.coord.on_record(env.body, self.clock.now()))
+        self._apply(self.coord.on_record(env.body, self.clock.now()), key)
 
     def _on_command(self, env: Envelope, key: str) -> None:
-        cmd = env.body
-        assert isinstance(cmd, Command)
-        if cmd.target != self.rid:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"command for {cmd.target}")
-            return
-        if cmd.action != Action.PING and env.origin not in COMMANDERS:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{cmd.action.value} command from {env.origin}: commands come "
-                            f"only from the supervisor or an operator ({', '.join(sorted(OPERATOR_IDS))})")
-            return
-        args = dict(cmd.args)
+        assert isinstance(env.body, Command)
+        self._apply(self.coord.on_command(env.body, self.clock.now(), env.origin), key)
+        self._prompt = True
+
+    def _host_command(self, e: fx.HostCommand) -> None:
+        """A command the coordinator accepted and the host carries out: HAL faults, a drain, a kill."""
+        args = dict(e.args)
         now = self.clock.now()
-        if cmd.action in (Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE):
-            dev = args.get("device", "")
-            fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[cmd.action]
-            inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
-            if inject is None:
-                raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
-            inject(dev)
-            if cmd.action == Action.RESTORE_DEVICE:
-                self._failed_devices.pop(dev, None)
-                self._apply(self.coord.on_view(self._view(), now))
-                self._publish_devices()
-            self._prompt = True  # a held sub-task may need handing over now
+        if e.action == Action.KILL:
+            if self.opts.driven:
+                raise UbswarmError("a driven proxy is killed by its driver (the simulator), not by a command")
+            log.warning("%s: killed by a command from %s", self.rid, e.origin)
+            threading.Thread(target=self.kill, name=f"kill-{self.rid}", daemon=True).start()
             return
-        if cmd.action == Action.DRAIN_BATTERY:
+        if e.action == Action.DRAIN_BATTERY:
             drain: Callable[[float], None] | None = getattr(self.hal, "drain", None)
             if drain is None:
                 raise HalError(f"{self.hal.backend} HAL cannot drain its battery", op="set", device=BATTERY)
             drain(float(args.get("mah", "0") or 0))
             self._apply(self.coord.on_view(self._view(), now))
-            self._prompt = True
             return
-        if cmd.action == Action.KILL:
-            if self.opts.driven:
-                raise ValueError("a driven proxy is killed by its driver (the simulator), not by a command")
-            log.warning("%s: killed by a command from %s", self.rid, env.origin)
-            threading.Thread(target=self.kill, name=f"kill-{self.rid}", daemon=True).start()
-            return
-        try:
-            self._apply(self.coord.on_command(cmd, now, env.origin))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
-        self._prompt = True
+        dev = args.get("device", "")
+        fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[e.action]
+        inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
+        if inject is None:
+            raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
+        inject(dev)
+        if e.action == Action.RESTORE_DEVICE:
+            self._apply(self.coord.on_devices({dev: DeviceState.OK}, now))
 
     def call_for_help(self, mid: str, sid: str) -> None:
         with self._lock:
@@ -627,7 +589,8 @@ class RobotProxy:
             self._run_deferred()
 
     # -------------------------------------------------------------- effects
-    def _apply(self, effects: Iterable[fx.Effect]) -> None:
+    def _apply(self, effects: Iterable[fx.Effect], key: str = "") -> None:
+        """Carry out the coordinator's effects (``key``: the input's, for a refusal's drop)."""
         for e in effects:
             if isinstance(e, fx.Publish):
                 self._publish(e.body)
@@ -646,14 +609,26 @@ class RobotProxy:
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
-                # one pending catch-up per mission (or of all): a flood of claims that ask for
-                # re-reads must not queue gets ahead of the calls for bids
-                if e.mission:
-                    with self._catchup_lock:
-                        if e.mission in self._catchup_pending:
-                            continue
-                        self._catchup_pending.add(e.mission)
                 self._deferred.append((self._catch_up, (e.mission, e.records)))
+            elif isinstance(e, fx.Refused):
+                self.refusals[e.reason] += 1
+                if e.report:
+                    self._report_error(e.detail)
+                else:
+                    self.drops.drop(key or f"{self.keys.prefix}/**", DropReason.UNEXPECTED, e.detail)
+            elif isinstance(e, fx.Log):
+                if coord_log.isEnabledFor(e.level):
+                    coord_log.log(e.level, e.fmt, *e.args)
+            elif isinstance(e, fx.StopWheels):
+                try:
+                    self.hal.write(WHEELS, (0.0, 0.0))
+                except HalError:
+                    pass
+            elif isinstance(e, fx.PublishDevices):
+                scan, self._scanned = self._scanned, None  # the scan that changed them, else a new one
+                self._publish_devices(scan)
+            elif isinstance(e, fx.HostCommand):
+                self._host_command(e)
 
     def _publish(self, body: Any) -> None:
         urgent = isinstance(body, Claim | Event)
@@ -754,9 +729,7 @@ class RobotProxy:
                     if env is not None and matches_key(key, env.body):
                         self._q.put(("late", (key, env)))
         finally:
-            with self._catchup_lock:
-                self._catchup_pending.discard(mission)
-        self._q.put(("caught_up", None))
+            self._q.put(("caught_up", mission))
         self._prompt = True
 
     # -------------------------------------------------------------- executing
@@ -764,22 +737,8 @@ class RobotProxy:
         now = self.clock.now()
         c = self.coord
         self._apply(c.tick(now))
-        paused = c.paused
-        if paused and not self._paused and self._jobs:
-            try:
-                self.hal.write(WHEELS, (0.0, 0.0))  # no quorum: stand still until it is back
-            except HalError:
-                pass
-        self._paused = paused
-        overridden = self.hal_server.overridden() if self._jobs else frozenset()
-        if overridden and not self._overridden:
-            log.info("%s: jobs wait: a remote client holds the lock of %s", self.rid, ", ".join(sorted(overridden)))
-            try:
-                self.hal.write(WHEELS, (0.0, 0.0))  # the lock holder drives; the sub-task waits
-            except HalError:
-                pass
-        self._overridden = overridden
-        if not paused and not overridden:
+        self._apply(c.on_overridden(self.hal_server.overridden() if self._jobs else frozenset(), now))
+        if c.stepping:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))
         if now - self._last_status >= speed / self.opts.status_hz:
@@ -802,9 +761,7 @@ class RobotProxy:
             if step.failed:
                 self._jobs.pop(key, None)
                 job.ctx.stop()
-                self._failed_devices[step.failed] = DeviceState.FAILED
-                self._apply(c.on_view(self._view(), now))
-                self._publish_devices()
+                self._apply(c.on_devices({step.failed: DeviceState.FAILED}, now))
                 self._apply(c.on_job_failed(job.mission, job.subtask, step.failed, now))
             elif step.done:
                 self._jobs.pop(key, None)
@@ -878,9 +835,8 @@ class RobotProxy:
 
     # --------------------------------------------------------------- the robot
     def _view(self) -> Robot:
-        """This robot as it is now: sensed battery and pose, only healthy devices."""
-        devices = tuple(d for d in self.robot.devices if d.name not in self._failed_devices)
-        return replace(self.robot, battery_mah=self._battery(), pose=self.odometry.pose, devices=devices)
+        """This robot as it is now: sensed battery and pose (the coordinator drops failed devices)."""
+        return replace(self.robot, battery_mah=self._battery(), pose=self.odometry.pose)
 
     def _battery(self) -> float:
         """Remaining charge as the board reports it; 0 when it cannot be read."""
@@ -893,7 +849,7 @@ class RobotProxy:
         s = self.coord.robot_state()
         if s in (RobotState.FAILED, RobotState.AUCTIONING, RobotState.REASONING):
             return s
-        if self._jobs and not self._paused:
+        if self._jobs and not self.coord.paused:
             return next(iter(self._jobs.values())).state
         return RobotState.IDLE
 
@@ -901,7 +857,7 @@ class RobotProxy:
         p = self.odometry.pose
         # bounded: a status must always encode (the codec's item limit), whatever the claims say
         held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held()[:MAX_STATUS_HELD])
-        devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
+        devices = tuple((d.name, self.coord.failed.get(d.name, DeviceState.OK)) for d in self.robot.devices)
         return Status(
             self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
             self.robot.slip, self.coord.mode(),
@@ -931,24 +887,17 @@ class RobotProxy:
     def _take_scan(self, scan: Sequence[DeviceInfo]) -> None:
         """A scan the HAL made: a fleet device that is not ok leaves the view (and one that is ok
         again comes back), utilities follow, and the inventory is published."""
-        fleet_devices = {x.name for x in self.robot.devices}
-        for d in scan:
-            if d.name not in fleet_devices:
-                continue  # found by the scan only: published, not bid with
-            if d.state == DeviceState.OK:
-                self._failed_devices.pop(d.name, None)
-            else:
-                known = d.state in DeviceState._value2member_map_
-                self._failed_devices[d.name] = DeviceState(d.state) if known else DeviceState.FAILED
-        self._apply(self.coord.on_view(self._view(), self.clock.now()))
-        self._publish_devices(scan)
+        states = {d.name: DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED
+                  for d in scan}
+        self._scanned = tuple(scan)
+        self._apply(self.coord.on_devices(states, self.clock.now()))
 
     def _devices(self, scan: Sequence[DeviceInfo] | None = None) -> Devices:
         scan = self._scan() if scan is None else scan
         reports = tuple(
             DeviceReport(
                 d.name, d.pin, str(d.kind), d.model,
-                self._failed_devices.get(d.name, DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED),
+                self.coord.failed.get(d.name, DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED),
                 next((x.current_ma for x in self.robot.devices if x.name == d.name), 0.0),
             )
             for d in scan

@@ -1,0 +1,65 @@
+"""The coordinator: who holds what, decided without I/O (a sans-I/O protocol core).
+
+One :class:`Coordinator` per robot.  It keeps the runs (missions it knows),
+the claim table, the live set, pending work and its own jobs.  Its handlers
+(``on_spec``, ``on_claim``, ``on_join``, ``on_leave``, ``on_heard``,
+``on_command``, ``on_gathered``, ``on_bids``, ``on_job_*``, ``tick(now)``)
+take the time as an argument and return :mod:`.effects`; nothing here reads a
+clock, opens a socket or starts a thread, so the proxy wires it to Zenoh and
+the HAL, and :mod:`ubswarm_mesh.chaos` drives many of them on a simulated
+network from one seed.
+
+Rules (docs/design.md "Coordinator" gives the reasons):
+
+* **Quorum.**  Only robot ids of the fleet count: as live robots, as bidders,
+  as holders and as the auctioneer.  A robot has quorum while a majority of
+  the fleet (itself included) is live in its view.  Without it the robot
+  starts no auction, pauses its jobs at once and, after ``fence_s`` more,
+  abandons them.  A new epoch (the initial plan, an auction's outcome) also
+  needs answers from a majority: the replies to the call are the proof that
+  the caller is on the majority side *now*, not as its liveliness view was a
+  lease ago.
+* **Orphans.**  A held claim whose holder has left is re-auctioned by the
+  auctioneer (the live fleet robot with the smallest id) only after
+  ``orphan_wait_s`` (the host sets lease + ``fence_s``): a holder that was
+  merely cut off sees its quorum go within a lease and pauses, so two holder
+  sets never work at once.  A bidder that still sees a "dead" holder alive
+  vetoes the crash auction (a caller cut off link by link must not take the
+  work of robots the others still see).
+* **Initial plan.**  Every robot publishes its utilities; the auctioneer
+  gathers them and publishes the epoch-1 claims of the whole plan.  Any robot
+  that becomes auctioneer while a mission has no claims gathers again, so a
+  planner that dies mid-plan is replaced.
+* **Writers.**  A claim from the wire is taken only from its current holder or
+  the auctioneer, one epoch at a time, "done" only from a holder of the claim it
+  finishes (:meth:`Coordinator.authority`); commands only from the supervisor
+  or an operator, an assign only from the supervisor of a centralized mission.
+  Tables fed from the network are bounded (``limits``) and count what they evict.
+* **Convergence.**  Claims merge by :func:`.claims.supersedes` (a total
+  order), so any two robots that saw the same claims agree.  After a heal and
+  on joins, robots re-read the claims (``CatchUp``) and republish those they
+  hold or finished.
+"""
+
+from __future__ import annotations
+
+from ...keys import SUPERVISOR_ID
+from ...limits import MAX_EPOCH
+from ..bids import AUCTIONEER_REASONS, Snapshot, bid_from
+from ..effects import Call
+from .auctions import Auctions
+from .authority import Authority
+from .finishes import Finishes
+from .membership import Membership
+from .runs import Runs
+from .state import ADDED, REMOVED, Params, Phase
+from .timers import Timers
+from .views import Views
+
+__all__ = ["Coordinator", "Params", "Phase", "Snapshot", "Call", "bid_from", "AUCTIONEER_REASONS", "REMOVED", "ADDED",
+           "MAX_EPOCH", "SUPERVISOR_ID"]
+
+
+class Coordinator(Membership, Authority, Auctions, Finishes, Runs, Views, Timers):
+    """One robot's protocol state: the facade over its parts (one module per concern).
+    Not thread-safe: the host serialises calls."""

@@ -1,0 +1,143 @@
+"""Auctions: calls for bids (hand-overs, help, crashes, unassigned work) and their outcome."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from ... import auction as rules
+from ...wire.messages import (
+    Bid,
+    Claim,
+    ClaimState,
+    Event,
+    EventType,
+    Round,
+)
+from ..effects import (
+    Call,
+    CallForBids,
+    Effect,
+    Journal,
+    LogLevel,
+    Publish,
+)
+from .state import State, _Auction, _changes
+
+
+class Auctions(State):
+    @_changes
+    def on_job_stuck(self, mid: str, sid: str, now: float) -> list[Effect]:
+        """No encoder progress: call for one more robot (once per holder set).  Centralized, the
+        ``help`` event is the call: the supervisor adds the fittest free robot."""
+        run = self.runs.get(mid)
+        k = (mid, sid)
+        c = self.claims.get(mid, sid)
+        if run is None or k not in self.jobs or c is None or (k, c.holders) in self._helping:
+            return []
+        self._helping.add((k, c.holders))
+        out: list[Effect] = [Publish(Event(self.rid, EventType.HELP, mid, sid, "no encoder progress"))]
+        return out if run.centralized else out + self.call_for_help(mid, sid, now)
+
+    @_changes
+    def call_for_help(self, mid: str, sid: str, now: float) -> list[Effect]:
+        return self._call(mid, sid, "help", frozenset({self.rid}), now, add=True)
+
+    def _hand_over(self, mid: str, sid: str, reason: str, now: float) -> list[Effect]:
+        """Give up a held sub-task: release it to the supervisor, or auction it to the team."""
+        run = self.runs.get(mid)
+        c = self.claims.get(mid, sid)
+        if run is None or not run.active or c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
+            return []
+        if run.centralized:
+            rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED)
+            return [Journal("release", mid, sid, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
+        self._handing_over.add((mid, sid))
+        self._handover_why[(mid, sid)] = reason
+        return self._call(mid, sid, reason, frozenset({self.rid}), now)
+
+    def _call(self, mid: str, sid: str, reason: str, exclude: frozenset[str], now: float, *, add: bool = False) -> list[Effect]:
+        run = self.runs.get(mid)
+        if run is None or not run.active or not self.can_decide(now):
+            return []
+        if any((a.mission, a.subtask) == (mid, sid) for a in self._inflight.values()):
+            return []
+        self._token += 1
+        self._asked_at[self._token] = now
+        own = (mid, sid) in self._handing_over
+        self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
+        m = run.spec.mission
+        expected = frozenset(r for r in (self.live & self.p.fleet) if r not in exclude and (not m.robots or r in m.robots))
+        call = Call(reason, self.rid, dead=exclude if reason == "crash" else frozenset())
+        return [CallForBids(self._token, mid, sid, call, expected, m.gains.t_out)]
+
+    @_changes
+    def on_bids(self, token: int, bids: Iterable[Bid], latency_ms: float, now: float) -> list[Effect]:
+        a = self._inflight.pop(token, None)
+        if a is None:
+            return []
+        mid, sid = a.mission, a.subtask
+        k = (mid, sid)
+        run = self.runs.get(mid)
+        if a.own:
+            self._handing_over.discard(k)
+        cur = self.claims.get(mid, sid)
+        if run is None or not run.active or (cur is not None and cur.state == ClaimState.DONE):
+            return []
+        if cur != a.old:
+            return []  # someone else settled it meanwhile
+        if not self.can_decide(now):
+            if a.own:
+                self._handing_over.add(k)  # retried once quorum is back
+            return []
+        st = run.spec.mission.subtask(sid)
+        valid_bidders = (self.live | {self.rid}) & self.p.fleet
+        bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
+        answered = {b.robot for b in bids} | {self.rid}
+        finished = max((b for b in bids if b.done_epoch > 0 and b.done_holders), key=lambda b: b.done_epoch, default=None)
+        if finished is not None and a.reason in ("crash", "unassigned") and (cur is None or cur.epoch <= finished.done_epoch):
+            # someone accepted a finish of it: the work was done; adopt the finish, redo nothing
+            done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE)
+            if self.refusal(done) is None:
+                return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by %s); adopting it", mid, sid,
+                                  finished.done_holders[0], finished.robot), *self._apply(done, self.rid, now), Publish(done)]
+        vetoed = any(b.veto for b in bids)
+        if len(answered) < self.p.quorum or vetoed:
+            # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
+            if a.own:
+                self._handing_over.add(k)
+            if vetoed:
+                run.orphan_since[sid] = now
+                self._note_asked(mid, now)
+                return [self._say(LogLevel.INFO, "crash auction %s/%s vetoed; re-reading its claims", mid, sid),
+                        *self._catch_up(mid, now=now)]
+            return [self._say(LogLevel.INFO, "auction %s/%s (%s) decided nothing: %d of %d needed answered", mid, sid,
+                              a.reason, len(answered), self.p.quorum)]
+        gone = frozenset() if a.add else a.exclude
+        old = a.old
+        keep = tuple(h for h in (old.holders if old and old.state == ClaimState.HELD else ()) if h in self.live and h not in gone)
+        need = 1 if a.add else st.robots - len(keep)
+        if need <= 0:
+            return []
+        eligible = [b for b in bids if b.robot not in a.exclude and b.robot not in keep]
+        winners = rules.decide_many(eligible, need)
+        epoch = (cur.epoch if cur else 0) + 1
+        expected = {r for r in (self.live & self.p.fleet) if r not in a.exclude}
+        summary = Round(mid, sid, self.rid, a.reason, tuple(bids), ",".join(b.robot for b in winners), epoch,
+                        tuple(sorted(expected - answered)), latency_ms)
+        run.last_retry[sid] = now
+        if winners or (keep and a.add):
+            claim = Claim(mid, sid, keep + tuple(b.robot for b in winners), max((b.utility for b in winners), default=0.0), epoch)
+        else:
+            if (cur is None or cur.state == ClaimState.RELEASED) and not keep:
+                return [Publish(summary)]  # still nobody fit: no new epoch, the retry goes on
+            claim = Claim(mid, sid, keep, 0.0, epoch, ClaimState.RELEASED if not keep else ClaimState.HELD)
+        out: list[Effect] = []
+        if old is not None and self.rid in old.holders and self.rid not in claim.holders:
+            out.append(Journal("release", mid, sid, old.epoch, old.holders))
+        self.on_round(summary)
+        out += self._apply(claim, self.rid, now)
+        out += [Publish(claim), Publish(summary)]  # the hand-over first; the summary for the tools after it
+        out.append(self._say(LogLevel.INFO, "auction %s/%s (%s): %s in %.1f ms", mid, sid, a.reason,
+                             summary.winner or "no winner", latency_ms))
+        return out + self._start_ready(now)
+

@@ -1,0 +1,194 @@
+"""Authority: which claim is taken from whom, and applying it to the table."""
+
+from __future__ import annotations
+
+from ...keys import SUPERVISOR_ID
+from ...limits import (
+    MAX_EPOCH,
+    MAX_SUBTASKS,
+    MAX_UNKNOWN_MISSIONS,
+    UNKNOWN_CATCHUP_S,
+)
+from ...wire.messages import (
+    Claim,
+    ClaimState,
+    Event,
+    EventType,
+    Outcome,
+)
+from ..claims import supersedes
+from ..effects import (
+    Effect,
+    Journal,
+    LogLevel,
+    Publish,
+    Refusal,
+    Refused,
+    StopJob,
+)
+from .state import Phase, State
+
+
+class Authority(State):
+    def on_claim(self, claim: Claim, writer: str, now: float, *, late: bool = False) -> list[Effect]:
+        """A claim seen on the wire, written by ``writer`` (the key's writer segment).
+        ``late``: a catch-up answer, relayed by ``writer`` from what it accepted.  A refused
+        claim changes nothing and returns one :class:`Refused` (:meth:`refusal`,
+        :meth:`authority` say why)."""
+        if supersedes(claim, self.claims.get(claim.mission, claim.subtask)):
+            self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
+        why = self.refusal(claim) or self.authority(claim, writer, late=late)
+        if why is not None:
+            if why.reason == Refusal.LAGGING:
+                self._lagging(claim.mission)  # this robot may have missed claims: re-read them
+            return [why]
+        out: list[Effect] = []
+        mid = claim.mission
+        if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
+            # claims before their spec (a late joiner, a restart): kept for a few missions only
+            if self.claims.get(mid, claim.subtask) is None and self.claims.count(mid) >= MAX_SUBTASKS:
+                return [Refused(Refusal.FULL, f"{MAX_SUBTASKS} claims of unknown mission {mid} kept already")]
+            if mid not in self._unknown and len(self._unknown) >= MAX_UNKNOWN_MISSIONS:
+                oldest, _ = self._unknown.popitem(last=False)
+                self._drop_mission(oldest)
+                self.evicted["unknown_missions"] += 1
+            self._unknown[mid] = None
+            self._unknown.move_to_end(mid)
+            if now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
+                self._last_unknown_catchup = now
+                self._note_asked(mid, now)
+                out += self._catch_up(mid, now=now)
+        out += self._apply(claim, writer, now)
+        return out + self._start_ready(now) if out else out
+
+    def refusal(self, claim: Claim) -> Refused | None:
+        """Why a claim is refused whoever wrote it (None when its shape is fine).  Pure."""
+        strangers = [h for h in claim.holders if h not in self.p.fleet]
+        if strangers:
+            return Refused(Refusal.STRANGER, f"claim names robot(s) not in the fleet: {', '.join(strangers)}")
+        if claim.epoch < 1 or claim.epoch > MAX_EPOCH:
+            return Refused(Refusal.MALFORMED, f"claim epoch {claim.epoch} is outside 1..2^53")
+        if claim.state != ClaimState.RELEASED and not claim.holders:
+            return Refused(Refusal.MALFORMED, f"a {claim.state.value} claim names no holder")
+        if len(set(claim.holders)) != len(claim.holders):
+            return Refused(Refusal.MALFORMED, "a claim names a holder twice")
+        run = self.runs.get(claim.mission)
+        if run is not None:
+            m = run.spec.mission
+            try:
+                st = m.subtask(claim.subtask)
+            except KeyError:
+                return Refused(Refusal.MALFORMED, f"mission {claim.mission} has no sub-task {claim.subtask}")
+            pool = set(st.allowed or m.robots or self.p.fleet)
+            outside = [h for h in claim.holders if h not in pool]
+            if outside:
+                return Refused(Refusal.NOT_ALLOWED, f"{', '.join(outside)} may not take {claim.mission}/{claim.subtask}")
+            if not run.active and claim.state != ClaimState.DONE:
+                return Refused(Refusal.ENDED, f"mission {claim.mission} has ended")
+        return None
+
+    def _lagging(self, mid: str) -> None:
+        """A fleet robot's claim could not be checked against the history known here: this robot
+        may have missed claims; re-read that mission's (known missions only: a stranger's
+        flood must not turn into catch-ups)."""
+        if mid in self.runs:
+            self._unverified.add(mid)
+        else:  # a mission unknown here (a restart that missed its spec and record): one slot, rate-limited
+            self._lag_unknown = mid
+
+    def authority(self, claim: Claim, writer: str, *, late: bool = False) -> Refused | None:
+        """Why ``writer`` may not make this claim now (None when it may).  Pure: a refusal for
+        a history this robot may have missed (:attr:`Refusal.LAGGING`) makes :meth:`on_claim`
+        re-read it.
+
+        A claim is taken from its current holder or the auctioneer, the epoch advancing by
+        exactly one; "done" only from a holder of the claim it finishes (or the auctioneer
+        adopting that finish); in a centralized mission also from the supervisor.  A claim
+        that changes nothing (a republication, an older one) is always taken.  A catch-up
+        answer (``late``) is relayed by a fleet robot and cannot be checked against a
+        history this robot missed; it is taken from any fleet robot.
+        """
+        mid, sid = claim.mission, claim.subtask
+        cur = self.claims.get(mid, sid)
+        run = self.runs.get(mid)
+        e = cur.epoch if cur is not None else 0
+        if writer == SUPERVISOR_ID:
+            if run is None or not run.centralized or not run.active:
+                return Refused(Refusal.SUPERVISOR, "claims come from the supervisor only in a centralized mission")
+            if claim.state == ClaimState.DONE:
+                return Refused(Refusal.SUPERVISOR, "the supervisor does not declare work done")
+            if claim != cur and claim.epoch != e + 1:
+                return Refused(Refusal.SUPERVISOR, f"the supervisor's claim has epoch {claim.epoch}; {e + 1} was due")
+            return None
+        if writer not in self.p.fleet:
+            return Refused(Refusal.STRANGER, f"claim written by {writer}, not a robot of the fleet")
+        if not supersedes(claim, cur):
+            return None  # changes nothing here
+        if writer == self.rid:
+            return Refused(Refusal.NOT_WRITER, f"a claim in this robot's own name ({self.rid}) that it did not make")
+        if late:
+            return None
+        held_by_writer = cur is not None and cur.state == ClaimState.HELD and writer in cur.holders
+        if claim.state == ClaimState.DONE:
+            if cur is None or cur.state != ClaimState.HELD or claim.epoch != e or claim.holders != cur.holders:
+                return Refused(Refusal.LAGGING, f"done of {mid}/{sid} at epoch {claim.epoch} by {','.join(claim.holders)} "
+                               f"does not finish the claim known here "
+                               f"({cur.state.value + ' at epoch ' + str(e) if cur else 'none'})")
+            if not (writer in claim.holders or self.may_auction(writer)):
+                return Refused(Refusal.NOT_WRITER, f"done of {mid}/{sid} written by {writer}, neither a holder nor the auctioneer")
+            return None
+        if claim.epoch > e + 1:
+            return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
+        if claim.epoch == e + 1:
+            if held_by_writer or self.may_auction(writer):
+                return None
+            return Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} written by {writer}, neither its holder nor the auctioneer")
+        # the same epoch, decided differently (two auctioneers raced): the total order settles it
+        if writer in claim.holders or self.may_auction(writer):
+            return None
+        return Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {e} written by {writer}, neither a holder nor the auctioneer")
+
+    def _apply(self, claim: Claim, writer: str, now: float) -> list[Effect]:
+        old = self.claims.get(claim.mission, claim.subtask)
+        if not self.claims.apply(claim):
+            return []
+        k = (claim.mission, claim.subtask)
+        self.writers[k] = writer
+        acc = self._accepted.get(k)
+        if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]
+                                or (claim.epoch == acc[0] and claim.holders[:1] != acc[1][:1])):
+            del self._accepted[k]  # the finish accepted here lost to a newer claim (or the tie-break)
+        run = self.runs.get(claim.mission)
+        out: list[Effect] = []
+        mine_before = old is not None and old.state == ClaimState.HELD and self.rid in old.holders
+        mine_now = claim.state == ClaimState.HELD and self.rid in claim.holders
+        if mine_now and not (mine_before and old is not None and old.epoch == claim.epoch):
+            out.append(Journal("claim", claim.mission, claim.subtask, claim.epoch, claim.holders))
+        if not mine_now or self._finished.get(k, claim.epoch) != claim.epoch:
+            self._finished.pop(k, None)
+        if k in self.jobs and not mine_now:
+            del self.jobs[k]
+            out.append(StopJob(*k, "done" if claim.state == ClaimState.DONE else "lost"))
+        if k in self.jobs and mine_now:
+            self.jobs[k] = claim.epoch  # same job, more co-holders (help)
+        if mine_before and not mine_now and claim.state != ClaimState.DONE and old is not None:
+            if self.rid not in claim.holders and claim.epoch > old.epoch:
+                out.append(Journal("lost", claim.mission, claim.subtask, old.epoch, old.holders))
+                if writer != self.rid:
+                    out.append(self._say(LogLevel.WARNING, "lost its claim on %s/%s (epoch %d -> %d, now %s)", *k,
+                                         old.epoch, claim.epoch, ",".join(claim.holders) or "nobody"))
+                    out.append(Publish(Event(self.rid, EventType.LOST_CLAIM, *k, f"epoch {claim.epoch}")))
+        if run is not None:
+            if run.phase == Phase.PLANNING:
+                run.phase = Phase.RUNNING
+            run.orphan_since.pop(claim.subtask, None)
+            if run.record is not None:
+                run.record.on_claim(now, claim, writer, self.claims.mission(claim.mission))
+            if run.active and claim.state == ClaimState.DONE:
+                done = self.claims.done(claim.mission)
+                if all(s in done for s in run.spec.mission.ids):
+                    out += self._end(claim.mission, Outcome.COMPLETE, now)
+                    if writer == self.rid:
+                        out.append(Publish(self.records[claim.mission]))
+        return out
+

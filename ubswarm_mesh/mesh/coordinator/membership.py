@@ -1,0 +1,120 @@
+"""Membership and quorum: who is live, who is the auctioneer, whether this robot may decide."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from ...wire.messages import (
+    Event,
+    EventType,
+    Mode,
+)
+from ..claims import auctioneer
+from ..effects import (
+    CatchUp,
+    Effect,
+    Journal,
+    LogLevel,
+    Publish,
+)
+from .state import State, _changes
+
+
+class Membership(State):
+    def has_quorum(self) -> bool:
+        return not self.cut_off and len(self.live & self.p.fleet) >= self.p.quorum
+
+    def can_decide(self, now: float) -> bool:
+        """May this robot start an auction or a plan now?"""
+        return self.has_quorum() and not self._resyncing
+
+    @property
+    def paused(self) -> bool:
+        """Jobs stand still: no quorum, or quorum just regained and the claims not yet re-read."""
+        return self._unfresh_since is not None or self._resyncing
+
+    @_changes
+    def on_caught_up(self, now: float, mission: str = "") -> list[Effect]:
+        """The host handed over everything a CatchUp (of ``mission``, or of all) fetched: work may go on."""
+        self._catching_up.pop(mission, None)
+        if self._resyncing:
+            self._resyncing = False
+            return [self._say(LogLevel.INFO, "claims re-read; resuming")]
+        return []
+
+    def _catch_up(self, mission: str = "", records: tuple[str, ...] | None = None, *, now: float) -> list[Effect]:
+        """One CatchUp of ``mission`` at a time (a flood of claims that ask for re-reads must not
+        queue gets ahead of the calls for bids); re-reads of all are never held back."""
+        if mission:
+            if now - self._catching_up.get(mission, -math.inf) < self.p.request_expiry_s:
+                return []
+            self._catching_up[mission] = now
+        return [CatchUp(mission, records)]
+
+    def auctioneer(self) -> str | None:
+        return auctioneer(self.live & self.p.fleet)
+
+    def is_auctioneer(self) -> bool:
+        return self.auctioneer() == self.rid
+
+    def may_auction(self, rid: str) -> bool:
+        """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live)?"""
+        return rid in self.p.fleet and auctioneer((self.live & self.p.fleet) | {rid}) == rid
+
+    @_changes
+    def start(self, now: float) -> list[Effect]:
+        self._last_republish = now
+        return [Publish(Event(self.rid, EventType.JOINED)), CatchUp()]
+
+    @_changes
+    def on_join(self, rid: str, now: float) -> list[Effect]:
+        if rid not in self.p.fleet or rid == self.rid:
+            return []
+        out: list[Effect] = []
+        if rid not in self.live:
+            self.live.add(rid)
+            out.append(Journal("alive", holders=(rid,)))
+        if self.cut_off:
+            self.cut_off = False
+            out.append(self._say(LogLevel.WARNING, "reconnected after being cut off; re-reading the claims"))
+        if self._resync_at is None:
+            self._resync_at = now + self.p.resync_s
+        return out
+
+    @_changes
+    def on_leave(self, rid: str, now: float) -> list[Effect]:
+        if rid not in self.live or rid == self.rid:
+            return []
+        self.live.discard(rid)
+        out: list[Effect] = [Journal("declared_dead", holders=(rid,))]
+        if len(self.live) == 1 and len(self.p.fleet) > 1:
+            # every peer vanished at once: far likelier that we were cut off
+            self.cut_off = True
+            out.append(self._say(LogLevel.WARNING, "every peer vanished; assuming this robot was cut off"))
+        return out
+
+    @_changes
+    def on_transport(self, isolated: bool, now: float, local: frozenset[str] = frozenset()) -> list[Effect]:
+        """This robot's session lost (or regained) every link to other processes.  ``local``:
+        the robots sharing the session (a gateway); when they are a majority themselves,
+        losing the others cuts off the others, not them."""
+        mine = (local | {self.rid}) & self.p.fleet
+        if isolated and not self.cut_off and len(mine) < self.p.quorum:
+            self.cut_off = True
+            return [self._say(LogLevel.WARNING, "lost every connection; taking no one's work until reconnected")]
+        if not isolated and self.cut_off:
+            self.cut_off = False
+            if self._resync_at is None:
+                self._resync_at = now + self.p.resync_s
+        return []
+
+    @_changes
+    def supervisor_left(self, now: float) -> list[Effect]:
+        out: list[Effect] = []
+        for run in self.runs.values():
+            if run.centralized and run.active:
+                out.append(self._say(LogLevel.WARNING, "supervisor gone; mission %s goes on decentralized", run.spec.mission.id))
+                run.spec = replace(run.spec, mode=Mode.DECENTRALIZED)
+        return out
+

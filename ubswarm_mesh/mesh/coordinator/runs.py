@@ -1,0 +1,262 @@
+"""Runs: missions announced, planned, ended, recorded; the operator's and supervisor's commands."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from ...keys import OPERATOR_IDS, SUPERVISOR_ID
+from ...limits import (
+    MAX_ACTIVE_MISSIONS,
+    MAX_RECORDS,
+    MAX_SUBTASKS,
+)
+from ...wire.messages import (
+    Action,
+    Claim,
+    Command,
+    Event,
+    EventType,
+    MissionSpec,
+    Mode,
+    Outcome,
+    Record,
+    Round,
+)
+from .. import allocation
+from ..effects import (
+    Effect,
+    HostCommand,
+    LogLevel,
+    Publish,
+    Refusal,
+    Refused,
+    StopJob,
+)
+from ..records import RunRecord
+from .state import ADDED, REMOVED, Phase, State, _changes, _Run
+
+COMMANDERS = frozenset({SUPERVISOR_ID, *OPERATOR_IDS})  # origins whose commands and specs are taken
+HOST_ACTIONS = frozenset({Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE, Action.DRAIN_BATTERY, Action.KILL})
+
+
+class Runs(State):
+    @_changes
+    def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False, origin: str | None = None,
+                speed: float | None = None) -> list[Effect]:
+        """A mission spec.  ``origin`` (the envelope's; None: not checked) must be the supervisor or an
+        operator, or for a catch-up answer (``late``) a fleet robot.  ``speed``: the host clock's
+        (None: not checked); a spec at another speed is refused, and reported unless late."""
+        mid = spec.mission.id
+        if origin is not None and origin not in (self.p.fleet if late else COMMANDERS):
+            return [Refused(Refusal.ORIGIN, f"mission spec from {origin}, not the supervisor or an operator")]
+        if speed is not None and not spec.stopped and abs(spec.speed - speed) > 1e-9:
+            if late:
+                return []
+            return [Refused(Refusal.SPEED, f"mission {mid} runs at speed {spec.speed:g} but this proxy's clock runs at "
+                            f"{speed:g}; restart the peer with --speed {spec.speed:g}", report=True)]
+        run = self.runs.get(mid)
+        if spec.stopped:
+            return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active else []
+        if run is not None:
+            if run.active or late:
+                return []  # known; an old copy from a peer that has not heard of the end
+            del self.runs[mid]  # announced again after it ended: a new run of that mission
+            self.records.pop(mid, None)
+            self.claims.forget(mid)
+        if len(spec.mission.subtasks) > MAX_SUBTASKS:
+            return [Refused(Refusal.FULL, f"mission {mid} has {len(spec.mission.subtasks)} sub-tasks, more than {MAX_SUBTASKS}")]
+        if sum(1 for r in self.runs.values() if r.active) >= MAX_ACTIVE_MISSIONS:
+            self.evicted["missions"] += 1
+            return [Refused(Refusal.FULL, f"{MAX_ACTIVE_MISSIONS} missions already run here; mission {mid} refused")]
+        self._unknown.pop(mid, None)
+        participating = not spec.mission.robots or self.rid in spec.mission.robots
+        phase = Phase.PLANNING if participating else Phase.OBSERVING
+        run = _Run(spec, phase, record=RunRecord(spec), planning_since=now)
+        if spec.mode == Mode.CENTRALIZED and participating:
+            run.phase = Phase.RUNNING
+        self.runs[mid] = run
+        out: list[Effect] = []
+        if self.claims.mission(mid):  # claims arrived before the spec (a late joiner, a restart)
+            if run.phase == Phase.PLANNING:
+                run.phase = Phase.RUNNING
+            done = self.claims.done(mid)
+            if all(s in done for s in spec.mission.ids):
+                return self._end(mid, Outcome.COMPLETE, now)
+        if participating:
+            run.utilities = self._utilities(spec, now)
+            out.append(Publish(self.utility_message()))
+        return out
+
+    @_changes
+    def on_gathered(self, token: int, table: Mapping[str, Mapping[str, tuple[float, float]]], now: float) -> list[Effect]:
+        """The utilities every robot shared, for the initial plan (auctioneer only)."""
+        run = next((r for r in self.runs.values() if r.gathering == token), None)
+        if run is None:
+            return []
+        run.gathering = 0
+        mid = run.spec.mission.id
+        if run.phase != Phase.PLANNING or self.claims.mission(mid) or not self.is_auctioneer() or not self.can_decide(now):
+            return []
+        m = run.spec.mission
+        expected = {r for r in self.live & self.p.fleet if not m.robots or r in m.robots}
+        got = {r: t for r, t in table.items() if r in expected}
+        if not expected <= set(got) and now - run.planning_since < m.gains.t_out:
+            return []  # not everyone has the spec yet: the next tick gathers again
+        if len(set(table) & self.p.fleet) < self.p.quorum:
+            return []  # too few answered to be sure this is the majority side
+        plan = allocation.allocate(m, got)
+        for st in m.subtasks:  # what nobody could take is retried after t_out, not at once
+            run.last_retry[st.id] = now
+        out: list[Effect] = []
+        for sid, holders in sorted(plan.items()):
+            claim = Claim(mid, sid, holders, max(got[h][sid][0] for h in holders), 1)
+            out += self._apply(claim, self.rid, now)
+            out.append(Publish(claim))
+        run.phase = Phase.RUNNING
+        out.append(self._say(LogLevel.INFO, "initial plan of %s from %d robots' utilities: %s", mid, len(got),
+                             {s: ",".join(h) for s, h in sorted(plan.items())}))
+        return out + self._start_ready(now)
+
+    def _end(self, mid: str, outcome: Outcome, now: float) -> list[Effect]:
+        run = self.runs[mid]
+        out: list[Effect] = [StopJob(m, s, outcome.value) for (m, s) in list(self.jobs) if m == mid]
+        for key in [k for k in self.jobs if k[0] == mid]:
+            del self.jobs[key]
+        self._handing_over = {k for k in self._handing_over if k[0] != mid}
+        run.phase = Phase.COMPLETE if outcome == Outcome.COMPLETE else Phase.STOPPED
+        self._ended[mid] = now
+        assert run.record is not None
+        rec = run.record.finish(outcome, now, self.rid)
+        self.records[mid] = rec
+        while len(self.records) > MAX_RECORDS:
+            oldest = min(self.records, key=lambda k: self.records[k].ended_at)
+            del self.records[oldest]
+            self._drop_mission(oldest)
+            self.evicted["records"] += 1
+        out.append(self._say(LogLevel.INFO, "mission %s %s", mid, outcome.value))
+        return out
+
+    @_changes
+    def on_record(self, rec: Record, now: float | None = None) -> list[Effect]:
+        """A record another robot kept.  A run still active here that the others saw end
+        (this robot missed its last DONE) ends too; otherwise the record is kept as it is."""
+        run = self.runs.get(rec.mission)
+        if run is not None and run.active:
+            if now is None or abs(rec.started_at - run.spec.started_at) > 1e-9:
+                return []  # another run of that mission id
+            out = self._end(rec.mission, rec.outcome, now)
+            self.records[rec.mission] = rec
+            return out
+        self.records.setdefault(rec.mission, rec)
+        return []
+
+    @_changes
+    def forget(self, mid: str) -> list[Effect]:
+        run = self.runs.get(mid)
+        if run is not None and run.active:
+            return []
+        self.records.pop(mid, None)
+        self._drop_mission(mid)
+        return []
+
+    @_changes
+    def on_round(self, r: Round, now: float = 0.0) -> list[Effect]:
+        """A round summary (for the record); refused when no fleet robot ran it."""
+        if r.caller not in self.p.fleet:
+            return [Refused(Refusal.STRANGER, f"round called by {r.caller}, not a robot of the fleet")]
+        run = self.runs.get(r.mission)
+        if run is not None and run.record is not None and r.subtask in run.spec.mission.ids:
+            run.record.on_round(r)
+        return []
+
+    @_changes
+    def on_command(self, cmd: Command, now: float, origin: str = "") -> list[Effect]:
+        """assign / release / stop / forget / remove / add; device faults, a battery drain and a kill
+        are carried out by the host (:class:`HostCommand`); a ping is only heard.
+
+        ``origin`` is the envelope's: commands come only from the supervisor or an operator
+        (``keys.OPERATOR_IDS``), an assign only from the supervisor, for a centralized mission,
+        at the next epoch.  Anything else is refused (changing nothing)."""
+        if cmd.target != self.rid:
+            return [Refused(Refusal.TARGET, f"command for {cmd.target}")]
+        if cmd.action == Action.PING:
+            return []
+        if origin not in COMMANDERS:
+            return [Refused(Refusal.ORIGIN, f"{cmd.action.value} command from {origin or 'nobody'}: commands come only "
+                            f"from the supervisor or an operator ({', '.join(sorted(OPERATOR_IDS))})")]
+        args = dict(cmd.args)
+        if cmd.action in HOST_ACTIONS:
+            return [HostCommand(cmd.action, tuple(sorted(args.items())), origin)]
+        if cmd.action == Action.REMOVE:
+            return self._remove(args.get("reassign", "1") != "0", now)
+        if cmd.action == Action.ADD:
+            return self._add(now)
+        if cmd.action == Action.ASSIGN:
+            if self.removed:
+                return [Refused(Refusal.OUT_OF_SERVICE,
+                                f"{self.rid} is out of service (removed by the operator); not taking {cmd.subtask}")]
+            if origin != SUPERVISOR_ID:
+                return [Refused(Refusal.SUPERVISOR, f"assign from {origin}: only the supervisor assigns")]
+            holders = tuple(h for h in args.get("holders", self.rid).split(",") if h)
+            try:
+                utility = float(args.get("utility", "0") or 0)
+            except ValueError:
+                return [Refused(Refusal.MALFORMED, f"assign: utility {args.get('utility')!r} is not a number")]
+            claim = Claim(cmd.mission, cmd.subtask, holders, utility if 0 <= utility <= 1e9 else 0.0, cmd.epoch)
+            if self.rid not in holders:
+                return [Refused(Refusal.MALFORMED, f"assign to {self.rid} names other holders ({', '.join(holders)})")]
+            cur = self.claims.get(cmd.mission, cmd.subtask)
+            if cur is not None and cur.epoch == cmd.epoch and cur.holders == holders and self.writers.get(
+                    (cmd.mission, cmd.subtask)) == SUPERVISOR_ID:
+                return []  # the supervisor's own claim of it came first
+            why = self.refusal(claim) or self.authority(claim, SUPERVISOR_ID)
+            if why is not None:
+                return [why]
+            # taken here only: the supervisor publishes the claim itself, a robot does not repeat it
+            return self._apply(claim, SUPERVISOR_ID, now) + self._start_ready(now)
+        if cmd.action == Action.RELEASE:
+            k = (cmd.mission, cmd.subtask)
+            out: list[Effect] = []
+            if self.jobs.pop(k, None) is not None:
+                out.append(StopJob(*k, "released"))
+            # hand it over (once: a repeated release of what it no longer holds does nothing)
+            if k not in self._handing_over:
+                out += self._hand_over(*k, "released", now)
+            return out
+        if cmd.action == Action.STOP:
+            run = self.runs.get(cmd.mission)
+            return self._end(cmd.mission, Outcome.STOPPED, now) if run is not None and run.active else []
+        if cmd.action == Action.FORGET:
+            return self.forget(cmd.mission)
+        return []
+
+    def _remove(self, reassign: bool, now: float) -> list[Effect]:
+        """Out of service: zero utilities, no bids; with ``reassign`` its held sub-tasks are auctioned
+        to the others now (released to the supervisor in centralized mode), else it finishes them."""
+        self.removed, self._reassign = True, reassign
+        out: list[Effect] = [self._say(LogLevel.WARNING, "%s%s", REMOVED, "; reassigning its sub-tasks" if reassign else ""),
+                             Publish(Event(self.rid, EventType.LEFT, detail=REMOVED + (
+            "; its sub-tasks reassigned" if reassign else "; finishing what it holds")))]
+        out += self._refresh_utilities(now)
+        if reassign:
+            out += self._give_up_all(now)
+        return out
+
+    def _add(self, now: float) -> list[Effect]:
+        if not self.removed:
+            return []
+        self.removed = self._reassign = False
+        return [self._say(LogLevel.INFO, "%s", ADDED), Publish(Event(self.rid, EventType.JOINED, detail=ADDED)), *self._refresh_utilities(now)]
+
+    def _give_up_all(self, now: float) -> list[Effect]:
+        out: list[Effect] = []
+        for c in self.held():
+            k = (c.mission, c.subtask)
+            if k in self._handing_over or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                continue
+            if self.jobs.pop(k, None) is not None:
+                out.append(StopJob(*k, "removed"))
+            self._finished.pop(k, None)
+            out += self._hand_over(c.mission, c.subtask, "removed", now)
+        return out
+

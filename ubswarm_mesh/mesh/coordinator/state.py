@@ -1,0 +1,185 @@
+"""The coordinator's state and the values it is made of (no I/O, no clock, no logging)."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import Counter, OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from ...kb.model import Robot
+from ...limits import MAX_ACTIVE_MISSIONS, MAX_UNKNOWN_MISSIONS
+from ...wire.messages import Claim, DeviceState, MissionSpec, Mode, Record
+from ..claims import ClaimTable
+from ..effects import Log, LogLevel
+from ..records import RunRecord
+
+__all__ = ["Params", "Phase", "State", "REMOVED", "ADDED"]
+
+
+def _changes(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Marks a call that may change what the snapshot and the answers show: it bumps ``version``."""
+
+    @functools.wraps(fn)
+    def call(self: State, *args: Any, **kw: Any) -> Any:
+        self.version += 1
+        return fn(self, *args, **kw)
+
+    return call
+
+
+# the detail of the LEFT / JOINED event a robot publishes when the operator removes or adds it
+REMOVED = "removed by the operator"
+ADDED = "added by the operator"
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Timing (in the coordinator's clock seconds) and membership."""
+
+    fleet: frozenset[str]  # robot ids that count (the fleet file's)
+    fence_s: float = 1.0  # after this long without quorum, abandon own jobs
+    orphan_wait_s: float = 11.0  # a left holder's work is re-auctioned after this (lease + fence)
+    republish_s: float = 4.0  # own held claims are republished this often
+    resync_s: float = 1.0  # joins within this window share one re-read of the claims
+    request_expiry_s: float = 60.0  # a request whose answer never came back is forgotten after this
+
+    def __post_init__(self) -> None:
+        if not self.fleet:
+            raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
+        for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s", "request_expiry_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Params.{name} must be a positive number of seconds, got {v!r}")
+        if self.orphan_wait_s <= self.fence_s:
+            raise ValueError(
+                f"Params.orphan_wait_s ({self.orphan_wait_s}) must exceed fence_s ({self.fence_s}): "
+                "give it the lease plus the fencing delay"
+            )
+
+    @property
+    def quorum(self) -> int:
+        return len(self.fleet) // 2 + 1
+
+
+class Phase(StrEnum):
+    PLANNING = "planning"  # waiting for the initial plan
+    RUNNING = "running"
+    OBSERVING = "observing"  # this robot takes no part (not in the mission's robots)
+    COMPLETE = "complete"
+    STOPPED = "stopped"
+
+
+@dataclass(slots=True)
+class _Run:
+    spec: MissionSpec
+    phase: Phase
+    utilities: dict[str, tuple[float, float]] = field(default_factory=dict)  # own: sid -> (u, f)
+    record: RunRecord | None = None
+    gathering: int = 0  # token of the gather in flight
+    last_gather: float = -math.inf
+    planning_since: float = 0.0
+    last_retry: dict[str, float] = field(default_factory=dict)
+    orphan_since: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def centralized(self) -> bool:
+        return self.spec.mode == Mode.CENTRALIZED
+
+    @property
+    def active(self) -> bool:
+        return self.phase in (Phase.PLANNING, Phase.RUNNING, Phase.OBSERVING)
+
+
+@dataclass(frozen=True, slots=True)
+class _Auction:
+    mission: str
+    subtask: str
+    reason: str
+    exclude: frozenset[str]
+    add: bool
+    old: Claim | None
+    own: bool  # a hand-over of this robot's own sub-task
+
+
+def _moved(new: float, old: float) -> bool:
+    """Has a fitness changed enough to tell the others (2 %, or eligibility)?"""
+    if (new > 0) != (old > 0):
+        return True
+    return abs(new - old) > 0.02 * max(abs(old), 1e-12)
+
+
+class State:
+    """The fields every part of the coordinator shares.  Not thread-safe: the host serialises calls."""
+
+    def __init__(self, robot: Robot, params: Params) -> None:
+        if robot.id not in params.fleet:
+            raise ValueError(f"robot {robot.id} is not in the fleet ({', '.join(sorted(params.fleet))})")
+        self.rid = robot.id
+        self.robot = robot
+        self.view = robot
+        self.p = params
+        self.claims = ClaimTable()
+        self.writers: dict[tuple[str, str], str] = {}  # who wrote the current claim
+        self.runs: dict[str, _Run] = {}
+        self.records: dict[str, Record] = {}
+        self.live: set[str] = {robot.id}
+        self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
+        self.cut_off = False
+        self._inflight: dict[int, _Auction] = {}
+        self._handing_over: set[tuple[str, str]] = set()
+        self._handover_why: dict[tuple[str, str], str] = {}  # the reason a hand-over's retries give
+        self.removed = False  # out of service (the operator's remove): bids for nothing, is given nothing
+        self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
+        self._reassign = False  # and hands over what it holds
+        self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
+        self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
+        self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
+        self._confirming: dict[int, tuple[str, str]] = {}
+        self._asked_at: dict[int, float] = {}  # token -> when asked (a host that never answers is forgotten)
+        self._token = 0
+        self._unfresh_since: float | None = None
+        self._resyncing = False
+        self._last_republish = -math.inf
+        self._resync_at: float | None = None
+        self._asked_spec: dict[str, float] = {}
+        self._ended: dict[str, float] = {}
+        self._unknown: OrderedDict[str, None] = OrderedDict()  # missions with claims, no spec yet
+        self._last_unknown_catchup = -math.inf
+        self._lag_unknown = ""  # the latest unknown mission a fleet robot's refused claim named
+        self._unverified: set[str] = set()  # missions a refused-but-plausible claim said we lag behind on
+        self._catching_up: dict[str, float] = {}  # mission -> when its CatchUp went out (until the host answers)
+        self._was_paused = False  # the jobs stood still at the last tick (wheels stopped once)
+        self.overridden: frozenset[str] = frozenset()  # devices a remote HAL client holds the lock of
+        self.failed: dict[str, DeviceState] = {}  # fleet devices known not ok (they leave the view)
+        self.evicted: Counter[str] = Counter()  # what bounded tables dropped, by table
+        # bumped by every call that may change snapshot(), known_specs(), answerable_claims() or
+        # records: a host rebuilds what its queryables answer with only when it moved
+        self.version = 0
+
+    def _say(self, level: LogLevel, fmt: str, *args: Any) -> Log:
+        """A log line about this robot (the host logs it)."""
+        return Log(level, "%s: " + fmt, (self.rid, *args))
+
+    def _running(self) -> tuple[str, ...]:
+        return tuple(sorted(mid for mid, r in self.runs.items() if r.active))
+
+    def _note_asked(self, mid: str, now: float) -> None:
+        self._asked_spec[mid] = now
+        while len(self._asked_spec) > MAX_ACTIVE_MISSIONS + MAX_UNKNOWN_MISSIONS:
+            del self._asked_spec[next(iter(self._asked_spec))]
+
+    def _drop_mission(self, mid: str) -> None:
+        """Everything kept about a mission, but its record."""
+        self.runs.pop(mid, None)
+        self.claims.forget(mid)
+        for table in (self.writers, self._accepted):
+            for k in [k for k in table if k[0] == mid]:
+                del table[k]
+        self._ended.pop(mid, None)
+        self._asked_spec.pop(mid, None)
+        self._unknown.pop(mid, None)
+

@@ -1,0 +1,214 @@
+"""Timers: quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
+
+from __future__ import annotations
+
+import math
+
+from ... import ruta
+from ...limits import (
+    UNKNOWN_CATCHUP_S,
+)
+from ...wire.messages import (
+    ClaimState,
+)
+from ..behaviours import name_for
+from ..effects import (
+    Call,
+    CatchUp,
+    Effect,
+    Gather,
+    LogLevel,
+    Publish,
+    StartJob,
+    StopJob,
+    StopWheels,
+)
+from .state import Phase, State
+
+
+class Timers(State):
+    def tick(self, now: float) -> list[Effect]:
+        """Timers: quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
+        out: list[Effect] = []
+        for token, at in list(self._asked_at.items()):
+            if token not in self._inflight and token not in self._confirming:
+                del self._asked_at[token]
+            elif now - at > self.p.request_expiry_s + 4 * max((r.spec.mission.gains.t_out for r in self.runs.values()), default=0.0):
+                # its answer never came back (a host that lost it): forget it so it can be asked again
+                del self._asked_at[token]
+                self.version += 1
+                a = self._inflight.pop(token, None)
+                if a is not None and a.own:
+                    self._handing_over.add((a.mission, a.subtask))
+                self._confirming.pop(token, None)
+        fresh = self.has_quorum()
+        if fresh and self._unfresh_since is not None:
+            # quorum is back: what happened meanwhile is unknown here until the claims are re-read
+            self._unfresh_since = None
+            self._resyncing = True
+            self.version += 1
+            out.append(CatchUp(records=self._running()))
+        if fresh:
+            fresh = not self._resyncing
+        elif self._unfresh_since is None:
+            self._unfresh_since = now
+            self.version += 1
+            if self.jobs:
+                out.append(self._say(LogLevel.WARNING, "no quorum (%d of %d needed); pausing its work",
+                                     self.p.quorum, len(self.p.fleet)))
+        elif self.jobs and now - self._unfresh_since >= self.p.fence_s:
+            for k in list(self.jobs):
+                out.append(StopJob(*k, "fenced"))
+            self.jobs.clear()
+        paused = self.paused
+        if paused and not self._was_paused and self.jobs:
+            out.append(StopWheels("no quorum"))  # stand still until it is back
+        self._was_paused = paused
+        for mid in sorted(self._unverified):
+            if now - self._asked_spec.get(mid, -math.inf) >= self.p.resync_s:
+                self._note_asked(mid, now)
+                out += self._catch_up(mid, now=now)
+        self._unverified.clear()
+        if self._lag_unknown and now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
+            # e.g. a done claim of a mission that ended while this robot was down: fetch its record
+            self._last_unknown_catchup = now
+            self._note_asked(self._lag_unknown, now)
+            out += self._catch_up(self._lag_unknown, (self._lag_unknown,), now=now)
+            self._lag_unknown = ""
+        if self._resync_at is not None and now >= self._resync_at:
+            self._resync_at = None
+            out.append(CatchUp(records=self._running()))
+            out += self._republish(now, done_too=True)
+        decide = fresh and self.is_auctioneer()
+        for mid, run in sorted(self.runs.items()):
+            if not run.active or run.centralized:
+                continue
+            m = run.spec.mission
+            if run.phase == Phase.PLANNING:
+                if decide and not run.gathering:  # a gathering waits for everyone itself (up to t_out)
+                    self._token += 1
+                    run.gathering = self._token
+                    run.last_gather = now
+                    expected = frozenset(r for r in self.live & self.p.fleet if not m.robots or r in m.robots)
+                    out.append(Gather(self._token, mid, Call("plan", self.rid), expected, m.gains.t_out))
+                continue
+            for st in m.subtasks:
+                c = self.claims.get(mid, st.id)
+                if c is not None and c.state == ClaimState.DONE:
+                    continue
+                if c is None or c.state == ClaimState.RELEASED:
+                    if decide and now - run.last_retry.get(st.id, -math.inf) >= m.gains.t_out:
+                        run.last_retry[st.id] = now
+                        out += self._call(mid, st.id, "unassigned", frozenset(), now)
+                    continue
+                dead = frozenset(h for h in c.holders if h not in self.live)
+                if not dead:
+                    run.orphan_since.pop(st.id, None)
+                    continue
+                since = run.orphan_since.setdefault(st.id, now)
+                if decide and now - since >= self.p.orphan_wait_s:
+                    out += self._call(mid, st.id, "crash", dead, now)
+                elif (now - since >= self.p.orphan_wait_s + m.gains.t_out
+                      and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
+                    # an orphan the auctioneer did not resolve within its wait and one call for bids:
+                    # perhaps its DONE never reached this robot (at the wait's end itself, every robot
+                    # asked at once while the auctioneer's call went out)
+                    self._note_asked(mid, now)
+                    out += self._catch_up(mid, now=now)
+        for k in sorted(self._finished):
+            c = self.claims.get(*k)
+            if fresh and c is not None and c.holders and c.holders[0] == self.rid:
+                out += self._confirm(k, now)
+        for k in sorted(self._handing_over):
+            if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                out += self._call(*k, self._handover_why.get(k, "sensor_failed"), frozenset({self.rid}), now)
+        if len(self._handover_why) > len(self._handing_over):
+            self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
+        if fresh:
+            out += self._start_jobs(now)
+        if out:  # what tick changes without effects is bumped where it changes
+            self.version += 1
+        if now - self._last_republish >= self.p.republish_s:
+            out += self._republish(now, done_too=False)  # re-publishing changes nothing here
+        return out
+
+    def next_deadline(self, now: float) -> float | None:
+        """The earliest time after ``now`` at which :meth:`tick` has a timer to act on (an
+        orphan's wait, the fencing delay, a re-sync, a retry, the republication), so a host
+        ticks then or on an event, never on a period that finds nothing to do; None when no
+        timer runs.  Pure."""
+        at = [self._last_republish + self.p.republish_s] if len(self.claims) else []
+        if self.jobs and self._unfresh_since is not None:
+            at.append(self._unfresh_since + self.p.fence_s)
+        if self._resync_at is not None:
+            at.append(self._resync_at)
+        if self._unverified or self._lag_unknown:
+            at.append(now + 1e-9)  # a re-read is due (rate-limited in tick)
+        if self._asked_at:
+            t_out = max((r.spec.mission.gains.t_out for r in self.runs.values()), default=0.0)
+            at.append(min(self._asked_at.values()) + self.p.request_expiry_s + 4 * t_out + 1e-9)
+        if self._finished or self._handing_over:
+            at.append(now + self.p.resync_s)  # retried while the quorum allows
+        for run in self.runs.values():
+            if not run.active or run.centralized:
+                continue
+            t_out = run.spec.mission.gains.t_out
+            for since in run.orphan_since.values():
+                at += (since + self.p.orphan_wait_s, since + self.p.orphan_wait_s + t_out)
+            if run.phase == Phase.PLANNING and not run.gathering:
+                at.append(now + 1e-9)
+            elif run.phase == Phase.RUNNING:
+                for st in run.spec.mission.subtasks:
+                    c = self.claims.get(run.spec.mission.id, st.id)
+                    if c is None or c.state == ClaimState.RELEASED:
+                        at.append(run.last_retry.get(st.id, -math.inf) + t_out)
+                    elif c.state == ClaimState.HELD and st.id not in run.orphan_since and any(h not in self.live for h in c.holders):
+                        at.append(now + 1e-9)  # an orphan's wait starts at the next tick
+        return min((t for t in at if t > now), default=now + 1e-9 if at else None)
+
+    def _start_ready(self, now: float) -> list[Effect]:
+        """A job starts as soon as its claim is applied, when this robot may work."""
+        return self._start_jobs(now) if self.has_quorum() and not self.paused else []
+
+    def _republish(self, now: float, *, done_too: bool) -> list[Effect]:
+        self._last_republish = now
+        out: list[Effect] = []
+        for c in self.claims.all():
+            run = self.runs.get(c.mission)
+            mine = bool(c.holders) and c.holders[0] == self.rid
+            wrote = self.writers.get((c.mission, c.subtask)) == self.rid and run is not None and run.active
+            if run is None or not (mine or wrote):
+                continue  # the first holder, and whoever wrote the current claim, keep it alive
+            lingering = run.phase == Phase.COMPLETE and now - self._ended.get(c.mission, -math.inf) <= 5 * self.p.republish_s
+            if (c.state == ClaimState.HELD and run.active) or (c.state == ClaimState.DONE and (done_too or run.active or lingering)):
+                out.append(Publish(c))
+        return out
+
+    def _start_jobs(self, now: float) -> list[Effect]:
+        """Start the first ready held sub-task when nothing runs (one job at a time)."""
+        if self.removed and self._reassign:
+            return self._give_up_all(now)  # given something meanwhile (an old plan, a supervisor)
+        if self.jobs:
+            return []
+        held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
+        held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))
+        out: list[Effect] = []
+        for c in held:
+            k = (c.mission, c.subtask)
+            if k in self._handing_over or k in self._finished or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+                continue
+            m = self.runs[c.mission].spec.mission
+            st = m.subtask(c.subtask)
+            if not ruta.eligible(self.view, st, m):
+                # a device it needs failed since it was given to us: hand it on now
+                out += self._hand_over(c.mission, c.subtask, "sensor_failed", now)
+                continue
+            if name_for(m, st) in self.unrunnable:  # given to us anyway (a supervisor, an old plan)
+                out += self._hand_over(c.mission, c.subtask, "behaviour_missing", now)
+                continue
+            if all(d in self.claims.done(c.mission) for d in st.after):
+                self.jobs[k] = c.epoch
+                out.append(StartJob(c.mission, c.subtask, c.epoch, c.holders))
+                break
+        return out
+
