@@ -20,6 +20,8 @@ __all__ = [
     "Keys",
     "ParsedKey",
     "parse_key",
+    "matches_key",
+    "mission_of_claim_or_round",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
@@ -269,3 +271,43 @@ def parse_key(key: str) -> ParsedKey:
         case ["auction", mid, sid, rid]:
             return ParsedKey(swarm, "auction", robot=rid, mission=mid, subtask=sid)
     raise ValueError(f"not a key of the ubswarm schema: {key!r}")
+
+
+def matches_key(key: str, body: object) -> bool:
+    """Does a message belong on ``key``?  A claim only on its own claim key (written by its
+    writer segment), a spec on its mission's spec key, a command on its target's cmd key,
+    a robot's news on that robot's keys, a bid on its bidder's auction key."""
+    from .wire import messages as m  # the messages import this module (names): late, once
+
+    try:
+        pk = parse_key(key)
+    except ValueError:
+        return False
+    if pk.kind == "spec":
+        return isinstance(body, m.MissionSpec) and body.mission.id == pk.mission
+    if pk.kind == "claim":
+        return isinstance(body, m.Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
+    if pk.kind == "robot" and pk.topic == "cmd":
+        return isinstance(body, m.Command) and body.target == pk.robot
+    if pk.kind == "robot":
+        expected = {"status": m.Status, "utility": m.Utility, "devices": m.Devices, "event": m.Event, "scan": m.Scan,
+                    "team": (m.Sighting, m.Sync)}.get(pk.topic or "")
+        return expected is not None and isinstance(body, expected) and getattr(body, "robot", None) == pk.robot
+    if pk.kind == "round":
+        return isinstance(body, m.Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
+    if pk.kind == "progress":
+        return isinstance(body, m.Progress) and body.mission == pk.mission
+    if pk.kind == "record":
+        return isinstance(body, m.Record) and body.mission == pk.mission
+    if pk.kind == "auction":
+        return isinstance(body, m.Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
+    return False
+
+
+def mission_of_claim_or_round(key: str) -> str | None:
+    """The mission a claim or round key names (None for any other key), without parsing it
+    whole: a cheap test before decoding."""
+    parts = key.split("/")
+    if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round"):
+        return None
+    return parts[3]

@@ -27,6 +27,7 @@ class Outcome:
     faults: int
     messages: int
     trace: tuple[str, ...] = ()
+    refusals: tuple[tuple[str, int], ...] = ()  # inputs the coordinators refused, by reason (not violations)
 
     @property
     def ok(self) -> bool:
@@ -41,7 +42,7 @@ def run_schedule(sched: Schedule, *, trace: bool = False, params: Params | None 
     world.run()
     checker.finish(world)
     return Outcome(sched, tuple(checker.violations), world.t, world.faults_injected, world.messages,
-                   tuple(world.trace or ()))
+                   tuple(world.trace or ()), tuple(sorted((r.value, n) for r, n in world.refusals.items())))
 
 
 def run_seed(seed: int, *, trace: bool = False, robots: int | None = None) -> Outcome:

@@ -4,7 +4,8 @@
    on a sub-task (a job running, not paused) all belong to the newest claim
    any of them works under (a co-holder the new epoch kept is the same team);
    anything else may last only while a claim is in flight (``overlap_s``, a
-   few message delays), never across a partition;
+   few message delays), never across a partition.  An overlap that flickers
+   (gone for less than ``overlap_s``, then back) is one overlap, timed from when it began;
 2. **nothing done twice**: a sub-task is declared done (its first holder's
    DONE, after a majority accepted it) at one epoch only.  A robot cut off
    from the majority may finish its job, but it cannot declare it done, and
@@ -43,7 +44,8 @@ class Violation:
 class Checker:
     overlap_s: float = OVERLAP_S
     violations: list[Violation] = field(default_factory=list)
-    _since: dict[tuple[str, str], float] = field(default_factory=dict)
+    _since: dict[tuple[str, str], float] = field(default_factory=dict)  # when the (flickering) clash began
+    _last: dict[tuple[str, str], float] = field(default_factory=dict)  # when it was last seen
     _reported: set[tuple[str, str]] = field(default_factory=set)
 
     def __call__(self, w: World) -> None:
@@ -63,15 +65,15 @@ class Checker:
             newest = {h for _, e, h in ws if e == top}
             clash = len(newest) > 1 or any(r not in next(iter(newest)) for r, _, _ in ws)
             if not clash:
-                self._since.pop(k, None)
                 continue
             since = self._since.setdefault(k, w.t)
+            self._last[k] = w.t
             if w.t - since > self.overlap_s and k not in self._reported:
                 self._reported.add(k)
                 who = "; ".join(f"{r} under epoch {e} ({','.join(h)})" for r, e, h in ws)
                 self.violations.append(Violation(w.t, "overlap", f"{k[1]} worked by {who} for {w.t - since:.2f} s"))
-        for k in [k for k in self._since if k not in working]:
-            del self._since[k]
+        for k in [k for k, t in self._last.items() if w.t - t > self.overlap_s]:
+            del self._since[k], self._last[k]  # clash-free for longer than a claim takes to travel
         for k, epochs in w.done_commits.items():
             if len(epochs) > 1 and (k, "done") not in self._reported:
                 self._reported.add((k, "done"))  # type: ignore[arg-type]

@@ -33,7 +33,8 @@ from typing import Any
 
 from ..kb.model import Device, DeviceClass, Gains, Mission, Pose, Robot, SubTask, WorkType
 from ..mesh import effects as fx
-from ..mesh.coordinator import Coordinator, Params, bid_from
+from ..mesh.bids import Snapshot, answer_call, gather_reply, gathered_table
+from ..mesh.coordinator import Coordinator, Params
 from ..wire.messages import Claim, MissionSpec, Record, Round
 
 __all__ = ["Net", "Fault", "Schedule", "World", "random_schedule", "make_fleet", "make_mission"]
@@ -157,6 +158,7 @@ class _Node:
     frozen_at: float = 0.0
     jobs: dict[tuple[str, str], float] = field(default_factory=dict)  # remaining work seconds
     sees: set[str] = field(default_factory=set)  # whose liveliness this node has seen
+    snap: tuple[int, Snapshot] | None = None  # the last snapshot, by coordinator version
 
 
 class World:
@@ -269,13 +271,13 @@ class World:
         node, e = self.nodes[o], box["e"]
         if not (node.alive and not node.frozen and self.linked(o, box["rid"])):
             return
+        snap = self._snapshot(node)
         if isinstance(e, fx.Gather):
-            run = node.coord.runs.get(e.mission)
-            ok = node.coord.auctioneer() == e.call.caller
-            reply: Any = dict(run.utilities) if ok and run is not None and run.utilities else None
+            reply: Any = gather_reply(snap, e.call)
         else:
-            reply = bid_from(node.coord.snapshot(), e.mission, e.subtask, e.call, self.t)
-            if isinstance(e, fx.Confirm) and reply.available and o != box["rid"]:
+            answer = answer_call(snap, e.mission, e.subtask, e.call, self.t)
+            reply = answer.bid
+            if answer.accepts_finish:
                 self._effects(o, node.coord.on_done_proposed(e.mission, e.subtask, e.call, self.t))
         if reply is None:
             return
@@ -283,6 +285,13 @@ class World:
         if o != box["rid"] and self.rng.random() < self.s.net.loss:
             return
         self._at(self.t + d, "rep", (o, box, reply))
+
+    @staticmethod
+    def _snapshot(node: _Node) -> Snapshot:
+        """The node's snapshot, rebuilt only when its coordinator's version moved (as the proxy does)."""
+        if node.snap is None or node.snap[0] != node.coord.version:
+            node.snap = (node.coord.version, node.coord.snapshot())
+        return node.snap[1]
 
     def _finish_get(self, box: dict[str, Any]) -> None:
         if not box["open"]:
@@ -298,7 +307,7 @@ class World:
             return
         c = node.coord
         if isinstance(e, fx.Gather):
-            self._effects(rid, c.on_gathered(e.token, box["replies"], self.t))
+            self._effects(rid, c.on_gathered(e.token, gathered_table(e.mission, box["replies"].values()), self.t))
         elif isinstance(e, fx.Confirm):
             self._effects(rid, c.on_confirmed(e.token, tuple(box["replies"].values()), self.t))
         else:

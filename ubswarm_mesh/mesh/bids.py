@@ -8,16 +8,16 @@ safety rules seen from the answering side (docs/design.md "Rules").
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from .. import ruta
 from ..kb.model import Robot
-from ..wire.messages import Bid, MissionSpec, RobotState
+from ..wire.messages import Bid, MissionSpec, RobotState, Utility
 from .behaviours import name_for
 from .effects import Call
 
-__all__ = ["Snapshot", "bid_from", "AUCTIONEER_REASONS"]
+__all__ = ["Snapshot", "bid_from", "AUCTIONEER_REASONS", "Answer", "answer_call", "gather_reply", "gathered_table"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,6 +37,7 @@ class Snapshot:
     accepted: Mapping[tuple[str, str], tuple[int, tuple[str, ...]]] = field(default_factory=dict)  # finishes accepted
     removed: bool = False  # out of service (the operator's remove)
     unrunnable: frozenset[str] = frozenset()  # behaviours this machine cannot load
+    utility: Utility | None = None  # the utilities it shares (a gathering's answer)
 
 
 AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
@@ -91,3 +92,36 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         and not snap.removed
     )
     return Bid(snap.rid, mid, sid, u, f, available=ok)
+
+
+@dataclass(frozen=True, slots=True)
+class Answer:
+    """A robot's answer to a call: its bid, and whether it accepted another's finish (the host
+    then hands the call to :meth:`Coordinator.on_done_proposed`, which remembers it)."""
+
+    bid: Bid
+    accepts_finish: bool = False
+
+
+def answer_call(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Answer:
+    """The one rule for answering a call for bids or a confirmation (pure, from the snapshot)."""
+    bid = bid_from(snap, mid, sid, call, t_now)
+    return Answer(bid, call.reason == "done" and bid.available and call.caller != snap.rid)
+
+
+def gather_reply(snap: Snapshot, call: Call) -> Utility | None:
+    """What a robot answers a gathering with: its shared utilities, except to a call for an
+    initial plan by a robot it does not take for the auctioneer (None: no answer)."""
+    if call.reason == "plan" and call.caller != snap.auctioneer:
+        return None
+    return snap.utility
+
+
+def gathered_table(mission: str, replies: Iterable[Utility]) -> dict[str, dict[str, tuple[float, float]]]:
+    """The gatherer's table of one mission's utilities (robot -> sub-task -> (utility, fitness))."""
+    table: dict[str, dict[str, tuple[float, float]]] = {}
+    for u in replies:
+        vals = {v.subtask: (v.utility, v.fitness) for v in u.values if v.mission == mission}
+        if vals:
+            table[u.robot] = vals
+    return table

@@ -36,7 +36,7 @@ from ..clock import Clock
 from ..errors import BehaviourError, HalError, UbswarmError
 from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import Keys, parse_key
+from ..keys import Keys, matches_key, mission_of_claim_or_round, parse_key
 from ..limits import MAX_INBOX, MAX_STATUS_HELD, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
@@ -54,26 +54,17 @@ from ..wire.messages import (
     HeldClaim,
     Kind,
     MissionSpec,
-    Priority,
-    Progress,
     Record,
     RobotState,
     Round,
-    Scan,
-    Sighting,
     Status,
-    Sync,
     Utility,
 )
 from . import effects as fx
+from . import inputs
 from .behaviours import BehaviourContext, Odometry, RobotMemory, StepFn, behaviour_rng, factory_for
-from .coordinator import (
-    SUPERVISOR_ID,
-    Coordinator,
-    Params,
-    Snapshot,
-    bid_from,
-)
+from .bids import answer_call, gather_reply, gathered_table
+from .coordinator import SUPERVISOR_ID, Coordinator, Params, Snapshot
 from .eventlog import EventLogWriter
 from .halserver import HalServer, devices_in_use
 from .interpreter import Interpreter
@@ -97,35 +88,6 @@ def wait_wall_s(clock: Clock, mission_s: float, floor_s: float, cap_s: float = M
     worker: a round's deadline is this robot's, not a peer's)."""
     want = clock.to_wall(mission_s) if mission_s == mission_s else cap_s  # NaN: the cap
     return min(cap_s, max(floor_s, want))
-
-
-def matches_key(key: str, body: Any) -> bool:
-    """A message is only taken on the key it belongs to: a claim on its own claim key
-    (written by its writer segment), a spec on its mission's spec key, a command on its
-    target's cmd key."""
-    try:
-        pk = parse_key(key)
-    except ValueError:
-        return False
-    if pk.kind == "spec":
-        return isinstance(body, MissionSpec) and body.mission.id == pk.mission
-    if pk.kind == "claim":
-        return isinstance(body, Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
-    if pk.kind == "robot" and pk.topic == "cmd":
-        return isinstance(body, Command) and body.target == pk.robot
-    expected: dict[str, Any] = {"status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan,
-                                "team": (Sighting, Sync)}
-    if pk.kind == "robot":
-        return isinstance(body, expected[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
-    if pk.kind == "round":
-        return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
-    if pk.kind == "progress":
-        return isinstance(body, Progress) and body.mission == pk.mission
-    if pk.kind == "record":
-        return isinstance(body, Record) and body.mission == pk.mission
-    if pk.kind == "auction":
-        return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
-    return False
 
 
 _MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
@@ -174,6 +136,7 @@ class _Answers:
     claims: tuple[Claim, ...] = ()
     records: tuple[Record, ...] = ()
     in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
+    missions: frozenset[str] = frozenset()  # every mission the coordinator keeps a run of
 
 
 class RobotProxy:
@@ -208,9 +171,8 @@ class RobotProxy:
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
-        self._q: queue.Queue[tuple[str, Any]] = queue.Queue()  # network messages bounded by MAX_INBOX
-        self._unknown_budget = UNKNOWN_RATE_HZ  # token bucket: messages of unknown missions decoded
-        self._unknown_at = time.monotonic()
+        self._q: queue.Queue[inputs.Input] = queue.Queue()  # network messages bounded by MAX_INBOX
+        self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
         self._stop = threading.Event()
         self._killed = False
         self._jobs: dict[tuple[str, str], _Job] = {}
@@ -225,6 +187,7 @@ class RobotProxy:
         self._catchups = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"catchup-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
         self._scanned: tuple[DeviceInfo, ...] | None = None
+        self._last_sent: tuple[Status | None, Devices | None] = (None, None)  # what the robot queryable answers
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
         self._prompt = False
@@ -278,9 +241,9 @@ class RobotProxy:
                                     lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=False))
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
-        d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
+        d.append(s.watch_transports(lambda ch: self._q.put(inputs.Transport(ch.isolated)), history=True))
         # the HAL's own news (a board's scans, failing devices, loss and return), handled on the loop
-        d.append(self.hal.subscribe(lambda what, detail: self._q.put(("hal", (what, detail)))))
+        d.append(self.hal.subscribe(lambda what, detail: self._q.put(inputs.HalNews(what, detail))))
         d.append(s.declare_token(k.alive(self.rid)))
         with self._lock:
             self._take_scan(self._scan())
@@ -335,6 +298,7 @@ class RobotProxy:
         return self.coord.runs
 
     # ------------------------------------------------------------ receiving
+    # Zenoh's threads: decode, check the key, enqueue; read only immutable values (the answers)
     def _rx(self, key: str, payload: bytes) -> None:
         if self._q.qsize() >= MAX_INBOX:
             self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
@@ -349,7 +313,7 @@ class RobotProxy:
             return
         if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
             self._hear(env.body.mission, env.body)
-        self._q.put(("msg", (key, env)))
+        self._q.put(inputs.Message(key, env))
 
     def _rx_team(self, key: str, payload: bytes) -> None:
         """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
@@ -364,7 +328,7 @@ class RobotProxy:
 
     def _hear(self, mid: str, body: Any) -> None:
         mem = self._memories.get(mid)
-        if mem is None and mid in self.coord.runs:
+        if mem is None and mid in self._answers.missions:
             mem = self.behaviour_memory(mid)
         if mem is not None:
             mem.team.append(body)
@@ -375,31 +339,29 @@ class RobotProxy:
             mem = self._memories.get(mid)
             if mem is None:
                 mem = self._memories[mid] = RobotMemory(behaviour_rng(self.opts.seed, self.rid))
-                for old in [m for m in self._memories if m not in self.coord.runs][:-_MEMORIES_KEPT]:
+                running = self._answers.missions
+                for old in [m for m in self._memories if m not in running and m != mid][:-_MEMORIES_KEPT]:
                     del self._memories[old]  # a long-lived peer keeps the latest finished missions only
             return mem
 
     def _unknown_mission(self, key: str) -> bool:
         """Cheap early rejection, before decoding: claims and rounds of missions this robot does
         not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""
-        parts = key.split("/")
-        if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round") or parts[3] in self.coord.runs:
+        mid = mission_of_claim_or_round(key)
+        if mid is None or mid in self._answers.missions:
             return False
-        now = time.monotonic()
-        self._unknown_budget = min(UNKNOWN_RATE_HZ, self._unknown_budget + (now - self._unknown_at) * UNKNOWN_RATE_HZ)
-        self._unknown_at = now
-        if self._unknown_budget >= 1.0:
-            self._unknown_budget -= 1.0
-            return False
+        with self._mem_lock:  # the bucket's two numbers, shared by Zenoh's threads
+            if self._unknown.take(time.monotonic()):
+                return False
         self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
                         f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
         return True
 
     def _on_join(self, key: str) -> None:
-        self._q.put(("join", key.rsplit("/", 1)[-1]))
+        self._q.put(inputs.Joined(key.rsplit("/", 1)[-1]))
 
     def _on_leave(self, key: str) -> None:
-        self._q.put(("leave", key.rsplit("/", 1)[-1]))
+        self._q.put(inputs.Left(key.rsplit("/", 1)[-1]))
 
     def _wait_s(self, mission_s: float) -> float:
         return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
@@ -445,59 +407,53 @@ class RobotProxy:
         n = 0
         while True:
             try:
-                kind, item = self._q.get_nowait()
+                item = self._q.get_nowait()
             except queue.Empty:
                 return n
-            self._handle(kind, item)
+            self._handle(item)
             n += 1
 
-    def _handle(self, kind: str, item: Any) -> None:
+    def _handle(self, item: inputs.Input) -> None:
+        """One input, to its coordinator handler (on the loop thread, under the lock)."""
         now = self.clock.now()
         c = self.coord
+        prompt = True
         try:
-            if kind in ("msg", "late"):
-                key, env = item
-                self._late = kind == "late"
-                try:
-                    self.interpreter.dispatch(env, key)
-                finally:
-                    self._late = False
-            elif kind == "join":
-                if item == SUPERVISOR_ID:
-                    return
-                self._apply(c.on_join(item, now))
-                self._prompt = True
-            elif kind == "leave":
-                if item == SUPERVISOR_ID:
-                    self._apply(c.supervisor_left(now))
-                else:
-                    self._apply(c.on_leave(item, now))
-                self._prompt = True
-            elif kind == "transport":
-                self._apply(c.on_transport(bool(item), now, frozenset(self.opts.local)))
-            elif kind == "bids":
-                token, bids, latency = item
-                self._apply(c.on_bids(token, bids, latency, now))
-                self._prompt = True
-            elif kind == "done_proposed":
-                self._apply(c.on_done_proposed(*item, now))
-            elif kind == "caught_up":
-                self._apply(c.on_caught_up(now, item))
-            elif kind == "confirmed":
-                token, bids = item
-                self._apply(c.on_confirmed(token, bids, now))
-                self._prompt = True
-            elif kind == "gathered":
-                token, table = item
-                self._apply(c.on_gathered(token, table, now))
-                self._prompt = True
-            elif kind == "hal":
-                self._on_hal(*item)
-                self._prompt = True
+            match item:
+                case inputs.Message(key, env, late):
+                    self._late = late
+                    try:
+                        self.interpreter.dispatch(env, key)
+                    finally:
+                        self._late = False
+                    prompt = False
+                case inputs.Joined(rid):
+                    if rid != SUPERVISOR_ID:
+                        self._apply(c.on_join(rid, now))
+                case inputs.Left(rid):
+                    self._apply(c.supervisor_left(now) if rid == SUPERVISOR_ID else c.on_leave(rid, now))
+                case inputs.Transport(isolated):
+                    self._apply(c.on_transport(isolated, now, frozenset(self.opts.local)))
+                    prompt = False
+                case inputs.Bids(token, bids, latency):
+                    self._apply(c.on_bids(token, bids, latency, now))
+                case inputs.Confirmed(token, bids):
+                    self._apply(c.on_confirmed(token, bids, now))
+                case inputs.Gathered(token, table):
+                    self._apply(c.on_gathered(token, table, now))
+                case inputs.DoneProposed(mid, sid, call):
+                    self._apply(c.on_done_proposed(mid, sid, call, now))
+                    prompt = False
+                case inputs.CaughtUp(mission):
+                    self._apply(c.on_caught_up(now, mission))
+                    prompt = False
+                case inputs.HalNews(what, detail):
+                    self._on_hal(what, detail)
+            self._prompt = self._prompt or prompt
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
         except Exception:  # a bug in one handler must not kill the robot's loop
-            log.exception("%s: unexpected error handling %s", self.rid, kind)
+            log.exception("%s: unexpected error handling %s", self.rid, type(item).__name__)
             self._report_error("internal error in the proxy loop (see its log)")
 
     def _loop(self) -> None:
@@ -506,9 +462,9 @@ class RobotProxy:
         while not self._stop.is_set():
             timeout = max(0.0, min(next_tick, timer) - time.monotonic())
             try:
-                kind, item = self._q.get(timeout=timeout)
+                item = self._q.get(timeout=timeout)
                 with self._lock:
-                    self._handle(kind, item)
+                    self._handle(item)
                     self._refresh_answers()
                 self._run_deferred()
             except queue.Empty:
@@ -631,8 +587,7 @@ class RobotProxy:
                 self._host_command(e)
 
     def _publish(self, body: Any) -> None:
-        urgent = isinstance(body, Claim | Event)
-        self.outbox.send(body, **({"priority": Priority.INTERACTIVE_HIGH} if urgent else {}))
+        self.outbox.send(body)  # at the codec's priority for its type (one table)
 
     def _start_job(self, e: fx.StartJob) -> None:
         run = self.coord.runs.get(e.mission)
@@ -679,7 +634,7 @@ class RobotProxy:
             env = self._decoder.decode_or_drop(payload, source=key, now=None)
             if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
                 bids.append(env.body)
-        self._q.put(("bids", (e.token, tuple(bids), latency)))
+        self._q.put(inputs.Bids(e.token, tuple(bids), latency))
         self._prompt = True
 
     def _confirm(self, e: fx.Confirm) -> None:
@@ -694,7 +649,7 @@ class RobotProxy:
             env = self._decoder.decode_or_drop(payload, source=key, now=None)
             if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
                 bids.append(env.body)
-        self._q.put(("confirmed", (e.token, tuple(bids))))
+        self._q.put(inputs.Confirmed(e.token, tuple(bids)))
         self._prompt = True
 
     def _gather(self, e: fx.Gather) -> None:
@@ -704,15 +659,12 @@ class RobotProxy:
             timeout=self._wait_s(e.timeout_s),
             expected={self.keys.utility(r) for r in e.expected},
         )
-        table: dict[str, dict[str, tuple[float, float]]] = {}
+        utilities = []
         for key, payload in replies:
             env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is None or not isinstance(env.body, Utility) or not matches_key(key, env.body):
-                continue
-            vals = {v.subtask: (v.utility, v.fitness) for v in env.body.values if v.mission == e.mission}
-            if vals:
-                table[env.body.robot] = vals
-        self._q.put(("gathered", (e.token, table)))
+            if env is not None and isinstance(env.body, Utility) and matches_key(key, env.body):
+                utilities.append(env.body)
+        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, utilities)))
         self._prompt = True
 
     def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
@@ -727,9 +679,9 @@ class RobotProxy:
                 for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
                     env = self._decoder.decode_or_drop(payload, source=key, now=None)
                     if env is not None and matches_key(key, env.body):
-                        self._q.put(("late", (key, env)))
+                        self._q.put(inputs.Message(key, env, late=True))
         finally:
-            self._q.put(("caught_up", mission))
+            self._q.put(inputs.CaughtUp(mission))
         self._prompt = True
 
     # -------------------------------------------------------------- executing
@@ -782,7 +734,7 @@ class RobotProxy:
         in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
         self._answers = _Answers(
             c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
-            tuple(in_use.items()),
+            tuple(in_use.items()), frozenset(c.runs),
         )
 
     # -------------------------------------------------------------- answering
@@ -793,10 +745,10 @@ class RobotProxy:
         mid, sid = target
         call = fx.Call.decode(payload)
         t0 = time.perf_counter()
-        bid = bid_from(self._answers.snap, mid, sid, call, self.clock.now())
-        if call.reason == "done" and bid.available:
-            self._q.put(("done_proposed", (mid, sid, call)))  # accepted: done here too
-        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
+        answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
+        if answer.accepts_finish:
+            self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
+        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
 
@@ -818,20 +770,18 @@ class RobotProxy:
                 if mid in (None, r.mission)]
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        """From what the loop last published or built (immutable values): no lock, no HAL call."""
         topic = key.rsplit("/", 1)[-1]
-        call = fx.Call.decode(payload)
-        if call.reason == "plan" and call.caller != self._answers.snap.auctioneer:
-            return []  # a gathering for an initial plan by a robot this one does not take for the auctioneer
-        with self._lock:
-            if topic == "status":
-                return [(self.keys.status(self.rid), self.outbox.encode(self._status()))]
-            if topic == "utility":
-                return [(self.keys.utility(self.rid), self.outbox.encode(self.coord.utility_message()))]
-            if topic == "devices":
-                return [(self.keys.devices(self.rid), self.outbox.encode(self._devices()))]
-            if topic == "*":
-                return [r for t in ("status", "utility", "devices") for r in self._answer_robot(f"x/{t}", None)]
-        return []
+        out: list[tuple[str, bytes]] = []
+        if topic in ("status", "*") and self._last_sent[0] is not None:
+            out.append((self.keys.status(self.rid), self.outbox.encode(self._last_sent[0])))
+        if topic in ("utility", "*"):
+            utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
+            if utility is not None:
+                out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
+        if topic in ("devices", "*") and self._last_sent[1] is not None:
+            out.append((self.keys.devices(self.rid), self.outbox.encode(self._last_sent[1])))
+        return out
 
     # --------------------------------------------------------------- the robot
     def _view(self) -> Robot:
@@ -866,7 +816,9 @@ class RobotProxy:
         )
 
     def _publish_status(self, battery: float | None = None) -> None:
-        self.outbox.send(self._status(battery), rate_hz=self.opts.status_hz)
+        status = self._status(battery)
+        self._last_sent = (status, self._last_sent[1])  # one reference swap: read by the queryable
+        self.outbox.send(status, rate_hz=self.opts.status_hz)
 
     def _scan(self) -> tuple[DeviceInfo, ...]:
         try:
@@ -905,10 +857,12 @@ class RobotProxy:
         return Devices(self.rid, reports)
 
     def _publish_devices(self, scan: Sequence[DeviceInfo] | None = None) -> None:
-        self.outbox.send(self._devices(scan))
+        devices = self._devices(scan)
+        self._last_sent = (self._last_sent[0], devices)
+        self.outbox.send(devices)
 
     def _event(self, kind: EventType, mission: str = "", subtask: str = "", detail: str = "") -> None:
-        self.outbox.send(Event(self.rid, kind, mission, subtask, detail), priority=Priority.INTERACTIVE_HIGH)
+        self.outbox.send(Event(self.rid, kind, mission, subtask, detail))
 
     def _report_error(self, detail: str) -> None:
         log.error("%s: %s", self.rid, detail)

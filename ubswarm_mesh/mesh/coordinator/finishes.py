@@ -72,6 +72,10 @@ class Finishes(State):
         return []
 
     @_changes
+    def majority_accepts(self, bids: Iterable[Bid]) -> bool:
+        """The finish rule: a majority of the fleet (this robot included) accepted it."""
+        return len({b.robot for b in bids if b.available} | {self.rid}) >= self.p.quorum
+
     def on_confirmed(self, token: int, bids: Iterable[Bid], now: float) -> list[Effect]:
         k = self._confirming.pop(token, None)
         if k is None or k not in self._finished:
@@ -86,7 +90,7 @@ class Finishes(State):
         if any(b.veto for b in bids):
             del self._finished[k]
             return [self._say(LogLevel.WARNING, "%s/%s finished but the others say it moved on; not declaring it done", mid, sid)]
-        if len({b.robot for b in bids if b.available} | {self.rid}) < self.p.quorum:
+        if not self.majority_accepts(bids):
             return []  # too few accepted: retried from tick while quorum allows
         del self._finished[k]
         done = replace(c, state=ClaimState.DONE)

@@ -39,7 +39,7 @@ class Views(State):
                    for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
                         frozenset(self.live), current, self.auctioneer(), dict(self._accepted), self.removed,
-                        frozenset(self.unrunnable))
+                        frozenset(self.unrunnable), self.utility_message())
 
     def robot_state(self) -> RobotState:
         """What the protocol has this robot doing (the host adds its jobs' own states)."""
