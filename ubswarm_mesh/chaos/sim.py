@@ -35,7 +35,7 @@ from ..kb.model import Device, DeviceClass, Gains, Mission, Pose, Robot, SubTask
 from ..mesh import effects as fx
 from ..mesh.bids import Snapshot, answer_call, gather_reply, gathered_table
 from ..mesh.coordinator import Coordinator, Params
-from ..wire.messages import Claim, MissionSpec, Record, Round
+from ..wire.messages import Claim, DeviceState, MissionSpec, Record, Round
 
 __all__ = ["Net", "Fault", "Schedule", "World", "random_schedule", "make_fleet", "make_mission"]
 
@@ -379,8 +379,7 @@ class World:
             x = f.robots[0]
             node = self.nodes[x]
             if node.alive:
-                view = replace(node.coord.view, devices=tuple(d for d in node.coord.view.devices if d.name != f.device))
-                self._effects(x, node.coord.on_view(view, self.t))
+                self._effects(x, node.coord.on_devices({f.device: DeviceState.FAILED}, self.t))
                 for k in list(node.jobs):
                     st = node.coord.runs[k[0]].spec.mission.subtask(k[1])
                     if DeviceClass(f.device) in st.requires:

@@ -187,6 +187,7 @@ class RobotProxy:
         self._catchups = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"catchup-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
         self._scanned: tuple[DeviceInfo, ...] | None = None
+        self._stepped_at = -math.inf  # monotonic time of the loop's last step
         self._last_sent: tuple[Status | None, Devices | None] = (None, None)  # what the robot queryable answers
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
@@ -417,7 +418,6 @@ class RobotProxy:
         """One input, to its coordinator handler (on the loop thread, under the lock)."""
         now = self.clock.now()
         c = self.coord
-        prompt = True
         try:
             match item:
                 case inputs.Message(key, env, late):
@@ -426,7 +426,6 @@ class RobotProxy:
                         self.interpreter.dispatch(env, key)
                     finally:
                         self._late = False
-                    prompt = False
                 case inputs.Joined(rid):
                     if rid != SUPERVISOR_ID:
                         self._apply(c.on_join(rid, now))
@@ -434,7 +433,6 @@ class RobotProxy:
                     self._apply(c.supervisor_left(now) if rid == SUPERVISOR_ID else c.on_leave(rid, now))
                 case inputs.Transport(isolated):
                     self._apply(c.on_transport(isolated, now, frozenset(self.opts.local)))
-                    prompt = False
                 case inputs.Bids(token, bids, latency):
                     self._apply(c.on_bids(token, bids, latency, now))
                 case inputs.Confirmed(token, bids):
@@ -443,13 +441,10 @@ class RobotProxy:
                     self._apply(c.on_gathered(token, table, now))
                 case inputs.DoneProposed(mid, sid, call):
                     self._apply(c.on_done_proposed(mid, sid, call, now))
-                    prompt = False
                 case inputs.CaughtUp(mission):
                     self._apply(c.on_caught_up(now, mission))
-                    prompt = False
                 case inputs.HalNews(what, detail):
                     self._on_hal(what, detail)
-            self._prompt = self._prompt or prompt
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
         except Exception:  # a bug in one handler must not kill the robot's loop
@@ -457,34 +452,37 @@ class RobotProxy:
             self._report_error("internal error in the proxy loop (see its log)")
 
     def _loop(self) -> None:
-        period = self.opts.tick_s
-        next_tick = timer = time.monotonic()
+        """Step on an input, at the coordinator's next deadline, at the next status, and every
+        ``tick_s`` while jobs run (they move): never on a period that finds nothing to do."""
         while not self._stop.is_set():
-            timeout = max(0.0, min(next_tick, timer) - time.monotonic())
+            wake = self._wake_at()
             try:
-                item = self._q.get(timeout=timeout)
+                item = self._q.get(timeout=max(0.0, wake - time.monotonic()))
                 with self._lock:
                     self._handle(item)
                     self._refresh_answers()
                 self._run_deferred()
+                # a message steps at the deadline it sets; everything else (and specs, commands) at once
+                self._prompt = self._prompt or not isinstance(item, inputs.Message)
             except queue.Empty:
                 pass
-            t = time.monotonic()
-            if t >= next_tick or t >= timer or self._prompt:
+            if self._prompt or time.monotonic() >= wake:
                 self._prompt = False
-                next_tick = t + period
+                self._stepped_at = time.monotonic()
                 self.step()
-            timer = self._timer_at()
 
-    def _timer_at(self) -> float:
-        """Monotonic time of the coordinator's next timer (an orphan's wait ends, a fence), so
-        a crashed holder's work is called for at its deadline, not at the next tick after it."""
+    def _wake_at(self) -> float:
+        """Monotonic time of the next thing to do without an input: the coordinator's next timer
+        (an orphan's wait ends, a fence, a retry, a republication), the next status, the jobs' step."""
         with self._lock:
             now = self.clock.now()
             at = self.coord.next_deadline(now)
-        if at is None:
-            return math.inf
-        return time.monotonic() + self.clock.to_wall(at - now) + _TIMER_SLACK_S
+            status_at = self._last_status + float(getattr(self.clock, "speed", 1.0)) / self.opts.status_hz
+            jobs = bool(self._jobs)
+        t = time.monotonic()
+        wake = min(math.inf if at is None else at, status_at)
+        wall = t + max(0.0, self.clock.to_wall(wake - now)) + _TIMER_SLACK_S
+        return min(wall, self._stepped_at + self.opts.tick_s) if jobs else wall
 
     # ------------------------------------------------------------- handlers
 
@@ -635,7 +633,6 @@ class RobotProxy:
             if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
                 bids.append(env.body)
         self._q.put(inputs.Bids(e.token, tuple(bids), latency))
-        self._prompt = True
 
     def _confirm(self, e: fx.Confirm) -> None:
         replies = self.session.get(
@@ -650,7 +647,6 @@ class RobotProxy:
             if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
                 bids.append(env.body)
         self._q.put(inputs.Confirmed(e.token, tuple(bids)))
-        self._prompt = True
 
     def _gather(self, e: fx.Gather) -> None:
         replies = self.session.get(
@@ -665,7 +661,6 @@ class RobotProxy:
             if env is not None and isinstance(env.body, Utility) and matches_key(key, env.body):
                 utilities.append(env.body)
         self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, utilities)))
-        self._prompt = True
 
     def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
         """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
@@ -682,7 +677,6 @@ class RobotProxy:
                         self._q.put(inputs.Message(key, env, late=True))
         finally:
             self._q.put(inputs.CaughtUp(mission))
-        self._prompt = True
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:
