@@ -1,22 +1,22 @@
-"""A robot proxy: the wiring between one robot's coordinator, the mesh and its HAL.
+"""A robot proxy: the I/O host of one robot's coordinator on the mesh and its HAL.
 
-Decisions live in :class:`.coordinator.Coordinator` (no I/O); this module only
-feeds it what arrives (decoded, checked messages; liveliness; transport
-changes; job results) and carries out the effects it returns: publishing
-through the :class:`.outbox.Outbox`, calls for bids and gatherings on a worker
-thread, behaviours stepped through the HAL.
+Every protocol decision is :class:`.coordinator.Coordinator`'s (no I/O); the proxy
+feeds it typed inputs (:mod:`.inputs`: decoded messages that belong on their key,
+liveliness, transport changes, the results of gets, the HAL's news) and carries out
+the effects it returns (:mod:`.effects`): publishing through the :class:`.outbox.Outbox`,
+gets on workers, jobs stepped and wheels stopped through the HAL, refusals counted.
 
-Threads.  Zenoh's callback threads only decode and enqueue, except the bid
-queryable, which answers from the coordinator's last immutable
-:class:`~.coordinator.Snapshot` without any lock, so a call for bids never
-waits for a robot's step or its HAL.  One loop thread per proxy handles the
-queue, ticks the coordinator and steps the jobs; one worker thread runs the
-gets (calls for bids, gatherings, confirmations), another the catch-ups, and
-both post their results back into the queue.  A *driven* proxy (a lockstep simulator) has no threads: the
-simulator calls :meth:`step` every tick and gets run inline.
-
-Several proxies may share one session (a gateway): each has its own
-liveliness token, outbox (sequence numbers) and keys.
+Threads.  Zenoh's callback threads only decode, check the key and enqueue; they and
+the queryables (:mod:`.exchange`) read only immutable values the loop last built
+(:class:`.exchange.Answers`: the coordinator's snapshot, its specs, claims, records,
+the last status and devices), never the coordinator, and take no lock but small
+ones of their own (the unknown-mission rate limit, the behaviour memories, the HAL).  One loop
+thread per proxy takes the queue under the proxy's lock, hands each input to the
+coordinator and steps: on an input, at the coordinator's next deadline, at the next
+status, and every ``tick_s`` while jobs run.  One worker runs the gets (calls for bids,
+gatherings, confirmations), another the catch-ups; both post inputs to the queue.  A
+*driven* proxy (a lockstep simulator) has no threads: the simulator calls :meth:`step`.
+Several proxies may share one session (a gateway): each has its own token, outbox, keys.
 """
 
 from __future__ import annotations
@@ -29,46 +29,42 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from ..clock import Clock
-from ..errors import BehaviourError, HalError, UbswarmError
-from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
+from ..errors import HalError, UbswarmError
+from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import Keys, matches_key, mission_of_claim_or_round, parse_key
-from ..limits import MAX_INBOX, MAX_STATUS_HELD, MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..keys import Keys, matches_key, parse_key
+from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
-    Action,
     Bid,
     Claim,
     Command,
-    DeviceReport,
     Devices,
     DeviceState,
     Envelope,
-    Event,
     EventType,
     HalRequest,
-    HeldClaim,
     Kind,
     MissionSpec,
     Record,
     RobotState,
     Round,
     Status,
-    Utility,
 )
 from . import effects as fx
 from . import inputs
-from .behaviours import BehaviourContext, Odometry, RobotMemory, StepFn, behaviour_rng, factory_for
-from .bids import answer_call, gather_reply, gathered_table
-from .coordinator import SUPERVISOR_ID, Coordinator, Params, Snapshot
+from .behaviours import Odometry, RobotMemory, behaviour_rng
+from .coordinator import SUPERVISOR_ID, Coordinator, Params
 from .eventlog import EventLogWriter
-from .halserver import HalServer, devices_in_use
+from .exchange import Answers, Exchange, wait_wall_s
+from .halserver import HalServer
 from .interpreter import Interpreter
 from .outbox import Outbox
+from .robotio import Job, RobotIO
 
 __all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S", "MAX_WAIT_S", "wait_wall_s"]
 
@@ -76,20 +72,7 @@ log = logging.getLogger(__name__)
 coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coordinator says (its Log effects)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
-
-
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-
-
-def wait_wall_s(clock: Clock, mission_s: float, floor_s: float, cap_s: float = MAX_WAIT_S) -> float:
-    """Wall seconds a get may wait for ``mission_s`` of mission time: never below ``floor_s``
-    (a loaded machine answers slowly), never above ``cap_s``, the proxy's own bound (a spec
-    that names a huge t_out, or a queryable that never answers, must not hold the robot's
-    worker: a round's deadline is this robot's, not a peer's)."""
-    want = clock.to_wall(mission_s) if mission_s == mission_s else cap_s  # NaN: the cap
-    return min(cap_s, max(floor_s, want))
-
-
 _MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
 
 
@@ -116,30 +99,7 @@ class ProxyOptions:
     max_wait_s: float = MAX_WAIT_S  # wall seconds any get may wait, whatever a mission spec says
 
 
-@dataclass(slots=True)
-class _Job:
-    mission: str
-    subtask: str
-    ctx: BehaviourContext
-    step: StepFn
-    progress: float = 0.0
-    state: RobotState = RobotState.WORKING
-
-
-@dataclass(frozen=True, slots=True)
-class _Answers:
-    """What the queryables answer with (read without a lock), rebuilt after a batch when the
-    coordinator's version or the jobs moved."""
-
-    snap: Snapshot
-    specs: tuple[MissionSpec, ...] = ()
-    claims: tuple[Claim, ...] = ()
-    records: tuple[Record, ...] = ()
-    in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
-    missions: frozenset[str] = frozenset()  # every mission the coordinator keeps a run of
-
-
-class RobotProxy:
+class RobotProxy(Exchange, RobotIO):
     """One robot on the mesh."""
 
     def __init__(
@@ -175,7 +135,7 @@ class RobotProxy:
         self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
         self._stop = threading.Event()
         self._killed = False
-        self._jobs: dict[tuple[str, str], _Job] = {}
+        self._jobs: dict[tuple[str, str], Job] = {}
         self._memories: dict[str, RobotMemory] = {}  # mission -> what its behaviours keep and heard
         self._mem_lock = threading.Lock()
         self.refusals: Counter[fx.Refusal] = Counter()  # inputs the coordinator refused, by reason
@@ -213,13 +173,13 @@ class RobotProxy:
             float(ticks.get("wheel_base_m", 0.15)),
         )
         self.coord.on_view(self._view(), clock.now())
-        self._answers = _Answers(self.coord.snapshot())
+        self._answers = Answers(self.coord.snapshot())
         self._answers_of: tuple[int, tuple[tuple[str, str], ...]] | None = None  # (coordinator version, jobs) built from
         self.hal_server = HalServer(
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
             on_served=lambda ms: self.interpreter.record("hal", ms),
-            state_of=lambda dev: str(self.coord.failed.get(dev, DeviceState.OK)),
+            state_of=lambda dev: dict(self._answers.failed).get(dev, str(DeviceState.OK)),
         )
 
     # ------------------------------------------------------------------ life
@@ -299,33 +259,6 @@ class RobotProxy:
         return self.coord.runs
 
     # ------------------------------------------------------------ receiving
-    # Zenoh's threads: decode, check the key, enqueue; read only immutable values (the answers)
-    def _rx(self, key: str, payload: bytes) -> None:
-        if self._q.qsize() >= MAX_INBOX:
-            self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
-            return
-        if self._unknown_mission(key):
-            return
-        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is None:
-            return
-        if not matches_key(key, env.body):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
-            return
-        if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
-            self._hear(env.body.mission, env.body)
-        self._q.put(inputs.Message(key, env))
-
-    def _rx_team(self, key: str, payload: bytes) -> None:
-        """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
-        behaviour stepped (or stopped) after this delivery has heard it."""
-        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is None:
-            return
-        if not matches_key(key, env.body):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
-            return
-        self._hear(env.body.mission, env.body)
 
     def _hear(self, mid: str, body: Any) -> None:
         mem = self._memories.get(mid)
@@ -344,28 +277,6 @@ class RobotProxy:
                 for old in [m for m in self._memories if m not in running and m != mid][:-_MEMORIES_KEPT]:
                     del self._memories[old]  # a long-lived peer keeps the latest finished missions only
             return mem
-
-    def _unknown_mission(self, key: str) -> bool:
-        """Cheap early rejection, before decoding: claims and rounds of missions this robot does
-        not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""
-        mid = mission_of_claim_or_round(key)
-        if mid is None or mid in self._answers.missions:
-            return False
-        with self._mem_lock:  # the bucket's two numbers, shared by Zenoh's threads
-            if self._unknown.take(time.monotonic()):
-                return False
-        self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
-                        f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
-        return True
-
-    def _on_join(self, key: str) -> None:
-        self._q.put(inputs.Joined(key.rsplit("/", 1)[-1]))
-
-    def _on_leave(self, key: str) -> None:
-        self._q.put(inputs.Left(key.rsplit("/", 1)[-1]))
-
-    def _wait_s(self, mission_s: float) -> float:
-        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
 
     def _run_deferred(self) -> None:
         with self._lock:
@@ -510,32 +421,6 @@ class RobotProxy:
         self._apply(self.coord.on_command(env.body, self.clock.now(), env.origin), key)
         self._prompt = True
 
-    def _host_command(self, e: fx.HostCommand) -> None:
-        """A command the coordinator accepted and the host carries out: HAL faults, a drain, a kill."""
-        args = dict(e.args)
-        now = self.clock.now()
-        if e.action == Action.KILL:
-            if self.opts.driven:
-                raise UbswarmError("a driven proxy is killed by its driver (the simulator), not by a command")
-            log.warning("%s: killed by a command from %s", self.rid, e.origin)
-            threading.Thread(target=self.kill, name=f"kill-{self.rid}", daemon=True).start()
-            return
-        if e.action == Action.DRAIN_BATTERY:
-            drain: Callable[[float], None] | None = getattr(self.hal, "drain", None)
-            if drain is None:
-                raise HalError(f"{self.hal.backend} HAL cannot drain its battery", op="set", device=BATTERY)
-            drain(float(args.get("mah", "0") or 0))
-            self._apply(self.coord.on_view(self._view(), now))
-            return
-        dev = args.get("device", "")
-        fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[e.action]
-        inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
-        if inject is None:
-            raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
-        inject(dev)
-        if e.action == Action.RESTORE_DEVICE:
-            self._apply(self.coord.on_devices({dev: DeviceState.OK}, now))
-
     def call_for_help(self, mid: str, sid: str) -> None:
         with self._lock:
             self._apply(self.coord.call_for_help(mid, sid, self.clock.now()))
@@ -587,96 +472,7 @@ class RobotProxy:
     def _publish(self, body: Any) -> None:
         self.outbox.send(body)  # at the codec's priority for its type (one table)
 
-    def _start_job(self, e: fx.StartJob) -> None:
-        run = self.coord.runs.get(e.mission)
-        if run is None:
-            return
-        m = run.spec.mission
-        st = m.subtask(e.subtask)
-        try:
-            factory = factory_for(m, st)
-        except BehaviourError as exc:  # the launcher's machine has the behaviour's package, this one has not
-            log.error("%s: cannot start %s/%s, handing it over: %s", self.rid, e.mission, e.subtask, exc)
-            self._apply(self.coord.on_behaviour_missing(e.mission, e.subtask, str(exc), self.clock.now()))
-            return
-        ctx = BehaviourContext(self.robot, self.hal, self.clock, m, st, self.odometry, self.outbox,
-                               self.behaviour_memory(e.mission), e.holders, self.clock.now() - run.spec.started_at)
-        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, factory(ctx))
-
-    def _journal(self, e: fx.Journal) -> None:
-        ev = self._events
-        if ev is None:
-            return
-        t = self.clock.now()
-        if e.action == "claim":
-            ev.claim(t, e.mission, e.subtask, e.epoch, e.holders)
-        elif e.action in ("release", "done", "lost"):
-            getattr(ev, e.action)(t, e.mission, e.subtask, e.epoch)
-        elif e.action == "declared_dead":
-            ev.declared_dead(t, e.holders[0])
-        elif e.action == "alive":
-            ev.alive(t, e.holders[0])
-
     # --------------------------------------------------------- gets (worker)
-    def _call_for_bids(self, e: fx.CallForBids) -> None:
-        t0 = time.perf_counter()
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        latency = (time.perf_counter() - t0) * 1000.0
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(inputs.Bids(e.token, tuple(bids), latency))
-
-    def _confirm(self, e: fx.Confirm) -> None:
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(inputs.Confirmed(e.token, tuple(bids)))
-
-    def _gather(self, e: fx.Gather) -> None:
-        replies = self.session.get(
-            self.keys.robots("utility"),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.utility(r) for r in e.expected},
-        )
-        utilities = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Utility) and matches_key(key, env.body):
-                utilities.append(env.body)
-        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, utilities)))
-
-    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
-        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
-        k = self.keys
-        if mission:
-            sels = [k.spec(mission), k.claims(mission), k.record(mission)]
-        else:
-            sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
-        try:
-            for sel in sels:
-                for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
-                    env = self._decoder.decode_or_drop(payload, source=key, now=None)
-                    if env is not None and matches_key(key, env.body):
-                        self._q.put(inputs.Message(key, env, late=True))
-        finally:
-            self._q.put(inputs.CaughtUp(mission))
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:
@@ -693,174 +489,8 @@ class RobotProxy:
             self._apply(c.on_view(view, now))
             self._publish_status(view.battery_mah)
 
-    def _step_jobs(self, now: float) -> None:
-        c = self.coord
-        for key, job in list(self._jobs.items()):
-            run = c.runs.get(job.mission)
-            if run is None or key not in self._jobs:
-                continue
-            claim = c.claims.get(*key)
-            job.ctx.holders = claim.holders if claim else job.ctx.holders
-            step = job.step(now - run.spec.started_at)
-            job.progress = step.progress
-            job.state = step.state
-            if step.failed:
-                self._jobs.pop(key, None)
-                job.ctx.stop()
-                self._apply(c.on_devices({step.failed: DeviceState.FAILED}, now))
-                self._apply(c.on_job_failed(job.mission, job.subtask, step.failed, now))
-            elif step.done:
-                self._jobs.pop(key, None)
-                job.ctx.stop()
-                self._apply(c.on_job_done(job.mission, job.subtask, now))
-                prog = c.progress(job.mission)
-                if prog is not None:
-                    self._publish(prog)
-            elif step.stuck:
-                self._apply(c.on_job_stuck(job.mission, job.subtask, now))
-
-    def _refresh_answers(self) -> None:
-        c = self.coord
-        built = (c.version, tuple(self._jobs))
-        if built == self._answers_of:
-            return  # nothing they are made of changed since the last build
-        self._answers_of = built
-        in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
-        self._answers = _Answers(
-            c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
-            tuple(in_use.items()), frozenset(c.runs),
-        )
-
     # -------------------------------------------------------------- answering
-    def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        target = self.keys.parse_call_for_bids(key, self.rid)
-        if target is None:
-            return []
-        mid, sid = target
-        call = fx.Call.decode(payload)
-        t0 = time.perf_counter()
-        answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
-        if answer.accepts_finish:
-            self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
-        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
-        self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
-        return reply
-
-    # Only what the query's key names: a catch-up of one mission once got every record kept here
-    # (up to 64), each refused by Zenoh as an error, from every proxy at once.
-    def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, _ = self.keys.queried(key)
-        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs
-                if mid in (None, s.mission.id)]
-
-    def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, sid = self.keys.queried(key)
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
-                if mid in (None, c.mission) and sid in (None, c.subtask)]
-
-    def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, _ = self.keys.queried(key)
-        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records
-                if mid in (None, r.mission)]
-
-    def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        """From what the loop last published or built (immutable values): no lock, no HAL call."""
-        topic = key.rsplit("/", 1)[-1]
-        out: list[tuple[str, bytes]] = []
-        if topic in ("status", "*") and self._last_sent[0] is not None:
-            out.append((self.keys.status(self.rid), self.outbox.encode(self._last_sent[0])))
-        if topic in ("utility", "*"):
-            utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
-            if utility is not None:
-                out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
-        if topic in ("devices", "*") and self._last_sent[1] is not None:
-            out.append((self.keys.devices(self.rid), self.outbox.encode(self._last_sent[1])))
-        return out
 
     # --------------------------------------------------------------- the robot
-    def _view(self) -> Robot:
-        """This robot as it is now: sensed battery and pose (the coordinator drops failed devices)."""
-        return replace(self.robot, battery_mah=self._battery(), pose=self.odometry.pose)
 
-    def _battery(self) -> float:
-        """Remaining charge as the board reports it; 0 when it cannot be read."""
-        try:
-            return float(self.hal.read(BATTERY))
-        except HalError:
-            return 0.0
 
-    def _robot_state(self) -> RobotState:
-        s = self.coord.robot_state()
-        if s in (RobotState.FAILED, RobotState.AUCTIONING, RobotState.REASONING):
-            return s
-        if self._jobs and not self.coord.paused:
-            return next(iter(self._jobs.values())).state
-        return RobotState.IDLE
-
-    def _status(self, battery: float | None = None) -> Status:
-        p = self.odometry.pose
-        # bounded: a status must always encode (the codec's item limit), whatever the claims say
-        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held()[:MAX_STATUS_HELD])
-        devices = tuple((d.name, self.coord.failed.get(d.name, DeviceState.OK)) for d in self.robot.devices)
-        return Status(
-            self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
-            self.robot.slip, self.coord.mode(),
-            held, devices, self.interpreter.response_times(), self.drops.total + sum(self.coord.evicted.values()),
-            getattr(self.clock, "speed", 1.0),
-        )
-
-    def _publish_status(self, battery: float | None = None) -> None:
-        status = self._status(battery)
-        self._last_sent = (status, self._last_sent[1])  # one reference swap: read by the queryable
-        self.outbox.send(status, rate_hz=self.opts.status_hz)
-
-    def _scan(self) -> tuple[DeviceInfo, ...]:
-        try:
-            return self.hal.scan()
-        except HalError:
-            return ()
-
-    def _on_hal(self, what: str, detail: Any) -> None:
-        """What the HAL reported on its own (``Hal.subscribe``): a scan changes the view and is
-        published; a failing device or a lost or returning board is also an event."""
-        if what == "scan":
-            self._take_scan(tuple(detail))
-        elif what == "device_error":
-            self._event(EventType.SENSOR_FAILED, detail=str(detail))
-        elif what in ("board_lost", "board_back"):
-            self._event(EventType(what), detail=str(detail)[:500])
-
-    def _take_scan(self, scan: Sequence[DeviceInfo]) -> None:
-        """A scan the HAL made: a fleet device that is not ok leaves the view (and one that is ok
-        again comes back), utilities follow, and the inventory is published."""
-        states = {d.name: DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED
-                  for d in scan}
-        self._scanned = tuple(scan)
-        self._apply(self.coord.on_devices(states, self.clock.now()))
-
-    def _devices(self, scan: Sequence[DeviceInfo] | None = None) -> Devices:
-        scan = self._scan() if scan is None else scan
-        reports = tuple(
-            DeviceReport(
-                d.name, d.pin, str(d.kind), d.model,
-                self.coord.failed.get(d.name, DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED),
-                next((x.current_ma for x in self.robot.devices if x.name == d.name), 0.0),
-            )
-            for d in scan
-        )
-        return Devices(self.rid, reports)
-
-    def _publish_devices(self, scan: Sequence[DeviceInfo] | None = None) -> None:
-        devices = self._devices(scan)
-        self._last_sent = (self._last_sent[0], devices)
-        self.outbox.send(devices)
-
-    def _event(self, kind: EventType, mission: str = "", subtask: str = "", detail: str = "") -> None:
-        self.outbox.send(Event(self.rid, kind, mission, subtask, detail))
-
-    def _report_error(self, detail: str) -> None:
-        log.error("%s: %s", self.rid, detail)
-        try:
-            self._event(EventType.ERROR, detail=detail[:500])
-        except UbswarmError:
-            pass

@@ -1,0 +1,231 @@
+"""A robot proxy's request/reply I/O: the gets it runs on its workers (calls for bids,
+confirmations, gatherings, catch-ups) and the queryables it answers.
+
+Queryables run on Zenoh's threads and answer from :class:`Answers`, immutable values the
+loop rebuilds after a batch when the coordinator's version or the jobs moved: they take
+no lock and call no HAL.  The gets run on worker threads and post typed inputs
+(:mod:`.inputs`) back to the loop's queue.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+from ..clock import Clock
+from ..keys import matches_key, mission_of_claim_or_round
+from ..limits import MAX_INBOX, MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..wire.guard import DropReason
+from ..wire.messages import (
+    Bid,
+    Claim,
+    Kind,
+    MissionSpec,
+    Record,
+    Utility,
+)
+from . import effects as fx
+from . import inputs
+from .bids import answer_call, gather_reply, gathered_table
+from .coordinator import Snapshot
+from .halserver import devices_in_use
+
+__all__ = ["Exchange"]
+
+log = logging.getLogger("ubswarm_mesh.mesh.proxy")
+
+def wait_wall_s(clock: Clock, mission_s: float, floor_s: float, cap_s: float = MAX_WAIT_S) -> float:
+    """Wall seconds a get may wait for ``mission_s`` of mission time: never below ``floor_s``
+    (a loaded machine answers slowly), never above ``cap_s``, the proxy's own bound (a spec
+    that names a huge t_out, or a queryable that never answers, must not hold the robot's
+    worker: a round's deadline is this robot's, not a peer's)."""
+    want = clock.to_wall(mission_s) if mission_s == mission_s else cap_s  # NaN: the cap
+    return min(cap_s, max(floor_s, want))
+
+
+@dataclass(frozen=True, slots=True)
+class Answers:
+    """What the queryables answer with (read without a lock), rebuilt after a batch when the
+    coordinator's version or the jobs moved."""
+
+    snap: Snapshot
+    specs: tuple[MissionSpec, ...] = ()
+    claims: tuple[Claim, ...] = ()
+    records: tuple[Record, ...] = ()
+    in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
+    missions: frozenset[str] = frozenset()  # every mission the coordinator keeps a run of
+    failed: tuple[tuple[str, str], ...] = ()  # fleet devices known not ok, and their state
+
+
+class Exchange:
+    """Part of :class:`.proxy.RobotProxy` (its state is the proxy's)."""
+
+    # Zenoh's threads: decode, check the key, enqueue; read only immutable values (the answers)
+    def _rx(self, key: str, payload: bytes) -> None:
+        if self._q.qsize() >= MAX_INBOX:
+            self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
+            return
+        if self._unknown_mission(key):
+            return
+        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
+        if env is None:
+            return
+        if not matches_key(key, env.body):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
+            return
+        if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
+            self._hear(env.body.mission, env.body)
+        self._q.put(inputs.Message(key, env))
+
+    def _rx_team(self, key: str, payload: bytes) -> None:
+        """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
+        behaviour stepped (or stopped) after this delivery has heard it."""
+        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
+        if env is None:
+            return
+        if not matches_key(key, env.body):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
+            return
+        self._hear(env.body.mission, env.body)
+
+    def _unknown_mission(self, key: str) -> bool:
+        """Cheap early rejection, before decoding: claims and rounds of missions this robot does
+        not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""
+        mid = mission_of_claim_or_round(key)
+        if mid is None or mid in self._answers.missions:
+            return False
+        with self._mem_lock:  # the bucket's two numbers, shared by Zenoh's threads
+            if self._unknown.take(time.monotonic()):
+                return False
+        self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
+                        f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
+        return True
+
+    def _on_join(self, key: str) -> None:
+        self._q.put(inputs.Joined(key.rsplit("/", 1)[-1]))
+
+    def _on_leave(self, key: str) -> None:
+        self._q.put(inputs.Left(key.rsplit("/", 1)[-1]))
+
+    def _wait_s(self, mission_s: float) -> float:
+        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
+
+    def _call_for_bids(self, e: fx.CallForBids) -> None:
+        t0 = time.perf_counter()
+        replies = self.session.get(
+            self.keys.call_for_bids(e.mission, e.subtask),
+            e.call.encode(),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
+        )
+        latency = (time.perf_counter() - t0) * 1000.0
+        bids = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
+                bids.append(env.body)
+        self._q.put(inputs.Bids(e.token, tuple(bids), latency))
+
+    def _confirm(self, e: fx.Confirm) -> None:
+        replies = self.session.get(
+            self.keys.call_for_bids(e.mission, e.subtask),
+            e.call.encode(),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
+        )
+        bids = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
+                bids.append(env.body)
+        self._q.put(inputs.Confirmed(e.token, tuple(bids)))
+
+    def _gather(self, e: fx.Gather) -> None:
+        replies = self.session.get(
+            self.keys.robots("utility"),
+            e.call.encode(),
+            timeout=self._wait_s(e.timeout_s),
+            expected={self.keys.utility(r) for r in e.expected},
+        )
+        utilities = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, Utility) and matches_key(key, env.body):
+                utilities.append(env.body)
+        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, utilities)))
+
+    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
+        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
+        k = self.keys
+        if mission:
+            sels = [k.spec(mission), k.claims(mission), k.record(mission)]
+        else:
+            sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
+        try:
+            for sel in sels:
+                for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
+                    env = self._decoder.decode_or_drop(payload, source=key, now=None)
+                    if env is not None and matches_key(key, env.body):
+                        self._q.put(inputs.Message(key, env, late=True))
+        finally:
+            self._q.put(inputs.CaughtUp(mission))
+
+    def _refresh_answers(self) -> None:
+        c = self.coord
+        built = (c.version, tuple(self._jobs))
+        if built == self._answers_of:
+            return  # nothing they are made of changed since the last build
+        self._answers_of = built
+        in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
+        self._answers = Answers(
+            c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
+            tuple(in_use.items()), frozenset(c.runs), tuple((d, str(st)) for d, st in sorted(c.failed.items())),
+        )
+
+    def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        target = self.keys.parse_call_for_bids(key, self.rid)
+        if target is None:
+            return []
+        mid, sid = target
+        call = fx.Call.decode(payload)
+        t0 = time.perf_counter()
+        answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
+        if answer.accepts_finish:
+            self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
+        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
+        self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
+        return reply
+
+    # Only what the query's key names: a catch-up of one mission once got every record kept here
+    # (up to 64), each refused by Zenoh as an error, from every proxy at once.
+
+    def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        mid, _ = self.keys.queried(key)
+        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs
+                if mid in (None, s.mission.id)]
+
+    def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        mid, sid = self.keys.queried(key)
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
+                if mid in (None, c.mission) and sid in (None, c.subtask)]
+
+    def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        mid, _ = self.keys.queried(key)
+        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records
+                if mid in (None, r.mission)]
+
+    def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        """From what the loop last published or built (immutable values): no lock, no HAL call."""
+        topic = key.rsplit("/", 1)[-1]
+        out: list[tuple[str, bytes]] = []
+        if topic in ("status", "*") and self._last_sent[0] is not None:
+            out.append((self.keys.status(self.rid), self.outbox.encode(self._last_sent[0])))
+        if topic in ("utility", "*"):
+            utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
+            if utility is not None:
+                out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
+        if topic in ("devices", "*") and self._last_sent[1] is not None:
+            out.append((self.keys.devices(self.rid), self.outbox.encode(self._last_sent[1])))
+        return out
+
