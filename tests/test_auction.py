@@ -6,15 +6,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from ubswarm_mesh.auction import (
-    apply_statuses,
-    decide,
-    decide_many,
-    initial_allocation,
-    make_bid,
-    rank_key,
-    valid,
-)
+from ubswarm_mesh import ruta
+from ubswarm_mesh.auction import decide, decide_many, rank_key, valid
 from ubswarm_mesh.kb.model import (
     Device,
     DeviceClass,
@@ -25,8 +18,7 @@ from ubswarm_mesh.kb.model import (
     SubTask,
     WorkType,
 )
-from ubswarm_mesh.planner import plan
-from ubswarm_mesh.wire.messages import Bid, DeviceState, RobotState, Status
+from ubswarm_mesh.wire.messages import Bid
 
 
 def bid(rid: str, u: float, f: float, available: bool = True) -> Bid:
@@ -96,24 +88,9 @@ def fleet_and_mission() -> tuple[Fleet, Mission]:
     return fleet, m
 
 
-def test_make_bid_and_auction_pick_the_fittest_camera() -> None:
+def test_the_auction_picks_the_fittest_camera() -> None:
     fleet, m = fleet_and_mission()
-    bids = [make_bid(r, m, "look", 0.0) for r in fleet.robots]
+    st = m.subtask("look")
+    bids = [Bid(r.id, m.id, "look", ruta.utility(r, st, m, 0.0), ruta.fitness(r, st, m)) for r in fleet.robots]
     assert bids[2].fitness == 0.0  # R3 has no camera
     assert decide(bids).robot == "R1"  # nearer
-
-
-def test_initial_allocation_uses_statuses_and_agrees_everywhere() -> None:
-    fleet, m = fleet_and_mission()
-    covered = Status("R1", RobotState.IDLE, 0.0, 0.0, 0.0, 2000.0, 1.0,
-                     devices=(("cam", DeviceState.COVERED),))
-    down = Status("R2", RobotState.FAILED, 8.0, 0.0, 0.0, 2000.0, 1.0)
-    assert not apply_statuses(fleet, [covered]).robot("R1").has(DeviceClass.CAMERA)
-    p = initial_allocation(fleet, m, statuses=[covered])
-    assert p.holders("look") == ("R2",)
-    assert initial_allocation(fleet, m, statuses={"R1": covered}) == p  # same inputs, same plan
-    q = initial_allocation(fleet, m, statuses=[covered, down])
-    assert "R2" in q.failed and "look" in {u.subtask for u in q.unassigned}
-    assert initial_allocation(fleet, m) == plan(fleet, m)
-    assert initial_allocation(fleet, m) == plan(fleet, m, grow="best")  # the default
-    assert initial_allocation(fleet, m, grow="sum") == plan(fleet, m, grow="sum")

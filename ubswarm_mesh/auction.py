@@ -1,9 +1,8 @@
-"""Auction rules (Algorithm 2): who wins a call for bids, and the agreed initial plan.
+"""Auction rules (Algorithm 2): who wins a call for bids.
 
-Pure, no I/O, no clock: the Zenoh peer collects :class:`Bid` replies within
-t_out and calls :func:`decide`; every proxy runs :func:`initial_allocation` on
-the same mission and the same statuses and so agrees on the initial plan
-without a coordinator.
+Pure, no I/O, no clock: the caller collects :class:`Bid` replies within t_out
+and calls :func:`decide` (the supervisor) or :func:`decide_many` (the
+coordinator, for a team).
 
 Ranking: a valid bid is available, has finite non-negative utility and
 fitness, and fitness above ``min_fitness``.  Valid bids rank by
@@ -16,16 +15,11 @@ instant a sub-task is announced, where eq. 5 gives priority 0.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
-from dataclasses import replace
+from collections.abc import Iterable
 
-from .kb.model import Fleet, Mission, Pose, Robot
-from .planner import Grow, Plan, plan
-from .ruta import fitness, utility
-from .wire.messages import Bid, DeviceState, RobotState, Status
+from .wire.messages import Bid
 
-__all__ = ["valid", "rank_key", "decide", "decide_many", "make_bid", "apply_statuses",
-           "initial_allocation"]
+__all__ = ["valid", "rank_key", "decide", "decide_many"]
 
 
 def valid(bid: Bid, *, min_fitness: float = 0.0) -> bool:
@@ -77,49 +71,3 @@ def decide_many(bids: Iterable[Bid], n: int, *, min_fitness: float = 0.0) -> tup
     if n < 1:
         raise ValueError(f"n (robots needed) must be >= 1, got {n!r}")
     return tuple(_ranked(bids, min_fitness)[:n])
-
-
-def make_bid(robot: Robot, mission: Mission, subtask: str, t: float, *,
-             available: bool = True) -> Bid:
-    """The bid ``robot`` sends for ``subtask`` at mission time ``t`` (eqs. 5-6)."""
-    s = mission.subtask(subtask)
-    return Bid(robot=robot.id, mission=mission.id, subtask=subtask,
-               utility=utility(robot, s, mission, t), fitness=fitness(robot, s, mission),
-               available=available)
-
-
-_DOWN = {DeviceState.FAILED, DeviceState.COVERED, DeviceState.ABSENT}
-
-
-def apply_statuses(fleet: Fleet, statuses: Iterable[Status] | Mapping[str, Status]) -> Fleet:
-    """The fleet as the statuses report it: pose, battery, slip; failed, covered
-    or absent devices removed.  Robots without a status keep the fleet's values."""
-    items = statuses.values() if isinstance(statuses, Mapping) else statuses
-    by_id = {s.robot: s for s in items}
-    robots = []
-    for r in fleet.robots:
-        st = by_id.get(r.id)
-        if st is None:
-            robots.append(r)
-            continue
-        down = {name for name, state in st.devices if state in _DOWN}
-        robots.append(replace(
-            r, pose=Pose(st.x, st.y, st.theta), battery_mah=st.battery_mah, slip=st.slip,
-            devices=tuple(d for d in r.devices if d.name not in down)))
-    return replace(fleet, robots=tuple(robots))
-
-
-def initial_allocation(
-    fleet: Fleet,
-    mission: Mission,
-    *,
-    t: float = 0.0,
-    statuses: Iterable[Status] | Mapping[str, Status] = (),
-    failed: Iterable[str] = (),
-    grow: Grow = "best",
-) -> Plan:
-    """The initial plan every proxy computes alike: Algorithm 1 over the fleet as
-    the statuses show it; robots whose status is ``failed`` take no part."""
-    items = list(statuses.values() if isinstance(statuses, Mapping) else statuses)
-    down = {s.robot for s in items if s.state == RobotState.FAILED and s.robot in fleet.ids}
-    return plan(apply_statuses(fleet, items), mission, at=t, failed=set(failed) | down, grow=grow)
