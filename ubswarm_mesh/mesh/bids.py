@@ -15,7 +15,7 @@ from .. import ruta
 from ..kb.model import Robot
 from ..wire.messages import Bid, MissionSpec, RobotState, Utility
 from .behaviours import name_for
-from .effects import Call
+from .effects import Call, CallReason
 
 __all__ = ["Snapshot", "bid_from", "AUCTIONEER_REASONS", "Answer", "answer_call", "gather_reply", "gathered_table"]
 
@@ -40,7 +40,7 @@ class Snapshot:
     utility: Utility | None = None  # the utilities it shares (a gathering's answer)
 
 
-AUCTIONEER_REASONS = frozenset({"crash", "unassigned", "plan"})  # calls only the auctioneer may make
+AUCTIONEER_REASONS = frozenset({CallReason.CRASH, CallReason.UNASSIGNED, CallReason.PLAN})  # calls only the auctioneer may make
 
 
 def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bid:
@@ -57,12 +57,12 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
     if call.reason in AUCTIONEER_REASONS and call.caller and call.caller != snap.auctioneer:
         return no
     acc = snap.accepted.get((mid, sid))
-    if call.reason in ("crash", "unassigned") and acc is not None:
+    if call.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and acc is not None:
         # a finish was accepted here: if a majority accepted it, it is done; say so
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
-    if call.reason == "crash" and (call.dead & snap.live or (cur is not None and cur[2])):
+    if call.reason == CallReason.CRASH and (call.dead & snap.live or (cur is not None and cur[2])):
         return no
-    if call.reason == "done":
+    if call.reason == CallReason.DONE:
         # available = "I accept it is done"; a robot whose view may be stale (no quorum, or
         # claims not yet re-read) abstains rather than vote
         e = call.epoch
@@ -86,7 +86,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
     ok = (
         f > 0
         and (mid, sid) not in snap.holding
-        and not (snap.busy and call.reason == "help")
+        and not (snap.busy and call.reason == CallReason.HELP)
         and snap.state != RobotState.FAILED
         and not snap.paused
         and not snap.removed
@@ -106,13 +106,13 @@ class Answer:
 def answer_call(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Answer:
     """The one rule for answering a call for bids or a confirmation (pure, from the snapshot)."""
     bid = bid_from(snap, mid, sid, call, t_now)
-    return Answer(bid, call.reason == "done" and bid.available and call.caller != snap.rid)
+    return Answer(bid, call.reason == CallReason.DONE and bid.available and call.caller != snap.rid)
 
 
 def gather_reply(snap: Snapshot, call: Call) -> Utility | None:
     """What a robot answers a gathering with: its shared utilities, except to a call for an
     initial plan by a robot it does not take for the auctioneer (None: no answer)."""
-    if call.reason == "plan" and call.caller != snap.auctioneer:
+    if call.reason == CallReason.PLAN and call.caller != snap.auctioneer:
         return None
     return snap.utility
 

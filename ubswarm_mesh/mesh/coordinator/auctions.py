@@ -16,6 +16,7 @@ from ...wire.messages import (
 from ..effects import (
     Call,
     CallForBids,
+    CallReason,
     Effect,
     Journal,
     LogLevel,
@@ -40,7 +41,7 @@ class Auctions(State):
 
     @_changes
     def call_for_help(self, mid: str, sid: str, now: float) -> list[Effect]:
-        return self._call(mid, sid, "help", frozenset({self.rid}), now, add=True)
+        return self._call(mid, sid, CallReason.HELP, frozenset({self.rid}), now, add=True)
 
     def _hand_over(self, mid: str, sid: str, reason: str, now: float) -> list[Effect]:
         """Give up a held sub-task: release it to the supervisor, or auction it to the team."""
@@ -67,7 +68,7 @@ class Auctions(State):
         self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
         m = run.spec.mission
         expected = frozenset(r for r in (self.live & self.p.fleet) if r not in exclude and (not m.robots or r in m.robots))
-        call = Call(reason, self.rid, dead=exclude if reason == "crash" else frozenset())
+        call = Call(reason, self.rid, dead=exclude if reason == CallReason.CRASH else frozenset())
         return [CallForBids(self._token, mid, sid, call, expected, m.gains.t_out)]
 
     @_changes
@@ -94,7 +95,7 @@ class Auctions(State):
         bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
         answered = {b.robot for b in bids} | {self.rid}
         finished = max((b for b in bids if b.done_epoch > 0 and b.done_holders), key=lambda b: b.done_epoch, default=None)
-        if finished is not None and a.reason in ("crash", "unassigned") and (cur is None or cur.epoch <= finished.done_epoch):
+        if finished is not None and a.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and (cur is None or cur.epoch <= finished.done_epoch):
             # someone accepted a finish of it: the work was done; adopt the finish, redo nothing
             done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE)
             if self.refusal(done) is None:
@@ -122,7 +123,7 @@ class Auctions(State):
         winners = rules.decide_many(eligible, need)
         epoch = (cur.epoch if cur else 0) + 1
         expected = {r for r in (self.live & self.p.fleet) if r not in a.exclude}
-        summary = Round(mid, sid, self.rid, a.reason, tuple(bids), ",".join(b.robot for b in winners), epoch,
+        summary = Round(mid, sid, self.rid, str(a.reason), tuple(bids), ",".join(b.robot for b in winners), epoch,
                         tuple(sorted(expected - answered)), latency_ms)
         run.last_retry[sid] = now
         if winners or (keep and a.add):

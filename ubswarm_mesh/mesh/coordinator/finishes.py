@@ -17,6 +17,7 @@ from ...wire.messages import (
 from ..behaviours import name_for
 from ..effects import (
     Call,
+    CallReason,
     Confirm,
     Effect,
     Journal,
@@ -53,7 +54,7 @@ class Finishes(State):
         m = run.spec.mission
         expected = frozenset(r for r in self.live & self.p.fleet if r != self.rid)
         c = self.claims.get(*k)
-        call = Call("done", self.rid, self._finished[k], c.holders if c else (self.rid,))
+        call = Call(CallReason.DONE, self.rid, self._finished[k], c.holders if c else (self.rid,))
         return [Confirm(self._token, k[0], k[1], call, expected, m.gains.t_out)]
 
     @_changes
@@ -104,7 +105,7 @@ class Finishes(State):
         self.jobs.pop((mid, sid), None)
         self._helping = {h for h in self._helping if h[0] != (mid, sid)}
         out: list[Effect] = [Publish(Event(self.rid, EventType.SENSOR_FAILED, mid, sid, device))]
-        return out + self._hand_over(mid, sid, "sensor_failed", now)
+        return out + self._hand_over(mid, sid, CallReason.SENSOR_FAILED, now)
 
     @_changes
     def on_behaviour_missing(self, mid: str, sid: str, detail: str, now: float) -> list[Effect]:
@@ -117,5 +118,5 @@ class Finishes(State):
         if run is not None:
             self.unrunnable.add(name_for(run.spec.mission, run.spec.mission.subtask(sid)))
             out += self.on_view(self.view, now)  # its fitness for them is 0 now: the others hear it
-        return out + self._hand_over(mid, sid, "behaviour_missing", now)
+        return out + self._hand_over(mid, sid, CallReason.BEHAVIOUR_MISSING, now)
 

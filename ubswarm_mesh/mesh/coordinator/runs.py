@@ -24,6 +24,7 @@ from ...wire.messages import (
 )
 from .. import allocation
 from ..effects import (
+    CallReason,
     Effect,
     HostCommand,
     LogLevel,
@@ -221,7 +222,7 @@ class Runs(State):
                 out.append(StopJob(*k, "released"))
             # hand it over (once: a repeated release of what it no longer holds does nothing)
             if k not in self._handing_over:
-                out += self._hand_over(*k, "released", now)
+                out += self._hand_over(*k, CallReason.RELEASED, now)
             return out
         if cmd.action == Action.STOP:
             run = self.runs.get(cmd.mission)
@@ -257,6 +258,6 @@ class Runs(State):
             if self.jobs.pop(k, None) is not None:
                 out.append(StopJob(*k, "removed"))
             self._finished.pop(k, None)
-            out += self._hand_over(c.mission, c.subtask, "removed", now)
+            out += self._hand_over(c.mission, c.subtask, CallReason.REMOVED, now)
         return out
 

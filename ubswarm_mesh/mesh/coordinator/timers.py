@@ -14,6 +14,7 @@ from ...wire.messages import (
 from ..behaviours import name_for
 from ..effects import (
     Call,
+    CallReason,
     CatchUp,
     Effect,
     Gather,
@@ -90,7 +91,7 @@ class Timers(State):
                     run.gathering = self._token
                     run.last_gather = now
                     expected = frozenset(r for r in self.live & self.p.fleet if not m.robots or r in m.robots)
-                    out.append(Gather(self._token, mid, Call("plan", self.rid), expected, m.gains.t_out))
+                    out.append(Gather(self._token, mid, Call(CallReason.PLAN, self.rid), expected, m.gains.t_out))
                 continue
             for st in m.subtasks:
                 c = self.claims.get(mid, st.id)
@@ -99,7 +100,7 @@ class Timers(State):
                 if c is None or c.state == ClaimState.RELEASED:
                     if decide and now - run.last_retry.get(st.id, -math.inf) >= m.gains.t_out:
                         run.last_retry[st.id] = now
-                        out += self._call(mid, st.id, "unassigned", frozenset(), now)
+                        out += self._call(mid, st.id, CallReason.UNASSIGNED, frozenset(), now)
                     continue
                 dead = frozenset(h for h in c.holders if h not in self.live)
                 if not dead:
@@ -107,7 +108,7 @@ class Timers(State):
                     continue
                 since = run.orphan_since.setdefault(st.id, now)
                 if decide and now - since >= self.p.orphan_wait_s:
-                    out += self._call(mid, st.id, "crash", dead, now)
+                    out += self._call(mid, st.id, CallReason.CRASH, dead, now)
                 elif (now - since >= self.p.orphan_wait_s + m.gains.t_out
                       and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
                     # an orphan the auctioneer did not resolve within its wait and one call for bids:
@@ -121,7 +122,7 @@ class Timers(State):
                 out += self._confirm(k, now)
         for k in sorted(self._handing_over):
             if fresh and not any((a.mission, a.subtask) == k for a in self._inflight.values()):
-                out += self._call(*k, self._handover_why.get(k, "sensor_failed"), frozenset({self.rid}), now)
+                out += self._call(*k, self._handover_why.get(k, CallReason.SENSOR_FAILED), frozenset({self.rid}), now)
         if len(self._handover_why) > len(self._handing_over):
             self._handover_why = {k: v for k, v in self._handover_why.items() if k in self._handing_over}
         if fresh:
@@ -201,10 +202,10 @@ class Timers(State):
             st = m.subtask(c.subtask)
             if not ruta.eligible(self.view, st, m):
                 # a device it needs failed since it was given to us: hand it on now
-                out += self._hand_over(c.mission, c.subtask, "sensor_failed", now)
+                out += self._hand_over(c.mission, c.subtask, CallReason.SENSOR_FAILED, now)
                 continue
             if name_for(m, st) in self.unrunnable:  # given to us anyway (a supervisor, an old plan)
-                out += self._hand_over(c.mission, c.subtask, "behaviour_missing", now)
+                out += self._hand_over(c.mission, c.subtask, CallReason.BEHAVIOUR_MISSING, now)
                 continue
             if all(d in self.claims.done(c.mission) for d in st.after):
                 self.jobs[k] = c.epoch
