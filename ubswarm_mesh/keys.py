@@ -22,6 +22,7 @@ __all__ = [
     "parse_key",
     "matches_key",
     "mission_of_claim_or_round",
+    "last_segment",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
@@ -311,3 +312,9 @@ def mission_of_claim_or_round(key: str) -> str | None:
     if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round"):
         return None
     return parts[3]
+
+
+def last_segment(key: str) -> str:
+    """A key's last segment: the robot of an alive key, the client of a client key, the topic of
+    a robot key."""
+    return key.rsplit("/", 1)[-1]

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from ..clock import Clock
-from ..keys import matches_key, mission_of_claim_or_round
+from ..keys import last_segment, matches_key, mission_of_claim_or_round
 from ..limits import MAX_INBOX, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
@@ -64,7 +64,7 @@ class Exchange:
     # Zenoh's threads: decode, check the key, enqueue; read only immutable values (the answers)
     def _rx(self, key: str, payload: bytes) -> None:
         if self._q.qsize() >= MAX_INBOX:
-            self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
+            self.drops.drop(f"{self.keys.all} (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
             return
         if self._unknown_mission(key):
             return
@@ -103,10 +103,10 @@ class Exchange:
         return True
 
     def _on_join(self, key: str) -> None:
-        self._q.put(inputs.Joined(key.rsplit("/", 1)[-1]))
+        self._q.put(inputs.Joined(last_segment(key)))
 
     def _on_leave(self, key: str) -> None:
-        self._q.put(inputs.Left(key.rsplit("/", 1)[-1]))
+        self._q.put(inputs.Left(last_segment(key)))
 
     def _wait_s(self, mission_s: float) -> float:
         return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
@@ -217,7 +217,7 @@ class Exchange:
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         """From what the loop last published or built (immutable values): no lock, no HAL call."""
-        topic = key.rsplit("/", 1)[-1]
+        topic = last_segment(key)
         out: list[tuple[str, bytes]] = []
         if topic in ("status", "*") and self._last_sent[0] is not None:
             out.append((self.keys.status(self.rid), self.outbox.encode(self._last_sent[0])))

@@ -36,7 +36,7 @@ from ..clock import Clock
 from ..errors import HalError, UbswarmError
 from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import Keys, matches_key, parse_key
+from ..keys import Keys, last_segment, matches_key, parse_key
 from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
@@ -195,11 +195,11 @@ class RobotProxy(Exchange, RobotIO):
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
         d.append(s.queryable(k.records, self._answer_records))
-        d.append(s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot))
+        d.append(s.queryable(k.robot(self.rid, "*"), self._answer_robot))
         d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
         # a remote-HAL client's locks end with its session (its liveliness token)
         d.append(s.watch_liveliness(k.clients_all, lambda key: None,
-                                    lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=False))
+                                    lambda key: self.hal_server.client_left(last_segment(key)), history=False))
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
         d.append(s.watch_transports(lambda ch: self._q.put(inputs.Transport(ch.isolated)), history=True))
@@ -454,7 +454,7 @@ class RobotProxy(Exchange, RobotIO):
                 if e.report:
                     self._report_error(e.detail)
                 else:
-                    self.drops.drop(key or f"{self.keys.prefix}/**", DropReason.UNEXPECTED, e.detail)
+                    self.drops.drop(key or self.keys.all, DropReason.UNEXPECTED, e.detail)
             elif isinstance(e, fx.Log):
                 if coord_log.isEnabledFor(e.level):
                     coord_log.log(e.level, e.fmt, *e.args)
