@@ -98,6 +98,10 @@ class Keys:
         """What ``rid`` tells the co-workers of its mission (typed sightings and syncs)."""
         return self.robot(rid, "team")
 
+    def robot_any(self, rid: str) -> str:
+        """Every topic of one robot (its status, utility and devices queryable)."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
+
     def robots(self, topic: str) -> str:
         """Wildcard over every robot's ``topic``."""
         if topic not in ROBOT_TOPICS:

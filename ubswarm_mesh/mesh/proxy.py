@@ -195,7 +195,7 @@ class RobotProxy(Exchange, RobotIO):
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
         d.append(s.queryable(k.records, self._answer_records))
-        d.append(s.queryable(k.robot(self.rid, "*"), self._answer_robot))
+        d.append(s.queryable(k.robot_any(self.rid), self._answer_robot))
         d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
         # a remote-HAL client's locks end with its session (its liveliness token)
         d.append(s.watch_liveliness(k.clients_all, lambda key: None,
