@@ -37,6 +37,7 @@ class ChaosReport:
     robots: dict[int, int]
     violations: dict[str, int]
     failing_seeds: tuple[int, ...] = field(default_factory=tuple)
+    refusals: dict[str, int] = field(default_factory=dict)  # inputs the coordinators refused, by reason
 
     @property
     def per_minute(self) -> float:
@@ -50,7 +51,7 @@ class ChaosReport:
             "simulated_s": round(self.sim_s, 1), "faults": self.faults, "messages": self.messages,
             "robots": {str(k): v for k, v in sorted(self.robots.items())},
             "violations": dict(self.violations), "violation_total": sum(self.violations.values()),
-            "failing_seeds": list(self.failing_seeds),
+            "failing_seeds": list(self.failing_seeds), "refusals": dict(sorted(self.refusals.items())),
         }
 
     def table(self) -> str:
@@ -62,6 +63,8 @@ class ChaosReport:
             f"rate                {self.per_minute:.0f} schedules/min (target >= {TARGET_PER_MIN:.0f}: "
             f"{'met' if self.per_minute >= TARGET_PER_MIN else 'MISSED'})",
             f"simulated           {self.sim_s:.0f} s of mission time, {self.faults} faults, {self.messages} messages",
+            f"refused inputs      {sum(self.refusals.values())}"
+            + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(self.refusals.items()))})" if self.refusals else ""),
             f"violations          {v} (target 0: {'met' if v == 0 else 'MISSED'})"
             + (f": {dict(self.violations)}" if v else ""),
         ]
@@ -91,6 +94,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
     faults = messages = 0
     sizes: Counter[int] = Counter()
     bad: Counter[str] = Counter()
+    refused: Counter[str] = Counter()
     failing: list[int] = []
     last = t0
     for i in range(n):
@@ -102,13 +106,14 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
         sizes[len(o.schedule.robots)] += 1
         for v in o.violations:
             bad[v.kind] += 1
+        refused.update(dict(o.refusals))
         if o.violations:
             failing.append(seed)
         if progress and time.perf_counter() - last > 5.0:
             last = time.perf_counter()
             progress(f"{i + 1}/{n} schedules, {len(failing)} failing")
     return ChaosReport(n, first_seed, time.perf_counter() - t0, sim, faults, messages, dict(sizes), dict(bad),
-                       tuple(failing))
+                       tuple(failing), dict(refused))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
