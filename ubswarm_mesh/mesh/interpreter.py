@@ -1,4 +1,4 @@
-"""The runtime interpreter (SPEC section 2): services, routing, quality of service, errors.
+"""The runtime interpreter: services, routing, quality of service, errors.
 
 Each proxy registers the services it offers (a name, the message type it
 consumes, a handler).  ``dispatch`` routes a decoded envelope to the service
