@@ -1,13 +1,20 @@
 """The coordinator: who holds what, decided without I/O (a sans-I/O protocol core).
 
-One :class:`Coordinator` per robot.  It keeps the runs (missions it knows),
-the claim table, the live set, pending work and its own jobs.  Its handlers
-(``on_spec``, ``on_claim``, ``on_join``, ``on_leave``, ``on_heard``,
-``on_command``, ``on_gathered``, ``on_bids``, ``on_job_*``, ``tick(now)``)
-take the time as an argument and return :mod:`.effects`; nothing here reads a
-clock, opens a socket or starts a thread, so the proxy wires it to Zenoh and
-the HAL, and :mod:`ubswarm_mesh.chaos` drives many of them on a simulated
-network from one seed.
+One :class:`Coordinator` per robot, a facade over one module per concern:
+:mod:`.membership` (live set, quorum, auctioneer, catch-ups), :mod:`.authority`
+(which claim is taken from whom), :mod:`.auctions` (calls for bids and their
+outcome), :mod:`.finishes` (a job's end and its confirmation by a majority),
+:mod:`.runs` (missions, records, commands), :mod:`.views` (snapshot, utilities,
+device health) and :mod:`.timers` (``tick`` and ``next_deadline``), over the shared
+fields of :mod:`.state`.  Every handler (``on_spec``, ``on_claim``, ``on_round``,
+``on_record``, ``on_command``, ``on_join``, ``on_leave``, ``on_transport``,
+``on_bids``, ``on_confirmed``, ``on_gathered``, ``on_done_proposed``, ``on_caught_up``,
+``on_view``, ``on_devices``, ``on_overridden``, ``on_job_*``, ``tick``) takes the time
+as an argument and returns a list of :mod:`.effects`, refusals (``Refused``) and log
+lines (``Log``) included; queries (``snapshot``, ``authority``, ``next_deadline``...)
+change nothing.  Nothing here reads a clock, logs, opens a socket or starts a thread,
+so the proxy wires it to Zenoh and the HAL, and :mod:`ubswarm_mesh.chaos` drives many
+of them on a simulated network from one seed.
 
 Rules (docs/design.md "Coordinator" gives the reasons):
 
