@@ -213,6 +213,8 @@ class Swarm:
                       s.watch_liveliness(k.alive_all, presence(True), presence(False), history=True)]
         for st in self._ctl.statuses(timeout=self.timeout).values():
             self._table.apply(st, time.time())
+        for rid in self.alive():  # the watcher's history may land after the first read: ask once
+            self._table.presence(rid, True)
 
     def alive(self) -> set[str]:
         """Robot ids whose liveliness token is present now (a query)."""

@@ -216,7 +216,8 @@ class Exchange:
                 if mid in (None, r.mission)]
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        """From what the loop last published or built (immutable values): no lock, no HAL call."""
+        """From what the loop last published or built (immutable values), and for the devices a
+        fresh scan: no lock of the proxy's."""
         topic = last_segment(key)
         out: list[tuple[str, bytes]] = []
         if topic in ("status", "*") and self._last_sent[0] is not None:
@@ -225,7 +226,8 @@ class Exchange:
             utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
             if utility is not None:
                 out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
-        if topic in ("devices", "*") and self._last_sent[1] is not None:
-            out.append((self.keys.devices(self.rid), self.outbox.encode(self._last_sent[1])))
+        if topic in ("devices", "*"):  # a fresh scan (the HAL is thread-safe), health as the loop last saw it
+            devices = self._devices(None, dict(self._answers.failed))
+            out.append((self.keys.devices(self.rid), self.outbox.encode(devices)))
         return out
 

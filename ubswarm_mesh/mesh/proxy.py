@@ -9,7 +9,7 @@ gets on workers, jobs stepped and wheels stopped through the HAL, refusals count
 Threads.  Zenoh's callback threads only decode, check the key and enqueue; they and
 the queryables (:mod:`.exchange`) read only immutable values the loop last built
 (:class:`.exchange.Answers`: the coordinator's snapshot, its specs, claims, records,
-the last status and devices), never the coordinator, and take no lock but small
+the last status; the devices from a fresh scan), never the coordinator, and take no lock but small
 ones of their own (the unknown-mission rate limit, the behaviour memories, the HAL).  One loop
 thread per proxy takes the queue under the proxy's lock, hands each input to the
 coordinator and steps: on an input, at the coordinator's next deadline, at the next

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -186,12 +186,15 @@ class RobotIO:
         self._scanned = tuple(scan)
         self._apply(self.coord.on_devices(states, self.clock.now()))
 
-    def _devices(self, scan: Sequence[DeviceInfo] | None = None) -> Devices:
+    def _devices(self, scan: Sequence[DeviceInfo] | None = None, failed: Mapping[str, str] | None = None) -> Devices:
+        """The inventory: ``scan`` (else a fresh HAL scan), health from ``failed`` (else the coordinator's)."""
         scan = self._scan() if scan is None else scan
+        failed = self.coord.failed if failed is None else failed
         reports = tuple(
             DeviceReport(
                 d.name, d.pin, str(d.kind), d.model,
-                self.coord.failed.get(d.name, DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED),
+                DeviceState(failed[d.name]) if d.name in failed
+                else DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED,
                 next((x.current_ma for x in self.robot.devices if x.name == d.name), 0.0),
             )
             for d in scan
