@@ -43,6 +43,8 @@ __all__ = [
     "matches_key",
     "swarm_of_key",
     "rename_swarm",
+    "mission_of_claim_or_round",
+    "last_segment",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
@@ -118,6 +120,10 @@ class Keys:
     def team(self, rid: str) -> str:
         """What ``rid`` tells the co-workers of its mission (typed sightings and syncs)."""
         return self.robot(rid, "team")
+
+    def robot_any(self, rid: str) -> str:
+        """Every topic of one robot (its status, utility and devices queryable)."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
 
     def robots(self, topic: str) -> str:
         """Wildcard over every robot's ``topic``."""
@@ -371,7 +377,8 @@ def matches_key(key: str, body: Any) -> bool:
         case "robot" if pk.topic == "cmd":
             return isinstance(body, Command) and body.target == pk.robot
         case "robot":
-            return isinstance(body, _ROBOT_BODIES[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
+            expected = _ROBOT_BODIES.get(pk.topic or "")
+            return expected is not None and isinstance(body, expected) and getattr(body, "robot", None) == pk.robot
         case "round":
             return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
         case "progress":
@@ -399,3 +406,18 @@ def rename_swarm(key: str, swarm: str | None) -> str:
     if len(parts) < 3 or parts[0] != ROOT:
         return key
     return f"{ROOT}/{check_name(swarm, 'swarm name')}/{parts[2]}"
+
+
+def mission_of_claim_or_round(key: str) -> str | None:
+    """The mission a claim or round key names (None for any other key), without parsing it
+    whole: a cheap test before decoding."""
+    parts = key.split("/")
+    if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round"):
+        return None
+    return parts[3]
+
+
+def last_segment(key: str) -> str:
+    """A key's last segment: the robot of an alive key, the client of a client key, the topic of
+    a robot key."""
+    return key.rsplit("/", 1)[-1]

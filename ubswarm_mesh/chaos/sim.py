@@ -26,14 +26,16 @@ from __future__ import annotations
 
 import heapq
 import random
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 from ..kb.model import Device, DeviceClass, Gains, Mission, Pose, Robot, SubTask, WorkType
 from ..mesh import effects as fx
-from ..mesh.coordinator import Coordinator, Params, bid_from
-from ..wire.messages import Claim, MissionSpec, Record, Round
+from ..mesh.bids import Snapshot, answer_call, gather_reply, gathered_table
+from ..mesh.coordinator import Coordinator, Params
+from ..wire.messages import Claim, DeviceState, MissionSpec, Record, Round
 
 __all__ = ["Net", "Fault", "Schedule", "World", "random_schedule", "make_fleet", "make_mission"]
 
@@ -156,6 +158,7 @@ class _Node:
     frozen_at: float = 0.0
     jobs: dict[tuple[str, str], float] = field(default_factory=dict)  # remaining work seconds
     sees: set[str] = field(default_factory=set)  # whose liveliness this node has seen
+    snap: tuple[int, Snapshot] | None = None  # the last snapshot, by coordinator version
 
 
 class World:
@@ -180,6 +183,7 @@ class World:
         self.completions = 0
         self.messages = 0
         self.faults_injected = 0
+        self.refusals: Counter[fx.Refusal] = Counter()  # inputs a coordinator refused, by reason
         self._side: tuple[Any, set[str]] | None = None
 
     def _fresh(self, r: Robot) -> _Node:
@@ -238,7 +242,9 @@ class World:
             elif isinstance(e, fx.CallForBids | fx.Confirm | fx.Gather):
                 self._get(rid, e)
             elif isinstance(e, fx.CatchUp):
-                self._catch_up(rid, e.records)
+                self._catch_up(rid, e.mission, e.records)
+            elif isinstance(e, fx.Refused):
+                self.refusals[e.reason] += 1
             elif isinstance(e, fx.Journal) and e.action == "done":
                 self.log(f"{rid} declares {e.subtask} done at epoch {e.epoch}")
                 self.done_commits.setdefault((e.mission, e.subtask), set()).add(e.epoch)
@@ -265,13 +271,13 @@ class World:
         node, e = self.nodes[o], box["e"]
         if not (node.alive and not node.frozen and self.linked(o, box["rid"])):
             return
+        snap = self._snapshot(node)
         if isinstance(e, fx.Gather):
-            run = node.coord.runs.get(e.mission)
-            ok = node.coord.auctioneer() == e.call.caller
-            reply: Any = dict(run.utilities) if ok and run is not None and run.utilities else None
+            reply: Any = gather_reply(snap, e.call)
         else:
-            reply = bid_from(node.coord.snapshot(), e.mission, e.subtask, e.call, self.t)
-            if isinstance(e, fx.Confirm) and reply.available and o != box["rid"]:
+            answer = answer_call(snap, e.mission, e.subtask, e.call, self.t)
+            reply = answer.bid
+            if answer.accepts_finish:
                 self._effects(o, node.coord.on_done_proposed(e.mission, e.subtask, e.call, self.t))
         if reply is None:
             return
@@ -279,6 +285,13 @@ class World:
         if o != box["rid"] and self.rng.random() < self.s.net.loss:
             return
         self._at(self.t + d, "rep", (o, box, reply))
+
+    @staticmethod
+    def _snapshot(node: _Node) -> Snapshot:
+        """The node's snapshot, rebuilt only when its coordinator's version moved (as the proxy does)."""
+        if node.snap is None or node.snap[0] != node.coord.version:
+            node.snap = (node.coord.version, node.coord.snapshot())
+        return node.snap[1]
 
     def _finish_get(self, box: dict[str, Any]) -> None:
         if not box["open"]:
@@ -294,13 +307,13 @@ class World:
             return
         c = node.coord
         if isinstance(e, fx.Gather):
-            self._effects(rid, c.on_gathered(e.token, box["replies"], self.t))
+            self._effects(rid, c.on_gathered(e.token, gathered_table(e.mission, box["replies"].values()), self.t))
         elif isinstance(e, fx.Confirm):
             self._effects(rid, c.on_confirmed(e.token, tuple(box["replies"].values()), self.t))
         else:
             self._effects(rid, c.on_bids(e.token, tuple(box["replies"].values()), 1.0, self.t))
 
-    def _catch_up(self, rid: str, records: tuple[str, ...] | None = None) -> None:
+    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None) -> None:
         for o in self.nodes:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
@@ -308,7 +321,7 @@ class World:
                 items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *recs]
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
-        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", rid)
+        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", (rid, mission))
 
     def _deliver(self, rid: str, writer: str, body: Any, late: bool) -> None:
         node = self.nodes[rid]
@@ -318,12 +331,9 @@ class World:
         if isinstance(body, MissionSpec):
             self._effects(rid, c.on_spec(body, self.t, late=late))
         elif isinstance(body, Claim):
-            try:
-                self._effects(rid, c.on_claim(body, writer, self.t, late=late))
-            except ValueError:
-                pass
+            self._effects(rid, c.on_claim(body, writer, self.t, late=late))
         elif isinstance(body, Round):
-            c.on_round(body)
+            self._effects(rid, c.on_round(body, self.t))
         elif isinstance(body, Record):
             self._effects(rid, c.on_record(body, self.t))
 
@@ -369,8 +379,7 @@ class World:
             x = f.robots[0]
             node = self.nodes[x]
             if node.alive:
-                view = replace(node.coord.view, devices=tuple(d for d in node.coord.view.devices if d.name != f.device))
-                self._effects(x, node.coord.on_view(view, self.t))
+                self._effects(x, node.coord.on_devices({f.device: DeviceState.FAILED}, self.t))
                 for k in list(node.jobs):
                     st = node.coord.runs[k[0]].spec.mission.subtask(k[1])
                     if DeviceClass(f.device) in st.requires:
@@ -428,9 +437,10 @@ class World:
         elif kind == "fault":
             self._fault(item)
         elif kind == "caughtup":
-            node = self.nodes[item]
+            rid, mission = item
+            node = self.nodes[rid]
             if node.alive and not node.frozen:
-                self._effects(item, node.coord.on_caught_up(self.t))
+                self._effects(rid, node.coord.on_caught_up(self.t, mission))
         elif kind == "thaw":
             node = self.nodes[item]
             if node.alive:

@@ -1,22 +1,22 @@
-"""A robot proxy: the wiring between one robot's coordinator, the mesh and its HAL.
+"""A robot proxy: the I/O host of one robot's coordinator on the mesh and its HAL.
 
-Decisions live in :class:`.coordinator.Coordinator` (no I/O); this module only
-feeds it what arrives (decoded, checked messages; liveliness; transport
-changes; job results) and carries out the effects it returns: publishing
-through the :class:`.outbox.Outbox`, calls for bids and gatherings on a worker
-thread, behaviours stepped through the HAL.
+Every protocol decision is :class:`.coordinator.Coordinator`'s (no I/O); the proxy
+feeds it typed inputs (:mod:`.inputs`: decoded messages that belong on their key,
+liveliness, transport changes, the results of gets, the HAL's news) and carries out
+the effects it returns (:mod:`.effects`): publishing through the :class:`.outbox.Outbox`,
+gets on workers, jobs stepped and wheels stopped through the HAL, refusals counted.
 
-Threads.  Zenoh's callback threads only decode and enqueue, except the bid
-queryable, which answers from the coordinator's last immutable
-:class:`~.coordinator.Snapshot` without any lock, so a call for bids never
-waits for a robot's step or its HAL.  One loop thread per proxy handles the
-queue, ticks the coordinator and steps the jobs; one worker thread runs the
-gets (calls for bids, gatherings, confirmations), another the catch-ups, and
-both post their results back into the queue.  A *driven* proxy (a lockstep simulator) has no threads: the
-simulator calls :meth:`step` every tick and gets run inline.
-
-Several proxies may share one session (a gateway): each has its own
-liveliness token, outbox (sequence numbers) and keys.
+Threads.  Zenoh's callback threads only decode, check the key and enqueue; they and
+the queryables (:mod:`.exchange`) read only immutable values the loop last built
+(:class:`.exchange.Answers`: the coordinator's snapshot, its specs, claims, records,
+the last status; the devices from a fresh scan), never the coordinator, and take no lock but small
+ones of their own (the unknown-mission rate limit, the behaviour memories, the HAL).  One loop
+thread per proxy takes the queue under the proxy's lock, hands each input to the
+coordinator and steps: on an input, at the coordinator's next deadline, at the next
+status, and every ``tick_s`` while jobs run.  One worker runs the gets (calls for bids,
+gatherings, confirmations), another the catch-ups; both post inputs to the queue.  A
+*driven* proxy (a lockstep simulator) has no threads: the simulator calls :meth:`step`.
+Several proxies may share one session (a gateway): each has its own token, outbox, keys.
 """
 
 from __future__ import annotations
@@ -26,108 +26,53 @@ import math
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from ..clock import Clock
-from ..errors import BehaviourError, HalError, UbswarmError
-from ..hal.base import BATTERY, WHEELS, DeviceInfo, Hal
+from ..errors import HalError, UbswarmError
+from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
-from ..keys import OPERATOR_IDS, Keys, parse_key
-from ..limits import MAX_INBOX, MAX_STATUS_HELD, MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..keys import Keys, last_segment, matches_key, parse_key
+from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
-    Action,
     Bid,
     Claim,
     Command,
-    DeviceReport,
     Devices,
     DeviceState,
     Envelope,
-    Event,
     EventType,
     HalRequest,
-    HeldClaim,
     Kind,
     MissionSpec,
-    Priority,
-    Progress,
     Record,
     RobotState,
     Round,
-    Scan,
-    Sighting,
     Status,
-    Sync,
-    Utility,
 )
 from . import effects as fx
-from .behaviours import BehaviourContext, Odometry, RobotMemory, StepFn, behaviour_rng, factory_for
-from .connect import is_loopback_endpoint
-from .coordinator import (
-    SUPERVISOR_ID,
-    Coordinator,
-    Params,
-    Snapshot,
-    bid_from,
-)
+from . import inputs
+from .behaviours import Odometry, RobotMemory, behaviour_rng
+from .coordinator import SUPERVISOR_ID, Coordinator, Params
 from .eventlog import EventLogWriter
-from .halserver import HalServer, devices_in_use
+from .exchange import Answers, Exchange, wait_wall_s
+from .halserver import HalServer
 from .interpreter import Interpreter
 from .outbox import Outbox
+from .robotio import Job, RobotIO
 
 __all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S", "MAX_WAIT_S", "wait_wall_s"]
 
 log = logging.getLogger(__name__)
+coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coordinator says (its Log effects)
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
-COMMANDERS = frozenset({SUPERVISOR_ID, *OPERATOR_IDS})  # origins whose commands and specs are taken
-
-
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-
-
-def wait_wall_s(clock: Clock, mission_s: float, floor_s: float, cap_s: float = MAX_WAIT_S) -> float:
-    """Wall seconds a get may wait for ``mission_s`` of mission time: never below ``floor_s``
-    (a loaded machine answers slowly), never above ``cap_s``, the proxy's own bound (a spec
-    that names a huge t_out, or a queryable that never answers, must not hold the robot's
-    worker: a round's deadline is this robot's, not a peer's)."""
-    want = clock.to_wall(mission_s) if mission_s == mission_s else cap_s  # NaN: the cap
-    return min(cap_s, max(floor_s, want))
-
-
-def matches_key(key: str, body: Any) -> bool:
-    """A message is only taken on the key it belongs to: a claim on its own claim key
-    (written by its writer segment), a spec on its mission's spec key, a command on its
-    target's cmd key."""
-    try:
-        pk = parse_key(key)
-    except ValueError:
-        return False
-    if pk.kind == "spec":
-        return isinstance(body, MissionSpec) and body.mission.id == pk.mission
-    if pk.kind == "claim":
-        return isinstance(body, Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
-    if pk.kind == "robot" and pk.topic == "cmd":
-        return isinstance(body, Command) and body.target == pk.robot
-    expected: dict[str, Any] = {"status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan,
-                                "team": (Sighting, Sync)}
-    if pk.kind == "robot":
-        return isinstance(body, expected[pk.topic or ""]) and getattr(body, "robot", None) == pk.robot
-    if pk.kind == "round":
-        return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
-    if pk.kind == "progress":
-        return isinstance(body, Progress) and body.mission == pk.mission
-    if pk.kind == "record":
-        return isinstance(body, Record) and body.mission == pk.mission
-    if pk.kind == "auction":
-        return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
-    return False
-
-
 _MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
 
 
@@ -156,29 +101,7 @@ class ProxyOptions:
     insecure: bool = False
 
 
-@dataclass(slots=True)
-class _Job:
-    mission: str
-    subtask: str
-    ctx: BehaviourContext
-    step: StepFn
-    progress: float = 0.0
-    state: RobotState = RobotState.WORKING
-
-
-@dataclass(frozen=True, slots=True)
-class _Answers:
-    """What the queryables answer with (read without a lock), rebuilt after a batch when the
-    coordinator's version or the jobs moved."""
-
-    snap: Snapshot
-    specs: tuple[MissionSpec, ...] = ()
-    claims: tuple[Claim, ...] = ()
-    records: tuple[Record, ...] = ()
-    in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
-
-
-class RobotProxy:
+class RobotProxy(Exchange, RobotIO):
     """One robot on the mesh."""
 
     def __init__(
@@ -210,17 +133,14 @@ class RobotProxy:
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
-        self._q: queue.Queue[tuple[str, Any]] = queue.Queue()  # network messages bounded by MAX_INBOX
-        self._catchup_pending: set[str] = set()  # missions whose catch-up is queued or running
-        self._catchup_lock = threading.Lock()
-        self._unknown_budget = UNKNOWN_RATE_HZ  # token bucket: messages of unknown missions decoded
-        self._unknown_at = time.monotonic()
+        self._q: queue.Queue[inputs.Input] = queue.Queue()  # network messages bounded by MAX_INBOX
+        self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
         self._stop = threading.Event()
         self._killed = False
-        self._jobs: dict[tuple[str, str], _Job] = {}
+        self._jobs: dict[tuple[str, str], Job] = {}
         self._memories: dict[str, RobotMemory] = {}  # mission -> what its behaviours keep and heard
         self._mem_lock = threading.Lock()
-        self._failed_devices: dict[str, DeviceState] = {}
+        self.refusals: Counter[fx.Refusal] = Counter()  # inputs the coordinator refused, by reason
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         self._pool = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"gets-{self.rid}")
@@ -228,9 +148,11 @@ class RobotProxy:
         # on a worker of their own: behind one, a crash auction's call waited up to 0.7 s (bench failover)
         self._catchups = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"catchup-{self.rid}")
         self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
+        self._scanned: tuple[DeviceInfo, ...] | None = None
+        self._stepped_at = -math.inf  # monotonic time of the loop's last step
+        self._last_sent: tuple[Status | None, Devices | None] = (None, None)  # what the robot queryable answers
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
-        self._paused = False
         self._prompt = False
         self._decls: list[Any] = []
         self._late = False  # the message being handled came from a catch-up query
@@ -253,17 +175,16 @@ class RobotProxy:
             float(ticks.get("wheel_base_m", 0.15)),
         )
         self.coord.on_view(self._view(), clock.now())
-        self._answers = _Answers(self.coord.snapshot())
+        self._answers = Answers(self.coord.snapshot())
         self._answers_of: tuple[int, tuple[tuple[str, str], ...]] | None = None  # (coordinator version, jobs) built from
         self.hal_server = HalServer(
             robot, hal, self.keys, drops=self.drops, in_use=lambda: dict(self._answers.in_use),
             encode=lambda reply, deadline: self.outbox.encode(reply, kind=Kind.REQUEST_REPLY, deadline=deadline),
             on_served=lambda ms: self.interpreter.record("hal", ms),
-            state_of=lambda dev: str(self._failed_devices.get(dev, DeviceState.OK)),
+            state_of=lambda dev: dict(self._answers.failed).get(dev, str(DeviceState.OK)),
             client_alive=lambda cid: bool(self.session.alive(self.keys.client(cid), timeout=1.0)),
             writes_from=self._hal_writes_refused,
         )
-        self._overridden: frozenset[str] = frozenset()
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
@@ -278,16 +199,16 @@ class RobotProxy:
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
         d.append(s.queryable(k.records, self._answer_records))
-        d.append(s.queryable(f"{k.prefix}/robot/{self.rid}/*", self._answer_robot))
+        d.append(s.queryable(k.robot_any(self.rid), self._answer_robot))
         d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
         # a remote-HAL client's locks end with its session (its liveliness token)
-        d.append(s.watch_liveliness(k.clients_all, lambda key: self.hal_server.client_joined(key.rsplit("/", 1)[-1]),
-                                    lambda key: self.hal_server.client_left(key.rsplit("/", 1)[-1]), history=True))
+        d.append(s.watch_liveliness(k.clients_all, lambda key: self.hal_server.client_joined(last_segment(key)),
+                                    lambda key: self.hal_server.client_left(last_segment(key)), history=True))
         d.append(s.watch_liveliness(k.alive_all, self._on_join, self._on_leave, history=True))
         # transport events say when this session has lost every connection (cut off)
-        d.append(s.watch_transports(lambda ch: self._q.put(("transport", ch.isolated)), history=True))
+        d.append(s.watch_transports(lambda ch: self._q.put(inputs.Transport(ch.isolated)), history=True))
         # the HAL's own news (a board's scans, failing devices, loss and return), handled on the loop
-        d.append(self.hal.subscribe(lambda what, detail: self._q.put(("hal", (what, detail)))))
+        d.append(self.hal.subscribe(lambda what, detail: self._q.put(inputs.HalNews(what, detail))))
         d.append(s.declare_token(k.alive(self.rid)))
         with self._lock:
             self._take_scan(self._scan())
@@ -342,36 +263,10 @@ class RobotProxy:
         return self.coord.runs
 
     # ------------------------------------------------------------ receiving
-    def _rx(self, key: str, payload: bytes) -> None:
-        if self._q.qsize() >= MAX_INBOX:
-            self.drops.drop(f"{self.keys.prefix}/** (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
-            return
-        if self._unknown_mission(key):
-            return
-        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is None:
-            return
-        if not matches_key(key, env.body):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
-            return
-        if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
-            self._hear(env.body.mission, env.body)
-        self._q.put(("msg", (key, env)))
-
-    def _rx_team(self, key: str, payload: bytes) -> None:
-        """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
-        behaviour stepped (or stopped) after this delivery has heard it."""
-        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is None:
-            return
-        if not matches_key(key, env.body):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
-            return
-        self._hear(env.body.mission, env.body)
 
     def _hear(self, mid: str, body: Any) -> None:
         mem = self._memories.get(mid)
-        if mem is None and mid in self.coord.runs:
+        if mem is None and mid in self._answers.missions:
             mem = self.behaviour_memory(mid)
         if mem is not None:
             mem.team.append(body)
@@ -382,34 +277,10 @@ class RobotProxy:
             mem = self._memories.get(mid)
             if mem is None:
                 mem = self._memories[mid] = RobotMemory(behaviour_rng(self.opts.seed, self.rid))
-                for old in [m for m in self._memories if m not in self.coord.runs][:-_MEMORIES_KEPT]:
+                running = self._answers.missions
+                for old in [m for m in self._memories if m not in running and m != mid][:-_MEMORIES_KEPT]:
                     del self._memories[old]  # a long-lived peer keeps the latest finished missions only
             return mem
-
-    def _unknown_mission(self, key: str) -> bool:
-        """Cheap early rejection, before decoding: claims and rounds of missions this robot does
-        not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""
-        parts = key.split("/")
-        if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round") or parts[3] in self.coord.runs:
-            return False
-        now = time.monotonic()
-        self._unknown_budget = min(UNKNOWN_RATE_HZ, self._unknown_budget + (now - self._unknown_at) * UNKNOWN_RATE_HZ)
-        self._unknown_at = now
-        if self._unknown_budget >= 1.0:
-            self._unknown_budget -= 1.0
-            return False
-        self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
-                        f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
-        return True
-
-    def _on_join(self, key: str) -> None:
-        self._q.put(("join", key.rsplit("/", 1)[-1]))
-
-    def _on_leave(self, key: str) -> None:
-        self._q.put(("leave", key.rsplit("/", 1)[-1]))
-
-    def _wait_s(self, mission_s: float) -> float:
-        return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
 
     def _run_deferred(self) -> None:
         with self._lock:
@@ -452,177 +323,106 @@ class RobotProxy:
         n = 0
         while True:
             try:
-                kind, item = self._q.get_nowait()
+                item = self._q.get_nowait()
             except queue.Empty:
                 return n
-            self._handle(kind, item)
+            self._handle(item)
             n += 1
 
-    def _handle(self, kind: str, item: Any) -> None:
+    def _handle(self, item: inputs.Input) -> None:
+        """One input, to its coordinator handler (on the loop thread, under the lock)."""
         now = self.clock.now()
         c = self.coord
         try:
-            if kind in ("msg", "late"):
-                key, env = item
-                self._late = kind == "late"
-                try:
-                    self.interpreter.dispatch(env, key)
-                finally:
-                    self._late = False
-            elif kind == "join":
-                if item == SUPERVISOR_ID:
-                    return
-                self._apply(c.on_join(item, now))
-                self._prompt = True
-            elif kind == "leave":
-                if item == SUPERVISOR_ID:
-                    c.supervisor_left(now)
-                else:
-                    self._apply(c.on_leave(item, now))
-                self._prompt = True
-            elif kind == "transport":
-                self._apply(c.on_transport(bool(item), now, frozenset(self.opts.local)))
-            elif kind == "bids":
-                token, bids, latency = item
-                self._apply(c.on_bids(token, bids, latency, now))
-                self._prompt = True
-            elif kind == "done_proposed":
-                self._apply(c.on_done_proposed(*item, now))
-            elif kind == "caught_up":
-                self._apply(c.on_caught_up(now))
-            elif kind == "confirmed":
-                token, bids = item
-                self._apply(c.on_confirmed(token, bids, now))
-                self._prompt = True
-            elif kind == "gathered":
-                token, table = item
-                self._apply(c.on_gathered(token, table, now))
-                self._prompt = True
-            elif kind == "hal":
-                self._on_hal(*item)
-                self._prompt = True
+            match item:
+                case inputs.Message(key, env, late):
+                    self._late = late
+                    try:
+                        self.interpreter.dispatch(env, key)
+                    finally:
+                        self._late = False
+                case inputs.Joined(rid):
+                    if rid != SUPERVISOR_ID:
+                        self._apply(c.on_join(rid, now))
+                case inputs.Left(rid):
+                    self._apply(c.supervisor_left(now) if rid == SUPERVISOR_ID else c.on_leave(rid, now))
+                case inputs.Transport(isolated):
+                    self._apply(c.on_transport(isolated, now, frozenset(self.opts.local)))
+                case inputs.Bids(token, bids, latency):
+                    self._apply(c.on_bids(token, bids, latency, now))
+                case inputs.Confirmed(token, bids):
+                    self._apply(c.on_confirmed(token, bids, now))
+                case inputs.Gathered(token, table):
+                    self._apply(c.on_gathered(token, table, now))
+                case inputs.DoneProposed(mid, sid, call):
+                    self._apply(c.on_done_proposed(mid, sid, call, now))
+                case inputs.CaughtUp(mission):
+                    self._apply(c.on_caught_up(now, mission))
+                case inputs.HalNews(what, detail):
+                    self._on_hal(what, detail)
         except UbswarmError as exc:
             self._report_error(f"{type(exc).__name__}: {exc}")
         except Exception:  # a bug in one handler must not kill the robot's loop
-            log.exception("%s: unexpected error handling %s", self.rid, kind)
+            log.exception("%s: unexpected error handling %s", self.rid, type(item).__name__)
             self._report_error("internal error in the proxy loop (see its log)")
 
     def _loop(self) -> None:
-        period = self.opts.tick_s
-        next_tick = timer = time.monotonic()
+        """Step on an input, at the coordinator's next deadline, at the next status, and every
+        ``tick_s`` while jobs run (they move): never on a period that finds nothing to do."""
         while not self._stop.is_set():
-            timeout = max(0.0, min(next_tick, timer) - time.monotonic())
+            wake = self._wake_at()
             try:
-                kind, item = self._q.get(timeout=timeout)
+                item = self._q.get(timeout=max(0.0, wake - time.monotonic()))
                 with self._lock:
-                    self._handle(kind, item)
+                    self._handle(item)
                     self._refresh_answers()
                 self._run_deferred()
+                # a message steps at the deadline it sets; everything else (and specs, commands) at once
+                self._prompt = self._prompt or not isinstance(item, inputs.Message)
             except queue.Empty:
                 pass
-            t = time.monotonic()
-            if t >= next_tick or t >= timer or self._prompt:
+            if self._prompt or time.monotonic() >= wake:
                 self._prompt = False
-                next_tick = t + period
+                self._stepped_at = time.monotonic()
                 self.step()
-            timer = self._timer_at()
 
-    def _timer_at(self) -> float:
-        """Monotonic time of the coordinator's next timer (an orphan's wait ends, a fence), so
-        a crashed holder's work is called for at its deadline, not at the next tick after it."""
+    def _wake_at(self) -> float:
+        """Monotonic time of the next thing to do without an input: the coordinator's next timer
+        (an orphan's wait ends, a fence, a retry, a republication), the next status, the jobs' step."""
         with self._lock:
             now = self.clock.now()
             at = self.coord.next_deadline(now)
-        if at is None:
-            return math.inf
-        return time.monotonic() + self.clock.to_wall(at - now) + _TIMER_SLACK_S
+            status_at = self._last_status + float(getattr(self.clock, "speed", 1.0)) / self.opts.status_hz
+            jobs = bool(self._jobs)
+        t = time.monotonic()
+        wake = min(math.inf if at is None else at, status_at)
+        wall = t + max(0.0, self.clock.to_wall(wake - now)) + _TIMER_SLACK_S
+        return min(wall, self._stepped_at + self.opts.tick_s) if jobs else wall
 
     # ------------------------------------------------------------- handlers
 
     def _on_spec(self, env: Envelope, key: str) -> None:
-        spec = env.body
-        assert isinstance(spec, MissionSpec)
-        # announced by the supervisor or an operator; a catch-up answer relays a fleet robot's copy
-        if env.origin not in (self.coord.p.fleet if self._late else COMMANDERS):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not the supervisor or an operator")
-            return
-        speed = float(getattr(self.clock, "speed", 1.0))
-        if not spec.stopped and abs(spec.speed - speed) > 1e-9 and not self.opts.driven:
-            if self._late:
-                return
-            raise UbswarmError(
-                f"mission {spec.mission.id} runs at speed {spec.speed:g} but this proxy's clock runs at "
-                f"{speed:g}; restart the peer with --speed {spec.speed:g}"
-            )
-        try:
-            self._apply(self.coord.on_spec(spec, self.clock.now(), late=self._late))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        assert isinstance(env.body, MissionSpec)
+        speed = None if self.opts.driven else float(getattr(self.clock, "speed", 1.0))
+        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed), key)
         self._prompt = True
 
     def _on_claim(self, env: Envelope, key: str) -> None:
-        claim = env.body
-        assert isinstance(claim, Claim)
+        assert isinstance(env.body, Claim)
         writer = parse_key(key).writer or env.origin
-        try:
-            self._apply(self.coord.on_claim(claim, writer, self.clock.now(), late=self._late))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        self._apply(self.coord.on_claim(env.body, writer, self.clock.now(), late=self._late), key)
 
     def _on_round(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Round)
-        try:
-            self.coord.on_round(env.body)
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        self._apply(self.coord.on_round(env.body, self.clock.now()), key)
 
     def _on_record(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, Record)
-        self._apply(self.coord.on_record(env.body, self.clock.now()))
+        self._apply(self.coord.on_record(env.body, self.clock.now()), key)
 
     def _on_command(self, env: Envelope, key: str) -> None:
-        cmd = env.body
-        assert isinstance(cmd, Command)
-        if cmd.target != self.rid:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"command for {cmd.target}")
-            return
-        if cmd.action != Action.PING and env.origin not in COMMANDERS:
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{cmd.action.value} command from {env.origin}: commands come "
-                            f"only from the supervisor or an operator ({', '.join(sorted(OPERATOR_IDS))})")
-            return
-        args = dict(cmd.args)
-        now = self.clock.now()
-        if cmd.action in (Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE):
-            dev = args.get("device", "")
-            fn = {Action.FAIL_DEVICE: "fail", Action.COVER_DEVICE: "cover", Action.RESTORE_DEVICE: "restore"}[cmd.action]
-            inject: Callable[[str], None] | None = getattr(self.hal, fn, None)
-            if inject is None:
-                raise HalError(f"{self.hal.backend} HAL cannot {fn} devices", op="set", device=dev)
-            inject(dev)
-            if cmd.action == Action.RESTORE_DEVICE:
-                self._failed_devices.pop(dev, None)
-                self._apply(self.coord.on_view(self._view(), now))
-                self._publish_devices()
-            self._prompt = True  # a held sub-task may need handing over now
-            return
-        if cmd.action == Action.DRAIN_BATTERY:
-            drain: Callable[[float], None] | None = getattr(self.hal, "drain", None)
-            if drain is None:
-                raise HalError(f"{self.hal.backend} HAL cannot drain its battery", op="set", device=BATTERY)
-            drain(float(args.get("mah", "0") or 0))
-            self._apply(self.coord.on_view(self._view(), now))
-            self._prompt = True
-            return
-        if cmd.action == Action.KILL:
-            if self.opts.driven:
-                raise ValueError("a driven proxy is killed by its driver (the simulator), not by a command")
-            log.warning("%s: killed by a command from %s", self.rid, env.origin)
-            threading.Thread(target=self.kill, name=f"kill-{self.rid}", daemon=True).start()
-            return
-        try:
-            self._apply(self.coord.on_command(cmd, now, env.origin))
-        except ValueError as exc:
-            self.drops.drop(key, DropReason.UNEXPECTED, str(exc))
+        assert isinstance(env.body, Command)
+        self._apply(self.coord.on_command(env.body, self.clock.now(), env.origin), key)
         self._prompt = True
 
     def call_for_help(self, mid: str, sid: str) -> None:
@@ -632,7 +432,8 @@ class RobotProxy:
             self._run_deferred()
 
     # -------------------------------------------------------------- effects
-    def _apply(self, effects: Iterable[fx.Effect]) -> None:
+    def _apply(self, effects: Iterable[fx.Effect], key: str = "") -> None:
+        """Carry out the coordinator's effects (``key``: the input's, for a refusal's drop)."""
         for e in effects:
             if isinstance(e, fx.Publish):
                 self._publish(e.body)
@@ -651,152 +452,39 @@ class RobotProxy:
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
-                # one pending catch-up per mission (or of all): a flood of claims that ask for
-                # re-reads must not queue gets ahead of the calls for bids
-                if e.mission:
-                    with self._catchup_lock:
-                        if e.mission in self._catchup_pending:
-                            continue
-                        self._catchup_pending.add(e.mission)
                 self._deferred.append((self._catch_up, (e.mission, e.records)))
+            elif isinstance(e, fx.Refused):
+                self.refusals[e.reason] += 1
+                if e.report:
+                    self._report_error(e.detail)
+                else:
+                    self.drops.drop(key or self.keys.all, DropReason.UNEXPECTED, e.detail)
+            elif isinstance(e, fx.Log):
+                if coord_log.isEnabledFor(e.level):
+                    coord_log.log(e.level, e.fmt, *e.args)
+            elif isinstance(e, fx.StopWheels):
+                try:
+                    self.hal.write(WHEELS, (0.0, 0.0))
+                except HalError:
+                    pass
+            elif isinstance(e, fx.PublishDevices):
+                scan, self._scanned = self._scanned, None  # the scan that changed them, else a new one
+                self._publish_devices(scan)
+            elif isinstance(e, fx.HostCommand):
+                self._host_command(e)
 
     def _publish(self, body: Any) -> None:
-        urgent = isinstance(body, Claim | Event)
-        self.outbox.send(body, **({"priority": Priority.INTERACTIVE_HIGH} if urgent else {}))
-
-    def _start_job(self, e: fx.StartJob) -> None:
-        run = self.coord.runs.get(e.mission)
-        if run is None:
-            return
-        m = run.spec.mission
-        st = m.subtask(e.subtask)
-        try:
-            factory = factory_for(m, st)
-        except BehaviourError as exc:  # the launcher's machine has the behaviour's package, this one has not
-            log.error("%s: cannot start %s/%s, handing it over: %s", self.rid, e.mission, e.subtask, exc)
-            self._apply(self.coord.on_behaviour_missing(e.mission, e.subtask, str(exc), self.clock.now()))
-            return
-        ctx = BehaviourContext(self.robot, self.hal, self.clock, m, st, self.odometry, self.outbox,
-                               self.behaviour_memory(e.mission), e.holders, self.clock.now() - run.spec.started_at)
-        self._jobs[(e.mission, e.subtask)] = _Job(e.mission, e.subtask, ctx, factory(ctx))
-
-    def _journal(self, e: fx.Journal) -> None:
-        ev = self._events
-        if ev is None:
-            return
-        t = self.clock.now()
-        if e.action == "claim":
-            ev.claim(t, e.mission, e.subtask, e.epoch, e.holders)
-        elif e.action in ("release", "done", "lost"):
-            getattr(ev, e.action)(t, e.mission, e.subtask, e.epoch)
-        elif e.action == "declared_dead":
-            ev.declared_dead(t, e.holders[0])
-        elif e.action == "alive":
-            ev.alive(t, e.holders[0])
+        self.outbox.send(body)  # at the codec's priority for its type (one table)
 
     # --------------------------------------------------------- gets (worker)
-    def _call_for_bids(self, e: fx.CallForBids) -> None:
-        t0 = time.perf_counter()
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        latency = (time.perf_counter() - t0) * 1000.0
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(("bids", (e.token, tuple(bids), latency)))
-        self._prompt = True
-
-    def _confirm(self, e: fx.Confirm) -> None:
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(("confirmed", (e.token, tuple(bids))))
-        self._prompt = True
-
-    def _gather(self, e: fx.Gather) -> None:
-        replies = self.session.get(
-            self.keys.robots("utility"),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.utility(r) for r in e.expected},
-        )
-        table: dict[str, dict[str, tuple[float, float]]] = {}
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is None or not isinstance(env.body, Utility) or not matches_key(key, env.body):
-                continue
-            vals = {v.subtask: (v.utility, v.fitness) for v in env.body.values if v.mission == e.mission}
-            if vals:
-                table[env.body.robot] = vals
-        self._q.put(("gathered", (e.token, table)))
-        self._prompt = True
-
-    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
-        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
-        k = self.keys
-        if mission:
-            sels = [k.spec(mission), k.claims(mission), k.record(mission)]
-        else:
-            sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
-        try:
-            for sel in sels:
-                for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
-                    env = self._decoder.decode_or_drop(payload, source=key, now=None)
-                    if env is not None and matches_key(key, env.body):
-                        self._q.put(("late", (key, env)))
-        finally:
-            with self._catchup_lock:
-                self._catchup_pending.discard(mission)
-        self._q.put(("caught_up", None))
-        self._prompt = True
-
-    def _hal_writes_refused(self) -> str | None:
-        """Plain mode, without --insecure: no remote-HAL write or lock while a link leaves this machine
-        (a Zenoh query names no origin we could trust; off loopback, anyone on the network could send it)."""
-        if self.opts.insecure or getattr(getattr(self.session, "config", None), "tls", None) is not None:
-            return None
-        links = getattr(self.session, "link_addresses", None)
-        off = [a for a in (links() if links is not None else ()) if not is_loopback_endpoint(a)]
-        if off:
-            return (f"{self.rid} runs in clear text with a link off this machine ({off[0]}); remote-HAL writes come "
-                    "only from this machine's processes unless it runs --secure DIR (operators only) or --insecure")
-        return None
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:
         now = self.clock.now()
         c = self.coord
         self._apply(c.tick(now))
-        paused = c.paused
-        if paused and not self._paused and self._jobs:
-            try:
-                self.hal.write(WHEELS, (0.0, 0.0))  # no quorum: stand still until it is back
-            except HalError:
-                pass
-        self._paused = paused
-        overridden = self.hal_server.overridden() if self._jobs else frozenset()
-        if overridden and not self._overridden:
-            log.info("%s: jobs wait: a remote client holds the lock of %s", self.rid, ", ".join(sorted(overridden)))
-            try:
-                self.hal.write(WHEELS, (0.0, 0.0))  # the lock holder drives; the sub-task waits
-            except HalError:
-                pass
-        self._overridden = overridden
-        if not paused and not overridden:
+        self._apply(c.on_overridden(self.hal_server.overridden() if self._jobs else frozenset(), now))
+        if c.stepping:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))
         if now - self._last_status >= speed / self.opts.status_hz:
@@ -805,182 +493,8 @@ class RobotProxy:
             self._apply(c.on_view(view, now))
             self._publish_status(view.battery_mah)
 
-    def _step_jobs(self, now: float) -> None:
-        c = self.coord
-        for key, job in list(self._jobs.items()):
-            run = c.runs.get(job.mission)
-            if run is None or key not in self._jobs:
-                continue
-            claim = c.claims.get(*key)
-            job.ctx.holders = claim.holders if claim else job.ctx.holders
-            step = job.step(now - run.spec.started_at)
-            job.progress = step.progress
-            job.state = step.state
-            if step.failed:
-                self._jobs.pop(key, None)
-                job.ctx.stop()
-                self._failed_devices[step.failed] = DeviceState.FAILED
-                self._apply(c.on_view(self._view(), now))
-                self._publish_devices()
-                self._apply(c.on_job_failed(job.mission, job.subtask, step.failed, now))
-            elif step.done:
-                self._jobs.pop(key, None)
-                job.ctx.stop()
-                self._apply(c.on_job_done(job.mission, job.subtask, now))
-                prog = c.progress(job.mission)
-                if prog is not None:
-                    self._publish(prog)
-            elif step.stuck:
-                self._apply(c.on_job_stuck(job.mission, job.subtask, now))
-
-    def _refresh_answers(self) -> None:
-        c = self.coord
-        built = (c.version, tuple(self._jobs))
-        if built == self._answers_of:
-            return  # nothing they are made of changed since the last build
-        self._answers_of = built
-        in_use = devices_in_use(self.robot, ((j.mission, j.ctx.subtask) for j in self._jobs.values()))
-        self._answers = _Answers(
-            c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
-            tuple(in_use.items()),
-        )
-
     # -------------------------------------------------------------- answering
-    def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        target = self.keys.parse_call_for_bids(key, self.rid)
-        if target is None:
-            return []
-        mid, sid = target
-        call = fx.Call.decode(payload)
-        t0 = time.perf_counter()
-        bid = bid_from(self._answers.snap, mid, sid, call, self.clock.now())
-        if call.reason == "done" and bid.available:
-            self._q.put(("done_proposed", (mid, sid, call)))  # accepted: done here too
-        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
-        self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
-        return reply
-
-    # Only what the query's key names: a catch-up of one mission once got every record kept here
-    # (up to 64), each refused by Zenoh as an error, from every proxy at once.
-    def _answer_spec(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, _ = self.keys.queried(key)
-        return [(self.keys.spec(s.mission.id), self.outbox.encode(s, kind=Kind.DOCUMENT)) for s in self._answers.specs
-                if mid in (None, s.mission.id)]
-
-    def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, sid = self.keys.queried(key)
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
-                if mid in (None, c.mission) and sid in (None, c.subtask)]
-
-    def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        mid, _ = self.keys.queried(key)
-        return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records
-                if mid in (None, r.mission)]
-
-    def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
-        topic = key.rsplit("/", 1)[-1]
-        call = fx.Call.decode(payload)
-        if call.reason == "plan" and call.caller != self._answers.snap.auctioneer:
-            return []  # a gathering for an initial plan by a robot this one does not take for the auctioneer
-        with self._lock:
-            if topic == "status":
-                return [(self.keys.status(self.rid), self.outbox.encode(self._status()))]
-            if topic == "utility":
-                return [(self.keys.utility(self.rid), self.outbox.encode(self.coord.utility_message()))]
-            if topic == "devices":
-                return [(self.keys.devices(self.rid), self.outbox.encode(self._devices()))]
-            if topic == "*":
-                return [r for t in ("status", "utility", "devices") for r in self._answer_robot(f"x/{t}", None)]
-        return []
 
     # --------------------------------------------------------------- the robot
-    def _view(self) -> Robot:
-        """This robot as it is now: sensed battery and pose, only healthy devices."""
-        devices = tuple(d for d in self.robot.devices if d.name not in self._failed_devices)
-        return replace(self.robot, battery_mah=self._battery(), pose=self.odometry.pose, devices=devices)
 
-    def _battery(self) -> float:
-        """Remaining charge as the board reports it; 0 when it cannot be read."""
-        try:
-            return float(self.hal.read(BATTERY))
-        except HalError:
-            return 0.0
 
-    def _robot_state(self) -> RobotState:
-        s = self.coord.robot_state()
-        if s in (RobotState.FAILED, RobotState.AUCTIONING, RobotState.REASONING):
-            return s
-        if self._jobs and not self._paused:
-            return next(iter(self._jobs.values())).state
-        return RobotState.IDLE
-
-    def _status(self, battery: float | None = None) -> Status:
-        p = self.odometry.pose
-        # bounded: a status must always encode (the codec's item limit), whatever the claims say
-        held = tuple(HeldClaim(c.mission, c.subtask, c.epoch) for c in self.coord.held()[:MAX_STATUS_HELD])
-        devices = tuple((d.name, self._failed_devices.get(d.name, DeviceState.OK)) for d in self.robot.devices)
-        return Status(
-            self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
-            self.robot.slip, self.coord.mode(),
-            held, devices, self.interpreter.response_times(), self.drops.total + sum(self.coord.evicted.values()),
-            getattr(self.clock, "speed", 1.0),
-        )
-
-    def _publish_status(self, battery: float | None = None) -> None:
-        self.outbox.send(self._status(battery), rate_hz=self.opts.status_hz)
-
-    def _scan(self) -> tuple[DeviceInfo, ...]:
-        try:
-            return self.hal.scan()
-        except HalError:
-            return ()
-
-    def _on_hal(self, what: str, detail: Any) -> None:
-        """What the HAL reported on its own (``Hal.subscribe``): a scan changes the view and is
-        published; a failing device or a lost or returning board is also an event."""
-        if what == "scan":
-            self._take_scan(tuple(detail))
-        elif what == "device_error":
-            self._event(EventType.SENSOR_FAILED, detail=str(detail))
-        elif what in ("board_lost", "board_back"):
-            self._event(EventType(what), detail=str(detail)[:500])
-
-    def _take_scan(self, scan: Sequence[DeviceInfo]) -> None:
-        """A scan the HAL made: a fleet device that is not ok leaves the view (and one that is ok
-        again comes back), utilities follow, and the inventory is published."""
-        fleet_devices = {x.name for x in self.robot.devices}
-        for d in scan:
-            if d.name not in fleet_devices:
-                continue  # found by the scan only: published, not bid with
-            if d.state == DeviceState.OK:
-                self._failed_devices.pop(d.name, None)
-            else:
-                known = d.state in DeviceState._value2member_map_
-                self._failed_devices[d.name] = DeviceState(d.state) if known else DeviceState.FAILED
-        self._apply(self.coord.on_view(self._view(), self.clock.now()))
-        self._publish_devices(scan)
-
-    def _devices(self, scan: Sequence[DeviceInfo] | None = None) -> Devices:
-        scan = self._scan() if scan is None else scan
-        reports = tuple(
-            DeviceReport(
-                d.name, d.pin, str(d.kind), d.model,
-                self._failed_devices.get(d.name, DeviceState(d.state) if d.state in DeviceState._value2member_map_ else DeviceState.FAILED),
-                next((x.current_ma for x in self.robot.devices if x.name == d.name), 0.0),
-            )
-            for d in scan
-        )
-        return Devices(self.rid, reports)
-
-    def _publish_devices(self, scan: Sequence[DeviceInfo] | None = None) -> None:
-        self.outbox.send(self._devices(scan))
-
-    def _event(self, kind: EventType, mission: str = "", subtask: str = "", detail: str = "") -> None:
-        self.outbox.send(Event(self.rid, kind, mission, subtask, detail), priority=Priority.INTERACTIVE_HIGH)
-
-    def _report_error(self, detail: str) -> None:
-        log.error("%s: %s", self.rid, detail)
-        try:
-            self._event(EventType.ERROR, detail=detail[:500])
-        except UbswarmError:
-            pass
