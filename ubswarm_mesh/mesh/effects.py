@@ -15,6 +15,7 @@ from enum import IntEnum, StrEnum
 from typing import Any
 
 from ..keys import NAME_RE
+from ..wire.messages import CallReason  # the one list of call reasons (re-exported for the mesh)
 
 __all__ = [
     "Call",
@@ -37,21 +38,6 @@ __all__ = [
     "PublishDevices",
     "refusals",
 ]
-
-
-class CallReason(StrEnum):
-    """Why a robot calls for bids (or confirms, or gathers): the one list of call reasons.
-    A :class:`Call` from the wire may carry any text; these are the ones the protocol makes."""
-
-    PLAN = "plan"  # the initial plan's gathering of utilities (the auctioneer only)
-    CRASH = "crash"  # a dead holder's work (the auctioneer only)
-    UNASSIGNED = "unassigned"  # work nobody holds (the auctioneer only)
-    HELP = "help"  # one more robot for a stuck holder
-    SENSOR_FAILED = "sensor_failed"  # a holder's device failed: it hands its work over
-    BEHAVIOUR_MISSING = "behaviour_missing"  # the holder cannot load the behaviour
-    RELEASED = "released"  # an operator released it
-    REMOVED = "removed"  # the operator took the holder out of service
-    DONE = "done"  # a confirmation of a finish
 
 
 @dataclass(frozen=True, slots=True)

@@ -279,6 +279,8 @@ class CallReason(StrEnum):
     HELP = "help"  # a holder calls for an extra robot
     SENSOR_FAILED = "sensor_failed"  # a holder hands over: a device its sub-task needs failed
     BEHAVIOUR_MISSING = "behaviour_missing"  # a holder hands over: it cannot load the behaviour
+    RELEASED = "released"  # an operator released it
+    REMOVED = "removed"  # the operator took the holder out of service
     INITIAL = "initial"  # a HandOver only: the first claim of a sub-task, made by the plan
 
 
