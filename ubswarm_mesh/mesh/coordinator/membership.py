@@ -17,6 +17,7 @@ from ..effects import (
     Journal,
     LogLevel,
     Publish,
+    StopWheels,
 )
 from .state import State, _changes
 
@@ -82,17 +83,46 @@ class Membership(State):
             self._resync_at = now + self.p.resync_s
         return out
 
+    def on_heard(self, rid: str, at: float) -> None:
+        """The host heard a message from ``rid`` at ``at`` (its status, a claim it wrote): what
+        tells a closed link (a dead process) from a silent cut when its token goes.  Changes
+        nothing anyone reads, so it bumps no version and returns no effects."""
+        if rid in self.p.fleet and at > self.heard.get(rid, -math.inf):
+            self.heard[rid] = at
+
+    def closed(self, rid: str, now: float) -> bool:
+        """Would ``rid``'s token going now mean its links closed (not a silent cut)?  A silent
+        cut is noticed only once nothing came for a lease, so a message heard less than
+        ``closed_s`` (below the lease) ago means the link was closed, not timed out."""
+        return self.p.closed_s > 0 and now - self.heard.get(rid, -math.inf) < self.p.closed_s
+
     @_changes
     def on_leave(self, rid: str, now: float) -> list[Effect]:
         if rid not in self.live or rid == self.rid:
             return []
         self.live.discard(rid)
-        out: list[Effect] = [Journal("declared_dead", holders=(rid,))]
+        closed = self.closed(rid, now)
+        self.left[rid] = (now, closed)
+        out: list[Effect] = [Journal("declared_dead", holders=(rid,)),
+                             self._say(LogLevel.INFO, "%s left (%s)", rid, "its links closed" if closed else "silent")]
         if len(self.live) == 1 and len(self.p.fleet) > 1:
             # every peer vanished at once: far likelier that we were cut off
             self.cut_off = True
             out.append(self._say(LogLevel.WARNING, "every peer vanished; assuming this robot was cut off"))
-        return out
+        return out + self._pause_if_no_quorum(now)
+
+    def _pause_if_no_quorum(self, now: float) -> list[Effect]:
+        """Quorum just went (a token or a transport lost): the jobs stand still from this call on,
+        not from the next tick (a close is seen by both ends at once, and the other end may
+        re-auction after a pause time only); they are abandoned ``fence_s`` later."""
+        if self._unfresh_since is not None or self.has_quorum():
+            return []
+        self._unfresh_since = now
+        if not self.jobs:
+            return []
+        self._was_paused = True
+        return [self._say(LogLevel.WARNING, "no quorum (%d of %d needed); pausing its work",
+                          self.p.quorum, len(self.p.fleet)), StopWheels("no quorum")]
 
     @_changes
     def on_transport(self, isolated: bool, now: float, local: frozenset[str] = frozenset()) -> list[Effect]:
@@ -102,7 +132,8 @@ class Membership(State):
         mine = (local | {self.rid}) & self.p.fleet
         if isolated and not self.cut_off and len(mine) < self.p.quorum:
             self.cut_off = True
-            return [self._say(LogLevel.WARNING, "lost every connection; taking no one's work until reconnected")]
+            return [self._say(LogLevel.WARNING, "lost every connection; taking no one's work until reconnected"),
+                    *self._pause_if_no_quorum(now)]
         if not isolated and self.cut_off:
             self.cut_off = False
             if self._resync_at is None:

@@ -46,6 +46,16 @@ class Params:
     republish_s: float = 4.0  # own held claims are republished this often
     resync_s: float = 1.0  # joins within this window share one re-read of the claims
     request_expiry_s: float = 60.0  # a request whose answer never came back is forgotten after this
+    # Dead process or silent cut (docs/design.md): a robot whose token went while the last message
+    # heard from it is younger than ``closed_s`` left by a close (its links closed: a dead process);
+    # its work is re-auctioned ``closed_wait_s`` after (the holder's pause time plus a margin), not
+    # after ``orphan_wait_s``.  The host sets closed_s below the lease by the most a message can lag
+    # behind its link; 0 (the default) treats every departure as a silent cut.
+    closed_s: float = 0.0
+    closed_wait_s: float = 0.0
+    # jobs that were not ticked for this long (a frozen process, a stalled host) stand still until
+    # the claims are re-read: meanwhile the others may have declared this robot dead; 0: never
+    stall_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.fleet:
@@ -54,6 +64,15 @@ class Params:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Params.{name} must be a positive number of seconds, got {v!r}")
+        for name in ("closed_s", "closed_wait_s", "stall_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"Params.{name} must be zero (off) or a positive number of seconds, got {v!r}")
+        if self.closed_s > 0 and not 0 < self.closed_wait_s <= self.orphan_wait_s:
+            raise ValueError(
+                f"Params.closed_wait_s ({self.closed_wait_s}) must be positive and at most orphan_wait_s "
+                f"({self.orphan_wait_s}) when closed_s is set: give it the holder's pause time plus a margin"
+            )
         if self.orphan_wait_s <= self.fence_s:
             raise ValueError(
                 f"Params.orphan_wait_s ({self.orphan_wait_s}) must exceed fence_s ({self.fence_s}): "
@@ -127,6 +146,9 @@ class State:
         self.runs: dict[str, _Run] = {}
         self.records: dict[str, Record] = {}
         self.live: set[str] = {robot.id}
+        self.heard: dict[str, float] = {}  # fleet robot -> when the host last heard a message from it
+        self.left: dict[str, tuple[float, bool]] = {}  # fleet robot -> (when its token went, by a close?)
+        self._last_tick: float | None = None
         self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
         self.cut_off = False
         self._inflight: dict[int, _Auction] = {}

@@ -42,6 +42,15 @@ class Timers(State):
                 if a is not None and a.own:
                     self._handing_over.add((a.mission, a.subtask))
                 self._confirming.pop(token, None)
+        if (self.p.stall_s and self.jobs and self._last_tick is not None and not self.paused
+                and now - self._last_tick > self.p.stall_s):
+            # not ticked for longer than stall_s with jobs running (a frozen process): the others
+            # may have declared this robot dead and re-auctioned its work; re-read before moving
+            self._resyncing = True
+            self.version += 1
+            out += [self._say(LogLevel.WARNING, "not ticked for %.2f s; re-reading the claims before working",
+                              now - self._last_tick), CatchUp(records=self._running())]
+        self._last_tick = now if self.jobs else None
         fresh = self.has_quorum()
         if fresh and self._unfresh_since is not None:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
@@ -107,9 +116,10 @@ class Timers(State):
                     run.orphan_since.pop(st.id, None)
                     continue
                 since = run.orphan_since.setdefault(st.id, now)
-                if decide and now - since >= self.p.orphan_wait_s:
+                due = self.orphan_due(dead, since)
+                if decide and now >= due:
                     out += self._call(mid, st.id, CallReason.CRASH, dead, now)
-                elif (now - since >= self.p.orphan_wait_s + m.gains.t_out
+                elif (now >= due + m.gains.t_out
                       and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
                     # an orphan the auctioneer did not resolve within its wait and one call for bids:
                     # perhaps its DONE never reached this robot (at the wait's end itself, every robot
@@ -133,6 +143,19 @@ class Timers(State):
             out += self._republish(now, done_too=False)  # re-publishing changes nothing here
         return out
 
+    def orphan_due(self, dead: frozenset[str], since: float) -> float:
+        """When the work of the departed holders ``dead`` (orphaned since ``since``) may be
+        re-auctioned.  When every one of them left by a close (its links closed: a dead process,
+        or a live one that saw the same close at the same moment and paused at once), a pause
+        time plus a margin after the last of them left; otherwise (a silent cut, noticed a lease
+        after it happened, or a departure this robot did not see) ``orphan_wait_s`` (lease +
+        fence) after the orphan was seen.  Pure."""
+        slow = since + self.p.orphan_wait_s
+        gone = [self.left.get(h) for h in dead]
+        if not dead or self.p.closed_s <= 0 or any(g is None or not g[1] for g in gone):
+            return slow
+        return min(slow, max(g[0] for g in gone if g is not None) + self.p.closed_wait_s)
+
     def next_deadline(self, now: float) -> float | None:
         """The earliest time after ``now`` at which :meth:`tick` has a timer to act on (an
         orphan's wait, the fencing delay, a re-sync, a retry, the republication), so a host
@@ -141,6 +164,8 @@ class Timers(State):
         at = [self._last_republish + self.p.republish_s] if len(self.claims) else []
         if self.jobs and self._unfresh_since is not None:
             at.append(self._unfresh_since + self.p.fence_s)
+        if self.jobs and self.p.stall_s and self._last_tick is not None:
+            at.append(self._last_tick + self.p.stall_s / 2)  # ticked well before a stall would be seen
         if self._resync_at is not None:
             at.append(self._resync_at)
         if self._unverified or self._lag_unknown:
@@ -154,8 +179,10 @@ class Timers(State):
             if not run.active or run.centralized:
                 continue
             t_out = run.spec.mission.gains.t_out
-            for since in run.orphan_since.values():
-                at += (since + self.p.orphan_wait_s, since + self.p.orphan_wait_s + t_out)
+            for sid, since in run.orphan_since.items():
+                c = self.claims.get(run.spec.mission.id, sid)
+                due = self.orphan_due(frozenset(h for h in c.holders if h not in self.live) if c else frozenset(), since)
+                at += (due, due + t_out)
             if run.phase == Phase.PLANNING and not run.gathering:
                 at.append(now + 1e-9)
             elif run.phase == Phase.RUNNING:
