@@ -13,13 +13,16 @@ the coordinators:
   request arrives; the get ends when every expected robot answered or at its
   timeout;
 * **liveliness**: a robot sees another leave at once when it was killed (its
-  sockets close) and a lease after a link was cut or the other froze; it sees
-  a join shortly after a link comes up;
+  sockets close) or their link was closed (``close``: both ends see it at
+  once), and a lease after a link was cut silently or the other froze; it sees
+  a join shortly after a link comes up.  What it last heard from the other
+  (a status every ``STATUS_S``, the last one before the link went) is fed to
+  the coordinator with the departure, which tells a close from a silent cut;
 * **jobs** take their sub-task's duration of unpaused work.
 
 Faults (chosen by the seed, :func:`random_schedule`): kill and restart,
-freeze and thaw, partitions and heals, links cut one by one, sensor failures,
-delay spikes.  :mod:`.checker` looks at the world after every step.
+freeze and thaw, partitions and heals, links cut one by one, links closed
+(:func:`close_faults`), sensor failures, delay spikes.  :mod:`.checker` looks at the world after every step.
 """
 
 from __future__ import annotations
@@ -42,6 +45,13 @@ __all__ = ["Net", "Fault", "Schedule", "World", "random_schedule", "make_fleet",
 LEASE_S = 2.0
 FENCE_S = 0.5
 TICK_S = 0.25
+STATUS_S = 0.5  # every robot's status period: what the others last heard from it
+# a departure heard less than this after the last status is a close (a silent one comes a lease
+# after it, less the jitter: 1.6 s); the work of a holder that left so is re-auctioned after
+# CLOSED_WAIT_S, above the most two ends' sight of one close differ (delays x10 in a spike: 0.5 s)
+CLOSED_S = 0.5 * LEASE_S
+CLOSED_WAIT_S = 0.6
+STALL_S = 0.5 * LEASE_S  # a robot not ticked this long (frozen) re-reads the claims before working
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,7 +66,8 @@ class Net:
 @dataclass(frozen=True, slots=True)
 class Fault:
     """One fault at time ``t``: kill/restart, freeze (for ``d``), partition (groups, for ``d``),
-    cut (one link a-b, for ``d``), sensor (a robot's device class fails), slow (delays x10 for ``d``)."""
+    cut (one link a-b, for ``d``), close (the links between groups closed, seen by both ends at
+    once, for ``d``), sensor (a robot's device class fails), slow (delays x10 for ``d``)."""
 
     t: float
     kind: str
@@ -66,7 +77,8 @@ class Fault:
     device: str = ""
 
     def describe(self) -> str:
-        what = {"partition": " | ".join(",".join(g) for g in self.groups)}.get(self.kind, ",".join(self.robots))
+        what = (" | ".join(",".join(g) for g in self.groups) if self.kind in ("partition", "close")
+                else ",".join(self.robots))
         extra = f" for {self.d:.2f} s" if self.d else ""
         dev = f" {self.device}" if self.device else ""
         return f"t={self.t:.2f} {self.kind} {what}{dev}{extra}"
@@ -144,8 +156,26 @@ def random_schedule(seed: int, n: int | None = None) -> Schedule:
             faults.append(Fault(t + rng.uniform(0.1, 8.0), "restart", robots=(x,)))
         else:
             faults.append(Fault(t, kind, robots=(x,)))
+    faults += close_faults(seed, ids)
     net = Net(loss=rng.choice((0.0, 0.0, 0.01, 0.05)))
     return Schedule(seed, robots, mission, tuple(sorted(faults, key=lambda f: f.t)), net)
+
+
+def close_faults(seed: int, ids: list[str]) -> list[Fault]:
+    """Links closed while both ends live (a peer's session closed, a link reset, a router between
+    that restarts): half the schedules get one or two, drawn from a generator of their own so
+    the other faults of a seed stay as they were.  Most isolate one robot (often a holder: it
+    must pause at once, as the others take its work after a pause time); some split the fleet."""
+    rng = random.Random(f"close/{seed}")
+    out: list[Fault] = []
+    for _ in range(rng.choice((0, 0, 1, 2))):
+        t = rng.uniform(0.0, 20.0)
+        if rng.random() < 0.7:
+            side: tuple[str, ...] = (rng.choice(ids),)
+        else:
+            side = tuple(sorted(rng.sample(ids, rng.randint(1, len(ids) - 1))))
+        out.append(Fault(t, "close", groups=(side, tuple(i for i in ids if i not in side)), d=rng.uniform(0.3, 8.0)))
+    return out
 
 
 # ----------------------------------------------------------------- the world
@@ -173,7 +203,9 @@ class World:
         self._n = 0
         self.fleet = frozenset(r.id for r in sched.robots)
         self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S,
-                                       republish_s=3.0, resync_s=0.5)
+                                       republish_s=3.0, resync_s=0.5, closed_s=CLOSED_S,
+                                       closed_wait_s=CLOSED_WAIT_S, stall_s=STALL_S)
+        self._changed: dict[tuple[str, str], float] = {}  # (a, b) -> when a's sight of b last changed
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}
         self.down: set[frozenset[str]] = set()  # links cut
         self.slow_until = 0.0
@@ -213,12 +245,24 @@ class World:
         """Schedule what node a will conclude about b's liveliness after a change."""
         if a == b or not self.nodes[a].alive:
             return
+        self._changed[(a, b)] = self.t
         up = self.reachable(a, b) or (self.nodes[a].frozen and self.nodes[b].alive and self.linked(a, b))
         if up:
-            self._at(self.t + self.delay(), "live", (a, b))
+            self._at(self.t + self.delay(), "live", (a, b, True))
         else:
             lease = self.s.net.lease_s * (1 + self.rng.uniform(-self.s.net.jitter, self.s.net.jitter))
-            self._at(self.t + (self.delay() if at_once else lease), "live", (a, b))
+            self._at(self.t + (self.delay() if at_once else lease), "live", (a, b, at_once))
+
+    def _last_status(self, b: str, before: float) -> float:
+        """When the last status ``b`` sent before ``before`` was heard (each robot has its own phase)."""
+        phase = (int(b[1:]) * 0.137 % 1.0) * STATUS_S if b[1:].isdigit() else 0.0
+        return phase + STATUS_S * ((before - phase) // STATUS_S)
+
+    def _leave(self, a: str, b: str, heard_before: float) -> None:
+        """``a`` sees ``b``'s token go: first what it last heard from ``b``, then the departure."""
+        node = self.nodes[a]
+        node.coord.on_heard(b, self._last_status(b, heard_before))
+        self._effects(a, node.coord.on_leave(b, self.t))
 
     def _touch(self, x: str, *, at_once: bool = False) -> None:
         for y in self.nodes:
@@ -360,6 +404,8 @@ class World:
                 self.nodes[x].frozen_at = self.t
                 self._touch(x)
                 self._at(self.t + f.d, "thaw", x)
+        elif f.kind == "close":
+            self._close(f)
         elif f.kind in ("partition", "cut"):
             pairs = ({frozenset((a, b)) for a in f.groups[0] for b in f.groups[1]} if f.kind == "partition"
                      else {frozenset((f.robots[0], b)) for b in f.robots[1:]})
@@ -387,6 +433,17 @@ class World:
                         self._effects(x, node.coord.on_job_failed(*k, f.device, self.t))
         elif f.kind == "slow":
             self.slow_until = max(self.slow_until, self.t + f.d)
+
+    def _close(self, f: Fault) -> None:
+        """The links between the two groups close for ``f.d``: both ends see it at once, as when a
+        process's sockets close (no lease needed); they come back (seen shortly after) when it ends."""
+        pairs = {frozenset((a, b)) for a in f.groups[0] for b in f.groups[1]} - self.down
+        self.down |= pairs
+        for p in sorted(pairs, key=sorted):
+            a, b = sorted(p)
+            self._recheck(a, b, at_once=True)
+            self._recheck(b, a, at_once=True)
+        self._at(self.t + f.d, "heal", frozenset(pairs))
 
     # -- running
     def run(self, until_complete: bool = True) -> None:
@@ -449,7 +506,7 @@ class World:
                 if self.t - node.frozen_at > self.s.net.lease_s * (1 - self.s.net.jitter):
                     # its transports closed meanwhile: it sees everyone leave, then come back
                     for o in sorted(node.sees):
-                        self._effects(item, node.coord.on_leave(o, self.t))
+                        self._leave(item, o, node.frozen_at)
                     node.sees.clear()
                 self._touch(item)
         elif kind == "heal":
@@ -470,17 +527,20 @@ class World:
             self._recheck(a, b)
             self._recheck(b, a)
         elif kind == "live":
-            a, b = item
+            a, b, at_once = item
             node = self.nodes[a]
             if not node.alive or node.frozen:
                 return
             up = self.reachable(a, b)
+            changed = self._changed.get((a, b), 0.0)
             if up and b not in node.sees:
                 node.sees.add(b)
                 self._effects(a, node.coord.on_join(b, self.t))
-            elif not up and b in node.sees:
+            elif (not up and b in node.sees
+                  and (at_once or self.t - changed >= self.s.net.lease_s * (1 - self.s.net.jitter) - 1e-9)):
+                # a silent loss is seen a lease after the link last went (not after an earlier flap)
                 node.sees.discard(b)
-                self._effects(a, node.coord.on_leave(b, self.t))
+                self._leave(a, b, changed)
 
     def _tick(self, dt: float) -> None:
         for rid, node in self.nodes.items():

@@ -89,6 +89,13 @@ class Exchange:
             return
         self._hear(env.body.mission, env.body)
 
+    def _rx_heard(self, key: str, payload: bytes) -> None:
+        """A fleet robot's status came: only when is kept (no decoding), for the coordinator to tell,
+        when that robot's token goes, a closed link from a silent cut."""
+        rid = key.rsplit("/", 2)[-2]
+        if rid in self._fleet_ids:
+            self._heard[rid] = self.clock.now()
+
     def _unknown_mission(self, key: str) -> bool:
         """Cheap early rejection, before decoding: claims and rounds of missions this robot does
         not know pass at most UNKNOWN_RATE_HZ a second (a flood of them costs a key split each)."""

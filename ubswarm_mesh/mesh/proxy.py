@@ -73,7 +73,8 @@ coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coord
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-_MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
+_MEMORIES_KEPT = 16
+CLOSED_WAIT_S = 0.1  # wall seconds: a loop's longest step (its pause time) plus a margin  # behaviour memories of missions no longer running that a proxy keeps
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +122,8 @@ class RobotProxy(Exchange, RobotIO):
         self.keys = Keys(o.swarm)
         ids = frozenset(fleet.ids if isinstance(fleet, Fleet) else fleet)
         speed = float(getattr(clock, "speed", 1.0))
+        self._fleet_ids = ids
+        self._heard: dict[str, float] = {}  # fleet robot -> when its last status came (Zenoh's threads write)
         self.coord = Coordinator(robot, Params(
             fleet=ids,
             fence_s=o.fence_s * (1.0 if o.driven else speed),
@@ -128,6 +131,13 @@ class RobotProxy(Exchange, RobotIO):
             republish_s=o.republish_s * speed,
             resync_s=max(0.2, o.min_wait_s) * speed if not o.driven else 1.0,
             request_expiry_s=60.0 if o.driven else 10 * (o.min_wait_s + 1.0) * speed,
+            # a token gone less than 3/4 of a lease after the last status heard went by a close (a
+            # silent cut is noticed a lease after the last thing heard): its work is re-auctioned
+            # after CLOSED_WAIT_S, the holder's pause time plus a margin (docs/design.md "Dead
+            # process or silent cut"); a driven run has no lease (a kill is seen at once)
+            closed_s=0.0 if o.driven else 0.75 * o.lease_s * speed,
+            closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
+            stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
@@ -191,6 +201,7 @@ class RobotProxy(Exchange, RobotIO):
         d.append(s.subscribe(k.rounds(), self._rx))
         d.append(s.subscribe(k.cmd(self.rid), self._rx))
         d.append(s.subscribe(k.robots("team"), self._rx_team))
+        d.append(s.subscribe(k.robots("status"), self._rx_heard))  # what tells a close from a silent cut
         d.append(s.queryable(k.auction_queryable(self.rid), self._answer_bid))
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
@@ -341,6 +352,9 @@ class RobotProxy(Exchange, RobotIO):
                     if rid != SUPERVISOR_ID:
                         self._apply(c.on_join(rid, now))
                 case inputs.Left(rid):
+                    heard = self._heard.get(rid)
+                    if heard is not None:
+                        c.on_heard(rid, heard)
                     self._apply(c.supervisor_left(now) if rid == SUPERVISOR_ID else c.on_leave(rid, now))
                 case inputs.Transport(isolated):
                     self._apply(c.on_transport(isolated, now, frozenset(self.opts.local)))

@@ -1,0 +1,106 @@
+"""Dead process or silent cut (docs/design.md): a holder whose links closed is taken over after a
+pause time, one cut silently after lease + fence; a live holder that loses its quorum by a close
+pauses in that very call; a stalled one re-reads before working.  Pure coordinators, and the
+deterministic simulation with both fault kinds."""
+
+from __future__ import annotations
+
+import logging
+
+from ubswarm_mesh.chaos import run_seed
+from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.coordinator import Coordinator
+
+from .test_coordinator import FLEET, coord, of, planned, starts
+
+CLOSED = dict(closed_s=0.75, closed_wait_s=0.1)  # lease 1 s; orphan wait 5 s (test_coordinator's)
+
+
+def crash_calls(c: Coordinator, t: float) -> list[fx.CallForBids]:
+    return [e for e in of(c.tick(t), fx.CallForBids) if e.call.reason == "crash"]
+
+
+def test_a_holder_whose_links_closed_is_reauctioned_after_the_pause_time() -> None:
+    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
+    planned(cs)
+    r1 = cs["R1"]
+    r1.on_heard("R3", 9.8)  # its last status, 0.2 s before its token went: a close
+    assert r1.closed("R3", 10.0)
+    r1.on_leave("R3", 10.0)
+    assert r1.left["R3"] == (10.0, True)
+    assert not crash_calls(r1, 10.05)
+    assert r1.next_deadline(10.05) == 10.1
+    calls = crash_calls(r1, 10.1)
+    assert calls and all(c.call.dead == {"R3"} for c in calls)
+
+
+def test_a_silent_cut_still_waits_lease_and_fence() -> None:
+    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
+    planned(cs)
+    r1 = cs["R1"]
+    r1.on_heard("R3", 9.0)  # nothing for a lease: its token went by a time-out
+    r1.on_leave("R3", 10.0)
+    assert r1.left["R3"] == (10.0, False)
+    r1.tick(10.0)
+    assert not crash_calls(r1, 14.9)
+    assert crash_calls(r1, 15.0)
+
+
+def test_a_departure_never_heard_from_or_with_the_rule_off_is_silent() -> None:
+    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
+    planned(cs)
+    cs["R1"].on_leave("R3", 10.0)  # no status ever heard
+    assert cs["R1"].left["R3"] == (10.0, False)
+    off = {r: coord(r) for r in FLEET.ids}
+    planned(off)
+    off["R1"].on_heard("R3", 9.99)
+    off["R1"].on_leave("R3", 10.0)
+    assert off["R1"].left["R3"] == (10.0, False)
+    off["R1"].tick(10.0)
+    assert not crash_calls(off["R1"], 14.9)
+
+
+def test_a_holder_that_loses_its_quorum_by_a_close_pauses_in_that_call() -> None:
+    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    (start,) = starts(r3, 1.0)
+    assert not r3.paused and r3.stepping
+    out: list = []
+    for r in ("R1", "R2", "R4"):
+        out += r3.on_leave(r, 2.0)  # no tick in between: the jobs must already stand still
+    assert r3.paused and not r3.stepping
+    assert of(out, fx.StopWheels)
+
+
+def test_losing_every_transport_pauses_at_once() -> None:
+    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    starts(r3, 1.0)
+    out = r3.on_transport(True, 2.0)
+    assert r3.paused and of(out, fx.StopWheels)
+
+
+def test_a_robot_not_ticked_for_stall_s_rereads_before_working() -> None:
+    cs = {r: coord(r, stall_s=0.5) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    starts(r3, 1.0)
+    r3.tick(1.1)
+    assert not r3.paused
+    out = r3.tick(3.0)  # frozen for 1.9 s
+    assert r3.paused and of(out, fx.CatchUp) and not r3.stepping
+    r3.on_caught_up(3.1)
+    r3.tick(3.2)
+    assert r3.stepping
+
+
+def test_both_fault_kinds_keep_every_invariant() -> None:
+    logging.getLogger("ubswarm_mesh.mesh.coordinator").setLevel(logging.ERROR)
+    seen = set()
+    for seed in range(40):
+        o = run_seed(seed)
+        assert o.ok, (seed, [str(v) for v in o.violations])
+        seen |= {f.kind for f in o.schedule.faults}
+    assert {"close", "kill", "partition", "cut", "freeze"} <= seen
