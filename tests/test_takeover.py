@@ -6,8 +6,9 @@ deterministic simulation with both fault kinds."""
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
-from ubswarm_mesh.chaos import run_seed
+from ubswarm_mesh.chaos import Fault, Schedule, World, random_schedule, run_schedule, run_seed
 from ubswarm_mesh.mesh import effects as fx
 from ubswarm_mesh.mesh.coordinator import Coordinator
 
@@ -104,3 +105,21 @@ def test_both_fault_kinds_keep_every_invariant() -> None:
         assert o.ok, (seed, [str(v) for v in o.violations])
         seen |= {f.kind for f in o.schedule.faults}
     assert {"close", "kill", "partition", "cut", "freeze"} <= seen
+
+
+def _isolated_holder_with_a_short_lease() -> Schedule:
+    """Seed 8's fleet of five: R05, holding s0, is cut off silently from the four others, and it
+    announces a lease of 0.5 s against their 2 s: they notice its silence well before it notices
+    theirs (and pauses).  Lease + fence of the longest lease covers that; a pause time does not."""
+    base = random_schedule(8, 5)
+    ids = [r.id for r in base.robots]
+    return replace(base, faults=(Fault(1.0, "partition", groups=(("R05",), tuple(i for i in ids if i != "R05")), d=10.0),),
+                   net=replace(base.net, leases=(("R05", 0.5),)))
+
+
+def test_the_checker_catches_the_fast_wait_applied_to_silent_cuts() -> None:
+    sched = _isolated_holder_with_a_short_lease()
+    assert run_schedule(sched).ok  # the real rule: a silent cut waits lease + fence
+    every_departure_a_close = replace(World(sched).params, closed_s=1e6)
+    kinds = {v.kind for v in run_schedule(sched, params=every_departure_a_close).violations}
+    assert "overlap" in kinds, kinds

@@ -115,7 +115,8 @@ MAX_PEERS = 50
 DEVICE = "cam"
 SUBTASK = "watch"
 RATIO_TARGET = 3.0  # takeover p99 / raw round-trip p99, at N = 20
-CRASH_SLACK_MS = 50.0  # crash takeover within lease + fence + this
+CRASH_SLACK_MS = 50.0  # a SIGSTOP (silent cut) takeover within lease + fence + this
+KILL_TARGET_MS = 250.0  # a kill -9 (its links close) is taken over within this
 FENCE_S = ProxyOptions().fence_s
 ONE_PROXY_MIB = 80.0
 GATEWAY_MIB = 150.0
@@ -310,9 +311,9 @@ def _figures(peers: int, raw: Mapping[str, Any], sensor: Mapping[str, Any], cras
     figs.append(Figure("crash takeover p50", ct.get("p50_ms"), "ms", "-", None,
                        f"{ct.get('n', 0)} kill -9 rounds; kill -> call for bids p50/p99 "
                        f"{call.get('p50_ms')}/{call.get('p99_ms')} ms, the rest the auction"))
-    figs.append(Figure("crash takeover p99", p99, "ms", f"<= lease + fence + {CRASH_SLACK_MS:g} = {bound:g} ms",
-                       None if p99 is None else p99 <= bound,
-                       "" if p99 is None else f"margin {bound - p99:.1f} ms under the bound"))
+    figs.append(Figure("crash takeover p99", p99, "ms", f"<= {KILL_TARGET_MS:g} ms (its links close)",
+                       None if p99 is None else p99 <= KILL_TARGET_MS,
+                       "" if p99 is None else f"lease + fence would be {bound:g} ms"))
     lost = fanout.get("lost")
     figs.append(Figure("status messages lost", lost, "", f"0 (at N=50 x {status_hz:g} Hz)",
                        None if lost is None else lost == 0 and not fanout.get("silent"),
@@ -697,6 +698,46 @@ class _Run:
         return {"mission": m.id, "holder": holder, "winner": ",".join(new.body.holders), "total_ms": total,
                 "call_ms": None if rnd is None else total - rnd.body.latency_ms}  # kill -> the call for bids
 
+    def freeze_round(self, holder: str) -> dict[str, Any]:
+        """SIGSTOP of the holder (a silent cut on one host) -> the new claim; then SIGCONT, and the
+        thawed holder's statuses, until it no longer holds the old epoch: any that says it works
+        (a job running, not paused) on the re-auctioned sub-task is work it must not do."""
+        from ..wire.messages import RobotState
+
+        m, spec = self._new_mission("z", holder)
+        time.sleep(self.rng.uniform(0.0, TICK_S))
+        mark = len(self.obs.claims)
+        proc = self.holder_proc[holder]
+        t0 = time.perf_counter()
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            new = self._takeover(m, holder, mark)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        t_cont = time.perf_counter()
+        epoch = new.body.epoch
+        worked = 0
+        last: _Seen | None = None
+        deadline = t_cont + self.timeout
+        while time.perf_counter() < deadline:  # every status of the holder (10 Hz) stays latest for 100 ms
+            s = self.obs.status.get(holder)
+            if s is not None and s.t > t_cont and s is not last:
+                last = s
+                old = [h for h in s.body.held if h.mission == m.id and h.epoch < epoch]
+                if old and s.body.state in (RobotState.WORKING, RobotState.NAVIGATING):
+                    worked += 1
+                if not old:
+                    break
+            time.sleep(0.005)
+        else:
+            raise MeshTimeoutError(f"{holder} still held {m.id} at its old epoch {self.timeout:g} s after SIGCONT")
+        self._stop(spec)
+        since = time.perf_counter()
+        self.obs.wait(lambda: (s := self.obs.status.get(holder)) is not None and s.t > since
+                      and not any(h.mission == m.id for h in s.body.held), self.timeout, f"{holder} back after SIGCONT")
+        return {"mission": m.id, "holder": holder, "winner": ",".join(new.body.holders),
+                "total_ms": (new.t - t0) * 1e3, "thawed_working_statuses": worked}
+
     def fanout(self, seconds: float) -> dict[str, Any]:
         # Every mission is stopped by now; a fresh status of each robot tells which still
         # report claims of stopped missions (a proxy finding, counted, not a bench failure).
@@ -778,6 +819,34 @@ def _rounds(run: _Run, layout: Layout, warmup: int, rounds: int, crash_rounds: i
     return sensor_rows, crash_rows
 
 
+def _stop_rounds(run: _Run, layout: Layout, n: int, progress: Callable[[str], None]) -> dict[str, Any]:
+    """``n`` SIGSTOP rounds (after the kill -9 ones): take-over latency, and work by the thawed holder."""
+    rows = []
+    for i in range(n):
+        row = run.freeze_round(layout.holders[i % len(layout.holders)])
+        rows.append(row)
+        progress(f"SIGSTOP round {i + 1}/{n}: {row['holder']} -> {row['winner']} in {row['total_ms']:.1f} ms; "
+                 f"{row['thawed_working_statuses']} working statuses after the thaw")
+    return {"total": latency_stats([r["total_ms"] for r in rows]),
+            "thawed_working_statuses": sum(r["thawed_working_statuses"] for r in rows),
+            "winners": sorted({r["winner"] for r in rows})}
+
+
+def _stop_figures(stop: Mapping[str, Any] | None, lease_s: float) -> tuple[Figure, ...]:
+    if not stop or not stop["total"].get("n"):
+        return ()
+    bound = (lease_s + FENCE_S) * 1000.0 + CRASH_SLACK_MS
+    tot = stop["total"]
+    p99 = tot.get("p99_ms")
+    worked = stop["thawed_working_statuses"]
+    return (Figure("SIGSTOP takeover p50", tot.get("p50_ms"), "ms", "-", None,
+                   f"{tot.get('n')} SIGSTOP rounds (a silent cut: lease + fence)"),
+            Figure("SIGSTOP takeover p99", p99, "ms", f"<= lease + fence + {CRASH_SLACK_MS:g} = {bound:g} ms",
+                   None if p99 is None else p99 <= bound, "" if p99 is None else f"margin {bound - p99:.1f} ms"),
+            Figure("thawed holder working on a re-auctioned sub-task", worked, "statuses", "0", worked == 0,
+                   "statuses after SIGCONT that say it works at the old epoch"))
+
+
 def _secure_rounds(layout: Layout, workdir: Path, *, lease_s: float, status_hz: float, progress: Callable[[str], None],
                    timeout: float, seed: int, warmup: int, rounds: int, crash_rounds: int) -> dict[str, Any]:
     """The same rounds on a second swarm of the same layout, every process on mutual TLS under the ACL."""
@@ -802,6 +871,7 @@ def bench_failover(
     rounds: int = 30,
     warmup: int = 2,
     crash_rounds: int = 10,
+    stop_rounds: int = 5,
     lease_s: float = 1.0,
     status_hz: float = 10.0,
     fanout_s: float = 5.0,
@@ -826,6 +896,8 @@ def bench_failover(
     if rounds < 1 or warmup < 0 or crash_rounds < 0 or rt_rounds < 1:
         raise ValueError(f"need --rounds >= 1, --warmup >= 0, --crash-rounds >= 0, --rt-rounds >= 1; "
                          f"got {rounds}, {warmup}, {crash_rounds}, {rt_rounds}")
+    if stop_rounds < 0:
+        raise ValueError(f"need --stop-rounds >= 0, got {stop_rounds}")
     if not 0.05 <= lease_s <= 60:
         raise ValueError(f"--lease must be 0.05..60 s, got {lease_s}")
     if not 0 < status_hz <= 100 or not fanout_s > 0:
@@ -845,6 +917,7 @@ def bench_failover(
             raw = query_roundtrip(peers, rt_rounds)
             progress(f"  median {raw['median_ms']} ms, p99 {raw['p99_ms']} ms")
             sensor_rows, crash_rows = _rounds(run, layout, warmup, rounds, crash_rounds, progress)
+            stop = _stop_rounds(run, layout, stop_rounds, progress)
             progress(f"status fan-out: {peers} proxies at {status_hz:g} Hz for {fanout_s:g} s ...")
             fan = run.fanout(fanout_s)
             progress(f"  {fan['received']} received, {fan['lost']} lost")
@@ -871,8 +944,9 @@ def bench_failover(
     }
     crash = {"total": latency_stats([r["total_ms"] for r in crash_rows]),
              "call": latency_stats([r["call_ms"] for r in crash_rows if r["call_ms"] is not None]),
-             "winners": sorted({r["winner"] for r in crash_rows})}
-    figs = _figures(peers, raw, sensor, crash, fan, mem, lease_s, status_hz) + _tls_figures(peers, sensor, crash, tls)
+             "winners": sorted({r["winner"] for r in crash_rows}), "sigstop": stop}
+    figs = (_figures(peers, raw, sensor, crash, fan, mem, lease_s, status_hz) + _stop_figures(stop, lease_s)
+            + _tls_figures(peers, sensor, crash, tls))
     lay = {"holders": list(layout.holders), "gateways": [list(g) for g in layout.gateways]}
     notes = []
     if fan["stale_claims"]:
@@ -940,6 +1014,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=30, metavar="R", help="timed sensor-failure rounds (30)")
     p.add_argument("--warmup", type=int, default=2, help="untimed sensor rounds first (2)")
     p.add_argument("--crash-rounds", type=int, default=10, metavar="C", help="kill -9 rounds (10)")
+    p.add_argument("--stop-rounds", type=int, default=5, metavar="Z",
+                   help="SIGSTOP rounds: a frozen holder, a silent cut (5)")
     p.add_argument("--lease", type=float, default=1.0, metavar="S", help="Zenoh lease of every peer, seconds (1)")
     p.add_argument("--status-hz", type=float, default=10.0, metavar="HZ", help="status rate of every proxy (10)")
     p.add_argument("--fanout-s", type=float, default=5.0, metavar="T", help="seconds of status counted (5)")
@@ -966,7 +1042,7 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> Any:
 
         return run_hosts(args, progress)
     return bench_failover(
-        args.peers, rounds=args.rounds, warmup=args.warmup, crash_rounds=args.crash_rounds, lease_s=args.lease,
+        args.peers, rounds=args.rounds, warmup=args.warmup, crash_rounds=args.crash_rounds, stop_rounds=args.stop_rounds, lease_s=args.lease,
         status_hz=args.status_hz, fanout_s=args.fanout_s, rt_rounds=args.rt_rounds, holders=args.holders,
         per_gateway=args.per_gateway, timeout=args.timeout, keep=args.keep, seed=args.seed, secure=args.secure,
         progress=progress)

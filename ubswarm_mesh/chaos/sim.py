@@ -61,6 +61,14 @@ class Net:
     loss: float = 0.0  # probability that one publication to one robot is lost
     lease_s: float = LEASE_S
     jitter: float = 0.2  # liveliness leases expire within +- this fraction
+    leases: tuple[tuple[str, float], ...] = ()  # robots that announce another lease than lease_s
+
+    def lease_of(self, rid: str) -> float:
+        """The lease ``rid`` announces: the others notice its silence after it."""
+        for r, lease in self.leases:
+            if r == rid:
+                return lease
+        return self.lease_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,8 +210,10 @@ class World:
         self._q: list[tuple[float, int, str, Any]] = []
         self._n = 0
         self.fleet = frozenset(r.id for r in sched.robots)
-        self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S,
-                                       republish_s=3.0, resync_s=0.5, closed_s=CLOSED_S,
+        leases = [sched.net.lease_s, *(lease for _, lease in sched.net.leases)]
+        # the slow wait covers the longest lease; a close is told apart below the shortest
+        self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=max(leases) + FENCE_S,
+                                       republish_s=3.0, resync_s=0.5, closed_s=CLOSED_S * min(leases) / LEASE_S,
                                        closed_wait_s=CLOSED_WAIT_S, stall_s=STALL_S)
         self._changed: dict[tuple[str, str], float] = {}  # (a, b) -> when a's sight of b last changed
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}
@@ -250,7 +260,7 @@ class World:
         if up:
             self._at(self.t + self.delay(), "live", (a, b, True))
         else:
-            lease = self.s.net.lease_s * (1 + self.rng.uniform(-self.s.net.jitter, self.s.net.jitter))
+            lease = self.s.net.lease_of(b) * (1 + self.rng.uniform(-self.s.net.jitter, self.s.net.jitter))
             self._at(self.t + (self.delay() if at_once else lease), "live", (a, b, at_once))
 
     def _last_status(self, b: str, before: float) -> float:
@@ -503,7 +513,7 @@ class World:
             if node.alive:
                 node.frozen = False
                 self.log(f"{item} thaws")
-                if self.t - node.frozen_at > self.s.net.lease_s * (1 - self.s.net.jitter):
+                if self.t - node.frozen_at > self.s.net.lease_of(item) * (1 - self.s.net.jitter):
                     # its transports closed meanwhile: it sees everyone leave, then come back
                     for o in sorted(node.sees):
                         self._leave(item, o, node.frozen_at)
@@ -537,7 +547,7 @@ class World:
                 node.sees.add(b)
                 self._effects(a, node.coord.on_join(b, self.t))
             elif (not up and b in node.sees
-                  and (at_once or self.t - changed >= self.s.net.lease_s * (1 - self.s.net.jitter) - 1e-9)):
+                  and (at_once or self.t - changed >= self.s.net.lease_of(b) * (1 - self.s.net.jitter) - 1e-9)):
                 # a silent loss is seen a lease after the link last went (not after an earlier flap)
                 node.sees.discard(b)
                 self._leave(a, b, changed)
