@@ -144,7 +144,7 @@ def test_random_schedules_span_team_sizes_and_fault_kinds() -> None:
     sizes = {len(s.robots) for s in scheds}
     kinds = {f.kind for s in scheds for f in s.faults}
     assert min(sizes) == 5 and max(sizes) == 50
-    assert kinds == {"kill", "restart", "freeze", "partition", "cut", "sensor", "slow"}
+    assert kinds == {"kill", "restart", "freeze", "partition", "cut", "close", "sensor", "slow"}
     assert random_schedule(7) == random_schedule(7)
 
 

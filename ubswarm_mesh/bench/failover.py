@@ -12,10 +12,12 @@ figures, each with its target (issue 3, item 7):
    observer.  p50/p99 over R rounds, and p99 / raw p99 (target 3x at N=20);
    split into detection (command -> the holder's ``sensor_failed`` event) and
    the auction's own get (``Round.latency_ms``);
-3. **crash takeover**: ``kill -9`` of the holder's process -> the new claim,
-   against the orphan wait (target: within lease + fencing delay + 50 ms: a
-   crashed robot and a cut-off one look alike, so its work waits until a
-   cut-off holder would have stopped, docs/design.md "The coordinator");
+3. **crash takeover**: ``kill -9`` of the holder's process -> the new claim
+   (target 250 ms: its links close, so the others wait only a pause time,
+   docs/design.md "Dead process or silent cut"); and, reported apart,
+   ``SIGSTOP`` of the holder (a silent cut on one host) -> the new claim
+   (target lease + fencing delay + 50 ms), then ``SIGCONT``: the thawed
+   holder's statuses must never say it works on the re-auctioned sub-task;
 4. **status fan-out**: every proxy publishes its status at 10 Hz for T
    seconds; the observer subscribes to ``ubswarm/<swarm>/**`` and counts, per
    robot, the envelope sequence numbers that never arrived (target 0 at N=50);
