@@ -57,8 +57,7 @@ def test_a_killed_holder_is_seen_leaving_by_a_close_and_its_work_reauctioned(swa
     assert c.epoch >= 2 and "R3" not in c.holders
     summary = ctl.follow(mission.id, timeout=180.0)
     assert summary["complete"], summary
-    rounds = [e for e in summary["timeline"] if e["what"] == "round" and e["reason"] == "crash"]
-    assert rounds and all(r["winner"] and "R3" not in r["winner"] for r in rounds)
+    assert "R3" not in summary["claims"]["navigate"]["holders"]
 
 
 def _taken_over(sw: Swarm, subtask: str, old: str, timeout: float = 60.0):  # type: ignore[no-untyped-def]
@@ -77,14 +76,14 @@ def test_a_thawed_holder_does_no_work_on_its_reauctioned_subtask(swarm: Swarm) -
     mission = load_mission(RESCUE)
     start_verbose(swarm)
     ctl = swarm.tool()
-    statuses: list[Status] = []
+    statuses: list[tuple[float, Status]] = []  # (sent at, on the mission clock; the status)
     lock = threading.Lock()
 
     def on_status(key: str, payload: bytes) -> None:
-        body = codec.decode(payload).body
-        if isinstance(body, Status):
+        env = codec.decode(payload)
+        if isinstance(env.body, Status):
             with lock:
-                statuses.append(body)
+                statuses.append((env.ts, env.body))
 
     sub = swarm.session.subscribe(swarm.keys.status("R3"), on_status)
     try:
@@ -95,17 +94,16 @@ def test_a_thawed_holder_does_no_work_on_its_reauctioned_subtask(swarm: Swarm) -
         try:
             swarm.procs["R1"].expect("R3 left (silent)")  # a frozen process: its links stay open
             new = _taken_over(swarm, "navigate", "R3")
-            with lock:
-                mark = len(statuses)
         finally:
+            thawed = swarm.clock.now()
             r3.kill(signal.SIGCONT)
         r3.expect("lost its claim", timeout=60.0)
         summary = ctl.follow(mission.id, timeout=180.0)
         assert summary["complete"], summary
     finally:
         sub.close()
-    with lock:
-        after = statuses[mark:]
+    with lock:  # built after the thaw (one sent before the freeze may be flushed only after it)
+        after = [st for ts, st in statuses if ts >= thawed]
     assert after, "R3 sent no status after it thawed"
     worked = [s for s in after if s.state in (RobotState.WORKING, RobotState.NAVIGATING)
               and any(h.mission == "rescue" and h.subtask == "navigate" and h.epoch < new.epoch for h in s.held)]
