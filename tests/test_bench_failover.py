@@ -80,7 +80,7 @@ def test_bad_peers_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) ->
 
 def test_small_run_reports_every_figure() -> None:
     argv = [sys.executable, "-m", "ubswarm_mesh.cli.main", "bench", "failover", "--peers", "3", "--rounds", "3",
-            "--warmup", "1", "--crash-rounds", "1", "--fanout-s", "1", "--rt-rounds", "30", "--timeout", "60", "--json"]
+            "--warmup", "1", "--crash-rounds", "1", "--stop-rounds", "1", "--fanout-s", "1", "--rt-rounds", "30", "--timeout", "60", "--json"]
     done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "sensor round 3/3" in done.stderr and "crash round 1/1" in done.stderr  # progress on stderr
@@ -101,6 +101,9 @@ def test_small_run_reports_every_figure() -> None:
     assert crash["total"]["n"] == 1 and crash["winners"] == ["g00"]
     assert 0 < crash["total"]["p50_ms"] < 60_000
     assert crash["call"]["n"] == 1 and 0 < crash["call"]["p50_ms"] < crash["total"]["p50_ms"]  # kill -> call, then the auction
+    stop = crash["sigstop"]  # SIGSTOP rounds, apart from the kill -9 ones
+    assert stop["total"]["n"] == 1 and stop["winners"] == ["g00"] and stop["thawed_working_statuses"] >= 0
+    assert {"SIGSTOP takeover p99", "thawed holder working on a re-auctioned sub-task"} <= names
     fan = rep["fanout"]
     assert fan["robots"] == 3 and not fan["silent"] and fan["received"] > 0 and fan["lost"] >= 0
     for proc in ("one_proxy", "gateway"):
