@@ -22,6 +22,7 @@ __all__ = [
     "parse_key",
     "matches_key",
     "mission_of_claim_or_round",
+    "last_segment",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
@@ -96,6 +97,10 @@ class Keys:
     def team(self, rid: str) -> str:
         """What ``rid`` tells the co-workers of its mission (typed sightings and syncs)."""
         return self.robot(rid, "team")
+
+    def robot_any(self, rid: str) -> str:
+        """Every topic of one robot (its status, utility and devices queryable)."""
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
 
     def robots(self, topic: str) -> str:
         """Wildcard over every robot's ``topic``."""
@@ -311,3 +316,9 @@ def mission_of_claim_or_round(key: str) -> str | None:
     if len(parts) != 7 or parts[2] != "mission" or parts[4] not in ("claim", "round"):
         return None
     return parts[3]
+
+
+def last_segment(key: str) -> str:
+    """A key's last segment: the robot of an alive key, the client of a client key, the topic of
+    a robot key."""
+    return key.rsplit("/", 1)[-1]
