@@ -30,7 +30,12 @@ Rules (docs/design.md "Coordinator" gives the reasons):
   auctioneer (the live fleet robot with the smallest id) only after
   ``orphan_wait_s`` (the host sets lease + ``fence_s``): a holder that was
   merely cut off sees its quorum go within a lease and pauses, so two holder
-  sets never work at once.  A bidder that still sees a "dead" holder alive
+  sets never work at once.  A holder whose links *closed* (its token went
+  while the last message heard from it, ``on_heard``, is younger than
+  ``closed_s``: a dead process) is re-auctioned ``closed_wait_s`` after it
+  left: a live holder sees the same close at the same moment and, if it lost
+  its quorum by it, pauses in that call (docs/design.md "Dead process or
+  silent cut").  A bidder that still sees a "dead" holder alive
   vetoes the crash auction (a caller cut off link by link must not take the
   work of robots the others still see).
 * **Initial plan.**  Every robot publishes its utilities; the auctioneer
