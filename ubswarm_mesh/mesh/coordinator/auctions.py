@@ -86,6 +86,12 @@ class Auctions(State):
             return []
         if cur != a.old:
             return []  # someone else settled it meanwhile
+        if a.reason == CallReason.CRASH and a.exclude & self.live:
+            # a "dead" holder came back while its crash auction was out (a restart soon after a
+            # close's short wait): it holds its work again, as when it returns before the wait ends
+            run.orphan_since.pop(sid, None)
+            return [self._say(LogLevel.INFO, "crash auction %s/%s dropped: %s back", mid, sid,
+                              ",".join(sorted(a.exclude & self.live)))]
         if not self.can_decide(now):
             if a.own:
                 self._handing_over.add(k)  # retried once quorum is back
