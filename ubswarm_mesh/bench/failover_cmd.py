@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=30, metavar="R", help="timed sensor-failure rounds (30)")
     p.add_argument("--warmup", type=int, default=2, help="untimed sensor rounds first (2)")
     p.add_argument("--crash-rounds", type=int, default=10, metavar="C", help="kill -9 rounds (10)")
+    p.add_argument("--stop-rounds", type=int, default=5, metavar="Z",
+                   help="SIGSTOP rounds: a frozen holder, a silent cut (5)")
     p.add_argument("--lease", type=float, default=1.0, metavar="S", help="Zenoh lease of every peer, seconds (1)")
     p.add_argument("--status-hz", type=float, default=10.0, metavar="HZ", help="status rate of every proxy (10)")
     p.add_argument("--fanout-s", type=float, default=5.0, metavar="T", help="seconds of status counted (5)")
