@@ -48,7 +48,7 @@ def orphans_kept(mp: pytest.MonkeyPatch) -> None:
 
 
 @pytest.mark.parametrize("mutant, seed, kind", [
-    (no_quorum, 29, "overlap"),
+    (no_quorum, 132, "overlap"),
     (finish_without_majority, 40, "done_twice"),
     (no_catch_up, 0, "disagree"),
     (orphans_kept, 2, "incomplete"),
