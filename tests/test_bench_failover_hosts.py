@@ -67,8 +67,8 @@ def test_small_hosts_run_reports_one_host_and_three_hosts_side_by_side() -> None
     assert set(rows) == {"sensor takeover p50", "sensor takeover p99", "crash takeover p50", "crash takeover p99"}
     for r in rows.values():
         assert 0 < r["one_host_ms"] < 60_000 and 0 < r["hosts_ms"] < 60_000, r
-    # a crash waits out lease + fence wherever the robots are (lease 1 s, fence 1 s)
-    assert rows["crash takeover p50"]["hosts_ms"] >= 2000 and rows["crash takeover p50"]["one_host_ms"] >= 2000
+    # a kill -9 closes its links, so it is taken over after a pause rather than lease + fence; how fast is
+    # the bench's figure, not this test's (tests/test_takeover_procs.py checks which wait a kill takes)
     assert rep["crash"]["winners"] == ["g00"] and rep["sensor"]["winners"] == ["g00"]
     assert not any(line.startswith("ub") for line in subprocess.run(["ip", "netns", "list"], capture_output=True,
                                                                    text=True).stdout.splitlines()

@@ -578,7 +578,9 @@ class _Run:
         ep = self._endpoint(rid)
         argv = ["ubswarm_mesh.cli.main", "peer", "--fleet", str(self.fleet_file), "--robot", rid, "--speed", "1",
                 "--status-hz", f"{self.status_hz:g}", "--swarm", self.swarm, "--listen", ep,
-                "--lease", f"{self.lease_s:g}", *self._connect_args(), *self._secure_args()]
+                "--lease", f"{self.lease_s:g}", *self._connect_args(),
+                # plain on purpose when not --secure: namespaced hosts are this machine's own test hosts
+                *(self._secure_args() or ["--insecure"])]
         child = _Child(rid, argv, self.dir / f"{rid}.log", (rid,), self.where(rid)[1])
         self.children.append(child)
         self.wait_alive((rid,), t0)
