@@ -147,7 +147,8 @@ def test_joining_robot_takes_what_nobody_could(run, tmp_path) -> None:
     assert summary["complete"], summary
     assert summary["claims"]["grip"]["holders"] == ["R1"]
     joins = [b for b in rounds if b.subtask == "grip"]
-    assert joins and joins[-1].winner == "R1"
+    # R1 won grip in a round (an earlier auctioneer's round without a winner may arrive after it)
+    assert any(b.winner == "R1" for b in joins), joins
 
 
 def test_call_for_help_adds_a_robot(run) -> None:
