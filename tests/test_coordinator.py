@@ -603,3 +603,10 @@ def test_the_version_moves_whenever_the_snapshot_or_the_answers_change() -> None
     before = cs["R2"].version
     cs["R2"].on_claim(cs["R2"].claims.get(held.mission, held.subtask), cs["R2"].writers[(held.mission, held.subtask)], t)
     assert cs["R2"].version == before  # a re-publication changes nothing: no rebuild
+
+
+def test_a_fleet_of_one_tolerates_no_liar_by_default_and_larger_fleets_one() -> None:
+    assert Params(fleet=frozenset({"R1"})).liars == 0  # nobody else could relay: a gateway's lone robot starts
+    assert Params(fleet=frozenset({"R1", "R2", "R3"})).liars == 1
+    with pytest.raises(ValueError, match="Params.liars"):
+        Params(fleet=frozenset({"R1"}), liars=1)
