@@ -46,7 +46,8 @@ def test_the_viewer_page_draws_the_live_demo_and_its_screenshot_is_the_docs_pict
                 expect(page.locator("#robots")).to_contain_text("working", timeout=120_000)
                 rows = page.locator("#robots div")
                 assert [r.split()[0] for r in rows.all_text_contents()] == ["R1", "R2", "R3", "R4", "R5"]
-                assert page.locator("#log div").count() > 3
+                # the story so far reaches the log as the run goes on (a job may start before its events arrive)
+                page.wait_for_function("document.querySelectorAll('#log div').length > 3", timeout=120_000)
                 assert not errors, errors
                 OUT.mkdir(parents=True, exist_ok=True)
                 shot = OUT / "foxglove.png"
