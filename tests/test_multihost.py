@@ -389,9 +389,11 @@ def cut_mid_mission_and_heal(
         m = tool.expect(r"detect\s+held\s+epoch (\d+) -> (\S+)", timeout=90.0)
         epoch, holders = int(m[1]), m[2].split(",")
         assert epoch >= 2 and "R3" not in holders, m[0]
-        # the cut-off host really paused: R3's process says it lost quorum and stopped its work, after the cut
+        # the cut-off host really paused: R3's process says it lost quorum, after the cut (pausing the work
+        # it ran, or taking none if its next job had not started yet; the event log below shows it never
+        # finished detect)
         paused = procs["C"].expect("R3: no quorum", timeout=60.0)
-        assert "pausing its work" in paused and logged_at(paused) >= wall_cut - 1.0, paused
+        assert ("pausing its work" in paused or "it takes no work" in paused) and logged_at(paused) >= wall_cut - 1.0, paused
         t_heal = clock.now()
         heal()
         assert tool.wait(timeout=180.0) == 0, f"mission did not complete; see {tool.log}"

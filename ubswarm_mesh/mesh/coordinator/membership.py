@@ -119,7 +119,8 @@ class Membership(State):
             return []
         self._unfresh_since = now
         if not self.jobs:
-            return []
+            return [self._say(LogLevel.WARNING, "no quorum (%d of %d needed); it takes no work until it is back",
+                              self.p.quorum, len(self.p.fleet))]
         self._was_paused = True
         return [self._say(LogLevel.WARNING, "no quorum (%d of %d needed); pausing its work",
                           self.p.quorum, len(self.p.fleet)), StopWheels("no quorum")]

@@ -63,9 +63,8 @@ class Timers(State):
         elif self._unfresh_since is None:
             self._unfresh_since = now
             self.version += 1
-            if self.jobs:
-                out.append(self._say(LogLevel.WARNING, "no quorum (%d of %d needed); pausing its work",
-                                     self.p.quorum, len(self.p.fleet)))
+            out.append(self._say(LogLevel.WARNING, "no quorum (%d of %d needed); %s", self.p.quorum,
+                                 len(self.p.fleet), "pausing its work" if self.jobs else "it takes no work until it is back"))
         elif self.jobs and now - self._unfresh_since >= self.p.fence_s:
             for k in list(self.jobs):
                 out.append(StopJob(*k, "fenced"))
