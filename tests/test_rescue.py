@@ -88,7 +88,7 @@ def test_a_missed_slot_moves_on_to_one_no_teammate_holds() -> None:
 def test_rescue_mission_fault_and_behaviours_come_from_the_mission_file() -> None:
     m = load_mission(MISSION)
     f = rescue.mission_fault(m)
-    assert f is not None and (f.t, f.robot, f.action, f.device) == (100.0, "R3", "cover", "cam")
+    assert f is not None and (f.t, f.robot, f.kind, f.device) == (100.0, "R3", "cover", "cam")
     named = dict(rescue.with_behaviours(m).param("behaviours"))  # type: ignore[arg-type]
     assert named == {"navigate": "rescue.search", "detect": "rescue.detect", "grip": "rescue.grip",
                      "pull": "rescue.pull"}
