@@ -56,7 +56,7 @@ def test_hosts_with_secure_is_refused_with_exit_2() -> None:
 def test_small_hosts_run_reports_one_host_and_three_hosts_side_by_side() -> None:
     require_netns()
     argv = [*CMD, "--hosts", "3", "--peers", "4", "--rounds", "1", "--warmup", "0", "--crash-rounds", "1",
-            "--fanout-s", "1", "--rt-rounds", "20", "--timeout", "60", "--json"]
+            "--stop-rounds", "0", "--fanout-s", "1", "--rt-rounds", "20", "--timeout", "60", "--json"]
     done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "-- 3 namespaced hosts --" in done.stderr and "crash round 1/1" in done.stderr

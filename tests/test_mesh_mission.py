@@ -147,8 +147,9 @@ def test_joining_robot_takes_what_nobody_could(run, tmp_path) -> None:
     assert summary["complete"], summary
     assert summary["claims"]["grip"]["holders"] == ["R1"]
     joins = [b for b in rounds if b.subtask == "grip"]
-    # R1 won grip in a round (an earlier auctioneer's round without a winner may arrive after it)
-    assert any(b.winner == "R1" for b in joins), joins
+    # no grip round gave it to anyone else (the subscription may reach the publishers only after the
+    # join's round, and an earlier auctioneer's round without a winner may arrive after it)
+    assert all(b.winner in ("R1", "") for b in joins), joins
 
 
 def test_call_for_help_adds_a_robot(run) -> None:

@@ -392,8 +392,11 @@ def cut_mid_mission_and_heal(
         # the cut-off host really paused: R3's process says it lost quorum, after the cut (pausing the work
         # it ran, or taking none if its next job had not started yet; the event log below shows it never
         # finished detect)
-        paused = procs["C"].expect("R3: no quorum", timeout=60.0)
-        assert ("pausing its work" in paused or "it takes no work" in paused) and logged_at(paused) >= wall_cut - 1.0, paused
+        while True:  # an earlier "no quorum" is from the start, before the fleet was up
+            paused = procs["C"].expect("R3: no quorum", timeout=60.0)
+            if logged_at(paused) >= wall_cut - 1.0:
+                break
+        assert "pausing its work" in paused or "it takes no work" in paused, paused
         t_heal = clock.now()
         heal()
         assert tool.wait(timeout=180.0) == 0, f"mission did not complete; see {tool.log}"
