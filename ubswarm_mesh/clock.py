@@ -11,7 +11,7 @@ import threading
 import time
 from typing import Protocol, runtime_checkable
 
-__all__ = ["Clock", "WallClock", "ScaledClock", "ManualClock"]
+__all__ = ["Clock", "WallClock", "ScaledClock", "ManualClock", "Pacer"]
 
 
 @runtime_checkable
@@ -105,3 +105,23 @@ class ManualClock:
 
     def to_wall(self, seconds: float) -> float:
         return 0.0
+
+
+class Pacer:
+    """Holds a simulated run to ``pace`` times real time (0: as fast as it goes): :meth:`wait` with
+    the run's time sleeps until the wall clock has caught up, counted from the first call."""
+
+    def __init__(self, pace: float) -> None:
+        self.pace = float(pace)
+        self._wall0: float | None = None
+        self._sim0 = 0.0
+
+    def wait(self, sim_now: float) -> None:
+        if self.pace <= 0:
+            return
+        now = time.monotonic()
+        if self._wall0 is None:
+            self._wall0, self._sim0 = now, sim_now
+        ahead = self._wall0 + (sim_now - self._sim0) / self.pace - now
+        if ahead > 0:
+            time.sleep(ahead)

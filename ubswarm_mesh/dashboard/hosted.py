@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..clock import Pacer
 from ..errors import MeshError
 from ..mesh.session import MeshConfig, open_session
 
@@ -41,8 +42,7 @@ class SimDashboard:
         self.server: Any = None
         self.dash: Any = None
         self._kills: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self._wall0: float | None = None
-        self._sim0 = 0.0
+        self._pacer = Pacer(self.pace)
 
     @property
     def url(self) -> str:
@@ -78,13 +78,7 @@ class SimDashboard:
             if rid in run.proxies and run.alive(rid):
                 log.warning("t=%.1f s: %s killed from the dashboard", run.now, rid)
                 run.kill(rid)
-        if self.pace > 0:
-            now = time.monotonic()
-            if self._wall0 is None:
-                self._wall0, self._sim0 = now, run.now
-            ahead = self._wall0 + (run.now - self._sim0) / self.pace - now
-            if ahead > 0:
-                time.sleep(ahead)
+        self._pacer.wait(run.now)
         return bool(run.complete)
 
     def linger(self, seconds: float | None) -> None:

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from ..clock import Pacer
 from .translate import TOPICS, Out, Translator, schema_of
 
 __all__ = ["DEFAULT_PORT", "REFRESH_S", "FoxgloveServer", "MeshFeed", "SimFoxglove"]
@@ -184,8 +185,7 @@ class SimFoxglove:
         self.feed: MeshFeed | None = None
         self.session: Any = None
         self._next_truth = 0.0
-        self._wall0: float | None = None
-        self._sim0 = 0.0
+        self._pacer = Pacer(self.pace)
 
     @property
     def url(self) -> str:
@@ -213,13 +213,7 @@ class SimFoxglove:
             robots = {rid: (p.x, p.y, p.theta) for rid in run.hals if run.alive(rid) for p in (w.truth_pose(rid),)}
             dummies = [(p.x, p.y, p.theta) for i in range(len(w.dummies)) for p in (w.truth_dummy_pose(i),)]
             self.feed.truth(robots, dummies)
-        if self.pace > 0:
-            now = time.monotonic()
-            if self._wall0 is None:
-                self._wall0, self._sim0 = now, run.now
-            ahead = self._wall0 + (run.now - self._sim0) / self.pace - now
-            if ahead > 0:
-                time.sleep(ahead)
+        self._pacer.wait(run.now)
         return bool(run.complete)
 
     def linger(self, seconds: float | None) -> None:
