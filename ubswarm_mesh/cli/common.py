@@ -165,6 +165,17 @@ def check_plain(cfg: Any, args: argparse.Namespace) -> None:
                          "use --secure DIR (certificates from `ubswarm certs`), or --insecure to accept clear text")
 
 
+def check_keyexpr(sel: str) -> str:
+    """``sel`` if Zenoh takes it as a key expression, else one UsageError naming it (exit 2)."""
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(sel)
+    except zenoh.ZError as exc:
+        raise UsageError(f"invalid key expression {sel!r}: {exc}") from None
+    return sel
+
+
 def client_of(args: argparse.Namespace, **kw):  # type: ignore[no-untyped-def]
     """The :class:`ubswarm_mesh.Swarm` for these arguments, connected as :func:`mesh_config` says."""
     from ..client import Swarm

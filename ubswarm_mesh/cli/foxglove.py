@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 
-from .common import add_mesh_args, mesh_config, swarm_of
+from .common import add_mesh_args, check_keyexpr, mesh_config, swarm_of
 from .main import UsageError
 
 __all__ = ["add_parser", "run", "check_server_args"]
@@ -73,12 +73,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be > 0 seconds, got {args.duration}")
     swarm = swarm_of(args)
     sel = args.keyexpr or Keys(swarm).all
-    import zenoh
-
-    try:
-        zenoh.KeyExpr(sel)
-    except zenoh.ZError as exc:
-        raise UsageError(f"invalid key expression {sel!r}: {exc}") from None
+    check_keyexpr(sel)
     cfg = mesh_config(args)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

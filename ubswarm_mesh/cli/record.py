@@ -21,7 +21,7 @@ import time
 from typing import Any
 
 from ..keys import Keys, swarm_of_key
-from .common import add_mesh_args, mesh_config, swarm_of
+from .common import add_mesh_args, check_keyexpr, mesh_config, swarm_of
 from .main import UsageError
 
 
@@ -62,12 +62,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.output} exists; give another -o FILE or --force to overwrite it")
     if args.source is not None:
         return _convert(args)
-    import zenoh
-
-    try:
-        zenoh.KeyExpr(sel)
-    except zenoh.ZError as exc:
-        raise UsageError(f"invalid key expression {sel!r}: {exc}") from None
+    check_keyexpr(sel)
     cfg = mesh_config(args)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -20,6 +20,7 @@ from ..wire.guard import DropReason
 from ..wire.messages import (
     Bid,
     Claim,
+    Envelope,
     Kind,
     MissionSpec,
     Record,
@@ -68,11 +69,8 @@ class Exchange:
             return
         if self._unknown_mission(key):
             return
-        env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
+        env = self._decode_on(key, payload)
         if env is None:
-            return
-        if not matches_key(key, env.body):
-            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
             return
         if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
             self._hear(env.body.mission, env.body)
@@ -81,13 +79,17 @@ class Exchange:
     def _rx_team(self, key: str, payload: bytes) -> None:
         """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
         behaviour stepped (or stopped) after this delivery has heard it."""
+        env = self._decode_on(key, payload)
+        if env is not None:
+            self._hear(env.body.mission, env.body)
+
+    def _decode_on(self, key: str, payload: bytes) -> Envelope | None:
+        """The envelope of ``payload`` if it decodes and its body belongs on ``key``; else dropped and counted."""
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is None:
-            return
-        if not matches_key(key, env.body):
+        if env is not None and not matches_key(key, env.body):
             self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
-            return
-        self._hear(env.body.mission, env.body)
+            return None
+        return env
 
     def _rx_heard(self, key: str, payload: bytes) -> None:
         """A fleet robot's status came: only when is kept (no decoding), for the coordinator to tell,
