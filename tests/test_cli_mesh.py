@@ -102,3 +102,12 @@ def test_bad_input_one_line_exit_2(args, needle) -> None:
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = [x for x in r.stderr.splitlines() if x.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("argv", [["record", "robot//status", "-o", "{tmp}/x.mcap"], ["foxglove", "robot//status"]],
+                         ids=["record", "foxglove"])
+def test_a_bad_key_expression_is_one_line_and_exit_2(argv, tmp_path) -> None:
+    done = ubswarm(*(a.format(tmp=tmp_path) for a in argv), timeout=60.0)
+    err = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(err) == 1 and "invalid key expression 'robot//status'" in err[0], done.stderr
+    assert not (tmp_path / "x.mcap").exists()
