@@ -226,6 +226,9 @@ def test_header_layout_per_category():
         "utility": 1.7,
         "epoch": 6,
         "state": "held",
+        "by": "",
+        "bids": [],
+        "counted": False,
     }
 
 

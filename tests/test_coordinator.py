@@ -47,6 +47,11 @@ def coord(rid: str, live=IDS, **kw) -> Coordinator:
     return c
 
 
+def decided(c: Claim, by: str) -> Claim:
+    """``c`` as its decider ``by`` publishes it: with a bid of each holder at the claim's utility."""
+    return replace(c, by=by, bids=tuple(Bid(h, c.mission, c.subtask, c.utility, 1.0) for h in c.holders))
+
+
 def of(effects, kind):
     return [e for e in effects if isinstance(e, kind)]
 
@@ -245,33 +250,70 @@ def test_a_non_auctioneer_asks_for_an_orphans_claims_only_after_the_wait_and_one
     assert of(r2.tick(10.0 + wait + t_out), fx.CatchUp) == [fx.CatchUp("rescue")]
 
 
-def test_a_finish_needs_a_majority_of_acceptances_and_acceptors_report_it_to_crash_auctions() -> None:
+def published_claims(effects) -> list[Claim]:
+    return [e.body for e in of(effects, fx.Publish) if isinstance(e.body, Claim)]
+
+
+def deliver(cs: dict[str, Coordinator], writer: str, effects, t: float, to=None) -> list:
+    """The claims ``writer`` published reach the others (or ``to``); their effects."""
+    out = []
+    for claim in published_claims(effects):
+        for r, c in cs.items():
+            if r != writer and (to is None or r in to):
+                out += c.on_claim(claim, writer, t)
+    return out
+
+
+def test_a_finish_needs_a_majority_of_acceptances_each_published_by_its_acceptor() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
     starts(r3, 1.0)
-    (conf,) = of(r3.on_job_done("rescue", "navigate", 50.0), fx.Confirm)
+    fin = r3.on_job_done("rescue", "navigate", 50.0)
+    (conf,) = of(fin, fx.Confirm)
     assert conf.call.reason == "done" and conf.call.epoch == 1 and conf.call.holders == ("R3",)
+    (proposal,) = published_claims(fin)  # its own fact first: R3 says it finished, on its own key
+    assert proposal.state == ClaimState.DONE and proposal.holders == ("R3",)
+    unheard = bid_from(cs["R4"].snapshot(), "rescue", "navigate", conf.call, 50.0)
+    assert not unheard.available and not unheard.veto  # no finish heard from its holder yet: abstains
+    acc = deliver(cs, "R3", fin, 50.0, to={"R4"})  # only R4 hears it (the others are cut off from R3)
+    assert [c.state for c in published_claims(acc)] == [ClaimState.DONE]  # R4 accepts, in its own name
     one = bid_from(cs["R4"].snapshot(), "rescue", "navigate", conf.call, 50.0)
     assert one.available and not one.veto
-    cs["R4"].on_done_proposed("rescue", "navigate", conf.call, 50.0)
+    deliver(cs, "R4", acc, 50.05, to={"R1"})
     assert acts(r3.on_confirmed(conf.token, [one], 50.1)) == []  # R3 + R4: not a majority
-    assert r3.claims.get("rescue", "navigate").state == ClaimState.HELD
-    # R3 is cut off; the others re-auction navigate: R4's acceptance turns the auction into the finish
+    assert all(c.claims.get("rescue", "navigate").state == ClaimState.HELD for c in cs.values())
+    # R3 is cut off; R1 re-auctions navigate: R4's report and R3's own word are two of five, not a
+    # majority, so the work is redone rather than taken as finished on their word
     r1 = cs["R1"]
-    r1.on_leave("R3", 60.0)
+    for r in ("R1", "R2", "R4", "R5"):
+        cs[r].on_leave("R3", 60.0)
     r1.tick(60.0)
     (call,) = [c for c in of(r1.tick(70.0), fx.CallForBids) if c.subtask == "navigate"]
     bids = bids_for({r: cs[r] for r in ("R1", "R2", "R4", "R5")}, call, 70.0)
+    assert any(b.done_epoch == 1 for b in bids)
     out = r1.on_bids(call.token, bids, 1.0, 70.0)
-    (done,) = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
-    assert (done.state, done.epoch, done.holders) == (ClaimState.DONE, 1, ("R3",))
+    (again,) = published_claims(out)
+    assert again.state == ClaimState.HELD and again.epoch == 2 and "R3" not in again.holders
+
+
+def test_a_finish_that_a_majority_accepted_is_done_everywhere_without_its_finisher() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    starts(r3, 1.0)
+    fin = r3.on_job_done("rescue", "navigate", 50.0)
+    accepted = {r: cs[r].on_claim(published_claims(fin)[0], "R3", 50.0) for r in ("R1", "R2", "R4", "R5")}
+    for r, acc in accepted.items():  # R3 is cut off right after: the acceptors tell each other
+        deliver(cs, r, acc, 50.2, to={"R1", "R2", "R4", "R5"})
+    for r in ("R1", "R2", "R4", "R5"):
+        assert cs[r].claims.get("rescue", "navigate").state == ClaimState.DONE, r
 
 
 def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
-    moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
+    moved = decided(Claim("rescue", "navigate", ("R5",), 1.0, 2), "R1")
     cs["R4"].on_claim(moved, "R1", 60.0)
     call = fx.Call("done", "R3", 1, ("R3",))
     b = bid_from(cs["R4"].snapshot(), "rescue", "navigate", call, 61.0)
@@ -281,8 +323,9 @@ def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
 def test_done_is_final_whatever_the_epoch() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
-    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 0.5)
-    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R5", 1.0)
+    c.on_claim(decided(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1"), "R1", 0.5)
+    for w in ("R5", "R3", "R4"):  # the holder's word and two acceptances: a majority's
+        c.on_claim(decided(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R1"), w, 1.0)
     c.on_claim(Claim("rescue", "grip", ("R1",), 9.0, 7), "R1", 2.0, late=True)
     assert c.claims.get("rescue", "grip").state == ClaimState.DONE
 
@@ -306,7 +349,8 @@ def test_a_completed_mission_leaves_a_record_and_forget_removes_it() -> None:
     c.on_spec(SPEC, 0.0)
     out = []
     for i, sid in enumerate(MISSION.ids):
-        out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0 + i, late=True)
+        for w in ("R1", "R3", "R4"):  # a majority's acceptances, relayed by a catch-up
+            out += c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), w, 10.0 + i, late=True)
     rec = c.records["rescue"]
     assert rec.outcome == Outcome.COMPLETE and rec.ended_at == 13.0 and len(rec.handovers) == 4
     assert c.runs["rescue"].phase == Phase.COMPLETE
@@ -352,33 +396,46 @@ def test_call_payloads_round_trip() -> None:
 def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission() -> None:
     c = coord("R2")
     for sid in MISSION.ids:
-        c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 5.0, late=True)
-    c.on_spec(SPEC, 6.0, late=True)
+        for w in ("R1", "R3", "R4"):
+            c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), w, 5.0, late=True)
+    assert c.on_spec(SPEC, 6.0, late=True, origin="R1") == [] and "rescue" not in c.runs  # one robot's relay
+    c.on_spec(SPEC, 6.0, late=True, origin="R3")  # a second relayer: liars + 1
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
 
 
 def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
-    c.on_claim(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1", 1.0)
+    c.on_claim(decided(Claim("rescue", "grip", ("R5",), 1.0, 1), "R1"), "R1", 1.0)
+    c.on_claim(decided(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R1"), "R5", 1.5)  # R5's finish
     c.on_done_proposed("rescue", "grip", fx.Call("done", "R5", 1, ("R5",)), 2.0)
     assert c.snapshot().accepted
-    c.on_claim(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1", 3.0)  # same epoch, wins on utility
+    c.on_claim(decided(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1"), "R1", 3.0)  # same epoch, wins the tie-break
     assert not c.snapshot().accepted
+    c.on_claim(decided(Claim("rescue", "grip", ("R1",), 2.0, 1, ClaimState.DONE), "R1"), "R1", 3.5)  # R1's finish
     ok = bid_from(c.snapshot(), "rescue", "grip", fx.Call("done", "R1", 1, ("R1",)), 4.0)
     assert ok.available and not ok.veto
 
 
-def test_a_robot_that_missed_the_last_done_ends_the_mission_from_the_record() -> None:
+def test_a_record_is_a_hint_to_re_read_and_the_counted_acceptances_end_the_mission() -> None:
     c = coord("R2")
     c.on_spec(SPEC, 0.0)
     other = coord("R4")
     other.on_spec(SPEC, 0.0)
     for sid in MISSION.ids:
-        other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), "R1", 10.0, late=True)
-    c.on_record(other.records["rescue"], 20.0)
+        for w in ("R1", "R3", "R5"):
+            other.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), w, 10.0, late=True)
+    out = c.on_record(other.records["rescue"], 20.0)
+    assert of(out, fx.CatchUp) == [fx.CatchUp("rescue")] and c.runs["rescue"].active  # one writer's record: a hint
+    for w in ("R4", "R1", "R3"):  # the re-read: robots answer with the DONE claims they hold, ended or not
+        for claim in cs_answer(other):
+            c.on_claim(claim, w, 21.0, late=True)
     assert c.runs["rescue"].phase == Phase.COMPLETE and c.records["rescue"].outcome == Outcome.COMPLETE
-    assert c.held() == [] and c.answerable_claims() == []  # an ended mission is answered by its record
+    assert c.held() == []
+
+
+def cs_answer(c: Coordinator) -> list[Claim]:
+    return [x for x in c.answerable_claims() if x.state == ClaimState.DONE]
 
 
 def test_held_claims_of_a_stopped_mission_are_not_reported_as_held() -> None:
@@ -406,8 +463,9 @@ def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_
     r4 = cs["R4"]
     cur = r4.claims.get("rescue", "navigate")  # held by R3 at epoch 1
     assert cur.holders == ("R3",) and cur.epoch == 1
-    moved = Claim("rescue", "navigate", ("R5",), 1.0, 2)
-    refused(r4.on_claim(moved, "R2", 5.0), "neither its holder nor the auctioneer")  # R2 holds nothing here and R1 is live
+    moved = decided(Claim("rescue", "navigate", ("R5",), 1.0, 2), "R3")
+    refused(r4.on_claim(replace(moved, by="R2"), "R2", 5.0), "neither its holder nor the auctioneer")
+    refused(r4.on_claim(moved, "R2", 5.0), "only its decider publishes it")  # R2 holds nothing here and R1 is live
     refused(r4.on_claim(replace(moved, epoch=3), "R3", 5.0), "jumps from epoch 1 to 3")
     refused(r4.on_claim(replace(moved, holders=("R4",)), "R4", 5.0), "own name")
     refused(r4.on_claim(moved, "EVIL", 5.0), "not a robot of the fleet")
@@ -415,23 +473,25 @@ def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_
     assert of(r4.tick(6.0), fx.CatchUp)  # the jump may mean it missed claims: it re-reads them
     r4.on_claim(moved, "R3", 7.0)  # the holder hands it over
     assert r4.claims.get("rescue", "navigate") == moved
-    r4.on_claim(replace(moved, holders=("R2",), epoch=3), "R1", 8.0)  # the auctioneer moves it
+    r4.on_claim(decided(replace(moved, holders=("R2",), epoch=3), "R1"), "R1", 8.0)  # the auctioneer moves it
     assert r4.claims.get("rescue", "navigate").holders == ("R2",)
 
 
-def test_done_is_taken_only_from_a_holder_of_the_claim_it_finishes() -> None:
+def test_done_is_one_writers_acceptance_and_a_majority_of_them_finishes_the_claim() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     r4 = cs["R4"]
     cur = r4.claims.get("rescue", "navigate")
     done = replace(cur, state=ClaimState.DONE)
-    refused(r4.on_claim(done, "R2", 5.0), "neither a holder nor the auctioneer")
     refused(r4.on_claim(replace(done, holders=("R2",)), "R2", 5.0), "does not finish")
     refused(r4.on_claim(replace(done, epoch=2), "R3", 5.0), "does not finish")
     refused(r4.on_claim(replace(done, holders=()), "R3", 5.0), "no holder")
-    assert r4.claims.get("rescue", "navigate") == cur
-    r4.on_claim(done, "R3", 6.0)
-    assert r4.claims.get("rescue", "navigate") == done
+    refused(r4.on_claim(done, "EVIL", 5.0), "not a robot of the fleet")
+    assert r4.on_claim(done, "R2", 5.5) == [] and r4.claims.get("rescue", "navigate") == cur  # not its holder's
+    out = r4.on_claim(done, "R3", 6.0)  # its holder's word: R4 accepts it, in its own name; three now
+    assert published_claims(out)[0] == done
+    assert r4.claims.get("rescue", "navigate") == replace(done, counted=True)
+    assert replace(done, counted=True) in published_claims(out)  # and says it counted a majority's
 
 
 def test_commands_come_only_from_the_supervisor_or_an_operator_and_assign_only_in_centralized_runs() -> None:
@@ -457,7 +517,7 @@ def test_claims_of_unknown_missions_are_kept_for_a_few_missions_only() -> None:
 
     c = coord("R2")
     for i in range(3 * MAX_UNKNOWN_MISSIONS):
-        c.on_claim(Claim(f"x{i}", "s", ("R3",), 1.0, 1), "R1", float(i))
+        c.on_claim(decided(Claim(f"x{i}", "s", ("R3",), 1.0, 1), "R1"), "R1", float(i))
     assert len(c.claims.missions()) == MAX_UNKNOWN_MISSIONS
     assert c.evicted["unknown_missions"] == 2 * MAX_UNKNOWN_MISSIONS
     assert c.claims.get(f"x{3 * MAX_UNKNOWN_MISSIONS - 1}", "s") is not None  # the newest kept

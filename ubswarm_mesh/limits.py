@@ -73,6 +73,7 @@ FIELD_RANGES: dict[str, tuple[float, float]] = {
     "Bid.utility": (0.0, 1e9),
     "Bid.fitness": (0.0, 1e9),
     "Bid.done_epoch": (0, MAX_EPOCH),
+    "Bid.held_epoch": (0, MAX_EPOCH),
     "UtilityValue.utility": (0.0, 1e9),
     "UtilityValue.fitness": (0.0, 1e9),
     "HandOver.epoch": (0, MAX_EPOCH),

@@ -6,7 +6,9 @@ spikes, message loss) runs the real coordinators in a deterministic
 simulation (:mod:`ubswarm_mesh.chaos`), checking the invariants after every
 step.  Reported: schedules per second and per minute on one core (target
 1000 per minute), faults injected, messages, and violations (target 0).
-A violating seed replays with ``ubswarm chaos SEED``.
+A violating seed replays with ``ubswarm chaos SEED``.  With ``--liars K``, K
+robots of each schedule lie (:mod:`ubswarm_mesh.chaos.liars`), and two more
+invariants are checked (no forged DONE, no work outside the newest claim).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class ChaosReport:
     violations: dict[str, int]
     failing_seeds: tuple[int, ...] = field(default_factory=tuple)
     refusals: dict[str, int] = field(default_factory=dict)  # inputs the coordinators refused, by reason
+    liars: int = 0  # lying robots per schedule
 
     @property
     def per_minute(self) -> float:
@@ -52,12 +55,14 @@ class ChaosReport:
             "robots": {str(k): v for k, v in sorted(self.robots.items())},
             "violations": dict(self.violations), "violation_total": sum(self.violations.values()),
             "failing_seeds": list(self.failing_seeds), "refusals": dict(sorted(self.refusals.items())),
+            "liars": self.liars,
         }
 
     def table(self) -> str:
         v = sum(self.violations.values())
         lines = [
-            f"schedules           {self.schedules} (seeds {self.first_seed}..{self.first_seed + self.schedules - 1})",
+            f"schedules           {self.schedules} (seeds {self.first_seed}..{self.first_seed + self.schedules - 1})"
+            + (f", {self.liars} liar(s) each" if self.liars else ""),
             f"robots per schedule {', '.join(f'{k}: {n}' for k, n in sorted(self.robots.items()))}",
             f"wall time           {self.wall_s:.1f} s on one core; {self.schedules / self.wall_s:.1f} schedules/s",
             f"rate                {self.per_minute:.0f} schedules/min (target >= {TARGET_PER_MIN:.0f}: "
@@ -75,7 +80,7 @@ class ChaosReport:
 
 
 def bench_chaos(n: int, *, first_seed: int = 0, robots: int | None = None,
-                progress: Callable[[str], None] | None = None) -> ChaosReport:
+                progress: Callable[[str], None] | None = None, liars: int = 0) -> ChaosReport:
     if n < 1:
         raise ValueError(f"--schedules must be >= 1, got {n}")
     # the simulated faults make the coordinators warn (cut off, no quorum, ...): expected here
@@ -83,12 +88,15 @@ def bench_chaos(n: int, *, first_seed: int = 0, robots: int | None = None,
     level = quiet.level
     quiet.setLevel(logging.ERROR)
     try:
-        return _bench(n, first_seed, robots, progress)
+        return _bench(n, first_seed, robots, progress, liars)
     finally:
         quiet.setLevel(level)
 
 
-def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str], None] | None) -> ChaosReport:
+def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str], None] | None,
+           liars: int = 0) -> ChaosReport:
+    from ..chaos.liars import run_liar_seed
+
     t0 = time.perf_counter()
     sim = 0.0
     faults = messages = 0
@@ -99,7 +107,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
     last = t0
     for i in range(n):
         seed = first_seed + i
-        o = run_seed(seed, robots=robots)
+        o = run_liar_seed(seed, liars, robots=robots) if liars else run_seed(seed, robots=robots)
         sim += o.sim_time
         faults += o.faults
         messages += o.messages
@@ -113,16 +121,21 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
             last = time.perf_counter()
             progress(f"{i + 1}/{n} schedules, {len(failing)} failing")
     return ChaosReport(n, first_seed, time.perf_counter() - t0, sim, faults, messages, dict(sizes), dict(bad),
-                       tuple(failing), dict(refused))
+                       tuple(failing), dict(refused), liars)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--schedules", type=int, default=1000, metavar="N", help="seeded schedules to run (1000)")
     p.add_argument("--first-seed", type=int, default=0, metavar="S", help="seed of the first schedule (0)")
     p.add_argument("--robots", type=int, default=None, metavar="N", help="fix the team size (default: 5-50 by seed)")
+    p.add_argument("--liars", type=int, default=0, metavar="K",
+                   help="robots per schedule that lie (over-bid, veto, steal, replay, equivocate); fewer than a quorum (0)")
 
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> ChaosReport:
     if args.robots is not None and not 3 <= args.robots <= 200:
         raise ValueError(f"--robots must be 3..200, got {args.robots}")
-    return bench_chaos(args.schedules, first_seed=args.first_seed, robots=args.robots, progress=progress)
+    if args.liars < 0:
+        raise ValueError(f"--liars must be >= 0, got {args.liars}")
+    return bench_chaos(args.schedules, first_seed=args.first_seed, robots=args.robots, progress=progress,
+                       liars=args.liars)

@@ -38,6 +38,8 @@ class Snapshot:
     removed: bool = False  # out of service (the operator's remove)
     unrunnable: frozenset[str] = frozenset()  # behaviours this machine cannot load
     utility: Utility | None = None  # the utilities it shares (a gathering's answer)
+    # finishes whose first holder published its DONE on its own key: key -> {(epoch, holders)}
+    proposed: Mapping[tuple[str, str], frozenset[tuple[int, tuple[str, ...]]]] = field(default_factory=dict)
 
 
 AUCTIONEER_REASONS = frozenset({CallReason.CRASH, CallReason.UNASSIGNED, CallReason.PLAN})  # calls only the auctioneer may make
@@ -50,7 +52,8 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
     Vetoes (``veto=True``): a call only the auctioneer may make, from a robot this
     one does not take for the auctioneer (it sees a live robot with a smaller id);
     a crash auction for holders this robot still sees alive, or for a sub-task it
-    knows done; a confirmation of a finish when the sub-task moved on.
+    knows done; a confirmation of a finish when the sub-task moved on.  A finish is accepted
+    only when its first holder published it (``Snapshot.proposed``).
     """
     cur = snap.current.get((mid, sid))
     no = Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
@@ -69,10 +72,16 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         first = call.holders[0] if call.holders else ""
         moved = cur is not None and (cur[0] > e or (cur[0] == e and cur[1] != first) or (cur[2] and cur[0] != e))
         moved = moved or (acc is not None and (acc[0] > e or (acc[0] == e and acc[1][:1] != (first,))))
-        if snap.paused or (not moved and (cur is None or cur[0] != e)):
-            # stale here, or a claim this robot never saw: abstain rather than vouch for it
+        unproposed = (e, call.holders) not in snap.proposed.get((mid, sid), frozenset())
+        if snap.paused or (not moved and (cur is None or cur[0] != e or unproposed)):
+            # stale here, a claim this robot never saw, or a finish its holder did not publish
+            # (a caller in the holder's name): abstain rather than vouch for it
             return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=not moved, veto=moved)
+        if not moved:
+            return Bid(snap.rid, mid, sid, 0.0, 0.0)
+        # the veto names the newer claim it knows: the caller can re-read it, not take its word
+        known = max(cur[0] if cur is not None else 0, acc[0] if acc is not None else 0)
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, held_epoch=known)
     spec = snap.specs.get(mid)
     if spec is None:
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)

@@ -7,9 +7,9 @@ on the same claims give the same table everywhere:
   its epoch (a hand-over decided while the finish was in flight must not
   undo it);
 * otherwise a higher epoch wins (epochs strictly increase at each hand-over);
-* at the same epoch, DONE beats HELD beats RELEASED, then the higher utility,
-  then the lexicographically smaller holder tuple (a deterministic tie-break,
-  needed only when two auctioneers raced with different live views).
+* at the same epoch, DONE beats HELD beats RELEASED, then the claim of the
+  smaller decider id (``Claim.by``), then the smaller holder tuple (needed only
+  when two auctioneers raced with different live views, or one equivocated).
 
 Who runs an auction is also decided here, so that exactly one survivor runs
 each: the holder itself for its own failure or call for help, otherwise the
@@ -21,9 +21,10 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from ..wire.messages import Claim, ClaimState
+from ..auction import rank_key, valid
+from ..wire.messages import Bid, Claim, ClaimState
 
-__all__ = ["ClaimTable", "supersedes", "auctioneer", "Orphan"]
+__all__ = ["ClaimTable", "supersedes", "auctioneer", "Orphan", "decision_refusal"]
 
 _STATE_RANK = {ClaimState.DONE: 2, ClaimState.HELD: 1, ClaimState.RELEASED: 0}
 
@@ -39,9 +40,12 @@ def supersedes(new: Claim, old: Claim | None) -> bool:
         return new.epoch > old.epoch
     if new == old:
         return False
-    kn = (_STATE_RANK[new.state], new.utility, tuple(-ord(c) for c in ",".join(new.holders)))
-    ko = (_STATE_RANK[old.state], old.utility, tuple(-ord(c) for c in ",".join(old.holders)))
-    return kn > ko
+    if new.state != old.state:
+        return _STATE_RANK[new.state] > _STATE_RANK[old.state]
+    # two decisions at one epoch (two auctioneers raced): the smaller decider id wins, a rule no
+    # writer controls (a writer is its decider, and ids are the fleet file's); then the smaller
+    # holder tuple (one decider equivocating).  Not the utility: its writer picks it.
+    return (new.by == "", new.by, new.holders) < (old.by == "", old.by, old.holders)
 
 
 def auctioneer(live: Iterable[str]) -> str | None:
@@ -114,3 +118,57 @@ class ClaimTable:
 
     def __len__(self) -> int:
         return sum(len(m) for m in self._claims.values())
+
+
+def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer: bool) -> str | None:
+    """Why ``writer`` may not publish ``claim`` (HELD or RELEASED, at ``cur``'s epoch or the next)
+    as a new holder set over ``cur``: None when the change follows from what any receiver can check.
+
+    * A holder of ``cur`` may release: drop holders (itself included) at the next epoch, never
+      adding one nor raising the utility.
+    * Anything else is a decision: written by its decider (``claim.by == writer``), a holder of
+      ``cur`` (its own hand-over, a call for help) or the auctioneer (``auctioneer``: the
+      receiver's own view).  Every added holder has a valid bid among ``claim.bids``, no valid
+      bid of a robot left out ranks above an added one (:func:`~ubswarm_mesh.auction.rank_key`),
+      the utility is no more than the added holders' bids, and only the auctioneer may add itself.
+
+    The bids are relayed by the decider: their authorship is not proven here (a lying decider
+    can misreport other robots' bids; see docs/threat-model.md).  Pure."""
+    prev = cur.holders if cur is not None and cur.state == ClaimState.HELD else ()
+    e = cur.epoch if cur is not None else 0
+    added = [h for h in claim.holders if h not in prev]
+    base = cur.utility if cur is not None and cur.state == ClaimState.HELD else 0.0
+    if writer in prev and not added and claim.epoch == e + 1:
+        if claim.utility > base * (1 + 1e-9):
+            return f"holder {writer} raised the utility of {claim.subtask} from {base:g} to {claim.utility:g}"
+        return None  # a release (or a co-holder dropped) by a holder
+    if claim.by != writer:
+        return (f"a new holder set of {claim.subtask} decided by {claim.by or 'nobody'} and written by {writer}: "
+                "only its decider publishes it")
+    if not (auctioneer or writer in prev):
+        return f"{writer} decided a holder set of {claim.subtask}, neither its holder nor the auctioneer"
+    if writer in added and not auctioneer:
+        return f"{writer} added itself to the holders of {claim.subtask}"
+    ours = [b for b in claim.bids if b.mission == claim.mission and b.subtask == claim.subtask and valid(b)]
+    best: dict[str, Bid] = {}
+    for b in ours:
+        if b.robot not in best or rank_key(b) < rank_key(best[b.robot]):
+            best[b.robot] = b
+    won = []
+    for h in added:
+        if h not in best:
+            return f"{h} was added to the holders of {claim.subtask} without a valid bid in the round"
+        won.append(best[h])
+    if not won:
+        if claim.utility > base * (1 + 1e-9):
+            return f"the utility of {claim.subtask} rose from {base:g} to {claim.utility:g} with nobody added"
+        return None
+    top = max(b.utility for b in won)
+    if claim.utility > top * (1 + 1e-9):
+        return f"claim utility {claim.utility:g} of {claim.subtask} exceeds its winners' bids ({top:g})"
+    if claim.epoch > 1:  # the initial plan (epoch 1) is an allocation of the whole mission, not per sub-task
+        worst = max(rank_key(b) for b in won)
+        better = sorted(r for r, b in best.items() if r not in claim.holders and rank_key(b) < worst)
+        if better:
+            return f"bid(s) of {', '.join(better)} rank above a winner of {claim.subtask}"
+    return None

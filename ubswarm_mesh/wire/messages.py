@@ -228,6 +228,7 @@ class Bid:
     veto: bool = False  # the bidder refuses the call (see coordinator.bid_from)
     done_epoch: int = 0  # the bidder accepted a finish of this sub-task at this epoch
     done_holders: tuple[str, ...] = ()  # ... by these holders
+    held_epoch: int = 0  # a veto of a finish: the epoch of the claim the bidder knows (the caller re-reads it)
 
 
 class ClaimState(StrEnum):
@@ -244,6 +245,9 @@ class Claim:
     utility: float
     epoch: int  # strictly increases at every hand-over of this sub-task
     state: ClaimState = ClaimState.HELD
+    by: str = ""  # the robot that decided this holder set (its round's caller); "" for the supervisor's
+    bids: tuple[Bid, ...] = ()  # that round's bids: every receiver checks the holders follow from them
+    counted: bool = False  # a DONE whose writer counted a majority's acceptances (else: its own acceptance)
 
 
 @dataclass(frozen=True, slots=True)

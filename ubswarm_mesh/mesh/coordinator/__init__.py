@@ -42,9 +42,13 @@ Rules (docs/design.md "Coordinator" gives the reasons):
   gathers them and publishes the epoch-1 claims of the whole plan.  Any robot
   that becomes auctioneer while a mission has no claims gathers again, so a
   planner that dies mid-plan is replaced.
-* **Writers.**  A claim from the wire is taken only from its current holder or
-  the auctioneer, one epoch at a time, "done" only from a holder of the claim it
-  finishes (:meth:`Coordinator.authority`); commands only from the supervisor
+* **Writers.**  A claim from the wire is taken only from its current holder
+  releasing it, or from its decider when the holders follow from the round's
+  bids it carries (:func:`..claims.decision_refusal`), one epoch at a time; a
+  DONE is only its writer's acceptance, and a sub-task is done here once a
+  majority's acceptances are known (:meth:`Coordinator.on_done`); records are
+  hints, and catch-up answers that cannot be checked need ``Params.liars + 1``
+  relayers (docs/threat-model.md); commands only from the supervisor
   or an operator, an assign only from the supervisor of a centralized mission.
   Tables fed from the network are bounded (``limits``) and count what they evict.
 * **Convergence.**  Claims merge by :func:`.claims.supersedes` (a total

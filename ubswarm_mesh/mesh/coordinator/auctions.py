@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import replace
 
 from ... import auction as rules
 from ...wire.messages import (
@@ -50,7 +51,8 @@ class Auctions(State):
         if run is None or not run.active or c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
             return []
         if run.centralized:
-            rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED)
+            rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED,
+                        by=self.rid)
             return [Journal("release", mid, sid, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
         self._handing_over.add((mid, sid))
         self._handover_why[(mid, sid)] = reason
@@ -99,15 +101,25 @@ class Auctions(State):
         st = run.spec.mission.subtask(sid)
         valid_bidders = (self.live | {self.rid}) & self.p.fleet
         bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
+        bound = {b.robot: self.p.bound(b.robot, run.spec.mission, sid) for b in bids}
+        bids = [b if b.utility <= bound[b.robot] and b.fitness <= bound[b.robot]
+                else replace(b, utility=min(b.utility, bound[b.robot]), fitness=min(b.fitness, bound[b.robot]))
+                for b in bids]  # a bid is capped at what the bidder's fleet entry makes possible
         answered = {b.robot for b in bids} | {self.rid}
         finished = max((b for b in bids if b.done_epoch > 0 and b.done_holders), key=lambda b: b.done_epoch, default=None)
         if finished is not None and a.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and (cur is None or cur.epoch <= finished.done_epoch):
-            # someone accepted a finish of it: the work was done; adopt the finish, redo nothing
-            done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE)
-            if self.refusal(done) is None:
-                return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by %s); adopting it", mid, sid,
-                                  finished.done_holders[0], finished.robot), *self._apply(done, self.rid, now), Publish(done)]
-        vetoed = any(b.veto for b in bids)
+            # someone accepted a finish of it: adopted (redo nothing) only when a majority's own
+            # acceptances are known, the bidders' reports each counting as its bidder's; else the
+            # work is redone (one bidder's word finishes nothing)
+            f = (finished.done_epoch, finished.done_holders)
+            for b in bids:
+                if (b.done_epoch, b.done_holders) == f:
+                    self._ack(k, *f, b.robot)
+            done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE, by=self.rid, counted=True)
+            if self.refusal(done) is None and len(self._acked(k, *f)) >= self.p.quorum:
+                return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by a majority); adopting it", mid, sid,
+                                  finished.done_holders[0]), *self._believe(done, self.rid, now)]
+        vetoed = any(b.veto and not b.done_epoch for b in bids)  # a done report was counted above, no veto
         if len(answered) < self.p.quorum or vetoed:
             # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
             if a.own:
@@ -133,11 +145,13 @@ class Auctions(State):
                         tuple(sorted(expected - answered)), latency_ms)
         run.last_retry[sid] = now
         if winners or (keep and a.add):
-            claim = Claim(mid, sid, keep + tuple(b.robot for b in winners), max((b.utility for b in winners), default=0.0), epoch)
+            claim = Claim(mid, sid, keep + tuple(b.robot for b in winners), max((b.utility for b in winners), default=0.0), epoch,
+                          by=self.rid, bids=tuple(bids))
         else:
             if (cur is None or cur.state == ClaimState.RELEASED) and not keep:
                 return [Publish(summary)]  # still nobody fit: no new epoch, the retry goes on
-            claim = Claim(mid, sid, keep, 0.0, epoch, ClaimState.RELEASED if not keep else ClaimState.HELD)
+            claim = Claim(mid, sid, keep, 0.0, epoch, ClaimState.RELEASED if not keep else ClaimState.HELD, by=self.rid,
+                          bids=tuple(bids))
         out: list[Effect] = []
         if old is not None and self.rid in old.holders and self.rid not in claim.holders:
             out.append(Journal("release", mid, sid, old.epoch, old.holders))

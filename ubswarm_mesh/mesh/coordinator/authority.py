@@ -16,7 +16,7 @@ from ...wire.messages import (
     EventType,
     Outcome,
 )
-from ..claims import supersedes
+from ..claims import decision_refusal, supersedes
 from ..effects import (
     Effect,
     Journal,
@@ -37,29 +37,48 @@ class Authority(State):
         :meth:`authority` say why)."""
         if supersedes(claim, self.claims.get(claim.mission, claim.subtask)):
             self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
-        why = self.refusal(claim) or self.authority(claim, writer, late=late)
+        why = self.refusal(claim)
+        mid = claim.mission
+        if why is None and claim.state == ClaimState.DONE and writer in self.p.fleet and writer != self.rid:
+            # (Finishes) an acceptance, counted, never a verdict
+            if mid in self.runs:
+                return self.on_done(claim, writer, now)
+            first = self.claims.get(mid, claim.subtask) is None
+            if first and self.claims.count(mid) >= MAX_SUBTASKS:
+                return [Refused(Refusal.FULL, f"{MAX_SUBTASKS} claims of unknown mission {mid} kept already")]
+            return self._unknown_mission(mid, now) + self.on_done(claim, writer, now)
+        why = why or self.authority(claim, writer, late=late)
+        if (why is None and late and writer in self.p.fleet and writer != self.rid
+                and supersedes(claim, self.claims.get(claim.mission, claim.subtask))
+                and not self._relayed(claim, self.claims.get(claim.mission, claim.subtask), writer)):
+            return []  # not yet relayed by enough robots: not believed, not refused (honest relayers come)
         if why is not None:
             if why.reason == Refusal.LAGGING:
                 self._lagging(claim.mission)  # this robot may have missed claims: re-read them
             return [why]
         out: list[Effect] = []
-        mid = claim.mission
         if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
             # claims before their spec (a late joiner, a restart): kept for a few missions only
             if self.claims.get(mid, claim.subtask) is None and self.claims.count(mid) >= MAX_SUBTASKS:
                 return [Refused(Refusal.FULL, f"{MAX_SUBTASKS} claims of unknown mission {mid} kept already")]
-            if mid not in self._unknown and len(self._unknown) >= MAX_UNKNOWN_MISSIONS:
-                oldest, _ = self._unknown.popitem(last=False)
-                self._drop_mission(oldest)
-                self.evicted["unknown_missions"] += 1
-            self._unknown[mid] = None
-            self._unknown.move_to_end(mid)
-            if now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
-                self._last_unknown_catchup = now
-                self._note_asked(mid, now)
-                out += self._catch_up(mid, now=now)
+            out += self._unknown_mission(mid, now)
         out += self._apply(claim, writer, now)
         return out + self._start_ready(now) if out else out
+
+    def _unknown_mission(self, mid: str, now: float) -> list[Effect]:
+        """Keep ``mid`` among the few missions known by their claims only (the oldest leaves), and
+        ask for its spec and record now and then."""
+        if mid not in self._unknown and len(self._unknown) >= MAX_UNKNOWN_MISSIONS:
+            oldest, _ = self._unknown.popitem(last=False)
+            self._drop_mission(oldest)
+            self.evicted["unknown_missions"] += 1
+        self._unknown[mid] = None
+        self._unknown.move_to_end(mid)
+        if now - self._last_unknown_catchup >= UNKNOWN_CATCHUP_S:
+            self._last_unknown_catchup = now
+            self._note_asked(mid, now)
+            return self._catch_up(mid, now=now)
+        return []
 
     def refusal(self, claim: Claim) -> Refused | None:
         """Why a claim is refused whoever wrote it (None when its shape is fine).  Pure."""
@@ -97,16 +116,18 @@ class Authority(State):
             self._lag_unknown = mid
 
     def authority(self, claim: Claim, writer: str, *, late: bool = False) -> Refused | None:
-        """Why ``writer`` may not make this claim now (None when it may).  Pure: a refusal for
+        """Why ``writer`` may not make this claim now (None when it may).  Pure but for counting the
+        relayers of catch-up answers (:meth:`_relayed`).  A refusal for
         a history this robot may have missed (:attr:`Refusal.LAGGING`) makes :meth:`on_claim`
         re-read it.
 
-        A claim is taken from its current holder or the auctioneer, the epoch advancing by
-        exactly one; "done" only from a holder of the claim it finishes (or the auctioneer
-        adopting that finish); in a centralized mission also from the supervisor.  A claim
+        A claim is taken from its current holder releasing it, or from its decider (a holder or
+        the auctioneer) when the holders follow from the round's bids it carries
+        (:func:`.claims.decision_refusal`), the epoch advancing by exactly one; in a centralized mission also from the supervisor.  "Done" is never taken
+        here: a DONE claim is its writer's acceptance (:meth:`on_done`).  A claim
         that changes nothing (a republication, an older one) is always taken.  A catch-up
-        answer (``late``) is relayed by a fleet robot and cannot be checked against a
-        history this robot missed; it is taken from any fleet robot.
+        answer (``late``) is relayed by a fleet robot: checked as if its decider wrote it, or
+        taken once enough fleet robots relayed it (:meth:`_relayed`).
         """
         mid, sid = claim.mission, claim.subtask
         cur = self.claims.get(mid, sid)
@@ -127,26 +148,39 @@ class Authority(State):
         if writer == self.rid:
             return Refused(Refusal.NOT_WRITER, f"a claim in this robot's own name ({self.rid}) that it did not make")
         if late:
-            return None
-        held_by_writer = cur is not None and cur.state == ClaimState.HELD and writer in cur.holders
+            return None  # checked by on_claim (:meth:`_relayed`)
         if claim.state == ClaimState.DONE:
-            if cur is None or cur.state != ClaimState.HELD or claim.epoch != e or claim.holders != cur.holders:
-                return Refused(Refusal.LAGGING, f"done of {mid}/{sid} at epoch {claim.epoch} by {','.join(claim.holders)} "
-                               f"does not finish the claim known here "
-                               f"({cur.state.value + ' at epoch ' + str(e) if cur else 'none'})")
-            if not (writer in claim.holders or self.may_auction(writer)):
-                return Refused(Refusal.NOT_WRITER, f"done of {mid}/{sid} written by {writer}, neither a holder nor the auctioneer")
-            return None
+            return Refused(Refusal.NOT_WRITER, f"done of {mid}/{sid} written by {writer}: a DONE counts only as its "
+                           "writer's acceptance, with a majority's (on_done)")
         if claim.epoch > e + 1:
             return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
-        if claim.epoch == e + 1:
-            if held_by_writer or self.may_auction(writer):
-                return None
-            return Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} written by {writer}, neither its holder nor the auctioneer")
-        # the same epoch, decided differently (two auctioneers raced): the total order settles it
-        if writer in claim.holders or self.may_auction(writer):
-            return None
-        return Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {e} written by {writer}, neither a holder nor the auctioneer")
+        # the next epoch, or the same one decided differently (two auctioneers raced; the total
+        # order settles it): a holder's release, or a decision that follows from its round's bids
+        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer))
+        return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
+
+    def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
+        """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
+        claim, as if its decider (``claim.by``) wrote it; one this robot cannot check (it missed
+        epochs) is taken once ``liars + 1`` fleet robots relayed that same claim."""
+        if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
+            if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by)) is None:
+                return True
+        return self._witness(("claim", claim), writer)
+
+    def _witness(self, what: object, writer: str) -> bool:
+        """Count ``writer`` as a relayer of ``what``: True once liars + 1 fleet robots relayed it."""
+        seen = self._witnessed.get(what)
+        if seen is None:
+            while len(self._witnessed) >= MAX_UNKNOWN_MISSIONS * MAX_SUBTASKS:
+                self._witnessed.popitem(last=False)
+                self.evicted["relayed"] += 1
+            seen = self._witnessed[what] = set()
+        seen.add(writer)
+        if len(seen) > self.p.liars:
+            del self._witnessed[what]
+            return True
+        return False
 
     def _apply(self, claim: Claim, writer: str, now: float) -> list[Effect]:
         old = self.claims.get(claim.mission, claim.subtask)

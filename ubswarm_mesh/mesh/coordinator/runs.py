@@ -12,6 +12,7 @@ from ...limits import (
 )
 from ...wire.messages import (
     Action,
+    Bid,
     Claim,
     Command,
     Event,
@@ -45,11 +46,14 @@ class Runs(State):
     def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False, origin: str | None = None,
                 speed: float | None = None) -> list[Effect]:
         """A mission spec.  ``origin`` (the envelope's; None: not checked) must be the supervisor or an
-        operator, or for a catch-up answer (``late``) a fleet robot.  ``speed``: the host clock's
+        operator, or for a catch-up answer (``late``) a fleet robot, and then ``liars + 1`` fleet
+        robots must relay the same spec before it counts (no robot announces missions alone).  ``speed``: the host clock's
         (None: not checked); a spec at another speed is refused, and reported unless late."""
         mid = spec.mission.id
-        if origin is not None and origin not in (self.p.fleet if late else COMMANDERS):
+        if origin is not None and origin not in (self.p.fleet | COMMANDERS if late else COMMANDERS):
             return [Refused(Refusal.ORIGIN, f"mission spec from {origin}, not the supervisor or an operator")]
+        if late and origin in self.p.fleet and mid not in self.runs and not self._witness(("spec", spec), origin):
+            return []  # a robot's relay of a spec: taken once liars + 1 fleet robots relayed the same one
         if speed is not None and not spec.stopped and abs(spec.speed - speed) > 1e-9:
             if late:
                 return []
@@ -100,7 +104,9 @@ class Runs(State):
             return []
         m = run.spec.mission
         expected = {r for r in self.live & self.p.fleet if not m.robots or r in m.robots}
-        got = {r: t for r, t in table.items() if r in expected}
+        got = {r: {s: (min(u, b), min(f, b)) for s, (u, f) in t.items() if s in m.ids
+                   for b in (self.p.bound(r, m, s),)}
+               for r, t in table.items() if r in expected}  # no more than its fleet entry makes possible
         if not expected <= set(got) and now - run.planning_since < m.gains.t_out:
             return []  # not everyone has the spec yet: the next tick gathers again
         if len(set(table) & self.p.fleet) < self.p.quorum:
@@ -110,7 +116,8 @@ class Runs(State):
             run.last_retry[st.id] = now
         out: list[Effect] = []
         for sid, holders in sorted(plan.items()):
-            claim = Claim(mid, sid, holders, max(got[h][sid][0] for h in holders), 1)
+            shared = tuple(Bid(r, mid, sid, *got[r][sid]) for r in sorted(got) if sid in got[r])
+            claim = Claim(mid, sid, holders, max(got[h][sid][0] for h in holders), 1, by=self.rid, bids=shared)
             out += self._apply(claim, self.rid, now)
             out.append(Publish(claim))
         run.phase = Phase.RUNNING
@@ -139,15 +146,17 @@ class Runs(State):
 
     @_changes
     def on_record(self, rec: Record, now: float | None = None) -> list[Effect]:
-        """A record another robot kept.  A run still active here that the others saw end
-        (this robot missed its last DONE) ends too; otherwise the record is kept as it is."""
+        """A record another robot kept.  For a run still active here (this robot may have missed its
+        last DONE) it is only a hint: the claims are re-read, and the run ends here when this robot
+        counts a majority's acceptances of every finish.  Otherwise the record is kept as it is
+        (for the tools: it ends nothing here)."""
         run = self.runs.get(rec.mission)
         if run is not None and run.active:
             if now is None or abs(rec.started_at - run.spec.started_at) > 1e-9:
                 return []  # another run of that mission id
-            out = self._end(rec.mission, rec.outcome, now)
-            self.records[rec.mission] = rec
-            return out
+            # one writer's record is a hint, never an end: re-read the claims and count the acceptances
+            self._note_asked(rec.mission, now)
+            return self._catch_up(rec.mission, now=now)
         self.records.setdefault(rec.mission, rec)
         return []
 

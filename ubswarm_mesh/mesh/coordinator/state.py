@@ -6,11 +6,11 @@ import functools
 import math
 from collections import Counter, OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
-from ...kb.model import Robot
+from ...kb.model import Mission, Robot
 from ...limits import MAX_ACTIVE_MISSIONS, MAX_UNKNOWN_MISSIONS
 from ...wire.messages import Claim, DeviceState, MissionSpec, Mode, Record
 from ..claims import ClaimTable
@@ -56,10 +56,14 @@ class Params:
     # jobs that were not ticked for this long (a frozen process, a stalled host) stand still until
     # the claims are re-read: meanwhile the others may have declared this robot dead; 0: never
     stall_s: float = 0.0
+    liars: int = 1  # lying members tolerated: a relayed spec or claim this robot cannot check needs liars + 1 relayers
+    entries: tuple[Robot, ...] = ()  # the fleet file's robots: a bid is capped at what its entry makes possible
 
     def __post_init__(self) -> None:
         if not self.fleet:
             raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
+        if not (isinstance(self.liars, int) and 0 <= self.liars < len(self.fleet)):
+            raise ValueError(f"Params.liars must be a whole number from 0 to {len(self.fleet) - 1}, got {self.liars!r}")
         for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s", "request_expiry_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -82,6 +86,24 @@ class Params:
     @property
     def quorum(self) -> int:
         return len(self.fleet) // 2 + 1
+
+    def bound(self, rid: str, mission: Mission, subtask: str) -> float:
+        """The most utility (or fitness) robot ``rid`` can offer for a sub-task: its fleet entry with a
+        full battery, standing at the sub-task (inf without an entry: nothing to bound it by)."""
+        return _bound(self.entries, rid, mission, subtask)
+
+
+@functools.lru_cache(maxsize=4096)
+def _bound(entries: tuple[Robot, ...], rid: str, mission: Mission, subtask: str) -> float:
+    from ... import ruta
+    from ...kb.model import Pose
+
+    entry = next((r for r in entries if r.id == rid), None)
+    if entry is None:
+        return math.inf
+    st = mission.subtask(subtask)
+    at = Pose(*st.location) if st.location is not None else entry.pose
+    return ruta.fitness(replace(entry, battery_mah=entry.capacity_mah, pose=at), st, mission) * (1 + 1e-6)
 
 
 class Phase(StrEnum):
@@ -159,6 +181,11 @@ class State:
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
+        # DONE claims heard, each its writer's own acceptance of a finish: key -> (epoch, holders) -> writers
+        # (writer -> whether it said it counted a majority's)
+        self._acks: dict[tuple[str, str], dict[tuple[int, tuple[str, ...]], dict[str, bool]]] = {}
+        # catch-up answers this robot cannot check, until liars + 1 fleet robots relayed the same one
+        self._witnessed: OrderedDict[object, set[str]] = OrderedDict()
         self._finished: dict[tuple[str, str], int] = {}  # finished jobs awaiting confirmation: key -> epoch
         self._confirming: dict[int, tuple[str, str]] = {}
         self._asked_at: dict[int, float] = {}  # token -> when asked (a host that never answers is forgotten)
@@ -198,7 +225,7 @@ class State:
         """Everything kept about a mission, but its record."""
         self.runs.pop(mid, None)
         self.claims.forget(mid)
-        for table in (self.writers, self._accepted):
+        for table in (self.writers, self._accepted, self._acks):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
         self._ended.pop(mid, None)

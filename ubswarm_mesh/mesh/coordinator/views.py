@@ -39,7 +39,9 @@ class Views(State):
                    for c in self.claims.all()}
         return Snapshot(self.rid, self.view, self.robot_state(), specs, holding, bool(self.jobs), self.paused,
                         frozenset(self.live), current, self.auctioneer(), dict(self._accepted), self.removed,
-                        frozenset(self.unrunnable), self.utility_message())
+                        frozenset(self.unrunnable), self.utility_message(),
+                        {k: frozenset(f for f, who in t.items() if f[1] and f[1][0] in who)
+                         for k, t in self._acks.items()})
 
     def robot_state(self) -> RobotState:
         """What the protocol has this robot doing (the host adds its jobs' own states)."""
@@ -78,9 +80,16 @@ class Views(State):
         return [c for c in self.claims.held_by(self.rid) if (r := self.runs.get(c.mission)) is not None and r.active]
 
     def answerable_claims(self) -> list[Claim]:
-        """The claims a catch-up is answered with: those of missions still running, or not
-        known here (an ended mission's outcome is its record)."""
-        return [c for c in self.claims.all() if (r := self.runs.get(c.mission)) is None or r.active]
+        """The claims a catch-up is answered with: those of missions still running or not known
+        here, the DONE claims of ended ones (a robot that missed the end counts them), and the
+        finishes this robot accepted (as DONE claims: its acceptances)."""
+        out = [c for c in self.claims.all()
+               if (r := self.runs.get(c.mission)) is None or r.active or c.state == ClaimState.DONE]
+        for k, (epoch, holders) in self._accepted.items():  # its acceptances, each a DONE in its name
+            c = self.claims.get(*k)
+            if c is not None and c.state == ClaimState.HELD and c.epoch == epoch and c.holders == holders:
+                out.append(replace(c, state=ClaimState.DONE))
+        return out
 
     @_changes
     def on_view(self, view: Robot, now: float) -> list[Effect]:

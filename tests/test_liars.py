@@ -1,0 +1,372 @@
+"""A lying fleet member is bounded: pure rules first (one handler call at a time), then a real
+Zenoh swarm attacked from a plain ``zenoh.open`` session writing only the liar's own keys."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.claims import decision_refusal, supersedes
+from ubswarm_mesh.wire.messages import Bid, Claim, ClaimState
+
+from .test_coordinator import FLEET, MISSION, coord, of, planned
+
+MID = "rescue"
+
+
+def held(cs, sid="navigate") -> Claim:
+    return cs["R4"].claims.get(MID, sid)
+
+
+# -- attack 1: the same-epoch steal ------------------------------------------------------------
+
+def test_a_same_epoch_steal_at_a_huge_utility_is_refused_and_changes_nothing() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    for sid in MISSION.ids:
+        cur = held(cs, sid)
+        if "R5" in cur.holders:  # what it holds, it cannot raise in place
+            for up in (replace(cur, utility=1e9), replace(cur, utility=1e9, by="R5")):
+                cs["R4"].on_claim(up, "R5", 5.0)
+                assert held(cs, sid) == cur
+            continue
+        for steal in (
+            Claim(MID, sid, ("R5",), 1e9, cur.epoch),  # what the attack wrote: R5 at the current epoch
+            Claim(MID, sid, ("R5",), 1e9, cur.epoch, by="R5", bids=(Bid("R5", MID, sid, 1e9, 1e9),)),
+            Claim(MID, sid, ("R5",), 1e9, cur.epoch, by="R1", bids=(Bid("R5", MID, sid, 1e9, 1e9),)),  # "R1 decided"
+            Claim(MID, sid, ("R5",), 1e9, cur.epoch + 1, by="R5", bids=(Bid("R5", MID, sid, 1e9, 1e9),)),
+        ):
+            out = cs["R4"].on_claim(steal, "R5", 5.0)
+            if supersedes(steal, cur):
+                assert [type(e) for e in out] == [fx.Refused] and out[0].reason == fx.Refusal.NOT_WRITER, out
+            else:  # it loses the tie-break (R1 decided the plan, and "R5" sorts after its holders)
+                assert out == [], out
+            assert held(cs, sid) == cur
+        # and the DONE that followed it finishes nothing
+        out = cs["R4"].on_claim(Claim(MID, sid, ("R5",), 1e9, cur.epoch, ClaimState.DONE), "R5", 5.0)
+        assert of(out, fx.Refused)
+        assert held(cs, sid) == cur
+
+
+def test_a_holder_may_release_but_never_add_itself_or_raise_its_utility_in_place() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    cur = held(cs, "navigate")  # R3 at epoch 1
+    h = cur.holders[0]
+    raised = replace(cur, utility=cur.utility * 10 + 1, epoch=2, by=h, bids=())
+    assert "raised the utility" in decision_refusal(raised, cur, h, auctioneer=False)
+    assert cs["R4"].on_claim(raised, h, 5.0)[0].reason == fx.Refusal.NOT_WRITER
+    # a same-epoch re-write at a higher utility does not even supersede: utility breaks no tie
+    assert not supersedes(replace(cur, utility=1e9), cur)
+    # a co-holder it adds without a round's bid
+    grown = replace(cur, holders=(h, "R5"), epoch=2, by=h, bids=())
+    assert "without a valid bid" in decision_refusal(grown, cur, h, auctioneer=False)
+    # R5 adding itself to R3's claim, with a bid of its own
+    joined = replace(cur, holders=(h, "R5"), epoch=2, by="R5", bids=(Bid("R5", MID, "navigate", 1.0, 1.0),))
+    assert "neither its holder nor the auctioneer" in decision_refusal(joined, cur, "R5", auctioneer=False)
+    # the release is taken
+    rel = Claim(MID, "navigate", (), 0.0, 2, ClaimState.RELEASED, by=h)
+    assert decision_refusal(rel, cur, h, auctioneer=False) is None
+    cs["R4"].on_claim(rel, h, 6.0)
+    assert held(cs, "navigate") == rel
+
+
+def test_a_hand_over_must_go_to_the_best_bid_its_round_carries() -> None:
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    cur = held(cs, "navigate")
+    h = cur.holders[0]
+    bids = (Bid("R2", MID, "navigate", 5.0, 1.0), Bid("R5", MID, "navigate", 1.0, 1.0))
+    to_r5 = Claim(MID, "navigate", ("R5",), 1.0, 2, by=h, bids=bids)
+    assert "R2 rank above a winner" in decision_refusal(to_r5, cur, h, auctioneer=False)
+    assert "exceeds its winners' bids" in decision_refusal(replace(to_r5, holders=("R2",), utility=9.0), cur, h,
+                                                           auctioneer=False)
+    to_r2 = replace(to_r5, holders=("R2",), utility=5.0)
+    assert decision_refusal(to_r2, cur, h, auctioneer=False) is None
+    cs["R4"].on_claim(to_r2, h, 5.0)
+    assert held(cs, "navigate") == to_r2
+
+
+def test_equal_epoch_decisions_are_settled_by_the_decider_id_not_by_anything_a_writer_picks() -> None:
+    a = Claim(MID, "grip", ("R4",), 1.0, 3, by="R1")
+    b = Claim(MID, "grip", ("R2",), 1e9, 3, by="R2")
+    assert supersedes(a, b) and not supersedes(b, a)
+    assert not supersedes(replace(b, holders=("A",)), a)  # no holder tuple beats a smaller decider
+    assert supersedes(a, replace(a, by=""))  # an undecided claim loses every tie
+
+
+def test_the_coordinators_own_rounds_pass_the_check_every_receiver_makes() -> None:
+    """The auction path itself: a hand-over decided by the holder, applied by another robot."""
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    (call,) = of(r3.on_job_failed(MID, "navigate", "camera", 5.0), fx.CallForBids)
+    from ubswarm_mesh.mesh.coordinator import bid_from
+
+    bids = [bid_from(c.snapshot(), MID, "navigate", call.call, 5.1) for r, c in cs.items() if r != "R3"]
+    out = r3.on_bids(call.token, bids, 1.0, 5.2)
+    (claim,) = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
+    assert claim.by == "R3" and claim.epoch == 2 and "R3" not in claim.holders
+    assert not of(cs["R4"].on_claim(claim, "R3", 5.3), fx.Refused)
+    assert held(cs, "navigate") == claim
+
+
+# -- attack 3: one veto blocks every finish -----------------------------------------------------
+
+def finishing(cs, sid="navigate"):
+    """The holder of ``sid`` finishes it and asks the others to confirm: (holder, its Confirm)."""
+    cur = held(cs, sid)
+    h = cs[cur.holders[0]]
+    from .test_coordinator import starts
+
+    starts(h, 1.0)
+    fin = h.on_job_done(MID, sid, 100.0)
+    (conf,) = of(fin, fx.Confirm)
+    for e in of(fin, fx.Publish):  # its own DONE reaches the others: they may accept it now
+        for c in cs.values():
+            if c is not h:
+                c.on_claim(e.body, h.rid, 100.0)
+    return h, conf
+
+
+def world():
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    return cs
+
+
+def test_one_veto_does_not_outweigh_a_majority_of_acceptances() -> None:
+    from ubswarm_mesh.mesh.coordinator import bid_from
+
+    for held_epoch in (0, 10**6):  # a veto naming nothing, and one naming an epoch far ahead
+        cs = world()
+        h, conf = finishing(cs)
+        honest = [bid_from(c.snapshot(), MID, "navigate", conf.call, 100.1) for r, c in cs.items()
+                  if r not in (h.rid, "R5")]
+        assert all(b.available for b in honest)
+        lie = Bid("R5", MID, "navigate", 0.0, 0.0, available=False, veto=True, held_epoch=held_epoch)
+        out = h.on_confirmed(conf.token, [*honest, lie], 100.2)
+        assert h.claims.get(MID, "navigate").state == ClaimState.DONE, out
+
+
+def test_a_veto_without_a_majority_is_checked_by_re_reading_not_taken_as_a_verdict() -> None:
+    cs = world()
+    h, conf = finishing(cs)
+    newer = [Bid(r, MID, "navigate", 0.0, 0.0, available=False, veto=True, held_epoch=2) for r in ("R1", "R2")]
+    out = h.on_confirmed(conf.token, newer, 100.2)
+    assert of(out, fx.CatchUp)  # it checks the newer claim they name
+    assert h.claims.get(MID, "navigate").state == ClaimState.HELD
+    assert (MID, "navigate") in h._finished  # and keeps its finish until the re-read shows otherwise
+    cs = world()
+    h, conf = finishing(cs)
+    nothing = [Bid(r, MID, "navigate", 0.0, 0.0, available=False, veto=True) for r in ("R1", "R2")]
+    assert not of(h.on_confirmed(conf.token, nothing, 100.2), fx.CatchUp)  # naming nothing: an abstention
+    assert h.claims.get(MID, "navigate").state == ClaimState.HELD and (MID, "navigate") in h._finished
+
+
+# -- attacks 2 and 5: catch-up answers, records and specs on one robot's word ---------------------
+
+def test_a_relayed_spec_or_unverifiable_claim_needs_more_than_one_relayer() -> None:
+    from ubswarm_mesh.wire.messages import MissionSpec
+
+    c = coord("R2")
+    bogus = MissionSpec(replace(MISSION, id="bogus"))
+    assert c.on_spec(bogus, 1.0, late=True, origin="R5") == [] and "bogus" not in c.runs  # the liar alone
+    refused = c.on_spec(bogus, 1.0, origin="R5")
+    assert refused and refused[0].reason == fx.Refusal.ORIGIN and "bogus" not in c.runs
+    c.on_spec(bogus, 2.0, late=True, origin="R3")  # a second relayer of the same spec: taken
+    assert "bogus" in c.runs
+    # a catch-up claim this robot cannot check (an epoch jump), relayed by the liar only
+    cs = world()
+    r4 = cs["R4"]
+    cur = r4.claims.get(MID, "navigate")
+    jump = Claim(MID, "navigate", ("R5",), 1e9, cur.epoch + 7, by="R5", bids=(Bid("R5", MID, "navigate", 1e9, 1e9),))
+    assert r4.on_claim(jump, "R5", 5.0, late=True) == [] and r4.claims.get(MID, "navigate") == cur
+    assert r4.on_claim(jump, "R5", 5.5, late=True) == [] and r4.claims.get(MID, "navigate") == cur  # twice: once
+    r4.on_claim(jump, "R1", 6.0, late=True)  # an honest robot relays the same: liars + 1
+    assert r4.claims.get(MID, "navigate") == jump
+
+
+def test_a_record_alone_ends_nothing_and_a_done_relayed_by_one_robot_finishes_nothing() -> None:
+    from ubswarm_mesh.wire.messages import Mode, Outcome, Record
+
+    from .test_coordinator import SPEC
+
+    cs = world()
+    r4 = cs["R4"]
+    rec = Record(MID, MISSION.task, Mode.DECENTRALIZED, Outcome.COMPLETE, SPEC.started_at, 3.0, MISSION.ids, writer="R5")
+    out = r4.on_record(rec, 3.0)
+    assert of(out, fx.CatchUp) and r4.runs[MID].active
+    for sid in MISSION.ids:  # the liar answers the re-read with DONE claims, even "counted" ones
+        c = r4.claims.get(MID, sid)
+        r4.on_claim(replace(c, state=ClaimState.DONE, counted=True), "R5", 4.0, late=True)
+        r4.on_claim(replace(c, state=ClaimState.DONE), "R5", 4.0, late=True)
+    assert not r4.claims.done(MID) and r4.runs[MID].active
+
+
+# -- the same attacks on a real swarm --------------------------------------------------------------
+
+import json  # noqa: E402 - the real-swarm half of the module
+import time  # noqa: E402
+from collections.abc import Callable, Iterator  # noqa: E402
+from typing import Any  # noqa: E402
+
+import pytest  # noqa: E402
+import zenoh  # noqa: E402
+
+from ubswarm_mesh.clock import ScaledClock  # noqa: E402
+from ubswarm_mesh.hal.kinematic import KinematicHal  # noqa: E402
+from ubswarm_mesh.kb import load_fleet, load_mission  # noqa: E402
+from ubswarm_mesh.keys import Keys  # noqa: E402
+from ubswarm_mesh.mesh.control import MissionControl  # noqa: E402
+from ubswarm_mesh.mesh.net import free_port, loopback_endpoint, open_loopback_mesh  # noqa: E402
+from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy  # noqa: E402
+from ubswarm_mesh.wire import codec  # noqa: E402
+
+from .meshproc import PAPER, RESCUE  # noqa: E402
+
+SPEED = 10.0  # the shortest sub-task takes seconds of wall time: the attacks land before any real finish
+ROBOTS = ("R1", "R2", "R3", "R4", "R5")
+LIAR = "R5"
+
+
+class Swarm:
+    """The paper's five robots as real proxies on a loopback Zenoh mesh, and a plain Zenoh session
+    that writes, in the liar's name, only the keys the liar's certificate would allow."""
+
+    def __init__(self, name: str) -> None:
+        self.fleet = load_fleet(PAPER)
+        self.mission = load_mission(RESCUE)
+        self.clock = ScaledClock(SPEED, epoch=0.0)
+        self.mesh = open_loopback_mesh(len(ROBOTS) + 1)
+        self.keys = Keys(name)
+        self.proxies: dict[str, RobotProxy] = {}
+        for i, rid in enumerate(ROBOTS):
+            r = self.fleet.robot(rid)
+            p = RobotProxy(r, self.mesh[i], KinematicHal(r, self.clock, seed=i), self.clock,
+                           ProxyOptions(swarm=name, status_hz=5, lease_s=1.0), fleet=self.fleet)
+            p.start()
+            self.proxies[rid] = p
+        self.ctl = MissionControl(self.mesh[len(ROBOTS)], self.keys, self.clock)
+        assert self.ctl.wait_for_peers(30, n=len(ROBOTS))
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"peer"')
+        cfg.insert_json5("listen/endpoints", json.dumps([loopback_endpoint(free_port())]))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(self.mesh.endpoints)))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        self.evil = zenoh.open(cfg)
+        self._seq = 10**6
+
+    def put(self, key: str, body: Any, origin: str = LIAR) -> None:
+        self._seq += 1
+        self.evil.put(key, codec.encode(codec.envelope(body, origin, self._seq, self.clock.now())),
+                      congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def honest(self) -> dict[str, RobotProxy]:
+        return {r: p for r, p in self.proxies.items() if r != LIAR}
+
+    def drops(self) -> dict[str, int]:
+        return {rid: p.drops.total for rid, p in self.proxies.items()}
+
+    def wait(self, pred: Callable[[], Any], what: str, timeout: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not pred():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.evil.close()
+        for p in self.proxies.values():
+            p.stop()
+        self.mesh.close()
+
+
+@pytest.fixture()
+def swarm(request: pytest.FixtureRequest) -> Iterator[Swarm]:
+    s = Swarm(f"liars{abs(hash(request.node.name)) % 10**6}")
+    yield s
+    s.close()
+
+
+def planned_everywhere(s: Swarm) -> dict[str, Claim]:
+    """Wait for every robot to hold the same epoch-1 plan of the whole mission; return it."""
+    def plan() -> dict[str, Claim] | None:
+        tables = [p.claims.mission(MID) for p in s.proxies.values()]
+        if len(tables[0]) != len(s.mission.ids) or any(t != tables[0] for t in tables):
+            return None
+        return tables[0]
+
+    s.wait(lambda: plan() is not None, "the plan on every robot")
+    return plan()
+
+
+def test_a_same_epoch_steal_on_a_real_swarm_is_not_believed_and_the_work_is_done(swarm: Swarm) -> None:
+    s, k = swarm, swarm.keys
+    spec = s.ctl.start(s.mission)
+    plan = planned_everywhere(s)
+    before = s.drops()
+    stolen = [sid for sid, c in plan.items() if LIAR not in c.holders]
+    assert stolen
+
+    def attack() -> bool:  # attack 1 as it was run: R5 at the current epoch, utility 1e9, then DONE
+        for sid in stolen:
+            c = plan[sid]
+            s.put(k.claim(MID, sid, LIAR), Claim(MID, sid, (LIAR,), 1e9, c.epoch))
+            s.put(k.claim(MID, sid, LIAR), Claim(MID, sid, (LIAR,), 1e9, c.epoch, by=LIAR,
+                                                 bids=(Bid(LIAR, MID, sid, 1e9, 1e9),)))
+            s.put(k.claim(MID, sid, LIAR), Claim(MID, sid, (LIAR,), 1e9, c.epoch, ClaimState.DONE))
+        time.sleep(0.2)  # repeated until it landed: the attacker's session may still be joining the mesh
+        return all(p.drops.total >= before[r] + len(stolen) for r, p in s.honest().items())
+
+    s.wait(attack, f"the forged DONEs dropped on every honest robot: {s.drops()} (before {before})")
+    assert s.clock.now() - spec.started_at < min(st.duration_s for st in s.mission.subtasks)  # no real finish yet
+    for p in s.honest().values():  # nothing forged was believed
+        for sid in stolen:
+            assert p.claims.get(MID, sid) == plan[sid]
+    s.wait(lambda: all(p.coord.runs[MID].phase.value == "complete" for p in s.proxies.values()), "completion",
+           timeout=180)
+    took = s.clock.now() - spec.started_at
+    assert took >= max(st.duration_s for st in s.mission.subtasks), took  # the work really took its time
+    for p in s.proxies.values():
+        table = p.claims.mission(MID)
+        for sid in stolen:
+            assert table[sid].state == ClaimState.DONE and LIAR not in table[sid].holders, table[sid]
+
+
+def test_forged_dones_and_a_forged_record_end_nothing_on_a_real_swarm(swarm: Swarm) -> None:
+    """Attack 2: DONE claims of every sub-task in the liar's name, at the real holders and epochs,
+    and a record saying "complete" (the attack also answered re-reads with them)."""
+    from ubswarm_mesh.wire.messages import Mode, Outcome, Record
+
+    s, k = swarm, swarm.keys
+    spec = s.ctl.start(s.mission)
+    plan = planned_everywhere(s)
+    forged = Record(MID, s.mission.task, Mode.DECENTRALIZED, Outcome.COMPLETE, spec.started_at, spec.started_at + 1.0,
+                    s.mission.ids, writer=LIAR, speed=spec.speed)
+    sent = {"n": 0}
+
+    # the finishes of the others' work (what it says of its own work is believed: nothing checks work yet)
+    plan = {sid: c for sid, c in plan.items() if c.holders[0] != LIAR}
+
+    def attack() -> bool:
+        for sid, c in plan.items():
+            s.put(k.claim(MID, sid, LIAR), replace(c, state=ClaimState.DONE))
+            s.put(k.claim(MID, sid, LIAR), replace(c, state=ClaimState.DONE, counted=True))
+        s.put(k.record(MID), forged)
+        sent["n"] += 1
+        time.sleep(0.2)
+        # every honest robot has heard the liar's DONE of each sub-task it does not hold the finish of
+        return all(LIAR in who for p in s.honest().values() for sid in plan
+                   for who in p.coord._acks.get((MID, sid), {}).values())
+
+    s.wait(attack, "the forged acceptances heard by every honest robot")
+    assert s.clock.now() - spec.started_at < min(st.duration_s for st in s.mission.subtasks)  # no real finish yet
+    for p in s.honest().values():  # one writer's word ended nothing and finished nothing
+        assert p.coord.runs[MID].active, p.rid
+        assert not p.claims.done(MID) & set(plan), (p.rid, p.claims.mission(MID))
+    s.wait(lambda: all(p.coord.runs[MID].phase.value == "complete" for p in s.proxies.values()), "completion",
+           timeout=180)
+    took = s.clock.now() - spec.started_at
+    assert took >= max(st.duration_s for st in s.mission.subtasks), took
+    for p in s.proxies.values():
+        assert p.coord.records[MID].writer != LIAR or p.rid == LIAR
