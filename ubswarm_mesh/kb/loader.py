@@ -14,6 +14,9 @@ Fleet file
     operators = ["operator"]       # who may start/stop missions and send commands
                                    #    (ubswarm mission, dashboard; default ["operator"])
     routers = ["router"]           # ubswarm router identities            (default ["router"])
+    liars = 1                      # lying robots tolerated: what a robot cannot check itself
+                                   #    needs liars + 1 relayers; 0 <= liars < robots
+                                   #    (default 1 from three robots up, else 0)
 
     [[gateway]]                    # optional: one process running several robots on one
     id = "gw1"                     #    session (ubswarm peer --robot G1 --robot G2 ...);
@@ -361,7 +364,7 @@ def parse_fleet(data: Mapping[str, Any], source: str = "<memory>") -> Fleet:
     head = top.table("fleet")
     assert head is not None
     head.entry = "[fleet]"
-    head.check_keys(("name",), ("operators", "routers"))
+    head.check_keys(("name",), ("operators", "routers", "liars"))
     name = head.name("name", "fleet name")
     operators = head.names("operators", "operator id") if "operators" in head.data else ("operator",)
     routers = head.names("routers", "router id") if "routers" in head.data else ("router",)
@@ -402,8 +405,12 @@ def parse_fleet(data: Mapping[str, Any], source: str = "<memory>") -> Fleet:
                 top.fail(f"{what} id {n!r} is already the id of {seen[n]}; every robot, gateway, operator and router "
                          "needs its own id (it becomes a certificate's name)", what)
             seen[n] = f"a {what}"
+    liars = head.integer("liars", None, minimum=0) if "liars" in head.data else None
+    if liars is not None and liars >= len(robots):
+        head.fail(f"liars = {liars} but the fleet has {len(robots)} robot(s); tolerate fewer liars than robots "
+                  f"(at most {len(robots) - 1})", "liars")
     return Fleet(name=name, robots=tuple(robots), source=source, operators=operators, routers=routers,
-                 gateways=tuple(gateways))
+                 gateways=tuple(gateways), liars=liars)
 
 
 def _parse_robot(t: _Table) -> Robot:

@@ -118,6 +118,8 @@ class Fleet:
     operators: tuple[str, ...] = ("operator",)
     routers: tuple[str, ...] = ("router",)
     gateways: tuple[GatewaySpec, ...] = ()  # as listed; none listed = one implied gateway of every robot
+    # lying members tolerated (None: 1 in a fleet of three or more, else 0); see docs/threat-model.md
+    liars: int | None = None
 
     def robot(self, rid: str) -> Robot:
         for r in self.robots:
@@ -128,6 +130,16 @@ class Fleet:
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(r.id for r in self.robots)
+
+    @property
+    def tolerated_liars(self) -> int:
+        return default_liars(len(self.robots)) if self.liars is None else self.liars
+
+
+def default_liars(n: int) -> int:
+    """Lying members a fleet of ``n`` tolerates by default: one from three robots up (a relayed
+    claim or spec then needs two relayers), none below (a fleet of one or two has nobody to ask)."""
+    return 1 if n >= 3 else 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -140,6 +140,8 @@ class RobotProxy(Exchange, RobotIO):
             closed_s=0.0 if o.driven else 0.75 * o.lease_s * speed,
             closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
             stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
+            liars=fleet.tolerated_liars if isinstance(fleet, Fleet) else None,
+            entries=fleet.robots if isinstance(fleet, Fleet) else (),
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()

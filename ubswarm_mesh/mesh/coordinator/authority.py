@@ -39,6 +39,9 @@ class Authority(State):
             self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
         why = self.refusal(claim)
         mid = claim.mission
+        if writer == self.rid and why is None and (late or self._own_acceptance(claim)):
+            # its own answer to its own catch-up, or its acceptance of a finish heard back: nothing new
+            return []
         if why is None and claim.state == ClaimState.DONE and writer in self.p.fleet and writer != self.rid:
             # (Finishes) an acceptance, counted, never a verdict
             if mid in self.runs:
@@ -64,6 +67,14 @@ class Authority(State):
             out += self._unknown_mission(mid, now)
         out += self._apply(claim, writer, now)
         return out + self._start_ready(now) if out else out
+
+    def _own_acceptance(self, claim: Claim) -> bool:
+        """Is ``claim`` a DONE this robot published as its acceptance (or its own finish's proposal)?"""
+        if claim.state != ClaimState.DONE:
+            return False
+        k = (claim.mission, claim.subtask)
+        f = (claim.epoch, claim.holders)
+        return self._accepted.get(k) == f or (self._finished.get(k) == claim.epoch and claim.holders[:1] == (self.rid,))
 
     def _unknown_mission(self, mid: str, now: float) -> list[Effect]:
         """Keep ``mid`` among the few missions known by their claims only (the oldest leaves), and

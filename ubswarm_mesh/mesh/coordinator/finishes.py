@@ -136,7 +136,8 @@ class Finishes(State):
         done = replace(cur if same else claim, state=ClaimState.DONE, counted=True)  # type: ignore[arg-type]
         if self.refusal(done) is not None:
             return []
-        out: list[Effect] = [Journal("done", *k, done.epoch, done.holders)]
+        # the event log's "done" is its finisher's own (the first holder's); the others only learn it
+        out: list[Effect] = [Journal("done", *k, done.epoch, done.holders)] if done.holders[:1] == (self.rid,) else []
         run = self.runs.get(k[0])
         was_active = run is not None and run.active
         out += self._apply(done, writer, now)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
-from ...kb.model import Mission, Robot
+from ...kb.model import Mission, Robot, default_liars
 from ...limits import MAX_ACTIVE_MISSIONS, MAX_UNKNOWN_MISSIONS
 from ...wire.messages import Claim, DeviceState, MissionSpec, Mode, Record
 from ..claims import ClaimTable
@@ -56,12 +56,16 @@ class Params:
     # jobs that were not ticked for this long (a frozen process, a stalled host) stand still until
     # the claims are re-read: meanwhile the others may have declared this robot dead; 0: never
     stall_s: float = 0.0
-    liars: int = 1  # lying members tolerated: a relayed spec or claim this robot cannot check needs liars + 1 relayers
+    # lying members tolerated: a relayed spec or claim this robot cannot check needs liars + 1
+    # relayers (None: the fleet file's default, kb.model.default_liars)
+    liars: int | None = None
     entries: tuple[Robot, ...] = ()  # the fleet file's robots: a bid is capped at what its entry makes possible
 
     def __post_init__(self) -> None:
         if not self.fleet:
             raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
+        if self.liars is None:
+            object.__setattr__(self, "liars", default_liars(len(self.fleet)))
         if not (isinstance(self.liars, int) and 0 <= self.liars < len(self.fleet)):
             raise ValueError(f"Params.liars must be a whole number from 0 to {len(self.fleet) - 1}, got {self.liars!r}")
         for name in ("fence_s", "orphan_wait_s", "republish_s", "resync_s", "request_expiry_s"):
