@@ -370,3 +370,46 @@ def test_forged_dones_and_a_forged_record_end_nothing_on_a_real_swarm(swarm: Swa
     assert took >= max(st.duration_s for st in s.mission.subtasks), took
     for p in s.proxies.values():
         assert p.coord.records[MID].writer != LIAR or p.rid == LIAR
+
+
+# -- attack 4: a hog holds work and never does it ------------------------------------------------
+
+def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auctioned_without_it() -> None:
+    from ubswarm_mesh.limits import OVERRUN_FACTOR
+    from ubswarm_mesh.mesh.coordinator import bid_from
+    from ubswarm_mesh.wire.messages import Action, Command, Event, EventType
+
+    from .test_coordinator import deliver
+
+    cs = world()
+    (sid,) = [s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",)][:1] or [None]
+    assert sid is not None, "the plan gives R5 a sub-task of its own"
+    due = 0.5 + OVERRUN_FACTOR * MISSION.subtask(sid).duration_s
+    before = {r: c.tick(due - 1.0) for r, c in cs.items()}  # not yet: nobody suspects, nobody calls
+    assert not any(of(out, fx.CallForBids) for out in before.values())
+    assert not any(c.suspects for c in cs.values())
+    # an early call in the auctioneer's name is vetoed: the bidders' own clocks say it is not overdue
+    early = fx.Call(fx.CallReason.OVERRUN, "R1", dead=frozenset({"R5"}))
+    assert all(bid_from(c.snapshot(), MID, sid, early, due - 1.0).veto for r, c in cs.items() if r != "R5")
+    after = {r: c.tick(due + 0.1) for r, c in cs.items()}
+    assert all(c.suspects == {"R5"} for r, c in cs.items() if r != "R5")
+    events = [e.body for e in of(after["R1"], fx.Publish) if isinstance(e.body, Event)]
+    assert [(e.robot, e.event, e.detail) for e in events if e.event == EventType.SUSPECT] == [("R1", EventType.SUSPECT, "R5")]
+    (call,) = [e for e in of(after["R1"], fx.CallForBids) if e.subtask == sid]
+    assert call.call.reason == fx.CallReason.OVERRUN and call.call.dead == {"R5"}
+    bids = [bid_from(c.snapshot(), MID, sid, call.call, due + 0.2) for r, c in cs.items() if r != "R1"]
+    assert not any(b.veto for b in bids if b.robot != "R5")
+    out = cs["R1"].on_bids(call.token, bids, 1.0, due + 0.3)
+    (claim,) = published_claims_of(out)
+    assert "R5" not in claim.holders and claim.state == ClaimState.HELD and claim.epoch == 2
+    deliver(cs, "R1", out, due + 0.4)
+    assert all(c.claims.get(MID, sid) == claim for c in cs.values())  # R5 too learns it lost it
+    # a suspect is left out of later auctions, until the operator restores it everywhere
+    assert cs["R2"].on_command(Command("R2", Action.RESTORE, args=(("robot", "R5"),)), due + 1, "R5")  # refused
+    assert cs["R2"].suspects == {"R5"}
+    cs["R2"].on_command(Command("R2", Action.RESTORE, args=(("robot", "R5"),)), due + 1, "tool")
+    assert cs["R2"].suspects == set()
+
+
+def published_claims_of(effects) -> list[Claim]:
+    return [e.body for e in of(effects, fx.Publish) if isinstance(e.body, Claim)]

@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("mission", "start, stop or inspect missions on the mesh"),
     "watch": ("watch", "live view of the swarm's keys"),
     "status": ("status", "one-shot table of the swarm"),
+    "robot": ("robot", "operator actions on one robot (restore a suspect)"),
     "hal": ("hal", "read, write, set or lock one device of a remote robot (remote HAL)"),
     "record": ("record", "record every message on the mesh into an MCAP file"),
     "replay": ("replay", "republish a recording so tools see the run again"),

@@ -33,6 +33,10 @@ def run(args: argparse.Namespace) -> int:
             held = ",".join(f"{h.mission}/{h.subtask}" for h in s.held) or "-"
             bad = [f"{n}:{st.value}" for n, st in s.devices if st.value != "ok"]
             print(f"{rid:<8}{s.state.value:<12}{s.mode.value:<15}{s.battery_mah:>7.0f}mAh  {held:<20} {'all ok' if not bad else ' '.join(bad)}")
+        # a suspect overran a sub-task; each robot says whom it leaves out of auctions
+        for sus in sorted({x for s in statuses.values() for x in s.suspects}):
+            by = sorted(r for r, s in statuses.items() if sus in s.suspects)
+            print(f"suspect {sus}: left out of auctions by {','.join(by)} ('ubswarm robot restore {sus}' takes it back)")
     for m in missions:
         print(f"mission {m.id} ({m.mode.value}): {m.done}/{m.total} done{' - complete' if m.complete else ''}")
     return 0

@@ -348,6 +348,11 @@ class Swarm:
             raise RequestError(f"no robot keeps a record of mission {mid!r}; see 'ubswarm mission status'")
         return self._ctl.forget(mid)
 
+    def restore(self, robot: str) -> int:
+        """Take a suspect robot (one that overran a sub-task) back into auctions on every live
+        robot; how many were asked."""
+        return self._ctl.restore(check_name(robot, "robot id"), self.timeout)
+
     # -- commands
 
     def inventory(self, robot: str) -> Devices:

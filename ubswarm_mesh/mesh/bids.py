@@ -40,9 +40,10 @@ class Snapshot:
     utility: Utility | None = None  # the utilities it shares (a gathering's answer)
     # finishes whose first holder published its DONE on its own key: key -> {(epoch, holders)}
     proposed: Mapping[tuple[str, str], frozenset[tuple[int, tuple[str, ...]]]] = field(default_factory=dict)
+    suspects: frozenset[str] = frozenset()  # holders this robot saw overrun a sub-task
 
 
-AUCTIONEER_REASONS = frozenset({CallReason.CRASH, CallReason.UNASSIGNED, CallReason.PLAN})  # calls only the auctioneer may make
+AUCTIONEER_REASONS = frozenset({CallReason.CRASH, CallReason.UNASSIGNED, CallReason.PLAN, CallReason.OVERRUN})  # calls only the auctioneer may make
 
 
 def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bid:
@@ -65,6 +66,10 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
     if call.reason == CallReason.CRASH and (call.dead & snap.live or (cur is not None and cur[2])):
         return no
+    if call.reason == CallReason.OVERRUN and (not call.dead or not call.dead <= snap.suspects or (cur is not None and cur[2])):
+        return no  # this robot's own clock does not say that holder overran: no auction on the caller's word
+    if snap.rid in snap.suspects:
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
     if call.reason == CallReason.DONE:
         # available = "I accept it is done"; a robot whose view may be stale (no quorum, or
         # claims not yet re-read) abstains rather than vote

@@ -120,6 +120,13 @@ class MissionControl:
             self.command(Command(rid, Action.FORGET, mid))
         return len(robots)
 
+    def restore(self, rid: str, timeout: float = 2.0) -> int:
+        """Clear suspect ``rid`` on every live robot (it bids again); returns how many were asked."""
+        robots = self.robots(timeout=min(timeout, 1.0))
+        for r in sorted(robots):
+            self.command(Command(r, Action.RESTORE, args=(("robot", rid),)))
+        return len(robots)
+
     def claims(self, mid: str = "*", timeout: float = 2.0) -> dict[tuple[str, str], Claim]:
         from .claims import ClaimTable
 

@@ -155,7 +155,7 @@ class RobotIO:
             self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
             self.robot.slip, self.coord.mode(),
             held, devices, self.interpreter.response_times(), self.drops.total + sum(self.coord.evicted.values()),
-            getattr(self.clock, "speed", 1.0),
+            getattr(self.clock, "speed", 1.0), tuple(sorted(self.coord.suspects))[:MAX_STATUS_HELD],
         )
 
     def _publish_status(self, battery: float | None = None) -> None:

@@ -133,6 +133,7 @@ class Status:
     services: tuple[tuple[str, float], ...] = ()  # (service, mean response ms)
     dropped: int = 0  # malformed messages this proxy dropped so far
     speed: float = 1.0  # this proxy's clock speed-up (mission time / wall time)
+    suspects: tuple[str, ...] = ()  # robots this one leaves out of auctions (they overran a sub-task)
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,6 +178,7 @@ class Action(StrEnum):
     DRAIN_BATTERY = "drain_battery"  # fault injection: args {"mah": remaining charge, default 0}
     REMOVE = "remove"  # the operator takes the robot out of service: args {"reassign": "1"|"0"}
     ADD = "add"  # back in service after a remove
+    RESTORE = "restore"  # the operator clears a suspect: args {"robot": id} (sent to every robot)
     FORGET = "forget"  # delete a finished mission's record (`ubswarm mission rm`)
     PING = "ping"  # request-reply liveness / response-time probe
 
@@ -206,6 +208,7 @@ class EventType(StrEnum):
     SYNC = "sync"
     BOARD_LOST = "board_lost"  # the robot's board went away (unplugged, powered off); detail: why
     BOARD_BACK = "board_back"  # it answered again; detail: "<board> firmware <version> id <uid>"
+    SUSPECT = "suspect"  # a holder overran a sub-task: left out of auctions until restored; detail: its id
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,6 +289,7 @@ class CallReason(StrEnum):
     RELEASED = "released"  # an operator released it
     REMOVED = "removed"  # the operator took the holder out of service
     INITIAL = "initial"  # a HandOver only: the first claim of a sub-task, made by the plan
+    OVERRUN = "overrun"  # the auctioneer: a holder kept a sub-task far past its duration, unfinished
 
 
 @dataclass(frozen=True, slots=True)

@@ -70,7 +70,7 @@ class Auctions(State):
         self._inflight[self._token] = _Auction(mid, sid, reason, exclude, add, self.claims.get(mid, sid), own)
         m = run.spec.mission
         expected = frozenset(r for r in (self.live & self.p.fleet) if r not in exclude and (not m.robots or r in m.robots))
-        call = Call(reason, self.rid, dead=exclude if reason == CallReason.CRASH else frozenset())
+        call = Call(reason, self.rid, dead=exclude if reason in (CallReason.CRASH, CallReason.OVERRUN) else frozenset())
         return [CallForBids(self._token, mid, sid, call, expected, m.gains.t_out)]
 
     @_changes
@@ -99,7 +99,7 @@ class Auctions(State):
                 self._handing_over.add(k)  # retried once quorum is back
             return []
         st = run.spec.mission.subtask(sid)
-        valid_bidders = (self.live | {self.rid}) & self.p.fleet
+        valid_bidders = ((self.live | {self.rid}) & self.p.fleet) - self.suspects
         bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]
         bound = {b.robot: self.p.bound(b.robot, run.spec.mission, sid) for b in bids}
         bids = [b if b.utility <= bound[b.robot] and b.fitness <= bound[b.robot]

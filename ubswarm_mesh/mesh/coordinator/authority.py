@@ -199,6 +199,12 @@ class Authority(State):
             return []
         k = (claim.mission, claim.subtask)
         self.writers[k] = writer
+        if claim.state == ClaimState.HELD and claim.holders:
+            since = self._held_since.get(k)
+            if since is None or since[:2] != (claim.epoch, claim.holders[0]):
+                self._held_since[k] = (claim.epoch, claim.holders[0], now)  # the overrun watch starts
+        else:
+            self._held_since.pop(k, None)
         acc = self._accepted.get(k)
         if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]
                                 or (claim.epoch == acc[0] and claim.holders[:1] != acc[1][:1])):

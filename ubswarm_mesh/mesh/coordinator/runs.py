@@ -201,6 +201,13 @@ class Runs(State):
             return self._remove(args.get("reassign", "1") != "0", now)
         if cmd.action == Action.ADD:
             return self._add(now)
+        if cmd.action == Action.RESTORE:
+            rid = args.get("robot", "")
+            if rid not in self.suspects:
+                return []
+            self.suspects.discard(rid)
+            self.version += 1
+            return [self._say(LogLevel.INFO, "%s restored by %s: it takes part in auctions again", rid, origin)]
         if cmd.action == Action.ASSIGN:
             if self.removed:
                 return [Refused(Refusal.OUT_OF_SERVICE,

@@ -181,6 +181,10 @@ class State:
         self._handing_over: set[tuple[str, str]] = set()
         self._handover_why: dict[tuple[str, str], str] = {}  # the reason a hand-over's retries give
         self.removed = False  # out of service (the operator's remove): bids for nothing, is given nothing
+        # robots seen to overrun a sub-task (held past OVERRUN_FACTOR x its duration, unfinished): left
+        # out of auctions here until an operator restores them
+        self.suspects: set[str] = set()
+        self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
@@ -229,7 +233,7 @@ class State:
         """Everything kept about a mission, but its record."""
         self.runs.pop(mid, None)
         self.claims.forget(mid)
-        for table in (self.writers, self._accepted, self._acks):
+        for table in (self.writers, self._accepted, self._acks, self._held_since):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
         self._ended.pop(mid, None)

@@ -5,11 +5,16 @@ from __future__ import annotations
 import math
 
 from ... import ruta
+from ...kb.model import SubTask
 from ...limits import (
+    OVERRUN_FACTOR,
     UNKNOWN_CATCHUP_S,
 )
 from ...wire.messages import (
+    Claim,
     ClaimState,
+    Event,
+    EventType,
 )
 from ..behaviours import name_for
 from ..effects import (
@@ -113,6 +118,7 @@ class Timers(State):
                 dead = frozenset(h for h in c.holders if h not in self.live)
                 if not dead:
                     run.orphan_since.pop(st.id, None)
+                    out += self._watch_overrun(mid, st, c, decide, now)
                     continue
                 since = run.orphan_since.setdefault(st.id, now)
                 due = self.orphan_due(dead, since)
@@ -140,6 +146,36 @@ class Timers(State):
             self.version += 1
         if now - self._last_republish >= self.p.republish_s:
             out += self._republish(now, done_too=False)  # re-publishing changes nothing here
+        return out
+
+    def overrun_due(self, mid: str, sid: str) -> float | None:
+        """When the first holder of ``mid/sid``'s held claim overruns it: ``OVERRUN_FACTOR`` times its
+        duration after this robot applied that claim (its own clock; None: not held).  Pure."""
+        since = self._held_since.get((mid, sid))
+        run = self.runs.get(mid)
+        if since is None or run is None:
+            return None
+        return since[2] + OVERRUN_FACTOR * max(run.spec.mission.subtask(sid).duration_s, 1.0)
+
+    def _watch_overrun(self, mid: str, st: SubTask, c: Claim, decide: bool, now: float) -> list[Effect]:
+        """A live first holder that keeps a sub-task far past its duration without finishing it (a
+        hog, or a robot stuck for good) becomes a suspect here, and the auctioneer re-auctions the
+        sub-task without it.  The bidders check the overrun on their own clocks (``bids.bid_from``)."""
+        due = self.overrun_due(mid, st.id)
+        first = c.holders[0]
+        if due is None or now < due or first == self.rid or (mid, st.id) in self._finished:
+            return []
+        out: list[Effect] = []
+        if first not in self.suspects:
+            self.suspects.add(first)
+            self.version += 1
+            out.append(self._say(LogLevel.WARNING, "%s overran %s/%s (held %.0f s, %.0f expected): a suspect, left out "
+                                 "of auctions until an operator restores it", first, mid, st.id,
+                                 now - self._held_since[(mid, st.id)][2], st.duration_s))
+            if decide:
+                out.append(Publish(Event(self.rid, EventType.SUSPECT, mid, st.id, first)))
+        if decide:
+            out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)
         return out
 
     def orphan_due(self, dead: frozenset[str], since: float) -> float:
@@ -191,6 +227,8 @@ class Timers(State):
                         at.append(run.last_retry.get(st.id, -math.inf) + t_out)
                     elif c.state == ClaimState.HELD and st.id not in run.orphan_since and any(h not in self.live for h in c.holders):
                         at.append(now + 1e-9)  # an orphan's wait starts at the next tick
+                    elif c.state == ClaimState.HELD and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None:
+                        at.append(due)
         return min((t for t in at if t > now), default=now + 1e-9 if at else None)
 
     def _start_ready(self, now: float) -> list[Effect]:
