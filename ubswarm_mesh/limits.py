@@ -98,7 +98,7 @@ UNKNOWN_RATE_HZ = 50.0  # claims and rounds of unknown missions decoded per seco
 MAX_INBOX = 10_000  # messages waiting for a proxy's loop; past it new ones are dropped
 MAX_STATUS_HELD = 256  # held claims listed in one status (the rest counted, not listed)
 MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
-# a sub-task held by the same first holder for more than this many times its duration_s, without a
-# finish, is re-auctioned without that holder, who becomes a suspect (docs/threat-model.md "Hog")
-OVERRUN_FACTOR = 5.0
+# a sub-task held by the same first holder, its turn (its predecessors done, none of its other work
+# before it), for more than this many times its duration_s without a finish, is re-auctioned without that holder, who becomes a suspect (docs/threat-model.md "Hog")
+OVERRUN_FACTOR = 4.0
 MAX_PUBLISHERS = 512  # publishers kept declared per session (least recently used undeclared first)

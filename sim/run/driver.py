@@ -162,6 +162,14 @@ class RunResult:
         }
 
 
+
+def _proxy_class(rid: str, liar: tuple[str, str] | None) -> Any:
+    if liar is None or liar[0] != rid:
+        return RobotProxy
+    from ubswarm_mesh.chaos.liar_proxy import LyingProxy
+
+    return LyingProxy
+
 class SimRun:
     """One simulated mission over a real loopback Zenoh mesh (see the module docstring)."""
 
@@ -181,6 +189,7 @@ class SimRun:
         eventlog_dir: str | Path | None = None,
         barrier_timeout_s: float = 10.0,
         pki: Any = None,
+        liar: tuple[str, str] | None = None,
     ) -> None:
         if mode not in ("decentralized", "centralized"):
             raise ValueError(f"mode {mode!r}: use 'decentralized' or 'centralized'")
@@ -231,12 +240,16 @@ class SimRun:
         logdir = Path(eventlog_dir) if eventlog_dir is not None else None
         if logdir is not None:
             logdir.mkdir(parents=True, exist_ok=True)
+        # liar: (robot id, behaviour): that robot runs a LyingProxy (chaos.liar_proxy), for demonstrations
+        if liar is not None and liar[0] not in {r.id for r in robots}:
+            raise ValueError(f"liar {liar[0]!r} is not a robot of this run; robots are {', '.join(r.id for r in robots)}")
         self.proxies: dict[str, RobotProxy] = {
-            r.id: RobotProxy(
+            r.id: _proxy_class(r.id, liar)(
                 r, self.sessions[r.id], self.hals[r.id], self.clock,
                 ProxyOptions(swarm=self.swarm, driven=True, seed=self.seed,
                              eventlog=str(logdir / f"claims-{r.id}.jsonl") if logdir else None),
                 fleet=[x.id for x in robots],  # the run's team is the quorum's fleet
+                **({"behaviour": liar[1]} if liar is not None and liar[0] == r.id else {}),
             )
             for r in robots
         }

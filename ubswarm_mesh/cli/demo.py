@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..keys import check_name
 from ..extras import require
 from .main import UsageError
 
@@ -65,6 +66,10 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="with --dashboard or --foxglove: run at most X times real time (default 10; 0: as fast as it can)")
     p.add_argument("--linger", type=float, default=None, metavar="S",
                    help="with --dashboard or --foxglove: keep serving S seconds after the run (default: until Ctrl-C)")
+    p.add_argument("--liar", metavar="ROBOT", default=None,
+                   help="rescue: this robot lies (see --behaviour): what one lying member achieves (docs/threat-model.md)")
+    p.add_argument("--behaviour", choices=("veto", "hog", "steal"), default=None,
+                   help="with --liar: veto every finish, hog (over-bid, never work) or steal (claim others' work)")
     p.add_argument("--secure", nargs="?", const="", default=None, metavar="DIR",
                    help="rescue: every peer on mutual TLS as its own identity under the fleet's ACL, with the PKI in "
                         "DIR (made there first if DIR has none; without DIR a throw-away one)")
@@ -206,8 +211,13 @@ def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, f
         )
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
+    if (args.liar is None) != (args.behaviour is None):
+        raise UsageError("--liar ROBOT and --behaviour veto|hog|steal go together")
+    liar = (check_name(args.liar, "robot id"), args.behaviour) if args.liar is not None else None
+    if liar is not None and liar[0] not in fleet.ids:
+        raise UsageError(f"--liar {liar[0]}: no such robot in fleet {fleet.name}; robots are {', '.join(fleet.ids)}")
     with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass,
-                      pki=pki) as sim:
+                      pki=pki, liar=liar) as sim:
         if args.record:
             from ubswarm_sim.run.recording import record_run
 

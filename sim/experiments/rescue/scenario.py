@@ -78,6 +78,7 @@ def build(
     tick: float = 0.1,
     swarm: str | None = None,
     pki: Any = None,
+    liar: tuple[str, str] | None = None,
 ) -> SimRun:
     """A :class:`SimRun` of the rescue: world with the dummy, the behaviours named.  ``faults=None``: the mission's.
 
@@ -96,7 +97,8 @@ def build(
     if faults is None:
         f = mission_fault(mission)
         faults = (f,) if f is not None else ()
-    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world, pki=pki)
+    run = SimRun(fleet, mission, mode=mode, seed=seed, tick=tick, faults=faults, swarm=swarm, world=world, pki=pki,
+                 liar=liar)
     run.extra["dummy_mass_g"] = mass_g
     run.add_participant(ParkedSensing(run), "parked-sensing")
     run.estimate_pose = lambda rid: estimate_pose(run, rid)

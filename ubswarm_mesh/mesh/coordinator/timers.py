@@ -157,14 +157,36 @@ class Timers(State):
             return None
         return since[2] + OVERRUN_FACTOR * max(run.spec.mission.subtask(sid).duration_s, 1.0)
 
+    def _turn(self, mid: str, first: str) -> str | None:
+        """The sub-task ``first`` works on now, as every robot can tell from the claims: the first
+        of its held sub-tasks of ``mid`` whose predecessors are done, in the mission's order (a
+        robot runs one job at a time, in that order).  Pure."""
+        run = self.runs[mid]
+        done = self.claims.done(mid)
+        for st in run.spec.mission.subtasks:
+            c = self.claims.get(mid, st.id)
+            if c is not None and c.state == ClaimState.HELD and c.holders[:1] == (first,) and all(d in done for d in st.after):
+                return st.id
+        return None
+
     def _watch_overrun(self, mid: str, st: SubTask, c: Claim, decide: bool, now: float) -> list[Effect]:
-        """A live first holder that keeps a sub-task far past its duration without finishing it (a
-        hog, or a robot stuck for good) becomes a suspect here, and the auctioneer re-auctions the
-        sub-task without it.  The bidders check the overrun on their own clocks (``bids.bid_from``)."""
-        due = self.overrun_due(mid, st.id)
+        """A live first holder that keeps the sub-task it works on (:meth:`_turn`) far past its
+        duration without finishing it (a hog, or a robot stuck for good) becomes a suspect here,
+        and the auctioneer re-auctions all it holds without it.  The watch of a sub-task starts
+        when it becomes its holder's turn.  The bidders check the overrun on their own clocks
+        (``bids.bid_from``)."""
         first = c.holders[0]
-        if due is None or now < due or first == self.rid or (mid, st.id) in self._finished:
+        k = (mid, st.id)
+        if first == self.rid or k in self._finished:
             return []
+        if first not in self.suspects:
+            if self._turn(mid, first) != st.id:
+                if k in self._held_since:
+                    self._held_since[k] = (c.epoch, first, now)  # not its turn yet: the watch starts later
+                return []
+            due = self.overrun_due(mid, st.id)
+            if due is None or now < due:
+                return []
         out: list[Effect] = []
         if first not in self.suspects:
             self.suspects.add(first)
@@ -227,7 +249,8 @@ class Timers(State):
                         at.append(run.last_retry.get(st.id, -math.inf) + t_out)
                     elif c.state == ClaimState.HELD and st.id not in run.orphan_since and any(h not in self.live for h in c.holders):
                         at.append(now + 1e-9)  # an orphan's wait starts at the next tick
-                    elif c.state == ClaimState.HELD and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None:
+                    elif (c.state == ClaimState.HELD and self._turn(run.spec.mission.id, c.holders[0]) == st.id
+                          and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None):
                         at.append(due)
         return min((t for t in at if t > now), default=now + 1e-9 if at else None)
 
