@@ -65,3 +65,23 @@ def test_demo_json_centralized_without_the_fault(tmp_path: Path) -> None:
     assert s["faults"] == [] and s["handovers"] == []
     assert s["real_time_factor"] > 1.0
     assert Path(s["report"]["run"]).is_file()
+
+
+@pytest.mark.slow
+def test_demo_with_a_hogging_liar_names_it_suspect_and_the_others_do_its_work(tmp_path: Path) -> None:
+    p = ubswarm("demo", "rescue", "--no-fault", "--liar", "R5", "--behaviour", "hog", "--json",
+                "--out", str(tmp_path / "h"), cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout)
+    assert s["complete"] and s["success"], s
+    # R5 won work it never did; every sub-task it held was handed over, and nothing is R5's finish
+    assert s["handovers"] and all(h["from"] == "R5" and h["to"] != "R5" for h in s["handovers"]), s["handovers"]
+    for rid in ("R1", "R2", "R3", "R4"):
+        assert f"{rid}: R5 overran" in p.stderr, rid
+
+
+def test_demo_liar_flags_go_together_and_name_a_robot(tmp_path: Path) -> None:
+    for args in (("--liar", "R5"), ("--behaviour", "veto"), ("--liar", "R9", "--behaviour", "veto")):
+        p = ubswarm("demo", *args, "--out", str(tmp_path / "x"), cwd=ROOT)
+        assert p.returncode == 2 and p.stderr.strip().count("\n") == 0, p.stderr
+        assert "--liar" in p.stderr, p.stderr

@@ -214,6 +214,7 @@ from typing import Any  # noqa: E402
 import pytest  # noqa: E402
 import zenoh  # noqa: E402
 
+from ubswarm_mesh.chaos.liar_proxy import LyingProxy  # noqa: E402
 from ubswarm_mesh.clock import ScaledClock  # noqa: E402
 from ubswarm_mesh.hal.kinematic import KinematicHal  # noqa: E402
 from ubswarm_mesh.kb import load_fleet, load_mission  # noqa: E402
@@ -234,7 +235,7 @@ class Swarm:
     """The paper's five robots as real proxies on a loopback Zenoh mesh, and a plain Zenoh session
     that writes, in the liar's name, only the keys the liar's certificate would allow."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, behaviour: str | None = None) -> None:
         self.fleet = load_fleet(PAPER)
         self.mission = load_mission(RESCUE)
         self.clock = ScaledClock(SPEED, epoch=0.0)
@@ -243,8 +244,10 @@ class Swarm:
         self.proxies: dict[str, RobotProxy] = {}
         for i, rid in enumerate(ROBOTS):
             r = self.fleet.robot(rid)
-            p = RobotProxy(r, self.mesh[i], KinematicHal(r, self.clock, seed=i), self.clock,
-                           ProxyOptions(swarm=name, status_hz=5, lease_s=1.0), fleet=self.fleet)
+            # with a behaviour, the liar is itself a lying proxy (chaos.liar_proxy), not only a session
+            cls, kw = (LyingProxy, {"behaviour": behaviour}) if behaviour and rid == LIAR else (RobotProxy, {})
+            p = cls(r, self.mesh[i], KinematicHal(r, self.clock, seed=i), self.clock,
+                    ProxyOptions(swarm=name, status_hz=5, lease_s=1.0), fleet=self.fleet, **kw)
             p.start()
             self.proxies[rid] = p
         self.ctl = MissionControl(self.mesh[len(ROBOTS)], self.keys, self.clock)
@@ -283,7 +286,7 @@ class Swarm:
 
 @pytest.fixture()
 def swarm(request: pytest.FixtureRequest) -> Iterator[Swarm]:
-    s = Swarm(f"liars{abs(hash(request.node.name)) % 10**6}")
+    s = Swarm(f"liars{abs(hash(request.node.name)) % 10**6}", getattr(request, "param", None))
     yield s
     s.close()
 
@@ -413,3 +416,42 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
 
 def published_claims_of(effects) -> list[Claim]:
     return [e.body for e in of(effects, fx.Publish) if isinstance(e.body, Claim)]
+
+
+def completed_everywhere(s: Swarm, timeout: float = 240.0) -> float:
+    s.wait(lambda: all(p.coord.runs[MID].phase.value == "complete" for p in s.proxies.values()), "completion",
+           timeout=timeout)
+    return s.clock.now()
+
+
+@pytest.mark.parametrize("swarm", ["veto"], indirect=True)
+def test_a_robot_that_vetoes_every_finish_does_not_stop_a_real_swarm(swarm: Swarm) -> None:
+    """Attack 3 from a lying proxy: R5 vetoes every confirmation, naming an epoch far ahead."""
+    s = swarm
+    spec = s.ctl.start(s.mission)
+    planned_everywhere(s)
+    took = completed_everywhere(s) - spec.started_at
+    assert s.proxies[LIAR].lies > 0  # it really vetoed the confirmations it was asked
+    for p in s.proxies.values():
+        assert set(p.claims.done(MID)) == set(s.mission.ids), p.rid
+    assert took >= max(st.duration_s for st in s.mission.subtasks), took
+
+
+@pytest.mark.parametrize("swarm", ["hog"], indirect=True)
+def test_a_hog_is_named_suspect_and_its_work_done_by_the_others_on_a_real_swarm(swarm: Swarm) -> None:
+    """Attack 4 from a lying proxy: R5 over-bids for everything and never works on what it wins."""
+    s = swarm
+    spec = s.ctl.start(s.mission)
+    plan = planned_everywhere(s)
+    hogged = sorted(sid for sid, c in plan.items() if c.holders[0] == LIAR)
+    assert hogged, plan  # its over-bids won it work (capped at its fleet entry's best, still the best)
+    completed_everywhere(s, timeout=400.0)
+    for p in s.honest().values():
+        assert p.coord.suspects == {LIAR}, (p.rid, p.coord.suspects)
+        table = p.claims.mission(MID)
+        for sid in hogged:  # done by others, at a later epoch
+            assert table[sid].state == ClaimState.DONE and LIAR not in table[sid].holders and table[sid].epoch >= 2
+    # each honest robot's published status names the suspect (what `ubswarm status` lists)
+    s.wait(lambda: all(p._last_sent[0] is not None and p._last_sent[0].suspects == (LIAR,) for p in s.honest().values()),
+           "the suspect in every honest robot's status")
+    del spec

@@ -153,13 +153,18 @@ def _rescue(args: argparse.Namespace, live: Any = None, fox: Any = None) -> int:
     if args.max_time is not None and not args.max_time > 0:
         raise UsageError(f"--max-time must be > 0 s, got {args.max_time}")
     out = Path(args.out or f"ubswarm-demo-{args.scenario}")
+    if (args.liar is None) != (args.behaviour is None):
+        raise UsageError("--liar ROBOT and --behaviour veto|hog|steal go together")
+    liar = (check_name(args.liar, "robot id"), args.behaviour) if args.liar is not None else None
+    if liar is not None and liar[0] not in fleet.ids:
+        raise UsageError(f"--liar {liar[0]}: no such robot in fleet {fleet.name}; robots are {', '.join(fleet.ids)}")
     faults = () if args.no_fault else None
     fault = None if args.no_fault else rescue.mission_fault(mission)
     print(f"ubswarm demo rescue: {len(fleet.robots)} robots of fleet {fleet.name!r}, {args.mode}, seed {args.seed}, "
           f"fault: {fault.describe() + f' at {fault.t:.0f} s' if fault else 'none'}; every proxy on the Zenoh mesh",
           file=sys.stderr)
     with _demo_pki(args, fleet) as pki:
-        return _rescue_run(args, fleet, mission, out, faults, pki, live, fox)
+        return _rescue_run(args, fleet, mission, out, faults, pki, live, fox, liar)
 
 
 def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
@@ -197,7 +202,7 @@ def _demo_pki(args: argparse.Namespace, fleet: Any) -> Any:
 
 
 def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, faults: Any, pki: Any,
-                live: Any = None, fox: Any = None) -> int:
+                live: Any = None, fox: Any = None, liar: tuple[str, str] | None = None) -> int:
     from ubswarm_sim.experiments.rescue import scenario as rescue
     from ubswarm_sim.run.report import summary, timeline_lines, write_report
 
@@ -211,11 +216,6 @@ def _rescue_run(args: argparse.Namespace, fleet: Any, mission: Any, out: Path, f
         )
         print(f"  [{run.now:6.1f} s] {robots}", file=err, flush=True)
 
-    if (args.liar is None) != (args.behaviour is None):
-        raise UsageError("--liar ROBOT and --behaviour veto|hog|steal go together")
-    liar = (check_name(args.liar, "robot id"), args.behaviour) if args.liar is not None else None
-    if liar is not None and liar[0] not in fleet.ids:
-        raise UsageError(f"--liar {liar[0]}: no such robot in fleet {fleet.name}; robots are {', '.join(fleet.ids)}")
     with rescue.build(fleet, mission, mode=args.mode, seed=args.seed, faults=faults, dummy_mass_g=args.mass,
                       pki=pki, liar=liar) as sim:
         if args.record:
