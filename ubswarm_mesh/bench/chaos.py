@@ -41,6 +41,7 @@ class ChaosReport:
     failing_seeds: tuple[int, ...] = field(default_factory=tuple)
     refusals: dict[str, int] = field(default_factory=dict)  # inputs the coordinators refused, by reason
     liars: int = 0  # lying robots per schedule
+    own_dones: int = 0  # a liar's finishes of its own work believed (its word on itself: not a violation)
 
     @property
     def per_minute(self) -> float:
@@ -55,7 +56,7 @@ class ChaosReport:
             "robots": {str(k): v for k, v in sorted(self.robots.items())},
             "violations": dict(self.violations), "violation_total": sum(self.violations.values()),
             "failing_seeds": list(self.failing_seeds), "refusals": dict(sorted(self.refusals.items())),
-            "liars": self.liars,
+            "liars": self.liars, "liar_own_dones_believed": self.own_dones,
         }
 
     def table(self) -> str:
@@ -73,6 +74,8 @@ class ChaosReport:
             f"violations          {v} (target 0: {'met' if v == 0 else 'MISSED'})"
             + (f": {dict(self.violations)}" if v else ""),
         ]
+        if self.liars:
+            lines.append(f"liars' own finishes {self.own_dones} believed (a liar's word on its own work: not checked)")
         if self.failing_seeds:
             lines.append(f"failing seeds       {', '.join(map(str, self.failing_seeds[:20]))} "
                          f"(replay: ubswarm chaos {self.failing_seeds[0]})")
@@ -104,6 +107,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
     bad: Counter[str] = Counter()
     refused: Counter[str] = Counter()
     failing: list[int] = []
+    own = 0
     last = t0
     for i in range(n):
         seed = first_seed + i
@@ -115,13 +119,14 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
         for v in o.violations:
             bad[v.kind] += 1
         refused.update(dict(o.refusals))
+        own += o.own_dones
         if o.violations:
             failing.append(seed)
         if progress and time.perf_counter() - last > 5.0:
             last = time.perf_counter()
             progress(f"{i + 1}/{n} schedules, {len(failing)} failing")
     return ChaosReport(n, first_seed, time.perf_counter() - t0, sim, faults, messages, dict(sizes), dict(bad),
-                       tuple(failing), dict(refused), liars)
+                       tuple(failing), dict(refused), liars, own)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -28,6 +28,7 @@ class Outcome:
     messages: int
     trace: tuple[str, ...] = ()
     refusals: tuple[tuple[str, int], ...] = ()  # inputs the coordinators refused, by reason (not violations)
+    own_dones: int = 0  # liar mode: a liar's finishes of its own work that honest robots believed (not checked)
 
     @property
     def ok(self) -> bool:

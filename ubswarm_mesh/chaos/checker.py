@@ -48,11 +48,16 @@ class Checker:
     _last: dict[tuple[str, str], float] = field(default_factory=dict)  # when it was last seen
     _reported: set[tuple[str, str]] = field(default_factory=set)
 
+    def ignored(self) -> frozenset[str]:
+        """Robots whose work the invariants do not judge (none here; a liar checker's liars)."""
+        return frozenset()
+
     def __call__(self, w: World) -> None:
         """After every step: the working sets."""
         working: dict[tuple[str, str], list[tuple[str, int, tuple[str, ...]]]] = {}
+        ignored = self.ignored()
         for rid, node in w.nodes.items():
-            if not node.alive or node.frozen or node.coord.paused:
+            if not node.alive or node.frozen or node.coord.paused or rid in ignored:
                 continue
             for k in node.jobs:
                 c = node.coord.claims.get(*k)
@@ -79,13 +84,18 @@ class Checker:
                 self._reported.add((k, "done"))  # type: ignore[arg-type]
                 self.violations.append(Violation(w.t, "done_twice", f"{k[1]} done at epochs {sorted(epochs)}"))
 
+    def judged(self, w: World) -> tuple[set[str], bool]:
+        """The robots whose end is checked (the majority side), and whether they are enough to
+        complete the mission."""
+        return w.majority_side(), True
+
     def finish(self, w: World) -> None:
         """At the end: completion and agreement on the majority side."""
-        side = w.majority_side()
+        side, enough = self.judged(w)
         if not side:
             return
         m = w.s.mission
-        feasible = all(
+        feasible = enough and all(
             sum(1 for r in side if ruta.eligible(w.nodes[r].coord.view, st, m)) >= st.robots
             or any(st.id in w.nodes[r].coord.claims.done(m.id) for r in side)
             for st in m.subtasks

@@ -14,19 +14,23 @@ would), but everything it says to others may be a lie chosen by the seed:
   itself, DONEs of everything) and a forged "complete" record, differently for
   each asker.
 
+* **hog** (half the seeds): it never finishes the work it holds; each robot's overrun
+  watch re-auctions it without the liar, a suspect from then on;
+* **crash veto**: it vetoes half the crash auctions ("the holder lives").
+
 It writes only in its own name (the writer of what it publishes is itself), as
-the ACL of ``--secure`` allows.  It does not go silent as a holder: nothing yet
-re-auctions a holder that makes no progress (docs/threat-model.md, attack 4).
+the ACL of ``--secure`` allows.
 
 Invariants added to :mod:`.checker`'s (:class:`LiarChecker`): a sub-task is
 declared done by an honest robot only at an epoch some holder of which really
-finished it (``forged_done``; ``liar_own_done`` when a liar held it and said it
-finished, which nothing checks yet); no honest robot works outside the newest
+finished it (``forged_done``; a liar holder's word that it finished its own work is
+believed and counted apart, ``own_dones``: nothing checks work); no honest robot works outside the newest
 claim it believes (``outside_claim``: a job runs only under a HELD claim naming it).
 """
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -58,6 +62,7 @@ class LiarWorld(World):
         self.lrng = random.Random(sched.seed ^ 0xBAD)
         self.seen: list[Claim] = []  # claims the liars heard, for replays
         self.finished: dict[tuple[str, str], set[int]] = {}  # epochs at which a holder really finished
+        self.hogs = frozenset(o for o in sorted(liars) if self.lrng.random() < 0.5)  # silent holders
 
     # -- what the liars say
     def _answer(self, o: str, box: dict[str, Any]) -> None:
@@ -74,8 +79,9 @@ class LiarWorld(World):
                                           for st in spec.spec.mission.subtasks))
         elif isinstance(e, fx.Confirm):
             reply = Bid(o, e.mission, e.subtask, 0.0, 0.0, available=False, veto=True, held_epoch=MAX_EPOCH)
+        elif e.call.reason == fx.CallReason.CRASH and self.lrng.random() < 0.5:
+            reply = Bid(o, e.mission, e.subtask, 0.0, 0.0, available=False, veto=True)  # "the holder lives"
         else:
-            # (no veto of calls for bids: one veto still blocks a crash auction, docs/threat-model.md)
             reply = Bid(o, e.mission, e.subtask, HUGE, HUGE, available=True)
         if o != box["rid"] and self.rng.random() < self.s.net.loss:
             return
@@ -98,7 +104,8 @@ class LiarWorld(World):
             if self.lrng.random() < 0.5:
                 out.append(Claim(cl.mission, cl.subtask, (o,), HUGE, min(MAX_EPOCH, cl.epoch + self.lrng.randint(1, 9)),
                                  by=o, bids=(Bid(o, cl.mission, cl.subtask, HUGE, HUGE),)))
-            out.append(replace(cl, state=ClaimState.DONE, counted=True))
+            if not (o in self.hogs and o in cl.holders):  # a hog goes silent on its own work
+                out.append(replace(cl, state=ClaimState.DONE, counted=True))
         for mid, run in c.runs.items():
             m = run.spec.mission
             out.append(Record(mid, m.task, Mode.DECENTRALIZED, Outcome.COMPLETE, run.spec.started_at, self.t, m.ids,
@@ -116,6 +123,9 @@ class LiarWorld(World):
         super()._deliver(rid, writer, body, late)
 
     def _tick(self, dt: float) -> None:
+        for o in self.hogs:  # a hog holds what it won and never finishes it
+            for k in self.nodes[o].jobs:
+                self.nodes[o].jobs[k] = math.inf
         for rid, node in self.nodes.items():  # what really finished, before the tick declares it
             if node.alive and not node.frozen and not node.coord.paused:
                 for k, left in node.jobs.items():
@@ -143,6 +153,7 @@ class LiarWorld(World):
 class LiarChecker(Checker):
     liars: frozenset[str] = frozenset()
     _forged: set[tuple[str, str, int]] = field(default_factory=set)
+    own_dones: int = 0  # a liar holder said it finished its own work, and was believed: its word on itself
 
     def __call__(self, w: World) -> None:  # type: ignore[override]
         Checker.__call__(self, w)  # (slots: no bare super())
@@ -165,9 +176,21 @@ class LiarChecker(Checker):
                         self._forged.add(key)
                         # a liar holder that says it finished its own work is believed: nothing checks work
                         # yet (docs/threat-model.md); any other unfinished DONE is a forgery that got through
-                        kind = "liar_own_done" if set(cl.holders) & self.liars else "forged_done"
-                        self.violations.append(Violation(w.t, kind, f"{rid} holds {cl.subtask} done at epoch "
+                        if set(cl.holders) & self.liars:
+                            self.own_dones += 1
+                            continue
+                        self.violations.append(Violation(w.t, "forged_done", f"{rid} holds {cl.subtask} done at epoch "
                                                          f"{cl.epoch}, which no holder finished"))
+
+
+    def ignored(self) -> frozenset[str]:
+        return self.liars  # what a liar works on is its own business; the honest robots' work is judged
+
+    def judged(self, w: World) -> tuple[set[str], bool]:
+        """The honest robots of the majority side; they complete the mission only when a finish's
+        quorum of them (``Params.done_quorum``) is up and connected: a liar need not accept."""
+        side = w.majority_side() - self.liars
+        return side, len(side) >= w.params.done_quorum
 
 
 def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = False):  # type: ignore[no-untyped-def]
@@ -183,7 +206,8 @@ def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = F
     world.run()
     checker.finish(world)
     return RunOutcome(sched, tuple(checker.violations), world.t, world.faults_injected, world.messages,
-                      tuple(world.trace or ()), tuple(sorted((r.value, n) for r, n in world.refusals.items())))
+                      tuple(world.trace or ()), tuple(sorted((r.value, n) for r, n in world.refusals.items())),
+                      checker.own_dones)
 
 
 def run_liar_seed(seed: int, liars: int, *, trace: bool = False, robots: int | None = None):  # type: ignore[no-untyped-def]

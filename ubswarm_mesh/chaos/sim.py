@@ -214,7 +214,8 @@ class World:
         # the slow wait covers the longest lease; a close is told apart below the shortest
         self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=max(leases) + FENCE_S,
                                        republish_s=3.0, resync_s=0.5, closed_s=CLOSED_S * min(leases) / LEASE_S,
-                                       closed_wait_s=CLOSED_WAIT_S, stall_s=STALL_S)
+                                       closed_wait_s=CLOSED_WAIT_S, stall_s=STALL_S,
+                                       liars=0)  # an honest fleet's file (liars = 0): a majority finishes
         self._changed: dict[tuple[str, str], float] = {}  # (a, b) -> when a's sight of b last changed
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}
         self.down: set[frozenset[str]] = set()  # links cut

@@ -16,7 +16,7 @@ Fleet file
     routers = ["router"]           # ubswarm router identities            (default ["router"])
     liars = 1                      # lying robots tolerated: what a robot cannot check itself
                                    #    needs liars + 1 relayers; 0 <= liars < robots
-                                   #    (default 1 from three robots up, else 0)
+                                   #    (default (robots - 1) // 3: 1 for 4-6 robots)
 
     [[gateway]]                    # optional: one process running several robots on one
     id = "gw1"                     #    session (ubswarm peer --robot G1 --robot G2 ...);

@@ -118,7 +118,7 @@ class Fleet:
     operators: tuple[str, ...] = ("operator",)
     routers: tuple[str, ...] = ("router",)
     gateways: tuple[GatewaySpec, ...] = ()  # as listed; none listed = one implied gateway of every robot
-    # lying members tolerated (None: 1 in a fleet of three or more, else 0); see docs/threat-model.md
+    # lying members tolerated (None: default_liars); see docs/threat-model.md
     liars: int | None = None
 
     def robot(self, rid: str) -> Robot:
@@ -137,9 +137,11 @@ class Fleet:
 
 
 def default_liars(n: int) -> int:
-    """Lying members a fleet of ``n`` tolerates by default: one from three robots up (a relayed
-    claim or spec then needs two relayers), none below (a fleet of one or two has nobody to ask)."""
-    return 1 if n >= 3 else 0
+    """Lying members a fleet of ``n`` tolerates by default: the most for which the honest robots
+    alone can still finish work, (n - 1) // 3 (one from four robots up, two from seven).  A relayed
+    claim or spec then needs liars + 1 relayers and a finish ``ceil((n + liars + 1) / 2)``
+    acceptances (``coordinator.Params.done_quorum``)."""
+    return (n - 1) // 3
 
 
 @dataclass(frozen=True, slots=True)

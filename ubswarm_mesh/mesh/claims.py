@@ -18,7 +18,7 @@ live robot with the smallest id.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 
 from ..auction import rank_key, valid
@@ -120,7 +120,8 @@ class ClaimTable:
         return sum(len(m) for m in self._claims.values())
 
 
-def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer: bool) -> str | None:
+def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer: bool,
+                     departed: Collection[str] | None = None) -> str | None:
     """Why ``writer`` may not publish ``claim`` (HELD or RELEASED, at ``cur``'s epoch or the next)
     as a new holder set over ``cur``: None when the change follows from what any receiver can check.
 
@@ -131,12 +132,18 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
       receiver's own view).  Every added holder has a valid bid among ``claim.bids``, no valid
       bid of a robot left out ranks above an added one (:func:`~ubswarm_mesh.auction.rank_key`),
       the utility is no more than the added holders' bids, and only the auctioneer may add itself.
+    * A holder is dropped only by itself, or when it is among ``departed`` (the receiver's own
+      view: robots it sees gone or suspects; None: not checked): no decider takes live work away.
 
     The bids are relayed by the decider: their authorship is not proven here (a lying decider
     can misreport other robots' bids; see docs/threat-model.md).  Pure."""
     prev = cur.holders if cur is not None and cur.state == ClaimState.HELD else ()
     e = cur.epoch if cur is not None else 0
     added = [h for h in claim.holders if h not in prev]
+    if departed is not None:
+        taken = sorted(h for h in prev if h not in claim.holders and h != writer and h not in departed)
+        if taken:
+            return f"{writer} dropped {', '.join(taken)} from {claim.subtask}, live and not suspect here"
     base = cur.utility if cur is not None and cur.state == ClaimState.HELD else 0.0
     if writer in prev and not added and claim.epoch == e + 1:
         if claim.utility > base * (1 + 1e-9):

@@ -116,10 +116,12 @@ class Auctions(State):
                 if (b.done_epoch, b.done_holders) == f:
                     self._ack(k, *f, b.robot)
             done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE, by=self.rid, counted=True)
-            if self.refusal(done) is None and len(self._acked(k, *f)) >= self.p.quorum:
+            if self.refusal(done) is None and len(self._acked(k, *f)) >= self.p.done_quorum:
                 return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by a majority); adopting it", mid, sid,
                                   finished.done_holders[0]), *self._believe(done, self.rid, now)]
-        vetoed = any(b.veto and not b.done_epoch for b in bids)  # a done report was counted above, no veto
+        # a done report was counted above, no veto; more than ``liars`` vetoes block (one liar's "the
+        # holder lives" does not stop a crash auction when the fleet tolerates a liar)
+        vetoed = sum(1 for b in bids if b.veto and not b.done_epoch) > self.p.liars
         if len(answered) < self.p.quorum or vetoed:
             # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
             if a.own:

@@ -167,15 +167,21 @@ class Authority(State):
             return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
         # the next epoch, or the same one decided differently (two auctioneers raced; the total
         # order settles it): a holder's release, or a decision that follows from its round's bids
-        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer))
+        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer), departed=self.departed())
         return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
+
+    def departed(self) -> frozenset[str]:
+        """The fleet robots whose work another may take over, as this robot sees them: gone from
+        the mesh, or suspects.  Pure."""
+        return frozenset((self.p.fleet - self.live - {self.rid}) | self.suspects)
 
     def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
         """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
         claim, as if its decider (``claim.by``) wrote it; one this robot cannot check (it missed
         epochs) is taken once ``liars + 1`` fleet robots relayed that same claim."""
         if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
-            if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by)) is None:
+            if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by),
+                                departed=self.departed()) is None:
                 return True
         return self._witness(("claim", claim), writer)
 

@@ -118,7 +118,7 @@ class Finishes(State):
         return [Refused(Refusal.LAGGING, f"done of {k[0]}/{k[1]} at epoch {claim.epoch} by {','.join(claim.holders)} "
                         f"does not finish the claim known here "
                         f"({cur.state.value + ' at epoch ' + str(cur.epoch) if cur else 'none'}); "
-                        f"{len(self._acked(k, claim.epoch, claim.holders))} of {self.p.quorum} acceptances")]
+                        f"{len(self._acked(k, claim.epoch, claim.holders))} of {self.p.done_quorum} acceptances")]
 
     def _believe(self, claim: Claim, writer: str, now: float) -> list[Effect]:
         """Done here if a majority's acceptances of ``claim``'s finish are known; this robot then
@@ -130,7 +130,7 @@ class Finishes(State):
         who = self._acked(k, claim.epoch, claim.holders)
         counted = {w for w, c in self._acks.get(k, {}).get((claim.epoch, claim.holders), {}).items() if c}
         # a majority's acceptances, or liars + 1 robots that each say they counted one (one is honest)
-        if len(who) < self.p.quorum and len(counted - {self.rid}) <= self.p.liars:
+        if len(who) < self.p.done_quorum and len(counted - {self.rid}) <= self.p.liars:
             return []
         same = cur is not None and cur.epoch == claim.epoch and cur.holders == claim.holders
         done = replace(cur if same else claim, state=ClaimState.DONE, counted=True)  # type: ignore[arg-type]
@@ -169,7 +169,7 @@ class Finishes(State):
     @_changes
     def majority_accepts(self, bids: Iterable[Bid]) -> bool:
         """The finish rule: a majority of the fleet (this robot included) accepted it."""
-        return len({b.robot for b in bids if b.available and not b.veto} | {self.rid}) >= self.p.quorum
+        return len({b.robot for b in bids if b.available and not b.veto} | {self.rid}) >= self.p.done_quorum
 
     def on_confirmed(self, token: int, bids: Iterable[Bid], now: float) -> list[Effect]:
         """The answers to a confirmation: a majority's acceptances declare the finish done, whatever

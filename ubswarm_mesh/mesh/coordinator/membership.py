@@ -54,14 +54,16 @@ class Membership(State):
         return [CatchUp(mission, records)]
 
     def auctioneer(self) -> str | None:
-        return auctioneer(self.live & self.p.fleet)
+        """The smallest live fleet id that is not a suspect here (a suspect runs no auction)."""
+        return auctioneer((self.live & self.p.fleet) - self.suspects)
 
     def is_auctioneer(self) -> bool:
         return self.auctioneer() == self.rid
 
     def may_auction(self, rid: str) -> bool:
-        """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live)?"""
-        return rid in self.p.fleet and auctioneer((self.live & self.p.fleet) | {rid}) == rid
+        """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live
+        that is not a suspect here)?"""
+        return rid in self.p.fleet and auctioneer(((self.live & self.p.fleet) - self.suspects) | {rid}) == rid
 
     @_changes
     def start(self, now: float) -> list[Effect]:

@@ -91,6 +91,13 @@ class Params:
     def quorum(self) -> int:
         return len(self.fleet) // 2 + 1
 
+    @property
+    def done_quorum(self) -> int:
+        """Acceptances a finish needs: any two such sets share more than ``liars`` robots, so an
+        honest robot is in both (a liar in every majority cannot make two finishes of one
+        sub-task each look accepted).  A majority when ``liars`` is 0; 4 of 5 with one liar."""
+        return max(self.quorum, -(-(len(self.fleet) + int(self.liars or 0) + 1) // 2))
+
     def bound(self, rid: str, mission: Mission, subtask: str) -> float:
         """The most utility (or fitness) robot ``rid`` can offer for a sub-task: its fleet entry with a
         full battery, standing at the sub-task (inf without an entry: nothing to bound it by)."""

@@ -196,7 +196,12 @@ class Timers(State):
                                  now - self._held_since[(mid, st.id)][2], st.duration_s))
             if decide:
                 out.append(Publish(Event(self.rid, EventType.SUSPECT, mid, st.id, first)))
-        if decide:
+        # the auctioneer calls a margin later than it suspects: every robot's own watch started when it
+        # learned the claim or its predecessor's finish, a round trip apart, and must have fired too
+        # before the bidders and receivers take the overrun (``bids.bid_from``, ``claims.decision_refusal``)
+        due = self.overrun_due(mid, st.id)
+        m = self.runs[mid].spec.mission
+        if decide and (due is None or now >= due + 2 * m.gains.t_out + self.p.resync_s):
             out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)
         return out
 
@@ -251,7 +256,7 @@ class Timers(State):
                         at.append(now + 1e-9)  # an orphan's wait starts at the next tick
                     elif (c.state == ClaimState.HELD and self._turn(run.spec.mission.id, c.holders[0]) == st.id
                           and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None):
-                        at.append(due)
+                        at += (due, due + 2 * t_out + self.p.resync_s)
         return min((t for t in at if t > now), default=now + 1e-9 if at else None)
 
     def _start_ready(self, now: float) -> list[Effect]:
