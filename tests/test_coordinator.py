@@ -41,6 +41,8 @@ def refused(effects: list, match: str) -> None:
     assert re.search(match, effects[0].detail), effects[0].detail
 
 def coord(rid: str, live=IDS, **kw) -> Coordinator:
+    """A coordinator of the paper's fleet; an honest fleet's file (``liars = 0``) unless ``liars`` is given."""
+    kw.setdefault("liars", 0)
     c = Coordinator(FLEET.robot(rid), Params(IDS, fence_s=1.0, orphan_wait_s=5.0, **kw))
     for r in live:
         c.on_join(r, 0.0)
@@ -314,7 +316,9 @@ def test_a_finish_of_work_that_moved_on_is_vetoed() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)
     moved = decided(Claim("rescue", "navigate", ("R5",), 1.0, 2), "R1")
-    cs["R4"].on_claim(moved, "R1", 60.0)
+    assert of(cs["R4"].on_claim(moved, "R1", 60.0), fx.Refused)  # R3 is live here: nobody takes its work away
+    cs["R4"].on_leave("R3", 59.0)  # once R3 is gone, the auctioneer's hand-over is taken
+    assert not of(cs["R4"].on_claim(moved, "R1", 60.0), fx.Refused)
     call = fx.Call("done", "R3", 1, ("R3",))
     b = bid_from(cs["R4"].snapshot(), "rescue", "navigate", call, 61.0)
     assert b.veto and not b.available
@@ -394,9 +398,9 @@ def test_call_payloads_round_trip() -> None:
 
 
 def test_a_robot_that_learns_every_claim_done_before_the_spec_ends_the_mission() -> None:
-    c = coord("R2")
+    c = coord("R2", liars=1)  # one liar tolerated: a finish needs 4 of 5 acceptances, a relayed spec 2 relayers
     for sid in MISSION.ids:
-        for w in ("R1", "R3", "R4"):
+        for w in ("R1", "R3", "R4", "R5"):
             c.on_claim(Claim("rescue", sid, ("R1",), 1.0, 1, ClaimState.DONE), w, 5.0, late=True)
     assert c.on_spec(SPEC, 6.0, late=True, origin="R1") == [] and "rescue" not in c.runs  # one robot's relay
     c.on_spec(SPEC, 6.0, late=True, origin="R3")  # a second relayer: liars + 1
@@ -473,7 +477,10 @@ def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_
     assert of(r4.tick(6.0), fx.CatchUp)  # the jump may mean it missed claims: it re-reads them
     r4.on_claim(moved, "R3", 7.0)  # the holder hands it over
     assert r4.claims.get("rescue", "navigate") == moved
-    r4.on_claim(decided(replace(moved, holders=("R2",), epoch=3), "R1"), "R1", 8.0)  # the auctioneer moves it
+    away = decided(replace(moved, holders=("R2",), epoch=3), "R1")
+    refused(r4.on_claim(away, "R1", 8.0), "dropped R5 from navigate, live")  # not while its holder lives
+    r4.on_leave("R5", 8.0)
+    r4.on_claim(away, "R1", 8.0)  # the auctioneer moves a departed holder's work
     assert r4.claims.get("rescue", "navigate").holders == ("R2",)
 
 

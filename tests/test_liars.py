@@ -9,7 +9,13 @@ from ubswarm_mesh.mesh import effects as fx
 from ubswarm_mesh.mesh.claims import decision_refusal, supersedes
 from ubswarm_mesh.wire.messages import Bid, Claim, ClaimState
 
-from .test_coordinator import FLEET, MISSION, coord, of, planned
+from .test_coordinator import FLEET, MISSION, of, planned
+from .test_coordinator import coord as _coord
+
+
+def coord(rid: str, **kw):
+    """A coordinator of a fleet that tolerates one liar (the default for five robots)."""
+    return _coord(rid, **{"liars": 1, **kw})
 
 MID = "rescue"
 
@@ -385,9 +391,16 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     from .test_coordinator import deliver
 
     cs = world()
-    (sid,) = [s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",)][:1] or [None]
-    assert sid is not None, "the plan gives R5 a sub-task of its own"
-    due = 0.5 + OVERRUN_FACTOR * MISSION.subtask(sid).duration_s
+    mine = next(s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",))
+    for before in MISSION.subtask(mine).after:  # what comes before R5's work is finished: 4 acceptances each
+        cur = held(cs, before)
+        for c in cs.values():
+            for w in [r for r in FLEET.ids if r != c.rid][:4]:
+                c.on_claim(replace(cur, state=ClaimState.DONE), w, 100.0)
+        assert all(before in c.claims.done(MID) for c in cs.values())
+    sid = cs["R1"]._turn(MID, "R5")  # the sub-task R5 works on now, as every robot can tell
+    due = cs["R1"].overrun_due(MID, sid)  # its watch started with the finish before it, on every robot's clock
+    assert due == 100.0 + OVERRUN_FACTOR * MISSION.subtask(sid).duration_s
     before = {r: c.tick(due - 1.0) for r, c in cs.items()}  # not yet: nobody suspects, nobody calls
     assert not any(of(out, fx.CallForBids) for out in before.values())
     assert not any(c.suspects for c in cs.values())
@@ -396,7 +409,11 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     assert all(bid_from(c.snapshot(), MID, sid, early, due - 1.0).veto for r, c in cs.items() if r != "R5")
     after = {r: c.tick(due + 0.1) for r, c in cs.items()}
     assert all(c.suspects == {"R5"} for r, c in cs.items() if r != "R5")
+    assert not of(after["R1"], fx.CallForBids)  # the auctioneer suspects first and calls a margin later
     events = [e.body for e in of(after["R1"], fx.Publish) if isinstance(e.body, Event)]
+    call_at = due + 2 * MISSION.gains.t_out + cs["R1"].p.resync_s
+    after = {r: c.tick(call_at) for r, c in cs.items()}
+    due = call_at
     assert [(e.robot, e.event, e.detail) for e in events if e.event == EventType.SUSPECT] == [("R1", EventType.SUSPECT, "R5")]
     (call,) = [e for e in of(after["R1"], fx.CallForBids) if e.subtask == sid]
     assert call.call.reason == fx.CallReason.OVERRUN and call.call.dead == {"R5"}

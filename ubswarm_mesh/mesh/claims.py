@@ -140,10 +140,6 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
     prev = cur.holders if cur is not None and cur.state == ClaimState.HELD else ()
     e = cur.epoch if cur is not None else 0
     added = [h for h in claim.holders if h not in prev]
-    if departed is not None:
-        taken = sorted(h for h in prev if h not in claim.holders and h != writer and h not in departed)
-        if taken:
-            return f"{writer} dropped {', '.join(taken)} from {claim.subtask}, live and not suspect here"
     base = cur.utility if cur is not None and cur.state == ClaimState.HELD else 0.0
     if writer in prev and not added and claim.epoch == e + 1:
         if claim.utility > base * (1 + 1e-9):
@@ -156,6 +152,10 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
         return f"{writer} decided a holder set of {claim.subtask}, neither its holder nor the auctioneer"
     if writer in added and not auctioneer:
         return f"{writer} added itself to the holders of {claim.subtask}"
+    if departed is not None and claim.epoch == e + 1:  # (at one epoch, two decisions race: the order settles it)
+        taken = sorted(h for h in prev if h not in claim.holders and h != writer and h not in departed)
+        if taken:
+            return f"{writer} dropped {', '.join(taken)} from {claim.subtask}, live and not suspect here"
     ours = [b for b in claim.bids if b.mission == claim.mission and b.subtask == claim.subtask and valid(b)]
     best: dict[str, Bid] = {}
     for b in ours:

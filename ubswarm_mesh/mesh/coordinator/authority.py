@@ -167,13 +167,14 @@ class Authority(State):
             return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
         # the next epoch, or the same one decided differently (two auctioneers raced; the total
         # order settles it): a holder's release, or a decision that follows from its round's bids
-        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer), departed=self.departed())
+        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer), departed=self.departed((mid, sid)))
         return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
 
-    def departed(self) -> frozenset[str]:
-        """The fleet robots whose work another may take over, as this robot sees them: gone from
-        the mesh, or suspects.  Pure."""
-        return frozenset((self.p.fleet - self.live - {self.rid}) | self.suspects)
+    def departed(self, k: tuple[str, str]) -> frozenset[str]:
+        """The fleet robots whose work of ``k`` another may take over, as this robot sees them: gone
+        from the mesh, suspects, and itself once it overran ``k`` by its own clock.  Pure."""
+        me = {self.rid} if k in self._overran else set()
+        return frozenset((self.p.fleet - self.live - {self.rid}) | self.suspects | me)
 
     def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
         """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
@@ -181,7 +182,7 @@ class Authority(State):
         epochs) is taken once ``liars + 1`` fleet robots relayed that same claim."""
         if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
             if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by),
-                                departed=self.departed()) is None:
+                                departed=self.departed((claim.mission, claim.subtask))) is None:
                 return True
         return self._witness(("claim", claim), writer)
 
@@ -211,6 +212,13 @@ class Authority(State):
                 self._held_since[k] = (claim.epoch, claim.holders[0], now)  # the overrun watch starts
         else:
             self._held_since.pop(k, None)
+            run = self.runs.get(claim.mission)
+            if claim.state == ClaimState.DONE and run is not None:
+                # what waited for this finish, or for its finisher to be free, may be its holder's turn now
+                for st in run.spec.mission.subtasks:
+                    w = self._held_since.get((claim.mission, st.id))
+                    if w is not None and (claim.subtask in st.after or w[1] in claim.holders):
+                        self._held_since[(claim.mission, st.id)] = (w[0], w[1], now)
         acc = self._accepted.get(k)
         if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]
                                 or (claim.epoch == acc[0] and claim.holders[:1] != acc[1][:1])):

@@ -192,6 +192,7 @@ class State:
         # out of auctions here until an operator restores them
         self.suspects: set[str] = set()
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
+        self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
@@ -240,6 +241,7 @@ class State:
         """Everything kept about a mission, but its record."""
         self.runs.pop(mid, None)
         self.claims.forget(mid)
+        self._overran = {k for k in self._overran if k[0] != mid}
         for table in (self.writers, self._accepted, self._acks, self._held_since):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]

@@ -177,7 +177,12 @@ class Timers(State):
         (``bids.bid_from``)."""
         first = c.holders[0]
         k = (mid, st.id)
-        if first == self.rid or k in self._finished:
+        if k in self._finished:
+            return []
+        if first == self.rid:  # its own overrun: it takes the others' re-auction of it (claims.decision_refusal)
+            due = self.overrun_due(mid, st.id)
+            if due is not None and now >= due and self._turn(mid, first) == st.id:
+                self._overran.add(k)
             return []
         if first not in self.suspects:
             if self._turn(mid, first) != st.id:
