@@ -73,8 +73,13 @@ coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coord
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-_MEMORIES_KEPT = 16
-CLOSED_WAIT_S = 0.1  # wall seconds: a loop's longest step (its pause time) plus a margin  # behaviour memories of missions no longer running that a proxy keeps
+_MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
+CLOSED_WAIT_S = 0.1  # wall seconds: a loop's longest step (its pause time) plus a margin
+# Liveness is token and status (docs/design.md "Liveness: token and status"): a robot whose status
+# was not heard for SILENT_PERIODS of this proxy's status periods (the fleet shares one rate), and
+# at least SILENT_FLOOR_S wall seconds, is not live even while its token exists
+SILENT_PERIODS = 5
+SILENT_FLOOR_S = 1.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,6 +145,11 @@ class RobotProxy(Exchange, RobotIO):
             closed_s=0.0 if o.driven else 0.75 * o.lease_s * speed,
             closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
             stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
+            # a token still there a lease plus twice that bound after its robot's last status is a
+            # copy (a process's own token goes within a lease of its last message); a driven run
+            # has no statuses on a network
+            silent_s=0.0 if o.driven else self.silent_wall_s(o) * speed,
+            ghost_s=0.0 if o.driven else (o.lease_s + 2 * self.silent_wall_s(o)) * speed,
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
@@ -195,6 +205,11 @@ class RobotProxy(Exchange, RobotIO):
             client_alive=lambda cid: bool(self.session.alive(self.keys.client(cid), timeout=1.0)),
             writes_from=self._hal_writes_refused,
         )
+
+    @staticmethod
+    def silent_wall_s(o: ProxyOptions) -> float:
+        """Wall seconds without a robot's status after which it is not live, token or not."""
+        return max(SILENT_PERIODS / o.status_hz, SILENT_FLOOR_S)
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
@@ -496,6 +511,8 @@ class RobotProxy(Exchange, RobotIO):
     def _tick(self) -> None:
         now = self.clock.now()
         c = self.coord
+        for rid, at in list(self._heard.items()):  # the statuses heard since (Zenoh's threads write)
+            c.on_heard(rid, at)
         self._apply(c.tick(now))
         self._apply(c.on_overridden(self.hal_server.overridden() if self._jobs else frozenset(), now))
         if c.stepping:

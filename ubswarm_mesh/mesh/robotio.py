@@ -154,7 +154,9 @@ class RobotIO:
         return Status(
             self.rid, self._robot_state(), p.x, p.y, p.theta, self._battery() if battery is None else battery,
             self.robot.slip, self.coord.mode(),
-            held, devices, self.interpreter.response_times(), self.drops.total + sum(self.coord.evicted.values()),
+            # what it dropped: bad messages, entries bounded tables evicted, tokens it found were copies
+            held, devices, self.interpreter.response_times(),
+            self.drops.total + sum(self.coord.evicted.values()) + sum(self.coord.ghosts.values()),
             getattr(self.clock, "speed", 1.0),
         )
 

@@ -70,8 +70,14 @@ class Membership(State):
 
     @_changes
     def on_join(self, rid: str, now: float) -> list[Effect]:
+        """``rid``'s liveliness token appeared: live at once (its status has ``silent_s`` to come)."""
         if rid not in self.p.fleet or rid == self.rid:
             return []
+        self.tokens.add(rid)
+        self._token_at[rid] = now
+        return self._came(rid, now)
+
+    def _came(self, rid: str, now: float) -> list[Effect]:
         out: list[Effect] = []
         if rid not in self.live:
             self.live.add(rid)
@@ -98,18 +104,73 @@ class Membership(State):
 
     @_changes
     def on_leave(self, rid: str, now: float) -> list[Effect]:
-        if rid not in self.live or rid == self.rid:
+        """``rid``'s liveliness token went (Zenoh says so once no session holds a copy of it)."""
+        if rid == self.rid:
             return []
-        self.live.discard(rid)
+        self.tokens.discard(rid)
+        self._token_at.pop(rid, None)
+        self._ghosted.discard(rid)
+        if rid not in self.live:
+            return []  # already gone here: its status fell silent first
         closed = self.closed(rid, now)
+        return self._went(rid, now, closed, "(its links closed)" if closed else "(silent)")
+
+    def _went(self, rid: str, now: float, closed: bool, why: str) -> list[Effect]:
+        self.live.discard(rid)
         self.left[rid] = (now, closed)
-        out: list[Effect] = [Journal("declared_dead", holders=(rid,)),
-                             self._say(LogLevel.INFO, "%s left (%s)", rid, "its links closed" if closed else "silent")]
+        out: list[Effect] = [Journal("declared_dead", holders=(rid,)), self._say(LogLevel.INFO, "%s left %s", rid, why)]
         if len(self.live) == 1 and len(self.p.fleet) > 1:
             # every peer vanished at once: far likelier that we were cut off
             self.cut_off = True
             out.append(self._say(LogLevel.WARNING, "every peer vanished; assuming this robot was cut off"))
         return out + self._pause_if_no_quorum(now)
+
+    def _last_sign(self, rid: str) -> float:
+        """When ``rid`` last gave a sign of life here: its last status heard, or its token appearing."""
+        return max(self.heard.get(rid, -math.inf), self._token_at.get(rid, -math.inf))
+
+    def check_live(self, now: float) -> list[Effect]:
+        """Liveness is token *and* status (docs/design.md "Liveness: token and status"): a robot
+        whose token exists but whose status was not heard for ``silent_s`` is no longer live (it
+        left silent: a frozen or cut robot before its lease ends, or a dead one whose token a
+        stranger copies, as Zenoh undeclares a token only when no session holds it); heard again,
+        it is live again.  A token still there ``ghost_s`` after its robot's last sign of life is
+        reported as a second copy of it, once per copy (``ghosts``).  Called by ``tick``."""
+        if self.p.silent_s <= 0:
+            return []
+        out: list[Effect] = []
+        for rid in sorted(self.tokens):
+            quiet = now - self._last_sign(rid)
+            if quiet <= self.p.silent_s:
+                self._ghosted.discard(rid)
+                if rid not in self.live:
+                    out += self._came(rid, now)
+                continue
+            if rid in self.live:
+                out += self._went(rid, now, False, f"(silent): its token stays, but no status came for {quiet:.1f} s")
+            if self.p.ghost_s and quiet > self.p.ghost_s and rid not in self._ghosted:
+                self._ghosted.add(rid)
+                self.ghosts[rid] += 1
+                detail = (f"two tokens for {rid}: its token outlived its last status by {quiet:.1f} s, longer than "
+                          f"any process keeps its own; another session holds a copy (or {rid}'s program hangs "
+                          "with its session up); it is not counted live")
+                out += [self._say(LogLevel.WARNING, "%s", detail), Publish(Event(self.rid, EventType.ERROR, detail=detail))]
+        if out:
+            self.version += 1
+        return out
+
+    def live_deadlines(self) -> list[float]:
+        """When :meth:`check_live` has something to do next, robot by robot (for ``next_deadline``)."""
+        if self.p.silent_s <= 0:
+            return []
+        at: list[float] = []
+        for rid in self.tokens:
+            last = self._last_sign(rid)
+            if rid in self.live:
+                at.append(last + self.p.silent_s + 1e-9)
+            elif self.p.ghost_s and rid not in self._ghosted:
+                at.append(last + self.p.ghost_s + 1e-9)
+        return at
 
     def _pause_if_no_quorum(self, now: float) -> list[Effect]:
         """Quorum just went (a token or a transport lost): the jobs stand still from this call on,

@@ -56,6 +56,12 @@ class Params:
     # jobs that were not ticked for this long (a frozen process, a stalled host) stand still until
     # the claims are re-read: meanwhile the others may have declared this robot dead; 0: never
     stall_s: float = 0.0
+    # Liveness is token and status (docs/design.md "Liveness: token and status"): a robot whose
+    # token exists is live only while its status was heard (or its token appeared) within
+    # ``silent_s``; a token still there ``ghost_s`` after its robot's last status is reported as a
+    # second copy of it (no process keeps its own token a lease past its last message); 0: off
+    silent_s: float = 0.0
+    ghost_s: float = 0.0
     liars: int = 1  # lying members tolerated: a relayed spec or claim this robot cannot check needs liars + 1 relayers
     entries: tuple[Robot, ...] = ()  # the fleet file's robots: a bid is capped at what its entry makes possible
 
@@ -68,7 +74,7 @@ class Params:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Params.{name} must be a positive number of seconds, got {v!r}")
-        for name in ("closed_s", "closed_wait_s", "stall_s"):
+        for name in ("closed_s", "closed_wait_s", "stall_s", "silent_s", "ghost_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"Params.{name} must be zero (off) or a positive number of seconds, got {v!r}")
@@ -76,6 +82,11 @@ class Params:
             raise ValueError(
                 f"Params.closed_wait_s ({self.closed_wait_s}) must be positive and at most orphan_wait_s "
                 f"({self.orphan_wait_s}) when closed_s is set: give it the holder's pause time plus a margin"
+            )
+        if self.ghost_s and not self.ghost_s > self.silent_s > 0:
+            raise ValueError(
+                f"Params.ghost_s ({self.ghost_s}) needs silent_s set and must exceed it ({self.silent_s}): "
+                "give it the lease plus a margin over the silence bound"
             )
         if self.orphan_wait_s <= self.fence_s:
             raise ValueError(
@@ -167,7 +178,11 @@ class State:
         self.writers: dict[tuple[str, str], str] = {}  # who wrote the current claim
         self.runs: dict[str, _Run] = {}
         self.records: dict[str, Record] = {}
-        self.live: set[str] = {robot.id}
+        self.live: set[str] = {robot.id}  # fleet robots live here: token and status (membership)
+        self.tokens: set[str] = set()  # fleet robots (not this one) whose liveliness token exists
+        self._token_at: dict[str, float] = {}  # fleet robot -> when its token last appeared
+        self.ghosts: Counter[str] = Counter()  # fleet robot -> times its token outlived it (a copy held)
+        self._ghosted: set[str] = set()  # robots whose present token is reported as a copy
         self.heard: dict[str, float] = {}  # fleet robot -> when the host last heard a message from it
         self.left: dict[str, tuple[float, bool]] = {}  # fleet robot -> (when its token went, by a close?)
         self._last_tick: float | None = None

@@ -29,8 +29,8 @@ from .state import Phase, State
 
 class Timers(State):
     def tick(self, now: float) -> list[Effect]:
-        """Timers: quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
-        out: list[Effect] = []
+        """Timers: liveness, quorum and fencing, the initial plan, orphans, retries, jobs, republishing."""
+        out: list[Effect] = self.check_live(now)
         for token, at in list(self._asked_at.items()):
             if token not in self._inflight and token not in self._confirming:
                 del self._asked_at[token]
@@ -161,6 +161,7 @@ class Timers(State):
         ticks then or on an event, never on a period that finds nothing to do; None when no
         timer runs.  Pure."""
         at = [self._last_republish + self.p.republish_s] if len(self.claims) else []
+        at += self.live_deadlines()
         if self.jobs and self._unfresh_since is not None:
             at.append(self._unfresh_since + self.p.fence_s)
         if self.jobs and self.p.stall_s and self._last_tick is not None:

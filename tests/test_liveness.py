@@ -1,0 +1,144 @@
+"""Liveness is token and status (docs/design.md "Liveness: token and status"): a robot whose token
+exists but whose status stopped is not live after ``silent_s``; a token that outlives its robot's
+last status by ``ghost_s`` is reported as a copy; a token that goes while its status is recent is
+still a close, taken over fast.  Pure coordinators, time passed in."""
+
+from __future__ import annotations
+
+import pytest
+
+from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.coordinator import Coordinator, Params
+from ubswarm_mesh.wire.messages import Event, EventType
+
+from .test_coordinator import FLEET, IDS, coord, of, planned, starts
+from .test_takeover import CLOSED, crash_calls
+
+LIVE = dict(CLOSED, silent_s=1.0, ghost_s=4.0)  # orphan wait 5 s (test_coordinator's), lease 1 s
+
+
+def swarm(**kw) -> dict[str, Coordinator]:
+    cs = {r: coord(r, **kw) for r in FLEET.ids}
+    planned(cs)
+    return cs
+
+
+def hear(c: Coordinator, t: float, but: tuple[str, ...] = ()) -> None:
+    """``c`` hears every other robot's status at ``t`` (but those of ``but``)."""
+    for r in IDS - {c.rid, *but}:
+        c.on_heard(r, t)
+
+
+def lines(effects: list) -> list[str]:
+    return [e.fmt % e.args for e in of(effects, fx.Log)]
+
+
+def ghost_events(effects: list) -> list[Event]:
+    return [e.body for e in of(effects, fx.Publish)
+            if isinstance(e.body, Event) and e.body.event == EventType.ERROR and "two tokens" in e.body.detail]
+
+
+def test_a_robot_whose_token_stays_but_whose_status_stops_leaves_silent_and_is_taken_over_slowly() -> None:
+    r1 = swarm(**LIVE)["R1"]
+    for t in (1.0, 5.0, 9.0):
+        hear(r1, t)
+        r1.tick(t)
+    hear(r1, 10.0, but=("R3",))  # R3's status stops at 9.0; its token stays (a copy of it lives)
+    r1.tick(9.9)
+    assert "R3" in r1.live
+    assert r1.next_deadline(9.9) == pytest.approx(10.0, abs=1e-6)  # the loop wakes when its silence is due
+    out = r1.tick(10.05)
+    assert "R3" not in r1.live and "R3" in r1.tokens
+    assert r1.left["R3"] == (10.05, False)  # never a close: a silence says nothing of how it ended
+    assert any("R3 left (silent): its token stays" in s for s in lines(out))
+    assert of(out, fx.Journal) == [fx.Journal("declared_dead", holders=("R3",))]
+    hear(r1, 15.0, but=("R3",))
+    assert not crash_calls(r1, 15.0)  # lease + fence after the orphan was seen, as for a silent cut
+    calls = crash_calls(r1, 15.06)
+    assert calls and all(c.call.dead == {"R3"} for c in calls)
+
+
+def test_a_token_that_outlives_its_robots_status_is_reported_as_a_copy_once() -> None:
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    hear(r1, 12.0, but=("R3",))
+    assert not ghost_events(r1.tick(12.0))  # silent, not yet a copy
+    assert r1.ghosts["R3"] == 0
+    assert r1.next_deadline(12.0) == pytest.approx(13.0, abs=1e-6)
+    hear(r1, 13.0, but=("R3",))
+    out = r1.tick(13.01)
+    assert r1.live == set(IDS) - {"R3"}
+    (ev,) = ghost_events(out)
+    assert ev.robot == "R1" and "two tokens for R3" in ev.detail
+    assert any("two tokens for R3" in s for s in lines(out))
+    assert r1.ghosts["R3"] == 1
+    assert not ghost_events(r1.tick(14.0)) and r1.ghosts["R3"] == 1  # one report per copy
+    r1.on_leave("R3", 20.0)  # the copy withdrawn: nothing more to do, it had already left
+    assert "R3" not in r1.tokens and r1.left["R3"][0] < 20.0
+
+
+def test_a_robot_heard_again_is_live_again_and_its_work_stays_with_it() -> None:
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    hear(r1, 10.0, but=("R3",))
+    r1.tick(10.5)
+    assert "R3" not in r1.live
+    hear(r1, 11.0)  # its status again (a loaded machine, a short stall)
+    out = r1.tick(11.0)
+    assert "R3" in r1.live
+    assert fx.Journal("alive", holders=("R3",)) in of(out, fx.Journal)
+    for t in (14.0, 15.6, 17.0):
+        hear(r1, t)
+        assert not crash_calls(r1, t)
+
+
+def test_a_killed_process_without_a_copy_of_its_token_is_still_taken_over_fast() -> None:
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.8)
+    r1.tick(9.8)
+    r1.on_leave("R3", 10.0)  # its token went 0.2 s after its last status: its links closed
+    assert r1.left["R3"] == (10.0, True)
+    hear(r1, 10.05, but=("R3",))
+    assert not crash_calls(r1, 10.05)
+    calls = crash_calls(r1, 10.1)
+    assert calls and all(c.call.dead == {"R3"} for c in calls)
+
+
+def test_a_token_that_appears_gives_its_robot_the_bound_to_send_a_status() -> None:
+    c = Coordinator(FLEET.robot("R1"), Params(IDS, fence_s=1.0, orphan_wait_s=5.0, **LIVE))
+    for r in IDS:
+        c.on_join(r, 100.0)
+    c.tick(100.5)
+    assert c.live == set(IDS)  # no status yet, but the tokens are new
+    hear(c, 100.8, but=("R5",))
+    c.tick(101.2)
+    assert c.live == set(IDS) - {"R5"}  # a token that never came with a status is not life
+
+
+def test_a_robot_that_stops_hearing_every_status_counts_itself_cut_off_and_pauses() -> None:
+    r3 = swarm(**LIVE)["R3"]
+    hear(r3, 1.0)
+    (start,) = starts(r3, 1.0)
+    assert r3.stepping
+    out = r3.tick(2.5)  # nothing heard from anyone since 1.0 (its subscriber, its links...)
+    assert r3.cut_off and r3.paused and not r3.stepping
+    assert of(out, fx.StopWheels)
+
+
+def test_with_the_bound_off_a_token_alone_is_life_as_before() -> None:
+    r1 = swarm(**CLOSED)["R1"]
+    for t in (5.0, 50.0, 500.0):
+        assert not ghost_events(r1.tick(t))
+    assert r1.live == set(IDS)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(ghost_s=4.0), "ghost_s .* needs silent_s"),
+    (dict(silent_s=2.0, ghost_s=2.0), "must exceed"),
+    (dict(silent_s=-1.0), "silent_s must be zero"),
+])
+def test_bad_liveness_bounds_are_one_clear_error(kw: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Params(IDS, **kw)
