@@ -1,19 +1,27 @@
 """Dead process or silent cut, with real processes: a kill -9 of a holder is seen as its links
 closing and its sub-task is re-auctioned by the survivors; a SIGSTOP is a silent cut, and the
-thawed holder does no work on the sub-task re-auctioned meanwhile.  Asserted from what the
-proxies say and publish (their coordinators' log lines, claims, statuses), not from time."""
+thawed holder does no work on the sub-task re-auctioned meanwhile.  Liveness is token and status:
+with a stranger holding a copy of the holder's token (Zenoh then sends no DELETE for it), a kill -9
+or a SIGSTOP is seen as the holder's status stopping, the copy is reported and the work is taken
+over all the same.  Asserted from what the proxies say and publish (their coordinators' log lines,
+claims, statuses, events), not from time."""
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from ubswarm_mesh.kb import load_mission
 from ubswarm_mesh.wire import codec
-from ubswarm_mesh.wire.messages import RobotState, Status
+from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
+from ubswarm_mesh.wire.messages import Event, EventType, RobotState, Status
 
 from .meshproc import RESCUE, Proc, Swarm
 from .test_mesh_faults import wait_claim
@@ -72,10 +80,81 @@ def _taken_over(sw: Swarm, subtask: str, old: str, timeout: float = 60.0):  # ty
     raise AssertionError(f"{subtask} was never taken over from {old}")
 
 
-def test_a_thawed_holder_does_no_work_on_its_reauctioned_subtask(swarm: Swarm) -> None:
+@contextmanager
+def ghost_token(sw: Swarm, rid: str) -> Iterator[None]:
+    """A stranger (a plain ``zenoh.open`` session, no ubswarm code) holds a copy of ``rid``'s token."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("listen/endpoints", json.dumps([loopback_endpoint(free_port())]))
+    cfg.insert_json5("connect/endpoints", json.dumps(sw.endpoints()))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    evil = zenoh.open(cfg)
+    try:
+        token = evil.liveliness().declare_token(sw.keys.alive(rid))
+        try:
+            yield
+        finally:
+            token.undeclare()
+    finally:
+        evil.close()
+
+
+@contextmanager
+def ghost_reports(sw: Swarm, rid: str) -> Iterator[list[Event]]:
+    """The error events robots publish about a second token for ``rid``."""
+    got: list[Event] = []
+    lock = threading.Lock()
+
+    def on_event(key: str, payload: bytes) -> None:
+        env = codec.decode(payload)
+        if isinstance(env.body, Event) and env.body.event == EventType.ERROR and f"two tokens for {rid}" in env.body.detail:
+            with lock:
+                got.append(env.body)
+
+    sw.tool()
+    sub = sw.session.subscribe(sw.keys.robots("event"), on_event)
+    try:
+        yield got
+    finally:
+        sub.close()
+
+
+def test_a_killed_holder_is_taken_over_though_a_stranger_holds_a_copy_of_its_token(swarm: Swarm) -> None:
     mission = load_mission(RESCUE)
     start_verbose(swarm)
     ctl = swarm.tool()
+    with ghost_reports(swarm, "R3") as reports, ghost_token(swarm, "R3"):
+        ctl.start(mission)
+        wait_claim(swarm, "navigate", "R3")
+        before = ctl.statuses(timeout=2.0)["R1"].dropped
+        swarm.procs["R3"].kill(signal.SIGKILL)
+        # no DELETE comes for alive/R3 (the copy lives): its status stopping is what counts
+        swarm.procs["R1"].expect("R3 left (silent): its token stays")
+        c = _taken_over(swarm, "navigate", "R3")
+        assert c.epoch >= 2 and "R3" not in c.holders
+        swarm.procs["R1"].expect("two tokens for R3")
+        summary = ctl.follow(mission.id, timeout=180.0)
+        assert summary["complete"], summary
+        assert "R3" not in summary["claims"]["navigate"]["holders"]
+        statuses = ctl.statuses(timeout=2.0)
+    assert reports and {e.robot for e in reports} <= set(ROBOTS) - {"R3"}, reports
+    assert statuses["R1"].dropped >= before + 1  # the copy is counted in R1's status
+
+
+@pytest.mark.parametrize("copy", [False, True], ids=["token-alone", "copy-of-its-token"])
+def test_a_thawed_holder_does_no_work_on_its_reauctioned_subtask(swarm: Swarm, copy: bool) -> None:
+    """SIGSTOP: a silent cut.  With a copy of the holder's token held by a stranger, its token never
+    goes; its status stopping is the silence, and everything else is as before."""
+    mission = load_mission(RESCUE)
+    start_verbose(swarm)
+    ctl = swarm.tool()
+    with ExitStack() as stack:
+        if copy:
+            stack.enter_context(ghost_token(swarm, "R3"))
+        _thawed_holder(swarm, mission, ctl)
+
+
+def _thawed_holder(swarm: Swarm, mission, ctl) -> None:  # type: ignore[no-untyped-def]
     statuses: list[tuple[float, Status]] = []  # (sent at, on the mission clock; the status)
     lock = threading.Lock()
 
