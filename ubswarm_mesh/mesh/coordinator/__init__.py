@@ -38,6 +38,11 @@ Rules (docs/design.md "Coordinator" gives the reasons):
   silent cut").  A bidder that still sees a "dead" holder alive
   vetoes the crash auction (a caller cut off link by link must not take the
   work of robots the others still see).
+* **Liveness.**  A robot is live while its liveliness token exists *and* its
+  status was heard within ``silent_s`` (``check_live``): a copy of a dead
+  robot's token, which Zenoh keeps declared, does not keep it live; it leaves
+  silent, and a token outliving its status by ``ghost_s`` is reported as a
+  second copy (docs/design.md "Liveness: token and status").
 * **Initial plan.**  Every robot publishes its utilities; the auctioneer
   gathers them and publishes the epoch-1 claims of the whole plan.  Any robot
   that becomes auctioneer while a mission has no claims gathers again, so a
