@@ -126,7 +126,7 @@ def test_a_killed_holder_is_taken_over_though_a_stranger_holds_a_copy_of_its_tok
     with ghost_reports(swarm, "R3") as reports, ghost_token(swarm, "R3"):
         ctl.start(mission)
         wait_claim(swarm, "navigate", "R3")
-        before = ctl.statuses(timeout=2.0)["R1"].dropped
+        before = _status(swarm, "R1").dropped
         swarm.procs["R3"].kill(signal.SIGKILL)
         # no DELETE comes for alive/R3 (the copy lives): its status stopping is what counts
         swarm.procs["R1"].expect("R3 left (silent): its token stays")
@@ -136,9 +136,19 @@ def test_a_killed_holder_is_taken_over_though_a_stranger_holds_a_copy_of_its_tok
         summary = ctl.follow(mission.id, timeout=180.0)
         assert summary["complete"], summary
         assert "R3" not in summary["claims"]["navigate"]["holders"]
-        statuses = ctl.statuses(timeout=2.0)
+        after = _status(swarm, "R1").dropped
     assert reports and {e.robot for e in reports} <= set(ROBOTS) - {"R3"}, reports
-    assert statuses["R1"].dropped >= before + 1  # the copy is counted in R1's status
+    assert after >= before + 1  # the copy is counted in R1's status
+
+
+def _status(sw: Swarm, rid: str, timeout: float = 60.0) -> Status:
+    import time
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = sw.tool().statuses(timeout=2.0).get(rid)
+        if st is not None:
+            return st
+    raise AssertionError(f"no status of {rid} in {timeout} s")
 
 
 @pytest.mark.parametrize("copy", [False, True], ids=["token-alone", "copy-of-its-token"])
