@@ -20,6 +20,7 @@ __all__ = [
     "FIELD_RANGES",
     "MAX_SUBTASKS",
     "MAX_ACTIVE_MISSIONS",
+    "MAX_ACTIVE_SUBTASKS",
     "MAX_RECORDS",
     "MAX_UNKNOWN_MISSIONS",
     "UNKNOWN_CATCHUP_S",
@@ -91,6 +92,9 @@ FIELD_RANGES: dict[str, tuple[float, float]] = {
 # --- what a peer keeps from the network
 MAX_SUBTASKS = 256  # sub-tasks in one mission spec
 MAX_ACTIVE_MISSIONS = 64  # missions running at once on one robot; a spec past it is refused
+# sub-tasks of all missions running at once on one robot: its utility message lists each, so a spec
+# past it is refused (else that message no longer encodes, and the robot logs it at every tick)
+MAX_ACTIVE_SUBTASKS = MAX_SEQUENCE
 MAX_RECORDS = 64  # finished missions kept for queries (oldest forgotten first)
 MAX_UNKNOWN_MISSIONS = 16  # missions with claims but no spec yet (oldest evicted first)
 UNKNOWN_CATCHUP_S = 5.0  # at most one catch-up per this many seconds for claims of unknown missions

@@ -187,6 +187,7 @@ class Refusal(StrEnum):
     OUT_OF_SERVICE = "out_of_service"  # an assign to a robot the operator removed
     FULL = "full"  # a bounded table is full (missions, sub-tasks, claims of unknown missions)
     SPEED = "speed"  # a mission running at another clock speed than this robot's
+    SIGNATURE = "signature"  # with --secure: a spec without a valid seal of the supervisor or an operator
 
 
 @dataclass(frozen=True, slots=True)

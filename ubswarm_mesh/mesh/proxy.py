@@ -38,6 +38,7 @@ from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
 from ..keys import Keys, last_segment, matches_key, parse_key
 from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..security.signing import issuers_for
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Bid,
@@ -140,6 +141,7 @@ class RobotProxy(Exchange, RobotIO):
             closed_s=0.0 if o.driven else 0.75 * o.lease_s * speed,
             closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
             stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
+            issuers=issuers_for(getattr(getattr(session, "config", None), "tls", None)),  # --secure: signed specs only
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
@@ -471,8 +473,9 @@ class RobotProxy(Exchange, RobotIO):
                 self.refusals[e.reason] += 1
                 if e.report:
                     self._report_error(e.detail)
-                else:
-                    self.drops.drop(key or self.keys.all, DropReason.UNEXPECTED, e.detail)
+                else:  # forged specs are counted under one source: a flood of mission ids is one log line a second
+                    src = self.keys.spec_all if e.reason == fx.Refusal.SIGNATURE else key or self.keys.all
+                    self.drops.drop(src, DropReason.UNEXPECTED, e.detail)
             elif isinstance(e, fx.Log):
                 if coord_log.isEnabledFor(e.level):
                     coord_log.log(e.level, e.fmt, *e.args)

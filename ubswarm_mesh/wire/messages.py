@@ -36,6 +36,7 @@ __all__ = [
     "Bid",
     "ClaimState",
     "Claim",
+    "Seal",
     "MissionSpec",
     "SubtaskProgress",
     "Progress",
@@ -251,12 +252,22 @@ class Claim:
 
 
 @dataclass(frozen=True, slots=True)
+class Seal:
+    """The issuer's signature of a mission spec (security/signing.py): whoever relays the spec
+    relays the seal, and every robot checks it against the fleet CA."""
+
+    cert: str  # the issuer's certificate (DER, base64): signed by the fleet CA, CN <id>.<swarm>
+    sig: str  # its key's signature (base64) of the spec without the seal
+
+
+@dataclass(frozen=True, slots=True)
 class MissionSpec:
     mission: Mission
     mode: Mode = Mode.DECENTRALIZED
     started_at: float = 0.0  # mission clock time at which the task began (t = 0)
     speed: float = 1.0  # the run's clock speed-up; proxies on another speed refuse the mission
     stopped: bool = False  # `ubswarm mission stop` republishes the spec with this set
+    seal: Seal | None = None  # with --secure: the supervisor's or an operator's signature (None: plain mode)
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from ...keys import OPERATOR_IDS, SUPERVISOR_ID
 from ...limits import (
     MAX_ACTIVE_MISSIONS,
+    MAX_ACTIVE_SUBTASKS,
     MAX_RECORDS,
     MAX_SUBTASKS,
 )
@@ -45,23 +46,37 @@ class Runs(State):
     @_changes
     def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False, origin: str | None = None,
                 speed: float | None = None) -> list[Effect]:
-        """A mission spec.  ``origin`` (the envelope's; None: not checked) must be the supervisor or an
-        operator, or for a catch-up answer (``late``) a fleet robot, and then ``liars + 1`` fleet
-        robots must relay the same spec before it counts (no robot announces missions alone).  ``speed``: the host clock's
-        (None: not checked); a spec at another speed is refused, and reported unless late."""
+        """A mission spec: only the supervisor or an operator issues one; anyone may relay it.
+
+        With ``Params.issuers`` (``--secure``) every spec, put or relayed (``late``), must carry a
+        valid seal of theirs, whoever the envelope names; else it is refused (``SIGNATURE``).
+        Without (plain mode) ``origin`` (the envelope's; None: not checked) must be the supervisor
+        or an operator, or for a catch-up answer a fleet robot, and then ``liars + 1`` fleet robots
+        must relay the same spec before it counts, and a relayed stop counts for nothing (a robot
+        never relays one).  A stop ends only the run it names (same ``started_at``).  ``speed``:
+        the host clock's (None: not checked); a spec at another speed is refused, and reported
+        unless late."""
         mid = spec.mission.id
-        if origin is not None and origin not in (self.p.fleet | COMMANDERS if late else COMMANDERS):
+        if self.p.issuers is not None:
+            why = self.p.issuers.check(spec)
+            if why is not None:
+                return [Refused(Refusal.SIGNATURE, f"mission spec {mid} from {origin or 'a relay'} refused: {why}")]
+        elif origin is not None and origin not in (self.p.fleet | COMMANDERS if late else COMMANDERS):
             return [Refused(Refusal.ORIGIN, f"mission spec from {origin}, not the supervisor or an operator")]
-        if late and origin in self.p.fleet and mid not in self.runs and not self._witness(("spec", spec), origin):
-            return []  # a robot's relay of a spec: taken once liars + 1 fleet robots relayed the same one
+        elif late and origin in self.p.fleet:
+            if spec.stopped:
+                return []  # robots relay running missions only: a relayed stop is a robot's word alone
+            if mid not in self.runs and not self._witness(("spec", spec), origin):
+                return []  # a robot's relay of a spec: taken once liars + 1 fleet robots relayed the same one
         if speed is not None and not spec.stopped and abs(spec.speed - speed) > 1e-9:
             if late:
                 return []
             return [Refused(Refusal.SPEED, f"mission {mid} runs at speed {spec.speed:g} but this proxy's clock runs at "
                             f"{speed:g}; restart the peer with --speed {spec.speed:g}", report=True)]
         run = self.runs.get(mid)
-        if spec.stopped:
-            return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active else []
+        if spec.stopped:  # the stop of an earlier run of this mission id ends nothing
+            same = run is not None and abs(run.spec.started_at - spec.started_at) <= 1e-9
+            return self._end(mid, Outcome.STOPPED, now) if same and run.active else []
         if run is not None:
             if run.active or late:
                 return []  # known; an old copy from a peer that has not heard of the end
@@ -73,6 +88,11 @@ class Runs(State):
         if sum(1 for r in self.runs.values() if r.active) >= MAX_ACTIVE_MISSIONS:
             self.evicted["missions"] += 1
             return [Refused(Refusal.FULL, f"{MAX_ACTIVE_MISSIONS} missions already run here; mission {mid} refused")]
+        busy = sum(len(r.spec.mission.subtasks) for r in self.runs.values() if r.active)
+        if busy + len(spec.mission.subtasks) > MAX_ACTIVE_SUBTASKS:
+            self.evicted["missions"] += 1
+            return [Refused(Refusal.FULL, f"missions running here have {busy} sub-tasks; mission {mid} would take "
+                            f"them past {MAX_ACTIVE_SUBTASKS}: refused")]
         self._unknown.pop(mid, None)
         participating = not spec.mission.robots or self.rid in spec.mission.robots
         phase = Phase.PLANNING if participating else Phase.OBSERVING

@@ -8,7 +8,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ...kb.model import Mission, Robot
 from ...limits import MAX_ACTIVE_MISSIONS, MAX_UNKNOWN_MISSIONS
@@ -16,6 +16,9 @@ from ...wire.messages import Claim, DeviceState, MissionSpec, Mode, Record
 from ..claims import ClaimTable
 from ..effects import Log, LogLevel
 from ..records import RunRecord
+
+if TYPE_CHECKING:
+    from ...security.signing import SpecIssuers
 
 __all__ = ["Params", "Phase", "State", "REMOVED", "ADDED"]
 
@@ -58,6 +61,9 @@ class Params:
     stall_s: float = 0.0
     liars: int = 1  # lying members tolerated: a relayed spec or claim this robot cannot check needs liars + 1 relayers
     entries: tuple[Robot, ...] = ()  # the fleet file's robots: a bid is capped at what its entry makes possible
+    # with --secure: whose signed specs count (the fleet CA and the supervisor's and operators' ids);
+    # every spec, put or relayed, must carry a valid seal of theirs.  None (plain mode): origin checks only
+    issuers: SpecIssuers | None = None
 
     def __post_init__(self) -> None:
         if not self.fleet:
