@@ -17,7 +17,13 @@ from ubswarm_mesh.mesh import effects as fx
 from ubswarm_mesh.mesh.coordinator import Coordinator, Params
 from ubswarm_mesh.security.identity import identities
 from ubswarm_mesh.security.pki import Pki, load_pki, make_pki
-from ubswarm_mesh.security.signing import SpecIssuers, SpecSigner, issuers_for, signed_bytes, signer_for
+from ubswarm_mesh.security.signing import (
+    SpecIssuers,
+    SpecSigner,
+    issuers_for,
+    signed_bytes,
+    signer_for,
+)
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import MissionSpec, Mode, Seal
 

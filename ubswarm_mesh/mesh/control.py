@@ -16,8 +16,8 @@ from typing import Any
 from ..clock import Clock
 from ..kb.model import Mission
 from ..keys import Keys
-from ..security.signing import signer_for
-from ..wire.guard import Decoder, DropCounter
+from ..security.signing import issuers_for, signer_for
+from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
     Claim,
@@ -54,7 +54,9 @@ class MissionControl:
         self._decoder = Decoder(self.drops)
         self.outbox = Outbox(session, keys, origin, clock)
         # with --secure as the supervisor or an operator: every spec sent carries this identity's seal
-        self.signer = signer_for(getattr(getattr(session, "config", None), "tls", None))
+        tls = getattr(getattr(session, "config", None), "tls", None)
+        self.signer = signer_for(tls)
+        self.issuers = issuers_for(tls)  # and only specs with a valid seal are read back
 
     def _send(self, key: str, body: Any) -> None:
         self.outbox.send_to(key, body)
@@ -106,6 +108,10 @@ class MissionControl:
         for key, payload in self.session.get(self.keys.spec_all, timeout=timeout):
             body = self._decode(key, payload)
             if isinstance(body, MissionSpec):
+                why = None if self.issuers is None else self.issuers.check(body)
+                if why is not None:  # a robot's catch-up answer it made up: not the mission the swarm runs
+                    self.drops.drop(self.keys.spec_all, DropReason.UNEXPECTED, f"mission spec {body.mission.id}: {why}")
+                    continue
                 out[body.mission.id] = body
         return out
 
