@@ -59,9 +59,10 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
     op = session("operator", op_port, (port,))
     liar = session("R5", liar_port, (port, op_port))
     ctl = MissionControl(op, keys, ScaledClock(SPEED, epoch=0.0))
-    assert ctl.signer is not None and ctl.issuers is not None  # the operator's session signs what it starts
+    assert ctl.outbox.signer is not None and ctl.issuers is not None  # the operator's session signs what it starts
     stop = threading.Event()
     answered: list[int] = []
+    flapper: threading.Thread | None = None
     try:
         assert ctl.wait_for_peers(120, n=len(ROBOTS)), (tmp_path / "peer.log").read_text()[-3000:]
         # the forged missions (the flood first: 17 x 256 sub-tasks overflowed every robot's utility message)
@@ -96,8 +97,8 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
                 time.sleep(0.2)
                 token = liar.declare_token(keys.alive("R5"))
 
-        t = threading.Thread(target=flap, daemon=True)
-        t.start()
+        flapper = threading.Thread(target=flap, daemon=True)
+        flapper.start()
         summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
         assert summary["complete"] and summary["outcome"] == "complete", summary
         # the work was really done: the mission took at least its longest sub-task
@@ -118,6 +119,8 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
             time.sleep(0.2)
     finally:
         stop.set()
+        if flapper is not None:
+            flapper.join(timeout=30)
         liar.close()
         op.close()
         peer.stop()

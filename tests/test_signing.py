@@ -68,7 +68,8 @@ def test_the_operator_and_the_supervisor_sign_and_every_robot_verifies_a_relayed
         # relayed: decoded and encoded again by a robot, the seal still holds
         relayed = codec.decode(codec.encode(codec.envelope(s, "R3", 7, 99.0))).body
         assert relayed == s and t.check(relayed) is None
-    # signing again replaces the seal; the bytes signed leave the seal out
+    # one spec, one seal (deterministic); signing again replaces the seal; the bytes signed leave it out
+    assert signer(pki, "operator").sign(spec()) == signer(pki, "operator").sign(spec())
     twice = signer(pki, "alice").sign(signer(pki, "operator").sign(spec()))
     assert t.check(twice) is None and signed_bytes(twice, SWARM) == signed_bytes(spec(), SWARM)
 
@@ -193,3 +194,37 @@ def test_specs_that_would_overflow_the_utility_message_are_refused_and_it_still_
             taken += 1
     assert taken == MAX_ACTIVE_SUBTASKS // MAX_SUBTASKS == 16
     codec.encode(codec.envelope(c.utility_message(), "R2", 1, 1.0))  # does not raise
+
+
+def test_an_issuers_outbox_seals_every_spec_it_publishes_and_a_robots_relays_seals_untouched(pkis) -> None:
+    """The one place specs are signed: the outbox of a session opened as the supervisor or an operator."""
+    import queue
+
+    from ubswarm_mesh.clock import ScaledClock
+    from ubswarm_mesh.keys import Keys
+    from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
+    from ubswarm_mesh.mesh.outbox import Outbox
+    from ubswarm_mesh.mesh.session import MeshConfig, open_session
+
+    pki, _ = pkis
+    keys, clock = Keys(SWARM), ScaledClock(1.0, epoch=0.0)
+    got: queue.Queue[MissionSpec] = queue.Queue()
+    sessions = {i: open_session(MeshConfig(listen=(loopback_endpoint(free_port()),), multicast_scouting=False,
+                                           scouting_delay_s=0.0, tls=pki.tls(i))) for i in ("supervisor", "R1")}
+    try:
+        for s in sessions.values():
+            s.subscribe(keys.spec_all, lambda _k, p: got.put(codec.decode(p).body))
+        sup, robot = (Outbox(sessions[i], keys, i, clock) for i in ("supervisor", "R1"))
+        assert sup.signer is not None and robot.signer is None
+        sup.send(spec())
+        sup.send(replace(signer(pki, "operator").sign(spec()), stopped=True))  # a stale seal: sealed anew
+        first, second = got.get(timeout=30), got.get(timeout=30)
+        assert trust(pki).check(first) is None and trust(pki).check(second) is None and second.stopped
+        relayed = signer(pki, "operator").sign(spec())
+        robot.send(relayed)
+        assert got.get(timeout=30) == relayed  # a robot relays the issuer's seal as it is
+        robot.send(spec())
+        assert got.get(timeout=30).seal is None  # and seals nothing of its own
+    finally:
+        for s in sessions.values():
+            s.close()

@@ -16,7 +16,7 @@ from typing import Any
 from ..clock import Clock
 from ..kb.model import Mission
 from ..keys import Keys
-from ..security.signing import issuers_for, signer_for
+from ..security.signing import issuers_for
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
@@ -54,15 +54,12 @@ class MissionControl:
         self._decoder = Decoder(self.drops)
         self.outbox = Outbox(session, keys, origin, clock)
         # with --secure as the supervisor or an operator: every spec sent carries this identity's seal
-        tls = getattr(getattr(session, "config", None), "tls", None)
-        self.signer = signer_for(tls)
-        self.issuers = issuers_for(tls)  # and only specs with a valid seal are read back
+        # with --secure the outbox seals every spec sent (as the supervisor or an operator), and
+        # only specs with a valid seal are read back
+        self.issuers = issuers_for(getattr(getattr(session, "config", None), "tls", None))
 
     def _send(self, key: str, body: Any) -> None:
         self.outbox.send_to(key, body)
-
-    def _signed(self, spec: MissionSpec) -> MissionSpec:
-        return spec if self.signer is None else self.signer.sign(spec)
 
     def command(self, cmd: Command) -> None:
         """Send a Command to its target robot."""
@@ -90,7 +87,7 @@ class MissionControl:
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
         spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
-        spec = self._signed(spec)
+        spec = self.outbox.sealed(spec)  # what is sent (sealing is deterministic)
         self._send(self.keys.spec(mission.id), spec)
         return spec
 
@@ -99,8 +96,7 @@ class MissionControl:
         spec = specs.get(mid)
         if spec is None:
             return False
-        self._send(self.keys.spec(mid), self._signed(
-            MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True)))
+        self._send(self.keys.spec(mid), MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True))
         return True
 
     def specs(self, timeout: float = 2.0) -> dict[str, MissionSpec]:

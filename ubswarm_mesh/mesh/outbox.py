@@ -11,6 +11,10 @@ sees a gap knows it missed a publication.  Replies to queries are encoded by
 the same outbox but do not advance that sequence: they carry the number of
 the origin's last publication (a reply is an answer to one asker, not part
 of the stream).
+
+With ``--secure`` as the supervisor or an operator, every mission spec an
+outbox publishes carries that identity's seal (security/signing.py: the one
+place specs are signed); a robot's outbox relays the seals it got untouched.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Any
 
 from ..clock import Clock
 from ..keys import Keys
+from ..security.signing import signer_for
 from ..wire import codec
 from ..wire.messages import (
     Bid,
@@ -81,6 +86,11 @@ class Outbox:
         self.clock = clock
         self._seq = first_seq
         self._lock = threading.Lock()
+        self.signer = signer_for(getattr(getattr(session, "config", None), "tls", None))  # issuers only
+
+    def sealed(self, body: Any) -> Any:
+        """``body``, a mission spec sealed by this outbox's identity if it issues specs (else as it is)."""
+        return self.signer.sign(body) if self.signer is not None and isinstance(body, MissionSpec) else body
 
     def _next(self) -> int:
         with self._lock:
@@ -101,7 +111,7 @@ class Outbox:
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""
-        env = self.envelope(body, **kw)
+        env = self.envelope(self.sealed(body), **kw)
         self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
 
     def send(self, body: Any, **kw: Any) -> None:

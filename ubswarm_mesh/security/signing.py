@@ -91,7 +91,10 @@ class SpecSigner:
         if isinstance(self._key, ed25519.Ed25519PrivateKey):
             sig = self._key.sign(data)
         elif isinstance(self._key, ec.EllipticCurvePrivateKey):
-            sig = self._key.sign(data, ec.ECDSA(hashes.SHA256()))
+            try:  # deterministic (RFC 6979) where the package has it: one spec, one seal
+                sig = self._key.sign(data, ec.ECDSA(hashes.SHA256(), deterministic_signing=True))
+            except TypeError:
+                sig = self._key.sign(data, ec.ECDSA(hashes.SHA256()))
         else:
             raise ConfigError(f"cannot sign with a {type(self._key).__name__}: an EC or Ed25519 key is needed "
                               "(the keys ubswarm certs makes are EC P-256)")
