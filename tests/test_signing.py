@@ -169,6 +169,9 @@ def test_without_issuers_a_relayed_spec_needs_liars_plus_one_relayers_and_a_rela
     c = coord("R2")  # plain mode, liars = 1
     s = spec()
     assert refused(c.on_spec(s, 1.0, origin="R5")) and "rescue" not in c.runs  # a robot never puts a spec
+    for name in ("tool", "supervisor", "EVIL"):  # only robots answer catch-ups: a relay in another name is made up
+        (r,) = refused(c.on_spec(s, 1.0, late=True, origin=name))
+        assert r.reason == fx.Refusal.ORIGIN and "rescue" not in c.runs
     assert c.on_spec(s, 1.0, late=True, origin="R5") == [] and "rescue" not in c.runs
     assert c.on_spec(s, 1.0, late=True, origin="R5") == [] and "rescue" not in c.runs  # the same relayer twice
     c.on_spec(s, 1.0, late=True, origin="R4")

@@ -420,7 +420,9 @@ class RobotProxy(Exchange, RobotIO):
     def _on_spec(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, MissionSpec)
         speed = None if self.opts.driven else float(getattr(self.clock, "speed", 1.0))
-        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed), key)
+        # refused specs count under one source: a flood of mission ids is one log line a second
+        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed),
+                    self.keys.spec_all)
         self._prompt = True
 
     def _on_claim(self, env: Envelope, key: str) -> None:
@@ -473,9 +475,8 @@ class RobotProxy(Exchange, RobotIO):
                 self.refusals[e.reason] += 1
                 if e.report:
                     self._report_error(e.detail)
-                else:  # forged specs are counted under one source: a flood of mission ids is one log line a second
-                    src = self.keys.spec_all if e.reason == fx.Refusal.SIGNATURE else key or self.keys.all
-                    self.drops.drop(src, DropReason.UNEXPECTED, e.detail)
+                else:
+                    self.drops.drop(key or self.keys.all, DropReason.UNEXPECTED, e.detail)
             elif isinstance(e, fx.Log):
                 if coord_log.isEnabledFor(e.level):
                     coord_log.log(e.level, e.fmt, *e.args)

@@ -25,6 +25,8 @@ import binascii
 import functools
 import hashlib
 import os
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -39,7 +41,7 @@ __all__ = ["ISSUER_ROLES", "SpecSigner", "SpecIssuers", "signed_bytes", "signer_
 
 ISSUER_ROLES = ("supervisor", "operator")  # the identities whose specs are believed
 _PREFIX = b"ubswarm mission spec v1\n"
-_CACHE = 256  # seals checked, by digest (a re-read re-sends the same few specs)
+_CACHE = 256  # seals checked and remembered
 
 
 def signed_bytes(spec: MissionSpec, swarm: str) -> bytes:
@@ -119,12 +121,25 @@ class SpecIssuers:
             data = signed_bytes(spec, self.swarm)
         except WireError as exc:
             return f"it cannot be encoded to check its seal ({exc})"
-        return _check(self, spec.seal.cert, spec.seal.sig, hashlib.sha256(data).digest(), data)
+        key = (self, spec.seal.cert, spec.seal.sig, hashlib.sha256(data).digest())
+        with _lock:
+            if key in _checked:
+                _checked.move_to_end(key)
+                return _checked[key]
+        why = _check(self, spec.seal.cert, spec.seal.sig, data)
+        with _lock:
+            _checked[key] = why
+            while len(_checked) > _CACHE:
+                _checked.popitem(last=False)
+        return why
 
 
-@functools.lru_cache(maxsize=_CACHE)
-def _check(trust: SpecIssuers, cert_b64: str, sig_b64: str, digest: bytes, data: bytes) -> str | None:
-    del digest  # part of the cache key only
+# seals checked, by (issuers, seal, digest of what it signs): a re-read re-sends the same few specs
+_checked: OrderedDict[tuple[SpecIssuers, str, str, bytes], str | None] = OrderedDict()
+_lock = threading.Lock()
+
+
+def _check(trust: SpecIssuers, cert_b64: str, sig_b64: str, data: bytes) -> str | None:
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
     from cryptography.hazmat.primitives import hashes
@@ -191,6 +206,8 @@ def signer_for(tls: Any) -> SpecSigner | None:
     """A signer for a process on these TLS settings when its identity may issue specs; else None."""
     if tls is None:
         return None
+    if tls.role and tls.role not in ISSUER_ROLES:
+        return None  # a robot, gateway or router: it relays seals, it makes none
     pki = _pki_of(tls)
     ident = tls.identity
     role = tls.role or next((i.role for i in pki.identities if i.id == ident), "")

@@ -51,9 +51,9 @@ class Runs(State):
         With ``Params.issuers`` (``--secure``) every spec, put or relayed (``late``), must carry a
         valid seal of theirs, whoever the envelope names; else it is refused (``SIGNATURE``).
         Without (plain mode) ``origin`` (the envelope's; None: not checked) must be the supervisor
-        or an operator, or for a catch-up answer a fleet robot, and then ``liars + 1`` fleet robots
-        must relay the same spec before it counts, and a relayed stop counts for nothing (a robot
-        never relays one).  A stop ends only the run it names (same ``started_at``).  ``speed``:
+        or an operator, and for a catch-up answer a fleet robot (only robots answer them), and then
+        ``liars + 1`` fleet robots must relay the same spec before it counts, and a relayed stop
+        counts for nothing (a robot never relays one).  A stop ends only the run it names (same ``started_at``).  ``speed``:
         the host clock's (None: not checked); a spec at another speed is refused, and reported
         unless late."""
         mid = spec.mission.id
@@ -61,9 +61,12 @@ class Runs(State):
             why = self.p.issuers.check(spec)
             if why is not None:
                 return [Refused(Refusal.SIGNATURE, f"mission spec {mid} from {origin or 'a relay'} refused: {why}")]
-        elif origin is not None and origin not in (self.p.fleet | COMMANDERS if late else COMMANDERS):
+        elif origin is not None and late and origin not in self.p.fleet:
+            # only robots answer catch-ups (with their own origin): a relay in a tool's name is made up
+            return [Refused(Refusal.ORIGIN, f"mission spec {mid} relayed in the name of {origin}, not a fleet robot")]
+        elif origin is not None and not late and origin not in COMMANDERS:
             return [Refused(Refusal.ORIGIN, f"mission spec from {origin}, not the supervisor or an operator")]
-        elif late and origin in self.p.fleet:
+        elif late and origin is not None:
             if spec.stopped:
                 return []  # robots relay running missions only: a relayed stop is a robot's word alone
             if mid not in self.runs and not self._witness(("spec", spec), origin):
