@@ -72,23 +72,27 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
                              started_at=0.0, speed=SPEED) for i in range(FLOOD)]
         own = SpecSigner.from_files(pki.cert("R5"), pki.key("R5"), swarm, "R5").sign(
             MissionSpec(replace(rescue, id="robotsigned"), speed=SPEED))
-        forged: list[MissionSpec] = [*flood, own]
+        forged: list[tuple[str, bytes]] = []  # encoded once: the answers go out at once
         lock = threading.Lock()
+
+        def forge(*specs: MissionSpec) -> None:
+            with lock:
+                forged.extend((keys.spec(s.mission.id), codec.encode(codec.envelope(s, "tool", 1, 0.0))) for s in specs)
+
+        forge(*flood, own)
 
         def answer(_key: str, _payload: bytes | None) -> list[tuple[str, bytes]]:
             with lock:  # a rotating order: each kind of forgery comes first now and then (and is logged)
                 k = len(answered) % len(forged)
-                specs = forged[k:] + forged[:k]
-                answered.append(len(specs))
-            return [(keys.spec(s.mission.id), codec.encode(codec.envelope(s, "tool", 1, 0.0))) for s in specs]
+                answered.append(len(forged))
+                return forged[k:] + forged[:k]
 
         liar.queryable(keys.spec_all, answer)
         token = liar.declare_token(keys.alive("R5"))
         spec = ctl.start(rescue)
         assert spec.seal is not None
         # what R5 makes of the real, sealed spec: another mission under the operator's seal, and a stop
-        with lock:
-            forged += [replace(spec, mission=replace(rescue, id="stolenseal")), replace(spec, stopped=True)]
+        forge(replace(spec, mission=replace(rescue, id="stolenseal")), replace(spec, stopped=True))
 
         def flap() -> None:  # re-declaring its token makes every robot re-read the specs (and ask R5)
             nonlocal token
@@ -133,3 +137,73 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
     # logged at a bounded rate: far fewer lines than drops (one line a second for all forged specs)
     lines = [ln for ln in log.splitlines() if "mission spec" in ln and "refused" in ln]
     assert len(lines) < min(dropped.values()), (len(lines), dropped)
+
+
+def test_in_plain_mode_one_robot_s_flood_of_relayed_missions_is_not_taken_and_the_rescue_completes() -> None:
+    """The same attack without ``--secure`` (nothing authenticates a name): R5's token, flapped by a
+    plain ``zenoh.open``-like session of the test, answers every re-read with the 17 x 256-sub-task
+    missions in R5's own name and in the tool's.  One robot's relay is not enough (``liars + 1``
+    relayers), a relay in a tool's name is refused and counted; the rescue completes."""
+    from ubswarm_mesh.hal.kinematic import KinematicHal
+    from ubswarm_mesh.mesh.net import open_loopback_mesh
+    from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
+
+    fleet, rescue = load_fleet(PAPER), load_mission(RESCUE)
+    clock = ScaledClock(SPEED, epoch=0.0)
+    mesh = open_loopback_mesh(len(ROBOTS) + 2)
+    keys = Keys("plainflood")
+    proxies = []
+    stop = threading.Event()
+    flapper: threading.Thread | None = None
+    try:
+        for i, rid in enumerate(ROBOTS):
+            r = fleet.robot(rid)
+            p = RobotProxy(r, mesh[i], KinematicHal(r, clock, seed=i), clock,
+                           ProxyOptions(swarm="plainflood", status_hz=5, lease_s=1.0), fleet=fleet)
+            p.start()
+            proxies.append(p)
+        ctl, liar = MissionControl(mesh[len(ROBOTS)], keys, clock), mesh[len(ROBOTS) + 1]
+        assert ctl.wait_for_peers(30, n=len(ROBOTS))
+        st = rescue.subtasks[0]
+        flood = [MissionSpec(replace(rescue, id=f"flood{i}", subtasks=tuple(replace(st, id=f"s{j}")
+                                                                          for j in range(MAX_SUBTASKS))),
+                             started_at=0.0, speed=SPEED) for i in range(FLOOD)]
+        answered: list[int] = []
+        replies = [(keys.spec(s.mission.id), codec.encode(codec.envelope(s, origin, 1, 0.0)))
+                   for s in flood for origin in ("R5", "tool")]  # encoded once: the answers go out at once
+
+        def answer(_key: str, _payload: bytes | None) -> list[tuple[str, bytes]]:
+            answered.append(1)
+            return replies
+
+        liar.queryable(keys.spec_all, answer)
+        token = liar.declare_token(keys.alive("R5"))
+        spec = ctl.start(rescue)
+
+        def flap() -> None:
+            nonlocal token
+            while not stop.wait(1.0):
+                token.close()
+                time.sleep(0.2)
+                token = liar.declare_token(keys.alive("R5"))
+
+        flapper = threading.Thread(target=flap, daemon=True)
+        flapper.start()
+        summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
+        assert summary["complete"] and summary["outcome"] == "complete", summary
+        assert summary["mission_s"] >= max(s.duration_s for s in rescue.subtasks), summary
+        deadline = time.monotonic() + 60
+        while not (len(answered) >= 3 and all(p.refusals["origin"] >= FLOOD for p in proxies)):
+            assert time.monotonic() < deadline, (len(answered), [p.refusals for p in proxies], proxies[0].drops.snapshot())
+            time.sleep(0.1)
+        for p in proxies:
+            assert set(p.coord.runs) == {rescue.id}, sorted(p.coord.runs)  # no flood mission taken
+            assert p.drops.snapshot().count(source=keys.spec_all) >= FLOOD  # counted under one source
+            p.coord.utility_message()  # and it encodes
+    finally:
+        stop.set()
+        if flapper is not None:
+            flapper.join(timeout=30)
+        for p in proxies:
+            p.stop()
+        mesh.close()
