@@ -114,41 +114,47 @@ class SpecIssuers:
     ids: frozenset[str]
 
     def check(self, spec: MissionSpec) -> str | None:
-        """None if ``spec`` carries a seal of one of :attr:`ids`; else why not (one line)."""
+        """None if ``spec`` carries a seal of one of :attr:`ids`; else why not (one line).
+
+        The certificate is checked first (remembered per certificate: a fleet has few), so a spec
+        sealed by a robot or a stranger is refused before the spec is even encoded."""
         if spec.seal is None:
             return "it is not signed (with --secure only a spec the supervisor or an operator signed counts)"
+        issuer = _issuer(self, spec.seal.cert)
+        if isinstance(issuer, str):
+            return issuer
+        signer, key = issuer
         try:
             data = signed_bytes(spec, self.swarm)
         except WireError as exc:
             return f"it cannot be encoded to check its seal ({exc})"
-        key = (self, spec.seal.cert, spec.seal.sig, hashlib.sha256(data).digest())
+        memo = (self, spec.seal.cert, spec.seal.sig, hashlib.sha256(data).digest())
         with _lock:
-            if key in _checked:
-                _checked.move_to_end(key)
-                return _checked[key]
-        why = _check(self, spec.seal.cert, spec.seal.sig, data)
+            if memo in _checked:
+                _checked.move_to_end(memo)
+                return _checked[memo]
+        why = _verify(key, signer, spec.seal.sig, data)
         with _lock:
-            _checked[key] = why
+            _checked[memo] = why
             while len(_checked) > _CACHE:
                 _checked.popitem(last=False)
         return why
 
 
-# seals checked, by (issuers, seal, digest of what it signs): a re-read re-sends the same few specs
+# signatures checked, by (issuers, seal, digest of what it signs): a re-read re-sends the same few specs
 _checked: OrderedDict[tuple[SpecIssuers, str, str, bytes], str | None] = OrderedDict()
 _lock = threading.Lock()
 
 
-def _check(trust: SpecIssuers, cert_b64: str, sig_b64: str, data: bytes) -> str | None:
+@functools.lru_cache(maxsize=64)
+def _issuer(trust: SpecIssuers, cert_b64: str) -> str | tuple[str, Any]:
+    """(issuer id, public key) of a seal's certificate, or why it is no issuer's."""
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.hazmat.primitives.asymmetric import ec, ed25519
     from cryptography.x509.oid import NameOID
 
     try:
         cert = x509.load_der_x509_certificate(_unb64(cert_b64, "certificate"))
-        sig = _unb64(sig_b64, "signature")
     except ValueError as exc:
         return f"its seal is malformed ({exc})"
     try:
@@ -160,7 +166,18 @@ def _check(trust: SpecIssuers, cert_b64: str, sig_b64: str, data: bytes) -> str 
     if signer is None:
         return (f"it is signed by {', '.join(map(str, cns)) or 'a nameless certificate'}, not by the supervisor "
                 "or an operator")
-    key = cert.public_key()
+    return signer, cert.public_key()
+
+
+def _verify(key: Any, signer: str, sig_b64: str, data: bytes) -> str | None:
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+
+    try:
+        sig = _unb64(sig_b64, "signature")
+    except ValueError as exc:
+        return f"its seal is malformed ({exc})"
     try:
         if isinstance(key, ed25519.Ed25519PublicKey):
             key.verify(sig, data)

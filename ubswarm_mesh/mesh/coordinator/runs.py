@@ -57,6 +57,9 @@ class Runs(State):
         the host clock's (None: not checked); a spec at another speed is refused, and reported
         unless late."""
         mid = spec.mission.id
+        known = self.runs.get(mid)
+        if known is not None and known.active and known.spec == spec:
+            return []  # the copy this robot took (and checked) already: every re-read relays it again
         if self.p.issuers is not None:
             why = self.p.issuers.check(spec)
             if why is not None:
