@@ -53,7 +53,6 @@ class MissionControl:
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         self.outbox = Outbox(session, keys, origin, clock)
-        # with --secure as the supervisor or an operator: every spec sent carries this identity's seal
         # with --secure the outbox seals every spec sent (as the supervisor or an operator), and
         # only specs with a valid seal are read back
         self.issuers = issuers_for(getattr(getattr(session, "config", None), "tls", None))

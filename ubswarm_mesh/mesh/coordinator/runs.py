@@ -53,9 +53,9 @@ class Runs(State):
         Without (plain mode) ``origin`` (the envelope's; None: not checked) must be the supervisor
         or an operator, and for a catch-up answer a fleet robot (only robots answer them), and then
         ``liars + 1`` fleet robots must relay the same spec before it counts, and a relayed stop
-        counts for nothing (a robot never relays one).  A stop ends only the run it names (same ``started_at``).  ``speed``:
-        the host clock's (None: not checked); a spec at another speed is refused, and reported
-        unless late."""
+        counts for nothing (a robot never relays one).  A stop ends only the run it names (same
+        ``started_at``).  ``speed``: the host clock's (None: not checked); a spec at another speed
+        is refused, and reported unless late."""
         mid = spec.mission.id
         known = self.runs.get(mid)
         if known is not None and known.active and known.spec == spec:
