@@ -16,7 +16,8 @@ from typing import Any
 from ..clock import Clock
 from ..kb.model import Mission
 from ..keys import Keys
-from ..wire.guard import Decoder, DropCounter
+from ..security.signing import issuers_for
+from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
     Claim,
@@ -52,6 +53,9 @@ class MissionControl:
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
         self.outbox = Outbox(session, keys, origin, clock)
+        # with --secure the outbox seals every spec sent (as the supervisor or an operator), and
+        # only specs with a valid seal are read back
+        self.issuers = issuers_for(getattr(getattr(session, "config", None), "tls", None))
 
     def _send(self, key: str, body: Any) -> None:
         self.outbox.send_to(key, body)
@@ -82,6 +86,7 @@ class MissionControl:
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
         spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
+        spec = self.outbox.sealed(spec)  # what is sent (sealing is deterministic)
         self._send(self.keys.spec(mission.id), spec)
         return spec
 
@@ -98,6 +103,10 @@ class MissionControl:
         for key, payload in self.session.get(self.keys.spec_all, timeout=timeout):
             body = self._decode(key, payload)
             if isinstance(body, MissionSpec):
+                why = None if self.issuers is None else self.issuers.check(body)
+                if why is not None:  # a robot's catch-up answer it made up: not the mission the swarm runs
+                    self.drops.drop(self.keys.spec_all, DropReason.UNEXPECTED, f"mission spec {body.mission.id}: {why}")
+                    continue
                 out[body.mission.id] = body
         return out
 

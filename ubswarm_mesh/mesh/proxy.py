@@ -38,6 +38,7 @@ from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
 from ..keys import Keys, last_segment, matches_key, parse_key
 from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..security.signing import issuers_for
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Bid,
@@ -152,6 +153,7 @@ class RobotProxy(Exchange, RobotIO):
             ghost_s=0.0 if o.driven else (o.lease_s + 2 * self.silent_wall_s(o)) * speed,
             liars=fleet.tolerated_liars if isinstance(fleet, Fleet) else None,
             entries=fleet.robots if isinstance(fleet, Fleet) else (),
+            issuers=issuers_for(getattr(getattr(session, "config", None), "tls", None)),  # --secure: signed specs only
         ))
         self.outbox = Outbox(session, self.keys, self.rid, clock)
         self._lock = threading.RLock()
@@ -435,7 +437,9 @@ class RobotProxy(Exchange, RobotIO):
     def _on_spec(self, env: Envelope, key: str) -> None:
         assert isinstance(env.body, MissionSpec)
         speed = None if self.opts.driven else float(getattr(self.clock, "speed", 1.0))
-        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed), key)
+        # refused specs count under one source: a flood of mission ids is one log line a second
+        self._apply(self.coord.on_spec(env.body, self.clock.now(), late=self._late, origin=env.origin, speed=speed),
+                    self.keys.spec_all)
         self._prompt = True
 
     def _on_claim(self, env: Envelope, key: str) -> None:
