@@ -414,7 +414,10 @@ def test_an_acceptance_that_lost_the_tie_break_is_forgotten() -> None:
     c.on_claim(decided(Claim("rescue", "grip", ("R5",), 1.0, 1, ClaimState.DONE), "R1"), "R5", 1.5)  # R5's finish
     c.on_done_proposed("rescue", "grip", fx.Call("done", "R5", 1, ("R5",)), 2.0)
     assert c.snapshot().accepted
-    c.on_claim(decided(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1"), "R1", 3.0)  # same epoch, wins the tie-break
+    other = decided(Claim("rescue", "grip", ("R1",), 2.0, 1), "R1")  # same epoch, wins the tie-break
+    assert of(c.on_claim(other, "R1", 3.0), fx.Refused) and c.snapshot().accepted  # not while R5 lives here
+    c.on_leave("R5", 3.0)
+    c.on_claim(other, "R1", 3.0)
     assert not c.snapshot().accepted
     c.on_claim(decided(Claim("rescue", "grip", ("R1",), 2.0, 1, ClaimState.DONE), "R1"), "R1", 3.5)  # R1's finish
     ok = bid_from(c.snapshot(), "rescue", "grip", fx.Call("done", "R1", 1, ("R1",)), 4.0)

@@ -87,5 +87,5 @@ class LyingProxy(RobotProxy):
                 steal = Claim(c.mission, c.subtask, (self.rid,), HUGE, c.epoch, by=self.rid,
                               bids=(Bid(self.rid, c.mission, c.subtask, HUGE, HUGE),))
                 for lie in (steal, replace(steal, state=ClaimState.DONE, counted=True)):
-                    self.outbox.send_to(self.keys.claim(c.mission, c.subtask, self.rid), lie)
+                    self.outbox.send(lie)  # on its own claim key
                     self.lies += 1

@@ -152,7 +152,8 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
         return f"{writer} decided a holder set of {claim.subtask}, neither its holder nor the auctioneer"
     if writer in added and not auctioneer:
         return f"{writer} added itself to the holders of {claim.subtask}"
-    if departed is not None and claim.epoch == e + 1:  # (at one epoch, two decisions race: the order settles it)
+    # (also at one epoch: a decider that wins the tie-break by its id must not take live work either)
+    if departed is not None:
         taken = sorted(h for h in prev if h not in claim.holders and h != writer and h not in departed)
         if taken:
             return f"{writer} dropped {', '.join(taken)} from {claim.subtask}, live and not suspect here"
