@@ -7,7 +7,9 @@ identities (:data:`OPERATOR_IDS`) are reserved: they are not robots.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 from .errors import InvalidNameError
@@ -41,6 +43,9 @@ __all__ = [
     "ParsedKey",
     "parse_key",
     "matches_key",
+    "key_for",
+    "writer_of",
+    "robot_of",
     "swarm_of_key",
     "rename_swarm",
     "mission_of_claim_or_round",
@@ -196,6 +201,11 @@ class Keys:
         return parts[3] if NAME_RE.fullmatch(parts[3]) else None
 
     # mission/<mid>/...
+    @property
+    def missions(self) -> str:
+        """``mission/*``: one segment for any mission (what a drop counter names messages of missions by)."""
+        return f"{self.prefix}/mission/*"
+
     def queried(self, key: str) -> tuple[str | None, str | None]:
         """The mission and sub-task a query's key expression names literally (``None``: any, a
         wildcard or no such segment).  A queryable answers only with those: a reply whose key
@@ -353,41 +363,78 @@ def bench_key(*segments: str) -> str:
     return f"{ROOT}/_bench/{_segments(segments)}"
 
 
-# What a body must say to be taken on a robot topic: its type (the robot segment names its ``robot``).
-_ROBOT_BODIES: dict[str, type | tuple[type, ...]] = {
-    "status": Status, "utility": Utility, "devices": Devices, "event": Event, "scan": Scan, "team": (Sighting, Sync),
+# Where each message belongs, from its body alone (a claim's writer excepted: it is the key's last
+# segment).  The one table both the publishers (:func:`key_for`, every Outbox) and the readers
+# (:func:`matches_key`) read, so a message is taken exactly on the key it is published on.
+_PLACES: dict[type, Callable[[Keys, Any, str], str]] = {
+    Status: lambda k, b, w: k.status(b.robot),
+    Utility: lambda k, b, w: k.utility(b.robot),
+    Devices: lambda k, b, w: k.devices(b.robot),
+    Event: lambda k, b, w: k.event(b.robot),
+    Scan: lambda k, b, w: k.scan(b.robot),
+    Sighting: lambda k, b, w: k.team(b.robot),
+    Sync: lambda k, b, w: k.team(b.robot),
+    Command: lambda k, b, w: k.cmd(b.target),
+    Claim: lambda k, b, w: k.claim(b.mission, b.subtask, w),
+    Round: lambda k, b, w: k.round(b.mission, b.subtask, b.caller),
+    MissionSpec: lambda k, b, w: k.spec(b.mission.id),
+    Progress: lambda k, b, w: k.progress(b.mission),
+    Record: lambda k, b, w: k.record(b.mission),
+    Bid: lambda k, b, w: k.bid(b.mission, b.subtask, b.robot),
 }
 
 
+def _place(body: Any) -> Callable[[Keys, Any, str], str] | None:
+    for t in type(body).__mro__:
+        place = _PLACES.get(t)
+        if place is not None:
+            return place
+    return None
+
+
+def key_for(keys: Keys, body: Any, writer: str) -> str:
+    """The key ``writer``'s message ``body`` is published on (a claim names its writer; a round
+    its caller).  ValueError for a body that has no key (a call for bids, an envelope)."""
+    place = _place(body)
+    if place is None:
+        raise ValueError(f"{type(body).__name__} has no key of its own")
+    return place(keys, body, writer)
+
+
+_swarm_keys = lru_cache(maxsize=64)(Keys)
+
+
 def matches_key(key: str, body: Any) -> bool:
-    """A message is only taken on the key it belongs to: a claim on its own (mission,
-    sub-task) claim key, a spec on its mission's spec key, a command on its target's cmd
-    key, a robot's own records on that robot's keys, a round on its caller's round key,
-    a bid on its bidder's auction key.  Who wrote a claim (its writer segment) is for the
-    reader to weigh; it is not checked here."""
-    try:
-        pk = parse_key(key)
-    except ValueError:
+    """A message is only taken on the key it belongs to (:func:`key_for`'s): a claim on its own
+    (mission, sub-task) claim key, a spec on its mission's spec key, a command on its target's cmd
+    key, a robot's own records on that robot's keys, a round on its caller's round key, a bid on
+    its bidder's auction key.  Who wrote a claim (its writer segment) is for the reader to weigh;
+    it is not checked here."""
+    place = _place(body)
+    swarm = swarm_of_key(key)
+    if place is None or swarm is None:
         return False
-    match pk.kind:
-        case "spec":
-            return isinstance(body, MissionSpec) and body.mission.id == pk.mission
-        case "claim":
-            return isinstance(body, Claim) and (body.mission, body.subtask) == (pk.mission, pk.subtask)
-        case "robot" if pk.topic == "cmd":
-            return isinstance(body, Command) and body.target == pk.robot
-        case "robot":
-            expected = _ROBOT_BODIES.get(pk.topic or "")
-            return expected is not None and isinstance(body, expected) and getattr(body, "robot", None) == pk.robot
-        case "round":
-            return isinstance(body, Round) and (body.mission, body.subtask, body.caller) == (pk.mission, pk.subtask, pk.writer)
-        case "progress":
-            return isinstance(body, Progress) and body.mission == pk.mission
-        case "record":
-            return isinstance(body, Record) and body.mission == pk.mission
-        case "auction":
-            return isinstance(body, Bid) and (body.mission, body.subtask, body.robot) == (pk.mission, pk.subtask, pk.robot)
-    return False
+    try:
+        return place(_swarm_keys(swarm), body, last_segment(key)) == key
+    except (ValueError, AttributeError, TypeError):  # a name that is none (InvalidNameError), a bad body
+        return False
+
+
+def writer_of(key: str) -> str | None:
+    """Who wrote a claim or round key (its last segment); None for any other key."""
+    parts = str(key).split("/")
+    if len(parts) != 7 or parts[0] != ROOT or parts[2] != "mission" or parts[4] not in ("claim", "round"):
+        return None
+    return parts[6]
+
+
+def robot_of(key: str) -> str | None:
+    """The robot a ``robot/<rid>/<topic>`` key names, without parsing it whole (a cheap test
+    before decoding, or instead of it); None for any other key."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "robot":
+        return None
+    return parts[3]
 
 
 def swarm_of_key(keyexpr: str) -> str | None:

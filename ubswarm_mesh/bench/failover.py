@@ -94,6 +94,7 @@ from typing import Any
 from ..clock import ScaledClock
 from ..errors import MeshError, MeshTimeoutError
 from ..kb.model import Mission
+from ..keys import last_segment, robot_of
 from ..mesh.control import TOOL_ID
 from ..mesh.outbox import Outbox
 from ..mesh.proxy import ProxyOptions
@@ -442,15 +443,16 @@ class _Observer:
         self.fanout: _Fanout | None = None
         # commands and specs come from an operator, numbered without gaps like every other origin's
         self.outbox = Outbox(session, self.keys, TOOL_ID, ScaledClock(1.0, epoch=0.0))
-        self._sub = session.subscribe(f"{self.keys.prefix}/**", self._rx)
+        self._sub = session.subscribe(self.keys.all, self._rx)
 
     def _rx(self, key: str, payload: bytes) -> None:
         t = time.perf_counter()
         from ..wire.messages import Claim, Event, Round, Status
 
         fan = self.fanout
-        is_status = key.endswith("/status")
-        if is_status and fan is None and key.rsplit("/", 2)[-2] not in self.watch:
+        rid = robot_of(key)
+        is_status = rid is not None and last_segment(key) == "status"
+        if is_status and fan is None and rid not in self.watch:
             return  # not needed now: skip the decode
         env = self._decoder.decode_or_drop(payload, source=key, now=None)
         if env is None or env.origin == "bench":
@@ -479,7 +481,7 @@ class _Observer:
     def command(self, rid: str, action: Any, **args: str) -> None:
         from ..wire.messages import Command
 
-        self.outbox.send_to(self.keys.cmd(rid), Command(rid, action, args=tuple(sorted(args.items()))))
+        self.outbox.send(Command(rid, action, args=tuple(sorted(args.items()))))
 
     def wait(self, pred: Callable[[], Any], timeout: float, what: str) -> Any:
         with self._cond:

@@ -61,7 +61,7 @@ from typing import Any
 
 from ..clock import ScaledClock
 from ..errors import ConfigError, MeshError, UbswarmError
-from ..keys import Keys, check_name
+from ..keys import SUPERVISOR_ID, Keys, check_name, matches_key
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import Action, Command, Envelope, Mode
 from .access import ENV_TOKEN, SECURITY_HEADERS, Access, Refusal, cookie_name, new_token
@@ -163,7 +163,7 @@ class Dashboard:
         env = self._decoder.decode_or_drop(payload, source=key, now=None)
         if env is None:
             return
-        if not _belongs(key, env):
+        if not matches_key(key, env.body):
             self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
             return
         loop = self._loop
@@ -173,8 +173,8 @@ class Dashboard:
 
     def _on_alive(self, key: str, present: bool) -> None:
         loop = self._loop
-        rid = key.rsplit("/", 1)[-1]
-        if loop is not None and not loop.is_closed() and rid != "supervisor":
+        rid = self.keys.alive_id(key)
+        if loop is not None and not loop.is_closed() and rid is not None and rid != SUPERVISOR_ID:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._presence, rid, present)
 
@@ -221,7 +221,7 @@ class Dashboard:
 
     async def _ask_records(self, why: str) -> None:
         log.info("dashboard: asking for mission records (%s)", why)
-        await self._query(f"{self.keys.prefix}/mission/*/record")
+        await self._query(self.keys.records)
 
     async def _housekeeping(self) -> None:
         was_live = None
@@ -246,7 +246,7 @@ class Dashboard:
             k.alive_all, lambda key: self._on_alive(key, True), lambda key: self._on_alive(key, False), history=True
         ))
         self._spawn(self._housekeeping())
-        for sel in (k.spec_all, f"{k.prefix}/mission/*/claim/**", f"{k.prefix}/robot/*/*"):
+        for sel in (k.spec_all, k.claims(), k.robots_all):
             self._spawn(self._query(sel))
         self._spawn(self._ask_records("start-up"))
         log.info("dashboard: watching %s", k.all)
@@ -760,21 +760,6 @@ def _run_steps(steps: list[list[str]], build: Path, hex_file: Path, hex_text: st
                                           f"{(proc.stderr.strip().splitlines() or ['no output'])[-1]}",
                     "log": "\n".join(lines)}
     return {"ok": True, "log": "\n".join(lines)}
-
-
-def _belongs(key: str, env: Envelope) -> bool:
-    """The body names the robot or mission its key names (segments up to the sub-task only)."""
-    parts = key.split("/")
-    body = env.body
-    if len(parts) >= 4 and parts[2] == "robot":
-        rid = getattr(body, "robot", None) or getattr(body, "target", None)
-        return rid is None or rid == parts[3]
-    if len(parts) >= 4 and parts[2] == "mission":
-        mid = getattr(body, "mission", None)
-        if mid is not None and not isinstance(mid, str):  # MissionSpec carries the whole mission
-            mid = mid.id
-        return mid is None or mid == parts[3]
-    return True
 
 
 class ServerThread:

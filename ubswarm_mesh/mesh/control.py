@@ -15,7 +15,7 @@ from typing import Any
 
 from ..clock import Clock
 from ..kb.model import Mission
-from ..keys import Keys
+from ..keys import SUPERVISOR_ID, Keys, writer_of
 from ..wire.guard import Decoder, DropCounter
 from ..wire.messages import (
     Action,
@@ -39,10 +39,6 @@ log = logging.getLogger(__name__)
 TOOL_ID = "tool"
 
 
-def _writer(key: str) -> str:
-    return key.rsplit("/", 1)[-1]
-
-
 class MissionControl:
     def __init__(self, session: Any, keys: Keys, clock: Clock, origin: str = TOOL_ID) -> None:
         self.session = session
@@ -53,12 +49,9 @@ class MissionControl:
         self._decoder = Decoder(self.drops)
         self.outbox = Outbox(session, keys, origin, clock)
 
-    def _send(self, key: str, body: Any) -> None:
-        self.outbox.send_to(key, body)
-
     def command(self, cmd: Command) -> None:
         """Send a Command to its target robot."""
-        self.outbox.send_to(self.keys.cmd(cmd.target), cmd)
+        self.outbox.send(cmd)
 
     def _decode(self, key: str, payload: bytes) -> Any:
         env = self._decoder.decode_or_drop(payload, source=key, now=None)
@@ -66,7 +59,8 @@ class MissionControl:
 
     def robots(self, timeout: float = 1.0) -> set[str]:
         """Robot ids whose liveliness token is present (the supervisor excluded)."""
-        return {k.rsplit("/", 1)[-1] for k in self.session.alive(self.keys.alive_all, timeout=timeout)} - {"supervisor"}
+        alive = {self.keys.alive_id(k) for k in self.session.alive(self.keys.alive_all, timeout=timeout)}
+        return alive - {None, SUPERVISOR_ID}  # type: ignore[return-value]
 
     def wait_for_peers(self, timeout: float, n: int = 1) -> bool:
         deadline = time.monotonic() + timeout
@@ -82,7 +76,7 @@ class MissionControl:
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
         spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
-        self._send(self.keys.spec(mission.id), spec)
+        self.outbox.send(spec)
         return spec
 
     def stop(self, mid: str, timeout: float = 2.0) -> bool:
@@ -90,7 +84,7 @@ class MissionControl:
         spec = specs.get(mid)
         if spec is None:
             return False
-        self._send(self.keys.spec(mid), MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True))
+        self.outbox.send(MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True))
         return True
 
     def specs(self, timeout: float = 2.0) -> dict[str, MissionSpec]:
@@ -217,7 +211,7 @@ class MissionControl:
                         start_mission = spec.started_at
                 t_m = self.clock.now() - start_mission
                 entry: dict[str, Any] | None = None
-                if isinstance(body, Claim) and body.state == ClaimState.DONE and _writer(key) not in body.holders:
+                if isinstance(body, Claim) and body.state == ClaimState.DONE and writer_of(key) not in body.holders:
                     continue  # done only from a holder (an auctioneer's adoption ends with a record)
                 if isinstance(body, Claim) and body.mission == mid and table.apply(body):
                     entry = {"t": t_m, "what": "claim", "subtask": body.subtask, "state": body.state.value,

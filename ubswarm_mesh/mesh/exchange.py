@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from ..clock import Clock
-from ..keys import last_segment, matches_key, mission_of_claim_or_round
+from ..keys import last_segment, matches_key, mission_of_claim_or_round, robot_of
 from ..limits import MAX_INBOX, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
@@ -94,7 +94,7 @@ class Exchange:
     def _rx_heard(self, key: str, payload: bytes) -> None:
         """A fleet robot's status came: only when is kept (no decoding), for the coordinator to tell,
         when that robot's token goes, a closed link from a silent cut."""
-        rid = key.rsplit("/", 2)[-2]
+        rid = robot_of(key)
         if rid in self._fleet_ids:
             self._heard[rid] = self.clock.now()
 
@@ -107,7 +107,7 @@ class Exchange:
         with self._mem_lock:  # the bucket's two numbers, shared by Zenoh's threads
             if self._unknown.take(time.monotonic()):
                 return False
-        self.drops.drop(f"{self.keys.prefix}/mission/* (unknown missions)", DropReason.UNEXPECTED,
+        self.drops.drop(f"{self.keys.missions} (unknown missions)", DropReason.UNEXPECTED,
                         f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
         return True
 

@@ -208,7 +208,7 @@ class RemoteHal:
 
     def _no_answer(self, rid: str, device: str, op: HalOp, wait: float) -> HalError:
         try:
-            alive = sorted(k.rsplit("/", 1)[-1] for k in self.session.alive(self.keys.alive_all, timeout=1.0))
+            alive = sorted(filter(None, map(self.keys.alive_id, self.session.alive(self.keys.alive_all, timeout=1.0))))
         except Exception as exc:  # noqa: BLE001 - only to word the error
             log.debug("liveliness get: %s", exc)
             alive = []

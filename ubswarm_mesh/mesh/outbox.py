@@ -2,8 +2,8 @@
 
 An :class:`Outbox` belongs to one origin (a robot id, ``supervisor``, a tool):
 it numbers that origin's messages, wraps each body in its envelope (header
-defaults from the codec), derives the key from the body (:func:`key_for`, the
-one place that maps a message to where it belongs) and maps category and
+defaults from the codec), derives the key from the body
+(:func:`..keys.key_for`, the one table of where each message belongs) and maps category and
 priority onto Zenoh's QoS (:func:`..wire.qos.qos_for`).
 
 Publications are numbered 1, 2, 3, ... with no gaps, so a subscriber that
@@ -19,56 +19,12 @@ import threading
 from typing import Any
 
 from ..clock import Clock
-from ..keys import Keys
+from ..keys import Keys, key_for
 from ..wire import codec
-from ..wire.messages import (
-    Bid,
-    Claim,
-    Devices,
-    Envelope,
-    Event,
-    MissionSpec,
-    Progress,
-    Record,
-    Round,
-    Scan,
-    Sighting,
-    Status,
-    Sync,
-    Utility,
-)
+from ..wire.messages import Envelope
 from ..wire.qos import qos_for
 
-__all__ = ["Outbox", "key_for"]
-
-
-def key_for(keys: Keys, body: Any, writer: str) -> str:
-    """The key a message of ``writer`` is published on (DESIGN: key expressions)."""
-    if isinstance(body, Status):
-        return keys.status(body.robot)
-    if isinstance(body, Utility):
-        return keys.utility(body.robot)
-    if isinstance(body, Devices):
-        return keys.devices(body.robot)
-    if isinstance(body, Event):
-        return keys.event(body.robot)
-    if isinstance(body, Scan):
-        return keys.scan(body.robot)
-    if isinstance(body, Sighting | Sync):
-        return keys.team(body.robot)
-    if isinstance(body, Claim):
-        return keys.claim(body.mission, body.subtask, writer)
-    if isinstance(body, Round):
-        return keys.round(body.mission, body.subtask, writer)
-    if isinstance(body, MissionSpec):
-        return keys.spec(body.mission.id)
-    if isinstance(body, Progress):
-        return keys.progress(body.mission)
-    if isinstance(body, Record):
-        return keys.record(body.mission)
-    if isinstance(body, Bid):
-        return keys.bid(body.mission, body.subtask, body.robot)
-    raise ValueError(f"{type(body).__name__} has no key of its own; publish commands with send_to()")
+__all__ = ["Outbox"]
 
 
 class Outbox:
@@ -100,7 +56,7 @@ class Outbox:
         return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), **kw))
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
-        """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""
+        """Publish ``body`` on an explicit key (a key :func:`..keys.key_for` does not give: a benchmark's)."""
         env = self.envelope(body, **kw)
         self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
 

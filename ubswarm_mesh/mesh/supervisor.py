@@ -22,7 +22,7 @@ from .. import planner, ruta
 from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
-from ..keys import OPERATOR_IDS, SUPERVISOR_ID, Keys
+from ..keys import OPERATOR_IDS, SUPERVISOR_ID, Keys, matches_key, writer_of
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
@@ -74,8 +74,8 @@ class Supervisor:
         s, k = self.session, self.keys
         for sel in (k.robots("status"), k.robots("event"), k.robots("devices"), k.spec_all, k.claims()):
             s.subscribe(sel, self._rx)
-        s.watch_liveliness(k.alive_all, lambda key: self._q.put(("join", key.rsplit("/", 1)[-1])),
-                           lambda key: self._q.put(("leave", key.rsplit("/", 1)[-1])), history=True)
+        s.watch_liveliness(k.alive_all, lambda key: self._presence("join", key),
+                           lambda key: self._presence("leave", key), history=True)
         s.declare_token(k.alive(SUPERVISOR_ID))
         if not self.driven:
             self._thread = threading.Thread(target=self._loop, name="supervisor", daemon=True)
@@ -86,13 +86,21 @@ class Supervisor:
         if self._thread:
             self._thread.join(timeout=5)
 
+    def _presence(self, what: str, key: str) -> None:
+        rid = self.keys.alive_id(key)
+        if rid is not None:
+            self._q.put((what, rid))
+
     def _rx(self, key: str, payload: bytes) -> None:
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
         if env is None:
             return
         body = env.body
+        if not matches_key(key, body):
+            self.drops.drop(key, DropReason.UNEXPECTED, f"{type(body).__name__} does not belong on this key")
+            return
         ids = set(self.fleet.ids)
-        if isinstance(body, Claim) and (key.rsplit("/", 1)[-1] not in ids | {SUPERVISOR_ID} or not set(body.holders) <= ids):
+        if isinstance(body, Claim) and (writer_of(key) not in ids | {SUPERVISOR_ID} or not set(body.holders) <= ids):
             self.drops.drop(key, DropReason.UNEXPECTED, "a claim written by, or naming, a robot outside the fleet")
             return
         if isinstance(body, Status | Devices | Event) and body.robot not in ids:
@@ -253,7 +261,4 @@ class Supervisor:
         self.outbox.send(claim, priority=Priority.INTERACTIVE_HIGH)
         for rid in holders:
             cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(holders)), ("utility", f"{utility:.6g}")))
-            self._send(self.keys.cmd(rid), cmd)
-
-    def _send(self, key: str, body: Any) -> None:
-        self.outbox.send_to(key, body, priority=Priority.INTERACTIVE_HIGH)
+            self.outbox.send(cmd, priority=Priority.INTERACTIVE_HIGH)
