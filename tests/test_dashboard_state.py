@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from ubswarm_mesh.client.views import DEFAULT_STALE_S, RobotTable
 from ubswarm_mesh.dashboard.fanout import ClientQueue, Coalescer, Fanout
 from ubswarm_mesh.dashboard.state import Change, SwarmState
 from ubswarm_mesh.kb.model import Mission, SubTask, WorkType
@@ -87,6 +88,20 @@ def test_liveliness_leave_marks_a_robot_silent_at_once() -> None:
     st.alive("R1", True, now=101.0)
     st.apply(f"{K}/status", env(status()), now=101.0)
     assert st.snapshot(101.0)["robots"]["R1"]["silent"] is False
+
+
+def test_a_robot_is_silent_by_the_clients_fold_with_the_clients_timeout() -> None:
+    """One stale-robot rule for every tool: the dashboard's rows are the client's RobotTable."""
+    st = SwarmState("s")
+    assert st.stale_s == DEFAULT_STALE_S == RobotTable().stale_s
+    st.alive("R1", True, now=100.0)  # a token is presence, not a message: silent until R1 says something
+    assert st.snapshot(100.0)["robots"]["R1"]["silent"] is True
+    assert st.table.robot("R1", 100.0).stale
+    st.apply(f"{K}/utility", env(Utility("R1", ())), now=100.5)  # any message of its own is heard
+    assert st.snapshot(100.5)["robots"]["R1"]["silent"] is False
+    assert st.expire(100.5 + DEFAULT_STALE_S - 0.1) == []
+    ch = st.expire(100.5 + DEFAULT_STALE_S + 0.1)
+    assert ch[0].data["silent"] is True and st.table.robot("R1", 100.5 + DEFAULT_STALE_S + 0.1).stale
 
 
 def test_devices_utilities_and_faults_fold_into_the_robot() -> None:

@@ -25,6 +25,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+from ..client.views import DEFAULT_STALE_S
 from .common import add_mesh_args, mesh_config, swarm_of
 from .main import UsageError
 
@@ -41,8 +42,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="folder of mission files the page offers (repeatable; default: the shipped scenarios)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="clock speed-up for missions started before any robot reported its own (default 1)")
-    p.add_argument("--stale", type=float, default=3.0, metavar="S",
-                   help="seconds of silence after which a robot turns grey and the swarm shows stale (default 3)")
+    p.add_argument("--stale", type=float, default=DEFAULT_STALE_S, metavar="S",
+                   help="seconds of silence after which a robot turns grey and the swarm shows stale "
+                        f"(default {DEFAULT_STALE_S:g}, as for every client)")
     p.add_argument("--coalesce", type=float, default=0.1, metavar="S",
                    help="send each robot's changes at most once per S seconds (default 0.1: about 10 Hz; 0: every one)")
     p.add_argument("--compare", action="append", default=None, metavar="DIR",

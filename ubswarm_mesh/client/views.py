@@ -16,12 +16,14 @@ from ..wire.messages import (
     ClaimState,
     Devices,
     DeviceState,
+    Event,
     HeldClaim,
     MissionSpec,
     Mode,
     Record,
     RobotState,
     Status,
+    Utility,
 )
 
 __all__ = ["Robot", "RobotTable", "SubtaskInfo", "MissionInfo", "missions_from", "plain", "DEFAULT_STALE_S"]
@@ -96,11 +98,13 @@ class _Seen:
 
 
 class RobotTable:
-    """Robots folded from statuses, inventories and liveliness; thread-safe.
+    """Robots folded from their own messages and liveliness; thread-safe.  The one stale-robot
+    fold: the client's :attr:`Swarm.robots` and the dashboard's robot rows are both this table.
 
     A robot enters with the first message or token naming it and is never
     removed: without a message for ``stale_s`` seconds, or once its token is
-    gone, it is stale.
+    gone, it is stale.  A token is presence, not a message: a robot only
+    known by its token is stale until it says something.
     """
 
     def __init__(self, stale_s: float = DEFAULT_STALE_S) -> None:
@@ -110,19 +114,16 @@ class RobotTable:
         self._lock = threading.Lock()
         self._seen: dict[str, _Seen] = {}
 
-    def apply(self, body: Status | Devices, now: float) -> None:
-        """Fold a Status or Devices message received at ``now``; other bodies are ignored."""
-        if isinstance(body, Status):
-            rid = body.robot
-        elif isinstance(body, Devices):
-            rid = body.robot
-        else:
+    def apply(self, body: Any, now: float) -> None:
+        """Fold a message a robot sent of itself, received at ``now``: a Status or Devices is kept,
+        a Utility or Event only tells it was heard; other bodies are ignored."""
+        if not isinstance(body, Status | Devices | Utility | Event):
             return
         with self._lock:
-            seen = self._seen.setdefault(rid, _Seen())
+            seen = self._seen.setdefault(body.robot, _Seen())
             if isinstance(body, Status):
                 seen.status = body
-            else:
+            elif isinstance(body, Devices):
                 seen.inventory = body
             seen.last_seen = now if seen.last_seen is None else max(seen.last_seen, now)
 
@@ -131,15 +132,20 @@ class RobotTable:
         with self._lock:
             self._seen.setdefault(rid, _Seen()).alive = present
 
+    def _robot(self, rid: str, s: _Seen, now: float) -> Robot:
+        stale = s.alive is False or s.last_seen is None or now - s.last_seen > self.stale_s
+        return Robot(rid, s.status, s.inventory, s.last_seen, s.alive, stale)
+
+    def robot(self, rid: str, now: float) -> Robot | None:
+        """One robot as of ``now``; None if nothing named it yet."""
+        with self._lock:
+            s = self._seen.get(rid)
+            return None if s is None else self._robot(rid, s, now)
+
     def view(self, now: float) -> dict[str, Robot]:
         """Every robot known, by id, as of ``now``."""
         with self._lock:
-            items = [(rid, s.status, s.inventory, s.last_seen, s.alive) for rid, s in self._seen.items()]
-        out = {}
-        for rid, status, inv, last, alive in sorted(items):
-            stale = alive is False or last is None or now - last > self.stale_s
-            out[rid] = Robot(rid, status, inv, last, alive, stale)
-        return out
+            return {rid: self._robot(rid, s, now) for rid, s in sorted(self._seen.items())}
 
 
 @dataclass(frozen=True, slots=True)

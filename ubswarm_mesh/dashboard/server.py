@@ -59,6 +59,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from ..client.views import DEFAULT_STALE_S
 from ..clock import ScaledClock
 from ..errors import ConfigError, MeshError, UbswarmError
 from ..keys import SUPERVISOR_ID, Keys, check_name, matches_key
@@ -111,7 +112,7 @@ class Dashboard:
         *,
         speed: float = 1.0,
         mission_dirs: Sequence[str | Path] = (),
-        stale_s: float = 3.0,
+        stale_s: float = DEFAULT_STALE_S,
         queue_len: int = 2000,
         coalesce_s: float = 0.1,
         query_timeout: float = 2.0,

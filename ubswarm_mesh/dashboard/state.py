@@ -9,9 +9,10 @@ state as JSON-ready data (what ``GET /api/state`` returns).
 Folding rules:
 
 * a robot is created by the first message that names it (status, utility,
-  devices, event, liveliness) and never deleted: a robot that goes silent
-  (no message for ``stale_s``, or its liveliness token gone) is marked
-  ``silent`` and keeps its last values;
+  devices, event, liveliness) and never deleted: whether it went silent (no
+  message for ``stale_s``, or its liveliness token gone) is the client's
+  fold (:class:`~ubswarm_mesh.client.views.RobotTable`, one rule and one
+  default timeout for every tool); a silent robot keeps its last values;
 * claims fold by their body (``Claim.mission`` / ``Claim.subtask``), never by
   key segments, with the mesh's rule: a higher epoch wins; at the same epoch
   DONE beats HELD beats RELEASED.  Every accepted change of holders opens a
@@ -32,6 +33,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..client.views import DEFAULT_STALE_S, Robot, RobotTable
 from ..mesh.claims import supersedes
 from ..mesh.coordinator import ADDED, REMOVED
 from ..wire.messages import (
@@ -89,10 +91,8 @@ class _Robot:
     utilities: dict[str, float] = field(default_factory=dict)  # "mission/subtask" -> utility
     devices: list[dict[str, Any]] = field(default_factory=list)  # last scan
     scan: int = 0
-    last_seen: float | None = None  # receive time, wall seconds
     ts: float | None = None  # the sender's clock on its last status
-    alive: bool | None = None  # liveliness token: None until the dashboard learns it
-    silent: bool = False
+    silent: bool = False  # as last shown (the table's stale, at the last change)
     injected: dict[str, str] = field(default_factory=dict)  # device -> fault the dashboard sent (cover, fail)
     removed: bool | None = None  # out of service: the robot's own LEFT / JOINED event says so
     remove_sent: bool | None = None  # what the dashboard last asked (remove: True, add: False)
@@ -111,7 +111,8 @@ class _Robot:
                 out[name] = state
         return dict(sorted(out.items()))
 
-    def to_json(self, trail: bool) -> dict[str, Any]:
+    def to_json(self, seen: Robot | None, trail: bool) -> dict[str, Any]:
+        """``seen``: the robot table's record of it (receive time, liveliness token)."""
         out: dict[str, Any] = {
             "id": self.id,
             "type": "+".join(k for k in self.kinds() if k not in _COMMON_KINDS) or "base",
@@ -119,9 +120,9 @@ class _Robot:
             "utilities": dict(self.utilities),
             "devices": list(self.devices),
             "scan": self.scan,
-            "last_seen": self.last_seen,
+            "last_seen": None if seen is None else seen.last_seen,  # receive time, wall seconds
             "ts": self.ts,
-            "alive": self.alive,
+            "alive": None if seen is None else seen.alive,  # None until the dashboard learns it
             "silent": self.silent,
             "faults": self.faults(),
             "injected": dict(sorted(self.injected.items())),
@@ -182,7 +183,7 @@ class SwarmState:
         self,
         swarm: str,
         *,
-        stale_s: float = 3.0,
+        stale_s: float = DEFAULT_STALE_S,
         max_events: int = 500,
         max_rounds: int = 200,
         trail_step_m: float = 0.05,
@@ -193,6 +194,7 @@ class SwarmState:
             raise ValueError("max_events and max_rounds must be >= 1")
         self.swarm = swarm
         self.stale_s = float(stale_s)
+        self.table = RobotTable(self.stale_s)  # who is silent: the client's fold
         self.trail_step_m = float(trail_step_m)
         self.robots: dict[str, _Robot] = {}
         self.missions: dict[str, _Mission] = {}
@@ -215,21 +217,22 @@ class SwarmState:
         was_live = self.live(now)
         self.last_rx = now
         out: list[Change]
+        self.table.apply(body, now)  # a robot's own message: it was heard (Status, Devices, Utility, Event)
         if isinstance(body, Status):
             out = self._status(body, env.ts, now)
         elif isinstance(body, Utility):
-            r = self._robot(body.robot, now)
+            r = self._robot(body.robot)
             r.utilities = {f"{v.mission}/{v.subtask}": _num(v.utility) or 0.0 for v in body.values}
-            out = [self._robot_change(r)]
+            out = [self._robot_change(r, now)]
         elif isinstance(body, Devices):
-            r = self._robot(body.robot, now)
+            r = self._robot(body.robot)
             r.devices = [
                 {"name": d.name, "pin": d.pin, "kind": d.kind, "model": d.model, "state": d.state.value,
                  "current_ma": _num(d.current_ma)}
                 for d in body.devices
             ]
             r.scan = body.scan
-            out = [self._robot_change(r)]
+            out = [self._robot_change(r, now)]
         elif isinstance(body, Event):
             out = self._event(body, env.ts, now)
         elif isinstance(body, MissionSpec):
@@ -250,20 +253,21 @@ class SwarmState:
             out.append(self.meta_change(now))
         return out
 
-    def _robot(self, rid: str, now: float | None) -> _Robot:
+    def _robot(self, rid: str) -> _Robot:
         r = self.robots.get(rid)
         if r is None:
             r = self.robots[rid] = _Robot(rid)
-        if now is not None:
-            r.last_seen = now
-            r.silent = r.alive is False
         return r
 
-    def _robot_change(self, r: _Robot) -> Change:
-        return Change("robot", r.id, r.to_json(trail=False))
+    def _robot_change(self, r: _Robot, now: float | None = None) -> Change:
+        """``r`` as the page shows it; with ``now``, its silence as of then (else as last shown)."""
+        seen = self.table.robot(r.id, now if now is not None else 0.0)
+        if now is not None and seen is not None:
+            r.silent = seen.stale
+        return Change("robot", r.id, r.to_json(seen, trail=False))
 
     def _status(self, s: Status, ts: float, now: float) -> list[Change]:
-        r = self._robot(s.robot, now)
+        r = self._robot(s.robot)
         r.ts = ts
         self.clock = ts if self.clock is None else max(self.clock, ts)
         r.status = {
@@ -284,7 +288,7 @@ class SwarmState:
             last = r.trail[-1] if r.trail else None
             if last is None or math.hypot(s.x - last[0], s.y - last[1]) >= self.trail_step_m:
                 r.trail.append((round(s.x, 3), round(s.y, 3)))
-        return [self._robot_change(r)]
+        return [self._robot_change(r, now)]
 
     def _log(self, now: float, severity: str, text: str, *, robot: str = "", mission: str = "",
              subtask: str = "", kind: str = "", ts: float | None = None) -> Change:
@@ -301,14 +305,14 @@ class SwarmState:
         return self._log(now, severity, text, **kw)
 
     def _event(self, e: Event, ts: float, now: float) -> list[Change]:
-        r = self._robot(e.robot, now)
+        r = self._robot(e.robot)
         if e.event == EventType.LEFT and e.detail.startswith(REMOVED):
             r.removed = True
         elif e.event == EventType.JOINED and e.detail.startswith(ADDED):
             r.removed = False
         where = "/".join(p for p in (e.mission, e.subtask) if p)
         text = f"{e.robot}: {e.event.value}" + (f" {where}" if where else "") + (f" ({e.detail})" if e.detail else "")
-        out = [self._robot_change(r), self._log(now, severity_of(e.event), text, robot=e.robot,
+        out = [self._robot_change(r, now), self._log(now, severity_of(e.event), text, robot=e.robot,
                                                   mission=e.mission, subtask=e.subtask, kind=e.event.value, ts=ts)]
         if e.event == EventType.DETECTED and e.mission:
             pos = dict(p.split("=", 1) for p in e.detail.split() if "=" in p)
@@ -454,7 +458,7 @@ class SwarmState:
 
     def injected(self, rid: str, device: str, action: str) -> list[Change]:
         """The dashboard sent a fault command (cover, fail) or a restore for ``rid``'s ``device``."""
-        r = self._robot(rid, None)
+        r = self._robot(rid)
         if action == "restore":
             r.injected.pop(device, None)
         else:
@@ -463,19 +467,18 @@ class SwarmState:
 
     def membership_sent(self, rid: str, removed: bool) -> list[Change]:
         """The dashboard asked ``rid`` to leave service (``removed``) or to come back."""
-        r = self._robot(rid, None)
+        r = self._robot(rid)
         r.remove_sent = removed
         return [self._robot_change(r)]
 
     # --------------------------------------------------------------- presence
     def alive(self, rid: str, present: bool, now: float) -> list[Change]:
         """A robot's liveliness token appeared or went."""
-        r = self._robot(rid, now if present else None)
-        r.alive = present
+        r = self._robot(rid)
         was = r.silent
-        r.silent = not present or (r.last_seen is not None and now - r.last_seen > self.stale_s)
-        out = [self._robot_change(r)]
-        if was != r.silent or not present:
+        self.table.presence(rid, present)
+        out = [self._robot_change(r, now)]
+        if not present or was:  # gone, or back from silence
             out.append(self._log(now, "info" if present else "warn",
                                  f"{rid}: {'present' if present else 'gone'} (liveliness)", robot=rid,
                                  kind="joined" if present else "left"))
@@ -484,11 +487,11 @@ class SwarmState:
     def expire(self, now: float) -> list[Change]:
         """Mark robots silent for ``stale_s`` (they keep their last values); the meta change on a flip."""
         out = []
-        for r in self.robots.values():
-            silent = r.alive is False or (r.last_seen is not None and now - r.last_seen > self.stale_s)
-            if silent != r.silent:
-                r.silent = silent
-                out.append(self._robot_change(r))
+        for rid, seen in self.table.view(now).items():
+            r = self._robot(rid)
+            if seen.stale != r.silent:
+                r.silent = seen.stale
+                out.append(Change("robot", rid, r.to_json(seen, trail=False)))
         return out
 
     def live(self, now: float) -> bool:
@@ -511,7 +514,7 @@ class SwarmState:
     def snapshot(self, now: float) -> dict[str, Any]:
         return {
             "meta": self.meta(now),
-            "robots": {rid: r.to_json(trail=True) for rid, r in sorted(self.robots.items())},
+            "robots": {rid: r.to_json(self.table.robot(rid, now), trail=True) for rid, r in sorted(self.robots.items())},
             "missions": {mid: m.to_json() for mid, m in sorted(self.missions.items())},
             "rounds": list(self.rounds),
             "events": list(self.events),
