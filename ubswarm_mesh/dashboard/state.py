@@ -14,8 +14,8 @@ Folding rules:
   fold (:class:`~ubswarm_mesh.client.views.RobotTable`, one rule and one
   default timeout for every tool); a silent robot keeps its last values;
 * claims fold by their body (``Claim.mission`` / ``Claim.subtask``), never by
-  key segments, with the mesh's rule: a higher epoch wins; at the same epoch
-  DONE beats HELD beats RELEASED.  Every accepted change of holders opens a
+  key segments, in the robots' own order (:func:`~ubswarm_mesh.mesh.claims.supersedes`:
+  DONE is final, else the higher epoch, ...).  Every accepted change of holders opens a
   new segment of that sub-task's swimlane; a change of holders after the
   first holder is a hand-over, labelled with the round that made it
   (matched by mission, sub-task and epoch, whichever arrives first);
@@ -260,7 +260,8 @@ class SwarmState:
         return r
 
     def _robot_change(self, r: _Robot, now: float | None = None) -> Change:
-        """``r`` as the page shows it; with ``now``, its silence as of then (else as last shown)."""
+        """``r`` as the page shows it; with ``now``, its silence as of then; without (a command the
+        dashboard sent), as last shown: only the table's receive time and token are read then."""
         seen = self.table.robot(r.id, now if now is not None else 0.0)
         if now is not None and seen is not None:
             r.silent = seen.stale
