@@ -3,7 +3,16 @@
 import pytest
 
 from ubswarm_mesh.errors import InvalidNameError
-from ubswarm_mesh.keys import Keys, matches_key, rename_swarm, swarm_of_key
+from ubswarm_mesh.keys import (
+    Keys,
+    harness_key,
+    key_for,
+    matches_key,
+    rename_swarm,
+    robot_of,
+    swarm_of_key,
+    writer_of,
+)
 from ubswarm_mesh.security.acl import acl_policy
 from ubswarm_mesh.security.identity import Identity
 from ubswarm_mesh.wire.messages import (
@@ -91,3 +100,27 @@ def test_who_a_token_stands_for_and_a_foreign_one_is_nobody():
 def test_wildcards_over_robots():
     assert K.robots_all == "ubswarm/demo/robot/*/*" and K.robot_all("R1") == "ubswarm/demo/robot/R1/*"
     assert K.hal_all == "ubswarm/demo/robot/*/hal/**" and K.progress_all == "ubswarm/demo/mission/*/progress"
+
+
+def test_who_wrote_a_claim_and_whose_topic_a_key_is():
+    assert writer_of(K.claim("m", "s", "R2")) == "R2" and writer_of(K.round("m", "s", "supervisor")) == "supervisor"
+    assert robot_of(K.status("R3")) == "R3" and robot_of(K.team("R3")) == "R3"
+    for other in (K.status("R1"), K.spec("m"), K.hal("R1", "cam"), "x"):
+        assert writer_of(other) is None
+    for other in (K.claim("m", "s", "R2"), K.hal("R1", "cam"), K.alive("R1"), "x"):
+        assert robot_of(other) is None
+
+
+def test_a_harness_key_is_outside_every_swarm():
+    assert harness_key("sync1a", "R1") == "ubswarm/_harness/sync1a/R1"
+    assert harness_key("mesh2b", "ready", "*") == "ubswarm/_harness/mesh2b/ready/*"
+    for bad in ((), ("a/b",)):
+        with pytest.raises(ValueError):
+            harness_key(*bad)
+
+
+def test_a_command_is_published_on_its_targets_key_whoever_sends_it():
+    cmd = Command("R4", Action.KILL)
+    assert key_for(K, cmd, "tool") == key_for(K, cmd, "supervisor") == K.cmd("R4")
+    with pytest.raises(ValueError, match="no key of its own"):
+        key_for(K, object(), "tool")

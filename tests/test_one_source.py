@@ -3,7 +3,8 @@
 The scans read every module of the package and the simulator (syntax trees, docstrings left out):
 
 * **keys** are built, split and matched only in keys.py: a string with a key segment
-  (``.../robot/...``, ``ubswarm/...``, ``/status``), an f-string that starts from a ``prefix``, a
+  (``.../robot/...``, ``ubswarm/...``, ``/status``), an f-string that starts from a ``prefix``
+  (``keys.prefix``, ``HARNESS_PREFIX``, a local ``prefix``), a
   ``split``/``rsplit``/``partition``/``endswith``/``startswith`` on something with a ``/``, or a
   ``"/".join`` is a key by hand;
 * **which key a message goes on** is one table (``keys._PLACES``, read by ``key_for`` and
@@ -99,8 +100,12 @@ def key_offences(tree: ast.AST) -> Iterator[tuple[int, str]]:
                 yield line, repr(node.value)
         elif isinstance(node, ast.JoinedStr):
             first = node.values[0] if node.values else None
-            starts_at_prefix = (isinstance(first, ast.FormattedValue) and isinstance(first.value, ast.Attribute)
-                                and first.value.attr == "prefix")
+            start = first.value if isinstance(first, ast.FormattedValue) else None
+            name = start.attr if isinstance(start, ast.Attribute) else start.id if isinstance(start, ast.Name) else ""
+            then = node.values[1] if len(node.values) > 1 else None
+            slash_next = isinstance(then, ast.Constant) and str(then.value).startswith("/")
+            starts_at_prefix = (isinstance(start, ast.Attribute) and name == "prefix") or (
+                slash_next and (name.lower().endswith("prefix") or name in ("ROOT", "ALL_SWARMS")))
             if starts_at_prefix or SEGMENT.search(_text(node)):
                 yield line, f"f{_text(node)!r}"
         elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
@@ -246,7 +251,7 @@ def test_the_scans_see_each_rule_broken(tmp_path):
     f.write_text('"""robot/R1/status in a docstring is prose."""\n'
                  'def k(keys, rid, key, new, old, stale_s=3.0):\n'
                  '    a = f"{keys.prefix}/robot/{rid}/status"\n'
-                 '    b = "ubswarm/demo/alive/*"\n'
+                 '    b = "ubswarm/demo/alive/*", f"{HARNESS_PREFIX}/sync{rid}"\n'
                  '    c = key.endswith("/status") and "/".join(("x", rid))\n'
                  '    d = (new.epoch, 1) > (old.epoch, 0)\n'
                  '    e = {ClaimState.DONE: 2, ClaimState.HELD: 1}\n'
@@ -261,6 +266,7 @@ def test_the_scans_see_each_rule_broken(tmp_path):
         "stale_s defaults to 3.0 (use client.views.DEFAULT_STALE_S)",
         "f'{}/robot/{}/status'",
         "'ubswarm/demo/alive/*'",
+        "f'{}/sync{}'",
         "'/'.join(...)",
         "'/status'",
         "endswith('/status')",

@@ -37,6 +37,7 @@ __all__ = [
     "HARNESS_ALL",
     "ALL_SWARMS",
     "bench_key",
+    "harness_key",
     "NAME_RE",
     "check_name",
     "Keys",
@@ -126,10 +127,6 @@ class Keys:
         """What ``rid`` tells the co-workers of its mission (typed sightings and syncs)."""
         return self.robot(rid, "team")
 
-    def robot_any(self, rid: str) -> str:
-        """Every topic of one robot (its status, utility and devices queryable)."""
-        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
-
     def robots(self, topic: str) -> str:
         """Wildcard over every robot's ``topic``."""
         if topic not in ROBOT_TOPICS:
@@ -144,6 +141,8 @@ class Keys:
     def robot_all(self, rid: str) -> str:
         """Every topic of one robot (not its HAL: one segment only)."""
         return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/*"
+
+    robot_any = robot_all  # the name the proxy's status, utility and devices queryable uses
 
     # robot/<rid>/hal/<device>: the remote HAL (request-reply)
     def hal(self, rid: str, device: str) -> str:
@@ -354,13 +353,19 @@ def parse_key(key: str) -> ParsedKey:
 
 def _segments(segments: tuple[str, ...]) -> str:
     if not segments:
-        raise ValueError("a benchmark key needs at least one segment")
+        raise ValueError("a benchmark or harness key needs at least one segment")
     return "/".join(s if s == "*" else check_name(s, "key segment") for s in segments)
 
 
 def bench_key(*segments: str) -> str:
     """A benchmark's key outside every swarm: ``ubswarm/_bench/<segment>/...`` (each a name, or ``*``)."""
     return f"{ROOT}/_bench/{_segments(segments)}"
+
+
+def harness_key(*segments: str) -> str:
+    """A test or simulation harness's key outside every swarm: ``ubswarm/_harness/<segment>/...``
+    (each a name, or ``*``): the readiness tokens of a loopback mesh or a lockstep barrier."""
+    return f"{HARNESS_PREFIX}/{_segments(segments)}"
 
 
 # Where each message belongs, from its body alone (a claim's writer excepted: it is the key's last

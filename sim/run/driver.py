@@ -45,10 +45,9 @@ from typing import Any, Protocol
 from ubswarm_mesh.clock import ManualClock
 from ubswarm_mesh.faults import INJECTED_KINDS, Fault, FaultKind
 from ubswarm_mesh.kb.model import Fleet, Mission
-from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.keys import Keys, harness_key
 from ubswarm_mesh.mesh.control import MissionControl
 from ubswarm_mesh.mesh.net import (
-    HARNESS_PREFIX,
     LoopbackMesh,
     free_port,
     loopback_endpoint,
@@ -339,13 +338,13 @@ class SimRun:
         fresh liveliness token of every other, the subscriptions declared
         before it are known everywhere and the barrier's counts hold.
         """
-        prefix = f"{HARNESS_PREFIX}/sync{secrets.token_hex(4)}"
+        run = f"sync{secrets.token_hex(4)}"
         inner = {n: s.inner for n, s in self.sessions.items()}
-        keys = {n: f"{prefix}/{n}" for n in inner}
+        keys = {n: harness_key(run, n) for n in inner}
         toks = [s.declare_token(keys[n]) for n, s in inner.items()]
         try:
             for s in inner.values():
-                s.wait_alive(f"{prefix}/*", keys.values(), timeout=30.0)
+                s.wait_alive(harness_key(run, "*"), keys.values(), timeout=30.0)
         finally:
             for t in toks:
                 t.close()

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from typing import Literal
 
 from ..errors import MeshError
-from ..keys import HARNESS_PREFIX  # the harnesses' readiness tokens: outside every swarm
+from ..keys import HARNESS_PREFIX, harness_key  # readiness tokens live outside every swarm
 from ..security.tls import TlsSettings
 from .session import MeshConfig, MeshSession, open_session
 
@@ -141,12 +141,12 @@ def open_loopback_mesh(
             s, ep = _open_peer(connect, lease_s, keep_alive, None if tls is None else tls[len(sessions)])
             sessions.append(s)
             endpoints.append(ep)
-        prefix = f"{HARNESS_PREFIX}/mesh{secrets.token_hex(6)}/ready"
-        keys = [f"{prefix}/{i}" for i in range(n)]
+        run = f"mesh{secrets.token_hex(6)}"
+        keys = [harness_key(run, "ready", str(i)) for i in range(n)]
         tokens = [s.declare_token(k) for s, k in zip(sessions, keys, strict=True)]
         try:
             for s in sessions:
-                s.wait_alive(f"{prefix}/*", keys, timeout=ready_timeout)
+                s.wait_alive(harness_key(run, "ready", "*"), keys, timeout=ready_timeout)
         finally:
             for t in tokens:
                 t.close()
