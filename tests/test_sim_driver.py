@@ -28,8 +28,9 @@ def small_mission() -> Mission:
     return replace(m, id="small", subtasks=(nav, detect, grip), budget_s=120.0)
 
 
-def run_once(mode: str, seed: int, faults: tuple[Fault, ...] = ()) -> object:
-    with SimRun(load_fleet(FLEET), small_mission(), mode=mode, seed=seed, faults=faults) as run:
+def run_once(mode: str, seed: int, faults: tuple[Fault, ...] = (), *, local_delivery: bool = True) -> object:
+    with SimRun(load_fleet(FLEET), small_mission(), mode=mode, seed=seed, faults=faults,
+                local_delivery=local_delivery) as run:
         return run.run(max_time=60.0)
 
 
@@ -54,6 +55,18 @@ def test_decentralized_run_repeats_and_a_different_seed_differs() -> None:
     assert a.complete
     assert a.timeline_key() == b.timeline_key() and a.trajectories == b.trajectories
     assert c.trajectories != a.trajectories  # the seed reaches the sensor noise
+
+
+def test_in_process_delivery_gives_the_same_run_as_delivery_over_zenoh() -> None:
+    fault = (Fault(9.0, "R3", "fail", "cam"), Fault(20.0, "R1", "kill"))
+    a = run_once("decentralized", 5, fault)
+    b = run_once("decentralized", 5, fault, local_delivery=False)
+    assert a.complete and b.complete
+    assert a.timeline_key() == b.timeline_key()
+    assert a.trajectories == b.trajectories and a.estimates == b.estimates
+    assert a.events == b.events and a.team == b.team
+    assert a.barrier["delivered"] == b.barrier["delivered"] > 0
+    assert a.barrier["timeouts"] == 0 and b.barrier["timeouts"] == 0
 
 
 def test_killing_a_holder_moves_its_work_to_a_survivor() -> None:
@@ -96,3 +109,45 @@ def test_barrier_holds_deliveries_until_flushed_in_publication_order(loopback_me
     assert barrier.flush() == 20
     assert [p[0] for _, p in got] == list(range(20))
     assert barrier.stats.timeouts == 0 and barrier.stats.delivered == 20
+
+
+def test_in_process_deliveries_keep_their_order_and_outside_tools_still_hear_and_speak(loopback_mesh) -> None:  # type: ignore[no-untyped-def]
+    import secrets
+    import threading
+    import time
+
+    mesh = loopback_mesh(3)
+    outside = mesh[2]  # a dashboard: not one of the run's sessions
+    barrier = DeliveryBarrier(timeout_s=10.0, inbound=("ubswarm/_t/cmd",))
+    a, b = barrier.session(mesh[0], "a"), barrier.session(mesh[1], "b")
+    got: list[tuple[str, bytes]] = []
+    cmds: list[bytes] = []
+    b.subscribe("ubswarm/_t/data/*", lambda k, p: got.append((k, p)))
+    b.subscribe("ubswarm/_t/cmd", lambda k, p: cmds.append(p))
+    assert barrier.local("ubswarm/_t/data/*") and not barrier.local("ubswarm/_t/**")
+    heard: list[bytes] = []
+    all_heard = threading.Event()
+
+    def hear(_k: str, p: bytes) -> None:
+        heard.append(p)
+        if len(heard) == 20:
+            all_heard.set()
+
+    outside.subscribe("ubswarm/_t/data/*", hear)
+    tok = f"ubswarm/_sync{secrets.token_hex(3)}"
+    outside.declare_token(tok)
+    for s in mesh:
+        s.wait_alive(tok, [tok], timeout=10)  # every declaration so far is known everywhere
+    for i in range(20):
+        (a if i % 2 else b).publish(f"ubswarm/_t/data/{i % 3}", bytes([i]))
+    assert barrier.wait()
+    assert got == []  # held, not delivered, during the tick
+    assert barrier.flush() == 20
+    assert [p[0] for _, p in got] == list(range(20))
+    assert all_heard.wait(10) and sorted(p[0] for p in heard) == list(range(20))  # still on Zenoh
+    outside.publish("ubswarm/_t/cmd", b"stop")  # an outside tool's command reaches the run
+    deadline = time.monotonic() + 10
+    while barrier.stats.delivered < 21 and time.monotonic() < deadline:  # an unannounced delivery: no wait
+        time.sleep(0.01)
+    barrier.flush()
+    assert cmds == [b"stop"]

@@ -19,6 +19,19 @@ Every participant of a simulated run talks to the mesh through a
   participant order), then by subscription.  So how long a Zenoh message took
   in wall time never changes what a participant sees, nor in which order.
 
+Publications from one session of the run to another take a shorter way
+when the barrier is given ``inbound`` key expressions: a subscription whose
+key expression intersects none of them (everything but what an outside tool
+sends a run: specs and commands) is not declared on Zenoh at all; a
+publication is held for it at once, in the same canonical place the Zenoh
+delivery would have been held in (the same bytes, the same order), so the
+timeline is the same either way and only Zenoh's per-message cost on
+loopback is saved.  Every publication still goes out on Zenoh, where it
+reaches the subscriptions that intersect ``inbound`` and any outside tool
+(a dashboard, Foxglove); with nobody there to hear it, that costs Zenoh a
+lookup.  Liveliness, queries and the TLS runs (whose access rules Zenoh
+enforces) stay on Zenoh.
+
 Queries (``get``) pass straight through: a call for bids is answered from the
 other participants' current state, which the fixed stepping order makes
 deterministic.  Only sessions of the run are counted; an outside tool
@@ -81,6 +94,7 @@ class _Sub:
     callback: Callable[..., Any]
     liveliness: bool = False
     outstanding: int = 0
+    local: bool = False  # held straight from the publisher's call, never declared on Zenoh
 
 
 @dataclass(slots=True)
@@ -100,10 +114,13 @@ class _Held:
 class DeliveryBarrier:
     """Shared by every :class:`CountingSession` of one run (see the module docstring)."""
 
-    def __init__(self, timeout_s: float = 10.0) -> None:
+    def __init__(self, timeout_s: float = 10.0, inbound: Collection[str] | None = None) -> None:
+        """``inbound``: the key expressions outside tools publish on; None keeps every delivery on
+        Zenoh (see the module docstring)."""
         if not timeout_s > 0:
             raise ValueError(f"barrier timeout must be > 0 s, got {timeout_s!r}")
         self.timeout_s = float(timeout_s)
+        self.inbound: tuple[str, ...] | None = None if inbound is None else tuple(inbound)
         self.stats = BarrierStats()
         self._cond = threading.Condition()
         self._subs: dict[int, _Sub] = {}
@@ -139,9 +156,15 @@ class DeliveryBarrier:
             subs = self._targets[(key, liveliness, exclude)] = [
                 sub for sub in self._subs.values()
                 if sub.liveliness == liveliness and sub.session != exclude and self._matches(sub.keyexpr, key)]
+        waited = 0
         for sub in subs:
-            sub.outstanding += 1
-        self._pending += len(subs)
+            if sub.local:
+                self._held.append(_Held((self._pubseq, sub.id, len(self._held)), sub.callback, (key, tag)))
+                self.stats.delivered += 1
+            else:
+                sub.outstanding += 1
+                waited += 1
+        self._pending += waited
         self.stats.expected += len(subs)
 
     def _deliver(self, sub_id: int, key: str, tag: Any, args: tuple[Any, ...]) -> None:
@@ -207,9 +230,14 @@ class DeliveryBarrier:
         return len(held)
 
     # ---------------------------------------------------------------- sessions
-    def _register(self, session: str, keyexpr: str, callback: Callable[..., Any], *, liveliness: bool) -> _Sub:
+    def local(self, keyexpr: str) -> bool:
+        """Does a subscription on ``keyexpr`` take the in-process way (hears nothing from outside)?"""
+        return self.inbound is not None and not any(_intersects(keyexpr, k) for k in self.inbound)
+
+    def _register(self, session: str, keyexpr: str, callback: Callable[..., Any], *, liveliness: bool,
+                  local: bool = False) -> _Sub:
         with self._cond:
-            sub = _Sub(next(self._ids), session, keyexpr, callback, liveliness)
+            sub = _Sub(next(self._ids), session, keyexpr, callback, liveliness, local=local)
             self._subs[sub.id] = sub
             self._targets.clear()
             return sub
@@ -279,6 +307,12 @@ class CountingSession:
 
     def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], Any]) -> Declaration:
         b = self.barrier
+        if b.local(keyexpr):  # (an invalid key expression has raised in local())
+            if self.inner.closed:
+                self.inner.subscribe(keyexpr, callback)  # the closed session's own error
+            sub = b._register(self.name, keyexpr, callback, liveliness=False, local=True)
+            return Declaration("subscriber", keyexpr, SimpleNamespace(undeclare=lambda: None),
+                               lambda _d: b._drop_sub(sub.id))
         sub = b._register(self.name, keyexpr, callback, liveliness=False)
         decl = self.inner.subscribe(keyexpr, lambda k, p: b._deliver(sub.id, k, p, (k, p)))
         return _Wrapped(decl, lambda: b._drop_sub(sub.id))

@@ -21,6 +21,10 @@ every participant in a fixed order (robots in fleet order, added
 participants, supervisor, recorder); wait at the barrier until everything
 published in the tick has reached every subscriber of the run.  With a fixed
 seed a run repeats exactly: same claims timeline, same trajectories.
+Publications between participants are held in-process by the barrier
+(``local_delivery``, the default: the same bytes in the same order as over
+Zenoh, without Zenoh's per-message cost); queries, liveliness, specs and
+commands, and everything an outside tool hears, go over the Zenoh mesh.
 
 Faults are ``ubswarm_mesh.faults.Fault(t, robot, kind, device)``: ``cover`` / ``fail`` /
 ``restore`` a device (sent as a Command on the robot's ``cmd`` key like a user
@@ -181,6 +185,7 @@ class SimRun:
         eventlog_dir: str | Path | None = None,
         barrier_timeout_s: float = 10.0,
         pki: Any = None,
+        local_delivery: bool = True,
     ) -> None:
         if mode not in ("decentralized", "centralized"):
             raise ValueError(f"mode {mode!r}: use 'decentralized' or 'centralized'")
@@ -217,7 +222,12 @@ class SimRun:
                 raise ValueError(f"mission {mission.id} has no [scenario] world; name one or pass world=")
             world = World.from_layout(str(name), self.seed, dt=physics_dt)
         self.world = world
-        self.barrier = DeliveryBarrier(barrier_timeout_s)
+        # local_delivery: what outside tools send a run (mission start and stop, commands) stays on
+        # Zenoh; the rest goes from participant to participant in-process, the same bytes in the same
+        # order (barrier.py).  TLS runs keep it all on Zenoh, whose access rules they test.
+        local = local_delivery and pki is None
+        self.barrier = DeliveryBarrier(barrier_timeout_s, inbound=(
+            self.keys.spec_all, self.keys.robots("cmd")) if local else None)
         self.hals: dict[str, VirtualHal] = {r.id: VirtualHal(world, r, render=render_view) for r in robots}
         names = [*(r.id for r in robots), SUPERVISOR_ID, "tool"]
         self._mesh: LoopbackMesh | None = open_loopback_mesh(
