@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import pymunk
+from pymunk._chipmunk import lib as _cp  # the C calls pymunk's properties wrap (see _substep)
 
 from ubswarm_mesh.kb.model import Pose
 
@@ -167,12 +168,6 @@ class Dummy:
         return (float(a.x), float(a.y)), (float(b.x), float(b.y))
 
 
-# the properties' own setters: pymunk's typing mixin adds a Python call to every attribute set,
-# and these two are set at every physics sub-step of every robot
-_set_velocity = pymunk.Body.velocity.fset
-_set_max_force = pymunk.Constraint.max_force.fset
-
-
 class SimRobot:
     """One differential-drive robot: body, traction joints, gripper, attached devices."""
 
@@ -208,6 +203,8 @@ class SimRobot:
             self.control, self.body, self._grip_limit, params.turn_torque_nm / self.slip
         )
         space.add(self.body, self.shape, self.control, self.pivot, self.gear)
+        # the C handles, for the sub-step's reads and writes without pymunk's Vec2d and property layers
+        self._cbody, self._ccontrol, self._cpivot = self.body._body, self.control._body, self.pivot._constraint
         self.query_filter = pymunk.ShapeFilter(group=group)  # ray casts skip own shape
         self.devices: dict[str, PoweredDevice] = {}
         self.powered = True
@@ -304,17 +301,18 @@ class SimRobot:
     # --- stepping (called by World) ---------------------------------------------
     def _track(self) -> float:
         """Add the wheel-ground travel since the last call; return the body angle."""
-        body = self.body
-        pos = body.position
-        a = body.angle
+        cb = self._cbody
+        pos = _cp.cpBodyGetPosition(cb)
+        a = _cp.cpBodyGetAngle(cb)
+        x, y = pos.x, pos.y
         x0, y0, a0 = self._last
         da = a - a0
         mid = a0 + 0.5 * da
-        fwd = (pos.x - x0) * math.cos(mid) + (pos.y - y0) * math.sin(mid)
+        fwd = (x - x0) * math.cos(mid) + (y - y0) * math.sin(mid)
         half = 0.5 * da * self.params.wheel_base_m
         self._acc_l += fwd - half
         self._acc_r += fwd + half
-        self._last = (pos.x, pos.y, a)
+        self._last = (x, y, a)
         return a
 
     def _substep(self) -> None:
@@ -322,13 +320,13 @@ class SimRobot:
         a = self._track()
         ca, sa = math.cos(a), math.sin(a)
         v = self._v / self.slip
-        _set_velocity(self.control, (v * ca, v * sa))
+        _cp.cpBodySetVelocity(self._ccontrol, (v * ca, v * sa))
         # Servo torque-speed line, capped by tyre grip.
-        vel = self.body.velocity
+        vel = _cp.cpBodyGetVelocity(self._cbody)
         speed = abs(vel.x * ca + vel.y * sa)
         p = self.params
         force = p.stall_force_n * max(0.2, 1.0 - speed / p.free_speed_mps)
-        _set_max_force(self.pivot, min(force, self._grip_limit))
+        _cp.cpConstraintSetMaxForce(self._cpivot, min(force, self._grip_limit))
 
     def _tick(self, dt: float, sub_dt: float) -> None:
         """After a control tick: publish wheel travel, measure load, run devices, drain power."""

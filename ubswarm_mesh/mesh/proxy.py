@@ -164,6 +164,7 @@ class RobotProxy(Exchange, RobotIO):
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
         self._prompt = False
+        self._tick_due: tuple[int, float] | None = None
         self._decls: list[Any] = []
         self._late = False  # the message being handled came from a catch-up query
         self._events = EventLogWriter(o.eventlog, self.rid) if o.eventlog else None
@@ -496,8 +497,16 @@ class RobotProxy(Exchange, RobotIO):
     def _tick(self) -> None:
         now = self.clock.now()
         c = self.coord
-        self._apply(c.tick(now))
-        self._apply(c.on_overridden(self.hal_server.overridden() if self._jobs else frozenset(), now))
+        due = self._tick_due  # driven: (version, next deadline) after the last tick
+        if due is None or c.version != due[0] or now >= due[1]:
+            # a driven proxy ticks its coordinator only on a change or at a deadline of its timers
+            self._apply(c.tick(now))
+            if self.opts.driven:
+                at = c.next_deadline(now)
+                self._tick_due = (c.version, math.inf if at is None else at)
+        overridden = self.hal_server.overridden() if self._jobs else frozenset()
+        if overridden != c.overridden:  # the same set again changes nothing (and would bump the version)
+            self._apply(c.on_overridden(overridden, now))
         if c.stepping:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))
