@@ -31,7 +31,8 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     assert rtf["rtf"] > 0 and rtf["physics_only_rtf"] > 0 and rtf["overhead_x"] > 0
     assert rtf["rtf"] == pytest.approx(rtf["sim_time_s"] / rtf["wall_s"], rel=0.02)
     assert len(rtf["cpus"].split(",")) == 1  # pinned to one CPU
-    assert rtf["cpu_s"] > 0 and set(rtf["split_s"]) >= {"physics_s", "robots_s", "barrier_s"}
+    assert rtf["cpu_s"] > 0 and rtf["cpu_rtf"] == pytest.approx(rtf["sim_time_s"] / rtf["cpu_s"], rel=0.02)
+    assert set(rtf["split_s"]) >= {"physics_s", "robots_s", "barrier_s"}
     assert (grid["teams"], grid["modes"], grid["trials"], grid["runs"]) == (2, 2, 1, 4)
     assert grid["wall_s"] > 0 and grid["errors"] == 0 and grid["run_wall_mean_s"] > 0
     assert set(targets) == {"real-time factor", "4-run grid wall time"}
@@ -43,7 +44,7 @@ def test_bench_sim_smoke_produces_every_figure() -> None:
     # both teams can pull their mass (two or more pullers); 30 s is too short for any to succeed
     assert (sweep["able_runs"], sweep["able_successes"], sweep["in_goal"]) == (2, 0, 0)
     assert len(sweep["failed"]) == sweep["runs"] - sweep["successes"] == 2
-    assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 180
+    assert targets["real-time factor"]["target"] == 150 and targets["4-run grid wall time"]["target"] == 60
     assert "five-robot rescue" in p.stderr  # progress
 
 

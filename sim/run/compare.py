@@ -500,6 +500,21 @@ def _worker_init(level: int) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+# what every run imports (numpy, scipy through filterpy, pymunk, cv2, zenoh: seconds a process)
+_PRELOAD = ("ubswarm_sim.run.compare", "ubswarm_sim.experiments.rescue.scenario",
+            "ubswarm_sim.experiments.mapping.scenario", "zenoh")
+
+
+def _fresh_processes() -> Any:
+    """A fresh process for every run, without paying its imports each time: forked from a server
+    that imported them once and has no threads of Zenoh's (spawn where there is no forkserver)."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(list(_PRELOAD))
+    return ctx
+
+
 def _failed(spec: RunSpec, status: str, reason: str) -> dict[str, Any]:
     rec = _base_record(spec)
     rec.update({"status": status, "reason": reason, "complete": False, "success": False,
@@ -514,7 +529,8 @@ def run_grid(
     jobs: int | None = None,
     progress: Callable[[int, int, dict[str, Any], float], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every spec, each in a fresh spawned process, ``jobs`` at a time; records in spec order.
+    """Run every spec, each in a fresh process (forked from one that has imported what runs need),
+    ``jobs`` at a time; records in spec order.
 
     Infeasible teams are recorded without starting a process.  A run that
     raises is recorded as ``error`` with the exception's message (and logged);
@@ -542,7 +558,7 @@ def run_grid(
             progress(len(records), total, records[spec.index], time.perf_counter() - t0)
     if todo:
         level = min(s.log_level for s in todo)
-        ctx = multiprocessing.get_context("spawn")
+        ctx = _fresh_processes()
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx, initializer=_worker_init,
                                  initargs=(level,), max_tasks_per_child=1) as pool:
             pending: dict[Future[dict[str, Any]], RunSpec] = {pool.submit(run_one, s): s for s in todo}

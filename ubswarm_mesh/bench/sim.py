@@ -8,10 +8,12 @@
    seed's layout) stepped alone at the same control tick with the wheels
    driven, no proxies, no mesh, no cameras: the ratio of the two rates is the
    cost of the mesh, the proxies and the behaviours.  The run's own time split
-   (physics, proxies with their behaviours, barrier wait, delivery) is shown.
+   (physics, proxies with their behaviours, barrier wait, delivery) is shown,
+   and the factor per CPU second of the process (what the run costs when other
+   work shares the core: on a busy machine the wall figure measures the load).
 2. **Wall time of a compare grid**: the grid of ``sim/grids/compare-rescue.toml``,
-   each run in its own process, one per core.  Target: under 3 minutes on this
-   2-core machine.  The grid today:
+   each run in its own process, one per core.  Target: the shipped 30-run grid
+   under 60 s on this 2-core machine.  The grid today:
    {grid}.
 3. With ``--sweep N``: **wall time of an N-run seed sweep** (the grid's teams x
    its modes x faults {{none, plus camera when the grid lists it}}, trial k on
@@ -38,8 +40,8 @@ from typing import Any
 
 __all__ = ["RTF_TARGET", "GRID_TARGET_S", "SimBenchReport", "measure_rtf", "bench_sim", "add_arguments", "run"]
 
-RTF_TARGET = 150.0  # issue 12: the five-robot rescue on one core
-GRID_TARGET_S = 180.0
+RTF_TARGET = 150.0  # the five-robot rescue on one core
+GRID_TARGET_S = 60.0  # the shipped 30-run grid, 2 processes at a time
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,7 +63,7 @@ class SimBenchReport:
             f"1. five-robot rescue over the mesh ({r['mode']}, seed {r['seed']}, fault: {r['fault']}), "
             f"one process, pinned to {r['cpus']}:",
             f"   {r['sim_time_s']:.0f} simulated s in {r['wall_s']:.2f} wall s: real-time factor {r['rtf']:.1f}x "
-            f"(CPU {r['cpu_s']:.2f} s, {r['cores_busy']:.2f} cores busy); "
+            f"(CPU {r['cpu_s']:.2f} s: {r['cpu_rtf']:.1f}x per CPU second; {r['cores_busy']:.2f} cores busy); "
             f"outcome: {'success' if r['success'] else 'not complete'}",
             f"   baseline, physics only (same world, robots driving, no mesh): {r['physics_only_rtf']:.0f}x; "
             f"mesh + proxies + behaviours cost {r['overhead_x']:.1f}x",
@@ -154,7 +156,7 @@ def measure_rtf(cpus: Sequence[int] = (0,), seed: int = 0, max_time: float | Non
         "fault": f"{fault.describe()} at {fault.t:g} s" if fault else "none",
         "cpus": ",".join(str(c) for c in sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else "?",
         "sim_time_s": round(res.sim_time, 2), "wall_s": round(res.wall_s, 3), "rtf": round(res.rtf, 2),
-        "cpu_s": round(cpu, 3), "cores_busy": round(cpu / span, 2) if span > 0 else None, "complete": res.complete, "success": bool(res.extra.get("success")),
+        "cpu_s": round(cpu, 3), "cpu_rtf": round(res.sim_time / cpu, 2) if cpu > 0 else None, "cores_busy": round(cpu / span, 2) if span > 0 else None, "complete": res.complete, "success": bool(res.extra.get("success")),
         "completed_at_s": res.completed_at, "ticks": res.ticks,
         "physics_only_rtf": round(base, 1), "overhead_x": round(base / res.rtf, 2) if res.rtf > 0 else None,
         "split_s": dict(res.timing),
