@@ -21,6 +21,10 @@ every participant in a fixed order (robots in fleet order, added
 participants, supervisor, recorder); wait at the barrier until everything
 published in the tick has reached every subscriber of the run.  With a fixed
 seed a run repeats exactly: same claims timeline, same trajectories.
+Publications between participants are held in-process by the barrier
+(``local_delivery``, the default: the same bytes in the same order as over
+Zenoh, without Zenoh's per-message cost); queries, liveliness, specs and
+commands, and everything an outside tool hears, go over the Zenoh mesh.
 
 Faults are ``ubswarm_mesh.faults.Fault(t, robot, kind, device)``: ``cover`` / ``fail`` /
 ``restore`` a device (sent as a Command on the robot's ``cmd`` key like a user
@@ -45,10 +49,9 @@ from typing import Any, Protocol
 from ubswarm_mesh.clock import ManualClock
 from ubswarm_mesh.faults import INJECTED_KINDS, Fault, FaultKind
 from ubswarm_mesh.kb.model import Fleet, Mission
-from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.keys import Keys, harness_key
 from ubswarm_mesh.mesh.control import MissionControl
 from ubswarm_mesh.mesh.net import (
-    HARNESS_PREFIX,
     LoopbackMesh,
     free_port,
     loopback_endpoint,
@@ -190,6 +193,7 @@ class SimRun:
         barrier_timeout_s: float = 10.0,
         pki: Any = None,
         liar: tuple[str, str] | None = None,
+        local_delivery: bool = True,
     ) -> None:
         if mode not in ("decentralized", "centralized"):
             raise ValueError(f"mode {mode!r}: use 'decentralized' or 'centralized'")
@@ -226,7 +230,12 @@ class SimRun:
                 raise ValueError(f"mission {mission.id} has no [scenario] world; name one or pass world=")
             world = World.from_layout(str(name), self.seed, dt=physics_dt)
         self.world = world
-        self.barrier = DeliveryBarrier(barrier_timeout_s)
+        # local_delivery: what outside tools send a run (mission start and stop, commands) stays on
+        # Zenoh; the rest goes from participant to participant in-process, the same bytes in the same
+        # order (barrier.py).  TLS runs keep it all on Zenoh, whose access rules they test.
+        local = local_delivery and pki is None
+        self.barrier = DeliveryBarrier(barrier_timeout_s, inbound=(
+            self.keys.spec_all, self.keys.robots("cmd")) if local else None)
         self.hals: dict[str, VirtualHal] = {r.id: VirtualHal(world, r, render=render_view) for r in robots}
         names = [*(r.id for r in robots), SUPERVISOR_ID, "tool"]
         self._mesh: LoopbackMesh | None = open_loopback_mesh(
@@ -352,13 +361,13 @@ class SimRun:
         fresh liveliness token of every other, the subscriptions declared
         before it are known everywhere and the barrier's counts hold.
         """
-        prefix = f"{HARNESS_PREFIX}/sync{secrets.token_hex(4)}"
+        run = f"sync{secrets.token_hex(4)}"
         inner = {n: s.inner for n, s in self.sessions.items()}
-        keys = {n: f"{prefix}/{n}" for n in inner}
+        keys = {n: harness_key(run, n) for n in inner}
         toks = [s.declare_token(keys[n]) for n, s in inner.items()]
         try:
             for s in inner.values():
-                s.wait_alive(f"{prefix}/*", keys.values(), timeout=30.0)
+                s.wait_alive(harness_key(run, "*"), keys.values(), timeout=30.0)
         finally:
             for t in toks:
                 t.close()
