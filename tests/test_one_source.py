@@ -64,6 +64,8 @@ NOT_RULES = [
     ("ubswarm_mesh/dashboard/state.py", 'return "/".join(sorted(modes))', "the modes shown, e.g. centralized/decentralized"),
     ("ubswarm_mesh/mesh/coordinator/authority.py", "claim.epoch > old.epoch",
      "after supersedes took the newer claim: did this robot lose its hold to it"),
+    ("ubswarm_mesh/mesh/coordinator/authority.py", "claim.epoch <= (cur.epoch if cur else 0) + 1",
+     "a relayed claim at most one epoch ahead can be checked against the claim known here"),
 ]
 
 
