@@ -69,7 +69,7 @@ def test_demo_json_centralized_without_the_fault(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_demo_with_a_hogging_liar_names_it_suspect_and_the_others_do_its_work(tmp_path: Path) -> None:
-    p = ubswarm("demo", "rescue", "--no-fault", "--liar", "R5", "--behaviour", "hog", "--json",
+    p = ubswarm("demo", "rescue", "--no-fault", "--mass", "300", "--liar", "R5", "--behaviour", "hog", "--json",
                 "--out", str(tmp_path / "h"), cwd=ROOT)
     assert p.returncode == 0, p.stderr[-2000:]
     s = json.loads(p.stdout)

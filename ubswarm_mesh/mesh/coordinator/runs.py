@@ -232,6 +232,7 @@ class Runs(State):
             if rid not in self.suspects:
                 return []
             self.suspects.discard(rid)
+            self._suspected_at.pop(rid, None)
             self.version += 1
             return [self._say(LogLevel.INFO, "%s restored by %s: it takes part in auctions again", rid, origin)]
         if cmd.action == Action.ASSIGN:

@@ -212,6 +212,7 @@ class State:
         # robots seen to overrun a sub-task (held past OVERRUN_FACTOR x its duration, unfinished): left
         # out of auctions here until an operator restores them
         self.suspects: set[str] = set()
+        self._suspected_at: dict[str, float] = {}  # when each became a suspect here
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks

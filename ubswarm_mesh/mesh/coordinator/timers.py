@@ -195,6 +195,7 @@ class Timers(State):
         out: list[Effect] = []
         if first not in self.suspects:
             self.suspects.add(first)
+            self._suspected_at[first] = now
             self.version += 1
             out.append(self._say(LogLevel.WARNING, "%s overran %s/%s (held %.0f s, %.0f expected): a suspect, left out "
                                  "of auctions until an operator restores it", first, mid, st.id,
@@ -204,10 +205,9 @@ class Timers(State):
         # the auctioneer calls a margin later than it suspects: every robot's own watch started when it
         # learned the claim or its predecessor's finish, a round trip apart, and must have fired too
         # before the bidders and receivers take the overrun (``bids.bid_from``, ``claims.decision_refusal``)
-        due = self.overrun_due(mid, st.id)
         m = self.runs[mid].spec.mission
-        if decide and (due is None or now >= due + 2 * m.gains.t_out + self.p.resync_s):
-            out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)
+        if decide and now >= self._suspected_at.get(first, -math.inf) + 2 * m.gains.t_out + self.p.resync_s:
+            out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)  # all it holds
         return out
 
     def orphan_due(self, dead: frozenset[str], since: float) -> float:
@@ -260,6 +260,9 @@ class Timers(State):
                         at.append(run.last_retry.get(st.id, -math.inf) + t_out)
                     elif c.state == ClaimState.HELD and st.id not in run.orphan_since and any(h not in self.live for h in c.holders):
                         at.append(now + 1e-9)  # an orphan's wait starts at the next tick
+                    elif c.state == ClaimState.HELD and c.holders[0] in self.suspects:
+                        # a suspect's holdings are re-auctioned a margin after it became one (retried)
+                        at += (self._suspected_at.get(c.holders[0], now) + 2 * t_out + self.p.resync_s, now + self.p.resync_s)
                     elif (c.state == ClaimState.HELD and self._turn(run.spec.mission.id, c.holders[0]) == st.id
                           and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None):
                         at += (due, due + 2 * t_out + self.p.resync_s)
