@@ -229,6 +229,7 @@ def test_header_layout_per_category():
         "by": "",
         "bids": [],
         "counted": False,
+        "run": "",
     }
 
 

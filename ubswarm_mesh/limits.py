@@ -46,6 +46,7 @@ MAX_FLOAT = 1e15  # |x| of any wire float without a range of its own (mission cl
 # included.  Mission-file values pass them with room to spare (kb/loader.py refuses less).
 FIELD_RANGES: dict[str, tuple[float, float]] = {
     "Envelope.seq": (0, (1 << MAX_INT_BITS) - 1),
+    "Envelope.boot": (0, (1 << MAX_INT_BITS) - 1),
     "Envelope.rate": (1e-6, 1e4),  # Hz
     "Gains.u1": (0.0, 1e3),
     "Gains.u2": (1e-9, 1e3),

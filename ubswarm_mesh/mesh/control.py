@@ -30,6 +30,8 @@ from ..wire.messages import (
     Round,
     Status,
 )
+from . import freshness
+from .freshness import new_run_id
 from .outbox import Outbox
 
 __all__ = ["MissionControl", "TOOL_ID"]
@@ -81,7 +83,7 @@ class MissionControl:
         return {rid: st.speed for rid, st in self.statuses(timeout).items()}
 
     def start(self, mission: Mission, mode: Mode = Mode.DECENTRALIZED) -> MissionSpec:
-        spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0))
+        spec = MissionSpec(mission, mode, self.clock.now(), getattr(self.clock, "speed", 1.0), run=new_run_id())
         self._send(self.keys.spec(mission.id), spec)
         return spec
 
@@ -90,7 +92,8 @@ class MissionControl:
         spec = specs.get(mid)
         if spec is None:
             return False
-        self._send(self.keys.spec(mid), MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True))
+        self._send(self.keys.spec(mid), MissionSpec(spec.mission, spec.mode, spec.started_at, spec.speed, stopped=True,
+                                                        run=spec.run))
         return True
 
     def specs(self, timeout: float = 2.0) -> dict[str, MissionSpec]:
@@ -159,7 +162,8 @@ class MissionControl:
         """
 
         def this_run(rec: Record | None) -> bool:
-            return rec is not None and (started_at is None or abs(rec.started_at - started_at) < 1e-6)
+            return (rec is not None and (started_at is None or abs(rec.started_at - started_at) < 1e-6)
+                    and (spec is None or rec.run == spec.run))
 
         q: queue.Queue[tuple[str, Any]] = queue.Queue()
 
@@ -178,9 +182,10 @@ class MissionControl:
         from .claims import ClaimTable
 
         table = ClaimTable()
-        for c in self.claims(mid, timeout=1.0).values():
-            table.apply(c)
         spec = self.specs(timeout=1.0).get(mid)
+        for c in self.claims(mid, timeout=1.0).values():
+            if spec is None or c.run == spec.run:
+                table.apply(c)
         total = len(spec.mission.subtasks) if spec else None
         timeline: list[dict[str, Any]] = []
         t0 = time.monotonic()
@@ -202,6 +207,8 @@ class MissionControl:
                     key, body = q.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                if spec is not None and freshness.foreign_run(body, {mid: spec.run}.get):
+                    continue  # about another run of this mission (an earlier one's, or a replay)
                 if isinstance(body, Record) and body.mission == mid and this_run(body):
                     record = body
                     state = {"complete": body.outcome.value == "complete"}

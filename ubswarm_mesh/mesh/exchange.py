@@ -27,7 +27,7 @@ from ..wire.messages import (
     Utility,
 )
 from . import effects as fx
-from . import inputs
+from . import freshness, inputs
 from .bids import answer_call, gather_reply, gathered_table
 from .coordinator import Snapshot
 from .halserver import devices_in_use
@@ -57,6 +57,10 @@ class Answers:
     in_use: tuple[tuple[str, str], ...] = ()  # device -> mission/sub-task of the running jobs
     missions: frozenset[str] = frozenset()  # every mission the coordinator keeps a run of
     failed: tuple[tuple[str, str], ...] = ()  # fleet devices known not ok, and their state
+    runs: tuple[tuple[str, str], ...] = ()  # mission -> the nonce of the run this robot knows
+
+    def run_nonce(self, mid: str) -> str | None:
+        return dict(self.runs).get(mid)
 
 
 class Exchange:
@@ -84,12 +88,35 @@ class Exchange:
             self._hear(env.body.mission, env.body)
 
     def _decode_on(self, key: str, payload: bytes) -> Envelope | None:
-        """The envelope of ``payload`` if it decodes and its body belongs on ``key``; else dropped and counted."""
+        """The envelope of a publication ``payload`` if it decodes, its body belongs on ``key`` and its
+        writer's (boot, seq) is new there (:class:`.freshness.Streams`); else dropped and counted."""
         env = self._decoder.decode_or_drop(payload, source=key, now=self.clock.now())
-        if env is not None and not matches_key(key, env.body):
+        if env is None:
+            return None
+        if not matches_key(key, env.body):
             self.drops.drop(key, DropReason.UNEXPECTED, f"{type(env.body).__name__} does not belong on this key")
             return None
+        with self._streams_lock:
+            why = self._streams.admit(key, env.origin, env.boot, env.seq)
+        if why is not None:
+            self.drops.drop(key, DropReason.REPLAYED, why)
+            return None
         return env
+
+    def _replies(self, replies: list[tuple[str, bytes]], kind: type) -> list:  # type: ignore[type-arg]
+        """The bodies of ``kind`` among a get's replies that decode, belong on their key and are of the
+        runs this robot knows (run-free, as the coordinator keeps them); the rest dropped and counted."""
+        out = []
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is None or not isinstance(env.body, kind) or not matches_key(key, env.body):
+                continue
+            why = freshness.foreign_run(env.body, self._answers.run_nonce)
+            if why is not None:
+                self.drops.drop(key, DropReason.OTHER_RUN, why)
+                continue
+            out.append(freshness.strip(env.body))
+        return out
 
     def _rx_heard(self, key: str, payload: bytes) -> None:
         """A fleet robot's status came: only when is kept (no decoding), for the coordinator to tell,
@@ -129,12 +156,7 @@ class Exchange:
             expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
         )
         latency = (time.perf_counter() - t0) * 1000.0
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(inputs.Bids(e.token, tuple(bids), latency))
+        self._q.put(inputs.Bids(e.token, tuple(self._replies(replies, Bid)), latency))
 
     def _confirm(self, e: fx.Confirm) -> None:
         replies = self.session.get(
@@ -143,12 +165,7 @@ class Exchange:
             timeout=self._wait_s(e.timeout_s),
             expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
         )
-        bids = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Bid) and matches_key(key, env.body):
-                bids.append(env.body)
-        self._q.put(inputs.Confirmed(e.token, tuple(bids)))
+        self._q.put(inputs.Confirmed(e.token, tuple(self._replies(replies, Bid))))
 
     def _gather(self, e: fx.Gather) -> None:
         replies = self.session.get(
@@ -157,12 +174,7 @@ class Exchange:
             timeout=self._wait_s(e.timeout_s),
             expected={self.keys.utility(r) for r in e.expected},
         )
-        utilities = []
-        for key, payload in replies:
-            env = self._decoder.decode_or_drop(payload, source=key, now=None)
-            if env is not None and isinstance(env.body, Utility) and matches_key(key, env.body):
-                utilities.append(env.body)
-        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, utilities)))
+        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, self._replies(replies, Utility))))
 
     def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
         """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
@@ -190,6 +202,7 @@ class Exchange:
         self._answers = Answers(
             c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
             tuple(in_use.items()), frozenset(c.runs), tuple((d, str(st)) for d, st in sorted(c.failed.items())),
+            tuple((m, r.spec.run) for m, r in sorted(c.runs.items())),
         )
 
     def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
@@ -202,7 +215,8 @@ class Exchange:
         answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
         if answer.accepts_finish:
             self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
-        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
+        bid = freshness.stamp(answer.bid, self._answers.run_nonce)
+        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
 
@@ -216,8 +230,9 @@ class Exchange:
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, sid = self.keys.queried(key)
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
-                if mid in (None, c.mission) and sid in (None, c.subtask)]
+        run = self._answers.run_nonce
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(freshness.stamp(c, run)))
+                for c in self._answers.claims if mid in (None, c.mission) and sid in (None, c.subtask)]
 
     def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, _ = self.keys.queried(key)
@@ -234,7 +249,7 @@ class Exchange:
         if topic in ("utility", "*"):
             utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
             if utility is not None:
-                out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
+                out.append((self.keys.utility(self.rid), self.outbox.encode(freshness.stamp(utility, self._answers.run_nonce))))
         if topic in ("devices", "*"):  # a fresh scan (the HAL is thread-safe), health as the loop last saw it
             devices = self._devices(None, dict(self._answers.failed))
             out.append((self.keys.devices(self.rid), self.outbox.encode(devices)))

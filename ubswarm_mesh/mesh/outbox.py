@@ -10,7 +10,9 @@ Publications are numbered 1, 2, 3, ... with no gaps, so a subscriber that
 sees a gap knows it missed a publication.  Replies to queries are encoded by
 the same outbox but do not advance that sequence: they carry the number of
 the origin's last publication (a reply is an answer to one asker, not part
-of the stream).
+of the stream).  Every envelope also carries the outbox's boot id, drawn when
+it starts: (boot, seq) names each publication once, so a subscriber drops a
+replay of one (:class:`..freshness.Streams`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from ..wire.messages import (
     Utility,
 )
 from ..wire.qos import qos_for
+from .freshness import new_boot_id
 
 __all__ = ["Outbox", "key_for"]
 
@@ -74,12 +77,14 @@ def key_for(keys: Keys, body: Any, writer: str) -> str:
 class Outbox:
     """Publishes ``origin``'s messages on ``session`` (a MeshSession or anything with ``publish``)."""
 
-    def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0) -> None:
+    def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0,
+                 boot: int | None = None) -> None:
         self.session = session
         self.keys = keys
         self.origin = origin
         self.clock = clock
         self._seq = first_seq
+        self.boot = new_boot_id() if boot is None else boot  # this stream's id (a new one per outbox)
         self._lock = threading.Lock()
 
     def _next(self) -> int:
@@ -93,11 +98,11 @@ class Outbox:
 
     def envelope(self, body: Any, **kw: Any) -> Envelope:
         """The next publication's envelope."""
-        return codec.envelope(body, self.origin, self._next(), self.clock.now(), **kw)
+        return codec.envelope(body, self.origin, self._next(), self.clock.now(), boot=self.boot, **kw)
 
     def encode(self, body: Any, **kw: Any) -> bytes:
         """An encoded reply to a query (numbered with the last publication's sequence)."""
-        return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), **kw))
+        return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), boot=self.boot, **kw))
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""

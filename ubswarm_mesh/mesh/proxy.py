@@ -29,7 +29,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from ..clock import Clock
@@ -56,7 +56,7 @@ from ..wire.messages import (
     Status,
 )
 from . import effects as fx
-from . import inputs
+from . import freshness, inputs
 from .behaviours import Odometry, RobotMemory, behaviour_rng
 from .coordinator import SUPERVISOR_ID, Coordinator, Params
 from .eventlog import EventLogWriter
@@ -153,6 +153,8 @@ class RobotProxy(Exchange, RobotIO):
         self.refusals: Counter[fx.Refusal] = Counter()  # inputs the coordinator refused, by reason
         self.drops = DropCounter(time.monotonic)
         self._decoder = Decoder(self.drops)
+        self._streams = freshness.Streams(numbered=ids | {SUPERVISOR_ID})  # publications taken, per (key, origin, boot): replays are dropped
+        self._streams_lock = threading.Lock()  # shared by Zenoh's threads
         self._pool = None if o.driven else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"gets-{self.rid}")
         # catch-ups (three gets that wait for every queryable, up to a second each, after every join)
         # on a worker of their own: behind one, a crash auction's call waited up to 0.7 s (bench failover)
@@ -347,6 +349,14 @@ class RobotProxy(Exchange, RobotIO):
         try:
             match item:
                 case inputs.Message(key, env, late):
+                    why = freshness.foreign_run(env.body, c.run_nonce)
+                    if why is not None:
+                        self.drops.drop(key, DropReason.OTHER_RUN, why)
+                        return
+                    body = env.body
+                    mr = freshness.run_of(body)
+                    if mr is not None and c.run_nonce(mr[0]) is not None:
+                        env = replace(env, body=freshness.strip(body))  # inside, one run per mission: run-free
                     self._late = late
                     try:
                         self.interpreter.dispatch(env, key)
@@ -488,7 +498,9 @@ class RobotProxy(Exchange, RobotIO):
                 self._host_command(e)
 
     def _publish(self, body: Any) -> None:
-        self.outbox.send(body)  # at the codec's priority for its type (one table)
+        # with the run of its mission (the coordinator keeps messages run-free), at the codec's
+        # priority for its type (one table)
+        self.outbox.send(freshness.stamp(body, self.coord.run_nonce))
 
     # --------------------------------------------------------- gets (worker)
 

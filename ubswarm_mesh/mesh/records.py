@@ -59,5 +59,5 @@ class RunRecord:
         m = self.spec.mission
         return Record(
             m.id, m.task, self.spec.mode, outcome, self.spec.started_at, ended_at, m.ids,
-            tuple(self.handovers), tuple(self.utility), writer, self.spec.speed,
+            tuple(self.handovers), tuple(self.utility), writer, self.spec.speed, self.spec.run,
         )

@@ -39,6 +39,7 @@ from ..wire.messages import (
     Priority,
     Status,
 )
+from . import freshness
 from .claims import ClaimTable
 from .coordinator import ADDED, REMOVED
 from .outbox import Outbox
@@ -101,7 +102,17 @@ class Supervisor:
         if isinstance(body, MissionSpec) and env.origin not in OPERATOR_IDS:
             self.drops.drop(key, DropReason.UNEXPECTED, f"mission spec from {env.origin}, not an operator")
             return
+        if isinstance(body, Claim | Event):
+            why = freshness.foreign_run(body, self._run_nonce)
+            if why is not None:
+                self.drops.drop(key, DropReason.OTHER_RUN, why)
+                return
+            body = freshness.strip(body)
         self._q.put(("msg", body))
+
+    def _run_nonce(self, mid: str) -> str | None:
+        spec = self._missions.get(mid)  # a dict read, from Zenoh's threads too
+        return None if spec is None else spec.run
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -163,7 +174,10 @@ class Supervisor:
             if body.stopped:
                 self._missions.pop(mid, None)
                 return
-            if body.mode == Mode.CENTRALIZED and mid not in self._missions:
+            known = self._missions.get(mid)
+            if body.mode == Mode.CENTRALIZED and (known is None or known.run != body.run):
+                if known is not None:  # a new run of that mission: nothing of the last one counts
+                    self.claims.forget(mid)
                 self._missions[mid] = body
                 self._dirty.add(mid)
         elif isinstance(body, Claim):
@@ -250,7 +264,7 @@ class Supervisor:
         self.claims.apply(claim)
         # the claim is the supervisor's own (claim/<sid>/supervisor): robots take it from it in a
         # centralized mission, and never repeat an assign as their own claim
-        self.outbox.send(claim, priority=Priority.INTERACTIVE_HIGH)
+        self.outbox.send(freshness.stamp(claim, self._run_nonce), priority=Priority.INTERACTIVE_HIGH)
         for rid in holders:
             cmd = Command(rid, Action.ASSIGN, mid, sid, epoch, (("holders", ",".join(holders)), ("utility", f"{utility:.6g}")))
             self._send(self.keys.cmd(rid), cmd)

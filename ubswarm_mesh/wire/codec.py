@@ -3,10 +3,10 @@
 One Zenoh sample carries one MessagePack map with string keys::
 
     {"v": 1, "type": "status", "kind": "document", "cat": "stream", "prio": 5,
-     "origin": "R1", "seq": 42, "ts": 12.5, "rate": 2.0, "body": {...}}
+     "origin": "R1", "seq": 42, "ts": 12.5, "rate": 2.0, "boot": 7140..., "body": {...}}
 
 ``deadline`` is present for realtime messages only, ``rate`` for stream messages
-only.  ``body`` is the message record as a map of its fields.  Everything is
+only, ``boot`` (the writer's stream, see ``Envelope.boot``) when it is not 0.  ``body`` is the message record as a map of its fields.  Everything is
 plain MessagePack (str, int, float, bool, nil, arrays, maps), so
 ``msgpack.unpackb(data)`` in any tool reads every message.
 
@@ -158,6 +158,7 @@ _HEADER_KEYS = (
     "ts",
     "deadline",
     "rate",
+    "boot",
     "body",
 )
 
@@ -717,6 +718,8 @@ _PRIO = _Enum(Priority)
 _SEQ = _Range(_INT, *FIELD_RANGES["Envelope.seq"])
 _RATE = _Range(_FLOAT, *FIELD_RANGES["Envelope.rate"])
 _SEQ_LO, _SEQ_HI = FIELD_RANGES["Envelope.seq"]
+_BOOT = _Range(_INT, *FIELD_RANGES["Envelope.boot"])
+_BOOT_LO, _BOOT_HI = FIELD_RANGES["Envelope.boot"]
 _RATE_LO, _RATE_HI = FIELD_RANGES["Envelope.rate"]
 
 
@@ -799,6 +802,11 @@ def _fast_encode(env: Envelope) -> dict[str, Any]:
         if not _RATE_LO <= rate <= _RATE_HI:
             raise _Slow
     _check_timing(cat, deadline, rate)
+    boot = env.boot
+    if boot:
+        if boot.__class__ is not int or not _BOOT_LO <= boot <= _BOOT_HI:
+            raise _Slow
+        out["boot"] = boot
     out["body"] = _compiled(body.__class__)[0](body)
     return out
 
@@ -824,8 +832,12 @@ def _fast_decode(m: Any, now: float | None) -> Envelope:
         if not _RATE_LO <= rate <= _RATE_HI:
             raise _Slow
     _check_timing(cat, deadline, rate)
+    boot = m.get("boot", 0)
+    if boot.__class__ is not int or not _BOOT_LO <= boot <= _BOOT_HI:
+        raise _Slow
     return Envelope(body=_compiled(body_cls)[1](m["body"]), origin=_fast_origin(m["origin"]), seq=seq, ts=_fast_float(m["ts"]),
-                    kind=kind, category=cat, priority=prio, deadline=deadline, rate_hz=rate, version=SCHEMA_VERSION)
+                    kind=kind, category=cat, priority=prio, deadline=deadline, rate_hz=rate, version=SCHEMA_VERSION,
+                    boot=boot)
 
 
 def encode(env: Envelope) -> bytes:
@@ -876,6 +888,8 @@ def _encode_map(env: Envelope) -> dict[str, Any]:
         out["deadline"] = deadline
     if rate is not None:
         out["rate"] = rate
+    if env.boot != 0:
+        out["boot"] = _header_field("boot", _BOOT, env.boot, True)
     out["body"] = _header_field("body", _schema(type(env.body)), env.body, True)
     return out
 
@@ -954,6 +968,7 @@ def _decode_map(m: Any, now: float | None) -> Envelope:
         if rate is not None:
             rate = _header_field("rate", _RATE, rate, False)
         _check_timing(cat, deadline, rate)
+        boot = _header_field("boot", _BOOT, m.get("boot", 0), False)
         if deadline is not None and now is not None and deadline < now:
             raise DeadlineExpired(
                 f"realtime {tname} from {origin} seq {seq} expired: deadline {deadline} < now {now}"
@@ -972,6 +987,7 @@ def _decode_map(m: Any, now: float | None) -> Envelope:
         deadline=deadline,
         rate_hz=rate,
         version=v,
+        boot=boot,
     )
 
 
@@ -986,6 +1002,7 @@ def envelope(
     priority: Priority | None = None,
     deadline: float | None = None,
     rate_hz: float | None = None,
+    boot: int = 0,
 ) -> Envelope:
     """Wrap ``body`` with the header defaults of its type (see ``BODY_DEFAULTS``).
 
@@ -1025,4 +1042,5 @@ def envelope(
         priority=d_prio if priority is None else priority,
         deadline=deadline,
         rate_hz=rate_hz,
+        boot=boot,
     )

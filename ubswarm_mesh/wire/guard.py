@@ -31,6 +31,8 @@ class DropReason(StrEnum):
     MALFORMED = "malformed"  # not a valid message of this schema
     UNEXPECTED = "unexpected"  # valid, but not a type this subscriber takes
     EXPIRED = "expired"  # realtime, received after its deadline
+    REPLAYED = "replayed"  # a publication whose (boot, seq) its writer's stream already passed
+    OTHER_RUN = "other_run"  # about a run of its mission that is not the one this peer knows
 
 
 @dataclass(frozen=True, slots=True)

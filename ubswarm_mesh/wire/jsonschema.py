@@ -104,6 +104,8 @@ def envelope_schema(type_name: str) -> dict[str, Any]:
         "ts": {"type": "number", "description": "mission-clock seconds at publication"},
         "deadline": {"type": "number", "description": "realtime messages only"},
         "rate": {"type": "number", "exclusiveMinimum": 0, "description": "stream messages only (Hz)"},
+        "boot": {"type": "integer", "minimum": 0,
+                 "description": "the writer's stream, drawn when its outbox starts; (boot, seq) only moves forward"},
         "body": body,
     }
     assert set(props) == set(codec._HEADER_KEYS), "envelope fields changed: update this schema"

@@ -56,6 +56,7 @@ __all__ = [
     "HalReply",
     "Body",
     "BODY_TYPES",
+    "RUN_SCOPED",
 ]
 
 SCHEMA_VERSION = 1
@@ -141,6 +142,7 @@ class UtilityValue:
     subtask: str
     utility: float  # eq. 6
     fitness: float  # eq. 6 with priority 1: the tie-break when priorities are equal
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,6 +217,7 @@ class Event:
     mission: str = ""
     subtask: str = ""
     detail: str = ""
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,6 +232,7 @@ class Bid:
     done_epoch: int = 0  # the bidder accepted a finish of this sub-task at this epoch
     done_holders: tuple[str, ...] = ()  # ... by these holders
     held_epoch: int = 0  # a veto of a finish: the epoch of the claim the bidder knows (the caller re-reads it)
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class ClaimState(StrEnum):
@@ -248,6 +252,7 @@ class Claim:
     by: str = ""  # the robot that decided this holder set (its round's caller); "" for the supervisor's
     bids: tuple[Bid, ...] = ()  # that round's bids: every receiver checks the holders follow from them
     counted: bool = False  # a DONE whose writer counted a majority's acceptances (else: its own acceptance)
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -257,6 +262,9 @@ class MissionSpec:
     started_at: float = 0.0  # mission clock time at which the task began (t = 0)
     speed: float = 1.0  # the run's clock speed-up; proxies on another speed refuse the mission
     stopped: bool = False  # `ubswarm mission stop` republishes the spec with this set
+    # the run's identity, a nonce drawn at `mission start` (freshness.new_run_id): every message about
+    # the mission carries it, so nothing from an earlier run of the same mission id counts ("": none)
+    run: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,6 +279,7 @@ class Progress:
     mission: str
     subtasks: tuple[SubtaskProgress, ...]
     complete: bool = False
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class CallReason(StrEnum):
@@ -299,6 +308,7 @@ class Round:
     epoch: int
     timeouts: tuple[str, ...] = ()  # live peers that did not answer in t_out
     latency_ms: float = 0.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -418,6 +428,7 @@ class Record:
     utility: tuple[UtilitySample, ...] = ()
     writer: str = ""  # the proxy that answers with this record
     speed: float = 1.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class HalOp(StrEnum):
@@ -501,6 +512,10 @@ BODY_TYPES: dict[str, type] = {
 }
 
 
+# Bodies about one mission's run: each carries ``mission`` and ``run`` (a Utility carries them per value).
+RUN_SCOPED: tuple[type, ...] = (Claim, Round, Bid, Event, Progress, Record)
+
+
 @dataclass(frozen=True, slots=True)
 class Envelope:
     """Header + body.  ``deadline`` (mission-clock seconds) only for realtime, ``rate_hz`` only for stream."""
@@ -515,3 +530,6 @@ class Envelope:
     deadline: float | None = None
     rate_hz: float | None = None
     version: int = field(default=SCHEMA_VERSION)
+    # the writer's stream: drawn when its outbox starts (once per process for a robot); (boot, seq)
+    # only moves forward, so a subscriber drops a publication it has seen (0: an older writer's, unnumbered)
+    boot: int = 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 
 from ...keys import OPERATOR_IDS, SUPERVISOR_ID
@@ -42,6 +43,12 @@ HOST_ACTIONS = frozenset({Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTOR
 
 
 class Runs(State):
+    def run_nonce(self, mid: str) -> str | None:
+        """The run of ``mid`` this robot knows (its spec's nonce), None before its spec: what every
+        message about the mission must carry to count (:mod:`..freshness`)."""
+        run = self.runs.get(mid)
+        return None if run is None else run.spec.run
+
     @_changes
     def on_spec(self, spec: MissionSpec, now: float, *, late: bool = False, origin: str | None = None,
                 speed: float | None = None) -> list[Effect]:
@@ -60,14 +67,15 @@ class Runs(State):
             return [Refused(Refusal.SPEED, f"mission {mid} runs at speed {spec.speed:g} but this proxy's clock runs at "
                             f"{speed:g}; restart the peer with --speed {spec.speed:g}", report=True)]
         run = self.runs.get(mid)
-        if spec.stopped:
-            return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active else []
+        if spec.stopped:  # only the run it names stops (a replayed stop of an earlier run stops nothing)
+            return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active and spec.run == run.spec.run else []
         if run is not None:
-            if run.active or late:
-                return []  # known; an old copy from a peer that has not heard of the end
-            del self.runs[mid]  # announced again after it ended: a new run of that mission
+            if run.active or late or spec.run == run.spec.run:
+                return []  # known; an old copy from a peer that has not heard of the end, or a replay
+            # announced again after it ended: a new run of that mission (nothing of the last one counts,
+            # its finishes' acceptances included)
             self.records.pop(mid, None)
-            self.claims.forget(mid)
+            self._drop_mission(mid)
         if len(spec.mission.subtasks) > MAX_SUBTASKS:
             return [Refused(Refusal.FULL, f"mission {mid} has {len(spec.mission.subtasks)} sub-tasks, more than {MAX_SUBTASKS}")]
         if sum(1 for r in self.runs.values() if r.active) >= MAX_ACTIVE_MISSIONS:
@@ -81,6 +89,7 @@ class Runs(State):
             run.phase = Phase.RUNNING
         self.runs[mid] = run
         out: list[Effect] = []
+        self._keep_run(mid, spec.run)
         if self.claims.mission(mid):  # claims arrived before the spec (a late joiner, a restart)
             if run.phase == Phase.PLANNING:
                 run.phase = Phase.RUNNING
@@ -91,6 +100,24 @@ class Runs(State):
             run.utilities = self._utilities(spec, now)
             out.append(Publish(self.utility_message()))
         return out
+
+    def _keep_run(self, mid: str, nonce: str) -> None:
+        """Claims that came before the spec kept their run: those of another run go, the rest are
+        kept run-free like every claim taken once the run is known."""
+        claims = self.claims.mission(mid)
+        if not any(c.run for c in claims.values()):
+            return
+        keep = [c for c in claims.values() if c.run == nonce]
+        self.claims.forget(mid)
+        for c in keep:
+            self.claims.apply(dataclasses.replace(c, run=""))
+        if len(keep) < len(claims):  # some were of another run: so may be the acceptances heard with them
+            self.evicted["other_run"] += len(claims) - len(keep)
+            for k in [k for k in self.writers if k[0] == mid and self.claims.get(*k) is None]:
+                del self.writers[k]
+            for table in (self._acks, self._accepted):
+                for k in [k for k in table if k[0] == mid]:
+                    del table[k]
 
     @_changes
     def on_gathered(self, token: int, table: Mapping[str, Mapping[str, tuple[float, float]]], now: float) -> list[Effect]:
@@ -152,7 +179,7 @@ class Runs(State):
         (for the tools: it ends nothing here)."""
         run = self.runs.get(rec.mission)
         if run is not None and run.active:
-            if now is None or abs(rec.started_at - run.spec.started_at) > 1e-9:
+            if now is None or rec.run != run.spec.run or abs(rec.started_at - run.spec.started_at) > 1e-9:
                 return []  # another run of that mission id
             # one writer's record is a hint, never an end: re-read the claims and count the acceptances
             self._note_asked(rec.mission, now)
