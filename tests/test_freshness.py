@@ -146,6 +146,11 @@ def test_a_replayed_stop_or_spec_of_an_earlier_run_changes_nothing() -> None:
     assert c.run_nonce(MID) == "r2" and c.runs[MID].active
     c.on_spec(spec("r1", stopped=True), 4.0)  # the earlier run's stop, replayed
     assert c.runs[MID].active
+    c.on_spec(spec("r2", stopped=True), 5.0)
+    c.on_spec(spec("r1"), 6.0)  # the replaced run's spec, replayed once the newer one ended: no new run
+    assert c.run_nonce(MID) == "r2" and not c.runs[MID].active
+    c.on_spec(spec("r3", at=7.0), 7.0)
+    assert c.run_nonce(MID) == "r3" and c.runs[MID].active
 
 
 def test_a_new_run_keeps_nothing_of_the_last_one_acceptances_included() -> None:

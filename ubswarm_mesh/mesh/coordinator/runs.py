@@ -38,6 +38,7 @@ from ..effects import (
 from ..records import RunRecord
 from .state import ADDED, REMOVED, Phase, State, _changes, _Run
 
+MAX_PAST_RUNS = 4 * MAX_RECORDS  # runs replaced by newer ones remembered (their specs are replays)
 COMMANDERS = frozenset({SUPERVISOR_ID, *OPERATOR_IDS})  # origins whose commands and specs are taken
 HOST_ACTIONS = frozenset({Action.FAIL_DEVICE, Action.COVER_DEVICE, Action.RESTORE_DEVICE, Action.DRAIN_BATTERY, Action.KILL})
 
@@ -69,9 +70,15 @@ class Runs(State):
         run = self.runs.get(mid)
         if spec.stopped:  # only the run it names stops (a replayed stop of an earlier run stops nothing)
             return self._end(mid, Outcome.STOPPED, now) if run is not None and run.active and spec.run == run.spec.run else []
+        if spec.run and (mid, spec.run) in self._past_runs:
+            return []  # a run that a newer one replaced here: a replay
         if run is not None:
             if run.active or late or spec.run == run.spec.run:
                 return []  # known; an old copy from a peer that has not heard of the end, or a replay
+            if run.spec.run:
+                self._past_runs[(mid, run.spec.run)] = None
+                while len(self._past_runs) > MAX_PAST_RUNS:
+                    self._past_runs.popitem(last=False)
             # announced again after it ended: a new run of that mission (nothing of the last one counts,
             # its finishes' acceptances included)
             self.records.pop(mid, None)

@@ -196,6 +196,7 @@ class State:
         self._resync_at: float | None = None
         self._asked_spec: dict[str, float] = {}
         self._ended: dict[str, float] = {}
+        self._past_runs: OrderedDict[tuple[str, str], None] = OrderedDict()  # (mission, run) replaced by a newer run
         self._unknown: OrderedDict[str, None] = OrderedDict()  # missions with claims, no spec yet
         self._last_unknown_catchup = -math.inf
         self._lag_unknown = ""  # the latest unknown mission a fleet robot's refused claim named
