@@ -150,3 +150,55 @@ def test_the_done_claims_of_an_earlier_run_replayed_into_the_next_finish_nothing
     finally:
         sub.undeclare()
         evil.close()
+
+
+def test_a_publication_replayed_byte_for_byte_is_dropped_and_counted_per_writer() -> None:
+    """In-process proxies on a loopback mesh: one claim of the running mission, heard by a plain
+    subscriber, put again by a plain session; every robot drops it and counts it against its writer."""
+    from ubswarm_mesh.clock import ScaledClock
+    from ubswarm_mesh.hal.kinematic import KinematicHal
+    from ubswarm_mesh.kb import load_fleet
+    from ubswarm_mesh.keys import Keys
+    from ubswarm_mesh.mesh.control import MissionControl
+    from ubswarm_mesh.mesh.net import open_loopback_mesh
+    from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
+    from ubswarm_mesh.wire.guard import DropReason
+
+    from .meshproc import PAPER
+
+    fleet, clock, keys = load_fleet(PAPER), ScaledClock(SPEED, epoch=0.0), Keys("replay1")
+    mesh = open_loopback_mesh(len(ROBOTS) + 1)
+    proxies = {}
+    try:
+        for i, rid in enumerate(ROBOTS):
+            r = fleet.robot(rid)
+            proxies[rid] = p = RobotProxy(r, mesh[i], KinematicHal(r, clock, seed=i), clock,
+                                          ProxyOptions(swarm="replay1", status_hz=5), fleet=fleet)
+            p.start()
+        ctl = MissionControl(mesh[len(ROBOTS)], keys, clock)
+        assert ctl.wait_for_peers(30, n=len(ROBOTS))
+        heard: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"peer"')
+        cfg.insert_json5("connect/endpoints", json.dumps(list(mesh.endpoints)))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        evil = zenoh.open(cfg)
+        try:
+            sub = evil.declare_subscriber(keys.claims("rescue"),
+                                          lambda s: heard.put((str(s.key_expr), bytes(s.payload.to_bytes()))))
+            ctl.start(load_mission(RESCUE))
+            key, payload = heard.get(timeout=60)  # the plan's first claim
+            writer = msgpack.unpackb(payload)["origin"]
+            evil.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            deadline = time.monotonic() + 60
+            while not all(p.replayed.get(writer, 0) >= 1 for p in proxies.values()):
+                assert time.monotonic() < deadline, {r: p.replayed for r, p in proxies.items()}
+                time.sleep(0.05)
+            assert all(p.drops.snapshot().count(reason=DropReason.REPLAYED) >= 1 for p in proxies.values())
+            sub.undeclare()
+        finally:
+            evil.close()
+    finally:
+        for p in proxies.values():
+            p.stop()
+        mesh.close()

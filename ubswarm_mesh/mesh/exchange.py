@@ -103,6 +103,12 @@ class Exchange:
             return None
         return env
 
+    @property
+    def replayed(self) -> dict[str, int]:
+        """Publications dropped as replays so far, per writer (the envelope's origin)."""
+        with self._streams_lock:
+            return dict(self._streams.replayed)
+
     def _replies(self, replies: list[tuple[str, bytes]], kind: type) -> list:  # type: ignore[type-arg]
         """The bodies of ``kind`` among a get's replies that decode, belong on their key and are of the
         runs this robot knows (run-free, as the coordinator keeps them); the rest dropped and counted."""
