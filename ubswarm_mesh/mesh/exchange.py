@@ -76,16 +76,23 @@ class Exchange:
         env = self._decode_on(key, payload)
         if env is None:
             return
-        if isinstance(env.body, Claim):  # the behaviours hear claims as they arrive, like the team's news
-            self._hear(env.body.mission, env.body)
+        if isinstance(env.body, Claim) and freshness.foreign_run(env.body, self._answers.run_nonce) is None:
+            # the behaviours hear claims as they arrive, like the team's news (of this run only; the
+            # loop drops and counts the others, by the coordinator's runs)
+            self._hear(env.body.mission, freshness.strip(env.body))
         self._q.put(inputs.Message(key, env))
 
     def _rx_team(self, key: str, payload: bytes) -> None:
         """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a
         behaviour stepped (or stopped) after this delivery has heard it."""
         env = self._decode_on(key, payload)
-        if env is not None:
-            self._hear(env.body.mission, env.body)
+        if env is None:
+            return
+        why = freshness.foreign_run(env.body, self._answers.run_nonce)
+        if why is not None:
+            self.drops.drop(key, DropReason.OTHER_RUN, why)
+            return
+        self._hear(env.body.mission, freshness.strip(env.body))
 
     def _decode_on(self, key: str, payload: bytes) -> Envelope | None:
         """The envelope of a publication ``payload`` if it decodes, its body belongs on ``key`` and its
@@ -221,8 +228,7 @@ class Exchange:
         answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
         if answer.accepts_finish:
             self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
-        bid = freshness.stamp(answer.bid, self._answers.run_nonce)
-        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(bid, kind=Kind.REQUEST_REPLY))]
+        reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
 
@@ -236,9 +242,9 @@ class Exchange:
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, sid = self.keys.queried(key)
-        run = self._answers.run_nonce
-        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(freshness.stamp(c, run)))
-                for c in self._answers.claims if mid in (None, c.mission) and sid in (None, c.subtask)]
+        # the outbox puts this robot's run of each claim's mission on (a relayed claim vouches for it)
+        return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
+                if mid in (None, c.mission) and sid in (None, c.subtask)]
 
     def _answer_records(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, _ = self.keys.queried(key)
@@ -255,7 +261,7 @@ class Exchange:
         if topic in ("utility", "*"):
             utility = gather_reply(self._answers.snap, fx.Call.decode(payload))
             if utility is not None:
-                out.append((self.keys.utility(self.rid), self.outbox.encode(freshness.stamp(utility, self._answers.run_nonce))))
+                out.append((self.keys.utility(self.rid), self.outbox.encode(utility)))
         if topic in ("devices", "*"):  # a fresh scan (the HAL is thread-safe), health as the loop last saw it
             devices = self._devices(None, dict(self._answers.failed))
             out.append((self.keys.devices(self.rid), self.outbox.encode(devices)))

@@ -40,7 +40,7 @@ from ..wire.messages import (
     Utility,
 )
 from ..wire.qos import qos_for
-from .freshness import new_boot_id
+from .freshness import RunOf, new_boot_id, stamp
 
 __all__ = ["Outbox", "key_for"]
 
@@ -78,7 +78,9 @@ class Outbox:
     """Publishes ``origin``'s messages on ``session`` (a MeshSession or anything with ``publish``)."""
 
     def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0,
-                 boot: int | None = None) -> None:
+                 boot: int | None = None, run_of: RunOf | None = None) -> None:
+        """``run_of``: the run this writer knows of a mission; its messages about a mission carry it
+        (:func:`..freshness.stamp`), whoever sends them through this outbox (its behaviours too)."""
         self.session = session
         self.keys = keys
         self.origin = origin
@@ -86,6 +88,7 @@ class Outbox:
         self._seq = first_seq
         self.boot = new_boot_id() if boot is None else boot  # this stream's id (a new one per outbox)
         self._lock = threading.Lock()
+        self.run_of = run_of
 
     def _next(self) -> int:
         with self._lock:
@@ -96,13 +99,16 @@ class Outbox:
     def seq(self) -> int:
         return self._seq
 
+    def _stamped(self, body: Any) -> Any:
+        return body if self.run_of is None else stamp(body, self.run_of)
+
     def envelope(self, body: Any, **kw: Any) -> Envelope:
         """The next publication's envelope."""
-        return codec.envelope(body, self.origin, self._next(), self.clock.now(), boot=self.boot, **kw)
+        return codec.envelope(self._stamped(body), self.origin, self._next(), self.clock.now(), boot=self.boot, **kw)
 
     def encode(self, body: Any, **kw: Any) -> bytes:
         """An encoded reply to a query (numbered with the last publication's sequence)."""
-        return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), boot=self.boot, **kw))
+        return codec.encode(codec.envelope(self._stamped(body), self.origin, self._seq, self.clock.now(), boot=self.boot, **kw))
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (commands go to ``robot/<target>/cmd``)."""

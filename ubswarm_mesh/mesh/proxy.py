@@ -141,7 +141,8 @@ class RobotProxy(Exchange, RobotIO):
             closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
             stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
         ))
-        self.outbox = Outbox(session, self.keys, self.rid, clock)
+        # its messages about a mission carry the run the coordinator knows (a dict read: any thread)
+        self.outbox = Outbox(session, self.keys, self.rid, clock, run_of=self.coord.run_nonce)
         self._lock = threading.RLock()
         self._q: queue.Queue[inputs.Input] = queue.Queue()  # network messages bounded by MAX_INBOX
         self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
@@ -498,9 +499,9 @@ class RobotProxy(Exchange, RobotIO):
                 self._host_command(e)
 
     def _publish(self, body: Any) -> None:
-        # with the run of its mission (the coordinator keeps messages run-free), at the codec's
-        # priority for its type (one table)
-        self.outbox.send(freshness.stamp(body, self.coord.run_nonce))
+        # the outbox puts on the run of its mission (the coordinator keeps messages run-free), at the
+        # codec's priority for its type (one table)
+        self.outbox.send(body)
 
     # --------------------------------------------------------- gets (worker)
 

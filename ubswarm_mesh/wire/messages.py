@@ -359,6 +359,7 @@ class Sighting:
     y: float
     basis: SightingBasis = SightingBasis.CAMERA
     confidence: float = 0.0  # the detector's, for camera sightings
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
     @property
     def final(self) -> bool:
@@ -387,6 +388,7 @@ class Sync:
     slot: int = -1  # GRIPPED: the place around the target it holds (-1: none)
     x: float = 0.0  # PARKED: where it stands, by its own estimate (m)
     y: float = 0.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class Outcome(StrEnum):
@@ -513,7 +515,7 @@ BODY_TYPES: dict[str, type] = {
 
 
 # Bodies about one mission's run: each carries ``mission`` and ``run`` (a Utility carries them per value).
-RUN_SCOPED: tuple[type, ...] = (Claim, Round, Bid, Event, Progress, Record)
+RUN_SCOPED: tuple[type, ...] = (Claim, Round, Bid, Event, Progress, Record, Sighting, Sync)
 
 
 @dataclass(frozen=True, slots=True)
