@@ -182,8 +182,9 @@ class MissionControl:
         from .claims import ClaimTable
 
         table = ClaimTable()
-        spec = self.specs(timeout=1.0).get(mid)
-        for c in self.claims(mid, timeout=1.0).values():
+        claims = self.claims(mid, timeout=1.0).values()
+        spec = self.specs(timeout=1.0).get(mid)  # after the claims (a stop has had the time to be heard)
+        for c in claims:
             if spec is None or c.run == spec.run:
                 table.apply(c)
         total = len(spec.mission.subtasks) if spec else None
