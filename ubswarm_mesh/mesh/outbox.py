@@ -10,7 +10,9 @@ Publications are numbered 1, 2, 3, ... with no gaps, so a subscriber that
 sees a gap knows it missed a publication.  Replies to queries are encoded by
 the same outbox but do not advance that sequence: they carry the number of
 the origin's last publication (a reply is an answer to one asker, not part
-of the stream).
+of the stream).  Every envelope also carries the outbox's boot id, drawn when
+it starts: (boot, seq) names each publication once, so a subscriber drops a
+replay of one (:class:`..freshness.Streams`).
 
 With ``--secure`` as the supervisor or an operator, every mission spec an
 outbox publishes carries that identity's seal (security/signing.py: the one
@@ -28,6 +30,7 @@ from ..security.signing import signer_for
 from ..wire import codec
 from ..wire.messages import Envelope, MissionSpec
 from ..wire.qos import qos_for
+from .freshness import RunOf, new_boot_id, stamp
 
 __all__ = ["Outbox"]
 
@@ -35,13 +38,18 @@ __all__ = ["Outbox"]
 class Outbox:
     """Publishes ``origin``'s messages on ``session`` (a MeshSession or anything with ``publish``)."""
 
-    def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0) -> None:
+    def __init__(self, session: Any, keys: Keys, origin: str, clock: Clock, *, first_seq: int = 0,
+                 boot: int | None = None, run_of: RunOf | None = None) -> None:
+        """``run_of``: the run this writer knows of a mission; its messages about a mission carry it
+        (:func:`..freshness.stamp`), whoever sends them through this outbox (its behaviours too)."""
         self.session = session
         self.keys = keys
         self.origin = origin
         self.clock = clock
         self._seq = first_seq
+        self.boot = new_boot_id() if boot is None else boot  # this stream's id (a new one per outbox)
         self._lock = threading.Lock()
+        self.run_of = run_of
         self.signer = signer_for(getattr(getattr(session, "config", None), "tls", None))  # issuers only
 
     def sealed(self, body: Any) -> Any:
@@ -57,13 +65,16 @@ class Outbox:
     def seq(self) -> int:
         return self._seq
 
+    def _stamped(self, body: Any) -> Any:
+        return body if self.run_of is None else stamp(body, self.run_of)
+
     def envelope(self, body: Any, **kw: Any) -> Envelope:
         """The next publication's envelope."""
-        return codec.envelope(body, self.origin, self._next(), self.clock.now(), **kw)
+        return codec.envelope(self._stamped(body), self.origin, self._next(), self.clock.now(), boot=self.boot, **kw)
 
     def encode(self, body: Any, **kw: Any) -> bytes:
         """An encoded reply to a query (numbered with the last publication's sequence)."""
-        return codec.encode(codec.envelope(body, self.origin, self._seq, self.clock.now(), **kw))
+        return codec.encode(codec.envelope(self._stamped(body), self.origin, self._seq, self.clock.now(), boot=self.boot, **kw))
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (a key :func:`..keys.key_for` does not give: a benchmark's)."""

@@ -57,6 +57,7 @@ __all__ = [
     "HalReply",
     "Body",
     "BODY_TYPES",
+    "RUN_SCOPED",
 ]
 
 SCHEMA_VERSION = 1
@@ -143,6 +144,7 @@ class UtilityValue:
     subtask: str
     utility: float  # eq. 6
     fitness: float  # eq. 6 with priority 1: the tie-break when priorities are equal
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,6 +221,7 @@ class Event:
     mission: str = ""
     subtask: str = ""
     detail: str = ""
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +236,7 @@ class Bid:
     done_epoch: int = 0  # the bidder accepted a finish of this sub-task at this epoch
     done_holders: tuple[str, ...] = ()  # ... by these holders
     held_epoch: int = 0  # a veto of a finish: the epoch of the claim the bidder knows (the caller re-reads it)
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class ClaimState(StrEnum):
@@ -252,6 +256,7 @@ class Claim:
     by: str = ""  # the robot that decided this holder set (its round's caller); "" for the supervisor's
     bids: tuple[Bid, ...] = ()  # that round's bids: every receiver checks the holders follow from them
     counted: bool = False  # a DONE whose writer counted a majority's acceptances (else: its own acceptance)
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,6 +275,9 @@ class MissionSpec:
     started_at: float = 0.0  # mission clock time at which the task began (t = 0)
     speed: float = 1.0  # the run's clock speed-up; proxies on another speed refuse the mission
     stopped: bool = False  # `ubswarm mission stop` republishes the spec with this set
+    # the run's identity, a nonce drawn at `mission start` (freshness.new_run_id): every message about
+    # the mission carries it, so nothing from an earlier run of the same mission id counts ("": none)
+    run: str = ""
     seal: Seal | None = None  # with --secure: the supervisor's or an operator's signature (None: plain mode)
 
 
@@ -285,6 +293,7 @@ class Progress:
     mission: str
     subtasks: tuple[SubtaskProgress, ...]
     complete: bool = False
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class CallReason(StrEnum):
@@ -314,6 +323,7 @@ class Round:
     epoch: int
     timeouts: tuple[str, ...] = ()  # live peers that did not answer in t_out
     latency_ms: float = 0.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 @dataclass(frozen=True, slots=True)
@@ -364,6 +374,7 @@ class Sighting:
     y: float
     basis: SightingBasis = SightingBasis.CAMERA
     confidence: float = 0.0  # the detector's, for camera sightings
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
     @property
     def final(self) -> bool:
@@ -392,6 +403,7 @@ class Sync:
     slot: int = -1  # GRIPPED: the place around the target it holds (-1: none)
     x: float = 0.0  # PARKED: where it stands, by its own estimate (m)
     y: float = 0.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class Outcome(StrEnum):
@@ -433,6 +445,7 @@ class Record:
     utility: tuple[UtilitySample, ...] = ()
     writer: str = ""  # the proxy that answers with this record
     speed: float = 1.0
+    run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 
 class HalOp(StrEnum):
@@ -516,6 +529,10 @@ BODY_TYPES: dict[str, type] = {
 }
 
 
+# Bodies about one mission's run: each carries ``mission`` and ``run`` (a Utility carries them per value).
+RUN_SCOPED: tuple[type, ...] = (Claim, Round, Bid, Event, Progress, Record, Sighting, Sync)
+
+
 @dataclass(frozen=True, slots=True)
 class Envelope:
     """Header + body.  ``deadline`` (mission-clock seconds) only for realtime, ``rate_hz`` only for stream."""
@@ -530,3 +547,6 @@ class Envelope:
     deadline: float | None = None
     rate_hz: float | None = None
     version: int = field(default=SCHEMA_VERSION)
+    # the writer's stream: drawn when its outbox starts (once per process for a robot); (boot, seq)
+    # only moves forward, so a subscriber drops a publication it has seen (0: an older writer's, unnumbered)
+    boot: int = 0
