@@ -411,7 +411,7 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     assert all(c.suspects == {"R5"} for r, c in cs.items() if r != "R5")
     assert not of(after["R1"], fx.CallForBids)  # the auctioneer suspects first and calls a margin later
     events = [e.body for e in of(after["R1"], fx.Publish) if isinstance(e.body, Event)]
-    call_at = due + 2 * MISSION.gains.t_out + cs["R1"].p.resync_s
+    call_at = due + 0.1 + 2 * MISSION.gains.t_out + cs["R1"].p.resync_s  # a margin after it suspected
     after = {r: c.tick(call_at) for r, c in cs.items()}
     due = call_at
     assert [(e.robot, e.event, e.detail) for e in events if e.event == EventType.SUSPECT] == [("R1", EventType.SUSPECT, "R5")]

@@ -89,8 +89,8 @@ class Runs(State):
                             f"{speed:g}; restart the peer with --speed {spec.speed:g}", report=True)]
         run = self.runs.get(mid)
         if spec.stopped:  # only the run it names stops (a replayed stop of an earlier run stops nothing)
-            same = (run is not None and spec.run == run.spec.run
-                    and abs(run.spec.started_at - spec.started_at) <= 1e-9)
+            same = run is not None and (spec.run == run.spec.run if spec.run or run.spec.run
+                                        else abs(run.spec.started_at - spec.started_at) <= 1e-9)
             return self._end(mid, Outcome.STOPPED, now) if same and run.active else []
         if spec.run and (mid, spec.run) in self._past_runs:
             return []  # a run that a newer one replaced here: a replay
