@@ -255,7 +255,9 @@ class SimRun:
         self.proxies: dict[str, RobotProxy] = {
             r.id: _proxy_class(r.id, liar)(
                 r, self.sessions[r.id], self.hals[r.id], self.clock,
-                ProxyOptions(swarm=self.swarm, driven=True, seed=self.seed,
+                # the paper's experiments model an honest fleet (liars = 0: a majority finishes, no
+                # overrun watch), so their results are the protocol's; a run with a liar tolerates one
+                ProxyOptions(swarm=self.swarm, driven=True, seed=self.seed, liars=0 if liar is None else 1,
                              eventlog=str(logdir / f"claims-{r.id}.jsonl") if logdir else None),
                 fleet=[x.id for x in robots],  # the run's team is the quorum's fleet
                 **({"behaviour": liar[1]} if liar is not None and liar[0] == r.id else {}),

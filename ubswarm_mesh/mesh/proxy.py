@@ -90,6 +90,7 @@ class ProxyOptions:
     tick_s: float = 0.05  # wall seconds between behaviour steps
     republish_s: float = 2.0  # wall seconds between re-publications of held claims
     eventlog: str | None = None  # JSON-lines file of claim events, for invariant checks
+    liars: int | None = None  # lying members tolerated (None: the fleet file's; docs/threat-model.md)
     # driven: no threads of its own; a lockstep simulator calls step() every tick and
     # every period above is read on the proxy's clock instead of the wall clock
     driven: bool = False
@@ -151,7 +152,7 @@ class RobotProxy(Exchange, RobotIO):
             # has no statuses on a network
             silent_s=0.0 if o.driven else self.silent_wall_s(o) * speed,
             ghost_s=0.0 if o.driven else (o.lease_s + 2 * self.silent_wall_s(o)) * speed,
-            liars=fleet.tolerated_liars if isinstance(fleet, Fleet) else None,
+            liars=o.liars if o.liars is not None else fleet.tolerated_liars if isinstance(fleet, Fleet) else None,
             entries=fleet.robots if isinstance(fleet, Fleet) else (),
             issuers=issuers_for(getattr(getattr(session, "config", None), "tls", None)),  # --secure: signed specs only
         ))

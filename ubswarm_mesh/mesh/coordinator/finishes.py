@@ -136,8 +136,11 @@ class Finishes(State):
         done = replace(cur if same else claim, state=ClaimState.DONE, counted=True)  # type: ignore[arg-type]
         if self.refusal(done) is not None:
             return []
-        # the event log's "done" is its finisher's own (the first holder's); the others only learn it
-        out: list[Effect] = [Journal("done", *k, done.epoch, done.holders)] if done.holders[:1] == (self.rid,) else []
+        # the event log's "done" and the subtask_done event are its finisher's own (the first holder's,
+        # whose finish the acceptances counted here); the others only learn it
+        out: list[Effect] = []
+        if done.holders[:1] == (self.rid,):
+            out += [Journal("done", *k, done.epoch, done.holders), Publish(Event(self.rid, EventType.SUBTASK_DONE, *k))]
         run = self.runs.get(k[0])
         was_active = run is not None and run.active
         out += self._apply(done, writer, now)
