@@ -6,6 +6,7 @@ behind the VirtualHal, and the behaviours see only what the HAL reports.
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import pytest
@@ -116,8 +117,10 @@ def test_seed_sweep_runs_that_once_failed_pull_the_dummy_the_whole_way(team: tup
      "the helper R2 turned in place against what wedged it, for ever; the pull waited for its grip"),
     (("R1", "R2", "R3", "R4", "R5"), "decentralized", 11, "the same wedged turn of R2"),
     (("R1", "R2", "R3", "R5"), "decentralized", 14, "the same wedged turn of R2"),
+    (("R1", "R2", "R3", "R5"), "decentralized", 12,
+     "detect's estimate was 0.65 m off; R5 crept through it slot after slot, gripped at 357 s, out of budget"),
 ], ids=["seed11-cen-idle-pushed", "seed11-cen5-idle-pushed", "seed11-dec-wedged-turn", "seed11-dec5-wedged-turn",
-        "seed14-dec-wedged-turn"])
+        "seed14-dec-wedged-turn", "seed12-dec-estimate-refuted"])
 def test_seeds_10_to_19_runs_that_once_failed_pull_the_dummy_home(team: tuple[str, ...], mode: str, seed: int,
                                                                  was: str) -> None:
     """The pull starting with one robot (the sweep's floor 1), 800 g, no fault."""
@@ -161,6 +164,63 @@ def test_an_approach_whose_turn_is_blocked_misses_and_backs_off_instead_of_turni
     assert "back" in phases and ap.attempts == 1  # then counted a miss and backed off
     first_back = phases.index("back")
     assert 0.1 * first_back >= behaviours.STALL_S - 0.2  # not before the stall window
+
+
+def test_jaws_that_crept_through_the_estimate_refute_it() -> None:
+    """Seed 12: the team's estimate was 0.65 m off and R5's jaws went through it; the body would have
+    stopped them half its width short of its middle."""
+    width = 0.15
+    assert behaviours.estimate_refuted(0.03, width)
+    assert not behaviours.estimate_refuted(0.5 * width, width)  # at the face: a near miss, not a refutation
+    assert not behaviours.estimate_refuted(0.3, width)
+    assert not behaviours.estimate_refuted(math.inf, width)  # never crept
+
+
+def test_the_scans_of_an_approach_are_bounded() -> None:
+    done = 0
+    while behaviours.scans_left(done):  # each scan is one turn in place, bounded in time
+        done += 1
+        assert done <= 100
+    assert done == behaviours.MAX_SCANS
+
+
+def test_only_an_approach_to_a_body_nobody_gripped_yet_scans_for_it() -> None:
+    """Seed 2 at 300 g: two pullers let go to grip elsewhere and crept through the pullers' estimate;
+    scanning there, each took the other (or the third puller) for the body."""
+    width = 0.15
+    assert behaviours.scan_for_body(0.02, width, 0, gripped_before=False)
+    assert not behaviours.scan_for_body(0.02, width, 0, gripped_before=True)
+    assert not behaviours.scan_for_body(0.2, width, 0, gripped_before=False)  # not refuted
+    assert not behaviours.scan_for_body(0.02, width, behaviours.MAX_SCANS, gripped_before=False)
+
+
+def _scan(origin: tuple[float, float], faces: dict[float, float], plan_r: float = 1.6,
+          steps: int = 72) -> list[tuple[float, float, float, float, float]]:
+    """A turn in place at ``origin``: every beam reads the plan's wall at ``plan_r``, except those
+    within 9 degrees of a heading of ``faces`` (heading -> range of what stands there)."""
+    out = []
+    for k in range(steps):
+        a = -math.pi + 2 * math.pi * k / steps
+        r = next((rr for h, rr in faces.items() if abs(behaviours._wrap(a - h)) < math.radians(9)), plan_r)
+        out.append((origin[0], origin[1], a, r, plan_r))
+    return out
+
+
+def test_a_scan_takes_the_nearest_echo_the_plan_does_not_explain_for_the_body() -> None:
+    depth = 0.075
+    south = _scan((4.0, 4.6), {-math.pi / 2: 0.55})
+    x, y = behaviours.body_from_scan(south, [], depth)  # type: ignore[misc]
+    assert x == pytest.approx(4.0, abs=0.02) and y == pytest.approx(4.6 - 0.55 - depth, abs=0.02)
+    # a teammate standing where it said is not the body, however near
+    both = _scan((4.0, 4.6), {-math.pi / 2: 0.55, 0.0: 0.3})
+    x, y = behaviours.body_from_scan(both, [(4.35, 4.6)], depth)  # type: ignore[misc]
+    assert y < 4.1
+    assert behaviours.body_from_scan(both, [], depth)[0] > 4.2  # type: ignore[index]  # unknown: the nearest
+    # only the plan's walls, or an echo beyond SCAN_NEAR_M: nothing found, the estimate stays
+    assert behaviours.body_from_scan(_scan((4.0, 4.6), {}), [], depth) is None
+    assert behaviours.body_from_scan(_scan((4.0, 4.6), {1.0: behaviours.SCAN_NEAR_M + 0.1}), [], depth) is None
+    # a wall nearer than the far one: read as the plan says, it is no body
+    assert behaviours.body_from_scan(_scan((4.0, 4.6), {}, plan_r=0.5), [], depth) is None
 
 
 def test_a_pull_waits_for_a_helper_that_has_not_gripped_a_bounded_time() -> None:

@@ -29,7 +29,11 @@ them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
   would skid and the encoders count the skid); wedged where
   the body should be, it tries its jaws first (its odometry may have drifted).
   A robot with a camera keeps looking on its way: its own fresh sightings beat
-  an older estimate.  On the grip it publishes the body's position as measured
+  an older estimate.  Jaws that crept through where the body's middle is said to
+  be refute the estimate while nobody has gripped the body (:func:`scan_for_body`):
+  the robot turns once in place with its front ranger and takes the nearest echo
+  the plan does not explain for the body (:func:`body_from_scan`), at most
+  ``MAX_SCANS`` times an approach.  On the grip it publishes the body's position as measured
   by its own gripper (a ``Sighting`` of basis ``grip``).
 * **pull**: grip (if not yet), publish a ``Sync`` ``gripped`` with its slot,
   wait for every co-holder's, then pull towards the goal: the end puller backs
@@ -71,7 +75,7 @@ from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
 from ubswarm_mesh.wire.messages import RobotState, SightingBasis, SyncKind
 
 from ...estimation.vision import detect_stripe, detection_world_point
-from .team import RescueLink, link_in, link_of, scenario_pair
+from .team import OFF_PLAN_NEAR_M, RescueLink, link_in, link_of, scenario_pair
 
 __all__ = [
     "search",
@@ -84,6 +88,10 @@ __all__ = [
     "PullBehaviour",
     "next_to_regrip",
     "pull_waits_for",
+    "estimate_refuted",
+    "scans_left",
+    "scan_for_body",
+    "body_from_scan",
 ]
 
 log = logging.getLogger(__name__)
@@ -103,6 +111,14 @@ PULL_MARGIN_M = 0.05  # pull this much beyond pull_m by the encoders: their erro
 LOOKAHEAD_M = 0.6  # a pull drifted off its line steers back to it this far ahead
 CORRIDOR_M = 0.6  # half-width of the dummy's way to the goal, which a robot done with its part leaves
 CLEAR_S = 25.0  # at most this long to step out of it
+# An estimate of the body the robot's own jaws crept through is wrong (the body would have stopped
+# them): it turns once in place with its front ranger and takes the nearest echo the plan does not
+# explain for the body, at most MAX_SCANS times per approach.
+MAX_SCANS = 2
+SCAN_W = 0.8  # rad/s, the scan's turn
+SCAN_NEAR_M = 1.0  # echoes further than this are not taken for the body
+SCAN_OFF_PLAN_M = 0.3  # an echo this much nearer than the plan's wall saw something else
+CLUSTER_M = 0.15  # echoes this near the nearest one are the same thing
 
 
 def _wrap(a: float) -> float:
@@ -427,6 +443,54 @@ def _dummy_estimate(ctx: BehaviourContext, link: RescueLink) -> tuple[float, flo
     return est
 
 
+def estimate_refuted(closest_m: float, body_width_m: float) -> bool:
+    """Did this robot's jaws reach where the body's middle is said to be (``closest_m``: the least
+    distance of its gripper from the estimate in the creep) and close on nothing?  The body would
+    have stopped them half its width short: the estimate is wrong, not the slot."""
+    return closest_m < 0.5 * body_width_m
+
+
+def scans_left(scans_done: int) -> bool:
+    """May the approach scan for the body again?  At most ``MAX_SCANS`` scans: each is one turn in
+    place, bounded in time, so the scans add a bounded time to an approach."""
+    return scans_done < MAX_SCANS
+
+
+def scan_for_body(closest_m: float, body_width_m: float, scans_done: int, gripped_before: bool) -> bool:
+    """After a creep that closed on nothing: scan for the body?  When the jaws refuted the estimate
+    (:func:`estimate_refuted`), scans are left (:func:`scans_left`), and nobody has gripped the body
+    yet (``gripped_before``): until then the estimate is a camera's, and the approaching robot is
+    alone at the body; once gripped, the estimate is a gripper's position and its pullers' odometry,
+    and the teammates round the body echo like it."""
+    return not gripped_before and estimate_refuted(closest_m, body_width_m) and scans_left(scans_done)
+
+
+def body_from_scan(echoes: Sequence[tuple[float, float, float, float, float]],
+                   avoid: Sequence[tuple[float, float]], depth_m: float) -> tuple[float, float] | None:
+    """Where the body is by a scan of the front ranger, or None.
+
+    ``echoes``: ``(x, y, angle, range, plan_range)`` per reading (the beam from the robot's own
+    pose estimate, what it read, what the plan says it should read).  The body is the nearest echo
+    within ``SCAN_NEAR_M`` that reads ``SCAN_OFF_PLAN_M`` nearer than the plan and lies farther than
+    ``OFF_PLAN_NEAR_M`` from every point of ``avoid`` (teammates standing where they said); its
+    centre lies ``depth_m`` beyond the mean of the echoes within ``CLUSTER_M`` of that one."""
+    pts = []
+    for x, y, ang, r, plan_r in echoes:
+        if not (0.0 < r <= SCAN_NEAR_M) or r > plan_r - SCAN_OFF_PLAN_M:
+            continue
+        ex, ey = x + r * math.cos(ang), y + r * math.sin(ang)
+        if any(math.hypot(ex - px, ey - py) < OFF_PLAN_NEAR_M for px, py in avoid):
+            continue
+        pts.append((r, ex, ey, ang))
+    if not pts:
+        return None
+    _, nx, ny, _ = min(pts)
+    near = [(ex, ey, ang) for _, ex, ey, ang in pts if math.hypot(ex - nx, ey - ny) <= CLUSTER_M]
+    mx, my = sum(p[0] for p in near) / len(near), sum(p[1] for p in near) / len(near)
+    ang = math.atan2(sum(math.sin(p[2]) for p in near), sum(math.cos(p[2]) for p in near))
+    return mx + depth_m * math.cos(ang), my + depth_m * math.sin(ang)
+
+
 class _Approach:
     """Place around the dummy and grip it: goto a slot, face, sweep the ranger, creep, close.
 
@@ -458,6 +522,12 @@ class _Approach:
         self.next_frame = -1.0
         self.placed = False
         self.ring_dir = 0.0
+        self.closest = math.inf  # the creep's least distance of the jaws from the estimate
+        self.scans = 0
+        self.scan_echoes: list[tuple[float, float, float, float, float]] = []
+        self.scan_turned = 0.0
+        self.scan_last = 0.0
+        self.scan_t0 = 0.0
 
     def target(self, ctx: BehaviourContext, link: RescueLink) -> tuple[tuple[float, float], float]:
         est = _dummy_estimate(ctx, link)
@@ -514,6 +584,7 @@ class _Approach:
         ahead, its centre half the body's depth beyond); across the heading the estimate stays.
         """
         link.slots[link.rid] = self.slot
+        link.ever_gripped.add(link.rid)
         o = link.odo
         fx, fy = link.front_point()
         end = SLOT_DEG[self.slot % len(SLOT_DEG)] in (0.0, 180.0)
@@ -559,6 +630,8 @@ class _Approach:
             _drive(ctx, -0.08, 0.0)
             if now >= self.back_until:
                 self.phase = "goto"
+        elif self.phase == "scan":
+            self._scan(ctx, link, now)
         elif self.phase in ("face", "sweep", "aim") and self.unstick.watch(ctx, link, now):
             # turning in place and the heading does not change: wedged against a teammate, the body
             # or an obstacle, it would turn for ever; back off and stage again (a miss at this slot)
@@ -586,6 +659,7 @@ class _Approach:
         elif self.phase == "aim":
             if _turn_to(ctx, link, self.face, tol=0.04):
                 self.phase, self.creep_from, self.next_try, self.creep_t0 = "creep", (o.x, o.y), now, now
+                self.closest = math.inf
         elif self.phase == "creep":
             if now >= self.next_try:
                 self.next_try = now + 0.3
@@ -597,13 +671,50 @@ class _Approach:
                     return True
                 ctx.hal.write(grip_dev, "open")
             moved = math.hypot(o.x - self.creep_from[0], o.y - self.creep_from[1])
+            fx, fy = link.front_point()
+            self.closest = min(self.closest, math.hypot(fx - est[0], fy - est[1]))
             r = link.front_range()
             if moved > STAGE_M + 0.3 or now - self.creep_t0 > 15.0 or (r is not None and r < 0.015 and moved > 0.2):
                 self._missed(link, now, "nothing in the jaws")  # back off, stage and sweep again
+                if scan_for_body(self.closest, link.dummy_size[1], self.scans, bool(link.ever_gripped)) \
+                        and link.front_beam() is not None:
+                    # the jaws went through where the body should be: the estimate is wrong, look for it
+                    self.phase, self.scan_echoes, self.scan_turned = "scan", [], 0.0
+                    self.scan_last, self.scan_t0, self.misses_here = o.theta, now, 0
+                    self.unstick.ref = None
+                    # it stands here while it turns: teammates (another one scanning) take it for no body
+                    link.sync(ctx.subtask.id, SyncKind.PARKED, at=(o.x, o.y))
+                    log.debug("%s: t=%.1f crept through the estimate (%.2f, %.2f): scanning", link.rid, now, *est)
                 return False
             err = _wrap(self.face - o.theta)
             _drive(ctx, 0.06, 2.0 * err)
         return self.phase == "held"
+
+    def _scan(self, ctx: BehaviourContext, link: RescueLink, now: float) -> None:
+        """One turn in place with the front ranger; then the body is the nearest echo the plan does
+        not explain (:func:`body_from_scan`), this robot's own report of it.  A blocked turn (the
+        stall watch) or ``2 pi / SCAN_W`` plus 5 s end it with what it has."""
+        o = link.odo
+        beam, r = link.front_beam(), link.front_range()
+        if beam is not None and r is not None:
+            self.scan_echoes.append((*beam[:3], r, beam[3]))
+        self.scan_turned += abs(_wrap(o.theta - self.scan_last))
+        self.scan_last = o.theta
+        blocked = self.unstick.watch(ctx, link, now)
+        if blocked:
+            self.unstick.until = -1.0
+        if self.scan_turned < 2 * math.pi and now - self.scan_t0 < 2 * math.pi / SCAN_W + 5.0 and not blocked:
+            _drive(ctx, 0.0, SCAN_W)
+            return
+        _drive(ctx, 0.0, 0.0)
+        link.sync(ctx.subtask.id, SyncKind.MOVING)
+        self.scans += 1
+        depth = 0.5 * link.dummy_size[1]  # the echo is a face; the centre is half the width beyond
+        found = body_from_scan(self.scan_echoes, [p for r, p in link.parked.items() if r != link.rid], depth)
+        if found is not None:
+            link.sightings.append((link.rid, found[0], found[1], True))
+            log.debug("%s: t=%.1f scan: the body at (%.2f, %.2f)", link.rid, now, *found)
+        self.phase, self.back_until, self.goto_deadline = "back", now, None
 
     def _goto_stage(self, ctx: BehaviourContext, link: RescueLink, now: float, est: tuple[float, float], a: float,
                     stage: tuple[float, float]) -> None:

@@ -80,6 +80,7 @@ class RescueLink:
         self.slots: dict[str, int] = {}  # robot -> slot it gripped at (from the syncs; own included)
         self.parked: dict[str, tuple[float, float]] = {}  # teammates standing still, where they say
         self.grip_order: list[str] = []  # who gripped, in the order their syncs came
+        self.ever_gripped: set[str] = set()  # who gripped the body at some time (their syncs; own included)
         self.regrips: dict[str, int] = {}  # robot -> how often it let go to grip elsewhere (its syncs; own included)
         self.pull_holders: tuple[str, ...] = ()
         size = mission.param("dummy_size_m")
@@ -142,6 +143,7 @@ class RescueLink:
             tag = f"{s.subtask}:pulled" if k is SyncKind.PULLED else s.subtask
             self.synced.setdefault(tag, set()).add(rid)
             if k is SyncKind.GRIPPED:
+                self.ever_gripped.add(rid)
                 self.grip_order = [r for r in self.grip_order if r != rid] + [rid]
                 if s.slot >= 0:
                     self.slots[rid] = s.slot
@@ -235,6 +237,17 @@ class RescueLink:
             if r > 0:
                 break
         return r if r > 0 else None
+
+    def front_beam(self) -> tuple[float, float, float, float] | None:
+        """The front ranger's beam from this robot's own pose estimate, ``(x, y, angle, plan_range)``
+        (the range the plan says it should read there: ``inf`` for no wall within its reach), or None
+        without a plan or a working front ranger."""
+        o = self.odo
+        sensor = o.sensors.get(self.ranger) if self.ranger is not None else None
+        if sensor is None or o.plan is None:
+            return None
+        x, y, ang = sensor.ray((o.x, o.y, o.theta))
+        return x, y, ang, o.plan.ray_cast(x, y, ang, sensor.max_range)
 
     def estimate(self) -> tuple[float, float] | None:
         """The dummy's position: this robot's own camera if it saw the body three times since the
