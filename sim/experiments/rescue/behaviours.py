@@ -112,8 +112,8 @@ LOOKAHEAD_M = 0.6  # a pull drifted off its line steers back to it this far ahea
 CORRIDOR_M = 0.6  # half-width of the dummy's way to the goal, which a robot done with its part leaves
 CLEAR_S = 25.0  # at most this long to step out of it
 # An estimate of the body the robot's own jaws crept through is wrong (the body would have stopped
-# them): it turns once in place with its front ranger and takes the nearest echo the plan does not
-# explain for the body, at most MAX_SCANS times per approach.
+# them): before anyone has gripped the body, the robot turns once in place with its front ranger and
+# takes the nearest echo the plan does not explain for the body, at most MAX_SCANS times per approach.
 MAX_SCANS = 2
 SCAN_W = 0.8  # rad/s, the scan's turn
 SCAN_NEAR_M = 1.0  # echoes further than this are not taken for the body
@@ -710,7 +710,7 @@ class _Approach:
         link.sync(ctx.subtask.id, SyncKind.MOVING)
         self.scans += 1
         depth = 0.5 * link.dummy_size[1]  # the echo is a face; the centre is half the width beyond
-        found = body_from_scan(self.scan_echoes, [p for r, p in link.parked.items() if r != link.rid], depth)
+        found = body_from_scan(self.scan_echoes, [p for rid, p in link.parked.items() if rid != link.rid], depth)
         if found is not None:
             link.sightings.append((link.rid, found[0], found[1], True))
             log.debug("%s: t=%.1f scan: the body at (%.2f, %.2f)", link.rid, now, *found)
