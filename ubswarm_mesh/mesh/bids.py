@@ -41,6 +41,7 @@ class Snapshot:
     # finishes whose first holder published its DONE on its own key: key -> {(epoch, holders)}
     proposed: Mapping[tuple[str, str], frozenset[tuple[int, tuple[str, ...]]]] = field(default_factory=dict)
     suspects: frozenset[str] = frozenset()  # holders this robot saw overrun a sub-task
+    proposals: bool = True  # a finish is accepted only once its holder published it (False: an honest fleet)
 
 
 AUCTIONEER_REASONS = frozenset({CallReason.CRASH, CallReason.UNASSIGNED, CallReason.PLAN, CallReason.OVERRUN})  # calls only the auctioneer may make
@@ -77,7 +78,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         first = call.holders[0] if call.holders else ""
         moved = cur is not None and (cur[0] > e or (cur[0] == e and cur[1] != first) or (cur[2] and cur[0] != e))
         moved = moved or (acc is not None and (acc[0] > e or (acc[0] == e and acc[1][:1] != (first,))))
-        unproposed = (e, call.holders) not in snap.proposed.get((mid, sid), frozenset())
+        unproposed = snap.proposals and (e, call.holders) not in snap.proposed.get((mid, sid), frozenset())
         if snap.paused or (not moved and (cur is None or cur[0] != e or unproposed)):
             # stale here, a claim this robot never saw, or a finish its holder did not publish
             # (a caller in the holder's name): abstain rather than vouch for it

@@ -65,8 +65,10 @@ class Finishes(State):
         c = self.claims.get(*k)
         call = Call(CallReason.DONE, self.rid, self._finished[k], c.holders if c else (self.rid,))
         out: list[Effect] = []
-        if c is not None and c.state == ClaimState.HELD and c.epoch == self._finished[k]:
+        if self.p.liars and c is not None and c.state == ClaimState.HELD and c.epoch == self._finished[k]:
             # its own fact first, on its own key: the others accept only a finish its holder published
+            # (an honest fleet, liars = 0, takes the confirmation call's word: the behaviours, which
+            # hear claims as they come, see the finish only once it is decided)
             out.append(Publish(replace(c, state=ClaimState.DONE)))
         return [*out, Confirm(self._token, k[0], k[1], call, expected, m.gains.t_out)]
 
@@ -105,7 +107,8 @@ class Finishes(State):
         self._ack(k, claim.epoch, claim.holders, writer, claim.counted)
         mine = cur is not None and cur.state == ClaimState.HELD and cur.epoch == claim.epoch and cur.holders == claim.holders
         out: list[Effect] = []
-        if mine and writer == claim.holders[0] and not self.paused and self.rid not in self._acked(k, cur.epoch, cur.holders):
+        if (mine and self.p.liars and writer == claim.holders[0] and not self.paused
+                and self.rid not in self._acked(k, cur.epoch, cur.holders)):
             # its holder says it finished the claim this robot holds for it: accept, as a confirmation
             # call would have (one that never reached this robot must not leave the finish short)
             self._accepted[k] = (cur.epoch, cur.holders)
@@ -167,6 +170,8 @@ class Finishes(State):
             return []  # its holder did not publish that finish (a caller in its name): nothing to accept
         self._accepted[(mid, sid)] = (call.epoch, call.holders)
         # the acceptance, on this robot's own key: a receiver counts it, no holder can forge it
+        if not self.p.liars:
+            return []  # an honest fleet (liars = 0): the finisher's confirmation round decides, as its answer says
         return [Publish(replace(cur, state=ClaimState.DONE)), *self._believe(cur, self.rid, now)]
 
     @_changes

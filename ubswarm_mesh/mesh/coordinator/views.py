@@ -42,7 +42,7 @@ class Views(State):
                         frozenset(self.unrunnable), self.utility_message(),
                         {k: frozenset(f for f, who in t.items() if f[1] and f[1][0] in who)
                          for k, t in self._acks.items()},
-                        frozenset(self.suspects))
+                        frozenset(self.suspects), bool(self.p.liars))
 
     def robot_state(self) -> RobotState:
         """What the protocol has this robot doing (the host adds its jobs' own states)."""
