@@ -50,7 +50,7 @@ def orphans_kept(mp: pytest.MonkeyPatch) -> None:
 @pytest.mark.parametrize("mutant, seed, kind", [
     (no_quorum, 2, "overlap"),  # seeds re-pinned when the schedules gained closed links and liars' rules
     (finish_without_majority, 96, "done_twice"),
-    (no_catch_up, 29, "disagree"),
+    (no_catch_up, 0, "disagree"),
     (orphans_kept, 2, "incomplete"),
 ], ids=lambda x: getattr(x, "__name__", str(x)))
 def test_the_checker_catches_a_coordinator_without_the_rule(

@@ -267,7 +267,7 @@ def deliver(cs: dict[str, Coordinator], writer: str, effects, t: float, to=None)
 
 
 def test_a_finish_needs_a_majority_of_acceptances_each_published_by_its_acceptor() -> None:
-    cs = {r: coord(r) for r in FLEET.ids}
+    cs = {r: coord(r, liars=1) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
     starts(r3, 1.0)
@@ -300,7 +300,7 @@ def test_a_finish_needs_a_majority_of_acceptances_each_published_by_its_acceptor
 
 
 def test_a_finish_that_a_majority_accepted_is_done_everywhere_without_its_finisher() -> None:
-    cs = {r: coord(r) for r in FLEET.ids}
+    cs = {r: coord(r, liars=1) for r in FLEET.ids}
     planned(cs)
     r3 = cs["R3"]
     starts(r3, 1.0)
@@ -488,7 +488,7 @@ def test_a_claim_is_taken_only_from_its_holder_or_the_auctioneer_one_epoch_at_a_
 
 
 def test_done_is_one_writers_acceptance_and_a_majority_of_them_finishes_the_claim() -> None:
-    cs = {r: coord(r) for r in FLEET.ids}
+    cs = {r: coord(r, liars=1) for r in FLEET.ids}
     planned(cs)
     r4 = cs["R4"]
     cur = r4.claims.get("rescue", "navigate")
@@ -500,6 +500,8 @@ def test_done_is_one_writers_acceptance_and_a_majority_of_them_finishes_the_clai
     assert r4.on_claim(done, "R2", 5.5) == [] and r4.claims.get("rescue", "navigate") == cur  # not its holder's
     out = r4.on_claim(done, "R3", 6.0)  # its holder's word: R4 accepts it, in its own name; three now
     assert published_claims(out)[0] == done
+    assert r4.claims.get("rescue", "navigate") == cur  # three of the four a finish needs with one liar tolerated
+    out = r4.on_claim(done, "R5", 6.5)  # a fourth acceptance
     assert r4.claims.get("rescue", "navigate") == replace(done, counted=True)
     assert replace(done, counted=True) in published_claims(out)  # and says it counted a majority's
 
