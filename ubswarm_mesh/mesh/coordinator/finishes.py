@@ -166,7 +166,7 @@ class Finishes(State):
         cur = self.claims.get(mid, sid)
         if cur is None or cur.epoch != call.epoch or cur.state != ClaimState.HELD or cur.holders != call.holders:
             return []  # only the finish of the claim known here is remembered (bounded by the claim table)
-        if call.holders[0] not in self._acks.get((mid, sid), {}).get((call.epoch, call.holders), ()):
+        if self.p.liars and call.holders[0] not in self._acks.get((mid, sid), {}).get((call.epoch, call.holders), ()):
             return []  # its holder did not publish that finish (a caller in its name): nothing to accept
         self._accepted[(mid, sid)] = (call.epoch, call.holders)
         # the acceptance, on this robot's own key: a receiver counts it, no holder can forge it
