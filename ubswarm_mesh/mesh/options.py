@@ -21,8 +21,8 @@ CLOSED_WAIT_S = 0.1  # wall seconds: a loop's longest step (its pause time) plus
 # Liveness is token and status (docs/design.md "Liveness: token and status"): a robot whose status
 # was not heard for SILENT_PERIODS of this proxy's status periods (the fleet shares one rate), and
 # at least SILENT_FLOOR_S wall seconds, is not live even while its token exists
-SILENT_PERIODS = 5
-SILENT_FLOOR_S = 1.5
+SILENT_PERIODS = 8  # (5 periods, 2.5 s, let a loaded 2-core machine's late statuses unseat live robots)
+SILENT_FLOOR_S = 3.0
 
 
 @dataclass(frozen=True, slots=True)
