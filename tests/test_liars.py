@@ -458,7 +458,7 @@ def test_a_robot_that_vetoes_every_finish_does_not_stop_a_real_swarm(swarm: Swar
 def test_a_hog_is_named_suspect_and_its_work_done_by_the_others_on_a_real_swarm(swarm: Swarm) -> None:
     """Attack 4 from a lying proxy: R5 over-bids for everything and never works on what it wins."""
     s = swarm
-    spec = s.ctl.start(s.mission)
+    s.ctl.start(s.mission)
     plan = planned_everywhere(s)
     hogged = sorted(sid for sid, c in plan.items() if c.holders[0] == LIAR)
     assert hogged, plan  # its over-bids won it work (capped at its fleet entry's best, still the best)
@@ -471,4 +471,3 @@ def test_a_hog_is_named_suspect_and_its_work_done_by_the_others_on_a_real_swarm(
     # each honest robot's published status names the suspect (what `ubswarm status` lists)
     s.wait(lambda: all(p._last_sent[0] is not None and p._last_sent[0].suspects == (LIAR,) for p in s.honest().values()),
            "the suspect in every honest robot's status")
-    del spec

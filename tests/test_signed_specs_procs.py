@@ -37,6 +37,20 @@ ROBOTS = ("R1", "R2", "R3", "R4")
 FLOOD = 17
 
 
+def flap_token(session, key: str, token, stop: threading.Event) -> threading.Thread:
+    """Drop and re-declare the liveliness ``token`` on ``key`` every second until ``stop``."""
+    def flap() -> None:
+        tok = token
+        while not stop.wait(1.0):
+            tok.close()
+            time.sleep(0.2)
+            tok = session.declare_token(key)
+
+    t = threading.Thread(target=flap, daemon=True)
+    t.start()
+    return t
+
+
 def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believed_by_nobody(tmp_path: Path) -> None:
     fleet, rescue = load_fleet(PAPER), load_mission(RESCUE)
     swarm = "sgn" + tmp_path.name[-8:].replace("_", "")
@@ -94,15 +108,7 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
         # what R5 makes of the real, sealed spec: another mission under the operator's seal, and a stop
         forge(replace(spec, mission=replace(rescue, id="stolenseal")), replace(spec, stopped=True))
 
-        def flap() -> None:  # re-declaring its token makes every robot re-read the specs (and ask R5)
-            nonlocal token
-            while not stop.wait(1.0):
-                token.close()
-                time.sleep(0.2)
-                token = liar.declare_token(keys.alive("R5"))
-
-        flapper = threading.Thread(target=flap, daemon=True)
-        flapper.start()
+        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs (and asks R5)
         summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
         assert summary["complete"] and summary["outcome"] == "complete", summary
         # the work was really done: the mission took at least its longest sub-task
@@ -180,15 +186,7 @@ def test_in_plain_mode_one_robot_s_flood_of_relayed_missions_is_not_taken_and_th
         token = liar.declare_token(keys.alive("R5"))
         spec = ctl.start(rescue)
 
-        def flap() -> None:
-            nonlocal token
-            while not stop.wait(1.0):
-                token.close()
-                time.sleep(0.2)
-                token = liar.declare_token(keys.alive("R5"))
-
-        flapper = threading.Thread(target=flap, daemon=True)
-        flapper.start()
+        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs (and asks R5)
         summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
         assert summary["complete"] and summary["outcome"] == "complete", summary
         assert summary["mission_s"] >= max(s.duration_s for s in rescue.subtasks), summary

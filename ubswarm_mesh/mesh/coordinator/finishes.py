@@ -155,10 +155,11 @@ class Finishes(State):
 
     @_changes
     def on_done_proposed(self, mid: str, sid: str, call: Call, now: float) -> list[Effect]:
-        """This robot accepted another's confirmation of a finish its holder published.  It keeps
-        the acceptance and publishes it (a DONE claim on its own key): every robot counts it, and
-        a crash auction that reaches it learns of the finish, so a finish that a majority accepted
-        is never redone, even if the finisher is cut off right after."""
+        """This robot accepted another's confirmation of a finish (with ``liars`` > 0, only one its
+        holder published).  It keeps the acceptance, so that a crash auction that reaches it learns
+        of the finish and a finish a majority accepted is never redone, even if the finisher is cut
+        off right after; with ``liars`` > 0 it also publishes it (a DONE claim on its own key), and
+        every robot counts it."""
         if not call.holders or call.caller != call.holders[0] or not (1 <= call.epoch <= MAX_EPOCH):
             return []
         if any(h not in self.p.fleet for h in call.holders):

@@ -264,10 +264,8 @@ class Runs(State):
             return self._add(now)
         if cmd.action == Action.RESTORE:
             rid = args.get("robot", "")
-            if rid not in self.suspects:
+            if self._suspected_at.pop(rid, None) is None:
                 return []
-            self.suspects.discard(rid)
-            self._suspected_at.pop(rid, None)
             self.version += 1
             return [self._say(LogLevel.INFO, "%s restored by %s: it takes part in auctions again", rid, origin)]
         if cmd.action == Action.ASSIGN:

@@ -209,10 +209,9 @@ class State:
         self._handing_over: set[tuple[str, str]] = set()
         self._handover_why: dict[tuple[str, str], str] = {}  # the reason a hand-over's retries give
         self.removed = False  # out of service (the operator's remove): bids for nothing, is given nothing
-        # robots seen to overrun a sub-task (held past OVERRUN_FACTOR x its duration, unfinished): left
-        # out of auctions here until an operator restores them
-        self.suspects: set[str] = set()
-        self._suspected_at: dict[str, float] = {}  # when each became a suspect here
+        # robots seen to overrun a sub-task (held past OVERRUN_FACTOR x its duration, unfinished), and
+        # when each became one here: left out of auctions until an operator restores them
+        self._suspected_at: dict[str, float] = {}
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
@@ -247,6 +246,17 @@ class State:
         # bumped by every call that may change snapshot(), known_specs(), answerable_claims() or
         # records: a host rebuilds what its queryables answer with only when it moved
         self.version = 0
+
+    @property
+    def suspects(self) -> frozenset[str]:
+        """The robots this one holds suspect (:meth:`Timers._watch_overrun`)."""
+        return frozenset(self._suspected_at)
+
+    def overrun_margin(self, mid: str) -> float:
+        """How long after suspecting a holder the auctioneer re-auctions its work: every robot's own
+        watch started when it learned the claim or its predecessor's finish, a round trip apart,
+        and must have fired too before the bidders and receivers take the overrun."""
+        return 2 * self.runs[mid].spec.mission.gains.t_out + self.p.resync_s
 
     def _say(self, level: LogLevel, fmt: str, *args: Any) -> Log:
         """A log line about this robot (the host logs it)."""

@@ -184,7 +184,8 @@ class Timers(State):
             if due is not None and now >= due and self._turn(mid, first) == st.id:
                 self._overran.add(k)
             return []
-        if first not in self.suspects:
+        out: list[Effect] = []
+        if first not in self._suspected_at:
             if self._turn(mid, first) != st.id:
                 if k in self._held_since:
                     self._held_since[k] = (c.epoch, first, now)  # not its turn yet: the watch starts later
@@ -192,9 +193,6 @@ class Timers(State):
             due = self.overrun_due(mid, st.id)
             if due is None or now < due:
                 return []
-        out: list[Effect] = []
-        if first not in self.suspects:
-            self.suspects.add(first)
             self._suspected_at[first] = now
             self.version += 1
             out.append(self._say(LogLevel.WARNING, "%s overran %s/%s (held %.0f s, %.0f expected): a suspect, left out "
@@ -202,11 +200,8 @@ class Timers(State):
                                  now - self._held_since[(mid, st.id)][2], st.duration_s))
             if decide:
                 out.append(Publish(Event(self.rid, EventType.SUSPECT, mid, st.id, first)))
-        # the auctioneer calls a margin later than it suspects: every robot's own watch started when it
-        # learned the claim or its predecessor's finish, a round trip apart, and must have fired too
-        # before the bidders and receivers take the overrun (``bids.bid_from``, ``claims.decision_refusal``)
-        m = self.runs[mid].spec.mission
-        if decide and now >= self._suspected_at.get(first, -math.inf) + 2 * m.gains.t_out + self.p.resync_s:
+        # the auctioneer calls a margin after it suspects (``bids.bid_from``, ``claims.decision_refusal``)
+        if decide and now >= self._suspected_at[first] + self.overrun_margin(mid):
             out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)  # all it holds
         return out
 
@@ -260,9 +255,10 @@ class Timers(State):
                         at.append(run.last_retry.get(st.id, -math.inf) + t_out)
                     elif c.state == ClaimState.HELD and st.id not in run.orphan_since and any(h not in self.live for h in c.holders):
                         at.append(now + 1e-9)  # an orphan's wait starts at the next tick
-                    elif c.state == ClaimState.HELD and c.holders[0] in self.suspects:
+                    elif c.state == ClaimState.HELD and c.holders[0] in self._suspected_at:
                         # a suspect's holdings are re-auctioned a margin after it became one (retried)
-                        at += (self._suspected_at.get(c.holders[0], now) + 2 * t_out + self.p.resync_s, now + self.p.resync_s)
+                        at += (self._suspected_at[c.holders[0]] + self.overrun_margin(run.spec.mission.id),
+                               now + self.p.resync_s)
                     elif (c.state == ClaimState.HELD and self._turn(run.spec.mission.id, c.holders[0]) == st.id
                           and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None):
                         at += (due, due + 2 * t_out + self.p.resync_s)
