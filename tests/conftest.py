@@ -143,16 +143,34 @@ UNIT_LAYER = frozenset({
 
 def pytest_configure(config: pytest.Config) -> None:
     here = Path(__file__).resolve().parent
-    gone = sorted(m for m in UNIT_LAYER if not (here / f"{m}.py").is_file())
+    named = UNIT_LAYER.union(*SHARED_GROUPS.values())
+    gone = sorted(m for m in named if not (here / f"{m}.py").is_file())
     if gone:
-        raise pytest.UsageError(f"tests/conftest.py UNIT_LAYER names modules that do not exist: {gone}; "
+        raise pytest.UsageError(f"tests/conftest.py UNIT_LAYER or SHARED_GROUPS names modules that do not exist: {gone}; "
                                 "drop or rename them there")
 
 
+#: modules that share something of the machine's, run one test at a time on one worker when the suite
+#: runs on several (pytest-xdist, ``--dist loadgroup``: ``./dev test``): the embedded default ports
+#: (rendezvous 7447..7462, the demo's dashboard 8470 and Foxglove 8765) and network namespaces
+#: (a test checks its lab left none behind).
+SHARED_GROUPS = {
+    "default-ports": frozenset({
+        "test_cli_mesh", "test_user_paths", "test_client", "test_lease_default", "test_cli_secure_defaults",
+        "test_cli_demo", "test_demo_dashboard", "test_dashboard_browser", "test_foxglove_browser",
+        "test_foxglove_live", "test_gateway_install", "test_security_tls",
+    }),
+    "netns": frozenset({"test_multihost", "test_bench_failover_hosts"}),
+}
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    groups = {m: g for g, mods in SHARED_GROUPS.items() for m in mods}
     for item in items:
         if item.path.stem in UNIT_LAYER and item.get_closest_marker("slow") is None:
             item.add_marker(pytest.mark.unit)
+        if item.path.stem in groups:
+            item.add_marker(pytest.mark.xdist_group(groups[item.path.stem]))
 
 
 def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:

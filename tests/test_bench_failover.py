@@ -96,13 +96,15 @@ def test_small_run_reports_every_figure() -> None:
     tot = sensor["total"]
     assert tot["n"] == 3 and 0 < tot["p50_ms"] <= tot["p99_ms"] < 60_000
     assert sensor["detect"]["n"] == 3 and sensor["detect"]["p99_ms"] < tot["p99_ms"]
-    assert sensor["bids_per_round"] == 3 and sensor["incomplete_auctions"] == 0  # every live peer answered
+    # every live peer is asked and answers; one late on a loaded machine is named in the round (a timeout)
+    assert sensor["accounted_per_round"] == 3 and sensor["bids_per_round"] >= 2, sensor
+    assert (sensor["incomplete_auctions"] > 0) == any("did not bid within t_out" in n for n in rep["notes"])
     assert sensor["winners"] == ["g00"]  # the fittest bidder, never the failed holder
     assert crash["total"]["n"] == 1 and crash["winners"] == ["g00"]
     assert 0 < crash["total"]["p50_ms"] < 60_000
     assert crash["call"]["n"] == 1 and 0 < crash["call"]["p50_ms"] < crash["total"]["p50_ms"]  # kill -> call, then the auction
     stop = crash["sigstop"]  # SIGSTOP rounds, apart from the kill -9 ones
-    assert stop["total"]["n"] == 1 and stop["winners"] == ["g00"] and stop["thawed_working_statuses"] >= 0
+    assert stop["total"]["n"] == 1 and stop["winners"] == ["g00"] and stop["thawed_working_statuses"] == 0
     assert {"SIGSTOP takeover p99", "thawed holder working on a re-auctioned sub-task"} <= names
     fan = rep["fanout"]
     assert fan["robots"] == 3 and not fan["silent"] and fan["received"] > 0

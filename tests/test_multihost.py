@@ -296,7 +296,8 @@ def start_gateways(lab: Lab, hosts: dict[str, Host], tmp: Path, swarm: str, site
                    homes: dict[str, Path] | None) -> dict[str, Proc]:
     procs: dict[str, Proc] = {}
     for name in site:  # in the plan's order: each dials only those started before it
-        procs[name] = Proc(name, [*gateway_argv(name, site, homes is not None), *extra(swarm, tmp)],
+        # -v: the coordinator's INFO lines too (R3's "claims re-read; resuming" after the heal)
+        procs[name] = Proc(name, ["-v", *gateway_argv(name, site, homes is not None), *extra(swarm, tmp)],
                            tmp / f"{name}.log", prefix=in_dir(hosts[name], homes and homes[name]))
     for name, p in procs.items():
         up = p.expect(f"{len(site[name][1])} proxies on swarm", timeout=90.0)
@@ -397,7 +398,7 @@ def cut_mid_mission_and_heal(
             if logged_at(paused) >= wall_cut - 1.0:
                 break
         assert "pausing its work" in paused or "it takes no work" in paused, paused
-        t_heal = clock.now()
+        t_heal, wall_heal = clock.now(), time.time()
         heal()
         assert tool.wait(timeout=180.0) == 0, f"mission did not complete; see {tool.log}"
         summary = json.loads("".join(tool.out))
@@ -431,7 +432,14 @@ def cut_mid_mission_and_heal(
         assert any(e.proxy == "R3" and e.action.value == "claim" and e.subtask == "detect" and e.epoch == 1
                    and e.t < t_cut for e in events)
         assert not any(e.proxy == "R3" and e.action.value == "done" and e.subtask == "detect" for e in events)
-        check_logs(tmp, [Fault(t_cut, "R3", FaultKind.PARTITION), Fault(t_heal, "R3", FaultKind.HEAL)], clock.now())
+        # R3 stands still from the cut until it has its quorum back and has re-read the claims, which its
+        # own log says ("claims re-read; resuming"): links come back through Zenoh's reconnect (and the
+        # relays) some seconds after the heal, and only from then does its stale belief count
+        resumed = [logged_at(line) for line in procs["C"].log.read_text().splitlines()
+                   if "R3: claims re-read; resuming" in line and logged_at(line) >= wall_heal - 1.0]
+        assert resumed, f"R3 never logged that it resumed after the heal; see {procs['C'].log}"
+        t_back = max(t_heal, resumed[0] * SPEED)  # the clock's epoch is 0: mission time is wall time x SPEED
+        check_logs(tmp, [Fault(t_cut, "R3", FaultKind.PARTITION), Fault(t_back, "R3", FaultKind.HEAL)], clock.now())
     finally:
         if tool is not None:
             tool.stop()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
@@ -10,6 +9,7 @@ import time
 
 import pytest
 
+from ubswarm_mesh.mesh.net import free_port
 from ubswarm_mesh.wire.codec import envelope
 from ubswarm_mesh.wire.messages import Category, Claim, Priority, RobotState, Status
 from ubswarm_mesh.wire.qos import (
@@ -84,12 +84,6 @@ def test_zenoh_options_are_real_zenoh_values():
         assert int(zenoh_put_options(QosSpec(int(p), False, "drop", True))["priority"]) == int(p)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _config(zenoh, **endpoints: str):
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
@@ -102,7 +96,7 @@ def _config(zenoh, **endpoints: str):
 @pytest.fixture
 def two_peers():
     zenoh = pytest.importorskip("zenoh")
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     a = zenoh.open(_config(zenoh, listen=ep))
     b = zenoh.open(_config(zenoh, connect=ep))
     yield a, b

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import queue
 import signal
+import socket
 import threading
 import time
 from pathlib import Path
@@ -326,3 +327,14 @@ def test_zenoh_refuses_messages_past_the_codec_limit_and_a_file_may_only_lower_i
     higher.write_text('{ transport: { link: { rx: { max_message_size: 1073741824 } } } }')
     assert rx_max(MeshConfig(config_file=str(lower))) == 65536
     assert rx_max(MeshConfig(config_file=str(higher))) == MAX_TRANSPORT_MESSAGE_BYTES
+
+
+def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range() -> None:
+    """Outgoing connections take their source ports from the ephemeral range, so a listen port drawn
+    there is soon taken again on a busy machine: free_port draws below it, never one port twice."""
+    lo, hi = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    ports = [free_port() for _ in range(200)]
+    assert len(set(ports)) == len(ports)
+    assert all(not lo <= p <= hi and p not in range(7447, 7463) for p in ports), sorted(ports)[:10]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", ports[-1]))

@@ -100,8 +100,8 @@ def test_barrier_holds_deliveries_until_flushed_in_publication_order(loopback_me
     import secrets
 
     tok = f"ubswarm/_sync{secrets.token_hex(3)}"
-    mesh[0].declare_token(tok)
-    mesh[1].wait_alive(tok, [tok], timeout=10)  # b's subscription has reached a
+    mesh[1].declare_token(tok)  # after b's subscription: declarations from b reach a in order
+    mesh[0].wait_alive(tok, [tok], timeout=10)  # so b's subscription has reached a
     for i in range(20):
         (a if i % 2 else b).publish(f"ubswarm/_t/{i % 3}", bytes([i]))
     assert barrier.wait()
@@ -134,10 +134,14 @@ def test_in_process_deliveries_keep_their_order_and_outside_tools_still_hear_and
             all_heard.set()
 
     outside.subscribe("ubswarm/_t/data/*", hear)
-    tok = f"ubswarm/_sync{secrets.token_hex(3)}"
-    outside.declare_token(tok)
+    # each session's token after its subscriptions (declarations from one session arrive in order):
+    # once every session sees every token, every subscription so far is known everywhere
+    toks = [f"ubswarm/_sync{secrets.token_hex(3)}/{i}" for i in range(len(mesh))]
+    for s, tok in zip(mesh, toks, strict=True):
+        s.declare_token(tok)
     for s in mesh:
-        s.wait_alive(tok, [tok], timeout=10)  # every declaration so far is known everywhere
+        for tok in toks:
+            s.wait_alive(tok, [tok], timeout=10)
     for i in range(20):
         (a if i % 2 else b).publish(f"ubswarm/_t/data/{i % 3}", bytes([i]))
     assert barrier.wait()

@@ -19,8 +19,8 @@ import pytest
 import zenoh
 
 from ubswarm_mesh.kb import load_mission
-from ubswarm_mesh.wire import codec
 from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
+from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import Event, EventType, RobotState, Status
 
 from .meshproc import RESCUE, Proc, Swarm

@@ -965,6 +965,8 @@ def bench_failover(
         "auction": latency_stats([r["auction_ms"] for r in sensor_rows]),
         "incomplete_auctions": sum(1 for r in sensor_rows if r["timeouts"]),
         "bids_per_round": min((r["bids"] for r in sensor_rows), default=0),
+        # every bidder the call expected, bid in time or named late in the round's summary
+        "accounted_per_round": min((r["bids"] + r["timeouts"] for r in sensor_rows), default=0),
         "winners": sorted({r["winner"] for r in sensor_rows}),
     }
     crash = {"total": latency_stats([r["total_ms"] for r in crash_rows]),

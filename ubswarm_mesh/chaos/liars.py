@@ -126,7 +126,7 @@ class LiarWorld(World):
         for o in self.hogs:  # a hog holds what it won and never finishes it
             for k in self.nodes[o].jobs:
                 self.nodes[o].jobs[k] = math.inf
-        for rid, node in self.nodes.items():  # what really finished, before the tick declares it
+        for node in self.nodes.values():  # what really finished, before the tick declares it
             if node.alive and not node.frozen and not node.coord.paused:
                 for k, left in node.jobs.items():
                     c = node.coord.claims.get(*k)

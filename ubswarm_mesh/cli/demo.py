@@ -25,8 +25,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..keys import check_name
 from ..extras import require
+from ..keys import check_name
 from .main import UsageError
 
 __all__ = ["add_parser", "run", "SCENARIOS"]

@@ -16,8 +16,10 @@ closing a full mesh is faster (0.2 s against 1.7 s for star).
 from __future__ import annotations
 
 import logging
+import random
 import secrets
 import socket
+import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Literal
@@ -33,10 +35,47 @@ log = logging.getLogger(__name__)
 
 Topology = Literal["full", "star"]
 _OPEN_ATTEMPTS = 3  # a port found free can be taken before zenoh binds it
+_EPHEMERAL = "/proc/sys/net/ipv4/ip_local_port_range"
+_LOW_PORT = 20000  # listen ports are drawn from here up to the ephemeral range
+_KEPT_FREE = frozenset({*range(7447, 7463), 8470, 8765})  # the embedded defaults (rendezvous, demo's pages)
+_given: set[int] = set()
+_given_lock = threading.Lock()
+_draw = random.SystemRandom()
+
+
+def _listen_ports() -> range:
+    """Ports no outgoing connection takes: below the kernel's ephemeral range (or above it)."""
+    try:
+        with open(_EPHEMERAL) as f:
+            lo, hi = (int(x) for x in f.read().split())
+    except (OSError, ValueError):
+        return range(0)
+    if lo - _LOW_PORT >= 2000:
+        return range(_LOW_PORT, lo)
+    return range(hi + 1, 65536) if 65535 - hi >= 2000 else range(0)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free on ``host`` a moment ago (bind to port 0, read it, release it)."""
+    """A TCP port free on ``host`` a moment ago, that this process has not handed out before.
+
+    Drawn at random outside the kernel's ephemeral range: the port of ``bind(0)`` comes from that
+    range, where every outgoing connection (each Zenoh link) takes its source port, so on a busy
+    machine it was often gone again before the caller bound it.  Concurrent processes (a test suite
+    on several workers) draw independently and rarely meet.  Falls back to ``bind(0)``.
+    """
+    ports = _listen_ports()
+    for _ in range(64 if ports else 0):
+        port = _draw.choice(ports)
+        with _given_lock:
+            if port in _given or port in _KEPT_FREE:
+                continue
+            _given.add(port)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
