@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ubswarm_mesh.chaos.liars import pick_liars, run_liar_schedule, run_liar_seed
+from ubswarm_mesh.chaos.liars import liar_schedule, pick_liars, run_liar_schedule, run_liar_seed
 from ubswarm_mesh.chaos.sim import random_schedule
 
 SAFETY = {"forged_done", "outside_claim", "overlap", "done_twice"}
@@ -29,3 +29,30 @@ def test_the_liar_is_chosen_by_the_seed_and_stays_a_minority() -> None:
     with pytest.raises(ValueError, match="liar-free majority"):
         pick_liars(s, 3)
     assert run_liar_schedule(s, frozenset()).violations == ()  # no liar: the plain invariants only
+
+
+@pytest.mark.parametrize(("seed", "robots"), [(29, 5)], ids=["seed29-5-cut-not-a-clean-split"])
+def test_liar_seeds_that_once_broke_safety_keep_it(seed: int, robots: int) -> None:
+    """Seed 29 of five: a third robot linked to both sides of a close; an honest robot's lone veto
+    was outvoted by two, and a robot just back from a cut took a liar's steal of a holder it had not
+    yet seen return: two robots worked s0 and s2 at once."""
+    o = run_liar_seed(seed, 1, robots=robots)
+    assert not SAFETY & {v.kind for v in o.violations}, o.violations
+
+
+def test_liar_mode_draws_the_paper_s_five_and_seven_and_nine_by_seed() -> None:
+    assert [len(liar_schedule(s).robots) for s in range(6)] == [5, 7, 9, 5, 7, 9]
+    assert len(liar_schedule(4, 12).robots) == 12
+
+
+def test_ubswarm_chaos_replays_a_liar_seed_naming_its_liar() -> None:
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "chaos", "29", "--liars", "1", "--robots", "5"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "seed 29: 5 robots" in p.stdout and "liars: R01" in p.stdout and "every invariant held" in p.stdout
+    bad = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "chaos", "1", "--liars", "3", "--robots", "5"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "liar-free majority" in bad.stderr

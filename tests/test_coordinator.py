@@ -183,6 +183,31 @@ def test_a_crash_auction_is_vetoed_by_a_bidder_that_still_sees_the_holder() -> N
     assert of(out, fx.CatchUp)
 
 
+def test_with_a_liar_tolerated_one_veto_is_outweighed_only_by_a_majority_that_answered_without_one() -> None:
+    """A fleet file tolerating one liar; R3 holds work and R5 (honest, or the liar) still sees it.
+    With R1, R2 and R4 saying R3 is gone (a majority without the veto) the crash auction goes on; with
+    only R1 and R2 (R4 silent) R5's veto stands: R5, R3 and one more may be a quorum of their own
+    across a cut that is not a clean split."""
+    for answering, new_epoch in ((("R1", "R2", "R4", "R5"), True), (("R1", "R2", "R5"), False)):
+        cs = {r: coord(r, liars=1) for r in FLEET.ids}
+        planned(cs)
+        r1 = cs["R1"]
+        for r in answering:
+            if r != "R5":
+                cs[r].on_leave("R3", 10.0)
+        r1.tick(10.0)
+        (call, *_) = of(r1.tick(20.0), fx.CallForBids)
+        bids = bids_for({r: cs[r] for r in answering}, call, 20.0)
+        assert [b.robot for b in bids if b.veto] == ["R5"], bids
+        out = r1.on_bids(call.token, bids, 1.0, 20.0)
+        claims = [e.body for e in of(out, fx.Publish) if isinstance(e.body, Claim)]
+        assert bool(claims) == new_epoch, (answering, out)
+        if new_epoch:
+            assert "R3" not in claims[0].holders and claims[0].epoch == 2
+        else:
+            assert r1.claims.get(call.mission, call.subtask).epoch == 1 and of(out, fx.CatchUp)
+
+
 def test_a_crash_auction_with_fewer_than_a_majority_of_answers_makes_no_epoch() -> None:
     cs = {r: coord(r) for r in FLEET.ids}
     planned(cs)

@@ -132,7 +132,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--schedules", type=int, default=1000, metavar="N", help="seeded schedules to run (1000)")
     p.add_argument("--first-seed", type=int, default=0, metavar="S", help="seed of the first schedule (0)")
-    p.add_argument("--robots", type=int, default=None, metavar="N", help="fix the team size (default: 5-50 by seed)")
+    p.add_argument("--robots", type=int, default=None, metavar="N", help="fix the team size (default: 5-50 by seed; with --liars, 5, 7 or 9)")
     p.add_argument("--liars", type=int, default=0, metavar="K",
                    help="robots per schedule that lie (over-bid, veto, steal, replay, equivocate); fewer than a quorum (0)")
 

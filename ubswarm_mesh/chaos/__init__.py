@@ -9,6 +9,7 @@ runs many.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from ..mesh.coordinator import Params
@@ -50,12 +51,15 @@ def run_seed(seed: int, *, trace: bool = False, robots: int | None = None) -> Ou
     return run_schedule(random_schedule(seed, robots), trace=trace)
 
 
-def shrink(sched: Schedule, *, params: Params | None = None) -> Schedule:
-    """Drop faults one at a time while the schedule still breaks an invariant."""
+def shrink(sched: Schedule, *, params: Params | None = None,
+           run: Callable[[Schedule], Outcome] | None = None) -> Schedule:
+    """Drop faults one at a time while the schedule still breaks an invariant (as ``run`` runs it:
+    by default :func:`run_schedule`)."""
+    check = run or (lambda s: run_schedule(s, params=params))
     i = 0
     while i < len(sched.faults):
         smaller = sched.without(i)
-        if not run_schedule(smaller, params=params).ok:
+        if not check(smaller).ok:
             sched = smaller
         else:
             i += 1

@@ -42,9 +42,17 @@ from ..wire.messages import Bid, Claim, ClaimState, Mode, Outcome, Record, Utili
 from .checker import Checker, Violation
 from .sim import Schedule, World, random_schedule
 
-__all__ = ["LiarWorld", "LiarChecker", "run_liar_schedule", "run_liar_seed", "pick_liars"]
+__all__ = ["LiarWorld", "LiarChecker", "run_liar_schedule", "run_liar_seed", "pick_liars", "liar_schedule",
+           "LIAR_FLEETS"]
 
 HUGE = 1e9
+#: the team sizes of liar mode: the paper's five, and seven and nine (a seed's size is its remainder by 3)
+LIAR_FLEETS = (5, 7, 9)
+
+
+def liar_schedule(seed: int, robots: int | None = None) -> Schedule:
+    """The schedule of liar mode for ``seed``: of ``robots`` robots, else 5, 7 or 9 by the seed."""
+    return random_schedule(seed, robots if robots is not None else LIAR_FLEETS[seed % len(LIAR_FLEETS)])
 
 
 def pick_liars(sched: Schedule, k: int) -> frozenset[str]:
@@ -211,5 +219,5 @@ def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = F
 
 
 def run_liar_seed(seed: int, liars: int, *, trace: bool = False, robots: int | None = None):  # type: ignore[no-untyped-def]
-    sched = random_schedule(seed, robots)
+    sched = liar_schedule(seed, robots)
     return run_liar_schedule(sched, pick_liars(sched, liars), trace=trace)

@@ -119,9 +119,13 @@ class Auctions(State):
             if self.refusal(done) is None and len(self._acked(k, *f)) >= self.p.done_quorum:
                 return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by a majority); adopting it", mid, sid,
                                   finished.done_holders[0]), *self._believe(done, self.rid, now)]
-        # a done report was counted above, no veto; more than ``liars`` vetoes block (one liar's "the
-        # holder lives" does not stop a crash auction when the fleet tolerates a liar)
-        vetoed = sum(1 for b in bids if b.veto and not b.done_epoch) > self.p.liars
+        # a done report was counted above, no veto.  More than ``liars`` vetoes block; fewer (one
+        # liar's "the holder lives", when the fleet tolerates a liar) are outweighed only by a
+        # majority that answered without one: an honest robot that still sees the holder is not
+        # overruled by two others, as the holder may be working with a quorum of its own across
+        # a cut that is not a clean split (links of a third robot to both sides)
+        vetoers = {b.robot for b in bids if b.veto and not b.done_epoch}
+        vetoed = len(vetoers) > self.p.liars or (bool(vetoers) and len(answered - vetoers) < self.p.quorum)
         if len(answered) < self.p.quorum or vetoed:
             # not provably on the majority side, or the "dead" holder is alive to others: no new epoch
             if a.own:

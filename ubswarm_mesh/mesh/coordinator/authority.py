@@ -172,9 +172,14 @@ class Authority(State):
 
     def departed(self, k: tuple[str, str]) -> frozenset[str]:
         """The fleet robots whose work of ``k`` another may take over, as this robot sees them: gone
-        from the mesh, suspects, and itself once it overran ``k`` by its own clock.  Pure."""
+        from the mesh, suspects, and itself once it overran ``k`` by its own clock.  Pure.
+
+        Gone counts only while this robot has a quorum and has re-read the claims since: cut off,
+        or just back, it has seen everyone leave and not yet everyone return, so it cannot vouch
+        that a holder is gone (a claim taking over then is taken only as relayed, or later)."""
         me = {self.rid} if k in self._overran else set()
-        return frozenset((self.p.fleet - self.live - {self.rid}) | self.suspects | me)
+        gone = self.p.fleet - self.live - {self.rid} if self.has_quorum() and not self.paused else set()
+        return frozenset(gone | self.suspects | me)
 
     def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
         """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
