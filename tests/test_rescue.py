@@ -131,6 +131,19 @@ def test_seeds_10_to_19_runs_that_once_failed_pull_the_dummy_home(team: tuple[st
     assert res.complete and res.extra["success"] and res.extra["dummy_in_goal"], (was, res.extra)
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="open: R5 gripped 0.86 m from where its odometry put it, its grip's "
+                   "sighting sent the helpers there, and once gripped nobody scans for the body")
+def test_seed_22_of_the_400_sweep_five_robots_decentralized_pulls_the_dummy_home() -> None:
+    """The one failure of `bench sim --sweep 400` (seeds 20-39), kept until it is closed: strict, so a
+    fix that makes it pass must also take the mark off."""
+    from ubswarm_sim.run.compare import team_mission
+
+    res = rescue.run_rescue(load_fleet(FLEET), team_mission(load_mission(MISSION), ("R1", "R2", "R3", "R4", "R5"), floor=1),
+                            mode="decentralized", seed=22, faults=())
+    assert res.complete and res.extra["success"] and res.extra["dummy_in_goal"], res.extra
+
+
 class _WedgedHal:
     """Wheels that take commands and go nowhere (the robot is wedged), a gripper that stays open."""
 
