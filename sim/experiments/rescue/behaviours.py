@@ -30,7 +30,8 @@ them out (entry points ``rescue.search``, ``rescue.detect``, ``rescue.grip`` and
   the body should be, it tries its jaws first (its odometry may have drifted).
   A robot with a camera keeps looking on its way: its own fresh sightings beat
   an older estimate.  Jaws that crept through where the body's middle is said to
-  be refute the estimate while nobody has gripped the body (:func:`scan_for_body`):
+  be refute the estimate, a teammate's grip report too, unless this robot gripped the body
+  before (:func:`scan_for_body`):
   the robot turns once in place with its front ranger and takes the nearest echo
   the plan does not explain for the body (:func:`body_from_scan`), at most
   ``MAX_SCANS`` times an approach.  On the grip it publishes the body's position as measured
@@ -458,10 +459,13 @@ def scans_left(scans_done: int) -> bool:
 
 def scan_for_body(closest_m: float, body_width_m: float, scans_done: int, gripped_before: bool) -> bool:
     """After a creep that closed on nothing: scan for the body?  When the jaws refuted the estimate
-    (:func:`estimate_refuted`), scans are left (:func:`scans_left`), and nobody has gripped the body
-    yet (``gripped_before``): until then the estimate is a camera's, and the approaching robot is
-    alone at the body; once gripped, the estimate is a gripper's position and its pullers' odometry,
-    and the teammates round the body echo like it."""
+    (:func:`estimate_refuted`), scans are left (:func:`scans_left`), and this robot has not gripped
+    the body before (``gripped_before``).  A helper coming to a body a teammate holds scans too:
+    the estimate is then the gripper's report, made from its own odometry, which can be far off
+    (seed 22 of the 400-run sweep: 0.86 m, and the helpers crept through nothing until the budget
+    ran out), and the gripper echoes beside the body, near enough to find it from.  A puller that
+    let go to grip elsewhere does not: it crept through the pullers' estimate, and scanning there
+    took another puller for the body (seed 2 at 300 g)."""
     return not gripped_before and estimate_refuted(closest_m, body_width_m) and scans_left(scans_done)
 
 
@@ -676,7 +680,7 @@ class _Approach:
             r = link.front_range()
             if moved > STAGE_M + 0.3 or now - self.creep_t0 > 15.0 or (r is not None and r < 0.015 and moved > 0.2):
                 self._missed(link, now, "nothing in the jaws")  # back off, stage and sweep again
-                if scan_for_body(self.closest, link.dummy_size[1], self.scans, bool(link.ever_gripped)) \
+                if scan_for_body(self.closest, link.dummy_size[1], self.scans, link.rid in link.ever_gripped) \
                         and link.front_beam() is not None:
                     # the jaws went through where the body should be: the estimate is wrong, look for it
                     self.phase, self.scan_echoes, self.scan_turned = "scan", [], 0.0
