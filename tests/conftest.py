@@ -141,15 +141,6 @@ UNIT_LAYER = frozenset({
 })
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    here = Path(__file__).resolve().parent
-    named = UNIT_LAYER.union(*SHARED_GROUPS.values())
-    gone = sorted(m for m in named if not (here / f"{m}.py").is_file())
-    if gone:
-        raise pytest.UsageError(f"tests/conftest.py UNIT_LAYER or SHARED_GROUPS names modules that do not exist: {gone}; "
-                                "drop or rename them there")
-
-
 #: modules that share something of the machine's, run one test at a time on one worker when the suite
 #: runs on several (pytest-xdist, ``--dist loadgroup``: ``./dev test``): the embedded default ports
 #: (rendezvous 7447..7462, the demo's dashboard 8470 and Foxglove 8765) and network namespaces
@@ -162,6 +153,15 @@ SHARED_GROUPS = {
     }),
     "netns": frozenset({"test_multihost", "test_bench_failover_hosts"}),
 }
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    here = Path(__file__).resolve().parent
+    named = UNIT_LAYER.union(*SHARED_GROUPS.values())
+    gone = sorted(m for m in named if not (here / f"{m}.py").is_file())
+    if gone:
+        raise pytest.UsageError(f"tests/conftest.py UNIT_LAYER or SHARED_GROUPS names modules that do not exist: {gone}; "
+                                "drop or rename them there")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -435,8 +435,8 @@ def cut_mid_mission_and_heal(
         # R3 stands still from the cut until it has its quorum back and has re-read the claims, which its
         # own log says ("claims re-read; resuming"): links come back through Zenoh's reconnect (and the
         # relays) some seconds after the heal, and only from then does its stale belief count
-        resumed = [logged_at(line) for line in procs["C"].log.read_text().splitlines()
-                   if "R3: claims re-read; resuming" in line and logged_at(line) >= wall_heal - 1.0]
+        resumed = [t for t in (logged_at(line) for line in procs["C"].log.read_text().splitlines()
+                               if "R3: claims re-read; resuming" in line) if t >= wall_heal - 1.0]
         assert resumed, f"R3 never logged that it resumed after the heal; see {procs['C'].log}"
         t_back = max(t_heal, resumed[0] * SPEED)  # the clock's epoch is 0: mission time is wall time x SPEED
         check_logs(tmp, [Fault(t_cut, "R3", FaultKind.PARTITION), Fault(t_back, "R3", FaultKind.HEAL)], clock.now())

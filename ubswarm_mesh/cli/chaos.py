@@ -13,6 +13,7 @@ robots by the seed unless ``--robots``), its K liars named.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 
 
@@ -43,9 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
         sched = liar_schedule(args.seed, args.robots)
         liars = pick_liars(sched, args.liars)
-
-        def run_one(s, trace=False):  # type: ignore[no-untyped-def]
-            return run_liar_schedule(s, liars, trace=trace)
+        run_one = functools.partial(run_liar_schedule, liars=liars)
     else:
         sched = random_schedule(args.seed, args.robots)
         liars = frozenset()

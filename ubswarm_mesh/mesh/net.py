@@ -15,6 +15,7 @@ closing a full mesh is faster (0.2 s against 1.7 s for star).
 
 from __future__ import annotations
 
+import functools
 import logging
 import random
 import secrets
@@ -36,13 +37,15 @@ log = logging.getLogger(__name__)
 Topology = Literal["full", "star"]
 _OPEN_ATTEMPTS = 3  # a port found free can be taken before zenoh binds it
 _EPHEMERAL = "/proc/sys/net/ipv4/ip_local_port_range"
-_LOW_PORT = 20000  # listen ports are drawn from here up to the ephemeral range
-_KEPT_FREE = frozenset({*range(7447, 7463), 8470, 8765})  # the embedded defaults (rendezvous, demo's pages)
+# listen ports are drawn from here up to the ephemeral range: above the embedded defaults
+# (rendezvous 7447.., the dashboard's 8470, Foxglove's 8765), which are never drawn
+_LOW_PORT = 20000
 _given: set[int] = set()
 _given_lock = threading.Lock()
 _draw = random.SystemRandom()
 
 
+@functools.cache
 def _listen_ports() -> range:
     """Ports no outgoing connection takes: below the kernel's ephemeral range (or above it)."""
     try:
@@ -67,7 +70,7 @@ def free_port(host: str = "127.0.0.1") -> int:
     for _ in range(64 if ports else 0):
         port = _draw.choice(ports)
         with _given_lock:
-            if port in _given or port in _KEPT_FREE:
+            if port in _given:
                 continue
             _given.add(port)
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
