@@ -247,6 +247,10 @@ def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands
 
     # kill R1 from the page: it turns grey and keeps its last values
     t("robot-row-R1").click()
+    try:  # a click that lands while the table re-renders hits the row that was there: click once more
+        expect(t("drawer-title")).to_contain_text("R1", timeout=5_000)
+    except AssertionError:
+        t("robot-row-R1").click()
     expect(t("drawer-title")).to_contain_text("R1")
     battery = t("robot-row-R1").locator("td").nth(3).text_content()
     t("fault-kill").click()

@@ -171,6 +171,11 @@ def test_the_supervisor_answers_help_with_the_fittest_free_robot(loopback_mesh, 
     got: queue.Queue[Command] = queue.Queue()
     dec = Decoder(DropCounter(clock=time.monotonic))
     mesh[1].subscribe(Keys(swarm).robots("cmd"), lambda k, p: got.put(dec.decode_or_drop(p, source=k, now=None).body))
+    # the listener's token after its subscription (one session's declarations arrive in order): once the
+    # supervisor's session sees it, the commands it publishes reach the listener
+    tok = f"ubswarm/_sync{secrets.token_hex(3)}"
+    mesh[1].declare_token(tok)
+    mesh[0].wait_alive(tok, [tok], timeout=10)
     sup.start()
     m = replace(load_mission(MISSION), robots=("R1", "R2", "R4", "R5"))
     where = {"R1": (1.0, 1.0), "R2": (4.0, 4.0), "R4": (4.1, 3.9), "R5": (4.2, 3.6)}

@@ -29,7 +29,16 @@ from ubswarm_mesh.errors import ConfigError
 from ubswarm_mesh.kb import load_fleet, load_mission
 from ubswarm_mesh.mesh.behaviours import factory_for, factory_named
 from ubswarm_mesh.wire import codec
-from ubswarm_mesh.wire.messages import Claim, ClaimState, Event, EventType, MissionSpec, Mode, Round
+from ubswarm_mesh.wire.messages import (
+    Claim,
+    ClaimState,
+    Event,
+    EventType,
+    MissionSpec,
+    Mode,
+    RobotState,
+    Round,
+)
 from ubswarm_sim.run.driver import Fault, SimRun
 
 from .meshproc import ROOT, Swarm
@@ -273,7 +282,10 @@ def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
         assert any(e["what"] == "round" and e["reason"] == "crash" for e in summary["timeline"]), summary["timeline"]
     # the taker walked the whole round by its own odometry: it reports itself at the last waypoint
     # (the kinematic body behind `ubswarm peer` has walls at +-5 m and no obstacle in between)
-    st = ctl.statuses(timeout=2.0)[taker[0]]
+    # (its status after the round: the one a query gets may still be from before the last leg)
+    deadline = time.monotonic() + 30.0
+    while (st := ctl.statuses(timeout=2.0)[taker[0]]).state == RobotState.NAVIGATING and time.monotonic() < deadline:
+        time.sleep(0.2)
     assert math.hypot(st.x - 3.0, st.y - 1.8) < 0.2, st
 
 
