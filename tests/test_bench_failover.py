@@ -96,8 +96,11 @@ def test_small_run_reports_every_figure() -> None:
     tot = sensor["total"]
     assert tot["n"] == 3 and 0 < tot["p50_ms"] <= tot["p99_ms"] < 60_000
     assert sensor["detect"]["n"] == 3 and sensor["detect"]["p99_ms"] < tot["p99_ms"]
-    # every live peer is asked and answers; one late on a loaded machine is named in the round (a timeout)
-    assert sensor["accounted_per_round"] == 3 and sensor["bids_per_round"] >= 2, sensor
+    # every live peer is asked and answers; one late on a loaded machine is named in the round (a
+    # timeout); one whose status went silent there is not live, which the notes must say
+    assert sensor["accounted_per_round"] >= 2 and sensor["bids_per_round"] >= 2, sensor
+    assert (sensor["accounted_per_round"] == 3) == (sensor["short_rounds"] == 0), sensor
+    assert (sensor["short_rounds"] > 0) == any("did not count every peer live" in n for n in rep["notes"])
     assert (sensor["incomplete_auctions"] > 0) == any("did not bid within t_out" in n for n in rep["notes"])
     assert sensor["winners"] == ["g00"]  # the fittest bidder, never the failed holder
     assert crash["total"]["n"] == 1 and crash["winners"] == ["g00"]

@@ -102,7 +102,9 @@ def test_bench_serial_json_reports_simulated_and_wall_figures_beside_the_line_li
     # a round trip cannot beat the two frames' line time, nor a stream the reply line rate
     assert r["rtt_sim_p50_us"] >= r["rtt_limit_us"] > 0
     assert 0 < r["throughput_sim_Bps"] <= r["throughput_limit_Bps"] * 1.001
-    assert r["rtt_wall_p50_us"] > 0 and r["host_rejected"] == 0
+    # after the handshake nothing is lost; before it, at most the board's boot report, when the
+    # port's open (pyserial flushes its input) lands while that report is on the line
+    assert r["rtt_wall_p50_us"] > 0 and r["host_rejected"] == 0 and r["open_rejected"] in (0, 1)
 
 
 def test_a_board_with_a_blank_eeprom_makes_its_own_unique_id(capsys: pytest.CaptureFixture[str]) -> None:

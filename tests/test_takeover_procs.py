@@ -166,13 +166,14 @@ def test_a_thawed_holder_does_no_work_on_its_reauctioned_subtask(swarm: Swarm, c
 
 def _thawed_holder(swarm: Swarm, mission, ctl) -> None:  # type: ignore[no-untyped-def]
     statuses: list[tuple[float, Status]] = []  # (sent at, on the mission clock; the status)
-    lock = threading.Lock()
+    lock = threading.Condition()
 
     def on_status(key: str, payload: bytes) -> None:
         env = codec.decode(payload)
         if isinstance(env.body, Status):
             with lock:
                 statuses.append((env.ts, env.body))
+                lock.notify_all()
 
     sub = swarm.session.subscribe(swarm.keys.status("R3"), on_status)
     try:
@@ -189,11 +190,13 @@ def _thawed_holder(swarm: Swarm, mission, ctl) -> None:  # type: ignore[no-untyp
         r3.expect("lost its claim", timeout=60.0)
         summary = ctl.follow(mission.id, timeout=180.0)
         assert summary["complete"], summary
+        with lock:  # built after the thaw (one sent before the freeze may be flushed only after it);
+            # on a loaded machine the mission can end before R3's links to this tool are back
+            lock.wait_for(lambda: any(ts >= thawed for ts, _ in statuses), timeout=60.0)
+            after = [st for ts, st in statuses if ts >= thawed]
     finally:
         sub.close()
-    with lock:  # built after the thaw (one sent before the freeze may be flushed only after it)
-        after = [st for ts, st in statuses if ts >= thawed]
-    assert after, "R3 sent no status after it thawed"
+    assert after, "R3 sent no status in 60 s after it thawed"
     worked = [s for s in after if s.state in (RobotState.WORKING, RobotState.NAVIGATING)
               and any(h.mission == "rescue" and h.subtask == "navigate" and h.epoch < new.epoch for h in s.held)]
     assert not worked, worked[:3]

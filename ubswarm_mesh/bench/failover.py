@@ -967,6 +967,8 @@ def bench_failover(
         "bids_per_round": min((r["bids"] for r in sensor_rows), default=0),
         # every bidder the call expected, bid in time or named late in the round's summary
         "accounted_per_round": min((r["bids"] + r["timeouts"] for r in sensor_rows), default=0),
+        # rounds whose auctioneer did not count every peer live (no token, or no status within silent_s)
+        "short_rounds": sum(1 for r in sensor_rows if r["bids"] + r["timeouts"] < peers),
         "winners": sorted({r["winner"] for r in sensor_rows}),
     }
     crash = {"total": latency_stats([r["total_ms"] for r in crash_rows]),
@@ -980,6 +982,9 @@ def bench_failover(
         notes.append("note: after every mission was stopped, these robots still report claims of stopped missions "
                      "(a claim that arrives after the stop is applied again): "
                      + ", ".join(f"{r} ({', '.join(ms)})" for r, ms in fan["stale_claims"].items()))
+    if sensor["short_rounds"]:
+        notes.append(f"note: in {sensor['short_rounds']} sensor rounds the auctioneer did not count every peer "
+                     "live (no token, or no status heard within silent_s)")
     if sensor["incomplete_auctions"]:
         notes.append(f"note: {sensor['incomplete_auctions']} sensor rounds had live peers that did not bid within t_out")
     return FailoverReport(peers, lay, lease_s, status_hz, raw, sensor, crash, fan, mem, figs,

@@ -62,7 +62,8 @@ class SerialBenchReport:
     throughput_ratio: float  # target >= 0.8
     throughput_wall_Bps: float
     sim_speed: float  # simulated seconds per wall second during the stream
-    host_rejected: int
+    host_rejected: int  # frames the host rejected after the handshake (target 0)
+    open_rejected: int  # before it: a boot report cut in half by the port's open (pyserial flushes input)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -81,7 +82,8 @@ class SerialBenchReport:
             f"{'throughput (payload B/s)':<28}{r.throughput_sim_Bps:>12.0f}{r.throughput_limit_Bps:>12.0f}"
             f"{r.throughput_ratio:>8.2f}{r.throughput_wall_Bps:>12.0f}",
             f"{r.rounds} round trips, {r.stream_requests} streamed requests ({r.window} in flight); simulator ran "
-            f"at {r.sim_speed:.2f}x real time; frames the host rejected: {r.host_rejected}",
+            f"at {r.sim_speed:.2f}x real time; frames the host rejected: {r.host_rejected}"
+            + (f" (and {r.open_rejected} cut by the port's open)" if r.open_rejected else ""),
         ])
 
 
@@ -98,6 +100,7 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SerialBenc
     with SimBoard() as sim:
         link = BoardLink(sim.pty, reconnect=False, timeout_s=5.0)
         link.open()
+        at_open = link.decoder.rejected
         try:
             for _ in range(20):
                 link.request(Msg.PING, payload)
@@ -168,5 +171,6 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> SerialBenc
         throughput_ratio=round(thr / limit_bps, 3) if limit_bps else 0.0,
         throughput_wall_Bps=round(args.stream * args.payload / wall_stream, 1),
         sim_speed=round((c1 - c0) / hz / wall_stream, 3),
-        host_rejected=link.decoder.rejected,
+        host_rejected=link.decoder.rejected - at_open,
+        open_rejected=at_open,
     )
