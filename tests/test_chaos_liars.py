@@ -31,13 +31,27 @@ def test_the_liar_is_chosen_by_the_seed_and_stays_a_minority() -> None:
     assert run_liar_schedule(s, frozenset()).violations == ()  # no liar: the plain invariants only
 
 
-@pytest.mark.parametrize(("seed", "robots"), [(29, 5)], ids=["seed29-5-cut-not-a-clean-split"])
+@pytest.mark.parametrize(("seed", "robots"), [(29, 5), (209, 9)],
+                         ids=["seed29-5-cut-not-a-clean-split", "seed209-9-a-jump-over-its-own-job"])
 def test_liar_seeds_that_once_broke_safety_keep_it(seed: int, robots: int) -> None:
     """Seed 29 of five: a third robot linked to both sides of a close; an honest robot's lone veto
     was outvoted by two, and a robot just back from a cut took a liar's steal of a holder it had not
-    yet seen return: two robots worked s0 and s2 at once."""
+    yet seen return: two robots worked s0 and s2 at once.  Seed 209 of nine: the liar, auctioneer,
+    gave s2 away at an epoch its holder R07 had refused; R07 refused the next one too (a jump) and
+    worked on while R05 started under it, until its re-read came back."""
     o = run_liar_seed(seed, 1, robots=robots)
     assert not SAFETY & {v.kind for v in o.violations}, o.violations
+
+
+@pytest.mark.parametrize(("seed", "robots"), [(380, 9), (565, 7)],
+                         ids=["seed380-9-a-co-holder-that-finished-watches", "seed565-7-a-re-award-keeps-the-watch"])
+def test_liar_seeds_that_once_stalled_a_mission_complete(seed: int, robots: int) -> None:
+    """Seed 380 of nine, no fault: the hog R04 held s0 first with R01, the auctioneer; R01 finished its
+    share and stopped watching s0, so nobody re-auctioned it.  Seed 565 of seven: the liar R01, the
+    auctioneer, re-awarded itself s1 at a new epoch again and again, and each new epoch restarted
+    every robot's overrun watch of it.  Both missions never completed in the 90 s horizon."""
+    o = run_liar_seed(seed, 1, robots=robots)
+    assert o.violations == (), o.violations
 
 
 def test_liar_mode_draws_the_paper_s_five_and_seven_and_nine_by_seed() -> None:

@@ -391,14 +391,7 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     from .test_coordinator import deliver
 
     cs = world()
-    mine = next(s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",))
-    for before in MISSION.subtask(mine).after:  # what comes before R5's work is finished: 4 acceptances each
-        cur = held(cs, before)
-        for c in cs.values():
-            for w in [r for r in FLEET.ids if r != c.rid][:4]:
-                c.on_claim(replace(cur, state=ClaimState.DONE), w, 100.0)
-        assert all(before in c.claims.done(MID) for c in cs.values())
-    sid = cs["R1"]._turn(MID, "R5")  # the sub-task R5 works on now, as every robot can tell
+    sid = r5s_turn(cs)  # the sub-task R5 works on now, as every robot can tell
     due = cs["R1"].overrun_due(MID, sid)  # its watch started with the finish before it, on every robot's clock
     assert due == 100.0 + OVERRUN_FACTOR * MISSION.subtask(sid).duration_s
     before = {r: c.tick(due - 1.0) for r, c in cs.items()}  # not yet: nobody suspects, nobody calls
@@ -429,6 +422,54 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     assert cs["R2"].suspects == {"R5"}
     cs["R2"].on_command(Command("R2", Action.RESTORE, args=(("robot", "R5"),)), due + 1, "tool")
     assert cs["R2"].suspects == set()
+
+
+def r5s_turn(cs) -> str:
+    """Finish (4 acceptances each, at t=100) what comes before R5's first sub-task: that one is its turn."""
+    mine = next(s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",))
+    for before in MISSION.subtask(mine).after:
+        cur = held(cs, before)
+        for c in cs.values():
+            for w in [r for r in FLEET.ids if r != c.rid][:4]:
+                c.on_claim(replace(cur, state=ClaimState.DONE), w, 100.0)
+        assert all(before in c.claims.done(MID) for c in cs.values())
+    return cs["R1"]._turn(MID, "R5")
+
+
+def test_a_re_award_to_the_same_first_holder_keeps_its_overrun_watch() -> None:
+    """An auctioneer that re-awards a hog its own sub-task at each new epoch must not restart the
+    others' watch of it (chaos seed 565 of seven: the mission never completed)."""
+    cs = world()
+    sid = r5s_turn(cs)
+    due = cs["R2"].overrun_due(MID, sid)
+    cur = held(cs, sid)
+    again = replace(cur, epoch=cur.epoch + 1, by="R1")  # the same holders, decided anew by the auctioneer
+    assert not of(cs["R2"].on_claim(again, "R1", 150.0), fx.Refused)
+    assert cs["R2"].claims.get(MID, sid) == again
+    assert cs["R2"].overrun_due(MID, sid) == due  # not 150 + OVERRUN_FACTOR * duration
+
+
+def test_a_holder_that_cannot_check_a_newer_claim_of_its_own_job_stands_still_until_it_re_reads() -> None:
+    """A claim of its own job that jumps epochs (it missed one) may have given the job away: the
+    holder stops its wheels and its work at once and re-reads, instead of working on meanwhile
+    (chaos seed 209 of nine: two robots worked s2 for 0.75 s)."""
+    from .test_coordinator import starts
+
+    cs = world()
+    cur = held(cs)
+    h = cs[cur.holders[0]]
+    starts(h, 1.0)
+    assert (MID, cur.subtask) in h.jobs and not h.paused
+    other = next(r for r in FLEET.ids if r not in cur.holders)
+    writer = next(r for r in FLEET.ids if r != h.rid)
+    jump = replace(cur, holders=(other,), epoch=cur.epoch + 2, by=writer,
+                   bids=(Bid(other, MID, cur.subtask, 5.0, 5.0),))
+    out = h.on_claim(jump, writer, 2.0)
+    assert [e.reason for e in of(out, fx.Refused)] == [fx.Refusal.LAGGING]
+    assert of(out, fx.StopWheels) and of(out, fx.CatchUp)
+    assert h.paused and h.claims.get(MID, cur.subtask) == cur  # refused, and its work stands still
+    h.on_caught_up(2.5)
+    assert not h.paused  # re-read: it goes on (nothing newer came back)
 
 
 def published_claims_of(effects) -> list[Claim]:

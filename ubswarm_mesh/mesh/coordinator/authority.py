@@ -18,6 +18,7 @@ from ...wire.messages import (
 )
 from ..claims import decision_refusal, supersedes
 from ..effects import (
+    CatchUp,
     Effect,
     Journal,
     LogLevel,
@@ -25,6 +26,7 @@ from ..effects import (
     Refusal,
     Refused,
     StopJob,
+    StopWheels,
 )
 from .state import Phase, State
 
@@ -58,6 +60,14 @@ class Authority(State):
         if why is not None:
             if why.reason == Refusal.LAGGING:
                 self._lagging(claim.mission)  # this robot may have missed claims: re-read them
+                k = (mid, claim.subtask)
+                if k in self.jobs and claim.state == ClaimState.HELD and not self._resyncing:
+                    # what it missed may have given its own job away: stand still until re-read
+                    self._resyncing = True
+                    self.version += 1
+                    return [why, self._say(LogLevel.WARNING, "a newer claim of %s/%s it cannot check (epoch %d); "
+                                           "pausing until the claims are re-read", mid, claim.subtask, claim.epoch),
+                            StopWheels("re-reading the claims"), CatchUp(records=self._running())]
             return [why]
         out: list[Effect] = []
         if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
@@ -213,8 +223,12 @@ class Authority(State):
         self.writers[k] = writer
         if claim.state == ClaimState.HELD and claim.holders:
             since = self._held_since.get(k)
-            if since is None or since[:2] != (claim.epoch, claim.holders[0]):
+            if since is None or since[1] != claim.holders[0]:
                 self._held_since[k] = (claim.epoch, claim.holders[0], now)  # the overrun watch starts
+            elif since[0] != claim.epoch:
+                # the same first holder at a new epoch keeps its watch: an auctioneer that re-awards
+                # a hog its own sub-task again and again must not reset the hog's overrun
+                self._held_since[k] = (claim.epoch, since[1], since[2])
         else:
             self._held_since.pop(k, None)
             run = self.runs.get(claim.mission)

@@ -177,9 +177,11 @@ class Timers(State):
         (``bids.bid_from``)."""
         first = c.holders[0]
         k = (mid, st.id)
-        if k in self._finished or not self.p.liars:
+        if not self.p.liars:
             return []  # (an honest fleet's file, liars = 0, watches nobody)
         if first == self.rid:  # its own overrun: it takes the others' re-auction of it (claims.decision_refusal)
+            if k in self._finished:
+                return []  # finished, its confirmation under way
             due = self.overrun_due(mid, st.id)
             if due is not None and now >= due and self._turn(mid, first) == st.id:
                 self._overran.add(k)
