@@ -329,6 +329,40 @@ def test_zenoh_refuses_messages_past_the_codec_limit_and_a_file_may_only_lower_i
     assert rx_max(MeshConfig(config_file=str(higher))) == MAX_TRANSPORT_MESSAGE_BYTES
 
 
+_SHM_PROBE = """
+import threading
+from ubswarm_mesh.mesh.net import open_loopback_mesh
+mesh = open_loopback_mesh(2)
+a, b = mesh.sessions
+got = threading.Event()
+sub = b.subscribe("shmprobe/**", lambda k, p: got.set() if len(p) == 20000 else None)
+for _ in range(600):
+    a.publish("shmprobe/x", b"x" * 20000)
+    if got.wait(0.05):
+        break
+maps = {line.split()[-1] for line in open("/proc/self/maps") if "/dev/shm/" in line and ".zenoh" in line}
+print("received" if got.is_set() else "lost", len(maps))
+sub.close()
+mesh.close()
+"""
+
+
+def test_no_message_goes_through_zenoh_shared_memory(tmp_path: Path) -> None:
+    """Zenoh 1.x would copy every message over 3 KB into a 16 MiB /dev/shm pool that each peer on
+    the machine maps (220 MiB a proxy at N = 50) and a killed process leaves behind.  In a fresh
+    process (nothing else of the suite's mapped there), two peers exchange a 20 KB message."""
+    import subprocess
+    import sys
+
+    file = tmp_path / "shm.json5"
+    file.write_text('{ transport: { shared_memory: { enabled: true } } }')
+    for cfg in (MeshConfig(), MeshConfig(config_file=str(file))):
+        assert cfg.to_zenoh_config().get_json("transport/shared_memory/enabled") == "false"
+    out = subprocess.run([sys.executable, "-c", _SHM_PROBE], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["received", "0"], out.stdout  # delivered, and no pool mapped
+
+
 def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range() -> None:
     """Outgoing connections take their source ports from the ephemeral range, so a listen port drawn
     there is soon taken again on a busy machine: free_port draws below it, never one port twice."""

@@ -29,6 +29,8 @@ Zenoh-python API facts this layer relies on (checked against eclipse-zenoh
   node *announces*: the others declare it gone after this much silence) and
   ``transport/link/tx/keep_alive`` (keep-alives sent per lease, default 4).
   ``Config.get_json(key)`` returns ``"null"`` for a key no file has set.
+* ``transport/shared_memory/enabled`` (default true, with ``transport_optimization``: a
+  message over 3,072 bytes goes through a 16 MiB ``/dev/shm`` pool): always set false here.
 * ``scouting/delay`` (ms, default 500): in peer mode ``zenoh.open`` may
   spend up to this long scouting before it returns (measured: most opens of
   a second loopback peer took 0.5 s); 0 makes open return at once, and
@@ -295,6 +297,11 @@ class MeshConfig:
             put("transport/link/tx/keep_alive", self.keep_alive)
         if self.scouting_delay_s is not None:
             put("scouting/delay", round(self.scouting_delay_s * 1000))
+        # Zenoh 1.x copies every message over 3 KB (claims with their round's bids, catch-up
+        # answers) into a 16 MiB shared-memory pool per process, which every peer on the machine
+        # maps: 50 proxies measured 220 MiB a process instead of 60, and a killed process leaves
+        # its pool in /dev/shm.  Our messages are small; loopback TCP carries them.
+        put("transport/shared_memory/enabled", False)
         # Zenoh reassembles a message whole (1 GiB by default) before anything can refuse it:
         # never take more than the codec does (a config file may lower it further, not raise it)
         rx_max = json.loads(cfg.get_json("transport/link/rx/max_message_size") or "null")
