@@ -62,6 +62,21 @@ def test_the_team_log_hands_out_what_arrived_since_and_skips_what_it_dropped() -
     assert log.since(5) == ([], 5)
 
 
+def test_the_team_log_keeps_claims_without_bids_and_no_republication_twice_in_a_row() -> None:
+    from ubswarm_mesh.wire.messages import Bid
+
+    log = TeamLog()
+    bids = tuple(Bid(f"R{i}", "m", "s0", 1.0, 1.0) for i in range(50))
+    c1 = Claim("m", "s0", ("R1",), 1.0, 1, by="R1", bids=bids)
+    c2 = Claim("m", "s0", ("R2",), 1.0, 2, by="R1", bids=bids)
+    other = Claim("m", "s1", ("R3",), 1.0, 1, by="R1", bids=bids)
+    for body in (c1, c1, other, c1, c2, c2, c1):  # republications, another sub-task's claim between
+        log.append(body)
+    items, _ = log.since(0)
+    assert [(c.subtask, c.epoch) for c in items] == [("s0", 1), ("s1", 1), ("s0", 2), ("s0", 1)]
+    assert all(c.bids == () for c in items) and items[0] == replace(c1, bids=())
+
+
 def _all_on(m: Mission, name: str) -> Mission:
     params = tuple(p for p in m.params if p[0] != "behaviours")
     return replace(m, params=tuple(sorted((*params, ("behaviours", tuple((s, name) for s in m.ids))))))

@@ -39,7 +39,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -49,7 +49,7 @@ from ..clock import Clock
 from ..errors import BehaviourError, DeviceFailed, HalError
 from ..hal.base import WHEELS, Hal
 from ..kb.model import DeviceClass, Mission, Pose, Robot, SubTask, WorkType
-from ..wire.messages import RobotState
+from ..wire.messages import Claim, RobotState
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -134,7 +134,12 @@ class TeamLog:
     The proxy appends, as they are delivered, the typed team messages
     (``Sighting``, ``Sync``) of the mission and its claims; a behaviour folds
     them into its own view with :meth:`since`.  At most ``cap`` entries are
-    kept (the oldest go first); :meth:`since` skips what is gone.
+    kept (the oldest go first); :meth:`since` skips what is gone.  A claim is
+    kept without its round's bids (the coordinator checks those; a behaviour
+    needs the holders), and one equal to the last kept of its sub-task (a
+    republication, every few seconds from every holder) is not kept again:
+    with 50 robots' bids each claim was kilobytes, and the log grew a gateway
+    by 0.2 MiB a second.
     """
 
     def __init__(self, cap: int = 100_000) -> None:
@@ -142,9 +147,17 @@ class TeamLog:
         self._first = 0  # absolute index of _items[0]
         self._cap = cap
         self._lock = threading.Lock()
+        self._last: dict[tuple[str, str], Claim] = {}  # sub-task -> the last claim kept
 
     def append(self, body: Any) -> None:
         with self._lock:
+            if isinstance(body, Claim):
+                if body.bids:
+                    body = replace(body, bids=())
+                k = (body.mission, body.subtask)
+                if self._last.get(k) == body:
+                    return
+                self._last[k] = body
             self._items.append(body)
             if len(self._items) > self._cap:
                 drop = len(self._items) - self._cap
