@@ -132,7 +132,7 @@ def key_prefix() -> str:
 #: import check): their tests get the ``unit`` marker, and ``./dev test --quick`` runs only those.
 #: A module not listed runs in the full suite only (``./dev test``, what CI runs).
 UNIT_LAYER = frozenset({
-    "test_api_docs", "test_auction", "test_behaviours", "test_bench_plan", "test_boards",
+    "test_api_docs", "test_assignment", "test_auction", "test_behaviours", "test_bench_plan", "test_boards",
     "test_camera_vision", "test_cli_plan", "test_client_views", "test_codec", "test_codec_fast",
     "test_codec_fuzz", "test_coordinator", "test_dashboard_state", "test_ekf", "test_eventlog",
     "test_examples_load", "test_guard", "test_kb", "test_localiser", "test_mapper", "test_matching",

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .assignment import linear_sum_assignment
+
 __all__ = ["EXACT_MULTI", "SHORTCUT_CELLS", "slot_match", "best_match", "partly_filled", "keeping",
            "all_or_nothing"]
 
@@ -45,9 +47,8 @@ def best_match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     On a small matrix where every column's best row is a different row (or every row's
     best column a different column) that is the answer: it reaches the bound of the
-    column (row) maxima.  Otherwise :func:`scipy.optimize.linear_sum_assignment`
-    (imported on first use: it costs half a second, which small missions then may
-    never pay).
+    column (row) maxima.  Otherwise :func:`.assignment.linear_sum_assignment` (SciPy's
+    answer; a robot's process never imports SciPy for the sizes a mission has).
     """
     if w.size == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -58,8 +59,6 @@ def best_match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if np.unique(arg[used]).size == int(used.sum()):
             other = np.flatnonzero(used)
             return (arg[used], other) if axis == 0 else (other, arg[used])
-    from scipy.optimize import linear_sum_assignment
-
     r, c = linear_sum_assignment(w, maximize=True)
     ok = w[r, c] > 0
     return r[ok], c[ok]
