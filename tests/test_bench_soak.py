@@ -15,6 +15,9 @@ from pathlib import Path
 
 import pytest
 
+import os
+
+from ubswarm_mesh.bench.failover import read_memory, read_shares
 from ubswarm_mesh.bench.soak import checkpoints, growth
 from ubswarm_mesh.cli.main import main
 
@@ -35,6 +38,13 @@ def test_growth_is_relative_from_the_sample_nearest_the_start_to_the_last() -> N
     assert growth([(60.0, 80.0)], 60.0) is None  # one sample tells nothing
 
 
+def test_a_process_memory_splits_into_its_own_pages_and_the_shared_ones() -> None:
+    shares, rss = read_shares(os.getpid()), read_memory(os.getpid())["VmRSS"]
+    assert 0 < shares["private"] <= shares["pss"] <= shares["private"] + shares["shared"]
+    assert shares["shared"] > 0  # the interpreter's own library pages, mapped by every Python process
+    assert abs(shares["private"] + shares["shared"] - rss) < 8.0  # the same resident pages, read twice
+
+
 def test_bad_options_are_one_line_and_exit_2(capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["bench", "soak", "--seconds", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -53,7 +63,11 @@ def test_small_soak_reports_every_mark_and_what_grew() -> None:
     assert mark["t_s"] >= 10 and 10 < mark["one_proxy_mib"] < 1000 and 10 < mark["gateway_mib"] < 1000
     assert len(rep["samples"]["gateway"]) >= 2
     names = {f["name"] for f in rep["figures"]}
-    assert {"10-proxy gateway RSS at the end", "one-proxy RSS at the end"} <= names
+    assert {"10-proxy gateway RSS at the end", "one-proxy RSS at the end", "one-proxy private memory at the end",
+            "10-proxy gateway private memory at the end"} <= names
+    fig = {f["name"]: f for f in rep["figures"]}
+    assert 0 < fig["one-proxy private memory at the end"]["value"] < fig["one-proxy RSS at the end"]["value"]
+    assert "PSS" in fig["one-proxy private memory at the end"]["note"]
     st = rep["status"]
     assert st["robots"] == 13 and st["received"] > 13  # every robot's status counted, for gaps
     assert rep["growth_sites"] and all(r["where"] for r in rep["growth_sites"])

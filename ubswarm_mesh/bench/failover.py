@@ -246,6 +246,25 @@ def read_memory(pid: int) -> dict[str, float]:
     return out
 
 
+def read_shares(pid: int) -> dict[str, float]:
+    """What of a live process's resident memory is its own, in MiB (Linux ``smaps_rollup``):
+    ``private`` (pages only it maps: its heaps, Python's objects, Zenoh's buffers), ``shared``
+    (pages other processes map too: the libraries' code, resident or not as the kernel
+    pleases) and ``pss`` (the private pages plus its share of the shared ones)."""
+    fields = {"Pss": "pss", "Private_Clean": "private", "Private_Dirty": "private",
+              "Shared_Clean": "shared", "Shared_Dirty": "shared"}
+    out = {"pss": 0.0, "private": 0.0, "shared": 0.0}
+    try:
+        with open(f"/proc/{pid}/smaps_rollup", encoding="ascii") as f:
+            for line in f:
+                name, _, rest = line.partition(":")
+                if name in fields:
+                    out[fields[name]] += int(rest.split()[0]) / 1024.0
+    except OSError as exc:
+        raise MeshError(f"cannot read the memory map of process {pid}: {exc} (this bench needs Linux /proc)") from exc
+    return {k: round(v, 2) for k, v in out.items()}
+
+
 @dataclass(frozen=True, slots=True)
 class Figure:
     name: str

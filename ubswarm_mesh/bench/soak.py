@@ -9,7 +9,10 @@ memory (``VmRSS``) of the largest one-proxy process and of the largest
 10-proxy gateway is read every few seconds and reported at 1, 5 and 10
 minutes (or the marks the run reaches, and its end), with the growth from
 minute 1 to the end.  The status sequence numbers of every robot are counted
-over the whole run: a gap is a lost status.
+over the whole run: a gap is a lost status.  At the end each process's memory is
+split (``/proc/<pid>/smaps_rollup``) into its private pages and the library pages it
+shares with every other process (RSS counts those in each, and how many of them are
+resident varies from run to run by several MiB).
 
 Targets: a gateway of 10 proxies at most 100 MiB and flat within 10 % from
 minute 1 to the end; one proxy at most 60 MiB.
@@ -82,7 +85,8 @@ class SoakReport:
             out.append(f"  {m['t_s']:>7.0f}s  {m['one_proxy_mib']:>10.1f} MiB  {m['gateway_mib']:>17.1f} MiB")
         for f in self.figures:
             val = "-" if f["value"] is None else f"{f['value']:g} {f['unit']}"
-            out.append(f"  {f['name']}: {val}, target {f['target']}: {({True: 'pass', False: 'FAIL', None: '-'})[f['ok']]}")
+            note = f" ({f['note']})" if f.get("note") else ""
+            out.append(f"  {f['name']}: {val}, target {f['target']}: {({True: 'pass', False: 'FAIL', None: '-'})[f['ok']]}{note}")
         s = self.status
         out.append(f"  status: {s['received']} received from {s['robots']} robots, {s['lost']} lost"
                    + (f" ({s['lost_by_robot']})" if s["lost"] else ""))
@@ -94,7 +98,7 @@ class SoakReport:
 
 
 def _figures(marks: list[dict[str, Any]], samples: dict[str, list[tuple[float, float]]], seconds: float,
-             peak: dict[str, float]) -> list[dict[str, Any]]:
+             peak: dict[str, float], shares: dict[str, dict[str, float]]) -> list[dict[str, Any]]:
     start = MARKS_S[0] if seconds > MARKS_S[0] else 0.0
     g = growth(samples["gateway"], start)
     o = growth(samples["one_proxy"], start)
@@ -109,12 +113,17 @@ def _figures(marks: list[dict[str, Any]], samples: dict[str, list[tuple[float, f
          "target": f"<= {ONE_PROXY_MIB:g} MiB", "ok": last["one_proxy_mib"] <= ONE_PROXY_MIB},
         {"name": f"one-proxy growth, {start:.0f} s to the end", "value": None if o is None else round(100 * o, 1),
          "unit": "%", "target": "-", "ok": None},
+        # RSS counts every resident page of the libraries (Zenoh's, Python's, numpy's) again in each
+        # process, and how many are resident varies from run to run; what a process adds is its own
+        *({"name": f"{who} private memory at the end", "value": shares[key]["private"], "unit": "MiB", "target": "-",
+           "ok": None, "note": f"PSS {shares[key]['pss']:g} MiB; shared library pages resident {shares[key]['shared']:g} MiB"}
+          for who, key in (("one-proxy", "one_proxy"), ("10-proxy gateway", "gateway"))),
     ]
 
 
 def bench_soak(peers: int = 50, *, seconds: float = 600.0, status_hz: float = 10.0, lease_s: float = 1.0,
                timeout: float = 120.0, keep: bool = False, trace: bool = False, progress: Callable[[str], None] = lambda _m: None) -> SoakReport:
-    from .failover import GATEWAY_SIZE, _Fanout, _Run, plan_layout, read_memory, seq_losses
+    from .failover import GATEWAY_SIZE, _Fanout, _Run, plan_layout, read_memory, read_shares, seq_losses
 
     if not seconds >= 10:
         raise ValueError(f"--seconds must be >= 10, got {seconds}")
@@ -173,6 +182,7 @@ def bench_soak(peers: int = 50, *, seconds: float = 600.0, status_hz: float = 10
         if trace:
             sites = _growth_sites(traces)
         peak = {"one_proxy": read_memory(one.pid)["VmHWM"], "gateway": read_memory(gw.pid)["VmHWM"]}
+        shares = {"one_proxy": read_shares(one.pid), "gateway": read_shares(gw.pid)}
         robots = set(layout.ids)
         lost = seq_losses({r: s for r, s in fan.seqs.items() if r in robots})
         status = {"received": sum(fan.status.values()), "robots": len(fan.status), "lost": sum(lost.values()),
@@ -186,7 +196,7 @@ def bench_soak(peers: int = 50, *, seconds: float = 600.0, status_hz: float = 10
             shutil.rmtree(workdir, ignore_errors=True)
     params = {"peers": peers, "seconds": seconds, "status_hz": status_hz, "lease_s": lease_s,
               "holders": len(layout.holders), "gateways": len(layout.gateways)}
-    return SoakReport(params, marks, samples, status, _figures(marks, samples, seconds, peak),
+    return SoakReport(params, marks, samples, status, _figures(marks, samples, seconds, peak, shares),
                       round(time.perf_counter() - t_start, 1), sites)
 
 
