@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from ..clock import Clock
-from ..keys import last_segment, matches_key, mission_of_claim_or_round, robot_of
+from ..keys import last_segment, matches_key, mission_of_claim_or_round
 from ..limits import MAX_INBOX, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
@@ -130,13 +130,6 @@ class Exchange:
                 continue
             out.append(freshness.strip(env.body))
         return out
-
-    def _rx_heard(self, key: str, payload: bytes) -> None:
-        """A fleet robot's status came: only when is kept (no decoding), for the coordinator to tell,
-        when that robot's token goes, a closed link from a silent cut."""
-        rid = robot_of(key)
-        if rid in self._fleet_ids:
-            self._heard[rid] = self.clock.now()
 
     def _unknown_mission(self, key: str) -> bool:
         """Cheap early rejection, before decoding: claims and rounds of missions this robot does

@@ -56,7 +56,7 @@ from ..wire.messages import (
     Status,
 )
 from . import effects as fx
-from . import freshness, inputs
+from . import freshness, heard, inputs
 from .behaviours import Odometry, RobotMemory, behaviour_rng
 from .coordinator import SUPERVISOR_ID, Coordinator
 from .eventlog import EventLogWriter
@@ -99,7 +99,7 @@ class RobotProxy(Exchange, RobotIO):
         ids = frozenset(fleet.ids if isinstance(fleet, Fleet) else fleet)
         speed = float(getattr(clock, "speed", 1.0))
         self._fleet_ids = ids
-        self._heard: dict[str, float] = {}  # fleet robot -> when its last status came (Zenoh's threads write)
+        self._heard: dict[str, float] = {}  # fleet robot -> when its last status came (:mod:`.heard`; Zenoh's threads write)
         self.coord = Coordinator(robot, coordinator_params(o, fleet, ids, speed, session))
         # its messages about a mission carry the run the coordinator knows (a dict read: any thread)
         self.outbox = Outbox(session, self.keys, self.rid, clock, run_of=self.coord.run_nonce)
@@ -169,7 +169,8 @@ class RobotProxy(Exchange, RobotIO):
         d.append(s.subscribe(k.rounds(), self._rx))
         d.append(s.subscribe(k.cmd(self.rid), self._rx))
         d.append(s.subscribe(k.robots("team"), self._rx_team))
-        d.append(s.subscribe(k.robots("status"), self._rx_heard))  # what tells a close from a silent cut
+        d.append(h := heard.share(s, k.robots("status"), self._fleet_ids, self.clock.now))  # close or cut?
+        self._heard = h.at
         d.append(s.queryable(k.auction_queryable(self.rid), self._answer_bid))
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
@@ -465,8 +466,6 @@ class RobotProxy(Exchange, RobotIO):
         # the outbox puts on the run of its mission (the coordinator keeps messages run-free), at the
         # codec's priority for its type (one table)
         self.outbox.send(body)
-
-    # --------------------------------------------------------- gets (worker)
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:
