@@ -107,3 +107,36 @@ def test_decoder_drops_expired_and_unexpected(counter):
     assert (
         snap.count(reason=DropReason.EXPIRED) == 1 and snap.count(reason=DropReason.UNEXPECTED) == 1
     )
+
+
+def test_a_large_payload_decodes_once_per_process_and_still_expires_on_time() -> None:
+    """The envelopes of large payloads are kept by their exact bytes: a second decoder
+    (another proxy of the gateway) gets the very envelope; a payload that does not decode is
+    refused each time; a realtime message past its deadline is refused on a hit too."""
+    from ubswarm_mesh.wire import codec, guard
+    from ubswarm_mesh.wire.messages import Category, ClaimState, HalOp, HalRequest
+
+    def counter() -> DropCounter:
+        return DropCounter(ManualClock(0.0).now, logger=logging.getLogger(LOGGER))
+
+    bids = tuple(Bid(f"R{k}", "m", "s", 0.5, 0.5) for k in range(40))
+    data = encode(envelope(Claim("m", "s", ("R1",), 0.5, 3, ClaimState.HELD, "R1", bids), "R1", 7, 1.0))
+    assert len(data) >= guard.RECENT_MIN_BYTES
+    first = Decoder(counter()).decode_or_drop(data, source="k", now=None)
+    again = Decoder(counter()).decode_or_drop(bytearray(data), source="k", now=None)
+    assert first is not None and again is first  # decoded once
+    assert first == codec.decode(data)
+
+    bad = data[:-3] + b"\xc1\xc1\xc1"  # the same size, not MessagePack at its end
+    for _ in range(2):
+        c = counter()
+        assert Decoder(c).decode_or_drop(bad, source="k", now=None) is None
+        assert c.snapshot().by_reason == ((DropReason.MALFORMED, 1),)
+
+    req = HalRequest("R1", "cam", HalOp.READ, "tool", value="p" * 2000)
+    live = encode(envelope(req, "tool", 1, 1.0, category=Category.REALTIME, deadline=5.0))
+    assert len(live) >= guard.RECENT_MIN_BYTES
+    assert Decoder(counter()).decode_or_drop(live, source="k", now=4.0) is not None
+    late = counter()
+    assert Decoder(late).decode_or_drop(live, source="k", now=6.0) is None  # a hit, but expired
+    assert late.snapshot().by_reason == ((DropReason.EXPIRED, 1),)

@@ -4,12 +4,20 @@ A malformed, unexpected or expired message is dropped, counted per source and
 per reason, and logged at most once a second per source; it never crashes a
 peer nor changes its state.  :class:`Decoder` is what a subscriber calls on
 every sample: it never raises.
+
+Every robot's claims, rounds and specs reach every proxy, and a gateway's proxies share a
+process: each large message (:data:`RECENT_MIN_BYTES` and over) is decoded once per process.
+The envelopes of the last :data:`RECENT_KEPT` such payloads are kept by their exact bytes
+(the same bytes always decode to the same immutable envelope, so a hit is the decode's own
+answer); only a realtime message's deadline depends on when it is read, and an expired one
+is decoded again, to be refused as it would be.  Payloads that do not decode are not kept.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from enum import StrEnum
@@ -130,6 +138,39 @@ class DropCounter:
             )
 
 
+RECENT_MIN_BYTES = 512  # claims and up; the small ones (bids, sightings) are mostly seen once per process
+RECENT_KEPT = 64  # envelopes kept; at most 64 MiB of payloads (the codec's limit), in practice kilobytes
+
+
+class _Recent:
+    """The envelopes of the last few large payloads decoded in this process, by their bytes."""
+
+    def __init__(self, kept: int) -> None:
+        self._kept = kept
+        self._env: OrderedDict[bytes, Envelope] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def decode(self, data: bytes | bytearray | memoryview, now: float | None) -> Envelope:
+        if not isinstance(data, bytes | bytearray | memoryview) or len(data) < RECENT_MIN_BYTES:
+            return decode(data, now=now)  # the codec words what is wrong with a non-bytes sample
+        key = bytes(data)
+        with self._lock:
+            env = self._env.get(key)
+            if env is not None:
+                self._env.move_to_end(key)
+        if env is not None and (env.deadline is None or now is None or env.deadline >= now):
+            return env
+        env = decode(key, now=now)  # raises on what does not decode: nothing kept
+        with self._lock:
+            self._env[key] = env
+            if len(self._env) > self._kept:
+                self._env.popitem(last=False)
+        return env
+
+
+_RECENT = _Recent(RECENT_KEPT)
+
+
 class Decoder:
     """Decode samples for one subscriber, dropping (and counting) what it cannot use.
 
@@ -144,7 +185,7 @@ class Decoder:
     def decode_or_drop(self, data: object, source: str, now: float | None) -> Envelope | None:
         """The envelope, or None when the message was dropped.  Never raises."""
         try:
-            env = decode(data, now=now)  # type: ignore[arg-type]
+            env = _RECENT.decode(data, now)  # type: ignore[arg-type]
         except DeadlineExpired as e:
             self.counter.drop(source, DropReason.EXPIRED, str(e))
             return None
