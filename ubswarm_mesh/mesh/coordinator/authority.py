@@ -114,12 +114,9 @@ class Authority(State):
             return Refused(Refusal.MALFORMED, "a claim names a holder twice")
         run = self.runs.get(claim.mission)
         if run is not None:
-            m = run.spec.mission
-            try:
-                st = m.subtask(claim.subtask)
-            except KeyError:
+            pool = run.pool(claim.subtask, self.p.fleet)
+            if pool is None:
                 return Refused(Refusal.MALFORMED, f"mission {claim.mission} has no sub-task {claim.subtask}")
-            pool = set(st.allowed or m.robots or self.p.fleet)
             outside = [h for h in claim.holders if h not in pool]
             if outside:
                 return Refused(Refusal.NOT_ALLOWED, f"{', '.join(outside)} may not take {claim.mission}/{claim.subtask}")

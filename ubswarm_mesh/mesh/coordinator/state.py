@@ -153,6 +153,19 @@ class _Run:
     planning_since: float = 0.0
     last_retry: dict[str, float] = field(default_factory=dict)
     orphan_since: dict[str, float] = field(default_factory=dict)
+    pools: dict[str, frozenset[str]] = field(default_factory=dict)  # sid -> who may hold it (a memo of the spec)
+
+    def pool(self, sid: str, fleet: frozenset[str]) -> frozenset[str] | None:
+        """The robots that may hold sub-task ``sid`` (None: the mission has no such sub-task)."""
+        got = self.pools.get(sid)
+        if got is None:
+            m = self.spec.mission
+            try:
+                st = m.subtask(sid)
+            except KeyError:
+                return None  # not kept: a writer inventing ids must not grow the memo
+            got = self.pools[sid] = frozenset(st.allowed or m.robots or fleet)
+        return got
 
     @property
     def centralized(self) -> bool:
