@@ -50,8 +50,7 @@ def supersedes(new: Claim, old: Claim | None) -> bool:
 
 def auctioneer(live: Iterable[str]) -> str | None:
     """The one live robot that runs auctions nobody else owns (orphans, joins)."""
-    ids = sorted(live)
-    return ids[0] if ids else None
+    return min(live, default=None)  # the smallest id (asked at every tick and claim: no sort)
 
 
 @dataclass(frozen=True, slots=True)

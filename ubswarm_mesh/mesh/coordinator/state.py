@@ -142,6 +142,9 @@ class Phase(StrEnum):
     STOPPED = "stopped"
 
 
+_ACTIVE = frozenset({Phase.PLANNING, Phase.RUNNING, Phase.OBSERVING})
+
+
 @dataclass(slots=True)
 class _Run:
     spec: MissionSpec
@@ -173,7 +176,7 @@ class _Run:
 
     @property
     def active(self) -> bool:
-        return self.phase in (Phase.PLANNING, Phase.RUNNING, Phase.OBSERVING)
+        return self.phase in _ACTIVE  # checked for every claim a robot hears
 
 
 @dataclass(frozen=True, slots=True)
