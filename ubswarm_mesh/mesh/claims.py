@@ -27,13 +27,16 @@ from ..wire.messages import Bid, Claim, ClaimState
 __all__ = ["ClaimTable", "supersedes", "auctioneer", "Orphan", "decision_refusal"]
 
 _STATE_RANK = {ClaimState.DONE: 2, ClaimState.HELD: 1, ClaimState.RELEASED: 0}
+_DONE = ClaimState.DONE  # read once: an enum member's lookup costs more than the comparison
 
 
 def supersedes(new: Claim, old: Claim | None) -> bool:
     """True if ``new`` should replace ``old`` for the same (mission, sub-task)."""
     if old is None:
         return True
-    new_done, old_done = new.state == ClaimState.DONE, old.state == ClaimState.DONE
+    if new is old:  # the very claim heard again (the table keeps what it was given)
+        return False
+    new_done, old_done = new.state == _DONE, old.state == _DONE
     if new_done != old_done:
         return new_done
     if new.epoch != old.epoch:
