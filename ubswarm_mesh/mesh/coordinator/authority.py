@@ -102,23 +102,25 @@ class Authority(State):
         return []
 
     def refusal(self, claim: Claim) -> Refused | None:
-        """Why a claim is refused whoever wrote it (None when its shape is fine).  Pure."""
-        strangers = [h for h in claim.holders if h not in self.p.fleet]
-        if strangers:
+        """Why a claim is refused whoever wrote it (None when its shape is fine).  Pure.
+        (Asked of every claim heard: the common case, a fine claim, takes set tests only.)"""
+        holders, fleet = claim.holders, self.p.fleet
+        if not fleet.issuperset(holders):
+            strangers = [h for h in holders if h not in fleet]
             return Refused(Refusal.STRANGER, f"claim names robot(s) not in the fleet: {', '.join(strangers)}")
         if claim.epoch < 1 or claim.epoch > MAX_EPOCH:
             return Refused(Refusal.MALFORMED, f"claim epoch {claim.epoch} is outside 1..2^53")
-        if claim.state != ClaimState.RELEASED and not claim.holders:
+        if not holders and claim.state != ClaimState.RELEASED:
             return Refused(Refusal.MALFORMED, f"a {claim.state.value} claim names no holder")
-        if len(set(claim.holders)) != len(claim.holders):
+        if len(holders) > 1 and len(set(holders)) != len(holders):
             return Refused(Refusal.MALFORMED, "a claim names a holder twice")
         run = self.runs.get(claim.mission)
         if run is not None:
-            pool = run.pool(claim.subtask, self.p.fleet)
+            pool = run.pool(claim.subtask, fleet)
             if pool is None:
                 return Refused(Refusal.MALFORMED, f"mission {claim.mission} has no sub-task {claim.subtask}")
-            outside = [h for h in claim.holders if h not in pool]
-            if outside:
+            if not pool.issuperset(holders):
+                outside = [h for h in holders if h not in pool]
                 return Refused(Refusal.NOT_ALLOWED, f"{', '.join(outside)} may not take {claim.mission}/{claim.subtask}")
             if not run.active and claim.state != ClaimState.DONE:
                 return Refused(Refusal.ENDED, f"mission {claim.mission} has ended")

@@ -76,6 +76,7 @@ class Params:
     def __post_init__(self) -> None:
         if not self.fleet:
             raise ValueError("a coordinator needs the fleet's robot ids (Params.fleet is empty)")
+        object.__setattr__(self, "fleet", frozenset(self.fleet))  # set tests on every claim heard
         if self.liars is None:
             object.__setattr__(self, "liars", default_liars(len(self.fleet)))
         if not (isinstance(self.liars, int) and 0 <= self.liars < len(self.fleet)):
