@@ -197,6 +197,7 @@ class _Node:
     jobs: dict[tuple[str, str], float] = field(default_factory=dict)  # remaining work seconds
     sees: set[str] = field(default_factory=set)  # whose liveliness this node has seen
     snap: tuple[int, Snapshot] | None = None  # the last snapshot, by coordinator version
+    answers: tuple[int, tuple[Any, ...]] | None = None  # the specs and claims a catch-up gets, likewise
 
 
 class World:
@@ -348,6 +349,14 @@ class World:
             node.snap = (node.coord.version, node.coord.snapshot())
         return node.snap[1]
 
+    @staticmethod
+    def _answers(node: _Node) -> tuple[Any, ...]:
+        """The node's specs and answerable claims, rebuilt only when its coordinator's version
+        moved (as the proxy's :class:`Answers` are)."""
+        if node.answers is None or node.answers[0] != node.coord.version:
+            node.answers = (node.coord.version, (*node.coord.known_specs(), *node.coord.answerable_claims()))
+        return node.answers[1]
+
     def _finish_get(self, box: dict[str, Any]) -> None:
         if not box["open"]:
             return
@@ -373,7 +382,7 @@ class World:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
                 recs = [r for m, r in oc.records.items() if records is None or m in records]
-                items: list[Any] = [*oc.known_specs(), *oc.answerable_claims(), *recs]
+                items: list[Any] = [*self._answers(self.nodes[o]), *recs]
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
         self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", (rid, mission))
