@@ -48,7 +48,7 @@ def best_match(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     On a small matrix where every column's best row is a different row (or every row's
     best column a different column) that is the answer: it reaches the bound of the
     column (row) maxima.  Otherwise :func:`.assignment.linear_sum_assignment` (SciPy's
-    answer; a robot's process never imports SciPy for the sizes a mission has).
+    answer; up to 10,000 cells without importing SciPy).
     """
     if w.size == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)

@@ -5,7 +5,7 @@ sub-tasks (every ``after`` sub-task already assigned) and the *free* robots
 (the ordering's robots, plus the remaining ones while trials are left, each
 with time budget and battery for some ready sub-task) and solves their
 assignment exactly: a maximum-weight bipartite matching
-(:func:`.assignment.linear_sum_assignment`: SciPy's answer, without importing SciPy) between the ready sub-tasks'
+(:func:`.assignment.linear_sum_assignment`: SciPy's answer, up to 10,000 cells without SciPy) between the ready sub-tasks'
 *slots* (a sub-task needing ``robots = q`` robots has q slots) and the
 robots' *capacity* (one entry per robot, plus look-ahead copies, below).
 The weight of a pair is its utility (eq. 6 at the planning instant); a pair
