@@ -77,6 +77,20 @@ def test_the_team_log_keeps_claims_without_bids_and_no_republication_twice_in_a_
     assert all(c.bids == () for c in items) and items[0] == replace(c1, bids=())
 
 
+def test_claims_of_invented_sub_tasks_keep_the_team_log_within_its_cap() -> None:
+    """Claims reach the log before the coordinator checks them, so a writer may invent sub-task
+    ids: what the log remembers for its de-duplication stays within its cap like its entries."""
+    log = TeamLog(cap=10)
+    for k in range(1000):
+        log.append(Claim("m", f"x{k}", ("R1",), 1.0, 1, by="R1"))
+    assert len(log._last) <= 10
+    items, _ = log.since(0)
+    assert len(items) <= 10
+    last = Claim("m", "x999", ("R1",), 1.0, 1, by="R1")
+    log.append(last)  # the latest is still known: its republication is not kept again
+    assert log.since(0)[0][-1] == last and len(log.since(0)[0]) == len(items)
+
+
 def _all_on(m: Mission, name: str) -> Mission:
     params = tuple(p for p in m.params if p[0] != "behaviours")
     return replace(m, params=tuple(sorted((*params, ("behaviours", tuple((s, name) for s in m.ids))))))

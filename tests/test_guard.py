@@ -140,3 +140,18 @@ def test_a_large_payload_decodes_once_per_process_and_still_expires_on_time() ->
     late = counter()
     assert Decoder(late).decode_or_drop(live, source="k", now=6.0) is None  # a hit, but expired
     assert late.snapshot().by_reason == ((DropReason.EXPIRED, 1),)
+
+
+def test_a_payload_past_the_kept_size_is_decoded_each_time_and_not_kept() -> None:
+    """Near-limit messages (a writer may send them at will) are not kept: memory stays bounded."""
+    from ubswarm_mesh.wire import guard
+    from ubswarm_mesh.wire.messages import ClaimState
+
+    bids = tuple(Bid(f"R{k}", "m", "s", 0.5, 0.5) for k in range(1500))
+    data = encode(envelope(Claim("m", "s", ("R1",), 0.5, 3, ClaimState.HELD, "R1", bids), "R1", 9, 1.0))
+    assert len(data) > guard.RECENT_MAX_BYTES
+    counter = DropCounter(ManualClock(0.0).now, logger=logging.getLogger(LOGGER))
+    first = Decoder(counter).decode_or_drop(data, source="k", now=None)
+    again = Decoder(counter).decode_or_drop(data, source="k", now=None)
+    assert first is not None and again == first and again is not first
+    assert bytes(data) not in guard._RECENT._env

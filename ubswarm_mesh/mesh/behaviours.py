@@ -157,6 +157,8 @@ class TeamLog:
                 k = (body.mission, body.subtask)
                 if self._last.get(k) == body:
                     return
+                if len(self._last) >= self._cap:  # claims arrive before they are checked: sub-task ids are any writer's
+                    self._last.clear()
                 self._last[k] = body
             self._items.append(body)
             if len(self._items) > self._cap:

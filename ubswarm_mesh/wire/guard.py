@@ -6,7 +6,7 @@ peer nor changes its state.  :class:`Decoder` is what a subscriber calls on
 every sample: it never raises.
 
 Every robot's claims, rounds and specs reach every proxy, and a gateway's proxies share a
-process: each large message (:data:`RECENT_MIN_BYTES` and over) is decoded once per process.
+process: each large message (:data:`RECENT_MIN_BYTES` to :data:`RECENT_MAX_BYTES`) is decoded once per process.
 The envelopes of the last :data:`RECENT_KEPT` such payloads are kept by their exact bytes
 (the same bytes always decode to the same immutable envelope, so a hit is the decode's own
 answer); only a realtime message's deadline depends on when it is read, and an expired one
@@ -139,7 +139,8 @@ class DropCounter:
 
 
 RECENT_MIN_BYTES = 512  # claims and up; the small ones (bids, sightings) are mostly seen once per process
-RECENT_KEPT = 64  # envelopes kept; at most 64 MiB of payloads (the codec's limit), in practice kilobytes
+RECENT_MAX_BYTES = 64 * 1024  # larger ones are not kept: a writer of near-limit messages must not grow a peer
+RECENT_KEPT = 64  # envelopes kept: at most 4 MiB of payloads
 
 
 class _Recent:
@@ -151,7 +152,7 @@ class _Recent:
         self._lock = threading.Lock()
 
     def decode(self, data: bytes | bytearray | memoryview, now: float | None) -> Envelope:
-        if not isinstance(data, bytes | bytearray | memoryview) or len(data) < RECENT_MIN_BYTES:
+        if not isinstance(data, bytes | bytearray | memoryview) or not RECENT_MIN_BYTES <= len(data) <= RECENT_MAX_BYTES:
             return decode(data, now=now)  # the codec words what is wrong with a non-bytes sample
         key = bytes(data)
         with self._lock:
