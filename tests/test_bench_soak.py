@@ -9,13 +9,12 @@ belongs to the benchmark, not to tests.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
-import os
 
 from ubswarm_mesh.bench.failover import read_memory, read_shares
 from ubswarm_mesh.bench.soak import checkpoints, growth

@@ -123,7 +123,15 @@ def _figures(marks: list[dict[str, Any]], samples: dict[str, list[tuple[float, f
 
 def bench_soak(peers: int = 50, *, seconds: float = 600.0, status_hz: float = 10.0, lease_s: float = 1.0,
                timeout: float = 120.0, keep: bool = False, trace: bool = False, progress: Callable[[str], None] = lambda _m: None) -> SoakReport:
-    from .failover import GATEWAY_SIZE, _Fanout, _Run, plan_layout, read_memory, read_shares, seq_losses
+    from .failover import (
+        GATEWAY_SIZE,
+        _Fanout,
+        _Run,
+        plan_layout,
+        read_memory,
+        read_shares,
+        seq_losses,
+    )
 
     if not seconds >= 10:
         raise ValueError(f"--seconds must be >= 10, got {seconds}")
