@@ -32,3 +32,33 @@ def test_callbacks_and_queryables_never_wait_for_the_loop(run) -> None:  # noqa:
         r.wait(lambda: p._q.qsize() >= 1, what="the commands queued")
         assert not p.coord.removed
     r.wait(lambda: p.coord.removed, what="the loop to handle the queued command")
+
+
+def test_a_flood_of_near_limit_claims_waits_within_the_inbox_byte_bound(run) -> None:  # noqa: F811
+    """A writer may send well-formed claims of half a megabyte faster than a loop takes them
+    (here the loop is held): what waits stays within MAX_INBOX_BYTES, the rest is dropped and
+    counted, and the proxy takes up its work again once the loop runs."""
+    from ubswarm_mesh.limits import MAX_INBOX_BYTES
+    from ubswarm_mesh.wire.messages import Claim, ClaimState
+
+    r = run(["R1", "R2", "R3"])
+    p = r.proxies["R1"]
+    k = Keys(r.swarm)
+    r.wait(lambda: p._last_sent[0] is not None, what="R1's first status")
+    bids = tuple(Bid(f"R{j % 5 + 1}", "flood", "s", 1e9, 1.0) for j in range(4000))
+    claim = Claim("flood", "s", ("R5",), 1e9, 1, ClaimState.HELD, "R5", bids=bids)
+    payloads = [codec.encode(codec.envelope(claim, "R5", 1 + i, 1.0, boot=5)) for i in range(80)]
+    size = len(payloads[0])
+    assert 80 * size > 2 * MAX_INBOX_BYTES  # enough to fill it twice over
+    peak = 0
+    with p._lock:
+        for data in payloads:
+            r.ctl.session.publish(k.claim("flood", "s", "R5"), data)
+            peak = max(peak, p._q.bytes)
+        r.wait(lambda: sum(n for src, n in p.drops.snapshot().by_source if "inbox full" in src) > 0,
+               what="the flood dropped at the inbox")
+        peak = max(peak, p._q.bytes)
+        assert peak <= MAX_INBOX_BYTES
+    r.wait(lambda: p._q.bytes == 0, what="the loop to take what waited")
+    sent = p._last_sent[0]
+    r.wait(lambda: p._last_sent[0] is not sent, what="R1's next status after the flood")

@@ -26,6 +26,7 @@ __all__ = [
     "UNKNOWN_CATCHUP_S",
     "UNKNOWN_RATE_HZ",
     "MAX_INBOX",
+    "MAX_INBOX_BYTES",
     "MAX_STATUS_HELD",
     "MAX_WAIT_S",
     "MAX_PUBLISHERS",
@@ -101,6 +102,7 @@ MAX_UNKNOWN_MISSIONS = 16  # missions with claims but no spec yet (oldest evicte
 UNKNOWN_CATCHUP_S = 5.0  # at most one catch-up per this many seconds for claims of unknown missions
 UNKNOWN_RATE_HZ = 50.0  # claims and rounds of unknown missions decoded per second; the rest dropped undecoded
 MAX_INBOX = 10_000  # messages waiting for a proxy's loop; past it new ones are dropped
+MAX_INBOX_BYTES = 16 << 20  # and their payloads' bytes: a flood of near-limit claims must not grow a peer
 MAX_STATUS_HELD = 256  # held claims listed in one status (the rest counted, not listed)
 MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
 # a sub-task held by the same first holder, its turn (its predecessors done, none of its other work

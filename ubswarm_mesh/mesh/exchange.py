@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from ..clock import Clock
 from ..keys import last_segment, matches_key, mission_of_claim_or_round
-from ..limits import MAX_INBOX, MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
     Bid,
@@ -68,8 +68,10 @@ class Exchange:
 
     # Zenoh's threads: decode, check the key, enqueue; read only immutable values (the answers)
     def _rx(self, key: str, payload: bytes) -> None:
-        if self._q.qsize() >= MAX_INBOX:
-            self.drops.drop(f"{self.keys.all} (inbox full)", DropReason.UNEXPECTED, f"{MAX_INBOX} messages wait already")
+        if self._q.full_for(len(payload)):
+            self.drops.drop(f"{self.keys.all} (inbox full)", DropReason.UNEXPECTED,
+                            f"{self._q.qsize()} messages of {self._q.bytes} bytes wait already "
+                            f"(at most {MAX_INBOX} messages, {MAX_INBOX_BYTES} bytes)")
             return
         if self._unknown_mission(key):
             return
@@ -80,7 +82,7 @@ class Exchange:
             # the behaviours hear claims as they arrive, like the team's news (of this run only; the
             # loop drops and counts the others, by the coordinator's runs)
             self._hear(env.body.mission, freshness.strip(env.body))
-        self._q.put(inputs.Message(key, env))
+        self._q.put(inputs.Message(key, env, size=len(payload)))
 
     def _rx_team(self, key: str, payload: bytes) -> None:
         """A teammate's (or this robot's own) typed news: into its mission's team log, at once, so a

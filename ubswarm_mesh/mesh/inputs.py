@@ -2,12 +2,14 @@
 
 Callbacks only decode and enqueue one of these; the loop thread takes them off
 the queue in order and hands each to the matching coordinator handler (under
-the proxy's lock).  :class:`RateLimit` is the one pure rate rule callbacks use
-before decoding, fed the time by its caller.
+the proxy's lock).  :class:`Inbox` is that queue, bounded by count and by the
+bytes of the messages in it; :class:`RateLimit` is the one pure rate rule callbacks
+use before decoding, fed the time by its caller.
 """
 
 from __future__ import annotations
 
+import queue
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -16,7 +18,7 @@ from ..wire.messages import Bid, Envelope
 from .effects import Call
 
 __all__ = ["Input", "Message", "Joined", "Left", "Transport", "Bids", "Confirmed", "Gathered", "DoneProposed",
-           "CaughtUp", "HalNews", "RateLimit"]
+           "CaughtUp", "HalNews", "Inbox", "RateLimit"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,6 +28,7 @@ class Message:
     key: str
     env: Envelope
     late: bool = False
+    size: int = 0  # its payload's bytes (counted against the inbox's byte bound while it waits)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +86,30 @@ class HalNews:
 
 
 Input = Message | Joined | Left | Transport | Bids | Confirmed | Gathered | DoneProposed | CaughtUp | HalNews
+
+
+class Inbox(queue.Queue):  # type: ignore[type-arg]
+    """The loop's queue.  :meth:`full_for` says when a message must be dropped instead: once
+    ``max_items`` inputs wait, or its bytes would take the waiting messages past
+    ``max_bytes`` (a decoded claim holds a few times its payload, and a writer may send
+    near-limit ones faster than a loop takes them)."""
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        super().__init__()
+        self.max_items, self.max_bytes = max_items, max_bytes
+        self.bytes = 0  # the waiting messages' payload bytes (changed under the queue's mutex)
+
+    def full_for(self, size: int) -> bool:
+        return self.qsize() >= self.max_items or self.bytes + size > self.max_bytes
+
+    def _put(self, item: Any) -> None:
+        self.queue.append(item)
+        self.bytes += getattr(item, "size", 0)
+
+    def _get(self) -> Any:
+        item = self.queue.popleft()
+        self.bytes -= getattr(item, "size", 0)
+        return item
 
 
 class RateLimit:

@@ -37,7 +37,7 @@ from ..errors import HalError, UbswarmError
 from ..hal.base import WHEELS, DeviceInfo, Hal
 from ..kb.model import Fleet, Robot
 from ..keys import Keys, last_segment, matches_key, parse_key
-from ..limits import MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Bid,
@@ -104,7 +104,7 @@ class RobotProxy(Exchange, RobotIO):
         # its messages about a mission carry the run the coordinator knows (a dict read: any thread)
         self.outbox = Outbox(session, self.keys, self.rid, clock, run_of=self.coord.run_nonce)
         self._lock = threading.RLock()
-        self._q: queue.Queue[inputs.Input] = queue.Queue()  # network messages bounded by MAX_INBOX
+        self._q = inputs.Inbox(MAX_INBOX, MAX_INBOX_BYTES)  # network messages bounded by count and bytes
         self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
         self._stop = threading.Event()
         self._killed = False
