@@ -31,25 +31,46 @@ def test_the_liar_is_chosen_by_the_seed_and_stays_a_minority() -> None:
     assert run_liar_schedule(s, frozenset()).violations == ()  # no liar: the plain invariants only
 
 
-@pytest.mark.parametrize(("seed", "robots"), [(29, 5), (209, 9)],
-                         ids=["seed29-5-cut-not-a-clean-split", "seed209-9-a-jump-over-its-own-job"])
+@pytest.mark.parametrize(("seed", "robots"), [(29, 5), (209, 9), (7553, 9), (7974, 5), (6487, 7), (1017, 5)],
+                         ids=["seed29-5-cut-not-a-clean-split", "seed209-9-a-jump-over-its-own-job",
+                              "seed7553-9-an-auctioneer-replaced-while-its-call-is-out-decides-nothing",
+                              "seed7974-5-a-holder-back-from-a-restart-is-vetoed-live-over-an-accepted-finish",
+                              "seed6487-7-a-holder-that-overran-stops-before-its-re-auction-reaches-it",
+                              "seed1017-5-a-tie-break-takes-no-work-from-a-live-suspect"])
 def test_liar_seeds_that_once_broke_safety_keep_it(seed: int, robots: int) -> None:
     """Seed 29 of five: a third robot linked to both sides of a close; an honest robot's lone veto
     was outvoted by two, and a robot just back from a cut took a liar's steal of a holder it had not
     yet seen return: two robots worked s0 and s2 at once.  Seed 209 of nine: the liar, auctioneer,
     gave s2 away at an epoch its holder R07 had refused; R07 refused the next one too (a jump) and
-    worked on while R05 started under it, until its re-read came back."""
+    worked on while R05 started under it, until its re-read came back.  Seed 7553 of nine: R02,
+    auctioneer while R01 was closed off, decided its crash auction of s1 after R01 was back; R01 and
+    R08 refused that claim (R02 no longer the auctioneer) and R01 gave s1 to R08 at the same epoch.
+    Seed 7974 of five: R03 restarted and took up s0 again; R04 and R05 had accepted its earlier
+    finish, so they answered R01's crash auction with that finish rather than "R03 lives", and R01
+    redid s0 beside R03.  Seed 6487 of seven: R05 overran s1 (partitions held it back) and worked
+    on; the overrun auction's claim to it was lost, so R01 and R05 both worked s1 until the next
+    republication.  Seed 1017 of five: two initial plans (both sides of a partition); R03 took the
+    tie-break winner, which dropped R05, a suspect to R03 only, while R05 refused it and worked on."""
     o = run_liar_seed(seed, 1, robots=robots)
     assert not SAFETY & {v.kind for v in o.violations}, o.violations
 
 
-@pytest.mark.parametrize(("seed", "robots"), [(380, 9), (565, 7)],
-                         ids=["seed380-9-a-co-holder-that-finished-watches", "seed565-7-a-re-award-keeps-the-watch"])
+@pytest.mark.parametrize(("seed", "robots"), [(380, 9), (565, 7), (7402, 7), (672, 5), (2719, 7)],
+                         ids=["seed380-9-a-co-holder-that-finished-watches", "seed565-7-a-re-award-keeps-the-watch",
+                              "seed7402-7-a-robot-that-overran-counts-itself-no-auctioneer",
+                              "seed672-5-an-earlier-sub-task-given-preempts-a-later-job",
+                              "seed2719-7-a-suspect-whose-finish-a-majority-accepts-is-cleared"])
 def test_liar_seeds_that_once_stalled_a_mission_complete(seed: int, robots: int) -> None:
     """Seed 380 of nine, no fault: the hog R04 held s0 first with R01, the auctioneer; R01 finished its
     share and stopped watching s0, so nobody re-auctioned it.  Seed 565 of seven: the liar R01, the
     auctioneer, re-awarded itself s1 at a new epoch again and again, and each new epoch restarted
-    every robot's overrun watch of it.  Both missions never completed in the 90 s horizon."""
+    every robot's overrun watch of it.  Seed 7402 of seven: R02 overran s2 (a freeze and two
+    partitions), the others took R03 for the auctioneer, and R02, still the auctioneer in its own eyes,
+    refused R03's overrun auction.  Seed 672 of five: R04, working s2, won s0 (earlier in the
+    mission) and kept on with s2 while the others timed its overrun of s0.  Seed 2719 of seven: R01
+    finished s4 cut off from the majority; suspected for it, it stayed a suspect after its finish was
+    accepted, to all but R07 (restarted), so two auctioneers vetoed each other's calls.  These
+    missions never completed in the 90 s horizon."""
     o = run_liar_seed(seed, 1, robots=robots)
     assert o.violations == (), o.violations
 

@@ -62,10 +62,15 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
     if call.reason in AUCTIONEER_REASONS and call.caller and call.caller != snap.auctioneer:
         return no
     acc = snap.accepted.get((mid, sid))
+    if call.reason == CallReason.CRASH and call.dead & snap.live:
+        # the "dead" holder is live here (back from a restart, say): a veto, even when a finish of
+        # it was accepted here, as a done report is no veto and the caller would redo the work
+        # beside a holder that works it again
+        return no
     if call.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and acc is not None:
         # a finish was accepted here: if a majority accepted it, it is done; say so
         return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
-    if call.reason == CallReason.CRASH and (call.dead & snap.live or (cur is not None and cur[2])):
+    if call.reason == CallReason.CRASH and cur is not None and cur[2]:
         return no
     if call.reason == CallReason.OVERRUN and (not call.dead or not call.dead <= snap.suspects or (cur is not None and cur[2])):
         return no  # this robot's own clock does not say that holder overran: no auction on the caller's word

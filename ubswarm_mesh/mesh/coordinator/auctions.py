@@ -14,6 +14,7 @@ from ...wire.messages import (
     EventType,
     Round,
 )
+from ..bids import AUCTIONEER_REASONS
 from ..effects import (
     Call,
     CallForBids,
@@ -98,6 +99,12 @@ class Auctions(State):
             if a.own:
                 self._handing_over.add(k)  # retried once quorum is back
             return []
+        if a.reason in AUCTIONEER_REASONS and not self.is_auctioneer():
+            # a smaller id came back while the call was out (a heal): the others now refuse this
+            # robot's decision, and the auctioneer calls its own; deciding anyway would give the
+            # sub-task to two holders at one epoch, each side refusing the other's claim
+            return [self._say(LogLevel.INFO, "auction %s/%s (%s) dropped: %s is the auctioneer now", mid, sid,
+                              a.reason, self.auctioneer())]
         st = run.spec.mission.subtask(sid)
         valid_bidders = ((self.live | {self.rid}) & self.p.fleet) - self.suspects
         bids = [b for b in bids if b.mission == mid and b.subtask == sid and b.robot in valid_bidders]

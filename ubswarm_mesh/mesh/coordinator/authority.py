@@ -176,19 +176,25 @@ class Authority(State):
             return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
         # the next epoch, or the same one decided differently (two auctioneers raced; the total
         # order settles it): a holder's release, or a decision that follows from its round's bids
-        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer), departed=self.departed((mid, sid)))
+        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer),
+                               departed=self.departed((mid, sid), tie=claim.epoch == e))
         return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
 
-    def departed(self, k: tuple[str, str]) -> frozenset[str]:
+    def departed(self, k: tuple[str, str], *, tie: bool = False) -> frozenset[str]:
         """The fleet robots whose work of ``k`` another may take over, as this robot sees them: gone
         from the mesh, suspects, and itself once it overran ``k`` by its own clock.  Pure.
+
+        ``tie``: for a decision at the epoch of the claim held here (two deciders raced), suspects
+        do not count: a suspect's work is taken by an overrun auction at a new epoch, which its
+        bidders check on their own clocks; a tie-break would take it on this robot's watch alone
+        while the holder, whose watch has not fired, refuses it and works on.
 
         Gone counts only while this robot has a quorum and has re-read the claims since: cut off,
         or just back, it has seen everyone leave and not yet everyone return, so it cannot vouch
         that a holder is gone (a claim taking over then is taken only as relayed, or later)."""
         me = {self.rid} if k in self._overran else set()
         gone = self.p.fleet - self.live - {self.rid} if self.has_quorum() and not self.paused else set()
-        return frozenset(gone | self.suspects | me)
+        return frozenset(gone | me) if tie else frozenset(gone | self.suspects | me)
 
     def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
         """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
@@ -196,7 +202,8 @@ class Authority(State):
         epochs) is taken once ``liars + 1`` fleet robots relayed that same claim."""
         if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
             if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by),
-                                departed=self.departed((claim.mission, claim.subtask))) is None:
+                                departed=self.departed((claim.mission, claim.subtask),
+                                                       tie=cur is not None and claim.epoch == cur.epoch)) is None:
                 return True
         return self._witness(("claim", claim), writer)
 
@@ -231,6 +238,15 @@ class Authority(State):
         else:
             self._held_since.pop(k, None)
             run = self.runs.get(claim.mission)
+            first = claim.holders[0] if claim.holders else ""
+            if claim.state == ClaimState.DONE and self._suspect_of.get(first) == k:
+                # the suspect's finish of what it overran was accepted by a majority: it was slow
+                # (a partition held its finish back), not sitting on work
+                del self._suspect_of[first]
+                self._suspected_at.pop(first, None)
+                self.version += 1
+            if claim.state == ClaimState.DONE and first == self.rid:
+                self._overran.discard(k)  # as the others forget it (above)
             if claim.state == ClaimState.DONE and run is not None:
                 # what waited for this finish, or for its finisher to be free, may be its holder's turn now
                 for st in run.spec.mission.subtasks:

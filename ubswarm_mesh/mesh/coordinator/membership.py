@@ -53,9 +53,15 @@ class Membership(State):
             self._catching_up[mission] = now
         return [CatchUp(mission, records)]
 
+    def _unsuspected(self) -> frozenset[str]:
+        """The live fleet robots no suspect here; a robot that saw itself overrun its own work
+        counts itself a suspect, as every robot whose watch fired does."""
+        out = (self.live & self.p.fleet) - self.suspects
+        return out - {self.rid} if self._overran else out
+
     def auctioneer(self) -> str | None:
         """The smallest live fleet id that is not a suspect here (a suspect runs no auction)."""
-        return auctioneer((self.live & self.p.fleet) - self.suspects)
+        return auctioneer(self._unsuspected())
 
     def is_auctioneer(self) -> bool:
         return self.auctioneer() == self.rid
@@ -63,7 +69,7 @@ class Membership(State):
     def may_auction(self, rid: str) -> bool:
         """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live
         that is not a suspect here)?"""
-        return rid in self.p.fleet and auctioneer(((self.live & self.p.fleet) - self.suspects) | {rid}) == rid
+        return rid in self.p.fleet and auctioneer(self._unsuspected() | {rid}) == rid
 
     @_changes
     def start(self, now: float) -> list[Effect]:

@@ -264,7 +264,11 @@ class Runs(State):
             return self._add(now)
         if cmd.action == Action.RESTORE:
             rid = args.get("robot", "")
-            if self._suspected_at.pop(rid, None) is None:
+            was_overrun = rid == self.rid and bool(self._overran)
+            if was_overrun:
+                self._overran.clear()  # restored itself: it counts itself a suspect no more
+            self._suspect_of.pop(rid, None)
+            if self._suspected_at.pop(rid, None) is None and not was_overrun:
                 return []
             self.version += 1
             return [self._say(LogLevel.INFO, "%s restored by %s: it takes part in auctions again", rid, origin)]

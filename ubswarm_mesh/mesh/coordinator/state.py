@@ -229,6 +229,7 @@ class State:
         # robots seen to overrun a sub-task (held past OVERRUN_FACTOR x its duration, unfinished), and
         # when each became one here: left out of auctions until an operator restores them
         self._suspected_at: dict[str, float] = {}
+        self._suspect_of: dict[str, tuple[str, str]] = {}  # the sub-task each suspect overran
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks

@@ -185,6 +185,13 @@ class Timers(State):
             due = self.overrun_due(mid, st.id)
             if due is not None and now >= due and self._turn(mid, first) == st.id:
                 self._overran.add(k)
+                if k in self.jobs:
+                    # the others re-auction it without this robot by their own watches: it stands
+                    # still now rather than work on until their claim reaches it (it may be lost)
+                    del self.jobs[k]
+                    self.version += 1
+                    return [self._say(LogLevel.WARNING, "overran %s/%s (%.0f s expected); stopping it for its "
+                                      "re-auction", mid, st.id, st.duration_s), StopJob(mid, st.id, "overran")]
             return []
         out: list[Effect] = []
         if first not in self._suspected_at:
@@ -196,6 +203,7 @@ class Timers(State):
             if due is None or now < due:
                 return []
             self._suspected_at[first] = now
+            self._suspect_of[first] = k
             self.version += 1
             out.append(self._say(LogLevel.WARNING, "%s overran %s/%s (held %.0f s, %.0f expected): a suspect, left out "
                                  "of auctions until an operator restores it", first, mid, st.id,
@@ -285,17 +293,26 @@ class Timers(State):
         return out
 
     def _start_jobs(self, now: float) -> list[Effect]:
-        """Start the first ready held sub-task when nothing runs (one job at a time)."""
+        """Start the first ready held sub-task when nothing runs (one job at a time, in the
+        mission's order: a ready sub-task given while a later one of its mission runs preempts
+        it, as the others' overrun watches time the first, :meth:`_turn`)."""
         if self.removed and self._reassign:
             return self._give_up_all(now)  # given something meanwhile (an old plan, a supervisor)
-        if self.jobs:
-            return []
         held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
         held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))
         out: list[Effect] = []
+        if self.jobs:
+            running = next(iter(self.jobs))
+            before = [c for c in held if c.mission == running[0] and self._ready(c)]
+            order = self.runs[running[0]].spec.mission.ids.index
+            if not before or order(before[0].subtask) >= order(running[1]):
+                return []
+            del self.jobs[running]  # it keeps the claim, and starts again when its turn comes
+            out += [self._say(LogLevel.INFO, "%s/%s waits: %s comes first", *running, before[0].subtask),
+                    StopJob(*running, "preempted")]
         for c in held:
             k = (c.mission, c.subtask)
-            if k in self._handing_over or k in self._finished or any((a.mission, a.subtask) == k for a in self._inflight.values()):
+            if k in self._handing_over or k in self._finished or k in self._overran or any((a.mission, a.subtask) == k for a in self._inflight.values()):
                 continue
             m = self.runs[c.mission].spec.mission
             st = m.subtask(c.subtask)
@@ -311,4 +328,15 @@ class Timers(State):
                 out.append(StartJob(c.mission, c.subtask, c.epoch, c.holders))
                 break
         return out
+
+    def _ready(self, c: Claim) -> bool:
+        """Could this robot start held claim ``c`` now (nothing in its way, its predecessors done)?  Pure."""
+        k = (c.mission, c.subtask)
+        if k in self._handing_over or k in self._finished or k in self._overran or any(
+                (a.mission, a.subtask) == k for a in self._inflight.values()):
+            return False
+        m = self.runs[c.mission].spec.mission
+        st = m.subtask(c.subtask)
+        return (ruta.eligible(self.view, st, m) and name_for(m, st) not in self.unrunnable
+                and all(d in self.claims.done(c.mission) for d in st.after))
 
