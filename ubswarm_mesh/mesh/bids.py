@@ -58,6 +58,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
     only when its first holder published it (``Snapshot.proposed``).
     """
     cur = snap.current.get((mid, sid))
+    known = cur[0] if cur is not None else 0  # the epoch it holds, for the caller's check (Auctions.on_bids)
     no = Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True)
     if call.reason in AUCTIONEER_REASONS and call.caller and call.caller != snap.auctioneer:
         return no
@@ -69,7 +70,8 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         return no
     if call.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and acc is not None:
         # a finish was accepted here: if a majority accepted it, it is done; say so
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1])
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, done_epoch=acc[0], done_holders=acc[1],
+                   held_epoch=known)
     if call.reason == CallReason.CRASH and cur is not None and cur[2]:
         return no
     if call.reason == CallReason.OVERRUN and (not call.dead or not call.dead <= snap.suspects or (cur is not None and cur[2])):
@@ -91,16 +93,16 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         if not moved:
             return Bid(snap.rid, mid, sid, 0.0, 0.0)
         # the veto names the newer claim it knows: the caller can re-read it, not take its word
-        known = max(cur[0] if cur is not None else 0, acc[0] if acc is not None else 0)
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, held_epoch=known)
+        newer = max(known, acc[0] if acc is not None else 0)
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, veto=True, held_epoch=newer)
     spec = snap.specs.get(mid)
     if spec is None:
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, held_epoch=known)
     m = spec.mission
     try:
         st = m.subtask(sid)
     except KeyError:
-        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False)
+        return Bid(snap.rid, mid, sid, 0.0, 0.0, available=False, held_epoch=known)
     f = 0.0 if snap.unrunnable and name_for(m, st) in snap.unrunnable else ruta.fitness(snap.view, st, m)
     u = f * ruta.priority(t_now - spec.started_at, st.announced_at, m.gains.u1)
     ok = (
@@ -111,7 +113,7 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
         and not snap.paused
         and not snap.removed
     )
-    return Bid(snap.rid, mid, sid, u, f, available=ok)
+    return Bid(snap.rid, mid, sid, u, f, available=ok, held_epoch=known)
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,7 +18,7 @@ live robot with the smallest id.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
 
 from ..auction import rank_key, valid
@@ -123,7 +123,8 @@ class ClaimTable:
 
 
 def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer: bool,
-                     departed: Collection[str] | None = None) -> str | None:
+                     departed: Collection[str] | None = None,
+                     bound: Callable[[str], float] | None = None) -> str | None:
     """Why ``writer`` may not publish ``claim`` (HELD or RELEASED, at ``cur``'s epoch or the next)
     as a new holder set over ``cur``: None when the change follows from what any receiver can check.
 
@@ -136,6 +137,8 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
       the utility is no more than the added holders' bids, and only the auctioneer may add itself.
     * A holder is dropped only by itself, or when it is among ``departed`` (the receiver's own
       view: robots it sees gone or suspects; None: not checked): no decider takes live work away.
+    * No added holder's bid exceeds ``bound(holder)``, what its fleet entry makes possible (an
+      honest decider caps every bid at it; None: not checked).
 
     The bids are relayed by the decider: their authorship is not proven here (a lying decider
     can misreport other robots' bids; see docs/threat-model.md).  Pure."""
@@ -168,6 +171,9 @@ def decision_refusal(claim: Claim, cur: Claim | None, writer: str, *, auctioneer
     for h in added:
         if h not in best:
             return f"{h} was added to the holders of {claim.subtask} without a valid bid in the round"
+        if bound is not None and max(best[h].utility, best[h].fitness) > bound(h) * (1 + 1e-9):
+            return (f"{h}'s bid for {claim.subtask} ({best[h].utility:g}) exceeds what its fleet entry makes "
+                    f"possible ({bound(h):g})")
         won.append(best[h])
     if not won:
         if claim.utility > base * (1 + 1e-9):

@@ -235,7 +235,7 @@ class Bid:
     veto: bool = False  # the bidder refuses the call (see coordinator.bid_from)
     done_epoch: int = 0  # the bidder accepted a finish of this sub-task at this epoch
     done_holders: tuple[str, ...] = ()  # ... by these holders
-    held_epoch: int = 0  # a veto of a finish: the epoch of the claim the bidder knows (the caller re-reads it)
+    held_epoch: int = 0  # the epoch of the claim the bidder knows (a veto of a finish: the caller re-reads it)
     run: str = ""  # the run of its mission (MissionSpec.run): a message of another run does not count
 
 

@@ -144,9 +144,21 @@ class Auctions(State):
                         *self._catch_up(mid, now=now)]
             return [self._say(LogLevel.INFO, "auction %s/%s (%s) decided nothing: %d of %d needed answered", mid, sid,
                               a.reason, len(answered), self.p.quorum)]
+        e_cur = cur.epoch if cur is not None else 0
+        if len({b.robot for b in bids if b.held_epoch == e_cur and (b.done_epoch or not b.veto)} | {self.rid}) < self.p.quorum:
+            # fewer than a quorum hold the claim it decides from: those behind could not check the
+            # new epoch (a jump), so the claims a cut-off holder re-reads from them would not say
+            # it lost the work; first they catch up (this robot republishes it, or re-reads)
+            if any(b.held_epoch > e_cur for b in bids if b.done_epoch or not b.veto):
+                self._lagging(mid)
+            return [self._say(LogLevel.INFO, "auction %s/%s (%s) decided nothing: fewer than %d hold epoch %d",
+                              mid, sid, a.reason, self.p.quorum, e_cur), *([Publish(cur)] if cur is not None else [])]
         gone = frozenset() if a.add else a.exclude
         old = a.old
-        keep = tuple(h for h in (old.holders if old and old.state == ClaimState.HELD else ()) if h in self.live and h not in gone)
+        # only the holders the call named are dropped (its bidders checked them: a veto if they see
+        # one live); one that left since is kept, for a crash auction naming it, as the receivers
+        # refuse a decision that takes work from a holder they still see
+        keep = tuple(h for h in (old.holders if old and old.state == ClaimState.HELD else ()) if h not in gone)
         need = 1 if a.add else st.robots - len(keep)
         if need <= 0:
             return []

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from ...keys import SUPERVISOR_ID
 from ...limits import (
     MAX_EPOCH,
@@ -177,7 +179,7 @@ class Authority(State):
         # the next epoch, or the same one decided differently (two auctioneers raced; the total
         # order settles it): a holder's release, or a decision that follows from its round's bids
         why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer),
-                               departed=self.departed((mid, sid), tie=claim.epoch == e))
+                               departed=self.departed((mid, sid), tie=claim.epoch == e), bound=self._bound_of(mid, sid))
         return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
 
     def departed(self, k: tuple[str, str], *, tie: bool = False) -> frozenset[str]:
@@ -196,6 +198,14 @@ class Authority(State):
         gone = self.p.fleet - self.live - {self.rid} if self.has_quorum() and not self.paused else set()
         return frozenset(gone | me) if tie else frozenset(gone | self.suspects | me)
 
+    def _bound_of(self, mid: str, sid: str) -> Callable[[str], float] | None:
+        """What each robot's fleet entry makes possible for ``mid/sid`` (None: mission unknown here)."""
+        run = self.runs.get(mid)
+        if run is None:
+            return None
+        m = run.spec.mission
+        return lambda rid: self.p.bound(rid, m, sid)
+
     def _relayed(self, claim: Claim, cur: Claim | None, writer: str) -> bool:
         """May a catch-up answer relayed by fleet robot ``writer`` be taken?  It is checked like any
         claim, as if its decider (``claim.by``) wrote it; one this robot cannot check (it missed
@@ -203,7 +213,8 @@ class Authority(State):
         if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
             if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by),
                                 departed=self.departed((claim.mission, claim.subtask),
-                                                       tie=cur is not None and claim.epoch == cur.epoch)) is None:
+                                                       tie=cur is not None and claim.epoch == cur.epoch),
+                                bound=self._bound_of(claim.mission, claim.subtask)) is None:
                 return True
         return self._witness(("claim", claim), writer)
 

@@ -68,8 +68,8 @@ class Membership(State):
 
     def may_auction(self, rid: str) -> bool:
         """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live
-        that is not a suspect here)?"""
-        return rid in self.p.fleet and auctioneer(self._unsuspected() | {rid}) == rid
+        that is not a suspect here)?  A suspect here never is: its decisions are not taken."""
+        return rid in self.p.fleet and rid not in self.suspects and auctioneer(self._unsuspected() | {rid}) == rid
 
     @_changes
     def start(self, now: float) -> list[Effect]:
@@ -90,6 +90,13 @@ class Membership(State):
         if rid not in self.live:
             self.live.add(rid)
             out.append(Journal("alive", holders=(rid,)))
+            for k, (e, first, _since) in list(self._held_since.items()):
+                if first == rid and (k, rid) not in self._rewatched:
+                    # back from a departure (a restart begins its work again, a cut-off holder
+                    # paused): its overrun watch starts again, once per sub-task, so a holder
+                    # that comes and goes cannot keep its watch from ever firing
+                    self._rewatched.add((k, rid))
+                    self._held_since[k] = (e, first, now)
         if self.cut_off:
             self.cut_off = False
             out.append(self._say(LogLevel.WARNING, "reconnected after being cut off; re-reading the claims"))

@@ -232,6 +232,7 @@ class State:
         self._suspect_of: dict[str, tuple[str, str]] = {}  # the sub-task each suspect overran
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
+        self._rewatched: set[tuple[tuple[str, str], str]] = set()  # (key, holder) watches restarted on a return
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
@@ -293,6 +294,7 @@ class State:
         self.runs.pop(mid, None)
         self.claims.forget(mid)
         self._overran = {k for k in self._overran if k[0] != mid}
+        self._rewatched = {w for w in self._rewatched if w[0][0] != mid}
         for table in (self.writers, self._accepted, self._acks, self._held_since):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
