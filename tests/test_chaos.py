@@ -162,10 +162,11 @@ def test_random_schedules_span_team_sizes_and_fault_kinds() -> None:
     assert random_schedule(7) == random_schedule(7)
 
 
-@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425])
+@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646])
 def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # 706: a finish accepted by a minority; 2947: two initial plans across a partition, a stale
     # acceptance vetoing the winner's finish; 7658, 8354, 9425: a restarted robot learning every
-    # claim done before the spec
+    # claim done before the spec; 646: a crash auction whose bidders reported a finish they had
+    # accepted was taken for one whose bidders lag (no redo, for ever)
     out = run_seed(seed)
     assert out.ok, [str(v) for v in out.violations]

@@ -112,8 +112,24 @@ def test_a_plan_from_fewer_answers_than_a_majority_is_not_made() -> None:
     r1.on_spec(SPEC, 0.0)
     (g,) = of(r1.tick(1.0), fx.Gather)
     two = {"R1": dict(r1.runs["rescue"].utilities), "R3": {s: (1.0, 1.0) for s in MISSION.ids}}
-    assert acts(r1.on_gathered(g.token, two, 100.0)) == []  # t_out long past, still no plan
+    # t_out long past, still no plan: the others may hold its claims already (they leave a planned
+    # mission out of their answers), so it re-reads them
+    assert acts(r1.on_gathered(g.token, two, 100.0)) == [fx.CatchUp("rescue")]
     assert r1.runs["rescue"].phase == Phase.PLANNING
+
+
+def test_robots_that_hold_a_mission_s_claims_leave_it_out_of_a_plan_s_gathering() -> None:
+    from ubswarm_mesh.mesh.bids import gather_reply
+
+    call = fx.Call(fx.CallReason.PLAN, "R1")
+    fresh = {r: coord(r) for r in FLEET.ids}
+    for c in fresh.values():
+        c.on_spec(SPEC, 0.0)
+    assert {v.mission for v in gather_reply(fresh["R2"].snapshot(), call).values} == {"rescue"}
+    cs = {r: coord(r) for r in FLEET.ids}
+    planned(cs)
+    assert cs["R2"].claims.mission("rescue")
+    assert [v for v in gather_reply(cs["R2"].snapshot(), call).values if v.mission == "rescue"] == []
 
 
 def test_the_initial_plan_is_published_by_the_auctioneer_and_taken_by_everyone() -> None:

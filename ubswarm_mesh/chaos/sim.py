@@ -378,14 +378,18 @@ class World:
             self._effects(rid, c.on_bids(e.token, tuple(box["replies"].values()), 1.0, self.t))
 
     def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None) -> None:
+        answered = set()  # who relays claims, as the proxy counts them
         for o in self.nodes:
             if o != rid and self.reachable(rid, o):
                 oc = self.nodes[o].coord
                 recs = [r for m, r in oc.records.items() if records is None or m in records]
                 items: list[Any] = [*self._answers(self.nodes[o]), *recs]
+                if any(isinstance(b, Claim) for b in items):
+                    answered.add(o)
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
-        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup", (rid, mission))
+        self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup",
+                 (rid, mission, frozenset(answered)))
 
     def _deliver(self, rid: str, writer: str, body: Any, late: bool) -> None:
         node = self.nodes[rid]
@@ -514,10 +518,10 @@ class World:
         elif kind == "fault":
             self._fault(item)
         elif kind == "caughtup":
-            rid, mission = item
+            rid, mission, answered = item
             node = self.nodes[rid]
             if node.alive and not node.frozen:
-                self._effects(rid, node.coord.on_caught_up(self.t, mission))
+                self._effects(rid, node.coord.on_caught_up(self.t, mission, answered))
         elif kind == "thaw":
             node = self.nodes[item]
             if node.alive:

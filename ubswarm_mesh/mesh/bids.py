@@ -133,10 +133,16 @@ def answer_call(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) ->
 
 def gather_reply(snap: Snapshot, call: Call) -> Utility | None:
     """What a robot answers a gathering with: its shared utilities, except to a call for an
-    initial plan by a robot it does not take for the auctioneer (None: no answer)."""
+    initial plan by a robot it does not take for the auctioneer (None: no answer), and but for
+    the missions it knows claims of: a mission planned already is not planned again (an
+    auctioneer back from a restart that could not yet check the claims relayed to it)."""
     if call.reason == CallReason.PLAN and call.caller != snap.auctioneer:
         return None
-    return snap.utility
+    u = snap.utility
+    if u is None or call.reason != CallReason.PLAN or not snap.current:
+        return u
+    planned = {m for m, _ in snap.current}
+    return Utility(u.robot, tuple(v for v in u.values if v.mission not in planned))
 
 
 def gathered_table(mission: str, replies: Iterable[Utility]) -> dict[str, dict[str, tuple[float, float]]]:

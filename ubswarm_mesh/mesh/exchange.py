@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from ..clock import Clock
-from ..keys import last_segment, matches_key, mission_of_claim_or_round
+from ..keys import last_segment, matches_key, mission_of_claim_or_round, writer_of
 from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
@@ -191,14 +191,18 @@ class Exchange:
             sels = [k.spec(mission), k.claims(mission), k.record(mission)]
         else:
             sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
+        answered: set[str] = set()  # the relayers of claims (their key's writer segment)
         try:
             for sel in sels:
                 for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
                     env = self._decoder.decode_or_drop(payload, source=key, now=None)
                     if env is not None and matches_key(key, env.body):
                         self._q.put(inputs.Message(key, env, late=True))
+                        w = writer_of(key)
+                        if w is not None:
+                            answered.add(w)
         finally:
-            self._q.put(inputs.CaughtUp(mission))
+            self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
 
     def _refresh_answers(self) -> None:
         c = self.coord

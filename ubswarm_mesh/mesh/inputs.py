@@ -77,6 +77,7 @@ class DoneProposed:
 @dataclass(frozen=True, slots=True)
 class CaughtUp:
     mission: str = ""
+    answered: frozenset[str] | None = None  # the robots whose claims came back (None: not counted)
 
 
 @dataclass(frozen=True, slots=True)

@@ -343,8 +343,8 @@ class RobotProxy(Exchange, RobotIO):
                     self._apply(c.on_gathered(token, table, now))
                 case inputs.DoneProposed(mid, sid, call):
                     self._apply(c.on_done_proposed(mid, sid, call, now))
-                case inputs.CaughtUp(mission):
-                    self._apply(c.on_caught_up(now, mission))
+                case inputs.CaughtUp(mission, answered):
+                    self._apply(c.on_caught_up(now, mission, answered))
                 case inputs.HalNews(what, detail):
                     self._on_hal(what, detail)
         except UbswarmError as exc:

@@ -70,6 +70,20 @@ class Authority(State):
                     return [why, self._say(LogLevel.WARNING, "a newer claim of %s/%s it cannot check (epoch %d); "
                                            "pausing until the claims are re-read", mid, claim.subtask, claim.epoch),
                             StopWheels("re-reading the claims"), CatchUp(records=self._running())]
+            k = (mid, claim.subtask)
+            if (why.reason == Refusal.NOT_WRITER and not late and k in self.jobs and claim.state == ClaimState.HELD
+                    and self.rid not in claim.holders and writer in self.p.fleet and not self._resyncing
+                    and (claim.epoch, writer) not in self._doubted.setdefault(k, set())):
+                # a fleet robot's decision taking its own job that it cannot check here (a decider
+                # that was the auctioneer on the majority's side a moment ago, say): stand still and
+                # re-read; relayed by enough of the others it is taken, else work goes on.  Once per
+                # epoch and writer: a liar's stream of such claims pauses it once each
+                self._doubted[k].add((claim.epoch, writer))
+                self._resyncing = True
+                self.version += 1
+                return [why, self._say(LogLevel.INFO, "a claim of %s/%s over its own job it cannot check (epoch %d, "
+                                       "by %s); pausing until the claims are re-read", mid, claim.subtask, claim.epoch,
+                                       writer), StopWheels("re-reading the claims"), CatchUp(records=self._running())]
             return [why]
         out: list[Effect] = []
         if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
@@ -278,6 +292,7 @@ class Authority(State):
             self._finished.pop(k, None)
         if k in self.jobs and not mine_now:
             del self.jobs[k]
+            self._doubted.pop(k, None)
             out.append(StopJob(*k, "done" if claim.state == ClaimState.DONE else "lost"))
         if k in self.jobs and mine_now:
             self.jobs[k] = claim.epoch  # same job, more co-holders (help)

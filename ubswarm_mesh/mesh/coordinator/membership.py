@@ -36,9 +36,18 @@ class Membership(State):
         return self._unfresh_since is not None or self._resyncing
 
     @_changes
-    def on_caught_up(self, now: float, mission: str = "") -> list[Effect]:
-        """The host handed over everything a CatchUp (of ``mission``, or of all) fetched: work may go on."""
+    def on_caught_up(self, now: float, mission: str = "", answered: frozenset[str] | None = None) -> list[Effect]:
+        """The host handed over everything a CatchUp (of ``mission``, or of all) fetched: work may go
+        on, once claims came back from a quorum (``answered``: the robots that relayed claims; None:
+        not counted).  A re-read that only a minority answered (a partition, silent so far, came
+        between) says nothing of what the majority decided meanwhile: it is tried again."""
         self._catching_up.pop(mission, None)
+        if (self._resyncing and answered is not None and self.claims.all()
+                and len((answered & self.p.fleet) | {self.rid}) < self.p.quorum):
+            if self._resync_at is None:
+                self._resync_at = now + self.p.resync_s
+            return [self._say(LogLevel.INFO, "claims re-read from %d of %d needed; re-reading again",
+                              len((answered & self.p.fleet) | {self.rid}), self.p.quorum)]
         if self._resyncing:
             self._resyncing = False
             return [self._say(LogLevel.INFO, "claims re-read; resuming")]
@@ -54,10 +63,8 @@ class Membership(State):
         return [CatchUp(mission, records)]
 
     def _unsuspected(self) -> frozenset[str]:
-        """The live fleet robots no suspect here; a robot that saw itself overrun its own work
-        counts itself a suspect, as every robot whose watch fired does."""
-        out = (self.live & self.p.fleet) - self.suspects
-        return out - {self.rid} if self._overran else out
+        """The live fleet robots no suspect here."""
+        return (self.live & self.p.fleet) - self.suspects
 
     def auctioneer(self) -> str | None:
         """The smallest live fleet id that is not a suspect here (a suspect runs no auction)."""
@@ -68,8 +75,15 @@ class Membership(State):
 
     def may_auction(self, rid: str) -> bool:
         """Could ``rid`` be the auctioneer as this robot sees the fleet (no smaller fleet robot live
-        that is not a suspect here)?  A suspect here never is: its decisions are not taken."""
-        return rid in self.p.fleet and rid not in self.suspects and auctioneer(self._unsuspected() | {rid}) == rid
+        that is not a suspect here)?  A suspect here never is: its decisions are not taken.  A
+        robot that saw itself overrun its own work counts itself out here (the others whose watch
+        fired take the next robot for the auctioneer, and it takes that one's decisions), though
+        it still runs auctions when it takes itself for the auctioneer: if the others' watches
+        did not fire, they expect its calls, and if they did, their vetoes outweigh its one."""
+        if rid not in self.p.fleet or rid in self.suspects:
+            return False
+        ranked = self._unsuspected() - ({self.rid} if self._overran else set())
+        return auctioneer(ranked | {rid}) == rid
 
     @_changes
     def start(self, now: float) -> list[Effect]:
@@ -90,11 +104,15 @@ class Membership(State):
         if rid not in self.live:
             self.live.add(rid)
             out.append(Journal("alive", holders=(rid,)))
+            left = self.left.get(rid, (math.inf, False))[0]
             for k, (e, first, _since) in list(self._held_since.items()):
-                if first == rid and (k, rid) not in self._rewatched:
-                    # back from a departure (a restart begins its work again, a cut-off holder
-                    # paused): its overrun watch starts again, once per sub-task, so a holder
-                    # that comes and goes cannot keep its watch from ever firing
+                if (first == rid and (k, rid) not in self._rewatched and self._unfresh_since is None
+                        and self._quorum_since <= left):
+                    # back from a departure the majority saw (this robot kept its quorum: a restart
+                    # begins its work again, a cut-off holder paused): its overrun watch starts
+                    # again, once per sub-task, so a holder that comes and goes cannot keep its
+                    # watch from ever firing.  A robot that was cut off itself restarts nothing:
+                    # the holder may have worked on with the majority, whose watches ran on
                     self._rewatched.add((k, rid))
                     self._held_since[k] = (e, first, now)
         if self.cut_off:

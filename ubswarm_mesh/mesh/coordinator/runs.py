@@ -171,7 +171,10 @@ class Runs(State):
         if not expected <= set(got) and now - run.planning_since < m.gains.t_out:
             return []  # not everyone has the spec yet: the next tick gathers again
         if len(set(table) & self.p.fleet) < self.p.quorum:
-            return []  # too few answered to be sure this is the majority side
+            # too few answered to be sure this is the majority side, or the others hold its claims
+            # already (they leave a planned mission out): re-read them
+            self._note_asked(mid, now)
+            return self._catch_up(mid, now=now)
         plan = allocation.allocate(m, got)
         for st in m.subtasks:  # what nobody could take is retried after t_out, not at once
             run.last_retry[st.id] = now

@@ -233,6 +233,7 @@ class State:
         self._held_since: dict[tuple[str, str], tuple[int, str, float]] = {}  # key -> (epoch, first holder, since)
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self._rewatched: set[tuple[tuple[str, str], str]] = set()  # (key, holder) watches restarted on a return
+        self._doubted: dict[tuple[str, str], set[tuple[int, str]]] = {}  # its jobs' claims it re-read for
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
@@ -247,6 +248,7 @@ class State:
         self._asked_at: dict[int, float] = {}  # token -> when asked (a host that never answers is forgotten)
         self._token = 0
         self._unfresh_since: float | None = None
+        self._quorum_since = -math.inf  # since when it has had its quorum without a break
         self._resyncing = False
         self._last_republish = -math.inf
         self._resync_at: float | None = None
@@ -295,7 +297,7 @@ class State:
         self.claims.forget(mid)
         self._overran = {k for k in self._overran if k[0] != mid}
         self._rewatched = {w for w in self._rewatched if w[0][0] != mid}
-        for table in (self.writers, self._accepted, self._acks, self._held_since):
+        for table in (self.writers, self._accepted, self._acks, self._held_since, self._doubted):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
         self._ended.pop(mid, None)

@@ -59,7 +59,14 @@ class Timers(State):
         fresh = self.has_quorum()
         if fresh and self._unfresh_since is not None:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
+            # the overrun watches of holders cut off with it restart (they were paused as it was);
+            # those of holders it lost meanwhile run on (they may have worked with the majority,
+            # whose watches ran on)
+            lost = self._unfresh_since
+            self._held_since = {k: (e, first, now if self.left.get(first, (-math.inf, False))[0] < lost else since)
+                                for k, (e, first, since) in self._held_since.items()}
             self._unfresh_since = None
+            self._quorum_since = now
             self._resyncing = True
             self.version += 1
             out.append(CatchUp(records=self._running()))
@@ -177,8 +184,8 @@ class Timers(State):
         (``bids.bid_from``)."""
         first = c.holders[0]
         k = (mid, st.id)
-        if not self.p.liars:
-            return []  # (an honest fleet's file, liars = 0, watches nobody)
+        if not self.p.liars or not self.has_quorum():
+            return []  # (an honest fleet's file, liars = 0, watches nobody; cut off, nobody either)
         if first == self.rid:  # its own overrun: it takes the others' re-auction of it (claims.decision_refusal)
             if k in self._finished:
                 return []  # finished, its confirmation under way
