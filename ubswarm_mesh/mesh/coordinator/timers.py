@@ -63,7 +63,7 @@ class Timers(State):
             # those of holders it lost meanwhile run on (they may have worked with the majority,
             # whose watches ran on)
             lost = self._unfresh_since
-            self._held_since = {k: (e, first, now if self.left.get(first, (-math.inf, False))[0] < lost else since)
+            self._held_since = {k: (e, first, now if first in self.live and self.left.get(first, (-math.inf, False))[0] < lost else since)
                                 for k, (e, first, since) in self._held_since.items()}
             self._unfresh_since = None
             self._quorum_since = now

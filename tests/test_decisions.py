@@ -1,0 +1,234 @@
+"""Decisions stand on what a quorum holds: pure rules of the coordinator, one handler call at a
+time, each found by replaying a failing seed of the liar chaos simulator (docs/threat-model.md)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.bids import bid_from
+from ubswarm_mesh.mesh.claims import decision_refusal
+from ubswarm_mesh.wire.messages import Bid, Claim
+
+from .test_coordinator import FLEET, MISSION, of
+from .test_liars import MID, held, published_claims_of, r5s_turn, world
+
+NAV = "navigate"  # R3's first sub-task in the paper's plan
+
+
+def crash_call_on(cs, caller: str, t: float) -> fx.CallForBids:
+    """R3 (navigate's holder) and R1 leave everyone but R3's peers by silence; the orphan wait
+    later ``caller`` calls a crash auction of navigate."""
+    for c in cs.values():
+        if c.rid not in ("R1", "R3"):
+            c.on_leave("R1", t)
+            c.on_leave("R3", t)
+    cs[caller].tick(t)  # the orphan seen
+    calls = [e for e in of(cs[caller].tick(t + 5.1), fx.CallForBids) if e.subtask == NAV]
+    assert calls and calls[0].call.reason == fx.CallReason.CRASH and calls[0].call.dead == {"R3"}
+    return calls[0]
+
+
+def answers(cs, call: fx.CallForBids, t: float) -> list[Bid]:
+    return [bid_from(c.snapshot(), MID, NAV, call.call, t) for r, c in cs.items() if r not in ("R1", "R3")]
+
+
+def test_an_auction_decides_nothing_once_a_smaller_id_is_back_as_auctioneer() -> None:
+    """Seed 7553: R02, auctioneer while R01 was closed off, decided after R01 was back; the others
+    refused its claim, and R01 gave the same sub-task to another robot at the same epoch."""
+    for back in (False, True):
+        cs = world()
+        call = crash_call_on(cs, "R2", 10.0)
+        bids = answers(cs, call, 15.2)
+        if back:
+            cs["R2"].on_join("R1", 15.3)
+        out = cs["R2"].on_bids(call.token, bids, 1.0, 15.4)
+        assert bool([c for c in published_claims_of(out) if c.epoch > 1]) is not back, out
+
+
+def test_a_crash_auction_is_vetoed_by_a_robot_that_sees_the_holder_live_even_over_an_accepted_finish() -> None:
+    """Seed 7974: a restarted holder took its sub-task up again; robots that had accepted its
+    earlier finish answered the crash auction with that finish, which is no veto, and the caller
+    redid the work beside it."""
+    cs = world()
+    snap = replace(cs["R4"].snapshot(), accepted={(MID, NAV): (1, ("R3",))})
+    crash = fx.Call(fx.CallReason.CRASH, snap.auctioneer, dead=frozenset({"R3"}))
+    seen = bid_from(snap, MID, NAV, crash, 20.0)
+    assert seen.veto and not seen.done_epoch  # R3 is live here: "it lives"
+    gone = bid_from(replace(snap, live=snap.live - {"R3"}), MID, NAV, crash, 20.0)
+    assert gone.done_epoch == 1 and gone.done_holders == ("R3",)  # gone: the finish it accepted
+
+
+def test_a_holder_that_overran_its_own_work_stops_it_and_takes_the_next_robot_for_the_auctioneer() -> None:
+    """Seeds 6487 and 7402: a holder that overran by its own clock worked on until the re-auction's
+    claim reached it (a lost claim: two workers for 3 s), and, the smallest id left, refused the
+    others' auctioneer's claim as not the auctioneer's."""
+    cs = world()
+    r3 = cs["R3"]
+    r3.jobs[(MID, NAV)] = held(cs, NAV).epoch  # its job runs (the host started it)
+    due = r3.overrun_due(MID, NAV)
+    assert not of(r3.tick(due - 1.0), fx.StopJob)
+    stops = of(r3.tick(due + 0.1), fx.StopJob)
+    assert [(s.subtask, s.reason) for s in stops] == [(NAV, "overran")] and not r3.jobs
+    assert not of(r3._start_jobs(due + 0.2), fx.StartJob)  # nor starts it again
+    r3.on_leave("R1", due + 0.2)
+    r3.on_leave("R2", due + 0.2)  # R3 the smallest id left
+    assert r3.is_auctioneer()  # it still calls, if the others expect it to
+    assert r3.may_auction("R4")  # but takes R4's decisions for the auctioneer's
+
+
+def test_a_tie_break_takes_no_work_from_a_holder_live_here_even_a_suspect() -> None:
+    """Seed 1017: two initial plans; R03 took the tie-break winner, which dropped R05, a suspect to
+    R03 alone, while R05 refused it and worked on."""
+    cs = world()
+    cur = held(cs, NAV)  # R3's, decided by R1 at epoch 1
+    other = Claim(MID, NAV, ("R4",), 1.0, cur.epoch, by="R1", bids=(Bid("R4", MID, NAV, 1.0, 1.0),))
+    r4 = cs["R4"]
+    r4._suspected_at["R3"] = 1.0  # R3 a suspect here
+    assert r4.departed((MID, NAV)) >= {"R3"}
+    assert "R3" not in r4.departed((MID, NAV), tie=True)
+    assert "dropped R3" in decision_refusal(other, cur, "R1", auctioneer=True, departed=r4.departed((MID, NAV), tie=True))
+
+
+def test_an_earlier_sub_task_given_preempts_a_later_job_of_its_mission() -> None:
+    """Seed 672: R04, working s2, won s0 (earlier in the mission) and kept on with s2 while the
+    others timed its overrun of s0, its turn."""
+    cs = world()
+    r5 = cs["R5"]
+    sid = r5s_turn(cs)  # grip, after detect
+    later = MISSION.ids[MISSION.ids.index(sid) + 1]  # pull, which R5 co-holds
+    r5.jobs = {(MID, later): held(cs, later).epoch}  # running the later one (given first, say)
+    out = r5._start_jobs(200.0)
+    assert [(e.subtask, e.reason) for e in of(out, fx.StopJob)] == [(later, "preempted")]
+    assert [e.subtask for e in of(out, fx.StartJob)] == [sid] and set(r5.jobs) == {(MID, sid)}
+
+
+def test_an_auction_decides_only_when_a_quorum_of_its_answers_hold_its_epoch() -> None:
+    """Seeds 3624 and 171: a decider ahead of its bidders by an epoch they had missed made a jump
+    they could not check, and a cut-off holder re-reading the claims from them never learnt it
+    had lost the work."""
+    for behind in (False, True):
+        cs = world()
+        call = crash_call_on(cs, "R2", 10.0)
+        bids = answers(cs, call, 15.2)
+        if behind:
+            bids = [replace(b, held_epoch=0) if b.robot != "R2" else b for b in bids]
+        out = cs["R2"].on_bids(call.token, bids, 1.0, 15.4)
+        assert bool([c for c in published_claims_of(out) if c.epoch > 1]) is not behind, out
+        if behind:
+            assert [e.body for e in of(out, fx.Publish)] == [held(cs, NAV)]  # it republishes what they missed
+
+
+def test_a_suspect_is_no_auctioneer_whose_decisions_are_taken() -> None:
+    """Seed 321: the liar, a suspect to R04 (as was R01), gave itself s0 at a new epoch as if the
+    auctioneer, and R04 took it."""
+    cs = world()
+    r4 = cs["R4"]
+    r4._suspected_at.update({"R1": 1.0, "R2": 1.0})
+    assert r4.auctioneer() == "R3"
+    assert not r4.may_auction("R2") and not r4.may_auction("R1") and r4.may_auction("R3")
+
+
+def test_a_decision_whose_winner_bid_above_its_fleet_entry_is_refused() -> None:
+    """Seed 3816: the liar, auctioneer, gave itself s2 with a bid of 1e9 at a new epoch."""
+    cs = world()
+    cur = held(cs, NAV)
+    bound = {"R1": 12.0}.get  # what R1's fleet entry makes possible for navigate, say
+    for u, ok in ((12.0, True), (1e9, False)):
+        steal = Claim(MID, NAV, ("R1",), u, cur.epoch + 1, by="R1", bids=(Bid("R1", MID, NAV, u, u),))
+        why = decision_refusal(steal, cur, "R1", auctioneer=True, departed={"R3"}, bound=bound)
+        assert (why is None) is ok, why
+
+
+def test_an_auction_drops_only_the_holders_its_call_named() -> None:
+    """Seed 1643: a crash auction of one holder's share also dropped a co-holder the caller had
+    lost since its call; the others, still seeing that co-holder, refused the claim."""
+    cs = world()
+    r1 = cs["R1"]
+    for c in cs.values():
+        c.on_leave("R5", 10.0)  # pull's first holder goes silent
+    r1.tick(10.0)
+    calls = [e for e in of(r1.tick(15.1), fx.CallForBids) if e.subtask == "pull"]
+    assert calls and calls[0].call.dead == {"R5"}
+    r1.on_leave("R2", 15.2)  # the co-holder of pull leaves while the call is out
+    bids = [bid_from(c.snapshot(), MID, "pull", calls[0].call, 15.3) for r, c in cs.items() if r in ("R3", "R4")]
+    (claim,) = [c for c in published_claims_of(r1.on_bids(calls[0].token, bids, 1.0, 15.4)) if c.subtask == "pull"]
+    assert "R2" in claim.holders and "R5" not in claim.holders
+
+
+def test_a_re_read_that_a_minority_answered_is_read_again_before_work_resumes() -> None:
+    """Seed 3597: a robot back from a close re-read the claims as a silent partition began; only
+    one robot answered, and it resumed its job beside that robot's new holder."""
+    cs = world()
+    r3 = cs["R3"]
+    r3._resyncing = True
+    out = r3.on_caught_up(30.0, "", frozenset({"R4"}))
+    assert r3.paused and r3._resync_at is not None and not of(out, fx.StartJob)
+    r3.on_caught_up(30.5, "", frozenset({"R2", "R4"}))  # a quorum with itself
+    assert not r3._resyncing
+
+
+def test_a_holder_pauses_and_re_reads_on_a_claim_over_its_job_it_cannot_check_once_per_epoch_and_writer() -> None:
+    """Seed 3892: a decider that had been the majority's auctioneer a moment before gave a holder's
+    job away; the holder refused the claim and worked on beside the new holder."""
+    cs = world()
+    r3 = cs["R3"]
+    r3.jobs[(MID, NAV)] = 1
+    cur = held(cs, NAV)
+    taken = Claim(MID, NAV, ("R4",), 1.0, cur.epoch + 1, by="R2", bids=(Bid("R4", MID, NAV, 1.0, 1.0),))
+    out = r3.on_claim(taken, "R2", 40.0)
+    assert of(out, fx.Refused) and of(out, fx.CatchUp) and of(out, fx.StopWheels) and r3.paused
+    r3.on_caught_up(40.1, "", frozenset(FLEET.ids) - {"R3"})
+    again = r3.on_claim(taken, "R2", 41.0)
+    assert of(again, fx.Refused) and not of(again, fx.CatchUp) and not r3.paused  # a stream pauses it once
+
+
+def watch_of(c, sid=NAV) -> float:
+    return c._held_since[(MID, sid)][2]
+
+
+def test_a_holder_s_overrun_watch_restarts_once_when_it_returns_to_a_robot_that_kept_its_quorum() -> None:
+    """Seed 4447: a holder killed and restarted began its work again, but the others' watches ran
+    on from before, and they suspected it for the time it was dead."""
+    cs = world()
+    r1 = cs["R1"]
+    first = watch_of(r1)
+    r1.on_leave("R3", 10.0)
+    r1.on_join("R3", 12.0)
+    assert watch_of(r1) == 12.0 > first
+    r1.on_leave("R3", 20.0)
+    r1.on_join("R3", 22.0)
+    assert watch_of(r1) == 12.0  # once: a holder that comes and goes cannot keep it from firing
+
+
+def test_a_robot_cut_off_while_a_holder_was_away_restarts_no_watch_of_it() -> None:
+    """Seed 8146: R07, cut off from the liar's side, restarted its watch of the liar when both came
+    back; the others, whose watches ran on, suspected the liar, R07 did not."""
+    cs = world()
+    r2 = cs["R2"]
+    first = watch_of(r2)
+    for r in ("R3", "R1", "R4"):
+        r2.on_leave(r, 10.0)  # R2 is left with R5: no quorum
+    r2.tick(10.1)
+    for r in ("R1", "R4"):
+        r2.on_join(r, 12.0)
+    r2.tick(12.1)  # quorum back
+    r2.on_join("R3", 13.0)
+    assert watch_of(r2) == first  # R3 may have worked with the majority all along
+
+
+def test_the_watches_of_holders_cut_off_with_a_robot_restart_when_its_quorum_comes_back() -> None:
+    """Seed 5221: R04 and R06, cut off with R01 (no quorum: it was paused as they were), suspected
+    it for the time of the cut; the others did not, and the two auctioneers vetoed each other."""
+    cs = world()
+    r2 = cs["R2"]
+    first = watch_of(r2)
+    for r in ("R1", "R4"):
+        r2.on_leave(r, 10.0)  # R2 is left with R3 (navigate's holder) and R5
+    r2.on_leave("R5", 10.0)
+    r2.tick(10.1)
+    assert r2.paused
+    for r in ("R1", "R4", "R5"):
+        r2.on_join(r, 12.0)
+    r2.tick(12.1)  # quorum back: R3 was with it, paused too
+    assert watch_of(r2) == 12.1 > first
