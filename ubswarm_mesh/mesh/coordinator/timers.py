@@ -305,18 +305,21 @@ class Timers(State):
         it, as the others' overrun watches time the first, :meth:`_turn`)."""
         if self.removed and self._reassign:
             return self._give_up_all(now)  # given something meanwhile (an old plan, a supervisor)
-        held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
-        held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))
         out: list[Effect] = []
         if self.jobs:
             running = next(iter(self.jobs))
-            before = [c for c in held if c.mission == running[0] and self._ready(c)]
-            order = self.runs[running[0]].spec.mission.ids.index
-            if not before or order(before[0].subtask) >= order(running[1]):
+            run = self.runs.get(running[0])
+            ids = run.spec.mission.ids if run is not None else ()
+            first = next((c for sid in ids[:ids.index(running[1])] for c in (self.claims.get(running[0], sid),)
+                          if c is not None and c.state == ClaimState.HELD and self.rid in c.holders and self._ready(c)),
+                         None) if running[1] in ids else None
+            if first is None:
                 return []
             del self.jobs[running]  # it keeps the claim, and starts again when its turn comes
-            out += [self._say(LogLevel.INFO, "%s/%s waits: %s comes first", *running, before[0].subtask),
+            out += [self._say(LogLevel.INFO, "%s/%s waits: %s comes first", *running, first.subtask),
                     StopJob(*running, "preempted")]
+        held = [c for c in self.claims.held_by(self.rid) if c.mission in self.runs and self.runs[c.mission].active]
+        held.sort(key=lambda c: (c.mission, self.runs[c.mission].spec.mission.ids.index(c.subtask)))
         for c in held:
             k = (c.mission, c.subtask)
             if k in self._handing_over or k in self._finished or k in self._overran or any((a.mission, a.subtask) == k for a in self._inflight.values()):
