@@ -60,30 +60,23 @@ class Authority(State):
                 and not self._relayed(claim, self.claims.get(claim.mission, claim.subtask), writer)):
             return []  # not yet relayed by enough robots: not believed, not refused (honest relayers come)
         if why is not None:
+            k = (mid, claim.subtask)
             if why.reason == Refusal.LAGGING:
                 self._lagging(claim.mission)  # this robot may have missed claims: re-read them
-                k = (mid, claim.subtask)
                 if k in self.jobs and claim.state == ClaimState.HELD and not self._resyncing:
                     # what it missed may have given its own job away: stand still until re-read
-                    self._resyncing = True
-                    self.version += 1
-                    return [why, self._say(LogLevel.WARNING, "a newer claim of %s/%s it cannot check (epoch %d); "
-                                           "pausing until the claims are re-read", mid, claim.subtask, claim.epoch),
-                            StopWheels("re-reading the claims"), CatchUp(records=self._running())]
-            k = (mid, claim.subtask)
-            if (why.reason == Refusal.NOT_WRITER and not late and k in self.jobs and claim.state == ClaimState.HELD
+                    return [why, *self._pause_to_reread(LogLevel.WARNING, "a newer claim of %s/%s it cannot check "
+                                                        "(epoch %d)", mid, claim.subtask, claim.epoch)]
+            elif (why.reason == Refusal.NOT_WRITER and not late and k in self.jobs and claim.state == ClaimState.HELD
                     and self.rid not in claim.holders and writer in self.p.fleet and not self._resyncing
-                    and (claim.epoch, writer) not in self._doubted.setdefault(k, set())):
+                    and (claim.epoch, writer) not in self._doubted.get(k, ())):
                 # a fleet robot's decision taking its own job that it cannot check here (a decider
                 # that was the auctioneer on the majority's side a moment ago, say): stand still and
                 # re-read; relayed by enough of the others it is taken, else work goes on.  Once per
                 # epoch and writer: a liar's stream of such claims pauses it once each
-                self._doubted[k].add((claim.epoch, writer))
-                self._resyncing = True
-                self.version += 1
-                return [why, self._say(LogLevel.INFO, "a claim of %s/%s over its own job it cannot check (epoch %d, "
-                                       "by %s); pausing until the claims are re-read", mid, claim.subtask, claim.epoch,
-                                       writer), StopWheels("re-reading the claims"), CatchUp(records=self._running())]
+                self._doubted.setdefault(k, set()).add((claim.epoch, writer))
+                return [why, *self._pause_to_reread(LogLevel.INFO, "a claim of %s/%s over its own job it cannot "
+                                                    "check (epoch %d, by %s)", mid, claim.subtask, claim.epoch, writer)]
             return [why]
         out: list[Effect] = []
         if mid not in self.runs and supersedes(claim, self.claims.get(mid, claim.subtask)):
@@ -93,6 +86,13 @@ class Authority(State):
             out += self._unknown_mission(mid, now)
         out += self._apply(claim, writer, now)
         return out + self._start_ready(now) if out else out
+
+    def _pause_to_reread(self, level: LogLevel, fmt: str, *args: object) -> list[Effect]:
+        """Stand still (wheels and jobs) until every running mission's claims are re-read."""
+        self._resyncing = True
+        self.version += 1
+        return [self._say(level, fmt + "; pausing until the claims are re-read", *args),
+                StopWheels("re-reading the claims"), CatchUp(records=self._running())]
 
     def _own_acceptance(self, claim: Claim) -> bool:
         """Is ``claim`` a DONE this robot published as its acceptance (or its own finish's proposal)?"""
