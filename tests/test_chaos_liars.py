@@ -32,7 +32,7 @@ def test_the_liar_is_chosen_by_the_seed_and_stays_a_minority() -> None:
 
 
 @pytest.mark.parametrize(("seed", "robots"), [(29, 5), (209, 9), (7553, 9), (7974, 5), (6487, 7), (1017, 5),
-                                                (3597, 5), (4569, 5), (3892, 7)],
+                                                (3597, 5), (4569, 5), (3892, 7), (2276, 9), (5109, 5)],
                          ids=["seed29-5-cut-not-a-clean-split", "seed209-9-a-jump-over-its-own-job",
                               "seed7553-9-an-auctioneer-replaced-while-its-call-is-out-decides-nothing",
                               "seed7974-5-a-holder-back-from-a-restart-is-vetoed-live-over-an-accepted-finish",
@@ -40,7 +40,9 @@ def test_the_liar_is_chosen_by_the_seed_and_stays_a_minority() -> None:
                               "seed1017-5-a-tie-break-takes-no-work-from-a-live-suspect",
                               "seed3597-5-a-re-read-a-minority-answered-is-read-again",
                               "seed4569-5-a-restarted-auctioneer-does-not-plan-a-planned-mission-again",
-                              "seed3892-7-a-holder-pauses-on-a-claim-over-its-job-it-cannot-check"])
+                              "seed3892-7-a-holder-pauses-on-a-claim-over-its-job-it-cannot-check",
+                              "seed2276-9-a-decision-a-quorum-refused-is-taken-back",
+                              "seed5109-5-a-decision-a-quorum-refused-is-taken-back"])
 def test_liar_seeds_that_once_broke_safety_keep_it(seed: int, robots: int) -> None:
     """Seed 29 of five: a third robot linked to both sides of a close; an honest robot's lone veto
     was outvoted by two, and a robot just back from a cut took a liar's steal of a holder it had not
@@ -60,7 +62,10 @@ def test_liar_seeds_that_once_broke_safety_keep_it(seed: int, robots: int) -> No
     R04.  Seed 4569 of five: R01, the auctioneer, restarted, could not check the claims R02 relayed
     (its own plan, one relayer) and planned the mission again at epoch 1, R02 gathering for it.
     Seed 3892 of seven: R03 decided a crash auction as R01 came back from a partition; the others
-    refused R03's claim, and R01 refused R03's and worked on its own of the same epoch."""
+    refused R03's claim, and R01 refused R03's and worked on its own of the same epoch.  Seeds 2276
+    of nine and 5109 of five: the majority's auctioneer decided a crash auction just before it saw
+    the holder return; the others had seen the return first and refused the claim, and the decider
+    worked under a claim only it held, beside the holder under the old one."""
     o = run_liar_seed(seed, 1, robots=robots)
     assert not SAFETY & {v.kind for v in o.violations}, o.violations
 

@@ -232,3 +232,32 @@ def test_the_watches_of_holders_cut_off_with_a_robot_restart_when_its_quorum_com
         r2.on_join(r, 12.0)
     r2.tick(12.1)  # quorum back: R3 was with it, paused too
     assert watch_of(r2) == 12.1 > first
+
+
+def test_a_decision_a_quorum_refused_is_taken_back_when_the_holder_it_dropped_returns() -> None:
+    """Seeds 2276 and 5109: the majority's auctioneer decided a crash auction just before it saw
+    the holder return; the others had seen the return first and refused the claim, and the
+    decider worked under a claim only it held, beside the holder working under the old one."""
+    for refused in (True, False):
+        cs = world()
+        r2 = cs["R2"]
+        old = held(cs, NAV)
+        call = crash_call_on(cs, "R2", 10.0)
+        (new,) = [c for c in published_claims_of(r2.on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3))
+                  if c.subtask == NAV]
+        assert "R3" not in new.holders and r2.claims.get(MID, NAV) == new
+        for c in cs.values():
+            if c.rid not in ("R1", "R2", "R3"):
+                c.on_join("R3", 15.4)  # R3 back from its close: seen by R4 and R5 before the claim
+        out = r2.on_join("R3", 15.4)  # and by its decider just after deciding
+        assert r2.paused and of(out, fx.CatchUp), out
+        for c in cs.values():
+            if c.rid not in ("R2", "R3"):
+                c.on_claim(new, "R2", 15.5)  # refused by R4 and R5, as R3 is live for them
+        relayed = old if refused else new
+        for w in ("R3", "R4", "R5"):
+            r2.on_claim(relayed, w, 15.6, late=True)
+        out = r2.on_caught_up(15.7, "", frozenset({"R3", "R4", "R5"}))
+        assert not r2.paused
+        assert r2.claims.get(MID, NAV) == (old if refused else new), out
+        assert all(c.claims.get(MID, NAV) == old for r, c in cs.items() if r in ("R3", "R4", "R5"))

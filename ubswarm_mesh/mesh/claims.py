@@ -78,6 +78,16 @@ class ClaimTable:
             del self._claims[claim.mission]
         return False
 
+    def discard(self, mission: str, subtask: str) -> None:
+        """Forget the claim of one key, so that an older one may be applied in its place: the one
+        exception to :func:`supersedes`, for a decision a quorum never took, taken back
+        (``Coordinator.on_caught_up``)."""
+        m = self._claims.get(mission)
+        if m is not None:
+            m.pop(subtask, None)
+            if not m:
+                del self._claims[mission]
+
     def get(self, mission: str, subtask: str) -> Claim | None:
         m = self._claims.get(mission)
         return None if m is None else m.get(subtask)

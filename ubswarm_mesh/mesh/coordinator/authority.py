@@ -30,7 +30,7 @@ from ..effects import (
     StopJob,
     StopWheels,
 )
-from .state import Phase, State
+from .state import Phase, State, _Drop
 
 
 class Authority(State):
@@ -43,6 +43,8 @@ class Authority(State):
             self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
         why = self.refusal(claim)
         mid = claim.mission
+        if late and self._disputes:
+            self._count_dispute(claim, writer)
         if writer == self.rid and why is None and (late or self._own_acceptance(claim)):
             # its own answer to its own catch-up, or its acceptance of a finish heard back: nothing new
             return []
@@ -93,6 +95,43 @@ class Authority(State):
         self.version += 1
         return [self._say(level, fmt + "; pausing until the claims are re-read", *args),
                 StopWheels("re-reading the claims"), CatchUp(records=self._running())]
+
+    def _count_dispute(self, claim: Claim, writer: str) -> None:
+        """A catch-up answer for a claim re-read because a holder it dropped came back: count its
+        relayer if it still holds the claim that was replaced."""
+        got = self._disputes.get((claim.mission, claim.subtask))
+        if got is not None and writer in self.p.fleet and writer != self.rid:
+            old = got[0].old
+            got[2].add(writer)
+            if (claim.epoch, claim.state, claim.holders, claim.by) == (old.epoch, old.state, old.holders, old.by):
+                got[1].add(writer)
+
+    def _settle_disputes(self, mission: str, now: float) -> list[Effect]:
+        """After a re-read from a quorum: a claim that dropped a holder since come back is taken
+        back when a quorum of the others still hold the claim it replaced.  They refused it, as
+        they saw the holder back before the claim came (its decider decided just before it saw
+        the return): no quorum ever holds it, while the holder works on under the old one.  Every
+        robot that took it did so before it saw the holder back, so each re-reads on the return
+        and takes it back too.  A quorum relaying the old claim has at most ``liars`` liars in
+        it: more than half the honest robots refused the new one."""
+        out: list[Effect] = []
+        for k, (d, held_old, answered) in list(self._disputes.items()):
+            if self.claims.get(*k) != d.new:
+                del self._disputes[k]  # it moved on meanwhile
+                continue
+            if (mission and k[0] != mission) or len(answered | {self.rid}) < self.p.quorum:
+                continue  # a re-read that began before the return, or a quorum still to answer: the next one
+            del self._disputes[k]
+            if len(held_old) < self.p.quorum:
+                continue
+            out.append(self._say(LogLevel.WARNING, "takes back epoch %d of %s/%s (%s): %s came back and %d of the "
+                                 "others still hold epoch %d", d.new.epoch, *k, ",".join(d.new.holders),
+                                 ",".join(sorted(d.dropped & self.live)), len(held_old), d.old.epoch))
+            self.version += 1
+            # applied afresh over nothing: the jobs, the watch and the record follow the old claim
+            self.claims.discard(*k)
+            out += self._apply(d.old, d.writer, now)
+        return out + self._start_ready(now) if out else out
 
     def _own_acceptance(self, claim: Claim) -> bool:
         """Is ``claim`` a DONE this robot published as its acceptance (or its own finish's proposal)?"""
@@ -251,7 +290,15 @@ class Authority(State):
         if not self.claims.apply(claim):
             return []
         k = (claim.mission, claim.subtask)
+        before = self.writers.get(k, "")
         self.writers[k] = writer
+        self._disputes.pop(k, None)  # settled: the claim moved on
+        gone = (frozenset(old.holders) - set(claim.holders) - {claim.by}
+                if old is not None and old.state == claim.state == ClaimState.HELD else frozenset())
+        if gone:
+            self._dropped[k] = _Drop(claim, old, before, gone)  # type: ignore[arg-type]
+        else:
+            self._dropped.pop(k, None)
         if claim.state == ClaimState.HELD and claim.holders:
             since = self._held_since.get(k)
             if since is None or since[1] != claim.holders[0]:

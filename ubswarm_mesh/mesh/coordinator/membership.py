@@ -48,10 +48,12 @@ class Membership(State):
                 self._resync_at = now + self.p.resync_s
             return [self._say(LogLevel.INFO, "claims re-read from %d of %d needed; re-reading again",
                               len((answered & self.p.fleet) | {self.rid}), self.p.quorum)]
+        out = self._settle_disputes(mission, now) if answered is None or len(
+            (answered & self.p.fleet) | {self.rid}) >= self.p.quorum else []
         if self._resyncing:
             self._resyncing = False
-            return [self._say(LogLevel.INFO, "claims re-read; resuming")]
-        return []
+            out.append(self._say(LogLevel.INFO, "claims re-read; resuming"))
+        return out
 
     def _catch_up(self, mission: str = "", records: tuple[str, ...] | None = None, *, now: float) -> list[Effect]:
         """One CatchUp of ``mission`` at a time (a flood of claims that ask for re-reads must not
@@ -115,6 +117,15 @@ class Membership(State):
                     # the holder may have worked on with the majority, whose watches ran on
                     self._rewatched.add((k, rid))
                     self._held_since[k] = (e, first, now)
+            back = sorted(k for k, d in self._dropped.items()
+                          if rid in d.dropped and k not in self._disputes and self.claims.get(*k) == d.new)
+            for k in back:
+                # its work was given away while it was gone here: did a quorum take that decision?
+                self._disputes[k] = (self._dropped[k], set(), set())
+            if back:
+                out += (self._pause_to_reread(LogLevel.INFO, "%s is back, whose work of %s was given away",
+                                              rid, ", ".join(f"{m}/{s}" for m, s in back))
+                        if not self._resyncing else [CatchUp(records=self._running())])
         if self.cut_off:
             self.cut_off = False
             out.append(self._say(LogLevel.WARNING, "reconnected after being cut off; re-reading the claims"))

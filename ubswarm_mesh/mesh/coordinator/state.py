@@ -191,6 +191,17 @@ class _Auction:
     own: bool  # a hand-over of this robot's own sub-task
 
 
+@dataclass(frozen=True, slots=True)
+class _Drop:
+    """A claim applied here that took work from holders who did not give it up (a crash or an
+    overrun auction), and the claim it replaced: what a dropped holder's return re-checks."""
+
+    new: Claim
+    old: Claim
+    writer: str  # who wrote ``old`` here
+    dropped: frozenset[str]
+
+
 def _moved(new: float, old: float) -> bool:
     """Has a fitness changed enough to tell the others (2 %, or eligibility)?"""
     if (new > 0) != (old > 0):
@@ -234,6 +245,10 @@ class State:
         self._overran: set[tuple[str, str]] = set()  # its own work it overran (it then takes the re-auction)
         self._rewatched: set[tuple[tuple[str, str], str]] = set()  # (key, holder) watches restarted on a return
         self._doubted: dict[tuple[str, str], set[tuple[int, str]]] = {}  # its jobs' claims it re-read for
+        self._dropped: dict[tuple[str, str], _Drop] = {}  # current claims that took work from live-less holders
+        # claims re-read because a holder they dropped came back: key -> (the drop, the fleet robots
+        # that relayed its old claim, all that answered for the key)
+        self._disputes: dict[tuple[str, str], tuple[_Drop, set[str], set[str]]] = {}
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
@@ -297,7 +312,8 @@ class State:
         self.claims.forget(mid)
         self._overran = {k for k in self._overran if k[0] != mid}
         self._rewatched = {w for w in self._rewatched if w[0][0] != mid}
-        for table in (self.writers, self._accepted, self._acks, self._held_since, self._doubted):
+        for table in (self.writers, self._accepted, self._acks, self._held_since, self._doubted, self._dropped,
+                      self._disputes):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
         self._ended.pop(mid, None)
