@@ -261,3 +261,17 @@ def test_a_decision_a_quorum_refused_is_taken_back_when_the_holder_it_dropped_re
         assert not r2.paused
         assert r2.claims.get(MID, NAV) == (old if refused else new), out
         assert all(c.claims.get(MID, NAV) == old for r, c in cs.items() if r in ("R3", "R4", "R5"))
+
+
+def test_a_re_read_with_no_running_mission_s_claims_here_needs_no_quorum_of_answers() -> None:
+    """Claims of a stopped mission are answered by nobody: a robot paused to re-read (a holder
+    back, say) with only those must not wait for a quorum of answers that never comes (seen in
+    ``bench failover``: the next mission was never planned)."""
+    from ubswarm_mesh.mesh.coordinator import Phase
+
+    cs = world()
+    r3 = cs["R3"]
+    r3.runs[MID].phase = Phase.STOPPED
+    r3._resyncing = True
+    r3.on_caught_up(30.0, "", frozenset())
+    assert not r3.paused

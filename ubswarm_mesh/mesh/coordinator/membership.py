@@ -42,7 +42,7 @@ class Membership(State):
         not counted).  A re-read that only a minority answered (a partition, silent so far, came
         between) says nothing of what the majority decided meanwhile: it is tried again."""
         self._catching_up.pop(mission, None)
-        if (self._resyncing and answered is not None and self.claims.all()
+        if (self._resyncing and answered is not None and any(self.claims.count(m) for m in self._running())
                 and len((answered & self.p.fleet) | {self.rid}) < self.p.quorum):
             if self._resync_at is None:
                 self._resync_at = now + self.p.resync_s
@@ -118,7 +118,8 @@ class Membership(State):
                     self._rewatched.add((k, rid))
                     self._held_since[k] = (e, first, now)
             back = sorted(k for k, d in self._dropped.items()
-                          if rid in d.dropped and k not in self._disputes and self.claims.get(*k) == d.new)
+                          if rid in d.dropped and k not in self._disputes and self.claims.get(*k) == d.new
+                          and (r := self.runs.get(k[0])) is not None and r.active)
             for k in back:
                 # its work was given away while it was gone here: did a quorum take that decision?
                 self._disputes[k] = (self._dropped[k], set(), set())
