@@ -50,10 +50,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from .kb.model import WORK_DEVICES, DeviceClass, Fleet, Mission, Robot, SubTask, WorkType
+
+if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
 
 __all__ = [
     "MANIP_GAIN",
@@ -300,6 +302,8 @@ class UtilityMatrix:
 
 
 def _all_finite(name: str, arr: np.ndarray) -> None:
+    import numpy as np
+
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite numbers (found NaN or inf)")
 
@@ -317,6 +321,8 @@ def utility_matrix(
     the choice of rate source depending on the sub-task), so eq. 4 is one
     rank-6 product; distances and eligibility are elementwise.
     """
+    import numpy as np
+
     rs = tuple(robots.robots if isinstance(robots, Fleet) else robots)
     ss = tuple(mission.subtasks if subtasks is None else subtasks)
     t = _finite("t", t)

@@ -21,7 +21,6 @@ Register your own in your package's ``pyproject.toml``::
 from __future__ import annotations
 
 from collections.abc import Callable
-from importlib.metadata import entry_points
 from typing import Any
 
 from ..clock import Clock
@@ -38,10 +37,15 @@ HalFactory = Callable[..., Hal]
 
 def backends() -> dict[str, Any]:
     """Registered backend names -> their (not yet loaded) entry points."""
+    # lazy: importlib.metadata loads email, zipfile and csv (~2 MiB) that a plain peer never needs
+    from importlib.metadata import entry_points
+
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def _load(name: str) -> HalFactory:
+    if name == "kinematic":  # built in: no need to scan the installed packages' metadata
+        return make_kinematic
     found = backends()
     ep = found.get(name)
     if ep is None:

@@ -15,8 +15,6 @@ import random
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
-
 from ..clock import Clock
 from ..errors import DeviceFailed, HalError
 from ..kb.model import DeviceClass, Robot, WorkType
@@ -168,6 +166,8 @@ class KinematicHal(Hal):
             return self._range(self._th + off, _RANGE[dev.kind])
         if dev.kind == DeviceClass.CAMERA:
             level = self._rng.randint(90, 110)
+            import numpy as np  # lazy: a peer that never reads a camera does not load numpy (~15 MiB)
+
             return np.full((60, 80, 3), level, dtype=np.uint8)
         if dev.kind in (DeviceClass.GRIPPER, DeviceClass.ARM):
             return self._grip.get(device, False)

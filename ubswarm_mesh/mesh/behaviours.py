@@ -40,16 +40,16 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from importlib.metadata import entry_points
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from ..clock import Clock
 from ..errors import BehaviourError, DeviceFailed, HalError
 from ..hal.base import WHEELS, Hal
 from ..kb.model import DeviceClass, Mission, Pose, Robot, SubTask, WorkType
 from ..wire.messages import Claim, RobotState
+
+if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -178,6 +178,8 @@ class TeamLog:
 
 def behaviour_rng(seed: int, rid: str) -> np.random.Generator:
     """A robot's random stream for one run: the run's seed and the robot's id decide it."""
+    import numpy as np
+
     return np.random.default_rng([int(seed), sum(ord(c) for c in rid), 7])
 
 
@@ -185,9 +187,15 @@ def behaviour_rng(seed: int, rid: str) -> np.random.Generator:
 class RobotMemory:
     """One robot's memory of one mission, shared by the behaviours of its sub-tasks."""
 
-    rng: np.random.Generator
+    source: Any  # a numpy Generator, or a no-argument callable making it on first use (numpy stays unloaded)
     team: TeamLog = field(default_factory=TeamLog)
     store: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rng(self) -> np.random.Generator:
+        if callable(self.source):
+            self.source = self.source()
+        return self.source  # type: ignore[no-any-return]
 
 
 @dataclass(slots=True)
@@ -380,6 +388,8 @@ def register(name: str, factory: BehaviourFactory) -> None:
 
 
 def _known() -> list[str]:
+    from importlib.metadata import entry_points
+
     return sorted({*_REGISTRY, *(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))})
 
 
@@ -388,6 +398,8 @@ def factory_named(name: str) -> BehaviourFactory:
     found = _REGISTRY.get(name) or _LOADED.get(name)
     if found is not None:
         return found
+    from importlib.metadata import entry_points
+
     eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     try:
         if name in eps:

@@ -22,7 +22,7 @@ Two rules, applied where messages come in (docs/threat-model.md "Freshness"):
 from __future__ import annotations
 
 import dataclasses
-import secrets
+import os
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from typing import Any
@@ -39,12 +39,12 @@ RunOf = Callable[[str], "str | None"]  # mission -> the nonce of the run this pe
 
 def new_run_id() -> str:
     """A run's nonce: 64 random bits, in hex."""
-    return secrets.token_hex(8)
+    return os.urandom(8).hex()  # what secrets.token_hex(8) does, without loading hashlib/OpenSSL via hmac
 
 
 def new_boot_id() -> int:
     """A writer stream's id: 62 random bits, never 0 (0 is an unnumbered, older writer)."""
-    return secrets.randbits(62) | 1
+    return (int.from_bytes(os.urandom(8), "big") >> 2) | 1
 
 
 def run_of(body: Any) -> tuple[str, str] | None:

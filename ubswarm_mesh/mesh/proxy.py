@@ -21,6 +21,7 @@ Several proxies may share one session (a gateway): each has its own token, outbo
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import queue
@@ -252,7 +253,7 @@ class RobotProxy(Exchange, RobotIO):
         with self._mem_lock:
             mem = self._memories.get(mid)
             if mem is None:
-                mem = self._memories[mid] = RobotMemory(behaviour_rng(self.opts.seed, self.rid))
+                mem = self._memories[mid] = RobotMemory(functools.partial(behaviour_rng, self.opts.seed, self.rid))
                 running = self._answers.missions
                 for old in [m for m in self._memories if m not in running and m != mid][:-_MEMORIES_KEPT]:
                     del self._memories[old]  # a long-lived peer keeps the latest finished missions only

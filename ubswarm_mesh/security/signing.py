@@ -23,7 +23,6 @@ from __future__ import annotations
 import base64
 import binascii
 import functools
-import hashlib
 import os
 import threading
 from collections import OrderedDict
@@ -128,6 +127,8 @@ class SpecIssuers:
             data = signed_bytes(spec, self.swarm)
         except WireError as exc:
             return f"it cannot be encoded to check its seal ({exc})"
+        import hashlib  # lazy: only a sealed spec needs it (OpenSSL's libcrypto is ~3 MiB resident)
+
         memo = (self, spec.seal.cert, spec.seal.sig, hashlib.sha256(data).digest())
         with _lock:
             if memo in _checked:
