@@ -39,6 +39,17 @@ class Authority(State):
         ``late``: a catch-up answer, relayed by ``writer`` from what it accepted.  A refused
         claim changes nothing and returns one :class:`Refused` (:meth:`refusal`,
         :meth:`authority` say why)."""
+        cur = self.claims.get(claim.mission, claim.subtask)
+        if cur is not None and writer in self.p.fleet and (claim is cur or claim == cur):
+            run = self.runs.get(claim.mission)
+            if run is not None and (run.active or claim.state == ClaimState.DONE):
+                # a fleet robot's republication, or catch-up answer, of the claim held here (most
+                # claims heard): it passed every check when it was applied, and the path below
+                # would change nothing (a DONE held here takes no more acceptances); an answer
+                # still counts for a dispute
+                if late and self._disputes:
+                    self._count_dispute(claim, writer)
+                return []
         if supersedes(claim, self.claims.get(claim.mission, claim.subtask)):
             self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
         why = self.refusal(claim)
