@@ -170,3 +170,13 @@ def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # accepted was taken for one whose bidders lag (no redo, for ever)
     out = run_seed(seed)
     assert out.ok, [str(v) for v in out.violations]
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known: a finish counted done out of sight is redone (docs/limits.md)")
+@pytest.mark.parametrize("seed", [2270, 2456])
+def test_honest_seeds_that_declare_a_sub_task_done_twice_do_so_no_more(seed: int) -> None:
+    """Seeds 2270 of nine and 2456 of five (found past seed 1999): a finish accepted just before a
+    partition is counted done on the finisher's side and redone on the majority's.  Strict: the
+    day a rule fixes them, this fails and the limit comes out of the docs."""
+    assert not [v for v in run_seed(seed).violations if v.kind == "done_twice"]
