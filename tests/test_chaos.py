@@ -173,10 +173,12 @@ def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known: a finish counted done out of sight is redone (docs/limits.md)")
-@pytest.mark.parametrize("seed", [2270, 2456])
-def test_honest_seeds_that_declare_a_sub_task_done_twice_do_so_no_more(seed: int) -> None:
-    """Seeds 2270 of nine and 2456 of five (found past seed 1999): a finish accepted just before a
-    partition is counted done on the finisher's side and redone on the majority's.  Strict: the
-    day a rule fixes them, this fails and the limit comes out of the docs."""
-    assert not [v for v in run_seed(seed).violations if v.kind == "done_twice"]
+                   reason="known failing honest seeds, found past seed 1999 (docs/limits.md)")
+@pytest.mark.parametrize("seed", [2270, 2456, 5673, 6580, 7940])
+def test_honest_seeds_known_to_fail_keep_every_invariant(seed: int) -> None:
+    """Found this round by the first honest run past seed 1999 (seeds 0-9999), and failing on the
+    code of the round before too: 2270, 2456 and 6580 declare a sub-task done twice (a finish
+    accepted just before a partition is counted done on the finisher's side and redone on the
+    majority's), 5673 ends incomplete, 7940 has two robots working s2 for 0.75 s.  Strict: the
+    day a rule fixes one, this fails and its limit comes out of the docs."""
+    assert not run_seed(seed).violations
