@@ -42,14 +42,12 @@ class Membership(State):
         not counted).  A re-read that only a minority answered (a partition, silent so far, came
         between) says nothing of what the majority decided meanwhile: it is tried again."""
         self._catching_up.pop(mission, None)
-        if (self._resyncing and answered is not None and any(self.claims.count(m) for m in self._running())
-                and len((answered & self.p.fleet) | {self.rid}) < self.p.quorum):
+        n = self.p.quorum if answered is None else len((answered & self.p.fleet) | {self.rid})
+        if n < self.p.quorum and self._resyncing and any(self.claims.count(m) for m in self._running()):
             if self._resync_at is None:
                 self._resync_at = now + self.p.resync_s
-            return [self._say(LogLevel.INFO, "claims re-read from %d of %d needed; re-reading again",
-                              len((answered & self.p.fleet) | {self.rid}), self.p.quorum)]
-        out = self._settle_disputes(mission, now) if answered is None or len(
-            (answered & self.p.fleet) | {self.rid}) >= self.p.quorum else []
+            return [self._say(LogLevel.INFO, "claims re-read from %d of %d needed; re-reading again", n, self.p.quorum)]
+        out = self._settle_disputes(mission, now) if n >= self.p.quorum else []
         if self._resyncing:
             self._resyncing = False
             out.append(self._say(LogLevel.INFO, "claims re-read; resuming"))
