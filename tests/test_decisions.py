@@ -275,22 +275,3 @@ def test_a_re_read_with_no_running_mission_s_claims_here_needs_no_quorum_of_answ
     r3._resyncing = True
     r3.on_caught_up(30.0, "", frozenset())
     assert not r3.paused
-
-
-def test_a_decision_that_a_quorum_holds_is_re_read_once_however_often_its_dropped_holder_returns() -> None:
-    """A liar that held work, was dropped, and then flaps its token must not pause the others at
-    every return: the claim that dropped it is checked once, on its first return."""
-    cs = world()
-    r2 = cs["R2"]
-    call = crash_call_on(cs, "R2", 10.0)
-    (new,) = [c for c in published_claims_of(r2.on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3))
-              if c.subtask == NAV]
-    assert of(r2.on_join("R3", 15.4), fx.CatchUp) and r2.paused
-    for w in ("R4", "R5"):
-        r2.on_claim(new, w, 15.6, late=True)  # the others took it
-    r2.on_caught_up(15.7, "", frozenset({"R4", "R5"}))
-    assert not r2.paused and r2.claims.get(MID, NAV) == new
-    for t in (20.0, 30.0):
-        r2.on_leave("R3", t)
-        out = r2.on_join("R3", t + 1.0)
-        assert not r2.paused and not of(out, fx.CatchUp), out

@@ -50,7 +50,7 @@ class Authority(State):
                 if late and self._disputes:
                     self._count_dispute(claim, writer)
                 return []
-        if supersedes(claim, cur):
+        if supersedes(claim, self.claims.get(claim.mission, claim.subtask)):
             self.version += 1  # a claim that changes nothing here (a re-publication) leaves the answers be
         why = self.refusal(claim)
         mid = claim.mission
@@ -134,9 +134,6 @@ class Authority(State):
                 continue  # a re-read that began before the return, or a quorum still to answer: the next one
             del self._disputes[k]
             if len(held_old) < self.p.quorum:
-                # checked: it stands.  A later return of the same robot (a liar flapping its token)
-                # pauses nobody again for it
-                self._dropped.pop(k, None)
                 continue
             out.append(self._say(LogLevel.WARNING, "takes back epoch %d of %s/%s (%s): %s came back and %d of the "
                                  "others still hold epoch %d", d.new.epoch, *k, ",".join(d.new.holders),
