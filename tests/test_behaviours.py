@@ -137,3 +137,4 @@ def test_a_registered_factory_gets_its_robots_context_memory_and_team_news_on_a_
         assert any(isinstance(b, Claim) and b.mission == "notes" for b in heard), rid
         assert {b.robot for b in heard if isinstance(b, Sync)} == {c.rid for c in seen}, rid
     assert {e["robot"] for e in res.team if e["kind"] == "moving"} == {c.rid for c in seen}
+

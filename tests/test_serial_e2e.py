@@ -7,6 +7,7 @@ import random
 import threading
 import time
 from pathlib import Path
+from dataclasses import replace
 from typing import Any
 
 import pytest
@@ -15,8 +16,10 @@ from tests.firmware_tools import build_firmware_and_sim
 from ubswarm_mesh.clock import WallClock
 from ubswarm_mesh.errors import DeviceFailed, HalError, HalTimeoutError
 from ubswarm_mesh.hal import make_hal
-from ubswarm_mesh.kb.model import Device, DeviceClass, Robot
+from ubswarm_mesh.kb.model import Device, DeviceClass, Mission, Robot, SubTask, WorkType
+from ubswarm_mesh.mesh.behaviours import BehaviourContext, Odometry, RobotMemory, generic
 from ubswarm_mesh.serial.hal import SerialHal
+from ubswarm_mesh.wire.messages import RobotState
 from ubswarm_mesh.serial.simboard import SimBoard
 
 UID = "a1b2c3d4e5f60718"
@@ -188,6 +191,72 @@ def test_killing_the_simulator_is_a_board_loss_and_a_restart_reconnects(
         assert hal.link.reconnects == 1
     finally:
         again.stop()
+
+
+def test_a_request_the_board_loss_cuts_short_is_a_failed_device_never_a_line_error(
+    hal: SerialHal, board: SimBoard
+) -> None:
+    events: Events = hal.events  # type: ignore[attr-defined]
+    port = hal.link._port
+    assert port is not None
+    up_at_close: list[bool] = []
+    close = port.close
+
+    def spy_close() -> None:  # a request failing on the closed port must already find the board lost
+        up_at_close.append(hal.link.is_up)
+        close()
+
+    port.close = spy_close  # type: ignore[method-assign]
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def hammer() -> None:
+        while not stop.is_set():
+            try:
+                hal.write("pan", 90.0)
+                hal.read("front_us")
+            except HalError as exc:
+                errors.append(exc)
+
+    workers = [threading.Thread(target=hammer) for _ in range(3)]
+    for w in workers:
+        w.start()
+    try:
+        board.kill()
+        events.wait("board_lost")
+    finally:
+        stop.set()
+        for w in workers:
+            w.join(30)
+    assert up_at_close == [False]
+    assert errors and all(isinstance(e, DeviceFailed) for e in errors), [repr(e) for e in errors if
+                                                                       not isinstance(e, DeviceFailed)]
+
+
+def test_the_generic_behaviour_on_a_board_that_went_reports_its_failed_device_and_raises_nothing(
+    board: SimBoard
+) -> None:
+    for pin in (10, 11):
+        board.attach(pin, "servo")
+    r = robot(board.link)
+    r = replace(r, devices=(*r.devices, Device("wheel_left", DeviceClass.SERVO, "FS90R", (10,), 100.0),
+                            Device("wheel_right", DeviceClass.SERVO, "FS90R", (11,), 100.0)))
+    hal = SerialHal(r, WallClock(), timeout_s=5.0, reconnect_s=0.2)
+    events = Events()
+    hal.subscribe(events)
+    hal.open()
+    st = SubTask("range", frozenset({WorkType.SENSING}), 60.0, requires=frozenset({DeviceClass.ULTRASONIC}))
+    m = Mission("survey", "survey", (st,))
+    ctx = BehaviourContext(hal.robot, hal, WallClock(), m, st, Odometry(hal.robot.pose, 360, 0.03, 0.15), None,
+                           RobotMemory(lambda: None), ("U1",), 0.0)
+    step = generic(ctx)
+    assert step(0.0).state is RobotState.WORKING
+    board.kill()
+    events.wait("board_lost")
+    out = step(0.1)  # the proxy then ends the job; the stop hook's wheel stop finds the board gone too
+    assert out.failed == "front_us" and out.state is RobotState.FAILED
+    ctx.stop()
+    hal.close()
 
 
 def test_a_port_with_no_board_fails_the_handshake_with_a_clear_timeout() -> None:

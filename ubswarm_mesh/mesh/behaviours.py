@@ -315,8 +315,7 @@ class _Generic:
                         frac = max(0.0, 1.0 - dist / self._d0) if nav_only else 0.0
                         return Step(frac * (0.99 if nav_only else 0.0), RobotState.NAVIGATING, stuck=stuck)
             self._use_devices()
-        except DeviceFailed as exc:
-            ctx.hal.write(WHEELS, (0.0, 0.0))
+        except DeviceFailed as exc:  # the proxy ends the job, and its stop hook stops the wheels
             return Step(0.0, RobotState.FAILED, failed=exc.device or "?")
         if st.work == frozenset({WorkType.NAVIGATION}) and st.location is not None:
             return Step(1.0, RobotState.IDLE, done=True)

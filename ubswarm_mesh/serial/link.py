@@ -260,9 +260,11 @@ class BoardLink:
         with self._state_lock:
             if self._port is not port:
                 return  # already handled, or an old port
+            # down before the port closes: a request that fails on the closed port then finds the
+            # board lost (a failed device), not an error of the line
+            was_up = self._up.is_set()
+            self._up.clear()
         self._drop_port()
-        was_up = self._up.is_set()
-        self._up.clear()
         self._fail_pending(str(exc))
         if self._closing.is_set():
             return
