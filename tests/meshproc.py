@@ -1,7 +1,12 @@
 """Real robot proxies in real processes (``ubswarm peer``), for fault tests.
 
-Every process listens on its own free loopback port and connects to every
-other one, multicast scouting off; the test process joins as a tool peer.
+Every process listens on its own free loopback port and connects to the ones
+before it in one fixed order (the robots, then the tool, the supervisor and any
+other spare), multicast scouting and gossip off; the test process joins as a tool
+peer.  One side of each pair connects: with both dialling each other, Zenoh 1.x
+sometimes merges a thawed peer's reconnect into the stale transport, and that pair
+exchanges nothing again (about 1 thaw in 9 under load; eclipse-zenoh/zenoh#2806,
+#1886).  Gossip would dial the other way again.
 """
 
 from __future__ import annotations
@@ -102,11 +107,23 @@ class Swarm:
         ports = [*self.ports.values(), *self.spare]
         return [loopback_endpoint(p) for p in ports if p != exclude]
 
+    def before(self, port: int) -> list[str]:
+        """The endpoints a process on ``port`` dials: those before it in the fixed order."""
+        ports = [*self.ports.values(), *self.spare]
+        return [loopback_endpoint(p) for p in ports[:ports.index(port)]]
+
+    @property
+    def zenoh_config(self) -> Path:
+        path = self.tmp / "zenoh-no-gossip.json5"
+        if not path.exists():
+            path.write_text('{ scouting: { gossip: { enabled: false } } }\n')
+        return path
+
     def mesh_args(self, port: int) -> list[str]:
-        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port)]
+        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port), "--config", str(self.zenoh_config)]
         if self.lease is not None:  # None: no --lease, the processes' default
             out += ["--lease", str(self.lease)]
-        for ep in self.endpoints(exclude=port):
+        for ep in self.before(port):
             out += ["--connect", ep]
         return out
 
@@ -129,8 +146,8 @@ class Swarm:
     def tool(self) -> MissionControl:
         if self.session is None:
             port = self.spare[0]
-            cfg = MeshConfig(listen=(loopback_endpoint(port),), connect=tuple(self.endpoints(exclude=port)),
-                             lease_s=self.lease)
+            cfg = MeshConfig(listen=(loopback_endpoint(port),), connect=tuple(self.before(port)),
+                             lease_s=self.lease, config_file=str(self.zenoh_config))
             self.session = open_session(cfg)
         return MissionControl(self.session, self.keys, self.clock)
 
