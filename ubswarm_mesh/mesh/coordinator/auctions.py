@@ -123,9 +123,11 @@ class Auctions(State):
                 if (b.done_epoch, b.done_holders) == f:
                     self._ack(k, *f, b.robot)
             done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE, by=self.rid, counted=True)
-            if self.refusal(done) is None and len(self._acked(k, *f)) >= self.p.done_quorum:
+            reports = {b.robot for b in bids if (b.done_epoch, b.done_holders) == f} - {f[1][0]}
+            if self.refusal(done) is None and (len(self._acked(k, *f)) >= self.p.done_quorum
+                                               or len(reports) > self.p.liars):
                 return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by a majority); adopting it", mid, sid,
-                                  finished.done_holders[0]), *self._believe(done, self.rid, now)]
+                                  finished.done_holders[0]), *self._believe(done, self.rid, now, adopted=True)]
         # a done report was counted above, no veto.  More than ``liars`` vetoes block; fewer (one
         # liar's "the holder lives", when the fleet tolerates a liar) are outweighed only by a
         # majority that answered without one: an honest robot that still sees the holder is not

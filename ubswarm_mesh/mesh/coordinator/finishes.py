@@ -123,9 +123,10 @@ class Finishes(State):
                         f"({cur.state.value + ' at epoch ' + str(cur.epoch) if cur else 'none'}); "
                         f"{len(self._acked(k, claim.epoch, claim.holders))} of {self.p.done_quorum} acceptances")]
 
-    def _believe(self, claim: Claim, writer: str, now: float) -> list[Effect]:
-        """Done here if a majority's acceptances of ``claim``'s finish are known; this robot then
-        publishes its ``counted`` DONE (it checked them), so that robots that missed some reach it too."""
+    def _believe(self, claim: Claim, writer: str, now: float, *, adopted: bool = False) -> list[Effect]:
+        """Done here if a majority's acceptances of ``claim``'s finish are known (or a crash auction
+        ``adopted`` it); this robot then publishes its ``counted`` DONE (it checked them), so that
+        robots that missed some reach it too."""
         k = (claim.mission, claim.subtask)
         cur = self.claims.get(*k)
         if cur is not None and cur.state == ClaimState.DONE:
@@ -133,7 +134,7 @@ class Finishes(State):
         who = self._acked(k, claim.epoch, claim.holders)
         counted = {w for w, c in self._acks.get(k, {}).get((claim.epoch, claim.holders), {}).items() if c}
         # a majority's acceptances, or liars + 1 robots that each say they counted one (one is honest)
-        if len(who) < self.p.done_quorum and len(counted - {self.rid}) <= self.p.liars:
+        if not adopted and len(who) < self.p.done_quorum and len(counted - {self.rid}) <= self.p.liars:
             return []
         same = cur is not None and cur.epoch == claim.epoch and cur.holders == claim.holders
         done = replace(cur if same else claim, state=ClaimState.DONE, counted=True)  # type: ignore[arg-type]
