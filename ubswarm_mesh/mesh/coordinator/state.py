@@ -247,8 +247,8 @@ class State:
         self._doubted: dict[tuple[str, str], set[tuple[int, str]]] = {}  # its jobs' claims it re-read for
         self._dropped: dict[tuple[str, str], _Drop] = {}  # current claims that took work from live-less holders
         # claims re-read because a holder they dropped came back: key -> (the drop, the fleet robots
-        # that relayed its old claim, all that answered for the key)
-        self._disputes: dict[tuple[str, str], tuple[_Drop, set[str], set[str]]] = {}
+        # that relayed its old claim, all that answered for the key, those that relayed the new one)
+        self._disputes: dict[tuple[str, str], tuple[_Drop, set[str], set[str], set[str]]] = {}
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
