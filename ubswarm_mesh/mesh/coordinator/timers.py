@@ -55,7 +55,9 @@ class Timers(State):
             self.version += 1
             out += [self._say(LogLevel.WARNING, "not ticked for %.2f s; re-reading the claims before working",
                               now - self._last_tick), CatchUp(records=self._running())]
-        self._last_tick = now if self.jobs else None
+        # every tick counts, jobs or not: a claim queued while the process was frozen starts its job
+        # in the drain just before this tick, and that job must not move before the re-read either
+        self._last_tick = now
         fresh = self.has_quorum()
         if fresh and self._unfresh_since is not None:
             # quorum is back: what happened meanwhile is unknown here until the claims are re-read
@@ -98,7 +100,9 @@ class Timers(State):
             self._lag_unknown = ""
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
-            out.append(CatchUp(records=self._running()))
+            # and the records of missions known here by their claims only (a restart cut off while
+            # they ended): nothing else asks for them once their claims stop coming
+            out.append(CatchUp(records=self._running() + tuple(sorted(self._unknown))))
             out += self._republish(now, done_too=True)
         decide = fresh and self.is_auctioneer()
         for mid, run in sorted(self.runs.items()):
