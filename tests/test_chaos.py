@@ -162,23 +162,25 @@ def test_random_schedules_span_team_sizes_and_fault_kinds() -> None:
     assert random_schedule(7) == random_schedule(7)
 
 
-@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646])
+@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646, 2270, 2456, 6580, 540, 5673])
 def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # 706: a finish accepted by a minority; 2947: two initial plans across a partition, a stale
     # acceptance vetoing the winner's finish; 7658, 8354, 9425: a restarted robot learning every
     # claim done before the spec; 646: a crash auction whose bidders reported a finish they had
-    # accepted was taken for one whose bidders lag (no redo, for ever)
+    # accepted was taken for one whose bidders lag (no redo, for ever); 2270, 2456, 6580: a
+    # finish counted by a finisher cut off right after, redone by the majority's crash auction
+    # (done twice); 540: a decision taken back on answers sent before their robots took it; 5673:
+    # a robot restarted cut off while the mission ended, never asking for its record
     out = run_seed(seed)
     assert out.ok, [str(v) for v in out.violations]
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known failing honest seeds, found past seed 1999 (docs/limits.md)")
-@pytest.mark.parametrize("seed", [2270, 2456, 5673, 6580, 7940])
+@pytest.mark.parametrize("seed", [7940])
 def test_honest_seeds_known_to_fail_keep_every_invariant(seed: int) -> None:
-    """Found this round by the first honest run past seed 1999 (seeds 0-9999), and failing on the
-    code of the round before too: 2270, 2456 and 6580 declare a sub-task done twice (a finish
-    accepted just before a partition is counted done on the finisher's side and redone on the
-    majority's), 5673 ends incomplete, 7940 has two robots working s2 for 0.75 s.  Strict: the
-    day a rule fixes one, this fails and its limit comes out of the docs."""
+    """Found by the first honest run past seed 1999 (seeds 0-9999): 7940 has two robots working
+    s2 for 0.75 s (a robot restarted across a partition re-read its old claim from answers sent
+    before they took the new one).  Strict: the day a rule fixes it, this fails and its limit
+    comes out of the docs."""
     assert not run_seed(seed).violations

@@ -8,9 +8,10 @@ from dataclasses import replace
 from ubswarm_mesh.mesh import effects as fx
 from ubswarm_mesh.mesh.bids import bid_from
 from ubswarm_mesh.mesh.claims import decision_refusal
-from ubswarm_mesh.wire.messages import Bid, Claim
+from ubswarm_mesh.wire.messages import Bid, Claim, ClaimState
 
-from .test_coordinator import FLEET, MISSION, of
+from .test_coordinator import FLEET, MISSION, of, planned, starts
+from .test_coordinator import coord as honest_coord
 from .test_liars import MID, held, published_claims_of, r5s_turn, world
 
 NAV = "navigate"  # R3's first sub-task in the paper's plan
@@ -237,8 +238,11 @@ def test_the_watches_of_holders_cut_off_with_a_robot_restart_when_its_quorum_com
 def test_a_decision_a_quorum_refused_is_taken_back_when_the_holder_it_dropped_returns() -> None:
     """Seeds 2276 and 5109: the majority's auctioneer decided a crash auction just before it saw
     the holder return; the others had seen the return first and refused the claim, and the
-    decider worked under a claim only it held, beside the holder working under the old one."""
-    for refused in (True, False):
+    decider worked under a claim only it held, beside the holder working under the old one.
+    Seed 540: answers sent before their robots took the new claim, followed by the new claim
+    itself, are no refusal; taking it back then left the decider alone on the old claim."""
+    for case in ("refused", "taken", "stale answers"):
+        refused = case == "refused"
         cs = world()
         r2 = cs["R2"]
         old = held(cs, NAV)
@@ -254,12 +258,15 @@ def test_a_decision_a_quorum_refused_is_taken_back_when_the_holder_it_dropped_re
         for c in cs.values():
             if c.rid not in ("R2", "R3"):
                 c.on_claim(new, "R2", 15.5)  # refused by R4 and R5, as R3 is live for them
-        relayed = old if refused else new
+        relayed = new if case == "taken" else old
         for w in ("R3", "R4", "R5"):
             r2.on_claim(relayed, w, 15.6, late=True)
+        if case == "stale answers":
+            for w in ("R4", "R5"):  # as if they took the new claim after answering (relayed twice: liars = 1)
+                r2.on_claim(new, w, 15.65, late=True)
         out = r2.on_caught_up(15.7, "", frozenset({"R3", "R4", "R5"}))
         assert not r2.paused
-        assert r2.claims.get(MID, NAV) == (old if refused else new), out
+        assert r2.claims.get(MID, NAV) == (old if refused else new), (case, out)
         assert all(c.claims.get(MID, NAV) == old for r, c in cs.items() if r in ("R3", "R4", "R5"))
 
 
@@ -275,3 +282,46 @@ def test_a_re_read_with_no_running_mission_s_claims_here_needs_no_quorum_of_answ
     r3._resyncing = True
     r3.on_caught_up(30.0, "", frozenset())
     assert not r3.paused
+
+
+def test_an_honest_fleet_s_crash_auction_adopts_a_finish_one_bidder_accepted_instead_of_redoing_it() -> None:
+    """Seeds 2270, 2456 and 6580 (honest): the finisher counted a majority's acceptances and was
+    cut off right after, with most of them; the majority's crash auction knew fewer, redid the
+    work and declared it done at a second epoch.  A finish counted done needs a majority's
+    acceptances, and any majority answering the crash auction shares a robot with it: so one
+    acceptance among the answers is enough (liars = 0), as a Paxos proposer adopts the value a
+    quorum member accepted.  With a liar tolerated, liars + 1 such answers are needed."""
+    for liars in (0, 1):
+        cs = {r: honest_coord(r, liars=liars) for r in FLEET.ids}
+        planned(cs)
+        r3 = cs["R3"]
+        starts(r3, 1.0)
+        fin = r3.on_job_done(MID, NAV, 9.0)
+        (conf,) = of(fin, fx.Confirm)
+        for c in published_claims_of(fin):  # with a liar tolerated, its own DONE first (to R4 only)
+            cs["R4"].on_claim(c, "R3", 9.05)
+        cs["R4"].on_done_proposed(MID, NAV, conf.call, 9.1)  # R4 accepted; R3 is cut off with the rest
+        assert cs["R4"].snapshot().accepted.get((MID, NAV)) == (1, ("R3",))
+        call = crash_call_on(cs, "R2", 10.0)
+        out = cs["R2"].on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3)
+        claims = [c for c in published_claims_of(out) if c.subtask == NAV]
+        if liars == 0:
+            assert NAV in cs["R2"].claims.done(MID) and not [c for c in claims if c.epoch > 1], out
+        else:
+            assert NAV not in cs["R2"].claims.done(MID) and [c for c in claims if c.epoch == 2], out
+
+
+def test_a_robot_that_knows_a_mission_by_its_claims_only_asks_for_its_record_when_peers_come_back() -> None:
+    """Seed 5673: R01 restarted cut off and frozen while the mission ended; it heard its DONE
+    claims, never its spec or record, and once the claims stopped coming nothing asked again:
+    the mission never ended there."""
+    done = [replace(held(world(), s), state=ClaimState.DONE, counted=True) for s in MISSION.ids]
+    r1 = honest_coord("R1", live=())  # restarted, alone
+    r1.start(0.0)
+    for c in done:
+        r1.on_claim(c, "R3", 1.0)
+    assert MID not in r1.runs
+    r1.tick(30.0)
+    r1.on_join("R3", 40.0)  # the cut heals
+    asked = [e for e in r1.tick(40.0 + r1.p.resync_s) if isinstance(e, fx.CatchUp)]
+    assert any(MID in (e.records or ()) for e in asked), asked

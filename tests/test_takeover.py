@@ -12,7 +12,7 @@ from ubswarm_mesh.chaos import Fault, Schedule, World, random_schedule, run_sche
 from ubswarm_mesh.mesh import effects as fx
 from ubswarm_mesh.mesh.coordinator import Coordinator
 
-from .test_coordinator import FLEET, coord, of, planned, starts
+from .test_coordinator import FLEET, PLAN_STARTS, coord, of, planned, starts
 
 CLOSED = dict(closed_s=0.75, closed_wait_s=0.1)  # lease 1 s; orphan wait 5 s (test_coordinator's)
 
@@ -95,6 +95,19 @@ def test_a_robot_not_ticked_for_stall_s_rereads_before_working() -> None:
     r3.on_caught_up(3.1)
     r3.tick(3.2)
     assert r3.stepping
+
+
+def test_a_job_started_from_a_claim_queued_while_frozen_waits_for_the_re_read() -> None:
+    """A holder frozen before its claim reached it (idle, no job to tick) thawed, applied the
+    queued claim and stepped its new job once before it handled the departures queued after
+    it, which gave that work away (a thawed holder working under the old epoch)."""
+    cs = {r: coord(r, stall_s=0.5) for r in FLEET.ids}
+    r3 = cs["R3"]
+    r3.tick(0.2)  # idle: nothing to step
+    planned(cs, t=2.0)  # frozen from 0.2 to 2.0: the plan is applied as it thaws, in the drain
+    assert PLAN_STARTS.get(id(r3))  # its job started
+    out = r3.tick(2.0)
+    assert r3.paused and of(out, fx.CatchUp) and not r3.stepping
 
 
 def test_both_fault_kinds_keep_every_invariant() -> None:
