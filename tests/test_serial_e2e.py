@@ -6,8 +6,8 @@ import queue
 import random
 import threading
 import time
-from pathlib import Path
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -19,8 +19,8 @@ from ubswarm_mesh.hal import make_hal
 from ubswarm_mesh.kb.model import Device, DeviceClass, Mission, Robot, SubTask, WorkType
 from ubswarm_mesh.mesh.behaviours import BehaviourContext, Odometry, RobotMemory, generic
 from ubswarm_mesh.serial.hal import SerialHal
-from ubswarm_mesh.wire.messages import RobotState
 from ubswarm_mesh.serial.simboard import SimBoard
+from ubswarm_mesh.wire.messages import RobotState
 
 UID = "a1b2c3d4e5f60718"
 US, SONAR, SERVO = 7, 15, 9  # D7, A1, D9
