@@ -180,7 +180,8 @@ def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
 @pytest.mark.parametrize("seed", [7940])
 def test_honest_seeds_known_to_fail_keep_every_invariant(seed: int) -> None:
     """Found by the first honest run past seed 1999 (seeds 0-9999): 7940 has two robots working
-    s2 for 0.75 s (a robot restarted across a partition re-read its old claim from answers sent
-    before they took the new one).  Strict: the day a rule fixes it, this fails and its limit
-    comes out of the docs."""
+    s2 for 0.75 s.  A cut that is not a clean split left R07 and R12 linked to both sides; they
+    answered the crash auction of R01's s2 (R01 dead) on R02's side, then saw R01 restart and
+    refused R02's claim, so R01 re-read its own old claim from a quorum on its side.  Strict: the
+    day a rule fixes it, this fails and its limit comes out of the docs."""
     assert not run_seed(seed).violations
