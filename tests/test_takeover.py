@@ -35,16 +35,21 @@ def test_a_holder_whose_links_closed_is_reauctioned_after_the_pause_time() -> No
     assert calls and all(c.call.dead == {"R3"} for c in calls)
 
 
-def test_a_silent_cut_still_waits_lease_and_fence() -> None:
-    cs = {r: coord(r, **CLOSED) for r in FLEET.ids}
-    planned(cs)
-    r1 = cs["R1"]
-    r1.on_heard("R3", 9.0)  # nothing for a lease: its token went by a time-out
-    r1.on_leave("R3", 10.0)
-    assert r1.left["R3"] == (10.0, False)
-    r1.tick(10.0)
-    assert not crash_calls(r1, 14.9)
-    assert crash_calls(r1, 15.0)
+def test_a_silent_cut_waits_lease_and_fence_after_the_last_sign_and_a_lease_after_the_notice() -> None:
+    """Lease 4 s, fence 1 s, the silence noticed at 10 s (the wait before: lease + fence after the
+    notice, 15 s).  Last heard at 6 s: a lease after the notice (14 s), as the cut came before the
+    notice and the holder notices within a lease of it; last heard at 9.5 s: lease + fence after
+    that (14.5 s)."""
+    for heard, due in ((6.0, 14.0), (9.5, 14.5)):
+        cs = {r: coord(r, closed_s=0.3, closed_wait_s=0.1) for r in FLEET.ids}
+        planned(cs)
+        r1 = cs["R1"]
+        r1.on_heard("R3", heard)
+        r1.on_leave("R3", 10.0)
+        assert r1.left["R3"] == (10.0, False)
+        r1.tick(10.0)
+        assert not crash_calls(r1, due - 0.05), heard
+        assert crash_calls(r1, due), heard
 
 
 def test_a_departure_never_heard_from_or_with_the_rule_off_is_silent() -> None:

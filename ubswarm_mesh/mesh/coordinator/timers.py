@@ -230,14 +230,20 @@ class Timers(State):
         """When the work of the departed holders ``dead`` (orphaned since ``since``) may be
         re-auctioned.  When every one of them left by a close (its links closed: a dead process,
         or a live one that saw the same close at the same moment and paused at once), a pause
-        time plus a margin after the last of them left; otherwise (a silent cut, noticed a lease
-        after it happened, or a departure this robot did not see) ``orphan_wait_s`` (lease +
-        fence) after the orphan was seen.  Pure."""
+        time plus a margin after the last of them left.  When each left silently here (a silent
+        cut or a freeze, noticed a lease after it), ``orphan_wait_s`` (lease + fence) after its
+        last sign of life, and at least a lease after its departure was noticed: the cut came
+        before the notice, and the holder, cut then at the latest, noticed it within a lease
+        and paused.  Otherwise (a departure this robot did not see: a restart, a late claim; or
+        ``closed_s`` 0) ``orphan_wait_s`` after the orphan was seen.  Pure."""
         slow = since + self.p.orphan_wait_s
         gone = [self.left.get(h) for h in dead]
-        if not dead or self.p.closed_s <= 0 or any(g is None or not g[1] for g in gone):
-            return slow
-        return min(slow, max(g[0] for g in gone if g is not None) + self.p.closed_wait_s)
+        if not dead or self.p.closed_s <= 0 or any(g is None for g in gone):
+            return slow  # (closed_s 0: the host tells no close from a silence, nor heard times it can vouch for)
+        if all(g is not None and g[1] for g in gone):
+            return min(slow, max(g[0] for g in gone if g is not None) + self.p.closed_wait_s)
+        lease = self.p.orphan_wait_s - self.p.fence_s
+        return min(slow, max(max(self._last_sign(h) + self.p.orphan_wait_s, self.left[h][0] + lease) for h in dead))
 
     def next_deadline(self, now: float) -> float | None:
         """The earliest time after ``now`` at which :meth:`tick` has a timer to act on (an
