@@ -119,3 +119,13 @@ def test_ubswarm_chaos_replays_a_liar_seed_naming_its_liar() -> None:
     bad = subprocess.run([sys.executable, "-m", "ubswarm_mesh.cli.main", "chaos", "1", "--liars", "3", "--robots", "5"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "liar-free majority" in bad.stderr
+
+
+def test_with_closes_told_from_silent_cuts_one_liar_still_breaks_no_invariant() -> None:
+    """The liar mode with the proxy's close detection and stall check (``closes``): the silent-cut
+    wait counted from the holder's last status once let seed 2546 of nine declare s2 done twice
+    (a liar's finish four robots accepted, redone by a majority that knew those four), until a
+    crash auction adopted a finish more than ``liars`` of its answers accepted.  Seeds 0-199 too."""
+    bad = {s: [str(v) for v in o.violations] for s in [2546, *range(200)]
+           if not (o := run_liar_seed(s, 1, closes=True)).ok}
+    assert not bad, bad

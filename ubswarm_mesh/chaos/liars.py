@@ -201,15 +201,21 @@ class LiarChecker(Checker):
         return side, len(side) >= w.params.done_quorum
 
 
-def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = False):  # type: ignore[no-untyped-def]
+def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = False,  # type: ignore[no-untyped-def]
+                      closes: bool = False):
+    """One liar-mode schedule.  ``closes``: the coordinators tell a close from a silent cut (and
+    see stalls) as the honest mode's and a real proxy's do; by default every departure is silent."""
     from . import Outcome as RunOutcome
 
     checker = LiarChecker(liars=liars)
     fleet = frozenset(r.id for r in sched.robots)
-    from .sim import FENCE_S
+    from .sim import CLOSED_S, CLOSED_WAIT_S, FENCE_S, LEASE_S, STALL_S
 
+    closed = {} if not closes else {
+        "closed_s": CLOSED_S * min(sched.net.lease_of(r.id) for r in sched.robots) / LEASE_S,
+        "closed_wait_s": CLOSED_WAIT_S, "stall_s": STALL_S}
     params = Params(fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S, republish_s=3.0, resync_s=0.5,
-                    liars=max(1, len(liars)), entries=sched.robots)
+                    liars=max(1, len(liars)), entries=sched.robots, **closed)
     world = LiarWorld(sched, liars, trace=trace, observer=checker, params=params)
     world.run()
     checker.finish(world)
@@ -218,6 +224,7 @@ def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = F
                       checker.own_dones)
 
 
-def run_liar_seed(seed: int, liars: int, *, trace: bool = False, robots: int | None = None):  # type: ignore[no-untyped-def]
+def run_liar_seed(seed: int, liars: int, *, trace: bool = False, robots: int | None = None,  # type: ignore[no-untyped-def]
+                  closes: bool = False):
     sched = liar_schedule(seed, robots)
-    return run_liar_schedule(sched, pick_liars(sched, liars), trace=trace)
+    return run_liar_schedule(sched, pick_liars(sched, liars), trace=trace, closes=closes)
