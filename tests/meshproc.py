@@ -120,9 +120,9 @@ class Swarm:
         return path
 
     def mesh_args(self, port: int) -> list[str]:
-        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port), "--config", str(self.zenoh_config)]
-        if self.lease is not None:  # None: no --lease, the processes' default
-            out += ["--lease", str(self.lease)]
+        out = ["--swarm", self.swarm, "--listen", loopback_endpoint(port)]
+        if self.lease is not None:  # None: no --lease and no file (a file's lease would stand), the default
+            out += ["--lease", str(self.lease), "--config", str(self.zenoh_config)]
         for ep in self.before(port):
             out += ["--connect", ep]
         return out
