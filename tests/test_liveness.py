@@ -38,7 +38,7 @@ def ghost_events(effects: list) -> list[Event]:
             if isinstance(e.body, Event) and e.body.event == EventType.ERROR and "two tokens" in e.body.detail]
 
 
-def test_a_robot_whose_token_stays_but_whose_status_stops_leaves_silent_and_is_taken_over_slowly() -> None:
+def test_a_robot_whose_token_stays_but_whose_status_stops_leaves_silent_and_is_taken_over_as_a_silent_cut() -> None:
     r1 = swarm(**LIVE)["R1"]
     for t in (1.0, 5.0, 9.0):
         hear(r1, t)
@@ -52,9 +52,11 @@ def test_a_robot_whose_token_stays_but_whose_status_stops_leaves_silent_and_is_t
     assert r1.left["R3"] == (10.05, False)  # never a close: a silence says nothing of how it ended
     assert any("R3 left (silent): its token stays" in s for s in lines(out))
     assert of(out, fx.Journal) == [fx.Journal("declared_dead", holders=("R3",))]
-    hear(r1, 15.0, but=("R3",))
-    assert not crash_calls(r1, 15.0)  # lease + fence after the orphan was seen, as for a silent cut
-    calls = crash_calls(r1, 15.06)
+    hear(r1, 14.0, but=("R3",))
+    # as for a silent cut: lease + fence after its last status (14.0), and a lease (4 s of the
+    # orphan wait's 5) after its silence was noticed (14.05); not the whole wait after the notice
+    assert not crash_calls(r1, 14.0)
+    calls = crash_calls(r1, 14.06)
     assert calls and all(c.call.dead == {"R3"} for c in calls)
 
 
