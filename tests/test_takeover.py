@@ -141,3 +141,12 @@ def test_the_checker_catches_the_fast_wait_applied_to_silent_cuts() -> None:
     every_departure_a_close = replace(World(sched).params, closed_s=1e6)
     kinds = {v.kind for v in run_schedule(sched, params=every_departure_a_close).violations}
     assert "overlap" in kinds, kinds
+
+
+def test_a_step_frozen_between_its_tick_and_its_jobs_neither_steps_nor_reports() -> None:
+    """A SIGSTOP in the middle of a proxy's step: the tick's time was taken before the freeze, the
+    jobs' step and the status after it (a thawed holder's status said it worked under the old
+    epoch).  The coordinator tells the host the step was stalled; the next tick re-reads."""
+    c = coord("R3", stall_s=0.5)
+    assert not c.stalled(10.0, 10.4) and c.stalled(10.0, 10.6)
+    assert not coord("R3").stalled(10.0, 99.0)  # no stall_s (a driven proxy): never

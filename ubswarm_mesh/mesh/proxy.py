@@ -484,6 +484,8 @@ class RobotProxy(Exchange, RobotIO):
         overridden = self.hal_server.overridden() if self._jobs else frozenset()
         if overridden != c.overridden:  # the same set again changes nothing (and would bump the version)
             self._apply(c.on_overridden(overridden, now))
+        if c.stalled(now, self.clock.now()):
+            return  # frozen within this tick: no step, no status from before; the next tick re-reads
         if c.stepping:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))

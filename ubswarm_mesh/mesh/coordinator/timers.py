@@ -226,6 +226,13 @@ class Timers(State):
             out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)  # all it holds
         return out
 
+    def stalled(self, began: float, now: float) -> bool:
+        """Was a host's step that began at ``began`` (its tick's time) frozen for longer than
+        ``stall_s`` before ``now`` (a SIGSTOP between the tick and the jobs' step)?  Then it must
+        neither step the jobs nor publish a status built from before: the others may have given
+        the work away meanwhile, and the next tick re-reads the claims.  Pure."""
+        return bool(self.p.stall_s) and now - began > self.p.stall_s
+
     def orphan_due(self, dead: frozenset[str], since: float) -> float:
         """When the work of the departed holders ``dead`` (orphaned since ``since``) may be
         re-auctioned.  When every one of them left by a close (its links closed: a dead process,
