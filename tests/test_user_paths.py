@@ -238,3 +238,26 @@ def test_replies_do_not_advance_the_publication_sequence(tmp_path) -> None:
     box.send(Event("R1", EventType.LEFT))
     assert [codec.decode(p).seq for p in sent] == [1, 2]  # no gap for a subscriber to count as a loss
     assert reply.seq == 1
+
+
+def test_a_publication_is_stamped_with_the_time_its_body_tells_when_given() -> None:
+    """A proxy's status is stamped with its tick's time, not the send's: one built just before a
+    freeze and sent after it must not look newer than the state it tells."""
+    from ubswarm_mesh.clock import ManualClock
+    from ubswarm_mesh.keys import Keys
+    from ubswarm_mesh.mesh.outbox import Outbox
+    from ubswarm_mesh.wire import codec
+    from ubswarm_mesh.wire.messages import Event, EventType
+
+    sent: list[bytes] = []
+
+    class Sink:
+        def publish(self, key, payload, qos):  # noqa: ANN001 - a real implementation of publish()
+            sent.append(payload)
+
+    clock = ManualClock()
+    clock.advance(100.0)
+    box = Outbox(Sink(), Keys("s"), "R1", clock)
+    box.send(Event("R1", EventType.JOINED), at=42.0)
+    box.send(Event("R1", EventType.LEFT))
+    assert [codec.decode(p).ts for p in sent] == [42.0, 100.0]

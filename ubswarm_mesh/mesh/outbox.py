@@ -68,9 +68,10 @@ class Outbox:
     def _stamped(self, body: Any) -> Any:
         return body if self.run_of is None else stamp(body, self.run_of)
 
-    def envelope(self, body: Any, **kw: Any) -> Envelope:
-        """The next publication's envelope."""
-        return codec.envelope(self._stamped(body), self.origin, self._next(), self.clock.now(), boot=self.boot, **kw)
+    def envelope(self, body: Any, *, at: float | None = None, **kw: Any) -> Envelope:
+        """The next publication's envelope, stamped ``at`` (the time its body describes; now by default)."""
+        ts = self.clock.now() if at is None else at
+        return codec.envelope(self._stamped(body), self.origin, self._next(), ts, boot=self.boot, **kw)
 
     def encode(self, body: Any, **kw: Any) -> bytes:
         """An encoded reply to a query (numbered with the last publication's sequence)."""

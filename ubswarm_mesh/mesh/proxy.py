@@ -493,7 +493,7 @@ class RobotProxy(Exchange, RobotIO):
             self._last_status = now
             view = self._view()  # one battery read serves the utilities and the status
             self._apply(c.on_view(view, now))
-            self._publish_status(view.battery_mah)
+            self._publish_status(view.battery_mah, at=now)
 
     # -------------------------------------------------------------- answering
 

@@ -160,10 +160,12 @@ class RobotIO:
             getattr(self.clock, "speed", 1.0), tuple(sorted(self.coord.suspects))[:MAX_STATUS_HELD],
         )
 
-    def _publish_status(self, battery: float | None = None) -> None:
+    def _publish_status(self, battery: float | None = None, at: float | None = None) -> None:
+        """The status, stamped ``at``: the tick whose state it tells (a status built before a freeze
+        and sent after it must not look newer than it is)."""
         status = self._status(battery)
         self._last_sent = (status, self._last_sent[1])  # one reference swap: read by the queryable
-        self.outbox.send(status, rate_hz=self.opts.status_hz)
+        self.outbox.send(status, rate_hz=self.opts.status_hz, at=at)
 
     def _scan(self) -> tuple[DeviceInfo, ...]:
         try:
