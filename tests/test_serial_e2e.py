@@ -245,18 +245,20 @@ def test_the_generic_behaviour_on_a_board_that_went_reports_its_failed_device_an
     events = Events()
     hal.subscribe(events)
     hal.open()
-    st = SubTask("range", frozenset({WorkType.SENSING}), 60.0, requires=frozenset({DeviceClass.ULTRASONIC}))
-    m = Mission("survey", "survey", (st,))
-    ctx = BehaviourContext(hal.robot, hal, WallClock(), m, st, Odometry(hal.robot.pose, 360, 0.03, 0.15), None,
-                           RobotMemory(lambda: None), ("U1",), 0.0)
-    step = generic(ctx)
-    assert step(0.0).state is RobotState.WORKING
-    board.kill()
-    events.wait("board_lost")
-    out = step(0.1)  # the proxy then ends the job; the stop hook's wheel stop finds the board gone too
-    assert out.failed == "front_us" and out.state is RobotState.FAILED
-    ctx.stop()
-    hal.close()
+    try:
+        st = SubTask("range", frozenset({WorkType.SENSING}), 60.0, requires=frozenset({DeviceClass.ULTRASONIC}))
+        m = Mission("survey", "survey", (st,))
+        ctx = BehaviourContext(hal.robot, hal, WallClock(), m, st, Odometry(hal.robot.pose, 360, 0.03, 0.15), None,
+                               RobotMemory(lambda: None), ("U1",), 0.0)
+        step = generic(ctx)
+        assert step(0.0).state is RobotState.WORKING
+        board.kill()
+        events.wait("board_lost")
+        out = step(0.1)  # the proxy then ends the job; the stop hook's wheel stop finds the board gone too
+        assert out.failed == "front_us" and out.state is RobotState.FAILED
+        ctx.stop()
+    finally:
+        hal.close()
 
 
 def test_a_port_with_no_board_fails_the_handshake_with_a_clear_timeout() -> None:

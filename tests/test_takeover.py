@@ -143,7 +143,7 @@ def test_the_checker_catches_the_fast_wait_applied_to_silent_cuts() -> None:
     assert "overlap" in kinds, kinds
 
 
-def test_a_step_frozen_between_its_tick_and_its_jobs_neither_steps_nor_reports() -> None:
+def test_a_step_frozen_for_longer_than_stall_s_after_its_tick_is_stalled() -> None:
     """A SIGSTOP in the middle of a proxy's step: the tick's time was taken before the freeze, the
     jobs' step and the status after it (a thawed holder's status said it worked under the old
     epoch).  The coordinator tells the host the step was stalled; the next tick re-reads."""

@@ -209,13 +209,10 @@ def run_liar_schedule(sched: Schedule, liars: frozenset[str], *, trace: bool = F
 
     checker = LiarChecker(liars=liars)
     fleet = frozenset(r.id for r in sched.robots)
-    from .sim import CLOSED_S, CLOSED_WAIT_S, FENCE_S, LEASE_S, STALL_S
+    from .sim import FENCE_S, close_timing
 
-    closed = {} if not closes else {
-        "closed_s": CLOSED_S * min(sched.net.lease_of(r.id) for r in sched.robots) / LEASE_S,
-        "closed_wait_s": CLOSED_WAIT_S, "stall_s": STALL_S}
     params = Params(fleet, fence_s=FENCE_S, orphan_wait_s=sched.net.lease_s + FENCE_S, republish_s=3.0, resync_s=0.5,
-                    liars=max(1, len(liars)), entries=sched.robots, **closed)
+                    liars=max(1, len(liars)), entries=sched.robots, **(close_timing(sched.net) if closes else {}))
     world = LiarWorld(sched, liars, trace=trace, observer=checker, params=params)
     world.run()
     checker.finish(world)

@@ -109,6 +109,13 @@ class Schedule:
 _KINDS = (DeviceClass.CAMERA, DeviceClass.ARM, DeviceClass.ULTRASONIC)
 
 
+def close_timing(net: Net) -> dict[str, float]:
+    """What a proxy's host gives its coordinator to tell a close from a silent cut and to see a
+    stall, for ``net``'s leases: a close is told apart below the shortest lease."""
+    shortest = min((net.lease_s, *(lease for _, lease in net.leases)))
+    return {"closed_s": CLOSED_S * shortest / LEASE_S, "closed_wait_s": CLOSED_WAIT_S, "stall_s": STALL_S}
+
+
 def make_fleet(rng: random.Random, n: int) -> tuple[Robot, ...]:
     robots = []
     for i in range(n):
@@ -212,10 +219,9 @@ class World:
         self._n = 0
         self.fleet = frozenset(r.id for r in sched.robots)
         leases = [sched.net.lease_s, *(lease for _, lease in sched.net.leases)]
-        # the slow wait covers the longest lease; a close is told apart below the shortest
+        # the slow wait covers the longest lease
         self.params = params or Params(self.fleet, fence_s=FENCE_S, orphan_wait_s=max(leases) + FENCE_S,
-                                       republish_s=3.0, resync_s=0.5, closed_s=CLOSED_S * min(leases) / LEASE_S,
-                                       closed_wait_s=CLOSED_WAIT_S, stall_s=STALL_S,
+                                       republish_s=3.0, resync_s=0.5, **close_timing(sched.net),
                                        liars=0)  # an honest fleet's file (liars = 0): a majority finishes
         self._changed: dict[tuple[str, str], float] = {}  # (a, b) -> when a's sight of b last changed
         self.nodes: dict[str, _Node] = {r.id: self._fresh(r) for r in sched.robots}

@@ -115,19 +115,21 @@ class Auctions(State):
         answered = {b.robot for b in bids} | {self.rid}
         finished = max((b for b in bids if b.done_epoch > 0 and b.done_holders), key=lambda b: b.done_epoch, default=None)
         if finished is not None and a.reason in (CallReason.CRASH, CallReason.UNASSIGNED) and (cur is None or cur.epoch <= finished.done_epoch):
-            # someone accepted a finish of it: adopted (redo nothing) only when a majority's own
-            # acceptances are known, the bidders' reports each counting as its bidder's; else the
-            # work is redone (one bidder's word finishes nothing)
+            # someone accepted a finish of it: adopted (redo nothing) when a majority's acceptances
+            # are known (each report counts as its bidder's), or when more than ``liars`` bidders
+            # other than the finisher report it (one is honest): a finish counted done had a
+            # majority's acceptances, and any quorum answering shares a robot with that majority,
+            # so redoing it would make it done twice; else the work is redone
             f = (finished.done_epoch, finished.done_holders)
-            for b in bids:
-                if (b.done_epoch, b.done_holders) == f:
-                    self._ack(k, *f, b.robot)
+            reports = {b.robot for b in bids if (b.done_epoch, b.done_holders) == f}
+            for r in reports:
+                self._ack(k, *f, r)
             done = Claim(mid, sid, finished.done_holders, 0.0, finished.done_epoch, ClaimState.DONE, by=self.rid, counted=True)
-            reports = {b.robot for b in bids if (b.done_epoch, b.done_holders) == f} - {f[1][0]}
             if self.refusal(done) is None and (len(self._acked(k, *f)) >= self.p.done_quorum
-                                               or len(reports) > self.p.liars):
-                return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by a majority); adopting it", mid, sid,
-                                  finished.done_holders[0]), *self._believe(done, self.rid, now, adopted=True)]
+                                               or len(reports - {f[1][0]}) > self.p.liars):
+                return [self._say(LogLevel.INFO, "%s/%s was finished by %s (accepted by %d of its answers); adopting it",
+                                  mid, sid, finished.done_holders[0], len(reports)),
+                        *self._believe(done, self.rid, now, adopted=True)]
         # a done report was counted above, no veto.  More than ``liars`` vetoes block; fewer (one
         # liar's "the holder lives", when the fleet tolerates a liar) are outweighed only by a
         # majority that answered without one: an honest robot that still sees the holder is not

@@ -110,18 +110,18 @@ class Authority(State):
     def _count_dispute(self, claim: Claim, writer: str) -> None:
         """A catch-up answer for a claim re-read because a holder it dropped came back: count its
         relayer as holding the claim that was replaced, or the new one."""
-        got = self._disputes.get((claim.mission, claim.subtask))
-        if got is not None and writer in self.p.fleet and writer != self.rid:
-            old = got[0].old
-            got[2].add(writer)
+        d = self._disputes.get((claim.mission, claim.subtask))
+        if d is not None and writer in self.p.fleet and writer != self.rid:
+            old = d.drop.old
+            d.answered.add(writer)
             # each answerer counts for what it relayed last: an answer sent before it took the new
             # claim, followed by the new claim, is no refusal
             if (claim.epoch, claim.state, claim.holders, claim.by) == (old.epoch, old.state, old.holders, old.by):
-                got[1].add(writer)
-                got[3].discard(writer)
-            elif claim == got[0].new:
-                got[3].add(writer)
-                got[1].discard(writer)
+                d.held_old.add(writer)
+                d.held_new.discard(writer)
+            elif claim == d.drop.new:
+                d.held_new.add(writer)
+                d.held_old.discard(writer)
 
     def _settle_disputes(self, mission: str, now: float) -> list[Effect]:
         """After a re-read from a quorum: a claim that dropped a holder since come back is taken
@@ -132,20 +132,21 @@ class Authority(State):
         and takes it back too.  A quorum relaying the old claim has at most ``liars`` liars in
         it: more than half the honest robots refused the new one."""
         out: list[Effect] = []
-        for k, (d, held_old, answered, held_new) in list(self._disputes.items()):
+        for k, dispute in list(self._disputes.items()):
+            d = dispute.drop
             if self.claims.get(*k) != d.new:
                 del self._disputes[k]  # it moved on meanwhile
                 continue
-            if (mission and k[0] != mission) or len(answered | {self.rid}) < self.p.quorum:
+            if (mission and k[0] != mission) or len(dispute.answered | {self.rid}) < self.p.quorum:
                 continue  # a re-read that began before the return, or a quorum still to answer: the next one
             del self._disputes[k]
-            if len(held_old) < self.p.quorum or len(held_new) > self.p.liars:
+            if len(dispute.held_old) < self.p.quorum or len(dispute.held_new) > self.p.liars:
                 # an answer older than the claim is no refusal of it: once others relay the new
                 # claim it is spreading, and taking it back would split the fleet
                 continue
             out.append(self._say(LogLevel.WARNING, "takes back epoch %d of %s/%s (%s): %s came back and %d of the "
                                  "others still hold epoch %d", d.new.epoch, *k, ",".join(d.new.holders),
-                                 ",".join(sorted(d.dropped & self.live)), len(held_old), d.old.epoch))
+                                 ",".join(sorted(d.dropped & self.live)), len(dispute.held_old), d.old.epoch))
             self.version += 1
             # applied afresh over nothing: the jobs, the watch and the record follow the old claim
             self.claims.discard(*k)

@@ -19,7 +19,7 @@ from ..effects import (
     Publish,
     StopWheels,
 )
-from .state import State, _changes
+from .state import State, _changes, _Dispute
 
 
 class Membership(State):
@@ -120,7 +120,7 @@ class Membership(State):
                           and (r := self.runs.get(k[0])) is not None and r.active)
             for k in back:
                 # its work was given away while it was gone here: did a quorum take that decision?
-                self._disputes[k] = (self._dropped[k], set(), set(), set())
+                self._disputes[k] = _Dispute(self._dropped[k])
             if back:
                 out += (self._pause_to_reread(LogLevel.INFO, "%s is back, whose work of %s was given away",
                                               rid, ", ".join(f"{m}/{s}" for m, s in back))

@@ -202,6 +202,16 @@ class _Drop:
     dropped: frozenset[str]
 
 
+@dataclass(slots=True)
+class _Dispute:
+    """A claim re-read because a holder it dropped came back: what the re-read's answers said."""
+
+    drop: _Drop
+    held_old: set[str] = field(default_factory=set)  # fleet robots whose last answer relayed the claim replaced
+    held_new: set[str] = field(default_factory=set)  # those whose last answer relayed the new one
+    answered: set[str] = field(default_factory=set)  # all that answered for the key
+
+
 def _moved(new: float, old: float) -> bool:
     """Has a fitness changed enough to tell the others (2 %, or eligibility)?"""
     if (new > 0) != (old > 0):
@@ -246,9 +256,7 @@ class State:
         self._rewatched: set[tuple[tuple[str, str], str]] = set()  # (key, holder) watches restarted on a return
         self._doubted: dict[tuple[str, str], set[tuple[int, str]]] = {}  # its jobs' claims it re-read for
         self._dropped: dict[tuple[str, str], _Drop] = {}  # current claims that took work from live-less holders
-        # claims re-read because a holder they dropped came back: key -> (the drop, the fleet robots
-        # that relayed its old claim, all that answered for the key, those that relayed the new one)
-        self._disputes: dict[tuple[str, str], tuple[_Drop, set[str], set[str], set[str]]] = {}
+        self._disputes: dict[tuple[str, str], _Dispute] = {}  # claims re-read as a holder they dropped came back
         self.unrunnable: set[str] = set()  # behaviours this machine cannot load: it bids for none of their sub-tasks
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped

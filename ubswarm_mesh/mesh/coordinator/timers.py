@@ -244,13 +244,13 @@ class Timers(State):
         and paused.  Otherwise (a departure this robot did not see: a restart, a late claim; or
         ``closed_s`` 0) ``orphan_wait_s`` after the orphan was seen.  Pure."""
         slow = since + self.p.orphan_wait_s
-        gone = [self.left.get(h) for h in dead]
-        if not dead or self.p.closed_s <= 0 or any(g is None for g in gone):
+        if not dead or self.p.closed_s <= 0 or any(h not in self.left for h in dead):
             return slow  # (closed_s 0: the host tells no close from a silence, nor heard times it can vouch for)
-        if all(g is not None and g[1] for g in gone):
-            return min(slow, max(g[0] for g in gone if g is not None) + self.p.closed_wait_s)
+        gone = {h: self.left[h] for h in dead}  # when it left here, and whether by a close
+        if all(closed for _, closed in gone.values()):
+            return min(slow, max(at for at, _ in gone.values()) + self.p.closed_wait_s)
         lease = self.p.orphan_wait_s - self.p.fence_s
-        return min(slow, max(max(self._last_sign(h) + self.p.orphan_wait_s, self.left[h][0] + lease) for h in dead))
+        return min(slow, max(max(self._last_sign(h) + self.p.orphan_wait_s, at + lease) for h, (at, _) in gone.items()))
 
     def next_deadline(self, now: float) -> float | None:
         """The earliest time after ``now`` at which :meth:`tick` has a timer to act on (an
