@@ -60,6 +60,24 @@ def test_a_robot_whose_token_stays_but_whose_status_stops_leaves_silent_and_is_t
     assert calls and all(c.call.dead == {"R3"} for c in calls)
 
 
+def test_a_robot_that_was_frozen_itself_reports_no_copy_of_the_tokens_it_kept_seeing() -> None:
+    """Tried by hand: five peers from a shell loop, one SIGSTOPped for 6 s.  As it thawed it
+    reported "two tokens" for every other robot: their statuses stopped only because it was not
+    listening.  Its own freeze (not ticked for stall_s) restarts the copy watch; the robots
+    still silent a ghost_s after it thawed are reported, as before."""
+    r1 = swarm(**LIVE, stall_s=0.5)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    out = r1.tick(20.0)  # frozen from 9 to 20: every other status is 11 s old
+    assert not ghost_events(out) and not any(r1.ghosts.values())
+    reported = []
+    for i in range(1, 11):  # ticking again at its status period, hearing all but R3
+        hear(r1, 20.0 + 0.5 * i, but=("R3",))
+        reported += [(20.0 + 0.5 * i, e) for e in ghost_events(r1.tick(20.0 + 0.5 * i))]
+    # R3 still silent a ghost_s after the thaw: a copy, reported once
+    assert [(t, "two tokens for R3" in e.detail) for t, e in reported] == [(24.5, True)]
+
+
 def test_a_token_that_outlives_its_robots_status_is_reported_as_a_copy_once() -> None:
     r1 = swarm(**LIVE)["R1"]
     hear(r1, 9.0)
@@ -144,3 +162,16 @@ def test_with_the_bound_off_a_token_alone_is_life_as_before() -> None:
 def test_bad_liveness_bounds_are_one_clear_error(kw: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         Params(IDS, **kw)
+
+
+def test_a_proxy_s_stall_bound_outlasts_an_idle_loop_s_status_period_and_never_a_lease() -> None:
+    """An idle proxy steps at its statuses: a gap of one status period is no freeze (else every job
+    an idle robot starts would wait for a re-read), and a freeze of a lease could have lost work."""
+    from ubswarm_mesh.mesh.options import ProxyOptions, coordinator_params
+
+    def stall(lease: float, hz: float) -> float:
+        return coordinator_params(ProxyOptions(lease_s=lease, status_hz=hz), IDS, IDS, 1.0, None).stall_s
+
+    assert stall(1.0, 2.0) == pytest.approx(0.75)  # the loopback default: above the 0.5 s status period
+    assert stall(4.0, 2.0) == pytest.approx(2.0)  # half a lease
+    assert stall(1.0, 0.1) == pytest.approx(1.0)  # never more than a lease

@@ -72,7 +72,10 @@ def coordinator_params(o: ProxyOptions, fleet: Fleet | Sequence[str], ids: froze
         # process or silent cut"); a driven run has no lease (a kill is seen at once)
         closed_s=0.0 if o.driven else 0.75 * o.lease_s * speed,
         closed_wait_s=0.0 if o.driven else CLOSED_WAIT_S * speed,
-        stall_s=0.0 if o.driven else 0.5 * o.lease_s * speed,
+        # not ticked for longer than a lease's half (or an idle loop's status period and a half, up
+        # to the lease: an idle proxy steps at its statuses) is a freeze; shorter cannot have lost
+        # work, which the others re-auction a lease after noticing a silence a lease long
+        stall_s=0.0 if o.driven else min(o.lease_s, max(0.5 * o.lease_s, 1.5 / o.status_hz)) * speed,
         # a token still there a lease plus twice that bound after its robot's last status is a
         # copy (a process's own token goes within a lease of its last message); a driven run
         # has no statuses on a network

@@ -181,6 +181,8 @@ class Membership(State):
         reported as a second copy of it, once per copy (``ghosts``).  Called by ``tick``."""
         if self.p.silent_s <= 0:
             return []
+        if self.p.stall_s and self._last_tick is not None and now - self._last_tick > self.p.stall_s:
+            self._awake_since = now  # frozen itself: the others' silence across its freeze is its own
         out: list[Effect] = []
         for rid in sorted(self.tokens):
             quiet = now - self._last_sign(rid)
@@ -191,7 +193,8 @@ class Membership(State):
                 continue
             if rid in self.live:
                 out += self._went(rid, now, False, f"(silent): its token stays, but no status came for {quiet:.1f} s")
-            if self.p.ghost_s and quiet > self.p.ghost_s and rid not in self._ghosted:
+            if self.p.ghost_s and now - max(self._last_sign(rid), self._awake_since) > self.p.ghost_s \
+                    and rid not in self._ghosted:
                 self._ghosted.add(rid)
                 self.ghosts[rid] += 1
                 detail = (f"two tokens for {rid}: its token outlived its last status by {quiet:.1f} s, longer than "
@@ -212,7 +215,7 @@ class Membership(State):
             if rid in self.live:
                 at.append(last + self.p.silent_s + 1e-9)
             elif self.p.ghost_s and rid not in self._ghosted:
-                at.append(last + self.p.ghost_s + 1e-9)
+                at.append(max(last, self._awake_since) + self.p.ghost_s + 1e-9)
         return at
 
     def _pause_if_no_quorum(self, now: float) -> list[Effect]:

@@ -241,6 +241,7 @@ class State:
         self.heard: dict[str, float] = {}  # fleet robot -> when the host last heard a message from it
         self.left: dict[str, tuple[float, bool]] = {}  # fleet robot -> (when its token went, by a close?)
         self._last_tick: float | None = None
+        self._awake_since = -math.inf  # the end of its own last freeze (a tick after stall_s): the copy watch restarts
         self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
         self.cut_off = False
         self._inflight: dict[int, _Auction] = {}
