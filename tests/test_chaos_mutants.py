@@ -1,5 +1,6 @@
 """Each invariant of the chaos checker bites: a coordinator with one rule deleted (monkeypatched)
-breaks it on a seed where the real coordinator keeps every invariant."""
+breaks it on a seed where the real coordinator keeps every invariant, on the simulator's own host
+and on the production proxy (chaos/hosted.py)."""
 
 from __future__ import annotations
 
@@ -53,9 +54,11 @@ def orphans_kept(mp: pytest.MonkeyPatch) -> None:
     (no_catch_up, 0, "disagree"),
     (orphans_kept, 2, "incomplete"),
 ], ids=lambda x: getattr(x, "__name__", str(x)))
+@pytest.mark.parametrize("host", ["core", "proxy"])
 def test_the_checker_catches_a_coordinator_without_the_rule(
-        mutant: Callable[[pytest.MonkeyPatch], None], seed: int, kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    assert run_seed(seed).ok  # the real protocol keeps every invariant on this seed
+        mutant: Callable[[pytest.MonkeyPatch], None], seed: int, kind: str, host: str,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    assert run_seed(seed, host=host).ok  # the real protocol keeps every invariant on this seed
     mutant(monkeypatch)
-    kinds = {v.kind for v in run_seed(seed).violations}
+    kinds = {v.kind for v in run_seed(seed, host=host).violations}
     assert kind in kinds, kinds

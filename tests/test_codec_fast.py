@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from tests.test_codec_fuzz import FUZZ, GARBAGE, _nodes, _set, envelopes
 from ubswarm_mesh.errors import WireError
 from ubswarm_mesh.wire import codec
-from ubswarm_mesh.wire.messages import HalOp, HalReply, HalRequest, Kind
+from ubswarm_mesh.wire.messages import Bid, Claim, Envelope, HalOp, HalReply, HalRequest, Kind
 
 # values a field may be swapped for: wrong types, out-of-range numbers, bad names, enum look-alikes
 SWAPS = [None, True, False, 0, -1, 1, 2, 1 << 64, -(1 << 63) - 1, 1.5, float("nan"), float("inf"), "", "x", "a b",
@@ -76,3 +76,46 @@ def test_the_remote_hal_messages_take_the_specialised_path(deadline):
         e = codec.envelope(body, "R1", 3, 1.0, kind=Kind.REQUEST_REPLY, deadline=deadline)
         m = codec._fast_encode(e)  # raises when it declines
         assert codec._fast_decode(msgpack.unpackb(msgpack.packb(m), raw=False), 0.0) == e
+
+
+# --- the memo of converted bodies (claims, rounds, records, specs) --------------------------------
+
+def _claim_env(utility: float = 3.0, seq: int = 1) -> Envelope:
+    bids = tuple(Bid(f"R{i}", "m", "s0", float(i), 1.0) for i in range(1, 21))
+    return codec.envelope(Claim("m", "s0", ("R1",), utility, 2, by="R1", bids=bids), "R1", seq, 10.0 + seq, boot=7)
+
+
+def test_a_remembered_claim_encodes_to_the_bytes_a_fresh_conversion_gives(monkeypatch: pytest.MonkeyPatch) -> None:
+    first, again = codec.encode(_claim_env()), codec.encode(_claim_env())  # the second from the memo
+    monkeypatch.setattr(codec, "_MEMO", codec._Memo())
+    assert first == again == codec.encode(_claim_env())
+
+
+def test_a_remembered_decoding_serves_only_the_very_same_body_bytes() -> None:
+    env = codec.decode(codec.encode(_claim_env(seq=1)))
+    assert codec.decode(codec.encode(_claim_env(seq=2))).body == env.body  # a republication: other header, same body
+    m = msgpack.unpackb(codec.encode(_claim_env(seq=3)), raw=False)
+    m["body"]["bids"][4]["utility"] = 99.0  # one bid changed, the rest as remembered
+    changed = codec.decode(msgpack.packb(m, use_bin_type=True))
+    assert changed.body.bids[4].utility == 99.0 and changed.body != env.body
+
+
+def test_a_body_that_does_not_decode_is_not_remembered(monkeypatch: pytest.MonkeyPatch) -> None:
+    memo = codec._Memo()
+    monkeypatch.setattr(codec, "_MEMO", memo)
+    m = msgpack.unpackb(codec.encode(_claim_env()), raw=False)
+    m["body"]["epoch"] = "two"
+    bad = msgpack.packb(m, use_bin_type=True)
+    for _ in range(2):
+        with pytest.raises(WireError, match="epoch"):
+            codec.decode(bad)
+    assert memo.dec == {}
+
+
+def test_the_memo_of_converted_bodies_stays_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    memo = codec._Memo()
+    monkeypatch.setattr(codec, "_MEMO", memo)
+    for u in range(3 * codec._Memo.KEPT):
+        codec.decode(codec.encode(_claim_env(utility=float(u))))
+        assert len(memo.enc) <= codec._Memo.KEPT and len(memo.dec) <= codec._Memo.KEPT
+    assert memo.enc and memo.dec

@@ -9,6 +9,9 @@ step.  Reported: schedules per second and per minute on one core (target
 A violating seed replays with ``ubswarm chaos SEED``.  With ``--liars K``, K
 robots of each schedule lie (:mod:`ubswarm_mesh.chaos.liars`), and two more
 invariants are checked (no forged DONE, no work outside the newest claim).
+With ``--host proxy`` every robot is the production proxy on a simulated Zenoh
+session (:mod:`ubswarm_mesh.chaos.hosted`): the very code a robot process runs,
+slower (its target is the core host's, reported with the ratio between them).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ class ChaosReport:
     failing_seeds: tuple[int, ...] = field(default_factory=tuple)
     refusals: dict[str, int] = field(default_factory=dict)  # inputs the coordinators refused, by reason
     liars: int = 0  # lying robots per schedule
+    host: str = "core"  # the simulator's own host, or the production proxy
     own_dones: int = 0  # a liar's finishes of its own work believed (its word on itself: not a violation)
 
     @property
@@ -56,18 +60,20 @@ class ChaosReport:
             "robots": {str(k): v for k, v in sorted(self.robots.items())},
             "violations": dict(self.violations), "violation_total": sum(self.violations.values()),
             "failing_seeds": list(self.failing_seeds), "refusals": dict(sorted(self.refusals.items())),
-            "liars": self.liars, "liar_own_dones_believed": self.own_dones,
+            "liars": self.liars, "host": self.host, "liar_own_dones_believed": self.own_dones,
         }
 
     def table(self) -> str:
         v = sum(self.violations.values())
         lines = [
             f"schedules           {self.schedules} (seeds {self.first_seed}..{self.first_seed + self.schedules - 1})"
-            + (f", {self.liars} liar(s) each" if self.liars else ""),
+            + (f", {self.liars} liar(s) each" if self.liars else "") + f", on the {self.host} host",
             f"robots per schedule {', '.join(f'{k}: {n}' for k, n in sorted(self.robots.items()))}",
             f"wall time           {self.wall_s:.1f} s on one core; {self.schedules / self.wall_s:.1f} schedules/s",
             f"rate                {self.per_minute:.0f} schedules/min (target >= {TARGET_PER_MIN:.0f}: "
-            f"{'met' if self.per_minute >= TARGET_PER_MIN else 'MISSED'})",
+            f"{'met' if self.per_minute >= TARGET_PER_MIN else 'MISSED'})" if self.host == "core" else
+            f"rate                {self.per_minute:.0f} schedules/min (the production host; the target is the "
+            f"core host's, {TARGET_PER_MIN:.0f})",
             f"simulated           {self.sim_s:.0f} s of mission time, {self.faults} faults, {self.messages} messages",
             f"refused inputs      {sum(self.refusals.values())}"
             + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(self.refusals.items()))})" if self.refusals else ""),
@@ -83,21 +89,26 @@ class ChaosReport:
 
 
 def bench_chaos(n: int, *, first_seed: int = 0, robots: int | None = None,
-                progress: Callable[[str], None] | None = None, liars: int = 0) -> ChaosReport:
+                progress: Callable[[str], None] | None = None, liars: int = 0, host: str = "core") -> ChaosReport:
     if n < 1:
         raise ValueError(f"--schedules must be >= 1, got {n}")
+    if liars and host != "core":
+        raise ValueError("liar mode runs on the core host only (--host core)")
     # the simulated faults make the coordinators warn (cut off, no quorum, ...): expected here
-    quiet = logging.getLogger("ubswarm_mesh.mesh.coordinator")
-    level = quiet.level
-    quiet.setLevel(logging.ERROR)
+    # (and the hosted proxies, and their decoders, drop what the faults make stale)
+    quiet = [logging.getLogger(f"ubswarm_mesh.{name}") for name in ("mesh.coordinator", "mesh.proxy", "wire.guard")]
+    levels = [q.level for q in quiet]
+    for q in quiet:
+        q.setLevel(logging.ERROR)
     try:
-        return _bench(n, first_seed, robots, progress, liars)
+        return _bench(n, first_seed, robots, progress, liars, host)
     finally:
-        quiet.setLevel(level)
+        for q, level in zip(quiet, levels, strict=True):
+            q.setLevel(level)
 
 
 def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str], None] | None,
-           liars: int = 0) -> ChaosReport:
+           liars: int = 0, host: str = "core") -> ChaosReport:
     from ..chaos.liars import run_liar_seed
 
     t0 = time.perf_counter()
@@ -111,7 +122,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
     last = t0
     for i in range(n):
         seed = first_seed + i
-        o = run_liar_seed(seed, liars, robots=robots) if liars else run_seed(seed, robots=robots)
+        o = run_liar_seed(seed, liars, robots=robots) if liars else run_seed(seed, robots=robots, host=host)
         sim += o.sim_time
         faults += o.faults
         messages += o.messages
@@ -126,7 +137,7 @@ def _bench(n: int, first_seed: int, robots: int | None, progress: Callable[[str]
             last = time.perf_counter()
             progress(f"{i + 1}/{n} schedules, {len(failing)} failing")
     return ChaosReport(n, first_seed, time.perf_counter() - t0, sim, faults, messages, dict(sizes), dict(bad),
-                       tuple(failing), dict(refused), liars, own)
+                       tuple(failing), dict(refused), liars, host, own)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -135,6 +146,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robots", type=int, default=None, metavar="N", help="fix the team size (default: 5-50 by seed; with --liars, 5, 7 or 9)")
     p.add_argument("--liars", type=int, default=0, metavar="K",
                    help="robots per schedule that lie (over-bid, veto, steal, replay, equivocate); fewer than a quorum (0)")
+    p.add_argument("--host", choices=("core", "proxy"), default="core",
+                   help="core: the simulator's own host (fast); proxy: the production proxy on a simulated session")
 
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> ChaosReport:
@@ -143,4 +156,4 @@ def run(args: argparse.Namespace, progress: Callable[[str], None]) -> ChaosRepor
     if args.liars < 0:
         raise ValueError(f"--liars must be >= 0, got {args.liars}")
     return bench_chaos(args.schedules, first_seed=args.first_seed, robots=args.robots, progress=progress,
-                       liars=args.liars)
+                       liars=args.liars, host=args.host)

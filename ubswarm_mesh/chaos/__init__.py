@@ -16,7 +16,7 @@ from ..mesh.coordinator import Params
 from .checker import Checker, Violation
 from .sim import Fault, Schedule, World, random_schedule
 
-__all__ = ["Outcome", "run_schedule", "run_seed", "shrink", "Fault", "Schedule", "World", "Violation",
+__all__ = ["HOSTS", "Outcome", "run_schedule", "run_seed", "shrink", "Fault", "Schedule", "World", "Violation",
            "random_schedule"]
 
 
@@ -36,19 +36,29 @@ class Outcome:
         return not self.violations
 
 
-def run_schedule(sched: Schedule, *, trace: bool = False, params: Params | None = None) -> Outcome:
-    """Run one schedule; ``params`` replaces the coordinators' timing (to prove the checker
-    catches an unsafe protocol)."""
+HOSTS = ("core", "proxy")  # the simulator's own small host, or the production proxy (.hosted)
+
+
+def run_schedule(sched: Schedule, *, trace: bool = False, params: Params | None = None, host: str = "core") -> Outcome:
+    """Run one schedule on ``host`` (one of HOSTS); ``params`` replaces the coordinators' timing
+    (to prove the checker catches an unsafe protocol)."""
     checker = Checker()
-    world = World(sched, trace=trace, observer=checker, params=params)
+    if host == "proxy":
+        from .hosted import HostedWorld  # imports the proxy and its HAL: only when asked
+
+        world: World = HostedWorld(sched, trace=trace, observer=checker, params=params)
+    elif host == "core":
+        world = World(sched, trace=trace, observer=checker, params=params)
+    else:
+        raise ValueError(f"unknown chaos host {host!r}; choose one of {', '.join(HOSTS)}")
     world.run()
     checker.finish(world)
     return Outcome(sched, tuple(checker.violations), world.t, world.faults_injected, world.messages,
                    tuple(world.trace or ()), tuple(sorted((r.value, n) for r, n in world.refusals.items())))
 
 
-def run_seed(seed: int, *, trace: bool = False, robots: int | None = None) -> Outcome:
-    return run_schedule(random_schedule(seed, robots), trace=trace)
+def run_seed(seed: int, *, trace: bool = False, robots: int | None = None, host: str = "core") -> Outcome:
+    return run_schedule(random_schedule(seed, robots), trace=trace, host=host)
 
 
 def shrink(sched: Schedule, *, params: Params | None = None,

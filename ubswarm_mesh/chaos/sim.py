@@ -424,8 +424,7 @@ class World:
         elif f.kind == "restart":
             x = f.robots[0]
             if not self.nodes[x].alive:
-                self.nodes[x] = self._fresh(self.nodes[x].robot)
-                self._effects(x, self.nodes[x].coord.start(self.t))
+                self._restart(x)
                 self._touch(x)
         elif f.kind == "freeze":
             x = f.robots[0]
@@ -476,7 +475,8 @@ class World:
         self._at(self.t + f.d, "heal", frozenset(pairs))
 
     # -- running
-    def run(self, until_complete: bool = True) -> None:
+    def _begin(self) -> None:
+        """Every robot sees the others and starts; the tool's spec reaches each within 10 ms."""
         spec = MissionSpec(self.s.mission, started_at=0.0)
         for rid, node in sorted(self.nodes.items()):
             node.sees = {o for o in self.nodes}
@@ -485,6 +485,17 @@ class World:
                     node.coord.on_join(o, 0.0)
             self._effects(rid, node.coord.start(0.0))
             self._at(self.rng.uniform(0, 0.01), "msg", (rid, "tool", spec))
+
+    def _join(self, a: str, b: str) -> None:
+        """``a`` sees ``b``'s token come."""
+        self._effects(a, self.nodes[a].coord.on_join(b, self.t))
+
+    def _restart(self, x: str) -> None:
+        self.nodes[x] = self._fresh(self.nodes[x].robot)
+        self._effects(x, self.nodes[x].coord.start(self.t))
+
+    def run(self, until_complete: bool = True) -> None:
+        self._begin()
         for f in self.s.faults:
             self._at(f.t, "fault", f)
         next_tick = 0.0
@@ -565,7 +576,7 @@ class World:
             changed = self._changed.get((a, b), 0.0)
             if up and b not in node.sees:
                 node.sees.add(b)
-                self._effects(a, node.coord.on_join(b, self.t))
+                self._join(a, b)
             elif (not up and b in node.sees
                   and (at_once or self.t - changed >= self.s.net.lease_of(b) * (1 - self.s.net.jitter) - 1e-9)):
                 # a silent loss is seen a lease after the link last went (not after an earlier flap)

@@ -1,13 +1,15 @@
 """Replay one seeded schedule of the coordinator's deterministic simulation.
 
-  ubswarm chaos SEED [--robots N] [--liars K] [--no-shrink] [--json]
+  ubswarm chaos SEED [--robots N] [--liars K] [--host core|proxy] [--no-shrink] [--json]
 
 Runs the schedule the seed makes (the same one ``ubswarm bench chaos``
 ran), checks the invariants, and, if one breaks, shrinks the schedule to the
 fewest faults that still break it and prints that history up to the first
 violation.  Exit 0 when every invariant held, 1 when one broke.  With
 ``--liars K``, the liar-mode schedule of ``bench chaos --liars K`` (5, 7 or 9
-robots by the seed unless ``--robots``), its K liars named.
+robots by the seed unless ``--robots``), its K liars named.  With ``--host
+proxy``, every robot is the production proxy on a simulated Zenoh session
+(:mod:`ubswarm_mesh.chaos.hosted`), not the simulator's own small host.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robots", type=int, default=None, metavar="N", help="team size (as given to bench chaos)")
     p.add_argument("--liars", type=int, default=0, metavar="K",
                    help="replay the seed of bench chaos --liars K: K robots lie (0)")
+    p.add_argument("--host", choices=("core", "proxy"), default="core",
+                   help="core: the simulator's own host (fast); proxy: the production proxy on a simulated session")
     p.add_argument("--no-shrink", action="store_true", help="print the full failing history, unshrunk")
     p.add_argument("--all", action="store_true", help="print the whole trace, not only claims and faults")
     p.add_argument("--json", action="store_true", help="machine-readable outcome")
@@ -39,6 +43,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--robots must be 3..200, got {args.robots}")
     if args.liars < 0:
         raise ValueError(f"--liars must be >= 0, got {args.liars}")
+    if args.liars and args.host != "core":
+        raise ValueError("liar mode runs on the core host only (--host core); "
+                         "the lying proxy is shown on a real mesh by ubswarm demo --liar")
     if args.liars:
         from ..chaos.liars import liar_schedule, pick_liars, run_liar_schedule
 
@@ -48,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         sched = random_schedule(args.seed, args.robots)
         liars = frozenset()
-        run_one = run_schedule
+        run_one = functools.partial(run_schedule, host=args.host)
     out = run_one(sched)
     if not out.ok and not args.no_shrink:
         sched = shrink(sched, run=run_one)
@@ -57,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     trace = [line for line in out.trace if first is None or float(line.split()[0]) <= first + 1e-9]
     if args.json:
         print(json.dumps({
-            "seed": args.seed, "ok": out.ok, "robots": [r.id for r in sched.robots], "liars": sorted(liars),
+            "seed": args.seed, "host": args.host, "ok": out.ok, "robots": [r.id for r in sched.robots], "liars": sorted(liars),
             "faults": [f.describe() for f in sched.faults], "violations": [str(v) for v in out.violations],
             "trace": trace,
         }, indent=2))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from ..clock import Clock
@@ -140,7 +141,7 @@ class Exchange:
         if mid is None or mid in self._answers.missions:
             return False
         with self._mem_lock:  # the bucket's two numbers, shared by Zenoh's threads
-            if self._unknown.take(time.monotonic()):
+            if self._unknown.take(self._mono()):
                 return False
         self.drops.drop(f"{self.keys.missions} (unknown missions)", DropReason.UNEXPECTED,
                         f"more than {UNKNOWN_RATE_HZ:g} messages a second of missions this robot does not know")
@@ -155,54 +156,67 @@ class Exchange:
     def _wait_s(self, mission_s: float) -> float:
         return wait_wall_s(self.clock, mission_s, self.opts.min_wait_s, self.opts.max_wait_s)
 
-    def _call_for_bids(self, e: fx.CallForBids) -> None:
-        t0 = time.perf_counter()
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        latency = (time.perf_counter() - t0) * 1000.0
-        self._q.put(inputs.Bids(e.token, tuple(self._replies(replies, Bid)), latency))
+    def _request(self, selector: str, payload: bytes | None, timeout: float, expected: set[str] | None,
+                 then: Callable[[list[tuple[str, bytes]]], None]) -> None:
+        """One get, its replies handed to ``then``: on this worker, or when a simulated network
+        (a session with ``get_later``) has them in its own time."""
+        later = getattr(self.session, "get_later", None)
+        if later is not None:
+            later(selector, payload, timeout, expected, then)
+        else:
+            then(self.session.get(selector, payload, timeout=timeout, expected=expected))
 
-    def _confirm(self, e: fx.Confirm) -> None:
-        replies = self.session.get(
-            self.keys.call_for_bids(e.mission, e.subtask),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.bid(e.mission, e.subtask, r) for r in e.expected},
-        )
-        self._q.put(inputs.Confirmed(e.token, tuple(self._replies(replies, Bid))))
+    def _call_for_bids(self, e: fx.CallForBids | fx.Confirm) -> None:
+        """A call for bids, or a confirmation (the same get; the coordinator reads its answers otherwise)."""
+        t0 = self._mono()
+
+        def then(replies: list[tuple[str, bytes]]) -> None:
+            bids = tuple(self._replies(replies, Bid))
+            if isinstance(e, fx.Confirm):
+                self._q.put(inputs.Confirmed(e.token, bids))
+            else:
+                self._q.put(inputs.Bids(e.token, bids, (self._mono() - t0) * 1000.0))
+
+        self._request(self.keys.call_for_bids(e.mission, e.subtask), e.call.encode(), self._wait_s(e.timeout_s),
+                      {self.keys.bid(e.mission, e.subtask, r) for r in e.expected}, then)
 
     def _gather(self, e: fx.Gather) -> None:
-        replies = self.session.get(
-            self.keys.robots("utility"),
-            e.call.encode(),
-            timeout=self._wait_s(e.timeout_s),
-            expected={self.keys.utility(r) for r in e.expected},
-        )
-        self._q.put(inputs.Gathered(e.token, gathered_table(e.mission, self._replies(replies, Utility))))
+        self._request(self.keys.robots("utility"), e.call.encode(), self._wait_s(e.timeout_s),
+                      {self.keys.utility(r) for r in e.expected},
+                      lambda replies: self._q.put(inputs.Gathered(
+                          e.token, gathered_table(e.mission, self._replies(replies, Utility)))))
 
     def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
-        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows them."""
+        """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows
+        them, one get after another; then say it caught up (also when a get failed)."""
         k = self.keys
         if mission:
             sels = [k.spec(mission), k.claims(mission), k.record(mission)]
         else:
             sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
         answered: set[str] = set()  # the relayers of claims (their key's writer segment)
-        try:
-            for sel in sels:
-                for key, payload in self.session.get(sel, timeout=max(1.0, self.opts.min_wait_s)):
-                    env = self._decoder.decode_or_drop(payload, source=key, now=None)
-                    if env is not None and matches_key(key, env.body):
-                        self._q.put(inputs.Message(key, env, late=True))
-                        w = writer_of(key)
-                        if w is not None:
-                            answered.add(w)
-        finally:
-            self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+
+        def next_get(i: int) -> None:
+            if i == len(sels):
+                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+                return
+            try:
+                self._request(sels[i], None, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
+            except BaseException:
+                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+                raise
+
+        def took(i: int, replies: list[tuple[str, bytes]]) -> None:
+            for key, payload in replies:
+                env = self._decoder.decode_or_drop(payload, source=key, now=None)
+                if env is not None and matches_key(key, env.body):
+                    self._q.put(inputs.Message(key, env, late=True))
+                    w = writer_of(key)
+                    if w is not None:
+                        answered.add(w)
+            next_get(i + 1)
+
+        next_get(0)
 
     def _refresh_answers(self) -> None:
         c = self.coord

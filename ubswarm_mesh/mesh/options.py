@@ -15,8 +15,6 @@ from .coordinator import Params
 __all__ = ["ProxyOptions", "coordinator_params", "silent_wall_s", "DEFAULT_LEASE_S", "CLOSED_WAIT_S"]
 
 DEFAULT_LEASE_S = 10.0  # Zenoh's own default (transport/link/tx/lease)
-_TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-_MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
 CLOSED_WAIT_S = 0.1  # wall seconds: a loop's longest step (its pause time) plus a margin
 # Liveness is token and status (docs/design.md "Liveness: token and status"): a robot whose status
 # was not heard for SILENT_PERIODS of this proxy's status periods (the fleet shares one rate), and
@@ -49,6 +47,8 @@ class ProxyOptions:
     max_wait_s: float = MAX_WAIT_S  # wall seconds any get may wait, whatever a mission spec says
     # plain mode: accept remote-HAL writes and locks while links leave this machine (--insecure)
     insecure: bool = False
+    # a simulator's coordinator parameters, used as they are (the deterministic simulation's)
+    params: Params | None = None
 
 
 def silent_wall_s(o: ProxyOptions) -> float:
@@ -59,6 +59,8 @@ def silent_wall_s(o: ProxyOptions) -> float:
 def coordinator_params(o: ProxyOptions, fleet: Fleet | Sequence[str], ids: frozenset[str], speed: float,
                        session: Any) -> Params:
     """The coordinator's parameters for a proxy with options ``o`` in ``fleet`` on a clock at ``speed``."""
+    if o.params is not None:
+        return o.params
     return Params(
         fleet=ids,
         fence_s=o.fence_s * (1.0 if o.driven else speed),

@@ -106,14 +106,16 @@ class RobotProxy(Exchange, RobotIO):
         self.outbox = Outbox(session, self.keys, self.rid, clock, run_of=self.coord.run_nonce)
         self._lock = threading.RLock()
         self._q = inputs.Inbox(MAX_INBOX, MAX_INBOX_BYTES)  # network messages bounded by count and bytes
-        self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, time.monotonic())  # messages of unknown missions decoded
+        # the wall time of rate limits: a simulated clock gives its own (a seeded run must not depend on the machine)
+        self._mono: Callable[[], float] = getattr(clock, "monotonic", time.monotonic)
+        self._unknown = inputs.RateLimit(UNKNOWN_RATE_HZ, self._mono())  # messages of unknown missions decoded
         self._stop = threading.Event()
         self._killed = False
         self._jobs: dict[tuple[str, str], Job] = {}
         self._memories: dict[str, RobotMemory] = {}  # mission -> what its behaviours keep and heard
         self._mem_lock = threading.Lock()
         self.refusals: Counter[fx.Refusal] = Counter()  # inputs the coordinator refused, by reason
-        self.drops = DropCounter(time.monotonic)
+        self.drops = DropCounter(self._mono)
         self._decoder = Decoder(self.drops)
         self._streams = freshness.Streams(numbered=ids | {SUPERVISOR_ID})  # publications taken, per (key, origin, boot): replays are dropped
         self._streams_lock = threading.Lock()  # shared by Zenoh's threads
@@ -295,6 +297,14 @@ class RobotProxy(Exchange, RobotIO):
                 self._refresh_answers()
             self._run_deferred()
 
+    def pump(self) -> None:
+        """Handle what is queued now, as the loop does on an input (a driven proxy's simulator calls
+        this when it delivers something, and :meth:`step` at its ticks)."""
+        with self._lock:
+            self._drain()
+            self._refresh_answers()
+        self._run_deferred()
+
     def _drain(self) -> int:
         """Handle everything queued; returns how many items."""
         n = 0
@@ -425,8 +435,8 @@ class RobotProxy(Exchange, RobotIO):
     def _apply(self, effects: Iterable[fx.Effect], key: str = "") -> None:
         """Carry out the coordinator's effects (``key``: the input's, for a refusal's drop)."""
         for e in effects:
-            if isinstance(e, fx.Publish):
-                self._publish(e.body)
+            if isinstance(e, fx.Publish):  # the outbox puts it on its mission's run, at its type's priority
+                self.outbox.send(e.body)
             elif isinstance(e, fx.StartJob):
                 self._start_job(e)
             elif isinstance(e, fx.StopJob):
@@ -435,10 +445,8 @@ class RobotProxy(Exchange, RobotIO):
                     job.ctx.stop()
             elif isinstance(e, fx.Journal):
                 self._journal(e)
-            elif isinstance(e, fx.CallForBids):
+            elif isinstance(e, fx.CallForBids | fx.Confirm):
                 self._deferred.append((self._call_for_bids, (e,)))
-            elif isinstance(e, fx.Confirm):
-                self._deferred.append((self._confirm, (e,)))
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
@@ -462,11 +470,6 @@ class RobotProxy(Exchange, RobotIO):
                 self._publish_devices(scan)
             elif isinstance(e, fx.HostCommand):
                 self._host_command(e)
-
-    def _publish(self, body: Any) -> None:
-        # the outbox puts on the run of its mission (the coordinator keeps messages run-free), at the
-        # codec's priority for its type (one table)
-        self.outbox.send(body)
 
     # -------------------------------------------------------------- executing
     def _tick(self) -> None:
@@ -494,9 +497,4 @@ class RobotProxy(Exchange, RobotIO):
             view = self._view()  # one battery read serves the utilities and the status
             self._apply(c.on_view(view, now))
             self._publish_status(view.battery_mah, at=now)
-
-    # -------------------------------------------------------------- answering
-
-    # --------------------------------------------------------------- the robot
-
 

@@ -123,7 +123,7 @@ class RobotIO:
                 self._apply(c.on_job_done(job.mission, job.subtask, now))
                 prog = c.progress(job.mission)
                 if prog is not None:
-                    self._publish(prog)
+                    self.outbox.send(prog)
             elif step.stuck:
                 self._apply(c.on_job_stuck(job.mission, job.subtask, now))
 

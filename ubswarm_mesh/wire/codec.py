@@ -785,6 +785,54 @@ def _fast_float(x: Any) -> float:
     return x
 
 
+class _Memo:
+    """The converted bodies of the last few claims, rounds, records and specs, in each direction.
+
+    A holder republishes its claims every few seconds, every peer answers each catch-up with
+    every claim it keeps, and a claim carries its round's bids (one per fleet robot): the same
+    bodies are converted again and again, at ~0.2 ms each for 20 bids.  Encoding is keyed by
+    the (frozen, hashable) body, decoding by the body's packed bytes, so an entry is only ever
+    a conversion that succeeded for exactly that input.  Bounded: cleared when full.
+    """
+
+    TYPES = frozenset({Claim, Round, Record, MissionSpec})
+    KEPT = 128
+
+    def __init__(self) -> None:
+        self.enc: dict[Any, Any] = {}
+        self.dec: dict[tuple[type, bytes], Any] = {}
+
+    def encoded(self, body: Any) -> Any:
+        cls = body.__class__
+        if cls not in self.TYPES:
+            return _compiled(cls)[0](body)
+        try:
+            out = self.enc.get(body)
+        except TypeError:  # a field that does not hash (a mission's free-form parameters)
+            return _compiled(cls)[0](body)
+        if out is None:
+            out = _compiled(cls)[0](body)
+            if len(self.enc) >= self.KEPT:
+                self.enc.clear()
+            self.enc[body] = out
+        return out
+
+    def decoded(self, cls: type, raw: Any) -> Any:
+        if cls not in self.TYPES:
+            return _compiled(cls)[1](raw)
+        key = (cls, msgpack.packb(raw, use_bin_type=True))
+        out = self.dec.get(key)
+        if out is None:
+            out = _compiled(cls)[1](raw)
+            if len(self.dec) >= self.KEPT:
+                self.dec.clear()
+            self.dec[key] = out
+        return out
+
+
+_MEMO = _Memo()
+
+
 def _fast_encode(env: Envelope) -> dict[str, Any]:
     """The map :func:`encode` packs, by the specialised path (raises _Slow or _Invalid to decline)."""
     body, cat = env.body, env.category
@@ -807,7 +855,7 @@ def _fast_encode(env: Envelope) -> dict[str, Any]:
         if boot.__class__ is not int or not _BOOT_LO <= boot <= _BOOT_HI:
             raise _Slow
         out["boot"] = boot
-    out["body"] = _compiled(body.__class__)[0](body)
+    out["body"] = _MEMO.encoded(body)
     return out
 
 
@@ -835,7 +883,7 @@ def _fast_decode(m: Any, now: float | None) -> Envelope:
     boot = m.get("boot", 0)
     if boot.__class__ is not int or not _BOOT_LO <= boot <= _BOOT_HI:
         raise _Slow
-    return Envelope(body=_compiled(body_cls)[1](m["body"]), origin=_fast_origin(m["origin"]), seq=seq, ts=_fast_float(m["ts"]),
+    return Envelope(body=_MEMO.decoded(body_cls, m["body"]), origin=_fast_origin(m["origin"]), seq=seq, ts=_fast_float(m["ts"]),
                     kind=kind, category=cat, priority=prio, deadline=deadline, rate_hz=rate, version=SCHEMA_VERSION,
                     boot=boot)
 
