@@ -238,6 +238,43 @@ def test_a_robot_removed_in_centralized_mode_releases_its_work_and_the_superviso
         sup.stop()
 
 
+def test_a_supervisor_started_after_a_centralized_mission_was_announced_plans_it(run) -> None:
+    """Nobody publishes a spec again: a supervisor that missed it (started late, or in the instant
+    its subscription took to reach the mesh) re-reads it from the robots that run it."""
+    from ubswarm_mesh.mesh.supervisor import Supervisor
+    from ubswarm_mesh.wire.messages import Mode
+
+    r = run(["R1", "R2", "R3", "R4", "R5"], spare=3)
+    r.ctl.start(load_mission(RESCUE), Mode.CENTRALIZED)
+    r.wait(lambda: all(p.coord.mode() == Mode.CENTRALIZED for p in r.proxies.values()), what="every robot to run it")
+    assert not any(held(r, rid, "navigate") for rid in r.proxies)  # no supervisor yet: nobody assigned
+    sup = Supervisor(r.fleet, r.mesh[len(r.fleet.robots) + 1], r.clock, swarm=r.swarm)
+    sup.start()
+    try:
+        r.wait(lambda: "rescue" in sup.plans, what="the late supervisor to plan the mission")
+        r.wait(lambda: held(r, "R3", "navigate"), what="R3 to hold navigate")
+    finally:
+        sup.stop()
+
+
+def test_a_late_supervisor_takes_a_relayed_spec_only_from_more_robots_than_the_fleet_tolerates_liars() -> None:
+    from ubswarm_mesh.mesh.supervisor import Supervisor
+    from ubswarm_mesh.wire.messages import MissionSpec, Mode
+
+    fleet = load_fleet(PAPER)
+    assert fleet.tolerated_liars == 1
+    sup = Supervisor(fleet, None, ScaledClock(SPEED, epoch=0.0), swarm="relay")  # not started: no session needed
+    spec = MissionSpec(load_mission(RESCUE), started_at=1.0, mode=Mode.CENTRALIZED, run="r1")
+    forged = replace(spec, run="r2")
+    sup._relayed("stranger", spec)  # not a fleet robot
+    sup._relayed("R1", spec)
+    sup._relayed("R2", forged)  # another spec: a second relayer of the first does not count it
+    sup._relayed("R1", spec)  # the same robot twice is one relayer
+    assert "rescue" not in sup._missions
+    sup._relayed("R4", spec)
+    assert sup._missions["rescue"] == spec
+
+
 def test_a_drained_kinematic_battery_reads_its_charge_and_stops_the_wheels() -> None:
     from ubswarm_mesh.errors import DeviceFailed
     from ubswarm_mesh.hal.base import BATTERY, WHEELS

@@ -12,7 +12,7 @@ body.  So encoding, decoding, key checks, stream freshness, the outbox, the
 queryables' answers and the gets' parsing run under the same seeds and faults
 as the coordinators, and :mod:`.checker` judges them the same way.
 
-What differs from a real mesh, on purpose: a robot's work is the ``chaos-work``
+What differs from a real mesh, on purpose: a robot's work is the :func:`work`
 behaviour (its sub-task's duration of unpaused steps, reading the devices it
 requires, so a failed one fails it); a sensor fault is the board reporting a
 scan with the device failed; transport events are not modelled (as in
@@ -33,16 +33,16 @@ from ..hal.kinematic import KinematicHal
 from ..kb.model import Robot
 from ..keys import Keys
 from ..mesh import effects as fx
-from ..mesh.behaviours import BehaviourContext, Step, StepFn, register
+from ..mesh.behaviours import BehaviourContext, Step, StepFn
 from ..mesh.outbox import Outbox
 from ..mesh.proxy import ProxyOptions, RobotProxy
 from ..wire import codec
 from ..wire.messages import MissionSpec, RobotState
 from .sim import STATUS_S, TICK_S, Schedule, World
 
-__all__ = ["HostedWorld", "SimSession", "SimClock", "WORK"]
+__all__ = ["HostedWorld", "SimSession", "SimClock", "WORK", "work"]
 
-WORK = "chaos-work"  # the behaviour every hosted sub-task runs
+WORK = "ubswarm_mesh.chaos.hosted:work"  # the behaviour every hosted sub-task runs (by module path: nothing registered)
 
 
 class SimClock:
@@ -169,7 +169,7 @@ class SimHal(KinematicHal):
             listener("scan", scan)
 
 
-def _work(ctx: BehaviourContext) -> StepFn:
+def work(ctx: BehaviourContext) -> StepFn:
     """The sub-task's duration of unpaused steps (a gap over a tick and a half, a pause, counts one tick),
     reading the devices it requires each step: a failed one fails the job."""
     need = sorted(d.name for d in ctx.robot.devices if d.kind in ctx.subtask.requires)
@@ -192,8 +192,6 @@ def _work(ctx: BehaviourContext) -> StepFn:
 
     return step
 
-
-register(WORK, _work)
 
 
 class _HostedProxy(RobotProxy):

@@ -44,6 +44,8 @@ from .claims import ClaimTable
 from .coordinator import ADDED, REMOVED
 from .outbox import Outbox
 
+RESYNC_S = 2.0  # wall seconds between the supervisor's re-reads of the missions the robots run
+
 __all__ = ["Supervisor"]
 
 log = logging.getLogger(__name__)
@@ -70,6 +72,8 @@ class Supervisor:
         self.outbox = Outbox(session, self.keys, SUPERVISOR_ID, clock)
         self._thread: threading.Thread | None = None
         self.plans: dict[str, planner.Plan] = {}
+        self._asked_at = -RESYNC_S  # monotonic time of the last re-read of the robots' specs
+        self._relays: list[tuple[MissionSpec, set[str]]] = []  # relayed specs not yet taken, and their relayers
 
     def start(self) -> None:
         s, k = self.session, self.keys
@@ -81,6 +85,44 @@ class Supervisor:
         if not self.driven:
             self._thread = threading.Thread(target=self._loop, name="supervisor", daemon=True)
             self._thread.start()
+            self._resync()  # a mission announced before this supervisor started
+
+    def _resync(self) -> None:
+        """Ask the robots for the missions they run (rate-limited, on a thread of its own): a spec
+        published before this supervisor started, or in the instant its subscription took to reach
+        the mesh, reached the robots only, and nobody publishes it again."""
+        now = time.monotonic()
+        if self.driven or now - self._asked_at < RESYNC_S:
+            return
+        self._asked_at = now
+        threading.Thread(target=self._ask_specs, name="supervisor-resync", daemon=True).start()
+
+    def _ask_specs(self) -> None:
+        try:
+            replies = self.session.get(self.keys.spec_all, timeout=1.0)
+        except UbswarmError as exc:
+            log.warning("supervisor: re-reading the robots' missions: %s", exc)
+            return
+        for key, payload in replies:
+            env = self._decoder.decode_or_drop(payload, source=key, now=None)
+            if env is not None and isinstance(env.body, MissionSpec) and matches_key(key, env.body):
+                self._q.put(("relayed", (env.origin, env.body)))
+
+    def _relayed(self, origin: str, spec: MissionSpec) -> None:
+        """A robot's relay of a running mission: taken once more than the fleet's tolerated liars
+        relayed the very same spec (one robot's word alone starts nothing)."""
+        if origin not in self.fleet.ids or spec.stopped:
+            return
+        for known, relayers in self._relays:
+            if known == spec:
+                relayers.add(origin)
+                break
+        else:
+            self._relays = self._relays[-15:] + [(spec, {origin})]
+            relayers = self._relays[-1][1]
+        if len(relayers) > self.fleet.tolerated_liars:
+            self._relays = [(k, r) for k, r in self._relays if k != spec]
+            self._handle(spec)
 
     def stop(self) -> None:
         self._stop.set()
@@ -141,6 +183,8 @@ class Supervisor:
             try:
                 if kind == "msg":
                     self._handle(item)
+                elif kind == "relayed":
+                    self._relayed(*item)
                 elif kind == "join" and item != SUPERVISOR_ID:
                     self._live.add(item)
                     self._dirty.update(m for m in self._missions if not self._complete(m))
@@ -159,6 +203,8 @@ class Supervisor:
     def _handle(self, body: Any) -> None:
         if isinstance(body, Status):
             self._status[body.robot] = body
+            if body.mode == Mode.CENTRALIZED and not any(not self._complete(m) for m in self._missions):
+                self._resync()  # it runs a centralized mission this supervisor never heard of
             bad = {n for n, st in body.devices if st != DeviceState.OK}
             if bad - self._failed_dev.get(body.robot, set()):
                 self._failed_dev[body.robot] = bad
