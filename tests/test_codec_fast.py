@@ -86,9 +86,10 @@ def _claim_env(utility: float = 3.0, seq: int = 1) -> Envelope:
 
 
 def test_a_remembered_claim_encodes_to_the_bytes_a_fresh_conversion_gives(monkeypatch: pytest.MonkeyPatch) -> None:
-    first, again = codec.encode(_claim_env()), codec.encode(_claim_env())  # the second from the memo
+    env = _claim_env()
+    first, same, equal = codec.encode(env), codec.encode(env), codec.encode(_claim_env())  # by identity, by equality
     monkeypatch.setattr(codec, "_MEMO", codec._Memo())
-    assert first == again == codec.encode(_claim_env())
+    assert first == same == equal == codec.encode(_claim_env())
 
 
 def test_a_remembered_decoding_serves_only_the_very_same_body_bytes() -> None:
@@ -117,5 +118,5 @@ def test_the_memo_of_converted_bodies_stays_bounded(monkeypatch: pytest.MonkeyPa
     monkeypatch.setattr(codec, "_MEMO", memo)
     for u in range(3 * codec._Memo.KEPT):
         codec.decode(codec.encode(_claim_env(utility=float(u))))
-        assert len(memo.enc) <= codec._Memo.KEPT and len(memo.dec) <= codec._Memo.KEPT
+        assert max(len(memo.enc), len(memo.same), len(memo.dec)) <= codec._Memo.KEPT
     assert memo.enc and memo.dec

@@ -801,11 +801,17 @@ class _Memo:
     def __init__(self) -> None:
         self.enc: dict[Any, Any] = {}
         self.dec: dict[tuple[type, bytes], Any] = {}
+        # the very objects last encoded (a held claim is republished as the same object): found by
+        # identity, without hashing 50 bids; each entry holds its body, so its id is not reused
+        self.same: dict[int, tuple[Any, Any]] = {}
 
     def encoded(self, body: Any) -> Any:
         cls = body.__class__
         if cls not in self.TYPES:
             return _compiled(cls)[0](body)
+        hit = self.same.get(id(body))
+        if hit is not None and hit[0] is body:
+            return hit[1]
         try:
             out = self.enc.get(body)
         except TypeError:  # a field that does not hash (a mission's free-form parameters)
@@ -815,6 +821,9 @@ class _Memo:
             if len(self.enc) >= self.KEPT:
                 self.enc.clear()
             self.enc[body] = out
+        if len(self.same) >= self.KEPT:
+            self.same.clear()
+        self.same[id(body)] = (body, out)
         return out
 
     def decoded(self, cls: type, raw: Any) -> Any:

@@ -209,6 +209,7 @@ class Authority(State):
             self._unverified.add(mid)
         else:  # a mission unknown here (a restart that missed its spec and record): one slot, rate-limited
             self._lag_unknown = mid
+        self.version += 1  # a re-read is due at the next tick (a host ticks on a change or at a deadline)
 
     def authority(self, claim: Claim, writer: str, *, late: bool = False) -> Refused | None:
         """Why ``writer`` may not make this claim now (None when it may).  Pure but for counting the

@@ -261,8 +261,10 @@ class Timers(State):
         at += self.live_deadlines()
         if self.jobs and self._unfresh_since is not None:
             at.append(self._unfresh_since + self.p.fence_s)
-        if self.jobs and self.p.stall_s and self._last_tick is not None:
-            at.append(self._last_tick + self.p.stall_s / 2)  # ticked well before a stall would be seen
+        if self.p.stall_s and self._last_tick is not None:
+            # ticked well before a stall would be seen, jobs or not (a job may start from a claim
+            # before the next tick, which must not take the quiet since the last one for a freeze)
+            at.append(self._last_tick + self.p.stall_s / 2)
         if self._resync_at is not None:
             at.append(self._resync_at)
         if self._unverified or self._lag_unknown:
@@ -279,7 +281,8 @@ class Timers(State):
             for sid, since in run.orphan_since.items():
                 c = self.claims.get(run.spec.mission.id, sid)
                 due = self.orphan_due(frozenset(h for h in c.holders if h not in self.live) if c else frozenset(), since)
-                at += (due, due + t_out)
+                # the crash auction's, and the re-read of an orphan left unresolved (rate-limited)
+                at += (due, max(due + t_out, self._asked_spec.get(run.spec.mission.id, -math.inf) + 2 * self.p.orphan_wait_s))
             if run.phase == Phase.PLANNING and not run.gathering:
                 at.append(now + 1e-9)
             elif run.phase == Phase.RUNNING:
