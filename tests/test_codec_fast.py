@@ -120,3 +120,16 @@ def test_the_memo_of_converted_bodies_stays_bounded(monkeypatch: pytest.MonkeyPa
         codec.decode(codec.encode(_claim_env(utility=float(u))))
         assert max(len(memo.enc), len(memo.same), len(memo.dec)) <= codec._Memo.KEPT
     assert memo.enc and memo.dec
+
+
+def test_a_large_body_is_decoded_but_not_remembered(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ubswarm_mesh.limits import KEPT_MAX_BYTES
+
+    memo = codec._Memo()
+    monkeypatch.setattr(codec, "_MEMO", memo)
+    bids = tuple(Bid(f"R{i}", "m", "s0", 1.0, 1.0, done_holders=tuple(f"Holder{k:04d}" for k in range(60))) for i in range(200))
+    env = codec.envelope(Claim("m", "s0", ("R1",), 1.0, 2, by="R1", bids=bids), "R1", 1, 1.0, boot=7)
+    data = codec.encode(env)
+    assert len(data) > KEPT_MAX_BYTES
+    assert codec.decode(data).body == env.body
+    assert memo.dec == {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
+    "KEPT_MAX_BYTES",
     "MAX_TRANSPORT_MESSAGE_BYTES",
     "MAX_SEQUENCE",
     "MAX_STRING",
@@ -34,6 +35,7 @@ __all__ = [
 
 # --- one message
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: the codec refuses a larger sample
+KEPT_MAX_BYTES = 64 * 1024  # the largest message a process keeps decoded (guard's recent envelopes, the codec's memo)
 # what Zenoh itself reassembles (key expression and headers on top of the codec's limit);
 # Zenoh's own default is 1 GiB, so a single 200 MB put was buffered whole before any check
 MAX_TRANSPORT_MESSAGE_BYTES = MAX_MESSAGE_BYTES + (64 << 10)

@@ -170,7 +170,7 @@ class SimHal(KinematicHal):
 
 
 def work(ctx: BehaviourContext) -> StepFn:
-    """The sub-task's duration of unpaused steps (a gap over a tick and a half, a pause, counts one tick),
+    """The sub-task's duration of unpaused steps (a gap longer than a tick, a pause, counts one tick),
     reading the devices it requires each step: a failed one fails the job."""
     need = sorted(d.name for d in ctx.robot.devices if d.kind in ctx.subtask.requires)
     total = ctx.subtask.duration_s
@@ -191,7 +191,6 @@ def work(ctx: BehaviourContext) -> StepFn:
         return Step(1.0 - state["left"] / total, RobotState.WORKING)
 
     return step
-
 
 
 class _HostedProxy(RobotProxy):

@@ -57,6 +57,7 @@ import msgpack
 from ..errors import DeadlineExpired, InvalidNameError, WireError
 from ..limits import (
     FIELD_RANGES,
+    KEPT_MAX_BYTES,
     MAX_FLOAT,
     MAX_INT_BITS,
     MAX_MESSAGE_BYTES,
@@ -792,7 +793,8 @@ class _Memo:
     every claim it keeps, and a claim carries its round's bids (one per fleet robot): the same
     bodies are converted again and again, at ~0.2 ms each for 20 bids.  Encoding is keyed by
     the (frozen, hashable) body, decoding by the body's packed bytes, so an entry is only ever
-    a conversion that succeeded for exactly that input.  Bounded: cleared when full.
+    a conversion that succeeded for exactly that input.  Bounded: cleared when full, and a body
+    decoded from more than ``KEPT_MAX_BYTES`` is not kept.
     """
 
     TYPES = frozenset({Claim, Round, Record, MissionSpec})
@@ -833,6 +835,8 @@ class _Memo:
         out = self.dec.get(key)
         if out is None:
             out = _compiled(cls)[1](raw)
+            if len(key[1]) > KEPT_MAX_BYTES:
+                return out  # a writer of near-limit messages must not grow a peer by 128 of them
             if len(self.dec) >= self.KEPT:
                 self.dec.clear()
             self.dec[key] = out

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from ..errors import DeadlineExpired, WireError
+from ..limits import KEPT_MAX_BYTES
 from .codec import decode
 from .messages import Envelope
 
@@ -139,7 +140,7 @@ class DropCounter:
 
 
 RECENT_MIN_BYTES = 512  # claims and up; the small ones (bids, sightings) are mostly seen once per process
-RECENT_MAX_BYTES = 64 * 1024  # larger ones are not kept: a writer of near-limit messages must not grow a peer
+RECENT_MAX_BYTES = KEPT_MAX_BYTES  # larger ones are not kept: a writer of near-limit messages must not grow a peer
 RECENT_KEPT = 64  # envelopes kept: at most 4 MiB of payloads
 
 
