@@ -28,7 +28,6 @@ freeze and thaw, partitions and heals, links cut one by one, links closed
 from __future__ import annotations
 
 import heapq
-import math
 import random
 from collections import Counter
 from collections.abc import Callable
@@ -204,7 +203,6 @@ class _Node:
     frozen_at: float = 0.0
     jobs: dict[tuple[str, str], float] = field(default_factory=dict)  # remaining work seconds
     sees: set[str] = field(default_factory=set)  # whose liveliness this node has seen
-    due: tuple[int, float] | None = None  # (coordinator version, its next deadline) after its last tick
     snap: tuple[int, Snapshot] | None = None  # the last snapshot, by coordinator version
     answers: tuple[int, tuple[Any, ...]] | None = None  # the specs and claims a catch-up gets, likewise
 
@@ -597,12 +595,9 @@ class World:
                         self.completions += 1
                         self.log(f"{rid} finishes {k[1]}")
                         self._effects(rid, node.coord.on_job_done(*k, self.t))
-            c = node.coord
-            if node.due is None or c.version != node.due[0] or self.t >= node.due[1]:
-                # ticked on a change or at a deadline of its timers, as a driven proxy is
-                self._effects(rid, c.tick(self.t))
-                at = c.next_deadline(self.t)
-                node.due = (c.version, math.inf if at is None else at)
+            # every coordinator every tick: asking each for its next deadline costs as much as the
+            # ticks it saves (the hosted proxies of chaos/hosted.py tick only when due)
+            self._effects(rid, node.coord.tick(self.t))
 
     # -- what the checker reads
     def majority_side(self) -> set[str]:
