@@ -14,7 +14,7 @@ from ubswarm_mesh.chaos.sim import random_schedule
 from ubswarm_mesh.cli.main import main
 from ubswarm_mesh.mesh.proxy import RobotProxy
 
-SEEDS = range(0, 16)  # every fault kind among them: kills, restarts, freezes, partitions, cuts, closes, sensors, spikes
+SEEDS = range(0, 48)  # every fault kind among them: kills, restarts, freezes, partitions, cuts, closes, sensors, spikes
 
 
 @pytest.fixture(autouse=True)

@@ -301,12 +301,7 @@ class HostedWorld(World):
         node = self.nodes[box["asker"]]
         if node.proxy is not box["proxy"]:
             return  # its asker was killed meanwhile (and maybe restarted)
-        box["open"] = False
-        if not node.alive:
-            return
-        if node.frozen:  # the asker's worker is stopped: its get returns once it thaws
-            box["open"] = True
-            self._at(self.t + TICK_S, "hgetdone", box)
+        if not self._answerable(box, node, "hgetdone"):
             return
         box["then"](list(box["replies"].items()))
         node.proxy.pump()

@@ -363,17 +363,22 @@ class World:
             node.answers = (node.coord.version, (*node.coord.known_specs(), *node.coord.answerable_claims()))
         return node.answers[1]
 
-    def _finish_get(self, box: dict[str, Any]) -> None:
-        if not box["open"]:
-            return
+    def _answerable(self, box: dict[str, Any], node: Any, kind: str) -> bool:
+        """Close ``box``'s get for its asker ``node``: False when the asker cannot take the answer
+        (dead: never; frozen: its worker's get returns once it thaws, so the ``kind`` event comes again)."""
         box["open"] = False
+        if not node.alive:
+            return False
+        if node.frozen:
+            box["open"] = True
+            self._at(self.t + TICK_S, kind, box)
+            return False
+        return True
+
+    def _finish_get(self, box: dict[str, Any]) -> None:
         rid, e = box["rid"], box["e"]
         node = self.nodes[rid]
-        if not node.alive:
-            return
-        if node.frozen:  # the asker's thread is stopped: its get returns once it thaws
-            box["open"] = True
-            self._at(self.t + TICK_S, "getdone", box)
+        if not box["open"] or not self._answerable(box, node, "getdone"):
             return
         c = node.coord
         if isinstance(e, fx.Gather):
