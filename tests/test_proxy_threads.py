@@ -62,3 +62,37 @@ def test_a_flood_of_near_limit_claims_waits_within_the_inbox_byte_bound(run) -> 
     r.wait(lambda: p._q.bytes == 0, what="the loop to take what waited")
     sent = p._last_sent[0]
     r.wait(lambda: p._last_sent[0] is not sent, what="R1's next status after the flood")
+
+
+def test_a_catch_up_whose_second_get_fails_says_it_caught_up_once(run, monkeypatch) -> None:  # noqa: F811
+    import threading
+
+    import pytest
+
+    from ubswarm_mesh.errors import UbswarmError
+    from ubswarm_mesh.mesh import inputs
+
+    r = run(["R1", "R2", "R3"])
+    p = r.proxies["R1"]
+    real_get, asked, said = p.session.get, [], []
+    me = threading.get_ident()  # the proxy's own workers get and catch up too: only this thread's count
+
+    def get(selector, *args, **kw):  # type: ignore[no-untyped-def]
+        if threading.get_ident() == me:
+            asked.append(selector)
+            if len(asked) == 2:
+                raise UbswarmError("the session closed")
+        return real_get(selector, *args, **kw)
+
+    put = p._q.put
+
+    def spy(item) -> None:  # type: ignore[no-untyped-def]
+        if isinstance(item, inputs.CaughtUp) and threading.get_ident() == me:
+            said.append(item)
+        put(item)
+
+    monkeypatch.setattr(p.session, "get", get)
+    monkeypatch.setattr(p._q, "put", spy)
+    with pytest.raises(UbswarmError, match="closed"):
+        p._catch_up("")  # three gets, one after another: specs, claims, records
+    assert len(asked) == 2 and len(said) == 1, (asked, said)

@@ -195,15 +195,21 @@ class Exchange:
         else:
             sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
         answered: set[str] = set()  # the relayers of claims (their key's writer segment)
+        said: list[bool] = []  # CaughtUp goes once, whichever nested get raised
+
+        def caught_up() -> None:
+            if not said:
+                said.append(True)
+                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
 
         def next_get(i: int) -> None:
             if i == len(sels):
-                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+                caught_up()
                 return
             try:
                 self._request(sels[i], None, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
             except BaseException:
-                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+                caught_up()
                 raise
 
         def took(i: int, replies: list[tuple[str, bytes]]) -> None:
