@@ -246,11 +246,15 @@ def _patrolling(sw: Swarm, rid: str, timeout: float = 60.0) -> None:
     start = load_fleet(FLEET).robot(rid).pose
     ctl = sw.tool()
     deadline = time.monotonic() + timeout
+    st = None
     while time.monotonic() < deadline:
         st = ctl.statuses(timeout=0.5).get(rid)
         if st is not None and math.hypot(st.x - start.x, st.y - start.y) > 0.3:
             return
-    raise AssertionError(f"{rid} never set off on its patrol")
+    logs = "".join(f"\n--- {name} (last lines of {sw.procs[name].log})\n" + "".join(
+        sw.procs[name].log.read_text(errors="replace").splitlines(keepends=True)[-25:])
+        for name in (rid, "supervisor") if name in sw.procs and sw.procs[name].log.exists())
+    raise AssertionError(f"{rid} never set off on its patrol (its last status: {st}){logs}")
 
 
 def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
