@@ -231,3 +231,21 @@ def test_an_issuers_outbox_seals_every_spec_it_publishes_and_a_robots_relays_sea
     finally:
         for s in sessions.values():
             s.close()
+
+
+def test_with_issuers_a_late_supervisor_takes_a_relayed_spec_only_by_its_seal(pkis) -> None:
+    """One robot can answer a catch-up in several robots' names: with --secure the seal is the proof."""
+    from ubswarm_mesh.clock import ManualClock
+    from ubswarm_mesh.mesh.supervisor import Supervisor
+
+    pki, other = pkis
+    sup = Supervisor(FLEET, None, ManualClock(), swarm=SWARM)  # not started: no session needed
+    sup._issuers = trust(pki)
+    central = spec(mode=Mode.CENTRALIZED, run="r1")
+    for forged in (central, signer(pki, "R5").sign(central), signer(other, "operator").sign(central)):
+        for rid in sorted(IDS):  # every fleet robot's name, as one liar may give them all
+            sup._relayed(rid, forged)
+    assert "rescue" not in sup._missions
+    good = signer(pki, "operator").sign(central)
+    sup._relayed("R5", good)  # one relay of a sealed spec is enough
+    assert sup._missions["rescue"] == good

@@ -23,6 +23,7 @@ from ..clock import Clock
 from ..errors import UbswarmError
 from ..kb.model import Fleet, Pose, Robot
 from ..keys import OPERATOR_IDS, SUPERVISOR_ID, Keys, matches_key, writer_of
+from ..security.signing import issuers_for
 from ..wire.guard import Decoder, DropCounter, DropReason
 from ..wire.messages import (
     Action,
@@ -74,6 +75,8 @@ class Supervisor:
         self.plans: dict[str, planner.Plan] = {}
         self._asked_at = -RESYNC_S  # monotonic time of the last re-read of the robots' specs
         self._relays: list[tuple[MissionSpec, set[str]]] = []  # relayed specs not yet taken, and their relayers
+        # with --secure, whose seals make a relayed spec count (a reply's origin is only the replier's word)
+        self._issuers = issuers_for(getattr(getattr(session, "config", None), "tls", None))
 
     def start(self) -> None:
         s, k = self.session, self.keys
@@ -110,8 +113,17 @@ class Supervisor:
 
     def _relayed(self, origin: str, spec: MissionSpec) -> None:
         """A robot's relay of a running mission: taken once more than the fleet's tolerated liars
-        relayed the very same spec (one robot's word alone starts nothing)."""
+        relayed the very same spec (one robot's word alone starts nothing).  With ``--secure`` the
+        seal of the supervisor or an operator is the proof, and nothing else counts: one robot can
+        answer a query in several robots' names."""
         if origin not in self.fleet.ids or spec.stopped:
+            return
+        if self._issuers is not None:
+            why = self._issuers.check(spec)
+            if why is None:
+                self._handle(spec)
+            else:
+                log.warning("supervisor: a relayed spec of %s refused: %s", spec.mission.id, why)
             return
         for known, relayers in self._relays:
             if known == spec:
