@@ -162,7 +162,7 @@ def test_random_schedules_span_team_sizes_and_fault_kinds() -> None:
     assert random_schedule(7) == random_schedule(7)
 
 
-@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646, 2270, 2456, 6580, 540, 5673])
+@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646, 2270, 2456, 6580, 540, 5673, 7940])
 def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # 706: a finish accepted by a minority; 2947: two initial plans across a partition, a stale
     # acceptance vetoing the winner's finish; 7658, 8354, 9425: a restarted robot learning every
@@ -170,18 +170,8 @@ def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # accepted was taken for one whose bidders lag (no redo, for ever); 2270, 2456, 6580: a
     # finish counted by a finisher cut off right after, redone by the majority's crash auction
     # (done twice); 540: a decision taken back on answers sent before their robots took it; 5673:
-    # a robot restarted cut off while the mission ended, never asking for its record
+    # a robot restarted cut off while the mission ended, never asking for its record; 7940: a
+    # restarted holder re-reading its old claim from robots that had vouched it dead in the crash
+    # auction that took it over (and refused its outcome once they saw it back)
     out = run_seed(seed)
     assert out.ok, [str(v) for v in out.violations]
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known failing honest seeds, found past seed 1999 (docs/limits.md)")
-@pytest.mark.parametrize("seed", [7940])
-def test_honest_seeds_known_to_fail_keep_every_invariant(seed: int) -> None:
-    """Found by the first honest run past seed 1999 (seeds 0-9999): 7940 has two robots working
-    s2 for 0.75 s.  A cut that is not a clean split left R07 and R12 linked to both sides; they
-    answered the crash auction of R01's s2 (R01 dead) on R02's side, then saw R01 restart and
-    refused R02's claim, so R01 re-read its own old claim from a quorum on its side.  Strict: the
-    day a rule fixes it, this fails and its limit comes out of the docs."""
-    assert not run_seed(seed).violations

@@ -6,11 +6,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 from ubswarm_mesh.mesh import effects as fx
-from ubswarm_mesh.mesh.bids import bid_from
+from ubswarm_mesh.mesh.bids import answer_call, bid_from
 from ubswarm_mesh.mesh.claims import decision_refusal
 from ubswarm_mesh.wire.messages import Bid, Claim, ClaimState
 
-from .test_coordinator import FLEET, MISSION, of, planned, starts
+from .test_coordinator import FLEET, MISSION, SPEC, of, planned, starts
 from .test_coordinator import coord as honest_coord
 from .test_liars import MID, held, published_claims_of, r5s_turn, world
 
@@ -300,7 +300,7 @@ def test_an_honest_fleet_s_crash_auction_adopts_a_finish_one_bidder_accepted_ins
         (conf,) = of(fin, fx.Confirm)
         for c in published_claims_of(fin):  # with a liar tolerated, its own DONE first (to R4 only)
             cs["R4"].on_claim(c, "R3", 9.05)
-        cs["R4"].on_done_proposed(MID, NAV, conf.call, 9.1)  # R4 accepted; R3 is cut off with the rest
+        cs["R4"].on_answered(MID, NAV, conf.call, 9.1)  # R4 accepted; R3 is cut off with the rest
         assert cs["R4"].snapshot().accepted.get((MID, NAV)) == (1, ("R3",))
         call = crash_call_on(cs, "R2", 10.0)
         out = cs["R2"].on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3)
@@ -325,3 +325,68 @@ def test_a_robot_that_knows_a_mission_by_its_claims_only_asks_for_its_record_whe
     r1.on_join("R3", 40.0)  # the cut heals
     asked = [e for e in r1.tick(40.0 + r1.p.resync_s) if isinstance(e, fx.CatchUp)]
     assert any(MID in (e.records or ()) for e in asked), asked
+
+
+def test_a_robot_that_vouched_a_holder_dead_takes_the_crash_auction_s_outcome_though_the_holder_came_back() -> None:
+    """Seed 7940 (honest): R07 and R12, linked to both sides of a cut, answered R02's crash auction
+    of R01's sub-task (R01 killed) without a veto, saw R01 restart before R02's claim came, and
+    refused it; R01, re-reading from a quorum on its side that included them, read its old claim
+    and worked it beside R02.  An answer without a veto vouched that the holder was gone: the
+    decision from it is taken, and until it comes that holder's re-reads get no claims here (the
+    vouchers are a majority: it cannot re-read from a quorum before they know the outcome)."""
+    for vouched in (False, True):
+        cs = world()
+        r2, r4 = cs["R2"], cs["R4"]
+        call = crash_call_on(cs, "R2", 10.0)
+        answer = answer_call(r4.snapshot(), MID, NAV, call.call, 15.2)
+        assert answer.remember and not answer.bid.veto
+        if vouched:
+            r4.on_answered(MID, NAV, call.call, 15.2)
+            assert r4.withheld_from() == {"R3"}
+        (new,) = [c for c in published_claims_of(r2.on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3))
+                  if c.subtask == NAV]
+        r4.on_join("R3", 15.35)  # R3 back (a restart) before the claim reaches R4
+        out = r4.on_claim(new, "R2", 15.4)
+        assert (r4.claims.get(MID, NAV) == new) is vouched, out
+        assert r4.withheld_from() == frozenset()  # the outcome came (or nothing was vouched)
+
+
+def test_a_vouch_lasts_only_until_the_outcome_could_have_come() -> None:
+    """A crash auction that decides nothing (or whose claim is lost) must not leave the holder
+    unable to re-read for ever, nor let a decision published much later (a liar's) take the work
+    of a holder seen back: after the call's wait and a margin the re-reads are answered again and
+    the decision is checked as any other."""
+    cs = world()
+    r2, r4 = cs["R2"], cs["R4"]
+    call = crash_call_on(cs, "R2", 10.0)
+    r4.on_answered(MID, NAV, call.call, 15.2)
+    (new,) = [c for c in published_claims_of(r2.on_bids(call.token, answers(cs, call, 15.2), 1.0, 15.3))
+              if c.subtask == NAV]
+    assert r4.withheld_from() == {"R3"}
+    until = 15.2 + MISSION.gains.t_out + r4.p.resync_s
+    assert r4.next_deadline(15.3) <= until
+    r4.tick(until - 0.01)
+    assert r4.withheld_from() == {"R3"}
+    r4.tick(until)
+    assert r4.withheld_from() == frozenset()
+    r4.on_join("R3", until + 0.1)
+    assert of(r4.on_claim(new, "R2", until + 0.2), fx.Refused) and r4.claims.get(MID, NAV) != new
+
+
+def test_a_robot_that_starts_works_on_no_claim_until_a_quorum_answered_its_re_read() -> None:
+    """Seed 7940: the restarted R01 started its old sub-task as soon as one robot relayed its old
+    claim, before any quorum answered its re-read."""
+    from .test_coordinator import coord as fresh
+
+    old = held(world(), NAV)  # navigate, held by R3 in the plan
+    r3 = fresh("R3")
+    r3.on_spec(SPEC, 0.0)
+    r3.start(20.0)
+    assert r3.paused
+    out = r3.on_claim(old, "R4", 20.1, late=True)
+    out += r3.on_claim(old, "R5", 20.1, late=True)
+    assert r3.claims.get(MID, NAV) == old and not of(out, fx.StartJob), out
+    out = r3.on_caught_up(20.2, "", frozenset({"R4"}))  # two of the three needed
+    assert r3.paused and not of(out, fx.StartJob)
+    out = r3.on_caught_up(21.3, "", frozenset({"R4", "R5"}))
+    assert not r3.paused and of(out + r3.tick(21.4), fx.StartJob)

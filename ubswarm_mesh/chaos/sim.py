@@ -339,8 +339,8 @@ class World:
         else:
             answer = answer_call(snap, e.mission, e.subtask, e.call, self.t)
             reply = answer.bid
-            if answer.accepts_finish:
-                self._effects(o, node.coord.on_done_proposed(e.mission, e.subtask, e.call, self.t))
+            if answer.remember:
+                self._effects(o, node.coord.on_answered(e.mission, e.subtask, e.call, self.t))
         if reply is None:
             return
         d = 0.0 if o == box["rid"] else self.delay()
@@ -395,6 +395,8 @@ class World:
                 oc = self.nodes[o].coord
                 recs = [r for m, r in oc.records.items() if records is None or m in records]
                 items: list[Any] = [*self._answers(self.nodes[o]), *recs]
+                if rid in oc.withheld_from():  # as the proxy answers a reader it vouched gone
+                    items = [b for b in items if not isinstance(b, Claim)]
                 if any(isinstance(b, Claim) for b in items):
                     answered.add(o)
                 for body in items:

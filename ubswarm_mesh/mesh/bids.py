@@ -118,17 +118,23 @@ def bid_from(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Bi
 
 @dataclass(frozen=True, slots=True)
 class Answer:
-    """A robot's answer to a call: its bid, and whether it accepted another's finish (the host
-    then hands the call to :meth:`Coordinator.on_done_proposed`, which remembers it)."""
+    """A robot's answer to a call: its bid, and whether the answer committed this robot to
+    something it must remember (the host then hands the call to :meth:`Coordinator.on_answered`):
+    it accepted another's finish, or it answered a crash auction without a veto (it vouched
+    that the holders named dead are gone)."""
 
     bid: Bid
-    accepts_finish: bool = False
+    remember: bool = False
 
 
 def answer_call(snap: Snapshot, mid: str, sid: str, call: Call, t_now: float) -> Answer:
     """The one rule for answering a call for bids or a confirmation (pure, from the snapshot)."""
     bid = bid_from(snap, mid, sid, call, t_now)
-    return Answer(bid, call.reason == CallReason.DONE and bid.available and call.caller != snap.rid)
+    if call.caller == snap.rid:
+        return Answer(bid)
+    accepts = call.reason == CallReason.DONE and bid.available
+    vouches = call.reason == CallReason.CRASH and not bid.veto
+    return Answer(bid, accepts or vouches)
 
 
 def gather_reply(snap: Snapshot, call: Call) -> Utility | None:

@@ -59,6 +59,7 @@ class Answers:
     missions: frozenset[str] = frozenset()  # every mission the coordinator keeps a run of
     failed: tuple[tuple[str, str], ...] = ()  # fleet devices known not ok, and their state
     runs: tuple[tuple[str, str], ...] = ()  # mission -> the nonce of the run this robot knows
+    withheld: frozenset[str] = frozenset()  # readers answered with no claims (Coordinator.withheld_from)
 
     def run_nonce(self, mid: str) -> str | None:
         return dict(self.runs).get(mid)
@@ -207,7 +208,9 @@ class Exchange:
                 caught_up()
                 return
             try:
-                self._request(sels[i], None, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
+                # the claims' get names its reader (Coordinator.withheld_from)
+                reader = self.rid.encode() if i == 1 else None
+                self._request(sels[i], reader, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
             except BaseException:
                 caught_up()
                 raise
@@ -234,7 +237,7 @@ class Exchange:
         self._answers = Answers(
             c.snapshot(), tuple(c.known_specs()), tuple(c.answerable_claims()), tuple(c.records[m] for m in sorted(c.records)),
             tuple(in_use.items()), frozenset(c.runs), tuple((d, str(st)) for d, st in sorted(c.failed.items())),
-            tuple((m, r.spec.run) for m, r in sorted(c.runs.items())),
+            tuple((m, r.spec.run) for m, r in sorted(c.runs.items())), c.withheld_from(),
         )
 
     def _answer_bid(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
@@ -245,8 +248,8 @@ class Exchange:
         call = fx.Call.decode(payload)
         t0 = time.perf_counter()
         answer = answer_call(self._answers.snap, mid, sid, call, self.clock.now())
-        if answer.accepts_finish:
-            self._q.put(inputs.DoneProposed(mid, sid, call))  # remembered on the loop
+        if answer.remember:
+            self._q.put(inputs.Answered(mid, sid, call))  # remembered on the loop
         reply = [(self.keys.bid(mid, sid, self.rid), self.outbox.encode(answer.bid, kind=Kind.REQUEST_REPLY))]
         self.interpreter.record("auction", (time.perf_counter() - t0) * 1000.0)
         return reply
@@ -261,6 +264,8 @@ class Exchange:
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, sid = self.keys.queried(key)
+        if payload and self._answers.withheld and payload.decode("utf-8", "replace") in self._answers.withheld:
+            return []  # a re-read by a holder this robot just vouched gone (its payload names the reader)
         # the outbox puts this robot's run of each claim's mission on (a relayed claim vouches for it)
         return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
                 if mid in (None, c.mission) and sid in (None, c.subtask)]

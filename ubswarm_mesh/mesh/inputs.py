@@ -17,7 +17,7 @@ from typing import Any
 from ..wire.messages import Bid, Envelope
 from .effects import Call
 
-__all__ = ["Input", "Message", "Joined", "Left", "Transport", "Bids", "Confirmed", "Gathered", "DoneProposed",
+__all__ = ["Input", "Message", "Joined", "Left", "Transport", "Bids", "Confirmed", "Gathered", "Answered",
            "CaughtUp", "HalNews", "Inbox", "RateLimit"]
 
 
@@ -66,8 +66,8 @@ class Gathered:
 
 
 @dataclass(frozen=True, slots=True)
-class DoneProposed:
-    """This robot's answer accepted another's finish (:func:`.bids.answer_call`)."""
+class Answered:
+    """This robot's answer to a call committed it to something (:func:`.bids.answer_call`)."""
 
     mission: str
     subtask: str
@@ -86,7 +86,7 @@ class HalNews:
     detail: Any
 
 
-Input = Message | Joined | Left | Transport | Bids | Confirmed | Gathered | DoneProposed | CaughtUp | HalNews
+Input = Message | Joined | Left | Transport | Bids | Confirmed | Gathered | Answered | CaughtUp | HalNews
 
 
 class Inbox(queue.Queue):  # type: ignore[type-arg]

@@ -352,8 +352,8 @@ class RobotProxy(Exchange, RobotIO):
                     self._apply(c.on_confirmed(token, bids, now))
                 case inputs.Gathered(token, table):
                     self._apply(c.on_gathered(token, table, now))
-                case inputs.DoneProposed(mid, sid, call):
-                    self._apply(c.on_done_proposed(mid, sid, call, now))
+                case inputs.Answered(mid, sid, call):
+                    self._apply(c.on_answered(mid, sid, call, now))
                 case inputs.CaughtUp(mission, answered):
                     self._apply(c.on_caught_up(now, mission, answered))
                 case inputs.HalNews(what, detail):

@@ -59,6 +59,35 @@ class Auctions(State):
         self._handover_why[(mid, sid)] = reason
         return self._call(mid, sid, reason, frozenset({self.rid}), now)
 
+    @_changes
+    def on_answered(self, mid: str, sid: str, call: Call, now: float) -> list[Effect]:
+        """This robot's answer to another's call committed it (:func:`..bids.answer_call`): a
+        finish it accepted (:meth:`on_done_proposed`), or a crash auction it answered without a
+        veto.  That answer vouched that the holders named dead were gone; the caller's decision
+        from it is then taken here even if one of them is seen again before it arrives (a
+        restart).  Refusing it would leave the decider working under the new epoch while this
+        robot tells the returned holder, re-reading its claims, that it still holds the old one.
+        Until then that holder's re-reads get no claims here (:meth:`withheld_from`): the vouchers
+        are a majority, so it cannot re-read from a quorum before they learn the outcome."""
+        if call.reason == CallReason.DONE:
+            return self.on_done_proposed(mid, sid, call, now)
+        cur, run = self.claims.get(mid, sid), self.runs.get(mid)
+        if call.reason == CallReason.CRASH and run is not None and cur is not None and cur.state == ClaimState.HELD and call.dead:
+            # kept until its outcome can have come (the caller's wait, then its claim's delivery):
+            # a liar's decision from it, published later, takes nothing from a holder seen back
+            until = now + run.spec.mission.gains.t_out + self.p.resync_s
+            self._vouched[(mid, sid)] = (cur.epoch, frozenset(call.dead) & self.p.fleet, call.caller, until)
+        return []
+
+    def vouched_gone(self, claim: Claim) -> frozenset[str]:
+        """The holders this robot vouched gone for ``claim``'s decision: its answer to the crash
+        auction (by ``claim.by``, from the epoch before) that decided it.  Pure.  Not empty: the
+        answer also took ``claim.by`` for the auctioneer (else it was a veto)."""
+        v = self._vouched.get((claim.mission, claim.subtask))
+        if v is None or claim.epoch != v[0] + 1 or claim.by != v[2]:
+            return frozenset()
+        return v[1]
+
     def _call(self, mid: str, sid: str, reason: str, exclude: frozenset[str], now: float, *, add: bool = False) -> list[Effect]:
         run = self.runs.get(mid)
         if run is None or not run.active or not self.can_decide(now):

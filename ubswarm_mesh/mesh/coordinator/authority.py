@@ -252,8 +252,10 @@ class Authority(State):
             return Refused(Refusal.LAGGING, f"claim of {mid}/{sid} jumps from epoch {e} to {claim.epoch}; epochs advance by one")
         # the next epoch, or the same one decided differently (two auctioneers raced; the total
         # order settles it): a holder's release, or a decision that follows from its round's bids
-        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer),
-                               departed=self.departed((mid, sid), tie=claim.epoch == e), bound=self._bound_of(mid, sid))
+        vouched = self.vouched_gone(claim)
+        why = decision_refusal(claim, cur, writer, auctioneer=self.may_auction(writer) or bool(vouched),
+                               departed=self.departed((mid, sid), tie=claim.epoch == e) | vouched,
+                               bound=self._bound_of(mid, sid))
         return None if why is None else Refused(Refusal.NOT_WRITER, f"claim of {mid}/{sid} at epoch {claim.epoch}: {why}")
 
     def departed(self, k: tuple[str, str], *, tie: bool = False) -> frozenset[str]:
@@ -285,9 +287,10 @@ class Authority(State):
         claim, as if its decider (``claim.by``) wrote it; one this robot cannot check (it missed
         epochs) is taken once ``liars + 1`` fleet robots relayed that same claim."""
         if claim.epoch <= (cur.epoch if cur else 0) + 1 and claim.by in self.p.fleet and claim.by != self.rid:
-            if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by),
+            vouched = self.vouched_gone(claim)
+            if decision_refusal(claim, cur, claim.by, auctioneer=self.may_auction(claim.by) or bool(vouched),
                                 departed=self.departed((claim.mission, claim.subtask),
-                                                       tie=cur is not None and claim.epoch == cur.epoch),
+                                                       tie=cur is not None and claim.epoch == cur.epoch) | vouched,
                                 bound=self._bound_of(claim.mission, claim.subtask)) is None:
                 return True
         return self._witness(("claim", claim), writer)
@@ -346,6 +349,9 @@ class Authority(State):
                     w = self._held_since.get((claim.mission, st.id))
                     if w is not None and (claim.subtask in st.after or w[1] in claim.holders):
                         self._held_since[(claim.mission, st.id)] = (w[0], w[1], now)
+        v = self._vouched.get(k)
+        if v is not None and claim.epoch > v[0]:
+            del self._vouched[k]  # the claim moved on from the epoch that answer was about
         acc = self._accepted.get(k)
         if acc is not None and (claim.state == ClaimState.DONE or claim.epoch > acc[0]
                                 or (claim.epoch == acc[0] and claim.holders[:1] != acc[1][:1])):

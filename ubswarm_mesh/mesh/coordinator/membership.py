@@ -87,7 +87,11 @@ class Membership(State):
 
     @_changes
     def start(self, now: float) -> list[Effect]:
+        """A process starts (perhaps a restart): it works on nothing until its claims are re-read
+        from a quorum.  A holder killed and taken over would otherwise work on under its old claim
+        as soon as one robot that missed the take-over relays it."""
         self._last_republish = now
+        self._resyncing = True
         return [Publish(Event(self.rid, EventType.JOINED)), CatchUp()]
 
     @_changes

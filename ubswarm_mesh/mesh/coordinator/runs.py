@@ -149,7 +149,7 @@ class Runs(State):
             self.evicted["other_run"] += len(claims) - len(keep)
             for k in [k for k in self.writers if k[0] == mid and self.claims.get(*k) is None]:
                 del self.writers[k]
-            for table in (self._acks, self._accepted):
+            for table in (self._acks, self._accepted, self._vouched):
                 for k in [k for k in table if k[0] == mid]:
                     del table[k]
 

@@ -262,6 +262,9 @@ class State:
         self._reassign = False  # and hands over what it holds
         self._helping: set[tuple[tuple[str, str], tuple[str, ...]]] = set()  # (key, holders) helped
         self._accepted: dict[tuple[str, str], tuple[int, tuple[str, ...]]] = {}  # finishes this robot accepted
+        # crash auctions it answered without a veto, until their outcome can have come:
+        # key -> (epoch decided from, holders it vouched gone, caller, until)
+        self._vouched: dict[tuple[str, str], tuple[int, frozenset[str], str, float]] = {}
         # DONE claims heard, each its writer's own acceptance of a finish: key -> (epoch, holders) -> writers
         # (writer -> whether it said it counted a majority's)
         self._acks: dict[tuple[str, str], dict[tuple[int, tuple[str, ...]], dict[str, bool]]] = {}
@@ -321,8 +324,8 @@ class State:
         self.claims.forget(mid)
         self._overran = {k for k in self._overran if k[0] != mid}
         self._rewatched = {w for w in self._rewatched if w[0][0] != mid}
-        for table in (self.writers, self._accepted, self._acks, self._held_since, self._doubted, self._dropped,
-                      self._disputes):
+        for table in (self.writers, self._accepted, self._vouched, self._acks, self._held_since, self._doubted,
+                      self._dropped, self._disputes):
             for k in [k for k in table if k[0] == mid]:
                 del table[k]
         self._ended.pop(mid, None)

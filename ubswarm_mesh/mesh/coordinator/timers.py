@@ -55,6 +55,9 @@ class Timers(State):
             self.version += 1
             out += [self._say(LogLevel.WARNING, "not ticked for %.2f s; re-reading the claims before working",
                               now - self._last_tick), CatchUp(records=self._running())]
+        for k in [k for k, v in self._vouched.items() if now >= v[3]]:
+            del self._vouched[k]  # an outcome it vouched for did not come in time: answer again
+            self.version += 1
         # every tick counts, jobs or not: a claim queued while the process was frozen starts its job
         # in the drain just before this tick, and that job must not move before the re-read either
         self._last_tick = now
@@ -267,6 +270,7 @@ class Timers(State):
             at.append(self._last_tick + self.p.stall_s / 2)
         if self._resync_at is not None:
             at.append(self._resync_at)
+        at += [v[3] for v in self._vouched.values()]
         if self._unverified or self._lag_unknown:
             at.append(now + 1e-9)  # a re-read is due (rate-limited in tick)
         if self._asked_at:

@@ -83,7 +83,8 @@ class Views(State):
     def answerable_claims(self) -> list[Claim]:
         """The claims a catch-up is answered with: those of missions still running or not known
         here, the DONE claims of ended ones (a robot that missed the end counts them), and the
-        finishes this robot accepted (as DONE claims: its acceptances)."""
+        finishes this robot accepted (as DONE claims: its acceptances).  A re-read by a robot in
+        :meth:`withheld_from` is answered with none of them."""
         out = [c for c in self.claims.all()
                if (r := self.runs.get(c.mission)) is None or r.active or c.state == ClaimState.DONE]
         for k, (epoch, holders) in self._accepted.items():  # its acceptances, each a DONE in its name
@@ -91,6 +92,11 @@ class Views(State):
             if c is not None and c.state == ClaimState.HELD and c.epoch == epoch and c.holders == holders:
                 out.append(replace(c, state=ClaimState.DONE))
         return out
+
+    def withheld_from(self) -> frozenset[str]:
+        """The robots whose re-reads this one answers with no claims: holders it vouched gone in a
+        crash auction whose outcome has not come yet (:meth:`on_answered`).  Pure."""
+        return frozenset().union(*(v[1] for v in self._vouched.values()))
 
     @_changes
     def on_view(self, view: Robot, now: float) -> list[Effect]:
