@@ -96,3 +96,33 @@ def test_a_catch_up_whose_second_get_fails_says_it_caught_up_once(run, monkeypat
     with pytest.raises(UbswarmError, match="closed"):
         p._catch_up("")  # three gets, one after another: specs, claims, records
     assert len(asked) == 2 and len(said) == 1, (asked, said)
+
+
+def test_a_holder_vouched_dead_gets_no_claims_from_the_voucher_until_the_outcome(run) -> None:  # noqa: F811
+    """The claims queryable of a robot that answered a crash auction without a veto gives the
+    holders it named no claims (the get's payload names its reader), while others read them as
+    before; once the vouch lapses the holder reads them too."""
+    from ubswarm_mesh.kb import load_mission
+    from ubswarm_mesh.wire.messages import Claim
+
+    from .meshproc import RESCUE
+
+    r = run(["R1", "R2", "R3", "R4", "R5"])
+    r.ctl.start(load_mission(RESCUE))
+    p = r.proxies["R1"]
+    r.wait(lambda: p.claims.get("rescue", "detect") is not None, what="the initial plan at R1")
+    holder = p.claims.get("rescue", "detect").holders[0]
+    k = Keys(r.swarm)
+
+    def claims_from_r1(reader: str) -> list[Claim]:
+        replies = r.ctl.session.get(k.claims("rescue"), reader.encode(), timeout=10.0)
+        return [codec.decode(payload).body for key, payload in replies if key.endswith("/R1")]
+
+    assert claims_from_r1(holder)  # nothing vouched: the holder reads R1's claims
+    with p._lock:
+        now = p.clock.now()
+        p._apply(p.coord.on_answered("rescue", "detect", fx.Call(fx.CallReason.CRASH, "R2", dead=frozenset({holder})), now))
+        p._refresh_answers()
+    assert claims_from_r1(holder) == []
+    assert claims_from_r1("R4")  # another reader is answered as before
+    r.wait(lambda: claims_from_r1(holder), timeout=120.0, what="the vouch to lapse (t_out + resync_s)")

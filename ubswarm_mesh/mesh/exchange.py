@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from ..clock import Clock
 from ..keys import last_segment, matches_key, mission_of_claim_or_round, writer_of
-from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_WAIT_S, UNKNOWN_RATE_HZ
+from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_NAME, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
     Bid,
@@ -264,7 +264,8 @@ class Exchange:
 
     def _answer_claims(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         mid, sid = self.keys.queried(key)
-        if payload and self._answers.withheld and payload.decode("utf-8", "replace") in self._answers.withheld:
+        if (payload and self._answers.withheld and len(payload) <= MAX_NAME
+                and payload.decode("utf-8", "replace") in self._answers.withheld):
             return []  # a re-read by a holder this robot just vouched gone (its payload names the reader)
         # the outbox puts this robot's run of each claim's mission on (a relayed claim vouches for it)
         return [(self.keys.claim(c.mission, c.subtask, self.rid), self.outbox.encode(c)) for c in self._answers.claims
