@@ -8,7 +8,7 @@ outcome), :mod:`.finishes` (a job's end and its confirmation by a majority),
 device health) and :mod:`.timers` (``tick`` and ``next_deadline``), over the shared
 fields of :mod:`.state`.  Every handler (``on_spec``, ``on_claim``, ``on_round``,
 ``on_record``, ``on_command``, ``on_join``, ``on_leave``, ``on_transport``,
-``on_bids``, ``on_confirmed``, ``on_gathered``, ``on_done_proposed``, ``on_caught_up``,
+``on_bids``, ``on_confirmed``, ``on_gathered``, ``on_answered``, ``on_caught_up``,
 ``on_view``, ``on_devices``, ``on_overridden``, ``on_job_*``, ``tick``) takes the time
 as an argument and returns a list of :mod:`.effects`, refusals (``Refused``) and log
 lines (``Log``) included; queries (``snapshot``, ``authority``, ``next_deadline``...)
@@ -37,7 +37,11 @@ Rules (docs/design.md "Coordinator" gives the reasons):
   its quorum by it, pauses in that call (docs/design.md "Dead process or
   silent cut").  A bidder that still sees a "dead" holder alive
   vetoes the crash auction (a caller cut off link by link must not take the
-  work of robots the others still see).
+  work of robots the others still see); one that answers without a veto
+  vouches that the holder is gone (``on_answered``): it takes the outcome
+  though the holder comes back, and gives that holder's re-reads no claims
+  until the outcome can have come.  A process that starts works on nothing
+  until a quorum answered its first re-read.
 * **Liveness.**  A robot is live while its liveliness token exists *and* its
   status was heard within ``silent_s`` (``check_live``): a copy of a dead
   robot's token, which Zenoh keeps declared, does not keep it live; it leaves
