@@ -114,6 +114,22 @@ def test_a_robot_heard_again_is_live_again_and_its_work_stays_with_it() -> None:
         assert not crash_calls(r1, t)
 
 
+def test_a_robot_heard_again_is_live_at_the_next_tick_though_no_other_robot_is_due() -> None:
+    """``check_live`` runs its loop over every token only when it may find something (at 200
+    robots that loop was most of an idle swarm's work): a status of a robot counted silent is
+    such a change, so it is live again at the next tick, not at the next robot's deadline."""
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    hear(r1, 10.0, but=("R3",))
+    r1.tick(10.05)
+    assert "R3" not in r1.live
+    r1.on_heard_from({"R3": 10.1})  # the proxy's shared table of arrivals, as it hands it over
+    out = r1.tick(10.15)  # the others fall silent at 11.0 at the earliest
+    assert "R3" in r1.live and fx.Journal("alive", holders=("R3",)) in of(out, fx.Journal)
+    assert not of(r1.tick(10.2), fx.Journal)  # and then nothing, until a deadline
+
+
 def test_a_killed_process_without_a_copy_of_its_token_is_still_taken_over_fast() -> None:
     r1 = swarm(**LIVE)["R1"]
     hear(r1, 9.8)

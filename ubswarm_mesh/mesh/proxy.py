@@ -475,8 +475,7 @@ class RobotProxy(Exchange, RobotIO):
     def _tick(self) -> None:
         now = self.clock.now()
         c = self.coord
-        for rid, at in list(self._heard.items()):  # the statuses heard since (Zenoh's threads write)
-            c.on_heard(rid, at)
+        c.on_heard_from(self._heard)  # the statuses heard since (Zenoh's threads write)
         due = self._tick_due  # driven: (version, next deadline) after the last tick
         if due is None or c.version != due[0] or now >= due[1]:
             # a driven proxy ticks its coordinator only on a change or at a deadline of its timers

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import replace
 
 from ...wire.messages import (
@@ -142,6 +143,16 @@ class Membership(State):
         nothing anyone reads, so it bumps no version and returns no effects."""
         if rid in self.p.fleet and at > self.heard.get(rid, -math.inf):
             self.heard[rid] = at
+            if rid not in self.live:
+                self._live_due = -math.inf  # it may be live again
+
+    def on_heard_from(self, table: Mapping[str, float]) -> None:
+        """:meth:`on_heard` for each robot of ``table`` (robot -> when last heard), which other
+        threads write meanwhile; an unchanged entry (most, at each tick) costs one lookup."""
+        heard = self.heard
+        for rid, at in list(table.items()):
+            if at > heard.get(rid, -math.inf):
+                self.on_heard(rid, at)
 
     def closed(self, rid: str, now: float) -> bool:
         """Would ``rid``'s token going now mean its links closed (not a silent cut)?  A silent
@@ -182,11 +193,17 @@ class Membership(State):
         left silent: a frozen or cut robot before its lease ends, or a dead one whose token a
         stranger copies, as Zenoh undeclares a token only when no session holds it); heard again,
         it is live again.  A token still there ``ghost_s`` after its robot's last sign of life is
-        reported as a second copy of it, once per copy (``ghosts``).  Called by ``tick``."""
+        reported as a second copy of it, once per copy (``ghosts``).  Called by ``tick``.
+
+        Its loop over every token runs only when it may find something (``_live_due``, kept by
+        :meth:`_live_watch`): at 200 robots, each a proxy ticking often, that loop was the bulk of an
+        idle swarm's work."""
         if self.p.silent_s <= 0:
             return []
         if self.p.stall_s and self._last_tick is not None and now - self._last_tick > self.p.stall_s:
             self._awake_since = now  # frozen itself: the others' silence across its freeze is its own
+        if now < self._live_due and not (self._ghosted & self.live):
+            return []
         out: list[Effect] = []
         for rid in sorted(self.tokens):
             quiet = now - self._last_sign(rid)
@@ -205,6 +222,7 @@ class Membership(State):
                           f"any process keeps its own; another session holds a copy (or {rid}'s program hangs "
                           "with its session up); it is not counted live")
                 out += [self._say(LogLevel.WARNING, "%s", detail), Publish(Event(self.rid, EventType.ERROR, detail=detail))]
+        self._live_due = self._live_watch()
         if out:
             self.version += 1
         return out
@@ -213,14 +231,30 @@ class Membership(State):
         """When :meth:`check_live` has something to do next, robot by robot (for ``next_deadline``)."""
         if self.p.silent_s <= 0:
             return []
-        at: list[float] = []
+        heard, token_at, live, silent = self.heard, self._token_at, self.live, self.p.silent_s
+        inf = math.inf
+        at = [max(heard.get(r, -inf), token_at.get(r, -inf)) + silent + 1e-9 for r in self.tokens if r in live]
+        if self.p.ghost_s:
+            at += [max(self._last_sign(r), self._awake_since) + self.p.ghost_s + 1e-9
+                   for r in self.tokens if r not in live and r not in self._ghosted]
+        return at
+
+    def _live_watch(self) -> float:
+        """Until when :meth:`check_live`, just run, finds nothing: before the first live robot could
+        fall silent or a silent one be found a copy, less a margin for the rounding of its
+        comparisons.  Later signs of life only move those times on; a robot that joins meanwhile
+        falls silent after them (its token is younger than every sign counted here); a later
+        freeze of this robot (``_awake_since``) moves copies on too.  Only a status of a robot
+        not live can change the answer sooner (:meth:`on_heard` resets it), and a live robot
+        still marked a copy (the loop clears that mark)."""
+        due = math.inf
         for rid in self.tokens:
             last = self._last_sign(rid)
             if rid in self.live:
-                at.append(last + self.p.silent_s + 1e-9)
+                due = min(due, last + self.p.silent_s)
             elif self.p.ghost_s and rid not in self._ghosted:
-                at.append(max(last, self._awake_since) + self.p.ghost_s + 1e-9)
-        return at
+                due = min(due, max(last, self._awake_since) + self.p.ghost_s)
+        return due - 1e-6
 
     def _pause_if_no_quorum(self, now: float) -> list[Effect]:
         """Quorum just went (a token or a transport lost): the jobs stand still from this call on,

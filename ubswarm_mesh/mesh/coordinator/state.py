@@ -242,6 +242,8 @@ class State:
         self.left: dict[str, tuple[float, bool]] = {}  # fleet robot -> (when its token went, by a close?)
         self._last_tick: float | None = None
         self._awake_since = -math.inf  # the end of its own last freeze (a tick after stall_s): the copy watch restarts
+        # check_live has nothing to do before this (-inf: a sign of life, a token or the live set moved)
+        self._live_due = -math.inf
         self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
         self.cut_off = False
         self._inflight: dict[int, _Auction] = {}
