@@ -130,6 +130,20 @@ def test_a_robot_heard_again_is_live_at_the_next_tick_though_no_other_robot_is_d
     assert not of(r1.tick(10.2), fx.Journal)  # and then nothing, until a deadline
 
 
+def test_a_robot_that_joins_after_the_first_tick_still_leaves_silent() -> None:
+    """A proxy ticks before any peer's token has come: its liveness watch had no deadline then,
+    and a token that appears must give it one (found by the real-process copy-of-a-token tests:
+    a killed robot whose token a stranger copied was never counted silent)."""
+    r1 = coord("R1", live=(), **LIVE)
+    r1.tick(0.5)  # no token yet
+    r1.on_join("R3", 1.0)
+    r1.on_heard("R3", 1.2)
+    r1.tick(1.5)
+    assert "R3" in r1.live
+    out = r1.tick(1.2 + LIVE["silent_s"] + 0.05)  # its status stopped at 1.2; its token stays
+    assert "R3" not in r1.live and any("R3 left (silent)" in s for s in lines(out))
+
+
 def test_a_killed_process_without_a_copy_of_its_token_is_still_taken_over_fast() -> None:
     r1 = swarm(**LIVE)["R1"]
     hear(r1, 9.8)

@@ -102,6 +102,7 @@ class Membership(State):
             return []
         self.tokens.add(rid)
         self._token_at[rid] = now
+        self._live_due = -math.inf  # a new deadline (the watch may have had none: no token yet)
         return self._came(rid, now)
 
     def _came(self, rid: str, now: float) -> list[Effect]:
@@ -242,11 +243,11 @@ class Membership(State):
     def _live_watch(self) -> float:
         """Until when :meth:`check_live`, just run, finds nothing: before the first live robot could
         fall silent or a silent one be found a copy, less a margin for the rounding of its
-        comparisons.  Later signs of life only move those times on; a robot that joins meanwhile
-        falls silent after them (its token is younger than every sign counted here); a later
-        freeze of this robot (``_awake_since``) moves copies on too.  Only a status of a robot
-        not live can change the answer sooner (:meth:`on_heard` resets it), and a live robot
-        still marked a copy (the loop clears that mark)."""
+        comparisons.  Later signs of life only move those times on, and a later freeze of this
+        robot (``_awake_since``) moves copies on too.  What can change the answer sooner resets
+        it: a token that appears (:meth:`on_join`; with no token yet there was no time at all) and
+        a status of a robot not live (:meth:`on_heard`); so does a live robot still marked a copy
+        (the loop clears that mark)."""
         due = math.inf
         for rid in self.tokens:
             last = self._last_sign(rid)
