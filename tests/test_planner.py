@@ -340,6 +340,20 @@ def test_a_plan_stops_only_when_no_usable_robot_fits_a_ready_subtask(
             f"{s.id} left unassigned though {able} fit it")
 
 
+def test_a_trial_limit_lets_in_a_newcomer_that_can_work_when_the_first_ranked_cannot_alone() -> None:
+    """Found by the property above (hypothesis): with K = 1, the best-ranked newcomer (R6, the
+    fittest navigator) could only be half of s0's two-robot team, and the planner stopped with
+    nothing assigned although R5 alone could take s1."""
+    fleet = Fleet("f", tuple(robot(f"R{i}", battery=1.0, arm=False, camera=False, speed=1.0) for i in range(5))
+                  + (robot("R5", battery=1.0, camera=False, speed=1.0),
+                     robot("R6", battery=3.0, arm=False, camera=False, speed=1.0)))
+    m = Mission("m", "t", (SubTask("s0", frozenset({NAV}), 1.0, robots=2), SubTask("s1", frozenset({NAV, MAN}), 1.0)),
+                Gains(u1=0.05, u2=1.0, K=1, t_out=2.0), budget_s=30.0)
+    for grow in ("sum", "best"):
+        p = plan(fleet, m, grow=grow)  # type: ignore[arg-type]
+        assert [(a.robot, a.subtask) for a in p.assignments] == [("R5", "s1")], (grow, p)
+
+
 # ----------------------------------------------------------------- exactness
 
 

@@ -382,11 +382,17 @@ class _Core:
         teams, held = self._solve(rows, cols, fits)
         new = self._newcomers(teams, held)
         left = self.max_trials - self.trials
-        if new.size > left:  # K: let in only the first ``left`` newcomers by the grow key
-            keep = self._rank(new)[:left]
-            sel = self.in_order[rows] | np.isin(rows, keep)
-            rows, fits = rows[sel], fits[sel]
-            teams, held = self._solve(rows, cols, fits)
+        if new.size > left:  # K: let in only ``left`` newcomers, the first by the grow key that assign something
+            ranked = self._rank(new)
+            all_rows, all_fits = rows, fits
+            for i in range(ranked.size - left + 1):
+                # the first ``left`` alone may do nothing (half of a two-robot team) while a later
+                # one alone could take a sub-task: the plan must not stop while a newcomer fits
+                sel = self.in_order[all_rows] | np.isin(all_rows, ranked[i:i + left])
+                rows, fits = all_rows[sel], all_fits[sel]
+                teams, held = self._solve(rows, cols, fits)
+                if teams or held:
+                    break
             new = self._newcomers(teams, held)
         if not teams and not held:
             return False
