@@ -656,3 +656,21 @@ def test_the_version_moves_whenever_the_snapshot_or_the_answers_change() -> None
     before = cs["R2"].version
     cs["R2"].on_claim(cs["R2"].claims.get(held.mission, held.subtask), cs["R2"].writers[(held.mission, held.subtask)], t)
     assert cs["R2"].version == before  # a re-publication changes nothing: no rebuild
+
+
+def test_a_supervisor_s_claim_that_comes_before_its_spec_is_re_read_not_lost() -> None:
+    """Seen on a loaded clean clone: R1 and R3 got the supervisor's plan before the centralized
+    spec, refused it for good ("claims come from the supervisor only in a centralized
+    mission"), and the mission never ran.  Now the mission is re-read (spec and claims), and
+    the claim is taken once the spec is known."""
+    from ubswarm_mesh.wire.messages import Mode
+
+    r3 = coord("R3")
+    claim = Claim("rescue", "navigate", ("R3",), 1.0, 1, ClaimState.HELD, by="supervisor")
+    out = r3.on_claim(claim, "supervisor", 1.0)
+    assert [e.reason for e in of(out, fx.Refused)] == [fx.Refusal.LAGGING], out
+    asked = [e for t in (1.1, 2.5, 4.0) for e in of(r3.tick(t), fx.CatchUp)]
+    assert asked, "the mission unknown here was never re-read"
+    r3.on_spec(replace(SPEC, mode=Mode.CENTRALIZED), 4.1)
+    r3.on_claim(claim, "supervisor", 4.2)
+    assert r3.claims.get("rescue", "navigate") == claim

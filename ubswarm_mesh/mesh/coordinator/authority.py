@@ -230,7 +230,11 @@ class Authority(State):
         run = self.runs.get(mid)
         e = cur.epoch if cur is not None else 0
         if writer == SUPERVISOR_ID:
-            if run is None or not run.centralized or not run.active:
+            if run is None:
+                # its spec has not come yet (the supervisor planned before it reached this robot):
+                # refused for now, and the mission re-read, not dropped for good
+                return Refused(Refusal.LAGGING, f"a supervisor's claim of {mid}, a mission not known here yet")
+            if not run.centralized or not run.active:
                 return Refused(Refusal.SUPERVISOR, "claims come from the supervisor only in a centralized mission")
             if claim.state == ClaimState.DONE:
                 return Refused(Refusal.SUPERVISOR, "the supervisor does not declare work done")
