@@ -98,13 +98,19 @@ def test_a_token_that_outlives_its_robots_status_is_reported_as_a_copy_once() ->
     assert "R3" not in r1.tokens and r1.left["R3"][0] < 20.0
 
 
-def test_a_robot_heard_again_is_live_again_and_its_work_stays_with_it() -> None:
+def r3_gone_silent(at: float) -> Coordinator:
+    """R1 of a planned swarm, once R3's status stopped at 9.0 (its token stays) and R1 ticked at ``at``."""
     r1 = swarm(**LIVE)["R1"]
     hear(r1, 9.0)
     r1.tick(9.0)
     hear(r1, 10.0, but=("R3",))
-    r1.tick(10.5)
+    r1.tick(at)
     assert "R3" not in r1.live
+    return r1
+
+
+def test_a_robot_heard_again_is_live_again_and_its_work_stays_with_it() -> None:
+    r1 = r3_gone_silent(10.5)
     hear(r1, 11.0)  # its status again (a loaded machine, a short stall)
     out = r1.tick(11.0)
     assert "R3" in r1.live
@@ -118,12 +124,7 @@ def test_a_robot_heard_again_is_live_at_the_next_tick_though_no_other_robot_is_d
     """``check_live`` runs its loop over every token only when it may find something (at 200
     robots that loop was most of an idle swarm's work): a status of a robot counted silent is
     such a change, so it is live again at the next tick, not at the next robot's deadline."""
-    r1 = swarm(**LIVE)["R1"]
-    hear(r1, 9.0)
-    r1.tick(9.0)
-    hear(r1, 10.0, but=("R3",))
-    r1.tick(10.05)
-    assert "R3" not in r1.live
+    r1 = r3_gone_silent(10.05)
     r1.on_heard_from({"R3": 10.1})  # the proxy's shared table of arrivals, as it hands it over
     out = r1.tick(10.15)  # the others fall silent at 11.0 at the earliest
     assert "R3" in r1.live and fx.Journal("alive", holders=("R3",)) in of(out, fx.Journal)

@@ -98,7 +98,7 @@ def test_a_catch_up_whose_second_get_fails_says_it_caught_up_once(run, monkeypat
     assert len(asked) == 2 and len(said) == 1, (asked, said)
 
 
-def test_a_holder_vouched_dead_gets_no_claims_from_the_voucher_until_the_outcome(run) -> None:  # noqa: F811
+def test_a_holder_vouched_dead_gets_no_claims_from_the_voucher_until_the_vouch_lapses(run) -> None:  # noqa: F811
     """The claims queryable of a robot that answered a crash auction without a veto gives the
     holders it named no claims (the get's payload names its reader), while others read them as
     before; once the vouch lapses the holder reads them too."""

@@ -385,7 +385,7 @@ class _Core:
         if new.size > left:  # K: let in only ``left`` newcomers, the first by the grow key that assign something
             ranked = self._rank(new)
             all_rows, all_fits = rows, fits
-            for i in range(ranked.size - left + 1):
+            for i in range(ranked.size - left + 1 if left else 1):  # none may join: one solve, without them
                 # the first ``left`` alone may do nothing (half of a two-robot team) while a later
                 # one alone could take a sub-task: the plan must not stop while a newcomer fits
                 sel = self.in_order[all_rows] | np.isin(all_rows, ranked[i:i + left])

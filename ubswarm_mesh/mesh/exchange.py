@@ -191,10 +191,11 @@ class Exchange:
         """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows
         them, one get after another; then say it caught up (also when a get failed)."""
         k = self.keys
+        claims = k.claims(mission) if mission else k.claims()
         if mission:
-            sels = [k.spec(mission), k.claims(mission), k.record(mission)]
+            sels = [k.spec(mission), claims, k.record(mission)]
         else:
-            sels = [k.spec_all, k.claims(), *([k.records] if records is None else [k.record(m) for m in records])]
+            sels = [k.spec_all, claims, *([k.records] if records is None else [k.record(m) for m in records])]
         answered: set[str] = set()  # the relayers of claims (their key's writer segment)
         said: list[bool] = []  # CaughtUp goes once, whichever nested get raised
 
@@ -209,7 +210,7 @@ class Exchange:
                 return
             try:
                 # the claims' get names its reader (Coordinator.withheld_from)
-                reader = self.rid.encode() if i == 1 else None
+                reader = self.rid.encode() if sels[i] == claims else None
                 self._request(sels[i], reader, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
             except BaseException:
                 caught_up()
