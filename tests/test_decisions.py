@@ -390,3 +390,25 @@ def test_a_robot_that_starts_works_on_no_claim_until_a_quorum_answered_its_re_re
     assert r3.paused and not of(out, fx.StartJob)
     out = r3.on_caught_up(21.3, "", frozenset({"R4", "R5"}))
     assert not r3.paused and of(out + r3.tick(21.4), fx.StartJob)
+
+
+def test_a_crash_call_that_decided_nothing_is_called_again_a_t_out_later_and_a_new_claim_is_not_held_back() -> None:
+    """A crash call that comes back at once without a decision (its bidders do not hold the claim
+    it decides from yet) is called again a ``t_out`` later, not on each tick; a call that decided
+    moved the claim on, and the wait does not hold back a call about the new claim."""
+    cs = world()
+    r2 = cs["R2"]
+    call = crash_call_on(cs, "R2", 10.0)
+    t_out = MISSION.gains.t_out
+    behind = [replace(b, held_epoch=0) for b in answers(cs, call, 15.2)]
+    out = r2.on_bids(call.token, behind, 1.0, 15.2)
+    assert not [c for c in published_claims_of(out) if c.epoch > 1] and not of(out, fx.CatchUp)
+    ticks = [15.3 + i * t_out / 20 for i in range(18)]
+    assert not [e for t in ticks for e in of(r2.tick(t), fx.CallForBids) if e.subtask == NAV]
+    assert r2.next_deadline(ticks[-1]) <= 15.1 + t_out + 1e-6  # the retry is a deadline of its own
+    (again,) = [e for e in of(r2.tick(15.1 + t_out), fx.CallForBids) if e.subtask == NAV]
+    out = r2.on_bids(again.token, answers(cs, again, 15.2 + t_out), 1.0, 15.2 + t_out)
+    (claim,) = [c for c in published_claims_of(out) if c.subtask == NAV]
+    assert claim.epoch == 2 and "R3" not in claim.holders
+    run = r2.runs[MID]  # the claim's next crash call is not held back by the old claim's
+    assert r2._may_call(run, claim, 15.3 + t_out) and not r2._may_call(run, held(cs, NAV), 15.3 + t_out)

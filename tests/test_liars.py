@@ -424,6 +424,30 @@ def test_a_holder_that_overruns_is_suspected_by_everyone_and_its_work_re_auction
     assert cs["R2"].suspects == set()
 
 
+def test_a_vetoed_overrun_call_is_called_again_once_a_t_out_not_on_every_tick() -> None:
+    """The others' watches have not fired yet, so they veto the auctioneer's re-auction of a hog:
+    the call comes back at once, and the next one goes out a ``t_out`` later, not on each tick
+    (a real log showed 17,000 calls in a minute)."""
+    from ubswarm_mesh.mesh.coordinator import bid_from
+
+    cs = world()
+    sid = r5s_turn(cs)
+    a = cs["R1"]
+    due = a.overrun_due(MID, sid)
+    a.tick(due + 0.1)  # only the auctioneer's watch fires: the others' clocks lag behind
+    t = due + 0.1 + a.overrun_margin(MID)
+    (call,) = [e for e in of(a.tick(t), fx.CallForBids) if e.subtask == sid]
+    vetoes = [bid_from(c.snapshot(), MID, sid, call.call, due - 1.0) for r, c in cs.items() if r not in ("R1", "R5")]
+    assert all(b.veto for b in vetoes)
+    a.on_bids(call.token, vetoes, 1.0, t + 0.01)  # vetoed: nothing decided
+    assert held(cs, sid).holders[:1] == ("R5",)
+    t_out = MISSION.gains.t_out
+    ticks = [t + 0.02 + i * t_out / 20 for i in range(19)]  # many ticks within one t_out
+    assert not [e for at in ticks for e in of(a.tick(at), fx.CallForBids) if e.subtask == sid]
+    assert a.next_deadline(ticks[-1]) <= t + t_out  # the retry is a deadline of its own
+    assert [e.subtask for e in of(a.tick(t + t_out), fx.CallForBids)] == [sid]
+
+
 def r5s_turn(cs) -> str:
     """Finish (4 acceptances each, at t=100) what comes before R5's first sub-task: that one is its turn."""
     mine = next(s for s in MISSION.ids if held(cs, s).holders[:1] == ("R5",))

@@ -173,7 +173,7 @@ class Auctions(State):
             if vetoed:
                 run.orphan_since[sid] = now
                 self._note_asked(mid, now)
-                return [self._say(LogLevel.INFO, "crash auction %s/%s vetoed; re-reading its claims", mid, sid),
+                return [self._say(LogLevel.INFO, "auction %s/%s (%s) vetoed; re-reading its claims", mid, sid, a.reason),
                         *self._catch_up(mid, now=now)]
             return [self._say(LogLevel.INFO, "auction %s/%s (%s) decided nothing: %d of %d needed answered", mid, sid,
                               a.reason, len(answered), self.p.quorum)]

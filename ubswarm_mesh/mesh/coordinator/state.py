@@ -157,6 +157,9 @@ class _Run:
     planning_since: float = 0.0
     last_retry: dict[str, float] = field(default_factory=dict)
     orphan_since: dict[str, float] = field(default_factory=dict)
+    # sid -> (the epoch its last crash or overrun call was about, when): a call the bidders veto
+    # comes back at once, so the next one for the same claim waits a t_out (a decision moves the epoch)
+    called: dict[str, tuple[int, float]] = field(default_factory=dict)
     pools: dict[str, frozenset[str]] = field(default_factory=dict)  # sid -> who may hold it (a memo of the spec)
 
     def pool(self, sid: str, fleet: frozenset[str]) -> frozenset[str] | None:

@@ -29,7 +29,7 @@ from ..effects import (
     StopJob,
     StopWheels,
 )
-from .state import Phase, State
+from .state import Phase, State, _Run
 
 
 class Timers(State):
@@ -137,7 +137,8 @@ class Timers(State):
                 since = run.orphan_since.setdefault(st.id, now)
                 due = self.orphan_due(dead, since)
                 if decide and now >= due:
-                    out += self._call(mid, st.id, CallReason.CRASH, dead, now)
+                    if self._may_call(run, c, now):
+                        out += self._called(run, c, self._call(mid, st.id, CallReason.CRASH, dead, now), now)
                 elif (now >= due + m.gains.t_out
                       and now - self._asked_spec.get(mid, -math.inf) >= 2 * self.p.orphan_wait_s):
                     # an orphan the auctioneer did not resolve within its wait and one call for bids:
@@ -224,10 +225,33 @@ class Timers(State):
                                  now - self._held_since[(mid, st.id)][2], st.duration_s))
             if decide:
                 out.append(Publish(Event(self.rid, EventType.SUSPECT, mid, st.id, first)))
-        # the auctioneer calls a margin after it suspects (``bids.bid_from``, ``claims.decision_refusal``)
-        if decide and now >= self._suspected_at[first] + self.overrun_margin(mid):
-            out += self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now)  # all it holds
+        # the auctioneer calls a margin after it suspects (``bids.bid_from``, ``claims.decision_refusal``),
+        # and again at most once a ``t_out`` (robots whose own watch has not fired yet veto the call,
+        # which comes back at once: called again on every tick, it would flood the mesh meanwhile)
+        run = self.runs[mid]
+        if decide and now >= self._suspected_at[first] + self.overrun_margin(mid) and self._may_call(run, c, now):
+            out += self._called(run, c, self._call(mid, st.id, CallReason.OVERRUN, frozenset({first}), now), now)
         return out
+
+    @staticmethod
+    def _may_call(run: _Run, c: Claim, now: float) -> bool:
+        """May the auctioneer call for bids to take ``c`` from its holders now?  Not within a
+        ``t_out`` of its last call about the same claim: the bidders that veto it (they still see
+        the holder live, or their own overrun watch has not fired) answer at once, and a call on
+        every tick would flood the mesh while the veto holds.  Pure."""
+        return now >= Timers._retry_at(run, c)
+
+    @staticmethod
+    def _retry_at(run: _Run, c: Claim) -> float:
+        """When :meth:`_may_call` allows the next call about ``c`` (-inf: at once).  Pure."""
+        last = run.called.get(c.subtask)
+        return -math.inf if last is None or last[0] != c.epoch else last[1] + run.spec.mission.gains.t_out
+
+    @staticmethod
+    def _called(run: _Run, c: Claim, effects: list[Effect], now: float) -> list[Effect]:
+        if effects:  # it went out (none is sent while one for the sub-task is in flight)
+            run.called[c.subtask] = (c.epoch, now)
+        return effects
 
     def stalled(self, began: float, now: float) -> bool:
         """Was a host's step that began at ``began`` (its tick's time) frozen for longer than
@@ -287,6 +311,8 @@ class Timers(State):
                 due = self.orphan_due(frozenset(h for h in c.holders if h not in self.live) if c else frozenset(), since)
                 # the crash auction's, and the re-read of an orphan left unresolved (rate-limited)
                 at += (due, max(due + t_out, self._asked_spec.get(run.spec.mission.id, -math.inf) + 2 * self.p.orphan_wait_s))
+                if c is not None:
+                    at.append(self._retry_at(run, c))  # a vetoed call's retry
             if run.phase == Phase.PLANNING and not run.gathering:
                 at.append(now + 1e-9)
             elif run.phase == Phase.RUNNING:
@@ -299,7 +325,7 @@ class Timers(State):
                     elif c.state == ClaimState.HELD and c.holders[0] in self._suspected_at:
                         # a suspect's holdings are re-auctioned a margin after it became one (retried)
                         at += (self._suspected_at[c.holders[0]] + self.overrun_margin(run.spec.mission.id),
-                               now + self.p.resync_s)
+                               self._retry_at(run, c), now + self.p.resync_s)
                     elif (c.state == ClaimState.HELD and self._turn(run.spec.mission.id, c.holders[0]) == st.id
                           and (due := self.overrun_due(run.spec.mission.id, st.id)) is not None):
                         at += (due, due + 2 * t_out + self.p.resync_s)
