@@ -338,6 +338,16 @@ class PoseEKF:
         by more than it believes (e.g. a run of readings gated out against a known map)."""
         self._kf.P = self._kf.P + np.diag(np.asarray(var, dtype=np.float64))
 
+    def widen_across(self, var: float, most: float = math.inf) -> None:
+        """Add ``var`` to the position variance across the robot's heading only, up to ``most``
+        (m^2) there: it may have been pushed sideways, which no encoder counts (a skid under a
+        load dragged across the line)."""
+        th = self.pose.theta
+        n = np.array([-math.sin(th), math.cos(th), 0.0])
+        add = min(var, most - float(n @ self._kf.P @ n))
+        if add > 0:
+            self._kf.P = self._kf.P + add * np.outer(n, n)
+
     # --- prediction ----------------------------------------------------------
     def predict(self, d_left_ticks: int, d_right_ticks: int) -> Pose:
         m = self.odo.metres_per_tick

@@ -146,6 +146,16 @@ class PlanLocaliser:
         p = self.ekf.pose
         self.x, self.y, self.theta = self._at = (p.x, p.y, wrap_angle(p.theta))
 
+    def skid(self, var: float, most_m: float = _WIDE_M) -> None:
+        """The robot may have been dragged sideways by up to about ``sqrt(var)`` m since the last call
+        (it holds a load others pull): the estimate's uncertainty across its heading grows by ``var``,
+        to at most ``most_m`` (a robot held still for minutes is not a metre unsure: past that the
+        gate would take any wall for the one it sees), so a side reading can pull it back
+        (:meth:`PoseEKF.widen_across`)."""
+        if var > 0:
+            self._flush()
+            self.ekf.widen_across(var, most_m**2)
+
     def correct(self, sensor: str, reading: float) -> RangeUpdate | None:
         """Correct the pose with one reading of ``sensor`` against the plan (None: no plan or sensor).
 

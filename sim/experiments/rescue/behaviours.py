@@ -76,7 +76,7 @@ from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
 from ubswarm_mesh.wire.messages import RobotState, SightingBasis, SyncKind
 
 from ...estimation.vision import detect_stripe, detection_world_point
-from .team import OFF_PLAN_NEAR_M, RescueLink, link_in, link_of, scenario_pair
+from .team import OFF_PLAN_NEAR_M, RescueLink, gripper_name, link_in, link_of, scenario_pair
 
 __all__ = [
     "search",
@@ -755,10 +755,9 @@ class _Approach:
 
 
 def _gripper(ctx: BehaviourContext) -> str:
-    for kind in (DeviceClass.GRIPPER, DeviceClass.ARM):
-        for d in ctx.robot.devices:
-            if d.kind is kind:
-                return d.name
+    name = gripper_name(ctx.robot)
+    if name is not None:
+        return name
     raise DeviceFailed(f"{ctx.robot.id} has no gripper or arm", op="write", device="gripper")
 
 

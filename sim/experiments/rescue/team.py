@@ -32,13 +32,16 @@ from ...world.world import load_layout
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RescueLink", "link_of", "link_in", "store_link", "DUMMY_SIZE_M", "scenario_pair"]
+__all__ = ["RescueLink", "link_of", "link_in", "store_link", "DUMMY_SIZE_M", "scenario_pair", "gripper_name"]
 
 #: what the rescuers are told of the dummy (length, width in m) unless [scenario] dummy_size_m says
 DUMMY_SIZE_M = (0.40, 0.15)
 _STORE_KEY = "rescue"
 # a range reading for re-localisation after this much travel or turn, at most every few steps
 RELOC_M, RELOC_RAD, RELOC_STEPS = 0.04, 0.1, 3
+# holding the dummy, the variance across the robot's heading grows this much a second (m^2/s: about
+# 7 cm in a second, to at most 10 cm), the drag sideways a team may move it by unseen by the encoders
+SKID_VAR_PER_S = 0.005
 PARKED_RELOC_S = 1.0  # a parked robot re-localises this often even when its encoders show nothing (a side push)
 OFF_PLAN_NEAR_M = 0.6  # an echo this near the dummy's estimate or a parked teammate is not the plan
 ODO_DIST_NOISE, ODO_SLIP = 0.003, 0.01  # how far the robot distrusts its encoders (EKF process noise)
@@ -52,6 +55,16 @@ def scenario_pair(mission: Mission, what: str, value: Any) -> tuple[float, float
     except (TypeError, ValueError):
         raise ConfigError(f"must be [x, y] in metres, got {value!r}", file=mission.source,
                           entry=f"[scenario] {what}") from None
+
+
+def gripper_name(robot: Any) -> str | None:
+    """The device a robot grips with: its gripper, else its arm (an arm listed first is not the
+    jaws: it reads its joint angles, never whether it holds)."""
+    for kind in (DeviceClass.GRIPPER, DeviceClass.ARM):
+        for d in robot.devices:
+            if d.kind is kind:
+                return str(d.name)
+    return None
 
 
 def _mm(v: float) -> float:
@@ -92,7 +105,7 @@ class RescueLink:
         self.ranger = next((d.name for d in robot.devices
                             if d.kind in RANGERS and "left" not in d.name and "right" not in d.name), None)
         self.odo = self._localiser(attrs, ctx)
-        self.gripper = next((d.name for d in robot.devices if d.kind in (DeviceClass.GRIPPER, DeviceClass.ARM)), None)
+        self.gripper = gripper_name(robot)
         # dead reckoning alone, for the report's comparison (behaviours steer by self.odo)
         self.dead = Odometry(robot.pose, self.odo.ekf.odo.ticks_per_rev, self.odo.ekf.odo.wheel_radius,
                              self.odo.ekf.odo.wheel_base)
@@ -100,6 +113,8 @@ class RescueLink:
         self._steps = 0
         self.read_at: float | None = None  # mission-clock time of the latest encoder read
         self._parked_reloc_at = -1e9
+        self._held_at: float | None = None  # when a read last found the gripper holding (with side rangers)
+        self._hold_checked_at = -1e9
         self.camera = next((d.name for d in robot.devices if d.kind is DeviceClass.CAMERA), None)
         self.cam_params = self._camera_params() if self.camera else None
 
@@ -174,9 +189,11 @@ class RescueLink:
     # -- what the robot senses
     def read_ticks(self, ctx: BehaviourContext, *, parked: bool = False) -> None:
         """Fold in the encoders; after enough travel, one range reading per ranger against the plan
-        (none while the gripper holds the dummy).  ``parked`` (no sub-task running): also every
-        ``PARKED_RELOC_S`` without travel, as a teammate may push the robot sideways, which the
-        encoders cannot see.  The proxy's odometry (its status pose) follows the corrected estimate."""
+        (echoes of the dummy or a parked teammate left out; the side rangers only while the robot
+        holds the dummy, when its uncertainty across its heading grows with time, ``SKID_VAR_PER_S``
+        up to 10 cm, as the team may drag it sideways unseen by the encoders).  ``parked`` (no
+        sub-task running): also every ``PARKED_RELOC_S`` without travel, as a teammate may push
+        the robot sideways.  The proxy's odometry (its status pose) follows the corrected estimate."""
         now = ctx.clock.now()
         self.read_at = now
         ticks = ctx.read_ticks()
@@ -187,14 +204,31 @@ class RescueLink:
         self.dead.update(ticks)
         self._steps += 1
         ref = self._reloc_from
+        travelled = ref is None or (self._steps - ref[3] >= RELOC_STEPS and (
+            math.hypot(o.x - ref[0], o.y - ref[1]) >= RELOC_M or abs(_wrap(o.theta - ref[2])) >= RELOC_RAD))
+        across = self._across() if o.can_correct else []
+        if across and (travelled or now - self._hold_checked_at >= PARKED_RELOC_S):
+            # a held load others pull may drag the robot sideways, which no encoder counts: its
+            # uncertainty across its heading grows with the time held (to a bound), so its side
+            # rangers, read as it travels, can pull the estimate back.  Not read while it stands
+            # still holding: a robot already lost (seed 22's R5, 0.74 m off for minutes while its
+            # helpers came) would take some wall for the one it sees, once a second
+            self._hold_checked_at = now
+            if self._holding():
+                if self._held_at is not None:
+                    o.skid(SKID_VAR_PER_S * (now - self._held_at))
+                self._held_at = now
+            else:
+                self._held_at = None
+        holding = self._held_at is not None
         due = parked and now - self._parked_reloc_at >= PARKED_RELOC_S
         if due:
             self._parked_reloc_at = now
-        if o.can_correct and (ref is None or due or (
-                self._steps - ref[3] >= RELOC_STEPS
-                and (math.hypot(o.x - ref[0], o.y - ref[1]) >= RELOC_M or abs(_wrap(o.theta - ref[2])) >= RELOC_RAD))):
+        if o.can_correct and (travelled or due):
             self._reloc_from = (o.x, o.y, o.theta, self._steps)
-            for name in [] if self._holding() else list(o.sensors):
+            # the side rangers are for a drag while holding (a side beam beside the body sees the
+            # body, which the plan does not explain: left out, as the front beam's echo of it)
+            for name in list(o.sensors) if holding else [n for n in o.sensors if n not in across]:
                 try:
                     reading = float(self.hal.read(name))
                 except HalError as exc:  # a failed ranger: steer by the rest, never fail the sub-task for it
@@ -217,9 +251,12 @@ class RescueLink:
             near.append(est)
         return any(math.hypot(ex - px, ey - py) < OFF_PLAN_NEAR_M for px, py in near)
 
+    def _across(self) -> list[str]:
+        """The rangers whose beam points across the robot (side-mounted), by the filter's model."""
+        return [n for n, sn in self.odo.sensors.items() if abs(abs(_wrap(sn.angle)) - 0.5 * math.pi) < 0.25 * math.pi]
+
     def _holding(self) -> bool:
-        """Gripping the dummy: the ranger sees the body and the wheels skid under its weight, where a
-        reading that fits a wall near a wrong estimate would make it worse; odometry alone meanwhile."""
+        """Gripping the dummy (by the gripper's own reading)."""
         if self.gripper is None:
             return False
         try:
