@@ -118,7 +118,9 @@ def test_a_holder_vouched_dead_gets_no_claims_from_the_voucher_until_the_vouch_l
         replies = r.ctl.session.get(k.claims("rescue"), reader.encode(), timeout=10.0)
         return [codec.decode(payload).body for key, payload in replies if key.endswith("/R1")]
 
-    assert claims_from_r1(holder)  # nothing vouched: the holder reads R1's claims
+    # nothing vouched: the holder reads R1's claims (once R1's answers hold the plan: under load a
+    # first get may come before)
+    r.wait(lambda: claims_from_r1(holder), timeout=120.0, what="R1 to answer the holder's read")
     with p._lock:
         now = p.clock.now()
         p._apply(p.coord.on_answered("rescue", "detect", fx.Call(fx.CallReason.CRASH, "R2", dead=frozenset({holder})), now))

@@ -487,7 +487,7 @@ def test_a_running_subtask_uses_the_drive_and_the_classes_it_requires() -> None:
     fleet = load_fleet(PAPER)
     watch = load_mission_text(WATCH).subtask("watch")
     used = devices_in_use(fleet.robot("R1"), [("halwatch", watch)])
-    assert set(used) == {"wheels", "wheel_left", "wheel_right", "enc_left", "enc_right", "front_us"}
+    assert set(used) == {"wheels", "wheel_left", "wheel_right", "enc_left", "enc_right", "front_us", "us_left", "us_right"}
     assert set(used.values()) == {"halwatch/watch"}
     assert devices_in_use(fleet.robot("R1"), []) == {}
 
