@@ -118,11 +118,13 @@ def test_sensor_failure_hands_over_by_auction(run) -> None:
     rounds = [e for e in seen if isinstance(e, Round) and e.reason == "sensor_failed"]
     assert {x.subtask for x in rounds} == {"navigate", "detect"}, rounds
     assert all(x.caller == "R3" for x in rounds), rounds
-    # R5 wins each; on a loaded machine R5 may miss a call's window or answer it while its quorum
-    # is late (unavailable), and that call then decides nothing and is called again
+    # R5 wins each.  On a loaded machine R5 may miss a hand-over's window, or answer it before its
+    # first re-read is done (unavailable): that call then decides nothing, R3 lets the sub-task go,
+    # and the auctioneer's retry of the unassigned sub-task gives it to R5
     r5_bid = lambda x: any(b.robot == "R5" and b.available for b in x.bids)  # noqa: E731
     assert all(x.winner == "R5" or (not x.winner and not r5_bid(x)) for x in rounds), rounds
-    assert {x.subtask for x in rounds if x.winner == "R5"} == {"navigate", "detect"}, rounds
+    won = [e for e in seen if isinstance(e, Round) and e.subtask in ("navigate", "detect") and e.winner]
+    assert {x.subtask for x in won} == {"navigate", "detect"} and {x.winner for x in won} == {"R5"}, won
     # the caller declines its own sub-task; a call ends as soon as every live peer answered,
     # well before its window (on a loaded machine a peer may miss one call: not both)
     assert all(not b.available for x in rounds for b in x.bids if b.robot == "R3")
