@@ -23,6 +23,7 @@ per extra session).
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import platform
 import statistics
@@ -31,10 +32,13 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from ..errors import MeshError
 from ..keys import bench_key
 from ..mesh.net import open_loopback_mesh
 
 __all__ = ["query_roundtrip", "session_rss", "roundtrip_report"]
+
+log = logging.getLogger(__name__)
 
 
 def _ms_stats(samples_s: Sequence[float]) -> dict[str, float]:
@@ -107,7 +111,10 @@ def query_roundtrip(
                 complete += len(replies) == len(keys)
     finally:
         release.set()
-        mesh.close()
+        try:
+            mesh.close()
+        except MeshError as exc:  # the figures stand: Zenoh's teardown timed out (200 peers, a busy box)
+            log.warning("query round trip: closing its sessions: %s", exc)
     return {
         "bench": "query_roundtrip",
         "peers": n_peers,
