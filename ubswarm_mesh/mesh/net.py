@@ -193,7 +193,10 @@ def open_loopback_mesh(
             for t in tokens:
                 t.close()
     except BaseException:
-        LoopbackMesh(sessions, endpoints, lease_s).close()
+        try:
+            LoopbackMesh(sessions, endpoints, lease_s).close()
+        except MeshError as exc:  # the reason it failed to open is what the caller must see
+            log.warning("closing a loopback mesh that did not come up: %s", exc)
         raise
     return LoopbackMesh(sessions, endpoints, lease_s)
 
