@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import queue
 import random
 import threading
@@ -231,6 +232,25 @@ def test_a_request_the_board_loss_cuts_short_is_a_failed_device_never_a_line_err
     assert up_at_close == [False]
     assert errors and all(isinstance(e, DeviceFailed) for e in errors), [repr(e) for e in errors if
                                                                        not isinstance(e, DeviceFailed)]
+
+
+def test_a_write_on_a_port_the_reader_is_closing_is_a_failed_device_not_a_type_error(
+    hal: SerialHal, board: SimBoard
+) -> None:
+    # pyserial's close() drops the fd before is_open goes False: a write that looked the port up just
+    # before hands select()/os.write() None.  That is the board lost, as the reader sees it too.
+    events: Events = hal.events  # type: ignore[attr-defined]
+    port = hal.link._port
+    assert port is not None
+    fd, port.fd = port.fd, None
+    try:
+        with pytest.raises(DeviceFailed):
+            hal.write("pan", 90.0)
+        events.wait("board_lost")
+    finally:
+        os.close(fd)
+    events.wait("board_back")  # the board never went: the link reopens it
+    assert hal.read("front_us") == pytest.approx(1.0, abs=0.005)
 
 
 def test_the_generic_behaviour_on_a_board_that_went_reports_its_failed_device_and_raises_nothing(

@@ -36,6 +36,11 @@ log = logging.getLogger(__name__)
 
 Listener = Callable[[str, Any], None]
 
+# What a port raises when its line fails.  TypeError/AttributeError: pyserial's fd is gone
+# because another thread closed the port between our look-up and the call (its select()
+# is then handed None); on either side, reader or writer, that is the same lost board.
+_LINE_ERRORS = (serial.SerialException, OSError, TypeError, AttributeError)
+
 
 class BoardError(HalError):
     """The board answered a request with ERROR; ``code`` is the :class:`.codes.Err`."""
@@ -202,7 +207,7 @@ class BoardLink:
         try:
             with self._write_lock:
                 port.write(data)
-        except (serial.SerialException, OSError) as exc:
+        except _LINE_ERRORS as exc:
             self._lost(port, exc)
             raise HalError(f"board at {self.url}: write failed: {exc}", op=op, device=device) from exc
 
@@ -210,8 +215,7 @@ class BoardLink:
         while not self._closing.is_set():
             try:
                 data = port.read(port.in_waiting or 1)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
-                # TypeError/AttributeError: pyserial's fd is gone because another thread closed the port
+            except _LINE_ERRORS as exc:
                 self._lost(port, exc)
                 return
             if not data:
