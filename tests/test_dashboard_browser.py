@@ -2,8 +2,8 @@
 
 Five robot proxies on a real loopback mesh (kinematic bodies, clock x10), the
 dashboard server on its own peer of that mesh, and a headless chromium that
-does what an operator does: sees five robots, starts the rescue mission from
-its file, covers R3's camera from the robot drawer (with confirmation), and
+does what an operator does: sees five robots, covers R3's camera from the
+robot drawer (with confirmation), starts the rescue mission from its file, and
 sees the hand-over in the mission's timeline and the auction round that made
 it.  Screenshots go to the test output folder (``UBSWARM_TEST_OUTPUT``,
 default ``test-output/``); ``UBSWARM_UPDATE_DOCS=1`` also copies one to
@@ -130,7 +130,7 @@ def swarm(tmp_path: Path) -> Iterator[Swarm]:
     s.close()
 
 
-def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands_the_swarm(browser, swarm: Swarm) -> None:
+def test_operator_covers_r3_camera_starts_rescue_sees_the_handover_then_commands_the_swarm(browser, swarm: Swarm) -> None:
     from playwright.sync_api import expect
 
     OUT.mkdir(parents=True, exist_ok=True)
@@ -155,24 +155,36 @@ def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands
     expect(t("live-badge")).to_have_text("live", timeout=60_000)
     expect(page.locator('[data-testid^="robot-row-"]')).to_have_count(5, timeout=30_000)
 
-    # start the mission from its file
-    t("mission-file").set_input_files(str(RESCUE))
-    t("mission-start").click()
-    expect(t("mission-message")).to_contain_text("mission rescue started", timeout=30_000)
-    expect(t("mission-status-rescue")).to_have_text("running", timeout=30_000)
-    expect(t("robot-mission-R3")).to_contain_text("rescue/", timeout=60_000)  # R3 holds navigate (the camera robot)
-    expect(page.locator('[data-testid^="seg-rescue-navigate-"]').first).to_be_visible()
-
-    # cover R3's camera from its drawer, with confirmation
+    # cover R3's camera from its drawer, with confirmation, before the mission: R3 finds out at its
+    # first frame.  (Covered mid-mission, a loaded machine let R3 finish its camera work before the
+    # browser got the click through, at x10; the mesh's own tests cover a mid-mission failure.)
     t("robot-row-R3").click()
     expect(t("robot-drawer")).to_be_visible()
     expect(t("device-row-cam")).to_be_visible()
+    # the drawer re-renders at R3's statuses, and its buttons stay the same nodes (one detached
+    # under the pointer is a lost click)
+    button = t("fault-cover-cam").element_handle()
+    page.wait_for_function("() => { const p = document.querySelector('.drawer-body p');"
+                           " if (!window.__info) { window.__info = p; return false; } return p !== window.__info; }",
+                           timeout=30_000)
+    assert button.evaluate("b => b.isConnected")
     t("fault-cover-cam").click()
     expect(t("confirm-dialog")).to_be_visible()
     expect(t("confirm-text")).to_have_text("Cover device cam of R3?")
     t("confirm-ok").click()
     expect(t("fault-badge-R3-cam")).to_contain_text("(cover)", timeout=30_000)  # sent from here
-    expect(t("fault-badge-R3-cam")).to_contain_text("cam failed", timeout=30_000)  # and the robot reports it
+    wait_for(lambda: {d.name: d.state for d in swarm.proxies["R3"].hal.scan()}["cam"] == "covered", 30,
+             "R3's camera covered on its HAL")
+    t("drawer-close").click()
+
+    # start the mission from its file: the plan gives R3 the search (nothing tells a covered lens
+    # before a frame), R3 reports the camera failed, and the search is handed over
+    t("mission-file").set_input_files(str(RESCUE))
+    t("mission-start").click()
+    expect(t("mission-message")).to_contain_text("mission rescue started", timeout=30_000)
+    expect(t("mission-status-rescue")).to_have_text("running", timeout=30_000)
+    expect(t("fault-badge-R3-cam")).to_contain_text("cam failed", timeout=30_000)  # the robot reports it
+    expect(page.locator('[data-testid^="seg-rescue-navigate-"]').first).to_be_visible(timeout=30_000)
 
     # the hand-over in the timeline, and the round that made it
     marker = page.locator('[data-testid^="handover-rescue-"]')
@@ -252,13 +264,15 @@ def test_operator_starts_rescue_covers_r3_camera_sees_the_handover_then_commands
     except AssertionError:
         t("robot-row-R1").click()
     expect(t("drawer-title")).to_contain_text("R1")
-    battery = t("robot-row-R1").locator("td").nth(3).text_content()
     t("fault-kill").click()
     expect(t("confirm-text")).to_contain_text("Kill R1?")
     t("confirm-ok").click()
     expect(t("robot-row-R1")).to_have_class(re.compile(r"\bsilent\b"), timeout=30_000)
     expect(t("fault-badge-R1-robot")).to_have_text("killed")
-    assert t("robot-row-R1").locator("td").nth(3).text_content() == battery
+    # its last status's charge stays in the row (R1 may have sent one more between the click and its end)
+    last = get_json(swarm.server.url, "/api/state")["robots"]["R1"]["status"]["battery_mah"]
+    shown = t("robot-row-R1").locator("td").nth(3).text_content() or ""
+    assert re.fullmatch(r"\d+ mAh", shown) and abs(int(shown.split()[0]) - last) <= 0.5, (shown, last)
     shot = OUT / "dashboard.png"
     page.screenshot(path=str(shot), full_page=True)
     if os.environ.get("UBSWARM_UPDATE_DOCS") == "1":

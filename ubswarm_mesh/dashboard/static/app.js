@@ -219,27 +219,39 @@ function renderDrawer() {
   const s = r.status || {};
   const faults = r.faults || {};
   const devices = r.devices.length ? r.devices : (s.devices || []).map(([name, state]) => ({ name, state, pin: null, kind: "", model: "" }));
-  const rows = devices.map((dv) => {
-    const state = faults[dv.name] || "ok";
-    return el("tr", { "data-testid": `device-row-${dv.name}` },
+  // the device table (its buttons) is rebuilt only when the devices change, and its state cells are
+  // updated in place: rebuilt at every status (5 robots at 5 Hz on a busy machine), a button was
+  // detached under the pointer before a click could land
+  const body = $(".drawer-body", d);
+  const devKey = JSON.stringify([r.id, devices.map((dv) => [dv.name, dv.kind, dv.model, dv.pin])]);
+  if (body.dataset.key !== devKey) {
+    body.dataset.key = devKey;
+    const rows = devices.map((dv) => el("tr", { "data-testid": `device-row-${dv.name}` },
       el("td", { text: dv.name }), el("td", { text: dv.kind }), el("td", { text: dv.model }),
       el("td", { text: dv.pin === null || dv.pin < 0 ? "bus" : String(dv.pin) }),
-      el("td", { class: `dev-${state}`, text: state }),
+      el("td", { "data-testid": `device-state-${dv.name}` }),
       el("td", {},
         el("button", { "data-testid": `fault-cover-${dv.name}`, onclick: () => fault(r.id, "cover", dv.name), text: "cover" }), " ",
         el("button", { "data-testid": `fault-fail-${dv.name}`, title: "the device fails (reads raise)", onclick: () => fault(r.id, "fail", dv.name), text: "disable" }), " ",
         el("button", { "data-testid": `fault-restore-${dv.name}`, onclick: () => fault(r.id, "restore", dv.name), text: "restore" })),
-    );
-  });
+    ));
+    body.replaceChildren(el("div", { class: "drawer-info" }),
+      el("table", { "data-testid": "device-table" },
+        el("thead", {}, el("tr", {}, ...["device", "class", "model", "pin", "state", "fault injection"].map((h) => el("th", { text: h })))),
+        el("tbody", {}, ...rows)));
+  }
+  for (const dv of devices) {
+    const cell = tid(`device-state-${dv.name}`, body);
+    const state = faults[dv.name] || "ok";
+    cell.className = `dev-${state}`;
+    cell.textContent = state;
+  }
   const util = Object.entries(r.utilities || {}).map(([k, v]) => `${k} ${fmt(v, 3)}`).join(", ") || "-";
   const services = (s.services || []).map(([n, ms]) => `${n} ${fmt(ms, 1)} ms`).join(", ") || "-";
-  $(".drawer-body", d).replaceChildren(
+  $(".drawer-info", body).replaceChildren(
     el("p", {}, `pose (${fmt(s.x)}, ${fmt(s.y)}) m, heading ${fmt(s.theta)} rad, slip ${fmt(s.slip)}, `,
       `scan #${r.scan}, dropped ${s.dropped ?? 0}, clock x${s.speed ?? "-"}`),
     el("p", {}, `utilities: ${util}`), el("p", {}, `response times: ${services}`),
-    el("table", { "data-testid": "device-table" },
-      el("thead", {}, el("tr", {}, ...["device", "class", "model", "pin", "state", "fault injection"].map((h) => el("th", { text: h })))),
-      el("tbody", {}, ...rows)),
   );
   // the controls keep what the operator typed or chose: rebuilt only when what they offer changes
   const key = JSON.stringify([r.id, Boolean(r.removed || r.remove_sent), view.features.flash[r.id] || null]);
