@@ -958,7 +958,8 @@ def bench_failover(
             # beyond SESSION_PER_PEER_UP_TO, N sessions in this one process would measure this process, not
             # Zenoh: the baseline then has the swarm's own shape, N queryables over one session per process
             procs = len(layout.holders) + len(layout.gateways) + 1
-            raw = query_roundtrip(peers, rt_rounds, sessions=None if peers <= SESSION_PER_PEER_UP_TO else procs)
+            raw = query_roundtrip(peers, rt_rounds, sessions=None if peers <= SESSION_PER_PEER_UP_TO else procs,
+                                  ready_timeout=timeout)  # 30 s was not enough beside 200 proxies (load 200)
             progress(f"  median {raw['median_ms']} ms, p99 {raw['p99_ms']} ms")
             sensor_rows, crash_rows = _rounds(run, layout, warmup, rounds, crash_rounds, progress)
             stop = _stop_rounds(run, layout, stop_rounds, progress)

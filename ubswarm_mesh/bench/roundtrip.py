@@ -63,6 +63,7 @@ def query_roundtrip(
     warmup: int = 20,
     stragglers: int = 0,
     sessions: int | None = None,
+    ready_timeout: float = 30.0,
 ) -> dict[str, Any]:
     """Median/p99 of a get from peer 0 answered by the ``n_peers - 1`` other peers.
 
@@ -70,7 +71,8 @@ def query_roundtrip(
     others' keys are the ``expected`` set.  ``sessions``: the answering
     queryables dealt round-robin over this many sessions (the asker's
     included) instead of one session each, as gateways host many robots on
-    one session (``bench failover --peers 200``).
+    one session (``bench failover --peers 200``).  ``ready_timeout``: for the mesh to come up and
+    every queryable to be seen (a box loaded by 200 proxies needs minutes).
     """
     if n_peers < 2:
         raise ValueError(f"a round trip needs at least 2 peers, got {n_peers}")
@@ -83,7 +85,7 @@ def query_roundtrip(
         raise ValueError(f"sessions must be 2..{n_peers}, got {sessions}")
     release = threading.Event()
     t_open = time.perf_counter()
-    mesh = open_loopback_mesh(n_sessions)
+    mesh = open_loopback_mesh(n_sessions, ready_timeout=ready_timeout)
     ready_s = time.perf_counter() - t_open
     at = [mesh[1 + (i - 1) % (n_sessions - 1)] for i in range(n_peers)]  # peer i's session (i >= 1)
     try:
@@ -97,7 +99,7 @@ def query_roundtrip(
         for i, key in enumerate(ready, start=1):
             at[i].declare_token(key)  # after the queryable: seeing it means the queryable is known
         asker = mesh[0]
-        asker.wait_alive(bench_key("ready", "*"), ready, timeout=30.0)
+        asker.wait_alive(bench_key("ready", "*"), ready, timeout=ready_timeout)
         expected = set(keys) if early else None
         payload = b"q" * payload_size
         samples: list[float] = []
