@@ -10,9 +10,21 @@ from dataclasses import replace
 
 from ubswarm_mesh.chaos import Fault, Schedule, World, random_schedule, run_schedule, run_seed
 from ubswarm_mesh.mesh import effects as fx
+from ubswarm_mesh.mesh.claims import supersedes
 from ubswarm_mesh.mesh.coordinator import Coordinator
+from ubswarm_mesh.wire.messages import ClaimState
 
-from .test_coordinator import FLEET, PLAN_STARTS, coord, of, planned, starts
+from .test_coordinator import (
+    FLEET,
+    PLAN_STARTS,
+    coord,
+    decided,
+    of,
+    planned,
+    published_claims,
+    refused,
+    starts,
+)
 
 CLOSED = dict(closed_s=0.75, closed_wait_s=0.1)  # lease 1 s; orphan wait 5 s (test_coordinator's)
 
@@ -150,3 +162,46 @@ def test_a_step_frozen_for_longer_than_stall_s_after_its_tick_is_stalled() -> No
     c = coord("R3", stall_s=0.5)
     assert not c.stalled(10.0, 10.4) and c.stalled(10.0, 10.6)
     assert not coord("R3").stalled(10.0, 99.0)  # no stall_s (a driven proxy): never
+
+
+def _split_takeover(frozen_for: float):
+    """R3 (holding navigate and detect) is frozen; R1, the auctioneer, saw it leave silently and
+    took navigate over at the next epoch; R2 saw R3 come back first and refused that claim (a live
+    holder), as most of a 100-robot mesh did in `bench failover --peers 100`.  Then R3 thaws."""
+    cs = {r: coord(r, stall_s=0.5) for r in FLEET.ids}
+    planned(cs)
+    r3 = cs["R3"]
+    starts(r3, 1.0)
+    r3.tick(1.0)
+    nav = r3.claims.get("rescue", "navigate")
+    assert nav.holders == ("R3",) and ("rescue", "navigate") in r3.jobs
+    take = decided(replace(nav, holders=("R1",), epoch=nav.epoch + 1), "R1")
+    refused(cs["R2"].on_claim(take, "R1", 3.0), "live and not suspect")
+    return cs, r3, nav, take, r3.tick(1.0 + frozen_for)
+
+
+def test_a_holder_frozen_as_long_as_the_orphan_wait_gives_up_its_work_and_takes_the_take_over() -> None:
+    """Orphan wait 5 s, stall_s 0.5 s: frozen 4.6 s, R3 releases all it held at the next epoch
+    (a re-read would find no quorum for R1's take-over, and R3 would work beside R1).  The
+    take-over at that epoch outranks the release wherever both are seen; R2, which refused the
+    take-over, takes the release, then the take-over."""
+    cs, r3, nav, take, out = _split_takeover(4.6)
+    released = {(c.subtask, c.epoch) for c in published_claims(out) if c.state == ClaimState.RELEASED}
+    assert ("navigate", nav.epoch + 1) in released and ("detect", 2) in released, released
+    assert not r3.jobs and {e.subtask for e in of(out, fx.StopJob)} == {"navigate"}
+    assert not r3.held()
+    rel = next(c for c in published_claims(out) if c.subtask == "navigate")
+    assert not of(r3.on_claim(take, "R1", 5.7), fx.Refused)  # the dropped holder takes the take-over
+    assert r3.claims.get("rescue", "navigate") == take
+    r2 = cs["R2"]
+    r2.on_claim(rel, "R3", 5.7)
+    assert r2.claims.get("rescue", "navigate") == rel
+    assert not of(r2.on_claim(take, "R1", 5.8), fx.Refused)
+    assert r2.claims.get("rescue", "navigate") == take
+    assert supersedes(take, rel) and not supersedes(rel, take)  # where the take-over is held (R1), it stays
+
+
+def test_a_holder_frozen_for_less_than_the_orphan_wait_keeps_its_work_and_re_reads() -> None:
+    _cs, r3, nav, _take, out = _split_takeover(4.4)
+    assert not [c for c in published_claims(out) if c.state == ClaimState.RELEASED]
+    assert r3.held() and of(out, fx.CatchUp) and not r3.stepping

@@ -23,6 +23,7 @@ from ..effects import (
     CatchUp,
     Effect,
     Gather,
+    Journal,
     LogLevel,
     Publish,
     StartJob,
@@ -47,6 +48,9 @@ class Timers(State):
                 if a is not None and a.own:
                     self._handing_over.add((a.mission, a.subtask))
                 self._confirming.pop(token, None)
+        if (self.p.stall_s and self._last_tick is not None
+                and now - self._last_tick >= self.p.orphan_wait_s - self.p.stall_s):
+            out += self._forfeit_after_freeze(now, now - self._last_tick)
         if (self.p.stall_s and self.jobs and self._last_tick is not None and not self.paused
                 and now - self._last_tick > self.p.stall_s):
             # not ticked for longer than stall_s with jobs running (a frozen process): the others
@@ -252,6 +256,31 @@ class Timers(State):
         if effects:  # it went out (none is sent while one for the sub-task is in flight)
             run.called[c.subtask] = (c.epoch, now)
         return effects
+
+    def _forfeit_after_freeze(self, now: float, gap: float) -> list[Effect]:
+        """Not ticked for ``gap``, about as long as the others wait before they re-auction a silent
+        holder's work (``orphan_wait_s`` after its last sign of life, which came up to ``stall_s``
+        before its last tick): a frozen process, or one starved that long.  The others may have
+        taken every claim it holds, and those that saw it come back before the take-over reached
+        them refuse the take-over (a live holder), so a re-read may not show a quorum for it; work
+        resumed on the old epoch would then run beside the new holder's (seen at N = 100 under
+        load).  So it gives each one up at once: a holder's release at the next epoch, which a
+        take-over decided meanwhile at that epoch outranks (held over released), and which leaves
+        the sub-task to an unassigned auction otherwise.  Pure."""
+        out: list[Effect] = []
+        for c in self.held():
+            k = (c.mission, c.subtask)
+            if k in self.jobs:
+                del self.jobs[k]
+                out.append(StopJob(*k, "frozen"))
+            rel = Claim(c.mission, c.subtask, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1,
+                        ClaimState.RELEASED, by=self.rid)
+            out += [Journal("release", *k, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
+        if out:
+            self.version += 1
+            out.insert(0, self._say(LogLevel.WARNING, "not ticked for %.2f s, as long as the others wait for a silent "
+                                    "holder: giving up what it held", gap))
+        return out
 
     def stalled(self, began: float, now: float) -> bool:
         """Was a host's step that began at ``began`` (its tick's time) frozen for longer than
