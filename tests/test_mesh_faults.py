@@ -111,7 +111,9 @@ def test_sigstop_holder_loses_its_claim_and_nothing_is_held_twice(swarm: Swarm) 
     assert c.epoch >= 2
     r3.kill(signal.SIGCONT)
     t_cont = swarm.clock.now()
-    r3.expect("lost its claim", timeout=60.0)
+    # frozen past the take-over, so about as long as the others wait for a silent holder: it
+    # gives up what it held as it thaws, whatever claim reaches it first
+    r3.expect("as long as the others wait for a silent holder: giving up what it held", timeout=60.0)
     faults = [Fault(t_stop, "R3", FaultKind.PARTITION), Fault(t_cont, "R3", FaultKind.HEAL)]
     summary = ctl.follow(mission.id, timeout=180.0)
     assert summary["complete"], summary

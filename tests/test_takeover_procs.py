@@ -187,7 +187,9 @@ def _thawed_holder(swarm: Swarm, mission, ctl) -> None:  # type: ignore[no-untyp
         finally:
             thawed = swarm.clock.now()
             r3.kill(signal.SIGCONT)
-        r3.expect("lost its claim", timeout=60.0)
+        # frozen past the take-over, so about as long as the others wait for a silent holder: it
+        # gives up what it held as it thaws, whatever claim reaches it first
+        r3.expect("as long as the others wait for a silent holder: giving up what it held", timeout=60.0)
         summary = ctl.follow(mission.id, timeout=180.0)
         assert summary["complete"], summary
         with lock:  # built after the thaw (one sent before the freeze may be flushed only after it);
