@@ -162,7 +162,7 @@ def test_random_schedules_span_team_sizes_and_fault_kinds() -> None:
     assert random_schedule(7) == random_schedule(7)
 
 
-@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646, 2270, 2456, 6580, 540, 5673, 7940])
+@pytest.mark.parametrize("seed", [104, 706, 1678, 2947, 7658, 8354, 9425, 646, 2270, 2456, 6580, 540, 5673, 7940, 3715])
 def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # 706: a finish accepted by a minority; 2947: two initial plans across a partition, a stale
     # acceptance vetoing the winner's finish; 7658, 8354, 9425: a restarted robot learning every
@@ -172,6 +172,7 @@ def test_seeds_that_once_broke_an_invariant_hold(seed: int) -> None:
     # (done twice); 540: a decision taken back on answers sent before their robots took it; 5673:
     # a robot restarted cut off while the mission ended, never asking for its record; 7940: a
     # restarted holder re-reading its old claim from robots that had vouched it dead in the crash
-    # auction that took it over (and refused its outcome once they saw it back)
+    # auction that took it over (and refused its outcome once they saw it back); 3715: a thawed
+    # holder's release lost on the way and never sent again (the others kept it as the holder)
     out = run_seed(seed)
     assert out.ok, [str(v) for v in out.violations]

@@ -374,7 +374,10 @@ class Timers(State):
             if run is None or not (mine or wrote):
                 continue  # the first holder, and whoever wrote the current claim, keep it alive
             lingering = run.phase == Phase.COMPLETE and now - self._ended.get(c.mission, -math.inf) <= 5 * self.p.republish_s
-            if (c.state == ClaimState.HELD and run.active) or (c.state == ClaimState.DONE and (done_too or run.active or lingering)):
+            # a release too, while it is the current claim: lost once, it would leave the others
+            # with the old holders for good (a thawed holder's release, seed 3715)
+            if ((c.state in (ClaimState.HELD, ClaimState.RELEASED) and run.active)
+                    or (c.state == ClaimState.DONE and (done_too or run.active or lingering))):
                 out.append(Publish(c))
         return out
 
