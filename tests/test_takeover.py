@@ -180,7 +180,7 @@ def _split_takeover(frozen_for: float):
     return cs, r3, nav, take, r3.tick(1.0 + frozen_for)
 
 
-def test_a_holder_frozen_as_long_as_the_orphan_wait_gives_up_its_work_and_takes_the_take_over() -> None:
+def test_a_holder_frozen_within_stall_s_of_the_orphan_wait_gives_up_its_work_and_takes_the_take_over() -> None:
     """Orphan wait 5 s, stall_s 0.5 s: frozen 4.6 s, R3 releases all it held at the next epoch
     (a re-read would find no quorum for R1's take-over, and R3 would work beside R1).  The
     take-over at that epoch outranks the release wherever both are seen; R2, which refused the
@@ -201,7 +201,7 @@ def test_a_holder_frozen_as_long_as_the_orphan_wait_gives_up_its_work_and_takes_
     assert supersedes(take, rel) and not supersedes(rel, take)  # where the take-over is held (R1), it stays
 
 
-def test_a_holder_frozen_for_less_than_the_orphan_wait_keeps_its_work_and_re_reads() -> None:
+def test_a_holder_frozen_for_less_than_the_orphan_wait_less_stall_s_keeps_its_work_and_re_reads() -> None:
     _cs, r3, nav, _take, out = _split_takeover(4.4)
     assert not [c for c in published_claims(out) if c.state == ClaimState.RELEASED]
     assert r3.held() and of(out, fx.CatchUp) and not r3.stepping

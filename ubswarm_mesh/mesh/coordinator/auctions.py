@@ -52,12 +52,18 @@ class Auctions(State):
         if run is None or not run.active or c is None or c.state != ClaimState.HELD or self.rid not in c.holders:
             return []
         if run.centralized:
-            rel = Claim(mid, sid, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1, ClaimState.RELEASED,
-                        by=self.rid)
-            return [Journal("release", mid, sid, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
+            return self._release(c, now)
         self._handing_over.add((mid, sid))
         self._handover_why[(mid, sid)] = reason
         return self._call(mid, sid, reason, frozenset({self.rid}), now)
+
+    def _release(self, c: Claim, now: float) -> list[Effect]:
+        """Let go of held claim ``c``: a holder's release at the next epoch (co-holders named),
+        applied here and published."""
+        rel = Claim(c.mission, c.subtask, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1,
+                    ClaimState.RELEASED, by=self.rid)
+        return [Journal("release", c.mission, c.subtask, c.epoch, c.holders), *self._apply(rel, self.rid, now),
+                Publish(rel)]
 
     @_changes
     def on_answered(self, mid: str, sid: str, call: Call, now: float) -> list[Effect]:

@@ -23,7 +23,6 @@ from ..effects import (
     CatchUp,
     Effect,
     Gather,
-    Journal,
     LogLevel,
     Publish,
     StartJob,
@@ -273,9 +272,7 @@ class Timers(State):
             if k in self.jobs:
                 del self.jobs[k]
                 out.append(StopJob(*k, "frozen"))
-            rel = Claim(c.mission, c.subtask, tuple(h for h in c.holders if h != self.rid), 0.0, c.epoch + 1,
-                        ClaimState.RELEASED, by=self.rid)
-            out += [Journal("release", *k, c.epoch, c.holders), *self._apply(rel, self.rid, now), Publish(rel)]
+            out += self._release(c, now)
         if out:
             self.version += 1
             out.insert(0, self._say(LogLevel.WARNING, "not ticked for %.2f s, as long as the others wait for a silent "
