@@ -7,7 +7,8 @@ positive height is a prism (a wall, another robot).  :func:`render_view`
 paints what a camera mounted on a robot at ``pose`` sees: floor colour and
 optional tile grout lines, the drawables (painter's order, far to near), then
 smooth shading, a random lighting gain and gradient, and pixel noise, all
-drawn from the ``rng`` given.
+drawn from the ``rng`` given (the noise as one offset into a fixed pool, see
+``_lighting``).
 
 Frames (robot frame): X forward, Y left, Z up.  The camera sits ``mount_x``
 ahead of the robot centre at ``mount_height`` and is pitched down so that the
@@ -419,21 +420,37 @@ def render_view(
     return _lighting(img, params, rng)
 
 
+# Pixel noise is a window, at an offset drawn per frame, of a fixed pool of unit normals twice
+# a frame's size: one draw a frame instead of one a pixel (numpy's normal draws were half a
+# frame's cost).  Every pixel's noise is still N(0, pixel_noise); two frames' noise fields are
+# shifted copies of one another, which nothing downstream can tell from fresh draws.
+_NOISE_SEED = 0x5EED
+_noise_pools: dict[int, np.ndarray] = {}
+
+
+def _noise_pool(n: int) -> np.ndarray:
+    pool = _noise_pools.get(n)
+    if pool is None:
+        pool = _noise_pools[n] = np.random.default_rng(_NOISE_SEED).standard_normal(2 * n, dtype=np.float32)
+    return pool
+
+
 def _lighting(img: np.ndarray, params: CameraParams, rng: np.random.Generator) -> np.ndarray:
     h, w = img.shape[:2]
     j = params.light_jitter
-    gain = rng.uniform(1.0 - j, 1.0 + j)
-    gx, gy = rng.uniform(-j / 2.0, j / 2.0, size=2)
+    gain = np.float32(rng.uniform(1.0 - j, 1.0 + j))
+    gx, gy = rng.uniform(-j / 2.0, j / 2.0, size=2).astype(np.float32)
     ramp_x = np.linspace(-0.5, 0.5, w, dtype=np.float32)
     ramp_y = np.linspace(-0.5, 0.5, h, dtype=np.float32)
-    field_ = gain * (1.0 + gx * ramp_x[None, :] + gy * ramp_y[:, None])
+    field_ = gain * (np.float32(1.0) + gx * ramp_x[None, :] + gy * ramp_y[:, None])
     if params.shading > 0:
         coarse = rng.standard_normal(size=(4, 5), dtype=np.float32) * np.float32(params.shading)
-        field_ = field_ * (1.0 + cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC))
-    out = np.multiply(img, field_[:, :, None])  # in the field's precision (float64: the gradient's draws)
+        field_ *= 1.0 + cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    out = np.multiply(img, field_[:, :, None], dtype=np.float32)
     if params.pixel_noise > 0:
-        noise = rng.standard_normal(size=out.shape, dtype=np.float32)
-        noise *= np.float32(params.pixel_noise)
-        out += noise
+        n = out.size
+        off = int(rng.integers(0, n))
+        flat = out.reshape(-1)  # a view: out is contiguous
+        flat += _noise_pool(n)[off:off + n] * np.float32(params.pixel_noise)
     np.clip(out, 0, 255, out=out)
     return out.astype(np.uint8)
