@@ -71,7 +71,6 @@ import numpy as np
 
 from ubswarm_mesh.errors import DeviceFailed, HalError
 from ubswarm_mesh.hal.base import WHEELS
-from ubswarm_mesh.kb.model import DeviceClass
 from ubswarm_mesh.mesh.behaviours import BehaviourContext, Step, StepFn
 from ubswarm_mesh.wire.messages import RobotState, SightingBasis, SyncKind
 
