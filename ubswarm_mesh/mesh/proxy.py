@@ -74,7 +74,6 @@ log = logging.getLogger(__name__)
 coord_log = logging.getLogger("ubswarm_mesh.mesh.coordinator")  # what the coordinator says (its Log effects)
 
 _TIMER_SLACK_S = 0.001  # a timer's wake-up lands this much past its deadline (float clocks)
-_BATCH = 256  # inputs handled in one go before the answers are rebuilt
 _MEMORIES_KEPT = 16  # behaviour memories of missions no longer running that a proxy keeps
 
 
@@ -373,21 +372,11 @@ class RobotProxy(Exchange, RobotIO):
             try:
                 item = self._q.get(timeout=max(0.0, wake - time.monotonic()))
                 with self._lock:
-                    # everything queued meanwhile too, then one rebuild of the answers: a burst (a
-                    # round's claims relayed by a hundred robots) rebuilt them once a message.  Bounded,
-                    # so that a steady stream cannot hold the steps off
-                    for left in range(_BATCH - 1, -1, -1):
-                        self._handle(item)
-                        # a message steps at the deadline it sets; everything else (specs, commands) at once
-                        self._prompt = self._prompt or not isinstance(item, inputs.Message)
-                        if not left:
-                            break
-                        try:
-                            item = self._q.get_nowait()
-                        except queue.Empty:
-                            break
+                    self._handle(item)
                     self._refresh_answers()
                 self._run_deferred()
+                # a message steps at the deadline it sets; everything else (and specs, commands) at once
+                self._prompt = self._prompt or not isinstance(item, inputs.Message)
             except queue.Empty:
                 pass
             if self._prompt or time.monotonic() >= wake:
