@@ -277,7 +277,7 @@ def _crash_and_complete(sw: Swarm, mid: str, mode: Mode) -> None:
         out, err = launcher.communicate(timeout=150)
     finally:
         launcher.kill()
-    assert launcher.returncode == 0, err
+    assert launcher.returncode == 0, f"{err}\nsummary: {out}"  # 1: the mission did not complete
     summary = json.loads(out)
     assert summary["complete"], summary
     taker = summary["claims"]["round"]["holders"]

@@ -1,6 +1,6 @@
 """``ubswarm bench failover``: how fast the mesh hands work over, against the raw transport.
 
-One run, N robot proxies (default 20, up to 50) on a loopback mesh, and these
+One run, N robot proxies (default 20, up to 200) on a loopback mesh, and these
 figures, each with its target (issue 3, item 7):
 
 1. **raw query round trip** among N peers (:func:`..bench.roundtrip.query_roundtrip`:
@@ -23,14 +23,15 @@ figures, each with its target (issue 3, item 7):
    robot, the envelope sequence numbers that never arrived (target 0 at N=50);
 5. **peak memory** (``VmHWM``, and ``VmRSS`` at the end, from
    ``/proc/<pid>/status``) of a one-proxy ``ubswarm peer`` process and of a
-   gateway process hosting 10 proxies (targets 80 and 150 MiB).
+   gateway process hosting 10 proxies (targets 80 and 150 MiB here, 60 and 100 in
+   ``bench soak``; at N=200, 10 MiB a robot in a gateway).
 
 Process layout.  Where it matters, proxies are separate processes: each
 *holder* (the robots whose camera fails or which are killed) is its own
 ``ubswarm peer --robot <id>`` process, so a crash is a real ``kill -9`` of
 one robot and its failure path runs in a process of its own, as on a robot.
 The other N-H robots (the bidders) live in gateway processes of up to 10
-proxies each (``Gateway``, each proxy still its own Zenoh session and peer,
+proxies each (``Gateway``, the proxies of one process sharing its Zenoh session,
 docs/design.md "Runtime picture"): 50 Python processes would not fit a 2-core
 machine (about 35 MiB and a Python interpreter's start-up each), and the
 bidders' side of an auction is only a queryable answering under the
@@ -52,12 +53,8 @@ Faults are injected at a random phase of the proxies' 50 ms tick, once every
 proxy has made its initial plan (a crash while the auctioneer is still
 planning is another case: its orphan is never re-auctioned, see issue 3).
 
-Measured on the shared 2-core machine (lease 1 s, 30 sensor and 10 crash
-rounds): N=20: raw p99 4.3 ms, sensor takeover p50/p99 11.2/13.7 ms (3.2x),
-crash 25/37 ms, 0 of 998 statuses lost, 54 MiB one proxy, 107 MiB for 10;
-N=50: raw p99 25.8 ms, takeover 32/67 ms (2.6x), crash 60/82 ms, 0 of 2489
-lost, 63 MiB one proxy, 184 MiB for 10 (157 MiB once up: Zenoh state per
-transport, 10 sessions x 49 peers).
+The latest figures, and what each run found, are in docs/benchmarks-perf.md and
+docs/benchmarks.md.
 
 Notes: a ``kill -9`` closes the process's sockets at once, so on loopback
 the survivors see its liveliness token vanish well before the lease runs
