@@ -162,5 +162,5 @@ def test_pixel_noise_is_independent_normal_noise_of_the_set_sigma() -> None:
     k = float(((noise - noise.mean()) ** 4).mean() / noise.var() ** 2)
     assert abs(k - 3.0) < 0.2  # normal, not uniform (1.8) nor heavy-tailed
     flat = noise.reshape(8, -1)
-    assert abs(np.corrcoef(flat[0], flat[1])[0, 1]) < 0.02  # a fresh draw every frame
+    assert abs(np.corrcoef(flat[0], flat[1])[0, 1]) < 0.02  # frame to frame, pixel for pixel (each frame a window of the pool at its own offset)
     assert abs(np.corrcoef(flat[0, :-1], flat[0, 1:])[0, 1]) < 0.02  # and every pixel channel

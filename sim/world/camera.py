@@ -422,8 +422,8 @@ def render_view(
 
 # Pixel noise is a window, at an offset drawn per frame, of a fixed pool of unit normals twice
 # a frame's size: one draw a frame instead of one a pixel (numpy's normal draws were half a
-# frame's cost).  Every pixel's noise is still N(0, pixel_noise); two frames' noise fields are
-# shifted copies of one another, which nothing downstream can tell from fresh draws.
+# frame's cost).  Every pixel's noise is still N(0, pixel_noise), uncorrelated with its
+# neighbours' and, pixel for pixel, with other frames' (each frame's window starts elsewhere).
 _NOISE_SEED = 0x5EED
 _noise_pools: dict[int, np.ndarray] = {}
 
