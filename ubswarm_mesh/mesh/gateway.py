@@ -2,7 +2,8 @@
 
 One session means one listener and one set of links for the whole process,
 whatever the number of robots; each proxy still declares its own liveliness
-token, subscriptions, queryables and keys.  :func:`open_on_free_port` binds a
+token, subscriptions, queryables and keys; their statuses leave together
+(:mod:`.train`).  :func:`open_on_free_port` binds a
 default port instead of probing it first: probing leaves a window in which
 another process takes the port (five ``ubswarm peer`` started at once).
 """
@@ -22,6 +23,7 @@ from ..hal import make_hal
 from ..kb.model import Fleet
 from .proxy import ProxyOptions, RobotProxy
 from .session import MeshConfig, MeshSession, open_session
+from .train import StatusTrain
 
 __all__ = ["Gateway", "open_on_free_port"]
 
@@ -83,6 +85,8 @@ class Gateway:
         self.eventlog_dir = eventlog_dir
         self.proxies: list[RobotProxy] = []
         self._owns = owns_session
+        # several robots' statuses on one session leave together (:mod:`.train`)
+        self.train = StatusTrain(session) if len(self.robot_ids) > 1 and not options.driven else None
 
     def start(self, on_started: Callable[[RobotProxy], None] | None = None) -> None:
         try:
@@ -92,7 +96,8 @@ class Gateway:
                 if self.eventlog_dir:
                     Path(self.eventlog_dir).mkdir(parents=True, exist_ok=True)
                     opts = replace(opts, eventlog=str(Path(self.eventlog_dir) / f"{rid}.jsonl"))
-                proxy = RobotProxy(robot, self.session, self._hal_factory(robot), self.clock, opts, fleet=self.fleet)
+                proxy = RobotProxy(robot, self.session, self._hal_factory(robot), self.clock, opts, fleet=self.fleet,
+                                   train=self.train)
                 proxy.start()
                 self.proxies.append(proxy)
                 if on_started:
@@ -105,6 +110,8 @@ class Gateway:
         for p in self.proxies:
             p.stop()
         self.proxies.clear()
+        if self.train is not None:
+            self.train.close()
         if self._owns:
             try:
                 self.session.close()

@@ -29,7 +29,7 @@ from ..keys import Keys, key_for
 from ..security.signing import signer_for
 from ..wire import codec
 from ..wire.messages import Envelope, MissionSpec
-from ..wire.qos import qos_for
+from ..wire.qos import QosSpec, qos_for
 from .freshness import RunOf, new_boot_id, stamp
 
 __all__ = ["Outbox"]
@@ -79,8 +79,16 @@ class Outbox:
 
     def send_to(self, key: str, body: Any, **kw: Any) -> None:
         """Publish ``body`` on an explicit key (a key :func:`..keys.key_for` does not give: a benchmark's)."""
+        self.session.publish(*self.prepare_to(key, body, **kw))
+
+    def prepare_to(self, key: str, body: Any, **kw: Any) -> tuple[str, bytes, QosSpec]:
+        """What :meth:`send_to` puts, numbered now, for the caller to put (a status train)."""
         env = self.envelope(self.sealed(body), **kw)
-        self.session.publish(key, codec.encode(env), qos_for(env.category, env.priority))
+        return key, codec.encode(env), qos_for(env.category, env.priority)
+
+    def prepare(self, body: Any, **kw: Any) -> tuple[str, bytes, QosSpec]:
+        """What :meth:`send` puts: key, payload and QoS."""
+        return self.prepare_to(key_for(self.keys, body, self.origin), body, **kw)
 
     def send(self, body: Any, **kw: Any) -> None:
         """Publish ``body`` on the key it belongs to."""

@@ -67,6 +67,7 @@ from .interpreter import Interpreter
 from .options import DEFAULT_LEASE_S, ProxyOptions, coordinator_params
 from .outbox import Outbox
 from .robotio import Job, RobotIO
+from .train import StatusTrain
 
 __all__ = ["RobotProxy", "ProxyOptions", "SUPERVISOR_ID", "matches_key", "DEFAULT_LEASE_S", "MAX_WAIT_S", "wait_wall_s"]
 
@@ -89,7 +90,9 @@ class RobotProxy(Exchange, RobotIO):
         options: ProxyOptions | None = None,
         *,
         fleet: Fleet | Sequence[str],
+        train: StatusTrain | None = None,
     ) -> None:
+        """``train``: the statuses' train of the gateway whose session this proxy shares (:mod:`.train`)."""
         self.robot = robot
         self.rid = robot.id
         self.session = session
@@ -129,6 +132,7 @@ class RobotProxy(Exchange, RobotIO):
         self._last_sent: tuple[Status | None, Devices | None] = (None, None)  # what the robot queryable answers
         self._thread: threading.Thread | None = None
         self._last_status = -1e18
+        self._train = train
         self._prompt = False
         self._tick_due: tuple[int, float] | None = None
         self._decls: list[Any] = []
@@ -189,6 +193,8 @@ class RobotProxy(Exchange, RobotIO):
         # the HAL's own news (a board's scans, failing devices, loss and return), handled on the loop
         d.append(self.hal.subscribe(lambda what, detail: self._q.put(inputs.HalNews(what, detail))))
         d.append(s.declare_token(k.alive(self.rid)))
+        if self._train is not None:
+            d.append(self._train.join())
         with self._lock:
             self._take_scan(self._scan())
             self._apply(self.coord.start(self.clock.now()))
@@ -491,8 +497,9 @@ class RobotProxy(Exchange, RobotIO):
         if c.stepping:
             self._step_jobs(now)
         speed = float(getattr(self.clock, "speed", 1.0))
-        if now - self._last_status >= speed / self.opts.status_hz:
-            self._last_status = now
+        period = speed / self.opts.status_hz
+        if now - self._last_status >= period:
+            self._last_status = now if self._train is None else self._train.slot(now, period)
             view = self._view()  # one battery read serves the utilities and the status
             self._apply(c.on_view(view, now))
             self._publish_status(view.battery_mah, at=now)

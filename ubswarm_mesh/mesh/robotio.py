@@ -165,7 +165,10 @@ class RobotIO:
         and sent after it must not look newer than it is)."""
         status = self._status(battery)
         self._last_sent = (status, self._last_sent[1])  # one reference swap: read by the queryable
-        self.outbox.send(status, rate_hz=self.opts.status_hz, at=at)
+        if self._train is None:
+            self.outbox.send(status, rate_hz=self.opts.status_hz, at=at)
+        else:  # with the gateway's others (:mod:`.train`)
+            self._train.put(*self.outbox.prepare(status, rate_hz=self.opts.status_hz, at=at))
 
     def _scan(self) -> tuple[DeviceInfo, ...]:
         try:
