@@ -49,6 +49,17 @@ class Rig:
         self.server = ServerThread(self.dash.app).start()
         self.base = self.server.url
 
+    def listen(self, key: str, callback) -> None:
+        """Subscribe the other peer (mesh[2]) to ``key`` and return once the dashboard's session
+        knows it: a put the dashboard makes before then would never reach it.  A session's
+        declarations reach a peer in order, so a probe subscription declared after this one
+        and heard from the dashboard's session proves it."""
+        self.mesh[2].subscribe(key, callback)
+        heard: list[bytes] = []
+        probe = f"ubswarm_test/{SWARM}/probe"  # outside the swarm's keys: the dashboard never reads it
+        self.mesh[2].subscribe(probe, lambda k, p: heard.append(p))
+        wait_for(lambda: self.mesh[0].publish(probe, b"") or heard, what="the dashboard's session to see the subscription")
+
     def send(self, key: str, body, ts: float | None = None) -> None:
         self.seq += 1
         env = codec.envelope(body, "test", self.seq, time.time() if ts is None else ts)
@@ -134,7 +145,7 @@ def test_bad_messages_are_dropped_counted_and_shown(rig: Rig) -> None:
 
 def test_fault_injection_publishes_a_command_on_the_robot_cmd_key(rig: Rig) -> None:
     got: list[Command] = []
-    rig.mesh[2].subscribe(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
+    rig.listen(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
     rig.status("R3")
     wait_for(lambda: "R3" in get_json(rig.base, "/api/state")["robots"], what="R3")
     code, body = post_json(rig.base, "/api/robots/R3/fault", {"action": "cover", "device": "cam"})
@@ -147,7 +158,7 @@ def test_fault_injection_publishes_a_command_on_the_robot_cmd_key(rig: Rig) -> N
 
 def test_kill_drain_remove_and_add_are_commands_on_the_robot_cmd_key(rig: Rig) -> None:
     got: list[Command] = []
-    rig.mesh[2].subscribe(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
+    rig.listen(rig.keys.cmd("R3"), lambda k, p: got.append(codec.decode(p).body))
     rig.status("R3")
     wait_for(lambda: "R3" in get_json(rig.base, "/api/state")["robots"], what="R3")
     for path, body in (("fault", {"action": "drain", "mah": 120}), ("fault", {"action": "kill"}),
@@ -251,7 +262,7 @@ def test_bad_requests_get_one_clear_error(rig: Rig, path, body, status, words) -
 
 def test_start_mission_from_a_file_publishes_its_spec_for_the_group(rig: Rig) -> None:
     specs: list[MissionSpec] = []
-    rig.mesh[2].subscribe(rig.keys.spec_all, lambda k, p: specs.append(codec.decode(p).body))
+    rig.listen(rig.keys.spec_all, lambda k, p: specs.append(codec.decode(p).body))
     assert "rescue.toml" in get_json(rig.base, "/api/mission-files")["files"]
     code, out = post_json(rig.base, "/api/missions", {"toml": RESCUE.read_text(), "name": "rescue.toml",
                                                       "robots": ["R1", "R3", "R5"]})
@@ -270,7 +281,7 @@ def test_start_a_shipped_mission_then_stop_all_stops_it_on_the_mesh(rig: Rig) ->
         specs.append(codec.decode(payload).body)
         raw.append(payload)
 
-    rig.mesh[2].subscribe(rig.keys.spec_all, seen)
+    rig.listen(rig.keys.spec_all, seen)
     # like a proxy, the other peer answers spec queries with the last spec it saw
     rig.mesh[2].queryable(rig.keys.spec_all, lambda k, p: [(rig.keys.spec("rescue"), raw[-1])] if raw else [])
     code, out = post_json(rig.base, "/api/missions", {"file": "rescue.toml", "mode": "centralized"})
