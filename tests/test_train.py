@@ -115,6 +115,20 @@ def test_the_grid_puts_every_member_on_the_same_instant_within_one_period() -> N
         train.close()
 
 
+def test_two_sessions_trains_send_at_different_phases_of_a_period() -> None:
+    """The phase comes from the session's id: processes of one swarm do not all send at once."""
+    a, b = Recorder(), Recorder()
+    b.zid = "fedcba9876543210"
+    ta, tb, tc = StatusTrain(a), StatusTrain(b), StatusTrain(Recorder())
+    try:
+        assert ta.phase != tb.phase
+        assert ta.slot(10.0, 0.5) != tb.slot(10.0, 0.5)
+        assert tc.phase == ta.phase  # the same id, the same phase
+    finally:
+        for t in (ta, tb, tc):
+            t.close()
+
+
 def test_a_hold_that_is_not_positive_is_refused() -> None:
     with pytest.raises(ValueError, match="hold must be > 0"):
         StatusTrain(Recorder(), hold_s=0.0)
