@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import AsyncIterator, Iterator
 
@@ -55,10 +56,18 @@ class Rig:
         declarations reach a peer in order, so a probe subscription declared after this one
         and heard from the dashboard's session proves it."""
         self.mesh[2].subscribe(key, callback)
+        self.through()
+
+    def through(self) -> None:
+        """Return once a probe put by the dashboard's session now has reached the other peer: so has
+        everything it put before (one link, in order)."""
         heard: list[bytes] = []
         probe = f"ubswarm_test/{SWARM}/probe"  # outside the swarm's keys: the dashboard never reads it
-        self.mesh[2].subscribe(probe, lambda k, p: heard.append(p))
-        wait_for(lambda: self.mesh[0].publish(probe, b"") or heard, what="the dashboard's session to see the subscription")
+        decl = self.mesh[2].subscribe(probe, lambda k, p: heard.append(p))
+        try:
+            wait_for(lambda: self.mesh[0].publish(probe, b"") or heard, what="a probe from the dashboard's session")
+        finally:
+            decl.close()
 
     def send(self, key: str, body, ts: float | None = None) -> None:
         self.seq += 1
@@ -295,6 +304,29 @@ def test_start_a_shipped_mission_then_stop_all_stops_it_on_the_mesh(rig: Rig) ->
     m = wait_for(lambda: (m := get_json(rig.base, "/api/state")["missions"]["rescue"])["status"] == "stopped" and m,
                  what="the mission shown stopped")
     assert m["mode"] == "centralized"
+
+
+def test_two_starts_of_one_mission_at_once_publish_one_spec_and_refuse_the_other(rig: Rig) -> None:
+    """Two clicks on start, the second before the first's spec has come back over the mesh (or
+    before it was even published): one is started, the other refused with 409."""
+    specs: list[MissionSpec] = []
+    rig.listen(rig.keys.spec_all, lambda k, p: specs.append(codec.decode(p).body))
+    results: list[tuple[int, dict]] = []
+
+    def start() -> None:
+        results.append(post_json(rig.base, "/api/missions", {"file": "rescue.toml"}))
+
+    threads = [threading.Thread(target=start) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert sorted(code for code, _ in results) == [200, 409], results
+    assert "already running" in next(out for code, out in results if code == 409)["error"]
+    code, out = post_json(rig.base, "/api/missions", {"file": "rescue.toml"})  # at once: still running
+    assert code == 409, out
+    rig.through()  # every spec the dashboard published has arrived
+    assert len(specs) == 1, specs  # one run was published, not two
 
 
 def test_finished_missions_come_from_their_records_at_start_up() -> None:

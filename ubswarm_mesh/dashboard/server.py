@@ -156,6 +156,7 @@ class Dashboard:
         self._ctl: Any = None
         self._ctl_speed: float | None = None
         self._closing = False
+        self._starting: set[str] = set()  # missions whose start is being published (the loop's thread)
         self.app = self._build_app()
 
     # ------------------------------------------------------------------ mesh side
@@ -349,12 +350,18 @@ class Dashboard:
             raise _BadRequest(f"mode must be one of {', '.join(m.value for m in Mode)}") from None
         mission = self._parse_mission(body)
         running = self.state.missions.get(mission.id)
-        if running is not None and running.status == "running" and running.started_at is not None:
+        if mission.id in self._starting or (
+                running is not None and running.status == "running" and running.started_at is not None):
             raise _BadRequest(f"mission {mission.id!r} is already running; stop it first", 409)
         ctl = self._control()
-        spec = await asyncio.to_thread(ctl.start, mission, mode)
+        self._starting.add(mission.id)  # a second request while this one publishes is refused too
+        try:
+            spec = await asyncio.to_thread(ctl.start, mission, mode)
+        finally:
+            self._starting.discard(mission.id)
         now = time.time()
-        self._submit([self.state.log(now, "info", f"dashboard: started mission {mission.id} ({mode.value}, "
+        self._submit([*self.state.started(spec),
+                      self.state.log(now, "info", f"dashboard: started mission {mission.id} ({mode.value}, "
                                                   f"{len(mission.subtasks)} sub-tasks)", mission=mission.id,
                                      kind="command")], now)
         return {"ok": True, "mission": mission.id, "mode": mode.value, "speed": spec.speed}

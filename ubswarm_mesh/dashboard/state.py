@@ -340,6 +340,11 @@ class SwarmState:
             m = self.missions[mid] = _Mission(mid)
         return m
 
+    def started(self, spec: MissionSpec) -> list[Change]:
+        """A spec this dashboard has just published, folded at once rather than when its own copy
+        comes back over the mesh: a second start in between is refused (the fold is idempotent)."""
+        return self._spec(spec)
+
     def _spec(self, spec: MissionSpec) -> list[Change]:
         mission = spec.mission
         m = self._mission(mission.id)
