@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 
@@ -18,6 +20,7 @@ from ubswarm_mesh.mesh.train import StatusTrain
 from ubswarm_mesh.wire import codec
 from ubswarm_mesh.wire.messages import Status
 
+from .dashboard_util import wait_for
 from .meshproc import PAPER
 
 
@@ -30,22 +33,29 @@ class Recorder:
         self.puts: list[tuple[str, bytes]] = []
         self.put_event = threading.Event()
 
+        self.put_at: list[float] = []  # monotonic time of each put
+
     def publish(self, key: str, payload: bytes, qos: object = None) -> None:
         self.puts.append((key, payload))
+        self.put_at.append(time.monotonic())
         self.put_event.set()
 
 
-def wait(pred, what: str, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.01)
+@contextmanager
+def train_on(hold_s: float, members: int = 0) -> Iterator[tuple[Recorder, StatusTrain]]:
+    """A train of ``members`` on a :class:`Recorder`, closed after the test."""
+    rec = Recorder()
+    train = StatusTrain(rec, hold_s=hold_s)
+    for _ in range(members):
+        train.join()
+    try:
+        yield rec, train
+    finally:
+        train.close()
 
 
 def test_a_train_leaves_when_its_last_member_gives_its_status_in_the_order_given() -> None:
-    rec = Recorder()
-    train = StatusTrain(rec, hold_s=600.0)  # no timer can send it in this test's time
-    try:
+    with train_on(600.0) as (rec, train):  # no timer can send it in this test's time
         members = [train.join() for _ in range(3)]
         train.put("a", b"1", None)
         train.put("b", b"1", None)
@@ -55,28 +65,19 @@ def test_a_train_leaves_when_its_last_member_gives_its_status_in_the_order_given
         assert (train.trains, train.sent) == (1, 3)
         for m in members:
             m.close()
-    finally:
-        train.close()
 
 
-def test_a_late_member_holds_the_others_only_for_the_hold() -> None:
-    rec = Recorder()
-    train = StatusTrain(rec, hold_s=0.05)
-    try:
-        train.join()
-        train.join()  # never gives a status
+def test_a_late_member_holds_the_others_for_the_hold_then_they_leave_without_it() -> None:
+    with train_on(0.2, members=2) as (rec, train):  # the second member never gives a status
+        given = time.monotonic()
         train.put("a", b"1", None)
         assert rec.put_event.wait(30.0), "the waiting status was never sent"
         assert rec.puts == [("a", b"1")]
-    finally:
-        train.close()
+        assert rec.put_at[0] - given >= 0.2  # it waited the hold for the late one
 
 
 def test_a_member_leaving_sends_a_train_it_was_the_last_missing_from() -> None:
-    rec = Recorder()
-    train = StatusTrain(rec, hold_s=600.0)
-    try:
-        train.join()
+    with train_on(600.0, members=1) as (rec, train):
         gone = train.join()
         train.put("a", b"1", None)
         assert rec.puts == []
@@ -85,25 +86,19 @@ def test_a_member_leaving_sends_a_train_it_was_the_last_missing_from() -> None:
         assert rec.puts == [("a", b"1")]
         train.put("a", b"2", None)  # one member left: a train of one
         assert rec.puts[-1] == ("a", b"2")
-    finally:
-        train.close()
 
 
 def test_closing_the_train_sends_what_waits_and_later_statuses_at_once() -> None:
-    rec = Recorder()
-    train = StatusTrain(rec, hold_s=600.0)
-    for _ in range(2):
-        train.join()
-    train.put("a", b"1", None)
-    train.close()
-    assert rec.puts == [("a", b"1")]
-    train.put("b", b"1", None)
-    assert rec.puts[-1] == ("b", b"1")
+    with train_on(600.0, members=2) as (rec, train):
+        train.put("a", b"1", None)
+        train.close()
+        assert rec.puts == [("a", b"1")]
+        train.put("b", b"1", None)
+        assert rec.puts[-1] == ("b", b"1")
 
 
-def test_the_grid_puts_every_member_on_the_same_instant_within_one_period() -> None:
-    train = StatusTrain(Recorder(), hold_s=1.0)
-    try:
+def test_the_grid_gives_every_time_within_a_period_the_same_instant_at_or_before_it() -> None:
+    with train_on(1.0) as (_rec, train):
         period = 0.5
         for now in (0.0, 0.01, 0.37, 0.49, 0.5, 12.34, 1e6 + 0.123):
             s = train.slot(now, period)
@@ -111,8 +106,6 @@ def test_the_grid_puts_every_member_on_the_same_instant_within_one_period() -> N
             assert train.slot(s, period) == pytest.approx(s)  # the instant is on the grid
             assert train.slot(s + period * 0.999, period) == pytest.approx(s)
         assert 0.0 <= train.phase < 1.0
-    finally:
-        train.close()
 
 
 def test_two_sessions_trains_send_at_different_phases_of_a_period() -> None:
@@ -158,7 +151,7 @@ def test_a_gateways_statuses_reach_another_peer_in_trains_carrying_several_robot
     try:
         gw.start(on_started=lambda _p: time.sleep(0.09))
         assert gw.train is not None
-        wait(lambda: all(len(got.get(r, ())) >= 8 for r in ("R1", "R2", "R3")), "8 statuses of each robot")
+        wait_for(lambda: all(len(got.get(r, ())) >= 8 for r in ("R1", "R2", "R3")), what="8 statuses of each robot")
         with lock:
             for rid, seqs in got.items():
                 assert seqs == sorted(seqs), f"{rid}'s statuses out of order: {seqs}"
@@ -171,9 +164,11 @@ def test_a_gateways_statuses_reach_another_peer_in_trains_carrying_several_robot
 def test_a_lone_proxy_has_no_train() -> None:
     fleet = load_fleet(PAPER)
     mesh = open_loopback_mesh(1)
+    gw = Gateway(fleet, ["R1"], mesh[0], ScaledClock(1.0, epoch=0.0), ProxyOptions(swarm="train2"),
+                 owns_session=False)
     try:
-        gw = Gateway(fleet, ["R1"], mesh[0], ScaledClock(1.0, epoch=0.0), ProxyOptions(swarm="train2"),
-                     owns_session=False)
-        assert gw.train is None
+        gw.start()
+        assert gw.proxies and gw.train is None and gw.proxies[0]._train is None
     finally:
+        gw.stop()
         mesh.close()

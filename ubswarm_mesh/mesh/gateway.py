@@ -85,10 +85,12 @@ class Gateway:
         self.eventlog_dir = eventlog_dir
         self.proxies: list[RobotProxy] = []
         self._owns = owns_session
-        # several robots' statuses on one session leave together (:mod:`.train`)
-        self.train = StatusTrain(session) if len(self.robot_ids) > 1 and not options.driven else None
+        self.train: StatusTrain | None = None
 
     def start(self, on_started: Callable[[RobotProxy], None] | None = None) -> None:
+        # several robots' statuses on one session leave together (:mod:`.train`); its thread starts here
+        if len(self.robot_ids) > 1 and not self.options.driven:
+            self.train = StatusTrain(self.session)
         try:
             for rid in self.robot_ids:
                 robot = self.fleet.robot(rid)

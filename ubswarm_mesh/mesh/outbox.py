@@ -92,4 +92,4 @@ class Outbox:
 
     def send(self, body: Any, **kw: Any) -> None:
         """Publish ``body`` on the key it belongs to."""
-        self.send_to(key_for(self.keys, body, self.origin), body, **kw)
+        self.session.publish(*self.prepare(body, **kw))
