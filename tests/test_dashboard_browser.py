@@ -158,6 +158,13 @@ def test_operator_covers_r3_camera_starts_rescue_sees_the_handover_then_commands
     # cover R3's camera from its drawer, with confirmation, before the mission: R3 finds out at its
     # first frame.  (Covered mid-mission, a loaded machine let R3 finish its camera work before the
     # browser got the click through, at x10; the mesh's own tests cover a mid-mission failure.)
+    # the robot table re-renders at each status and every second (the ages), and its cells stay the
+    # same nodes: a cell rebuilt between a press and its release is a lost click on the row
+    cell = t("robot-seen-R3").element_handle()
+    page.wait_for_function("() => { const c = document.querySelector('[data-testid=\"robot-seen-R3\"]');"
+                           " if (window.__seen === undefined) { window.__seen = c.textContent; return false; }"
+                           " return c.textContent !== window.__seen; }", timeout=30_000)
+    assert cell.evaluate("c => c.isConnected")
     t("robot-row-R3").click()
     expect(t("robot-drawer")).to_be_visible()
     expect(t("device-row-cam")).to_be_visible()

@@ -160,41 +160,65 @@ function age(r) {
   return a < 60 ? `${a.toFixed(1)} s ago` : `${Math.floor(a / 60)} min ago`;
 }
 
-// one <tr> per robot, kept across renders (its cells are rebuilt): a row being clicked is never swapped out
+// one <tr> per robot and its cells, kept across renders and changed in place only where their content
+// changed: a cell rebuilt between a press and its release (each status, and every second for the ages)
+// swallowed the click, as the mouse-down and the mouse-up then landed on different nodes
 const robotRows = new Map();
+
+// a cell whose content is `key`; `build` gives its children when the key changed
+function setCell(td, key, build) {
+  if (td.dataset.key === key) return;
+  td.dataset.key = key;
+  td.replaceChildren(...build());
+}
+const textCell = (td, text) => { const t = String(text ?? ""); setCell(td, t, () => [t]); };
+
+function robotRow(r) {
+  let row = robotRows.get(r.id);
+  if (!row) {
+    const cells = Array.from({ length: 8 }, () => el("td"));
+    cells[2].setAttribute("data-testid", `robot-state-${r.id}`);
+    cells[6].setAttribute("data-testid", `robot-mission-${r.id}`);
+    cells[7].setAttribute("data-testid", `robot-seen-${r.id}`);
+    row = { tr: el("tr", { "data-testid": `robot-row-${r.id}`, onclick: () => select(r.id) }, ...cells), cells };
+    robotRows.set(r.id, row);
+  }
+  return row;
+}
 
 function renderRobots() {
   const body = $("tbody", tid("robot-table"));
   const rows = Object.values(view.robots).sort((a, b) => a.id.localeCompare(b.id, undefined, { numeric: true }));
-  body.replaceChildren(...rows.map((r) => {
+  const trs = rows.map((r) => {
     const s = r.status || {};
     const injected = r.injected || {};
-    const faultDevs = [...new Set([...Object.keys(r.faults || {}), ...Object.keys(injected)])].sort();
+    const faults = r.faults || {};
+    const faultDevs = [...new Set([...Object.keys(faults), ...Object.keys(injected)])].sort();
     const nDev = (s.devices || []).length || r.devices.length;
-    const devs = `${nDev - Object.keys(r.faults || {}).length}/${nDev} ok `;
+    const devs = `${nDev - Object.keys(faults).length}/${nDev} ok `;
     const held = (s.held || []).map(([m, st]) => `${m}/${st}`).join(" ");
-    let tr = robotRows.get(r.id);
-    if (!tr) {
-      tr = el("tr", { "data-testid": `robot-row-${r.id}`, onclick: () => select(r.id) });
-      robotRows.set(r.id, tr);
-    }
-    tr.className = [r.silent && "silent", view.selected === r.id && "selected"].filter(Boolean).join(" ");
-    tr.replaceChildren(
-      el("td", { text: r.id }), el("td", { text: r.type }),
-      el("td", { class: `state-${s.state}`, "data-testid": `robot-state-${r.id}`, text: s.state ?? "-" }),
-      el("td", { text: s.battery_mah === undefined ? "-" : `${fmt(s.battery_mah, 0)} mAh` }),
-      el("td", { text: fmt(utilityOf(r), 3) }),
-      el("td", {}, devs, ...faultDevs.map((n) => el("span", {
+    const { tr, cells } = robotRow(r);
+    const cls = [r.silent && "silent", view.selected === r.id && "selected"].filter(Boolean).join(" ");
+    if (tr.className !== cls) tr.className = cls;
+    textCell(cells[0], r.id);
+    textCell(cells[1], r.type);
+    textCell(cells[2], s.state ?? "-");
+    cells[2].className = `state-${s.state}`;
+    textCell(cells[3], s.battery_mah === undefined ? "-" : `${fmt(s.battery_mah, 0)} mAh`);
+    textCell(cells[4], fmt(utilityOf(r), 3));
+    setCell(cells[5], JSON.stringify([devs, faultDevs, faults, injected, r.removed, r.remove_sent]), () => [
+      devs, ...faultDevs.map((n) => el("span", {
         class: "badge fault", "data-testid": `fault-badge-${r.id}-${n}`,
         title: injected[n] ? `injected from the dashboard: ${injected[n]}` : "reported by the robot",
-        text: ROBOT_FAULTS[n] && !(r.faults || {})[n] ? ROBOT_FAULTS[n]
-          : `${n} ${(r.faults || {})[n] || "ok"}${injected[n] ? ` (${injected[n]})` : ""}`,
-      })), membershipBadge(r)),
-      el("td", { "data-testid": `robot-mission-${r.id}`, text: held || "-" }),
-      el("td", { "data-testid": `robot-seen-${r.id}`, text: age(r) }),
-    );
+        text: ROBOT_FAULTS[n] && !faults[n] ? ROBOT_FAULTS[n]
+          : `${n} ${faults[n] || "ok"}${injected[n] ? ` (${injected[n]})` : ""}`,
+      })), membershipBadge(r)].filter((c) => c !== null));
+    textCell(cells[6], held || "-");
+    textCell(cells[7], age(r));
     return tr;
-  }));
+  });
+  // rows are moved only when the order changed (a robot came or went)
+  if (trs.length !== body.children.length || trs.some((tr, i) => body.children[i] !== tr)) body.replaceChildren(...trs);
 }
 
 function membershipBadge(r) {
