@@ -131,6 +131,19 @@ def test_a_robot_heard_again_is_live_at_the_next_tick_though_no_other_robot_is_d
     assert not of(r1.tick(10.2), fx.Journal)  # and then nothing, until a deadline
 
 
+def test_a_silence_due_but_not_yet_checked_wakes_the_loop_at_once() -> None:
+    """``next_deadline`` reads the liveness watch's one time (not every robot's: at 200 robots that
+    scan, at every wake-up of every proxy, was the largest part of an idle gateway's work): a
+    watch whose time passed with no tick since asks for a tick now, not at the next timer."""
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    assert r1.next_deadline(9.5) == pytest.approx(10.0, abs=1e-6)  # every robot falls silent at 10.0
+    assert r1.next_deadline(10.4) == pytest.approx(10.4, abs=1e-6)  # due, not yet checked: at once
+    out = r1.tick(10.4)
+    assert r1.live == {"R1"} and len(of(out, fx.Journal)) == 4
+
+
 def test_a_robot_that_joins_after_the_first_tick_still_leaves_silent() -> None:
     """A proxy ticks before any peer's token has come: its liveness watch had no deadline then,
     and a token that appears must give it one (found by the real-process copy-of-a-token tests:

@@ -102,8 +102,10 @@ class Membership(State):
             return []
         self.tokens.add(rid)
         self._token_at[rid] = now
-        self._live_due = -math.inf  # a new deadline (the watch may have had none: no token yet)
-        return self._came(rid, now)
+        out = self._came(rid, now)
+        if self.p.silent_s > 0:  # its deadline (the watch may have had none: no token yet); the others' stand
+            self._live_due = min(self._live_due, self._last_sign(rid) + self.p.silent_s - 1e-6)
+        return out
 
     def _came(self, rid: str, now: float) -> list[Effect]:
         out: list[Effect] = []
@@ -228,26 +230,25 @@ class Membership(State):
             self.version += 1
         return out
 
-    def live_deadlines(self) -> list[float]:
-        """When :meth:`check_live` has something to do next, robot by robot (for ``next_deadline``)."""
-        if self.p.silent_s <= 0:
-            return []
-        heard, token_at, live, silent = self.heard, self._token_at, self.live, self.p.silent_s
-        inf = math.inf
-        at = [max(heard.get(r, -inf), token_at.get(r, -inf)) + silent + 1e-9 for r in self.tokens if r in live]
-        if self.p.ghost_s:
-            at += [max(self._last_sign(r), self._awake_since) + self.p.ghost_s + 1e-9
-                   for r in self.tokens if r not in live and r not in self._ghosted]
-        return at
+    def live_deadline(self, now: float) -> float | None:
+        """When :meth:`check_live` has something to do next (for ``next_deadline``): the watch's
+        time, just past its margin; ``now`` when a check is due (a sign of life reset the watch,
+        or its time passed untried); None when no token is watched.  O(1): the watch is kept by
+        :meth:`check_live` and :meth:`on_join`, so an idle proxy of 200 robots does not scan them
+        all at each of its ticks."""
+        if self.p.silent_s <= 0 or self._live_due == math.inf:
+            return None
+        return max(now, self._live_due + 1e-6) + 1e-9  # the watch keeps its time less 1e-6
 
     def _live_watch(self) -> float:
         """Until when :meth:`check_live`, just run, finds nothing: before the first live robot could
         fall silent or a silent one be found a copy, less a margin for the rounding of its
         comparisons.  Later signs of life only move those times on, and a later freeze of this
-        robot (``_awake_since``) moves copies on too.  What can change the answer sooner resets
-        it: a token that appears (:meth:`on_join`; with no token yet there was no time at all) and
-        a status of a robot not live (:meth:`on_heard`); so does a live robot still marked a copy
-        (the loop clears that mark)."""
+        robot (``_awake_since``) moves copies on too.  What can change the answer sooner moves
+        it: a token that appears brings it down to that robot's deadline (:meth:`on_join`; with no
+        token yet there was no time at all), and a status of a robot not live resets it
+        (:meth:`on_heard`); a live robot still marked a copy runs the loop too (it clears that
+        mark)."""
         due = math.inf
         for rid in self.tokens:
             last = self._last_sign(rid)

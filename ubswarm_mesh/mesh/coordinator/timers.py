@@ -311,7 +311,8 @@ class Timers(State):
         ticks then or on an event, never on a period that finds nothing to do; None when no
         timer runs.  Pure."""
         at = [self._last_republish + self.p.republish_s] if len(self.claims) else []
-        at += self.live_deadlines()
+        if (live := self.live_deadline(now)) is not None:
+            at.append(live)
         if self.jobs and self._unfresh_since is not None:
             at.append(self._unfresh_since + self.p.fence_s)
         if self.p.stall_s and self._last_tick is not None:
