@@ -34,6 +34,40 @@ def test_callbacks_and_queryables_never_wait_for_the_loop(run) -> None:  # noqa:
     r.wait(lambda: p.coord.removed, what="the loop to handle the queued command")
 
 
+def test_a_loop_flooded_with_inputs_still_ticks_and_sends_its_statuses(run) -> None:  # noqa: F811
+    """A step handles what was queued when it began, then ticks.  Inputs that outpace the loop
+    (here a thread keeps at least 20,000 token changes waiting) must not keep it from its
+    statuses: a drain until the queue is empty never returned under such a flood."""
+    import threading
+
+    from ubswarm_mesh.mesh import inputs
+
+    r = run(["R1", "R2", "R3"])
+    p = r.proxies["R1"]
+    r.wait(lambda: p._last_sent[0] is not None, what="R1's first status")
+    stop = threading.Event()
+
+    def flood() -> None:
+        while not stop.is_set():
+            if p._q.qsize() < 20_000:
+                for _ in range(2000):
+                    p._q.put(inputs.Left("R2"))
+                    p._q.put(inputs.Joined("R2"))
+            else:
+                stop.wait(0.001)
+
+    t = threading.Thread(target=flood, daemon=True)
+    t.start()
+    try:
+        r.wait(lambda: p._q.qsize() >= 20_000, what="the flood ahead of the loop")
+        sent = p._last_sent[0]
+        r.wait(lambda: p._last_sent[0] is not sent, what="a status of R1 during the flood")
+        assert p._q.qsize() > 0  # (still flooded: the status came between two drains)
+    finally:
+        stop.set()
+        t.join()
+
+
 def test_a_flood_of_near_limit_claims_waits_within_the_inbox_byte_bound(run) -> None:  # noqa: F811
     """A writer may send well-formed claims of half a megabyte faster than a loop takes them
     (here the loop is held): what waits stays within MAX_INBOX_BYTES, the rest is dropped and

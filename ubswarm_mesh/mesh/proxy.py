@@ -312,15 +312,21 @@ class RobotProxy(Exchange, RobotIO):
         self._run_deferred()
 
     def _drain(self) -> int:
-        """Handle everything queued; returns how many items."""
+        """Handle what is queued; returns how many items.  A live proxy handles at most what was
+        queued when it began, and then ticks: under inputs that outpace its loop (a mesh of 200
+        whose tokens flapped) a drain until the queue is empty did not return, so the proxy
+        neither ticked nor sent a status, and its silence fed the flapping.  (A driven proxy's
+        simulator sets what is queued: it takes all, as its seeded timelines always have.)"""
         n = 0
-        while True:
+        limit = math.inf if self.opts.driven else self._q.qsize()
+        while n < limit:
             try:
                 item = self._q.get_nowait()
             except queue.Empty:
                 return n
             self._handle(item)
             n += 1
+        return n
 
     def _handle(self, item: inputs.Input) -> None:
         """One input, to its coordinator handler (on the loop thread, under the lock)."""
