@@ -140,6 +140,8 @@ def test_a_silence_due_but_not_yet_checked_wakes_the_loop_at_once() -> None:
     r1.tick(9.0)
     assert r1.next_deadline(9.5) == pytest.approx(10.0, abs=1e-6)  # every robot falls silent at 10.0
     assert r1.next_deadline(10.4) == pytest.approx(10.4, abs=1e-6)  # due, not yet checked: at once
+    epoch = 1.8e9  # a live proxy's clock reads epoch seconds: "at once" must still be after now
+    assert r1.next_deadline(epoch) > epoch
     out = r1.tick(10.4)
     assert r1.live == {"R1"} and len(of(out, fx.Journal)) == 4
 

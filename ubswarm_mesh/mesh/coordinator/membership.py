@@ -238,7 +238,9 @@ class Membership(State):
         all at each of its ticks."""
         if self.p.silent_s <= 0 or self._live_due == math.inf:
             return None
-        return max(now, self._live_due + 1e-6) + 1e-9  # the watch keeps its time less 1e-6
+        # the watch keeps its time less 1e-6; "at once" is the next float after now, which next_deadline
+        # keeps (now + 1e-9 is now itself on a clock of epoch seconds)
+        return max(math.nextafter(now, math.inf), self._live_due + 1e-6 + 1e-9)
 
     def _live_watch(self) -> float:
         """Until when :meth:`check_live`, just run, finds nothing: before the first live robot could
