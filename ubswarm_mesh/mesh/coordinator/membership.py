@@ -232,8 +232,8 @@ class Membership(State):
 
     def live_deadline(self, now: float) -> float | None:
         """When :meth:`check_live` has something to do next (for ``next_deadline``): the watch's
-        time, just past its margin; ``now`` when a check is due (a sign of life reset the watch,
-        or its time passed untried); None when no token is watched.  O(1): the watch is kept by
+        time, just past its margin; just after ``now`` when a check is due (a sign of life reset
+        the watch, or its time passed untried); None when no token is watched.  O(1): the watch is kept by
         :meth:`check_live` and :meth:`on_join`, so an idle proxy of 200 robots does not scan them
         all at each of its ticks."""
         if self.p.silent_s <= 0 or self._live_due == math.inf:
