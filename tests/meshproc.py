@@ -61,13 +61,30 @@ class Proc:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise AssertionError(f"{self.name} never printed {text!r} in {timeout} s; see {self.log}")
+                raise AssertionError(f"{self.name} never printed {text!r} in {timeout} s; see {self.log}"
+                                     f"{self._stacks()}")
             try:
                 line = self.lines.get(timeout=left)
             except queue.Empty:
                 continue
             if text in line:
                 return line
+
+    def _stacks(self) -> str:
+        """Ask a live child where its threads are (``ubswarm`` prints them on SIGUSR1) and wait for
+        the dump in its log: a child that stopped talking shows where it stopped."""
+        if self.proc.poll() is not None:
+            return f" (it exited with {self.proc.returncode})"
+        os.kill(self.proc.pid, signal.SIGUSR1)
+        deadline = time.monotonic() + 10.0
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                if "most recent call first" in self.lines.get(timeout=left):
+                    time.sleep(0.5)  # the rest of the dump
+                    return " (its threads' stacks are at the end of the log)"
+            except queue.Empty:
+                break
+        return " (it printed no stacks on SIGUSR1 within 10 s)"
 
     def kill(self, sig: int = signal.SIGKILL) -> None:
         if self.proc.poll() is None:

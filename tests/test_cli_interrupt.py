@@ -1,5 +1,6 @@
 """Ctrl-C stops a command even when its shutdown blocks (a real process, a real SIGINT): the
-backstop ends it and prints where each thread was, so the blocking shutdown can be found."""
+backstop ends it and prints where each thread was, so the blocking shutdown can be found.  And
+SIGUSR1 prints where each thread of a running command is, and the command goes on."""
 
 from __future__ import annotations
 
@@ -49,3 +50,41 @@ def test_a_bad_grace_in_the_environment_is_one_clear_error() -> None:
                          env=dict(os.environ, UBSWARM_INTERRUPT_GRACE_S="soon"))
     assert out.returncode == 2 and "UBSWARM_INTERRUPT_GRACE_S must be a number of seconds > 0" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+WAITS_IN_PLACE = """
+import sys, time
+import ubswarm_mesh.cli.main as m
+m._stacks_on_sigusr1()
+def waiting_here():
+    print("ready", flush=True)
+    for line in sys.stdin:  # goes on after the dump: echoes what it is sent
+        print(line.strip(), flush=True)
+waiting_here()
+"""
+
+
+def test_sigusr1_prints_every_thread_s_stack_and_the_command_goes_on() -> None:
+    import threading
+
+    proc = subprocess.Popen([sys.executable, "-c", WAITS_IN_PLACE], cwd=ROOT, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watchdog = threading.Timer(60.0, proc.kill)  # a read that would wait for ever ends, and fails
+    watchdog.start()
+    try:
+        assert proc.stdout is not None and proc.stderr is not None and proc.stdin is not None
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGUSR1)
+        err = []
+        while not any("waiting_here" in line for line in err):
+            line = proc.stderr.readline()
+            assert line, "".join(err)  # stderr closed before the stack came
+            err.append(line)
+        assert any("most recent call first" in line for line in err), "".join(err)
+        proc.stdin.write("still here\n")
+        proc.stdin.flush()
+        assert proc.stdout.readline().strip() == "still here"
+    finally:
+        watchdog.cancel()
+        proc.kill()
+        proc.wait()

@@ -128,10 +128,18 @@ def _exit_if_stuck_after_interrupt() -> None:
     signal.signal(signal.SIGINT, on_sigint)
 
 
+def _stacks_on_sigusr1() -> None:
+    """``kill -USR1 <pid>`` prints where each thread of a running command is, to stderr, and the
+    command goes on: how a peer that seems stuck (a loop that stopped ticking) is looked into."""
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     if argv is None and threading.current_thread() is threading.main_thread():
         try:
             _exit_if_stuck_after_interrupt()  # the command line itself, not a caller's main(argv)
+            _stacks_on_sigusr1()
         except UsageError as exc:
             print(f"ubswarm: error: {exc}", file=sys.stderr)
             return 2
