@@ -280,6 +280,37 @@ def test_a_reread_after_a_join_or_heal_asks_only_the_records_of_missions_still_r
     assert all(c.records == ("rescue",) and not c.mission for c in regained + later), regained + later
 
 
+def test_a_join_s_reread_asks_the_robots_that_came_and_a_reconnection_or_a_quorum_back_asks_everyone(monkeypatch) -> None:
+    # every live robot asking all N robots at each of N joins made a start-up cost N^3 answers
+    from ubswarm_mesh.mesh.coordinator import timers
+
+    r1 = coord("R1", live=("R2", "R3"))
+    wait = r1.p.resync_s
+    assert of(r1.tick(wait), fx.CatchUp) == [fx.CatchUp(records=(), only=frozenset({"R2", "R3"}))]
+    r1.on_join("R4", 5.0)
+    assert not of(r1.tick(5.0), fx.CatchUp)
+    assert of(r1.tick(5.0 + wait), fx.CatchUp) == [fx.CatchUp(records=(), only=frozenset({"R4"}))]
+    r1.on_spec(SPEC, 6.0)  # a mission running here: its record too, of the robot that came alone
+    r1.on_leave("R4", 7.0)
+    r1.on_join("R4", 7.5)
+    r1.on_join("R5", 7.6)
+    assert of(r1.tick(7.5 + wait), fx.CatchUp) == [fx.CatchUp(records=("rescue",), only=frozenset({"R4", "R5"}))]
+    # cut off (every link lost, no majority in its own session), then back: it may have missed anything
+    r1.on_transport(True, 10.0)
+    assert r1.cut_off
+    r1.on_transport(False, 11.0)
+    back = of(r1.tick(11.0 + wait), fx.CatchUp)  # (and its quorum back: that one asks everyone too)
+    assert back and all(c.only is None for c in back), back
+    # more robots at once than are asked one by one: one get to everyone
+    monkeypatch.setattr(timers, "MAX_ASKED_ALONE", 1)
+    for r in ("R2", "R3"):
+        r1.on_leave(r, 20.0)
+    r1.tick(20.0)  # (R1, R4 and R5 keep a quorum)
+    for r in ("R2", "R3"):
+        r1.on_join(r, 21.0)
+    assert [c.only for c in of(r1.tick(21.0 + wait), fx.CatchUp)] == [None]
+
+
 def test_a_non_auctioneer_asks_for_an_orphans_claims_only_after_the_wait_and_one_call() -> None:
     # at the wait's end itself every robot asked at once, just as the auctioneer's call went out
     cs = {r: coord(r) for r in FLEET.ids}

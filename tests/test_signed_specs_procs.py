@@ -3,7 +3,7 @@
 R1-R4 run as one ``ubswarm peer`` process (the fleet's gateway certificate); the
 liar holds only R5's own valid certificate, on a session of its own, and does what
 its ACL allows: it declares ``alive/R5``, drops and re-declares it (every robot
-then re-reads the specs) and answers those catch-ups with forged missions: 17 of
+then re-reads the specs from R5's relay) and answers those catch-ups with forged missions: 17 of
 256 sub-tasks each (unsigned, in the tool's name), one sealed with R5's own
 key, and copies of the real rescue spec, sealed by the operator, edited (another
 mission id, and a stop).  Nothing forged is believed, the drops are counted and
@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ubswarm_mesh.clock import ScaledClock
 from ubswarm_mesh.kb import load_fleet, load_mission
-from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.keys import Keys, mission_topic, unrelay
 from ubswarm_mesh.limits import MAX_SUBTASKS
 from ubswarm_mesh.mesh.control import MissionControl
 from ubswarm_mesh.mesh.net import free_port, loopback_endpoint
@@ -35,6 +35,20 @@ from .meshproc import PAPER, RESCUE, Proc
 SPEED = 40.0
 ROBOTS = ("R1", "R2", "R3", "R4")
 FLOOD = 17
+
+
+def answer_specs(session, keys: Keys, rid: str, answer) -> None:
+    """Answer spec gets as ``rid``'s proxy would be asked them: on every robot's ``mission/*/spec``
+    and on its own relay (where a join's re-read asks it), each reply under that relay there."""
+    session.queryable(keys.spec_all, answer)
+
+    def relayed(key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        asked = unrelay(key)
+        if asked is None or mission_topic(asked[1]) != "spec":
+            return []
+        return [(keys.relay(rid, k), v) for k, v in answer(asked[1], payload)]
+
+    session.queryable(keys.relays_of(rid), relayed)
 
 
 def flap_token(session, key: str, token, stop: threading.Event) -> threading.Thread:
@@ -101,14 +115,14 @@ def test_a_robot_certificate_answering_catch_ups_with_forged_missions_is_believe
                 answered.append(len(forged))
                 return forged[k:] + forged[:k]
 
-        liar.queryable(keys.spec_all, answer)
+        answer_specs(liar, keys, "R5", answer)
         token = liar.declare_token(keys.alive("R5"))
         spec = ctl.start(rescue)
         assert spec.seal is not None
         # what R5 makes of the real, sealed spec: another mission under the operator's seal, and a stop
         forge(replace(spec, mission=replace(rescue, id="stolenseal")), replace(spec, stopped=True))
 
-        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs (and asks R5)
+        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs of R5
         summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
         assert summary["complete"] and summary["outcome"] == "complete", summary
         # the work was really done: the mission took at least its longest sub-task
@@ -182,11 +196,11 @@ def test_in_plain_mode_one_robot_s_flood_of_relayed_missions_is_not_taken_and_th
             answered.append(1)
             return replies
 
-        liar.queryable(keys.spec_all, answer)
+        answer_specs(liar, keys, "R5", answer)
         token = liar.declare_token(keys.alive("R5"))
         spec = ctl.start(rescue)
 
-        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs (and asks R5)
+        flapper = flap_token(liar, keys.alive("R5"), token, stop)  # every robot re-reads the specs of R5
         summary = ctl.follow(rescue.id, timeout=240, started_at=spec.started_at)
         assert summary["complete"] and summary["outcome"] == "complete", summary
         assert summary["mission_s"] >= max(s.duration_s for s in rescue.subtasks), summary

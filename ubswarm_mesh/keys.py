@@ -51,6 +51,8 @@ __all__ = [
     "rename_swarm",
     "mission_of_claim_or_round",
     "last_segment",
+    "unrelay",
+    "mission_topic",
     "SUPERVISOR_ID",
     "OPERATOR_IDS",
 ]
@@ -272,6 +274,20 @@ class Keys:
     def records(self) -> str:
         return f"{self.prefix}/mission/*/record"
 
+    # relay/<rid>/mission/...: what one robot knows of missions, asked of that robot alone
+    def relay(self, rid: str, key: str) -> str:
+        """``key`` (a mission key or selector of this swarm) as asked of ``rid`` alone: a get on
+        it reaches ``rid``'s relay queryable only, where the same get on ``key`` reaches every
+        proxy's.  A join's re-read asks the robots that came, not the whole fleet again."""
+        head = self.prefix + "/mission/"
+        if not key.startswith(head):
+            raise ValueError(f"only mission keys are relayed, got {key!r}")
+        return f"{self.prefix}/relay/{check_name(rid, 'robot id')}/{key[len(self.prefix) + 1:]}"
+
+    def relays_of(self, rid: str) -> str:
+        """What one proxy declares (and its ACL lets it answer): its relay of every mission key."""
+        return f"{self.prefix}/relay/{check_name(rid, 'robot id')}/mission/**"
+
     # auction/<mid>/<sid>/<rid>
     def bid(self, mid: str, sid: str, rid: str) -> str:
         return (
@@ -431,6 +447,25 @@ def writer_of(key: str) -> str | None:
     if len(parts) != 7 or parts[0] != ROOT or parts[2] != "mission" or parts[4] not in ("claim", "round"):
         return None
     return parts[6]
+
+
+def unrelay(key: str) -> tuple[str, str] | None:
+    """(relayer, the mission key it relays) of a :meth:`Keys.relay` key; None for any other key."""
+    parts = str(key).split("/")
+    if len(parts) < 6 or parts[0] != ROOT or parts[2] != "relay" or parts[4] != "mission" or not NAME_RE.fullmatch(parts[3]):
+        return None
+    return parts[3], "/".join((*parts[:2], *parts[4:]))
+
+
+def mission_topic(key: str) -> str | None:
+    """What a mission key or selector of any swarm names: ``spec``, ``record``, ``progress``
+    (``mission/<m>/<topic>``), ``claim`` or ``round`` (``mission/<m>/<topic>/<s>/<w>``); else None."""
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "mission" and parts[4] in ("spec", "record", "progress"):
+        return parts[4]
+    if len(parts) == 7 and parts[0] == ROOT and parts[2] == "mission" and parts[4] in ("claim", "round"):
+        return parts[4]
+    return None
 
 
 def robot_of(key: str) -> str | None:

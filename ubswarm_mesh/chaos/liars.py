@@ -95,12 +95,13 @@ class LiarWorld(World):
             return
         self._at(self.t + (0.0 if o == box["rid"] else self.delay()), "rep", (o, box, reply))
 
-    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None) -> None:
-        super()._catch_up(rid, mission, records)
+    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None,
+                  only: frozenset[str] | None = None) -> None:
+        super()._catch_up(rid, mission, records, only)
         if rid in self.liars:
             return
         for o in sorted(self.liars):
-            if self.reachable(rid, o) and self.nodes[o].alive:
+            if (only is None or o in only) and self.reachable(rid, o) and self.nodes[o].alive:
                 for body in self._lies(o):
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
 

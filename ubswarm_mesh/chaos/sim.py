@@ -304,7 +304,7 @@ class World:
             elif isinstance(e, fx.CallForBids | fx.Confirm | fx.Gather):
                 self._get(rid, e)
             elif isinstance(e, fx.CatchUp):
-                self._catch_up(rid, e.mission, e.records)
+                self._catch_up(rid, e.mission, e.records, e.only)
             elif isinstance(e, fx.Refused):
                 self.refusals[e.reason] += 1
             elif isinstance(e, fx.Journal) and e.action == "done":
@@ -388,10 +388,11 @@ class World:
         else:
             self._effects(rid, c.on_bids(e.token, tuple(box["replies"].values()), 1.0, self.t))
 
-    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None) -> None:
+    def _catch_up(self, rid: str, mission: str = "", records: tuple[str, ...] | None = None,
+                  only: frozenset[str] | None = None) -> None:
         answered = set()  # who relays claims, as the proxy counts them
         for o in self.nodes:
-            if o != rid and self.reachable(rid, o):
+            if o != rid and (only is None or o in only) and self.reachable(rid, o):
                 oc = self.nodes[o].coord
                 recs = [r for m, r in oc.records.items() if records is None or m in records]
                 items: list[Any] = [*self._answers(self.nodes[o]), *recs]

@@ -135,10 +135,13 @@ class CatchUp:
     missions still running here, the only ones that may have ended elsewhere
     unseen: every proxy asking every other for all its records (up to 64 each)
     after each join made a burst that slowed a crash auction by up to a second.
+    ``only``: ask these robots alone (a join's re-read: what the robots that came
+    know; the others were heard all along); ``None``: every robot.
     """
 
     mission: str = ""
     records: tuple[str, ...] | None = None
+    only: frozenset[str] | None = None
 
 
 @dataclass(frozen=True, slots=True)

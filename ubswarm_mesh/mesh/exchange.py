@@ -15,7 +15,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from ..clock import Clock
-from ..keys import last_segment, matches_key, mission_of_claim_or_round, writer_of
+from ..keys import (
+    last_segment,
+    matches_key,
+    mission_of_claim_or_round,
+    mission_topic,
+    unrelay,
+    writer_of,
+)
 from ..limits import MAX_INBOX, MAX_INBOX_BYTES, MAX_NAME, MAX_WAIT_S, UNKNOWN_RATE_HZ
 from ..wire.guard import DropReason
 from ..wire.messages import (
@@ -187,15 +194,20 @@ class Exchange:
                       lambda replies: self._q.put(inputs.Gathered(
                           e.token, gathered_table(e.mission, self._replies(replies, Utility)))))
 
-    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None) -> None:
+    def _catch_up(self, mission: str, records: tuple[str, ...] | None = None,
+                  only: frozenset[str] | None = None) -> None:
         """Fetch running missions' specs, claims and records (all, or of ``records``) from whoever knows
-        them, one get after another; then say it caught up (also when a get failed)."""
+        them (``only``: from those robots, through their relay queryables), one get after another;
+        then say it caught up (also when a get failed)."""
         k = self.keys
         claims = k.claims(mission) if mission else k.claims()
         if mission:
             sels = [k.spec(mission), claims, k.record(mission)]
         else:
             sels = [k.spec_all, claims, *([k.records] if records is None else [k.record(m) for m in records])]
+        asks = [(sel, sel == claims) for sel in sels]  # (selector, a claims get: it names its reader)
+        if only is not None:
+            asks = [(k.relay(r, sel), c) for r in sorted(only - {self.rid}) for sel, c in asks]
         answered: set[str] = set()  # the relayers of claims (their key's writer segment)
         said: list[bool] = []  # CaughtUp goes once, whichever nested get raised
 
@@ -205,19 +217,27 @@ class Exchange:
                 self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
 
         def next_get(i: int) -> None:
-            if i == len(sels):
+            if i == len(asks):
                 caught_up()
                 return
             try:
-                # the claims' get names its reader (Coordinator.withheld_from)
-                reader = self.rid.encode() if sels[i] == claims else None
-                self._request(sels[i], reader, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
+                sel, of_claims = asks[i]
+                reader = self.rid.encode() if of_claims else None  # Coordinator.withheld_from
+                self._request(sel, reader, max(1.0, self.opts.min_wait_s), None, lambda replies: took(i, replies))
             except BaseException:
                 caught_up()
                 raise
 
         def took(i: int, replies: list[tuple[str, bytes]]) -> None:
             for key, payload in replies:
+                if only is not None:
+                    relayed = unrelay(key)
+                    if relayed is None or relayed[0] not in only or writer_of(relayed[1]) not in (None, relayed[0]):
+                        # a relayer speaks for itself only: another writer's claim key under its
+                        # relay (which its ACL lets it answer on) would pass for that writer's word
+                        self.drops.drop(key, DropReason.UNEXPECTED, "not a relay of its own by a robot asked")
+                        continue
+                    key = relayed[1]
                 env = self._decoder.decode_or_drop(payload, source=key, now=None)
                 if env is not None and matches_key(key, env.body):
                     self._q.put(inputs.Message(key, env, late=True))
@@ -276,6 +296,19 @@ class Exchange:
         mid, _ = self.keys.queried(key)
         return [(self.keys.record(r.mission), self.outbox.encode(r)) for r in self._answers.records
                 if mid in (None, r.mission)]
+
+    def _answer_relay(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
+        """A get asked of this robot alone (``relay/<rid>/mission/...``: a join's re-read): what
+        the same mission key is answered with, each reply under this robot's relay."""
+        relayed = unrelay(key)
+        if relayed is None or relayed[0] != self.rid:
+            return []
+        inner = relayed[1]
+        answer = {"spec": self._answer_spec, "record": self._answer_records,
+                  "claim": self._answer_claims}.get(mission_topic(inner) or "")
+        if answer is None:
+            return []
+        return [(self.keys.relay(self.rid, k), v) for k, v in answer(inner, payload)]
 
     def _answer_robot(self, key: str, payload: bytes | None) -> list[tuple[str, bytes]]:
         """From what the loop last published or built (immutable values), and for the devices a

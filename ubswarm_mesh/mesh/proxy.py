@@ -182,6 +182,7 @@ class RobotProxy(Exchange, RobotIO):
         d.append(s.queryable(k.spec_all, self._answer_spec))
         d.append(s.queryable(k.claims(), self._answer_claims))
         d.append(s.queryable(k.records, self._answer_records))
+        d.append(s.queryable(k.relays_of(self.rid), self._answer_relay))
         d.append(s.queryable(k.robot_any(self.rid), self._answer_robot))
         d.append(s.queryable(k.hal_queryable(self.rid), self.hal_server.answer))
         # a remote-HAL client's locks end with its session (its liveliness token)
@@ -462,7 +463,7 @@ class RobotProxy(Exchange, RobotIO):
             elif isinstance(e, fx.Gather):
                 self._deferred.append((self._gather, (e,)))
             elif isinstance(e, fx.CatchUp):
-                self._deferred.append((self._catch_up, (e.mission, e.records)))
+                self._deferred.append((self._catch_up, (e.mission, e.records, e.only)))
             elif isinstance(e, fx.Refused):
                 self.refusals[e.reason] += 1
                 if e.report:

@@ -65,6 +65,7 @@ def writable_by(keys: Keys, rid: str) -> dict[str, tuple[str, ...]]:
             keys.spec_all,
             keys.records,
             keys.hal_queryable(rid),
+            keys.relays_of(rid),
         ),
         "liveliness_token": (keys.alive(rid),),
     }

@@ -45,6 +45,7 @@ class Membership(State):
         self._catching_up.pop(mission, None)
         n = self.p.quorum if answered is None else len((answered & self.p.fleet) | {self.rid})
         if n < self.p.quorum and self._resyncing and any(self.claims.count(m) for m in self._running()):
+            self._reread_all = True
             if self._resync_at is None:
                 self._resync_at = now + self.p.resync_s
             return [self._say(LogLevel.INFO, "claims re-read from %d of %d needed; re-reading again", n, self.p.quorum)]
@@ -135,7 +136,11 @@ class Membership(State):
                         if not self._resyncing else [CatchUp(records=self._running())])
         if self.cut_off:
             self.cut_off = False
+            self._reread_all = True
             out.append(self._say(LogLevel.WARNING, "reconnected after being cut off; re-reading the claims"))
+        # what it knows and this robot may not: it was away, or elsewhere (a partition); the
+        # others were heard all along, so the re-read asks the robots that came
+        self._came_since.add(rid)
         if self._resync_at is None:
             self._resync_at = now + self.p.resync_s
         return out
@@ -286,6 +291,7 @@ class Membership(State):
                     *self._pause_if_no_quorum(now)]
         if not isolated and self.cut_off:
             self.cut_off = False
+            self._reread_all = True
             if self._resync_at is None:
                 self._resync_at = now + self.p.resync_s
         return []

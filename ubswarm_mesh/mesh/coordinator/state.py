@@ -284,6 +284,9 @@ class State:
         self._resyncing = False
         self._last_republish = -math.inf
         self._resync_at: float | None = None
+        # what the re-read at _resync_at asks: the robots that came meanwhile, or everyone
+        self._came_since: set[str] = set()
+        self._reread_all = False
         self._asked_spec: dict[str, float] = {}
         self._ended: dict[str, float] = {}
         self._past_runs: OrderedDict[tuple[str, str], None] = OrderedDict()  # (mission, run) replaced by a newer run

@@ -7,6 +7,7 @@ import math
 from ... import ruta
 from ...kb.model import SubTask
 from ...limits import (
+    MAX_ASKED_ALONE,
     OVERRUN_FACTOR,
     UNKNOWN_CATCHUP_S,
 )
@@ -106,9 +107,16 @@ class Timers(State):
             self._lag_unknown = ""
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
+            # of the robots that came alone (each asked by its relay: asking all N robots at each
+            # of N joins made a start-up of N robots cost N^3 answers), of everyone when this robot
+            # was cut off, a quorum must answer, or too many came to ask one by one
+            came, self._came_since = self._came_since, set()
+            everyone = self._reread_all or self._resyncing or len(came) > MAX_ASKED_ALONE
+            self._reread_all = False
             # and the records of missions known here by their claims only (a restart cut off while
             # they ended): nothing else asks for them once their claims stop coming
-            out.append(CatchUp(records=self._running() + tuple(sorted(self._unknown))))
+            out.append(CatchUp(records=self._running() + tuple(sorted(self._unknown)),
+                               only=None if everyone else frozenset(came)))
             out += self._republish(now, done_too=True)
         decide = fresh and self.is_auctioneer()
         for mid, run in sorted(self.runs.items()):
