@@ -280,7 +280,7 @@ def test_a_reread_after_a_join_or_heal_asks_only_the_records_of_missions_still_r
     assert all(c.records == ("rescue",) and not c.mission for c in regained + later), regained + later
 
 
-def test_a_join_s_reread_asks_the_robots_that_came_and_a_reconnection_or_a_quorum_back_asks_everyone(monkeypatch) -> None:
+def test_a_join_s_reread_asks_the_robots_there_for_the_first_time_and_a_return_a_reconnection_or_a_quorum_back_asks_everyone(monkeypatch) -> None:
     # every live robot asking all N robots at each of N joins made a start-up cost N^3 answers
     from ubswarm_mesh.mesh.coordinator import timers
 
@@ -291,24 +291,24 @@ def test_a_join_s_reread_asks_the_robots_that_came_and_a_reconnection_or_a_quoru
     assert not of(r1.tick(5.0), fx.CatchUp)
     assert of(r1.tick(5.0 + wait), fx.CatchUp) == [fx.CatchUp(records=(), only=frozenset({"R4"}))]
     r1.on_spec(SPEC, 6.0)  # a mission running here: its record too, of the robot that came alone
-    r1.on_leave("R4", 7.0)
-    r1.on_join("R4", 7.5)
-    r1.on_join("R5", 7.6)
-    assert of(r1.tick(7.5 + wait), fx.CatchUp) == [fx.CatchUp(records=("rescue",), only=frozenset({"R4", "R5"}))]
+    r1.on_join("R5", 7.0)
+    assert of(r1.tick(7.0 + wait), fx.CatchUp) == [fx.CatchUp(records=("rescue",), only=frozenset({"R5"}))]
+    # a return (a heal, a thaw, a restart): the robots here all along may disagree by now, too
+    r1.on_leave("R4", 8.0)
+    r1.tick(8.0)
+    r1.on_join("R4", 9.0)
+    r1.on_join("R5", 9.0)  # (a duplicate token event: nothing came)
+    assert [c.only for c in of(r1.tick(9.0 + wait), fx.CatchUp)] == [None]
     # cut off (every link lost, no majority in its own session), then back: it may have missed anything
     r1.on_transport(True, 10.0)
     assert r1.cut_off
     r1.on_transport(False, 11.0)
     back = of(r1.tick(11.0 + wait), fx.CatchUp)  # (and its quorum back: that one asks everyone too)
     assert back and all(c.only is None for c in back), back
-    # more robots at once than are asked one by one: one get to everyone
+    # more robots there for the first time at once than are asked one by one: one get to everyone
     monkeypatch.setattr(timers, "MAX_ASKED_ALONE", 1)
-    for r in ("R2", "R3"):
-        r1.on_leave(r, 20.0)
-    r1.tick(20.0)  # (R1, R4 and R5 keep a quorum)
-    for r in ("R2", "R3"):
-        r1.on_join(r, 21.0)
-    assert [c.only for c in of(r1.tick(21.0 + wait), fx.CatchUp)] == [None]
+    r9 = coord("R1", live=("R2", "R3"))
+    assert [c.only for c in of(r9.tick(wait), fx.CatchUp)] == [None]
 
 
 def test_a_non_auctioneer_asks_for_an_orphans_claims_only_after_the_wait_and_one_call() -> None:

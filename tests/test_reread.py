@@ -1,5 +1,5 @@
-"""A join's re-read, on a real loopback mesh: the robots already live ask the robot that came
-(its relay queryable, ``relay/<rid>/mission/...``), not every robot again.  Each live robot
+"""A first join's re-read, on a real loopback mesh: the robots already live ask the robot that
+came for the first time (its relay queryable, ``relay/<rid>/mission/...``), not every robot again.  Each live robot
 asking all N at each of N joins made a start-up of N robots cost N^3 answers (docs/design.md
 "Re-reads").  The robot that came is a plain Zenoh session here, so what it is asked, and
 what it answers, is the test's to see and to forge."""

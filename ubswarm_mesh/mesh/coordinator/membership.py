@@ -138,9 +138,14 @@ class Membership(State):
             self.cut_off = False
             self._reread_all = True
             out.append(self._say(LogLevel.WARNING, "reconnected after being cut off; re-reading the claims"))
-        # what it knows and this robot may not: it was away, or elsewhere (a partition); the
-        # others were heard all along, so the re-read asks the robots that came
-        self._came_since.add(rid)
+        if rid in self.left:
+            # back (a heal, a thaw, a restart): the robots here all along may have parted ways too
+            # meanwhile (a claim refused live is taken from a re-read), so everyone is asked
+            self._reread_all = True
+        else:
+            # here for the first time: what it knows and this robot may not, it learnt elsewhere
+            # (before it reached this robot); it read the rest from the others at its start
+            self._came_since.add(rid)
         if self._resync_at is None:
             self._resync_at = now + self.p.resync_s
         return out

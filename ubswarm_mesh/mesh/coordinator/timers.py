@@ -107,9 +107,10 @@ class Timers(State):
             self._lag_unknown = ""
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
-            # of the robots that came alone (each asked by its relay: asking all N robots at each
-            # of N joins made a start-up of N robots cost N^3 answers), of everyone when this robot
-            # was cut off, a quorum must answer, or too many came to ask one by one
+            # of the robots there for the first time alone (each asked by its relay: asking all N
+            # robots at each of N joins made a start-up of N robots cost N^3 answers); of everyone
+            # after a return or a reconnection, when a quorum must answer, or too many came to ask
+            # one by one
             came, self._came_since = self._came_since, set()
             everyone = self._reread_all or self._resyncing or len(came) > MAX_ASKED_ALONE
             self._reread_all = False
