@@ -311,6 +311,21 @@ def test_a_join_s_reread_asks_the_robots_there_for_the_first_time_and_a_return_a
     assert [c.only for c in of(r9.tick(wait), fx.CatchUp)] == [None]
 
 
+def test_a_reread_of_the_robots_there_for_the_first_time_ends_no_resync_while_the_reread_of_everyone_is_out() -> None:
+    # a start's re-read (of everyone) is out when the first joins' re-read (of those robots alone)
+    # comes back: that one proves nothing of what a quorum holds, whatever it brought
+    r3 = coord("R3", live=())
+    assert r3.start(0.0)[-1] == fx.CatchUp()
+    for r in ("R1", "R2"):
+        r3.on_join(r, 0.1)
+    (fresh,) = of(r3.tick(0.1 + r3.p.resync_s), fx.CatchUp)
+    assert fresh.only == frozenset({"R1", "R2"})
+    assert r3.on_caught_up(0.2 + r3.p.resync_s, "", frozenset({"R1", "R2"}), everyone=False) == []
+    assert r3.paused and not r3.can_decide(1.0)
+    r3.on_caught_up(1.0, "", frozenset({"R1", "R2"}))  # the start's re-read, of everyone
+    assert not r3.paused and r3.can_decide(1.0)
+
+
 def test_a_non_auctioneer_asks_for_an_orphans_claims_only_after_the_wait_and_one_call() -> None:
     # at the wait's end itself every robot asked at once, just as the auctioneer's call went out
     cs = {r: coord(r) for r in FLEET.ids}

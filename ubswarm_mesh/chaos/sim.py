@@ -403,7 +403,7 @@ class World:
                 for body in items:
                     self._at(self.t + 2 * self.delay(), "late", (rid, o, body))
         self._at(self.t + 2 * self.s.net.d_max * (10 if self.t < self.slow_until else 1) + 1e-6, "caughtup",
-                 (rid, mission, frozenset(answered)))
+                 (rid, mission, frozenset(answered), only is None))
 
     def _deliver(self, rid: str, writer: str, body: Any, late: bool) -> None:
         node = self.nodes[rid]
@@ -543,10 +543,10 @@ class World:
         elif kind == "fault":
             self._fault(item)
         elif kind == "caughtup":
-            rid, mission, answered = item
+            rid, mission, answered, everyone = item
             node = self.nodes[rid]
             if node.alive and not node.frozen:
-                self._effects(rid, node.coord.on_caught_up(self.t, mission, answered))
+                self._effects(rid, node.coord.on_caught_up(self.t, mission, answered, everyone=everyone))
         elif kind == "thaw":
             node = self.nodes[item]
             if node.alive:

@@ -214,7 +214,7 @@ class Exchange:
         def caught_up() -> None:
             if not said:
                 said.append(True)
-                self._q.put(inputs.CaughtUp(mission, frozenset(answered)))
+                self._q.put(inputs.CaughtUp(mission, frozenset(answered), everyone=only is None))
 
         def next_get(i: int) -> None:
             if i == len(asks):

@@ -78,6 +78,7 @@ class Answered:
 class CaughtUp:
     mission: str = ""
     answered: frozenset[str] | None = None  # the robots whose claims came back (None: not counted)
+    everyone: bool = True  # asked of every robot (else of a few alone: CatchUp.only)
 
 
 @dataclass(frozen=True, slots=True)

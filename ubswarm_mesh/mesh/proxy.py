@@ -367,8 +367,8 @@ class RobotProxy(Exchange, RobotIO):
                     self._apply(c.on_gathered(token, table, now))
                 case inputs.Answered(mid, sid, call):
                     self._apply(c.on_answered(mid, sid, call, now))
-                case inputs.CaughtUp(mission, answered):
-                    self._apply(c.on_caught_up(now, mission, answered))
+                case inputs.CaughtUp(mission, answered, everyone):
+                    self._apply(c.on_caught_up(now, mission, answered, everyone=everyone))
                 case inputs.HalNews(what, detail):
                     self._on_hal(what, detail)
         except UbswarmError as exc:

@@ -37,11 +37,16 @@ class Membership(State):
         return self._unfresh_since is not None or self._resyncing
 
     @_changes
-    def on_caught_up(self, now: float, mission: str = "", answered: frozenset[str] | None = None) -> list[Effect]:
+    def on_caught_up(self, now: float, mission: str = "", answered: frozenset[str] | None = None,
+                     *, everyone: bool = True) -> list[Effect]:
         """The host handed over everything a CatchUp (of ``mission``, or of all) fetched: work may go
         on, once claims came back from a quorum (``answered``: the robots that relayed claims; None:
         not counted).  A re-read that only a minority answered (a partition, silent so far, came
-        between) says nothing of what the majority decided meanwhile: it is tried again."""
+        between) says nothing of what the majority decided meanwhile: it is tried again.  One that
+        asked a few robots alone (``everyone`` false: the robots there for the first time) brought
+        their news and proves nothing: a re-read of everyone in flight still decides."""
+        if not everyone:
+            return []
         self._catching_up.pop(mission, None)
         n = self.p.quorum if answered is None else len((answered & self.p.fleet) | {self.rid})
         if n < self.p.quorum and self._resyncing and any(self.claims.count(m) for m in self._running()):

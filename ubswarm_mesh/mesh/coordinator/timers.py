@@ -108,11 +108,11 @@ class Timers(State):
         if self._resync_at is not None and now >= self._resync_at:
             self._resync_at = None
             # of the robots there for the first time alone (each asked by its relay: asking all N
-            # robots at each of N joins made a start-up of N robots cost N^3 answers); of everyone
-            # after a return or a reconnection, when a quorum must answer, or too many came to ask
-            # one by one
+            # robots at each of N joins made a start-up of N robots cost N^3 answers; such a re-read
+            # ends no resync, see on_caught_up); of everyone after a return or a reconnection, or
+            # when too many came to ask one by one
             came, self._came_since = self._came_since, set()
-            everyone = self._reread_all or self._resyncing or len(came) > MAX_ASKED_ALONE
+            everyone = self._reread_all or len(came) > MAX_ASKED_ALONE
             self._reread_all = False
             # and the records of missions known here by their claims only (a restart cut off while
             # they ended): nothing else asks for them once their claims stop coming
