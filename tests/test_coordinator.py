@@ -275,15 +275,9 @@ def test_a_reread_after_a_join_or_heal_asks_only_the_records_of_missions_still_r
     for r in ("R1", "R2", "R4"):
         r3.on_join(r, 2.0)
     regained = of(r3.tick(2.0), fx.CatchUp)  # quorum back
-    later = of(r3.tick(2.0 + r3.p.resync_s), fx.CatchUp)  # the joins' own: covered by that one
-    assert regained and not later
-    assert all(c.records == ("rescue",) and not c.mission for c in regained), regained
-    r3.on_caught_up(2.5, "", frozenset({"R1", "R2", "R4"}))
-    r3.on_leave("R4", 3.0)
-    r3.tick(3.0)
-    r3.on_join("R4", 4.0)  # a return alone: a re-read of everyone, once the resync period is up
-    (back,) = of(r3.tick(4.0 + r3.p.resync_s), fx.CatchUp)
-    assert back.records == ("rescue",) and not back.mission and back.only is None, back
+    later = of(r3.tick(2.0 + r3.p.resync_s), fx.CatchUp)  # the joins' own re-read
+    assert regained and later
+    assert all(c.records == ("rescue",) and not c.mission for c in regained + later), regained + later
 
 
 def test_a_join_s_reread_asks_the_robots_there_for_the_first_time_and_a_return_a_reconnection_or_a_quorum_back_asks_everyone(monkeypatch) -> None:
@@ -315,20 +309,6 @@ def test_a_join_s_reread_asks_the_robots_there_for_the_first_time_and_a_return_a
     monkeypatch.setattr(timers, "MAX_ASKED_ALONE", 1)
     r9 = coord("R1", live=("R2", "R3"))
     assert [c.only for c in of(r9.tick(wait), fx.CatchUp)] == [None]
-
-
-def test_joins_seen_before_a_reread_of_everyone_are_not_asked_again() -> None:
-    # a proxy declares its queryables before its token: a get sent after a token was seen reaches them
-    r1 = coord("R1", live=())
-    r1.start(0.0)
-    r1.tick(0.0)  # no quorum yet
-    for r in ("R2", "R3"):
-        r1.on_join(r, 0.1)
-    (regained,) = of(r1.tick(0.1), fx.CatchUp)  # quorum: a re-read of everyone, after both joins
-    assert regained.only is None
-    assert not of(r1.tick(0.1 + r1.p.resync_s), fx.CatchUp)  # nothing left for the joins' own
-    r1.on_join("R4", 1.0)  # one after it: asked alone
-    assert of(r1.tick(1.0 + r1.p.resync_s), fx.CatchUp) == [fx.CatchUp(records=(), only=frozenset({"R4"}))]
 
 
 def test_a_reread_of_the_robots_there_for_the_first_time_ends_no_resync_while_the_reread_of_everyone_is_out() -> None:

@@ -139,15 +139,12 @@ def test_both_fault_kinds_keep_every_invariant() -> None:
 
 def _isolated_holder_with_a_short_lease() -> Schedule:
     """Seed 8's fleet of five: R05, holding s0, is cut off silently from the four others, and it
-    announces a lease of 0.5 s against their 3 s: they notice its silence well before it notices
-    theirs (and pauses).  Lease + fence of the longest lease covers that; a pause time does not.
-    (At 2 s against 0.5 the overlap the fast wait makes was 0.57-0.75 s, by the draws of the
-    lease's jitter: about the checker's ``overlap_s``, so a change of message count hid it.)"""
+    announces a lease of 0.5 s against their 2 s: they notice its silence well before it notices
+    theirs (and pauses).  Lease + fence of the longest lease covers that; a pause time does not."""
     base = random_schedule(8, 5)
     ids = [r.id for r in base.robots]
-    others = tuple(i for i in ids if i != "R05")
-    return replace(base, faults=(Fault(1.0, "partition", groups=(("R05",), others), d=10.0),),
-                   net=replace(base.net, leases=(("R05", 0.5), *((i, 3.0) for i in others))))
+    return replace(base, faults=(Fault(1.0, "partition", groups=(("R05",), tuple(i for i in ids if i != "R05")), d=10.0),),
+                   net=replace(base.net, leases=(("R05", 0.5),)))
 
 
 def test_the_checker_catches_the_fast_wait_applied_to_silent_cuts() -> None:

@@ -20,6 +20,7 @@ from ...wire.messages import (
 )
 from ..claims import decision_refusal, supersedes
 from ..effects import (
+    CatchUp,
     Effect,
     Journal,
     LogLevel,
@@ -104,7 +105,7 @@ class Authority(State):
         self._resyncing = True
         self.version += 1
         return [self._say(level, fmt + "; pausing until the claims are re-read", *args),
-                StopWheels("re-reading the claims"), self._reread_everyone(self._running())]
+                StopWheels("re-reading the claims"), CatchUp(records=self._running())]
 
     def _count_dispute(self, claim: Claim, writer: str) -> None:
         """A catch-up answer for a claim re-read because a holder it dropped came back: count its

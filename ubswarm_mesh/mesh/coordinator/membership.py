@@ -60,15 +60,6 @@ class Membership(State):
             out.append(self._say(LogLevel.INFO, "claims re-read; resuming"))
         return out
 
-    def _reread_everyone(self, records: tuple[str, ...] | None) -> CatchUp:
-        """A re-read of everyone, emitted now.  It covers every robot whose token came before:
-        a proxy declares its queryables before its token, and one session's declarations arrive
-        in order, so a get sent after a token was seen reaches that robot's queryables.  The
-        re-read due after those joins has nothing left to ask (``_came_since``)."""
-        self._came_since.clear()
-        self._reread_all = False
-        return CatchUp(records=records)
-
     def _catch_up(self, mission: str = "", records: tuple[str, ...] | None = None, *, now: float) -> list[Effect]:
         """One CatchUp of ``mission`` at a time (a flood of claims that ask for re-reads must not
         queue gets ahead of the calls for bids); re-reads of all are never held back."""
@@ -108,7 +99,7 @@ class Membership(State):
         as soon as one robot that missed the take-over relays it."""
         self._last_republish = now
         self._resyncing = True
-        return [Publish(Event(self.rid, EventType.JOINED)), self._reread_everyone(None)]
+        return [Publish(Event(self.rid, EventType.JOINED)), CatchUp()]
 
     @_changes
     def on_join(self, rid: str, now: float) -> list[Effect]:
@@ -147,7 +138,7 @@ class Membership(State):
             if back:
                 out += (self._pause_to_reread(LogLevel.INFO, "%s is back, whose work of %s was given away",
                                               rid, ", ".join(f"{m}/{s}" for m, s in back))
-                        if not self._resyncing else [self._reread_everyone(self._running())])
+                        if not self._resyncing else [CatchUp(records=self._running())])
         if self.cut_off:
             self.cut_off = False
             self._reread_all = True

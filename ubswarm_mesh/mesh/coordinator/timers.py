@@ -58,7 +58,7 @@ class Timers(State):
             self._resyncing = True
             self.version += 1
             out += [self._say(LogLevel.WARNING, "not ticked for %.2f s; re-reading the claims before working",
-                              now - self._last_tick), self._reread_everyone(self._running())]
+                              now - self._last_tick), CatchUp(records=self._running())]
         for k in [k for k, v in self._vouched.items() if now >= v[3]]:
             del self._vouched[k]  # an outcome it vouched for did not come in time: answer again
             self.version += 1
@@ -78,7 +78,7 @@ class Timers(State):
             self._quorum_since = now
             self._resyncing = True
             self.version += 1
-            out.append(self._reread_everyone(self._running()))
+            out.append(CatchUp(records=self._running()))
         if fresh:
             fresh = not self._resyncing
         elif self._unfresh_since is None:
@@ -116,9 +116,8 @@ class Timers(State):
             self._reread_all = False
             # and the records of missions known here by their claims only (a restart cut off while
             # they ended): nothing else asks for them once their claims stop coming
-            if came or everyone or self._unknown:  # (a re-read of everyone since the joins covers them)
-                out.append(CatchUp(records=self._running() + tuple(sorted(self._unknown)),
-                                   only=None if everyone or not came else frozenset(came)))
+            out.append(CatchUp(records=self._running() + tuple(sorted(self._unknown)),
+                               only=None if everyone else frozenset(came)))
             out += self._republish(now, done_too=True)
         decide = fresh and self.is_auctioneer()
         for mid, run in sorted(self.runs.items()):
