@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
+from dataclasses import replace
 
 from ubswarm_mesh.keys import Keys
 from ubswarm_mesh.mesh.exchange import Exchange
@@ -84,6 +85,4 @@ def test_a_join_s_reread_asks_the_robot_that_came_alone_and_drops_what_it_relays
 
 
 def replace_by(c: Claim, by: str) -> Claim:
-    from dataclasses import replace
-
     return replace(c, by=by, holders=(by,))

@@ -278,7 +278,7 @@ class Keys:
     def relay(self, rid: str, key: str) -> str:
         """``key`` (a mission key or selector of this swarm) as asked of ``rid`` alone: a get on
         it reaches ``rid``'s relay queryable only, where the same get on ``key`` reaches every
-        proxy's.  A join's re-read asks the robots that came, not the whole fleet again."""
+        proxy's.  A first join's re-read asks the robots that came, not the whole fleet again."""
         head = self.prefix + "/mission/"
         if not key.startswith(head):
             raise ValueError(f"only mission keys are relayed, got {key!r}")

@@ -107,8 +107,9 @@ MAX_INBOX = 10_000  # messages waiting for a proxy's loop; past it new ones are 
 MAX_INBOX_BYTES = 16 << 20  # and their payloads' bytes: a flood of near-limit claims must not grow a peer
 MAX_STATUS_HELD = 256  # held claims listed in one status (the rest counted, not listed)
 MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spec names
-# a join's re-read asks the robots that came one by one (their relays, one get after another) up to
-# this many; more at once (a heal) are asked together in one get to every robot
+# a first join's re-read asks the robots that came one by one (their relays, one get after another)
+# up to this many; more at once (a starting robot's many tokens, two groups that never met) ask
+# everyone in one get
 MAX_ASKED_ALONE = 16
 # a sub-task held by the same first holder, its turn (its predecessors done, none of its other work
 # before it), for more than this many times its duration_s without a finish, is re-auctioned without that holder, who becomes a suspect (docs/threat-model.md "Hog")

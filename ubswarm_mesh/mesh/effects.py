@@ -135,8 +135,8 @@ class CatchUp:
     missions still running here, the only ones that may have ended elsewhere
     unseen: every proxy asking every other for all its records (up to 64 each)
     after each join made a burst that slowed a crash auction by up to a second.
-    ``only``: ask these robots alone (a join's re-read: what the robots that came
-    know; the others were heard all along); ``None``: every robot.
+    ``only``: ask these robots alone (the re-read after first joins: what robots
+    there for the first time know); ``None``: every robot.
     """
 
     mission: str = ""
