@@ -26,7 +26,7 @@ from ubswarm_mesh.errors import ConfigError, MeshError
 from ubswarm_mesh.hal.kinematic import KinematicHal
 from ubswarm_mesh.kb import load_fleet, load_mission, parse_fleet
 from ubswarm_mesh.kb.model import Fleet, GatewaySpec, Mission, SubTask, WorkType
-from ubswarm_mesh.keys import Keys
+from ubswarm_mesh.keys import Keys, unrelay
 from ubswarm_mesh.mesh.control import MissionControl
 from ubswarm_mesh.mesh.net import free_port
 from ubswarm_mesh.mesh.proxy import ProxyOptions, RobotProxy
@@ -191,6 +191,29 @@ def test_a_robot_certificate_cannot_announce_a_mission_command_a_robot_speak_for
     assert not swarm.r2.coord.runs and not list(swarm.r2.coord.claims.all())  # R2 never heard of m1
     assert not swarm.ctl.specs(timeout=2.0)
     token.close()
+
+
+def test_a_robot_certificate_answers_a_reread_on_its_own_relay_only_never_on_another_robots(swarm):
+    """A first join's re-read asks a robot alone on its relay (``P/relay/R/mission/**``), which
+    its ACL lets it answer.  R1's certificate answers every relay with a claim: under its own it
+    arrives (the control), under R2's it is refused at the door, so a re-read of R2 hears R2 only."""
+    own = _wire(Claim("m1", "s1", ("R1",), 1.0, 2), "R1")
+    forged = _wire(Claim("m1", "s1", ("R2",), 1.0, 2), "R2")
+
+    def answer(key: str, _payload: bytes | None) -> list[tuple[str, bytes]]:
+        relayer = unrelay(key)[0]
+        return [(K.relay(relayer, K.claim("m1", "s1", relayer)), own if relayer == "R1" else forged)]
+
+    decl = swarm.r1.queryable(f"{K.prefix}/relay/*/mission/**", answer)
+    try:
+        deadline = time.monotonic() + 30.0
+        while (K.relay("R1", K.claim("m1", "s1", "R1")), own) not in swarm.op.get(K.relay("R1", K.claims()), timeout=2.0):
+            assert time.monotonic() < deadline, "R1's answer on its own relay never came"  # the declaration lags
+        replies = swarm.op.get(K.relay("R2", K.claims()), timeout=5.0)
+        assert forged not in [p for _, p in replies], "R1's certificate answered a re-read of R2"
+        assert all(unrelay(k)[0] == "R2" for k, _ in replies)
+    finally:
+        decl.close()
 
 
 def test_only_an_operator_reads_a_robots_device_over_the_remote_hal(swarm):
