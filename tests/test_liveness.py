@@ -98,6 +98,55 @@ def test_a_token_that_outlives_its_robots_status_is_reported_as_a_copy_once() ->
     assert "R3" not in r1.tokens and r1.left["R3"][0] < 20.0
 
 
+def ticking(r1: Coordinator, start: float, end: float, *, but: tuple[str, ...] = ("R3",)) -> float | None:
+    """R1 hears every robot but ``but`` and ticks every 0.25 s from ``start`` to ``end``: the
+    first tick at which R3 is not live (None if it stays)."""
+    t = start
+    while t <= end + 1e-9:
+        hear(r1, t, but=but)
+        r1.tick(t)
+        if "R3" not in r1.live:
+            return t
+        t = round(t + 0.25, 6)
+    return None
+
+
+def test_each_false_silence_doubles_that_robots_silence_bound_up_to_eight_times_until_a_quiet_spell() -> None:
+    """A robot counted silent and then heard again was there all along (a loaded machine): each
+    such return doubles its bound, as each return makes every robot re-read everyone (at 200
+    robots the bursts delayed statuses past the bound and returns bred returns).  Up to 8x the
+    bound; back to 1x once it was heard for 16 bounds without a false silence."""
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    last, bounds = 9.0, []
+    for _ in range(5):
+        gone = ticking(r1, last + 0.25, last + 20.0)
+        assert gone is not None
+        bounds.append(gone - 0.25 - last)  # ticks are 0.25 s apart: it left at the first one past its bound
+        last = gone + 0.25
+        hear(r1, last)  # R3's status again
+        r1.tick(last)
+        assert "R3" in r1.live
+    assert bounds == pytest.approx([1.0, 2.0, 4.0, 8.0, 8.0])
+    assert r1.live == set(IDS)  # the others, heard all along, never left
+    assert ticking(r1, last + 0.25, last + 16.0, but=()) is None  # 16 bounds heard without a false silence
+    quiet_from = last + 16.0
+    assert not r1._false_silences  # forgotten: the watch wakes for it no more
+    assert ticking(r1, quiet_from + 0.25, quiet_from + 20.0) == quiet_from + 1.25  # its bound is 1x again
+
+
+def test_the_others_silence_across_a_freeze_of_its_own_counts_from_its_thaw() -> None:
+    """A robot frozen itself (not ticked for stall_s) heard nobody meanwhile: nobody is counted
+    silent at its thaw; a robot still unheard a bound after the thaw is."""
+    r1 = swarm(**LIVE, stall_s=0.5)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    r1.tick(20.0)  # frozen from 9 to 20: every status it heard is 11 s old
+    assert r1.live == set(IDS)
+    assert ticking(r1, 20.25, 25.0) == 21.25  # R3, unheard since, leaves a bound after the thaw
+
+
 def r3_gone_silent(at: float) -> Coordinator:
     """R1 of a planned swarm, once R3's status stopped at 9.0 (its token stays) and R1 ticked at ``at``."""
     r1 = swarm(**LIVE)["R1"]

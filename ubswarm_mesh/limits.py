@@ -31,6 +31,8 @@ __all__ = [
     "MAX_STATUS_HELD",
     "MAX_WAIT_S",
     "MAX_PUBLISHERS",
+    "MAX_SILENT_DOUBLINGS",
+    "SILENT_FORGET_BOUNDS",
 ]
 
 # --- one message
@@ -111,6 +113,10 @@ MAX_WAIT_S = 30.0  # wall seconds any get may wait, whatever t_out a mission spe
 # up to this many; more at once (a starting robot's many tokens, two groups that never met) ask
 # everyone in one get
 MAX_ASKED_ALONE = 16
+# a robot counted silent and heard again doubles its silence bound (at most this many times in a
+# row), until it was heard without such a false silence for this many plain bounds
+MAX_SILENT_DOUBLINGS = 3
+SILENT_FORGET_BOUNDS = 16
 # a sub-task held by the same first holder, its turn (its predecessors done, none of its other work
 # before it), for more than this many times its duration_s without a finish, is re-auctioned without that holder, who becomes a suspect (docs/threat-model.md "Hog")
 OVERRUN_FACTOR = 4.0

@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import replace
 
+from ...limits import MAX_SILENT_DOUBLINGS, SILENT_FORGET_BOUNDS
 from ...wire.messages import (
     Event,
     EventType,
@@ -110,7 +111,7 @@ class Membership(State):
         self._token_at[rid] = now
         out = self._came(rid, now)
         if self.p.silent_s > 0:  # its deadline (the watch may have had none: no token yet); the others' stand
-            self._live_due = min(self._live_due, self._last_sign(rid) + self.p.silent_s - 1e-6)
+            self._live_due = min(self._live_due, self._silent_at(rid, now) - 1e-6)
         return out
 
     def _came(self, rid: str, now: float) -> list[Effect]:
@@ -205,6 +206,27 @@ class Membership(State):
         """When ``rid`` last gave a sign of life here: its last status heard, or its token appearing."""
         return max(self.heard.get(rid, -math.inf), self._token_at.get(rid, -math.inf))
 
+    def _extra_silent_s(self, rid: str, now: float) -> float:
+        """How much longer than ``silent_s`` ``rid`` may stay unheard before it is counted silent:
+        after k false silences in a row (counted silent, then heard again) its bound is 2**k times
+        ``silent_s`` (k at most MAX_SILENT_DOUBLINGS), until none came for SILENT_FORGET_BOUNDS
+        plain bounds.  Each false silence was a return, and a return makes every robot re-read
+        the claims from everyone: at 200 robots on two cores such bursts delayed statuses past the
+        bound, and returns bred returns (12,035 silent departures in 10 s of a bench run, of robots
+        whose gateways kept working).  Only liveness waits longer:
+        a silent robot keeps its work a little longer, and one that is frozen does none (its own
+        stall stops its jobs); a cut or a crash is seen by its token, not by this bound."""
+        k, at = self._false_silences.get(rid, (0, -math.inf))
+        if not k or now - at >= SILENT_FORGET_BOUNDS * self.p.silent_s:
+            return 0.0
+        return (2 ** min(k, MAX_SILENT_DOUBLINGS) - 1) * self.p.silent_s
+
+    def _silent_at(self, rid: str, now: float) -> float:
+        """When ``rid``, unheard from now on, is counted silent: its bound after its last sign of life
+        or after this robot's own last freeze, whichever is later (the others' silence across a
+        freeze of its own is its own)."""
+        return max(self._last_sign(rid), self._awake_since) + self.p.silent_s + self._extra_silent_s(rid, now)
+
     def check_live(self, now: float) -> list[Effect]:
         """Liveness is token *and* status (docs/design.md "Liveness: token and status"): a robot
         whose token exists but whose status was not heard for ``silent_s`` is no longer live (it
@@ -225,14 +247,20 @@ class Membership(State):
         out: list[Effect] = []
         for rid in sorted(self.tokens):
             quiet = now - self._last_sign(rid)
-            if quiet <= self.p.silent_s:
+            extra = self._extra_silent_s(rid, now)
+            if quiet <= self.p.silent_s + extra:  # heard within its bound
                 self._ghosted.discard(rid)
                 if rid not in self.live:
+                    k = self._false_silences.get(rid, (0, now))[0] if extra else 0
+                    self._false_silences[rid] = (k + 1, now)  # counted silent, yet it was there
                     out += self._came(rid, now)
                 continue
             if rid in self.live:
+                if now <= self._silent_at(rid, now):
+                    continue  # unheard across a freeze of this robot's own: not yet its silence
                 out += self._went(rid, now, False, f"(silent): its token stays, but no status came for {quiet:.1f} s")
-            if self.p.ghost_s and now - max(self._last_sign(rid), self._awake_since) > self.p.ghost_s \
+            # a copy is told by the same extended bound: a robot whose statuses come that late is slow, not copied
+            if self.p.ghost_s and now - max(self._last_sign(rid), self._awake_since) > self.p.ghost_s + extra \
                     and rid not in self._ghosted:
                 self._ghosted.add(rid)
                 self.ghosts[rid] += 1
@@ -240,6 +268,9 @@ class Membership(State):
                           f"any process keeps its own; another session holds a copy (or {rid}'s program hangs "
                           "with its session up); it is not counted live")
                 out += [self._say(LogLevel.WARNING, "%s", detail), Publish(Event(self.rid, EventType.ERROR, detail=detail))]
+        forget = SILENT_FORGET_BOUNDS * self.p.silent_s
+        for rid in [r for r, (_, at) in self._false_silences.items() if now - at >= forget]:
+            del self._false_silences[rid]  # its bound is the plain one again (and the watch needs no wake for it)
         self._live_due = self._live_watch()
         if out:
             self.version += 1
@@ -267,12 +298,17 @@ class Membership(State):
         (:meth:`on_heard`); a live robot still marked a copy runs the loop too (it clears that
         mark)."""
         due = math.inf
+        forget = SILENT_FORGET_BOUNDS * self.p.silent_s
         for rid in self.tokens:
             last = self._last_sign(rid)
+            k, at = self._false_silences.get(rid, (0, -math.inf))
+            extra = self._extra_silent_s(rid, at) if k else 0.0  # as it stands until at + forget
             if rid in self.live:
-                due = min(due, last + self.p.silent_s)
+                due = min(due, max(last, self._awake_since) + self.p.silent_s + extra)
             elif self.p.ghost_s and rid not in self._ghosted:
-                due = min(due, max(last, self._awake_since) + self.p.ghost_s)
+                due = min(due, max(last, self._awake_since) + self.p.ghost_s + extra)
+            if extra:
+                due = min(due, at + forget)  # its bound shrinks back then
         return due - 1e-6
 
     def _pause_if_no_quorum(self, now: float) -> list[Effect]:

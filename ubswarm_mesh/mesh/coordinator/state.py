@@ -244,7 +244,11 @@ class State:
         self.heard: dict[str, float] = {}  # fleet robot -> when the host last heard a message from it
         self.left: dict[str, tuple[float, bool]] = {}  # fleet robot -> (when its token went, by a close?)
         self._last_tick: float | None = None
-        self._awake_since = -math.inf  # the end of its own last freeze (a tick after stall_s): the copy watch restarts
+        self._awake_since = -math.inf  # the end of its own last freeze (a tick after stall_s): the watches restart
+        # robots counted silent that were heard again (a false silence): (how many in a row, when the
+        # last was); each doubles that robot's silence bound, up to 2**MAX_SILENT_DOUBLINGS, until it
+        # has been heard without one for SILENT_FORGET_BOUNDS plain bounds (Membership._extra_silent_s)
+        self._false_silences: dict[str, tuple[int, float]] = {}
         # check_live has nothing to do before this (-inf: a sign of life, a token or the live set moved)
         self._live_due = -math.inf
         self.jobs: dict[tuple[str, str], int] = {}  # running: key -> epoch
