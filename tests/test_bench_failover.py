@@ -119,3 +119,20 @@ def test_small_run_reports_every_figure() -> None:
     assert rep["memory"]["gateway"]["proxies"] == 2
     ratio = next(f for f in rep["figures"] if f["name"] == "takeover p99 / raw p99")
     assert ratio["value"] == pytest.approx(tot["p99_ms"] / raw["p99_ms"], rel=0.01)
+
+
+def test_a_run_through_a_router_takes_over_with_every_process_a_client_of_it() -> None:
+    """``--router``: holders, gateways and the observer are Zenoh clients of one ``ubswarm
+    router`` (a client talks to its router only), so the take-overs seen went through it."""
+    argv = [sys.executable, "-m", "ubswarm_mesh.cli.main", "bench", "failover", "--router", "--peers", "3", "--rounds", "2",
+            "--warmup", "1", "--crash-rounds", "1", "--stop-rounds", "1", "--fanout-s", "1", "--rt-rounds", "30",
+            "--timeout", "60", "--json"]
+    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rep = json.loads(done.stdout)
+    assert any("--router" in n for n in rep["notes"])
+    assert rep["sensor"]["total"]["n"] == 2 and rep["sensor"]["winners"] == ["g00"]
+    assert rep["crash"]["total"]["n"] == 1 and rep["crash"]["winners"] == ["g00"]
+    stop = rep["crash"]["sigstop"]
+    assert stop["total"]["n"] == 1 and stop["thawed_working_statuses"] == 0
+    assert rep["fanout"]["received"] > 0 and not rep["fanout"]["silent"]

@@ -37,7 +37,9 @@ machine (about 35 MiB and a Python interpreter's start-up each), and the
 bidders' side of an auction is only a queryable answering under the
 proxy's lock.  Every session listens on its own free loopback port and
 connects to every one already listening (processes start one after the
-other), multicast scouting off.  The bench process is the observer (commands, mission specs, and a subscriber on the
+other), multicast scouting off.  With ``--router`` every process is instead a Zenoh client of one
+``ubswarm router`` on loopback (one link each; the router fans out), the raw round trip still a peer
+mesh.  The bench process is the observer (commands, mission specs, and a subscriber on the
 whole swarm that timestamps claims, events, rounds and statuses).
 
 The fleet and mission are generated: N virtual robots (Arduino Uno, two
@@ -527,7 +529,7 @@ class _Run:
 
     def __init__(self, layout: Layout, *, lease_s: float, status_hz: float, workdir: Path,
                  progress: Callable[[str], None], timeout: float, seed: int, observer_host: str = "127.0.0.1",
-                 secure: bool = False) -> None:
+                 secure: bool = False, router: bool = False) -> None:
         from ..kb import load_fleet, load_mission
         from ..mesh.net import free_port
         from ..mesh.session import MeshConfig, open_session
@@ -556,14 +558,37 @@ class _Run:
         self.mission = load_mission(mission_file)
         self.ports = {r: free_port() for r in layout.ids}
         self.observer_ep = f"tcp/{observer_host}:{free_port(observer_host)}"
+        # --router: every process a client of one router (one link each, the router fans out), not a peer mesh
+        self.router: _Child | None = None
+        self.router_ep = f"tcp/{observer_host}:{free_port(observer_host)}" if router else None
+        if self.router_ep is not None:
+            (workdir / "client.json5").write_text('{ mode: "client" }\n')
+            self.router = _Child("router", ["ubswarm_mesh.cli.main", "router", "--listen", self.router_ep,
+                                            "--lease", f"{lease_s:g}"], workdir / "router.log", ())
         self.children: list[_Child] = []
         self.holder_proc: dict[str, _Child] = {}
         self.gateway_args: dict[int, list[str]] = {}  # more arguments of gateway i's process
-        self.session = open_session(MeshConfig(listen=(self.observer_ep,), connect=(),
-                                               multicast_scouting=False, lease_s=lease_s,
-                                               tls=None if self.pki is None else self.pki.tls("operator")))
+        if self.router_ep is not None:
+            self.session = self._client_of_router(MeshConfig(mode="client", connect=(self.router_ep,),
+                                                             lease_s=lease_s), open_session)
+        else:
+            self.session = open_session(MeshConfig(listen=(self.observer_ep,), connect=(),
+                                                   multicast_scouting=False, lease_s=lease_s,
+                                                   tls=None if self.pki is None else self.pki.tls("operator")))
         self.obs = _Observer(self.session, self.swarm)
         self._round = 0
+
+    def _client_of_router(self, cfg: Any, open_session: Callable[[Any], Any]) -> Any:
+        """The observer's client session, once the router listens (a client's open fails until then)."""
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                return open_session(cfg)
+            except MeshError:
+                assert self.router is not None
+                if not self.router.alive() or time.monotonic() > deadline:
+                    raise MeshError(f"the bench's router did not come up; see {self.router.log}") from None
+                time.sleep(0.2)
 
     def where(self, rid: str) -> tuple[str, tuple[str, ...]]:
         """The address the process of ``rid`` listens on, and the prefix that runs it there
@@ -588,6 +613,8 @@ class _Run:
         # the observer's endpoint alone (gossip for the rest) left peers unseen at N=50.
         # One endpoint per process: a gateway's session listens on all its robots' ports, and dialling
         # each of them opened links Zenoh closes as duplicates (and retries), 10x the churn at N=200.
+        if self.router_ep is not None:
+            return ["--connect", self.router_ep]
         up = [self._endpoint(c.robots[0]) for c in self.children if c.alive()]
         return [a for ep in [self.observer_ep, *up] for a in ("--connect", ep)]
 
@@ -595,7 +622,8 @@ class _Run:
         t0 = time.perf_counter()
         ep = self._endpoint(rid)
         argv = ["ubswarm_mesh.cli.main", "peer", "--fleet", str(self.fleet_file), "--robot", rid, "--speed", "1",
-                "--status-hz", f"{self.status_hz:g}", "--swarm", self.swarm, "--listen", ep,
+                "--status-hz", f"{self.status_hz:g}", "--swarm", self.swarm,
+                *(["--config", str(self.dir / "client.json5")] if self.router_ep else ["--listen", ep]),
                 "--lease", f"{self.lease_s:g}", *self._connect_args(),
                 # plain on purpose when not --secure: namespaced hosts are this machine's own test hosts
                 *(self._secure_args() or ["--insecure"])]
@@ -610,7 +638,7 @@ class _Run:
         host, prefix = self.where(robots[0])
         argv = ["ubswarm_mesh.bench.failover", "--fleet", str(self.fleet_file), "--swarm", self.swarm,
                 "--lease", f"{self.lease_s:g}", "--status-hz", f"{self.status_hz:g}", "--host", host]
-        argv += self._connect_args()
+        argv += self._connect_args() + (["--mode", "client"] if self.router_ep else [])
         argv += [a for r in robots for a in ("--robot", f"{r}={self.ports[r]}")]
         argv += self._secure_args(f"gw{i}")
         argv += self.gateway_args.get(i, [])
@@ -833,6 +861,8 @@ class _Run:
             self.session.close()
         except MeshError:
             pass
+        if self.router is not None:
+            self.router.stop()
 
 
 def _rounds(run: _Run, layout: Layout, warmup: int, rounds: int, crash_rounds: int,
@@ -920,6 +950,7 @@ def bench_failover(
     keep: bool = False,
     seed: int = 1,
     secure: bool = False,
+    router: bool = False,
     progress: Callable[[str], None] = lambda _m: None,
 ) -> FailoverReport:
     """Run every figure of the module docstring in one go and report them with their targets.
@@ -927,6 +958,8 @@ def bench_failover(
     ``secure``: then a second swarm of the same layout on mutual TLS under the fleet's ACL
     (``--secure``) runs the same sensor and crash rounds; the figures add its takeover
     latencies and their ratio to the plain ones (target: TLS adds under 20 % at N=20).
+    ``router``: every process (holders, gateways, the observer) a Zenoh client of one ``ubswarm
+    router`` on loopback instead of a peer of all the others; the raw round trip stays a peer mesh.
     """
     from .roundtrip import query_roundtrip
 
@@ -942,10 +975,12 @@ def bench_failover(
         raise ValueError(f"--status-hz must be in (0, 100] and --fanout-s > 0, got {status_hz}, {fanout_s}")
     if not sys.platform.startswith("linux"):
         raise MeshError("bench failover reads /proc/<pid>/status and needs Linux")
+    if router and secure:
+        raise ValueError("--router and --secure do not run together yet; run one, then the other")
     t_start = time.perf_counter()
     workdir = Path(tempfile.mkdtemp(prefix="ubswarm-failover-"))
     run = _Run(layout, lease_s=lease_s, status_hz=status_hz, workdir=workdir, progress=progress, timeout=timeout,
-               seed=seed)
+               seed=seed, router=router)
     failed = True
     tls: dict[str, Any] | None = None
     try:
@@ -995,6 +1030,8 @@ def bench_failover(
             + _tls_figures(peers, sensor, crash, tls))
     lay = {"holders": list(layout.holders), "gateways": [list(g) for g in layout.gateways]}
     notes = []
+    if router:
+        notes.append("note: --router: every process a client of one router; the raw round trip is a peer mesh")
     if fan["stale_claims"]:
         notes.append("note: after every mission was stopped, these robots still report claims of stopped missions "
                      "(a claim that arrives after the stop is applied again): "
@@ -1025,6 +1062,8 @@ def gateway_main(argv: Sequence[str]) -> int:
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--robot", action="append", required=True, metavar="ID=PORT")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer",
+                   help="peer (listens on its robots' ports) or client of the router it connects to")
     p.add_argument("--secure", default=None, metavar="DIR")
     p.add_argument("--identity", default=None)
     p.add_argument("--tracemalloc", default=None, metavar="DIR",
@@ -1038,13 +1077,13 @@ def gateway_main(argv: Sequence[str]) -> int:
     fleet = load_fleet(args.fleet)
 
     # one session for the whole gateway, listening on every port the layout gave its robots
-    own = tuple(f"tcp/{args.host}:{port}" for port in ports.values())
+    own = tuple(f"tcp/{args.host}:{port}" for port in ports.values()) if args.mode == "peer" else ()
     tls = None
     if args.secure:
         from ..security.pki import load_pki
 
         tls = load_pki(args.secure).tls(args.identity)
-    session = open_session(MeshConfig(listen=own, connect=tuple(args.connect), multicast_scouting=False,
+    session = open_session(MeshConfig(mode=args.mode, listen=own, connect=tuple(args.connect), multicast_scouting=False,
                                       lease_s=args.lease, scouting_delay_s=0.0, tls=tls))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -1084,7 +1123,7 @@ def failover_of_args(args: argparse.Namespace, progress: Callable[[str], None]) 
         args.peers, rounds=args.rounds, warmup=args.warmup, crash_rounds=args.crash_rounds, stop_rounds=args.stop_rounds, lease_s=args.lease,
         status_hz=args.status_hz, fanout_s=args.fanout_s, rt_rounds=args.rt_rounds, holders=args.holders,
         per_gateway=args.per_gateway, timeout=args.timeout, keep=args.keep, seed=args.seed, secure=args.secure,
-        progress=progress)
+        router=getattr(args, "router", False), progress=progress)
 
 
 if __name__ == "__main__":  # the gateway child of the bench

@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the sensor and crash rounds with the processes spread over H hosts in network "
                         "namespaces (2..9), beside this host's figures. "
                         "NEEDS ROOT and iproute2 (1: this host only)")
+    p.add_argument("--router", action="store_true",
+                   help="every process a Zenoh client of one `ubswarm router` on loopback (one link each, the "
+                        "router fans out) instead of a peer of all the others")
     p.add_argument("--secure", action="store_true",
                    help="then run the same rounds on mutual TLS under the fleet's ACL and report the ratio "
                         f"(target <= {TLS_RATIO_TARGET:g}x at N=20)")
@@ -48,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> Any:
     if getattr(args, "hosts", 1) != 1:
-        if args.secure:
-            raise ValueError("--hosts and --secure do not run together yet; run one, then the other")
+        if args.secure or getattr(args, "router", False):
+            raise ValueError("--hosts runs with neither --secure nor --router yet; run one, then the other")
         return run_hosts(args, progress)
     return failover_of_args(args, progress)
