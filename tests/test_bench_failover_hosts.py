@@ -47,9 +47,15 @@ def test_hosts_out_of_range_is_exit_2() -> None:
     assert done.returncode == 2 and "--hosts must be 1 (this host only) or 2..9" in done.stderr, done.stderr
 
 
-def test_hosts_with_secure_is_refused_with_exit_2() -> None:
-    done = subprocess.run([*CMD, "--hosts", "3", "--secure"], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert done.returncode == 2 and "--hosts and --secure do not run together yet" in done.stderr, done.stderr
+@pytest.mark.parametrize("flag", ["--secure", "--router"])
+def test_hosts_with_secure_or_router_is_refused_with_exit_2(flag: str) -> None:
+    done = subprocess.run([*CMD, "--hosts", "3", flag], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 2 and f"--hosts and {flag} do not run together yet" in done.stderr, done.stderr
+
+
+def test_router_with_secure_is_refused_with_exit_2() -> None:
+    done = subprocess.run([*CMD, "--router", "--secure"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 2 and "--router and --secure do not run together yet" in done.stderr, done.stderr
 
 
 @pytest.mark.slow

@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, progress: Callable[[str], None]) -> Any:
     if getattr(args, "hosts", 1) != 1:
-        if args.secure or getattr(args, "router", False):
-            raise ValueError("--hosts runs with neither --secure nor --router yet; run one, then the other")
+        for flag in ("secure", "router"):
+            if getattr(args, flag, False):
+                raise ValueError(f"--hosts and --{flag} do not run together yet; run one, then the other")
         return run_hosts(args, progress)
     return failover_of_args(args, progress)
