@@ -10,11 +10,13 @@ robots whose machine lacks the behaviour's package hand the round over.
 
 from __future__ import annotations
 
+import fcntl
 import importlib
 import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -52,13 +54,20 @@ ROBOTS = ["P1", "P2", "P3"]
 
 
 @pytest.fixture(scope="module")
-def patrol_pkg():
-    """examples/patrol installed for real (no deps, no build isolation: the venv's setuptools)."""
-    r = subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--no-compile",
-         "--disable-pip-version-check", str(EXAMPLE)],
-        capture_output=True, text=True, timeout=300,
-    )
+def patrol_pkg(tmp_path_factory):
+    """examples/patrol installed for real (no deps, no build isolation: the venv's setuptools).
+    Each pytest worker that runs this module installs it: from a copy of its own (pip builds in
+    the source tree, and two workers sharing ``build/`` failed one of them), one worker at a
+    time (a lock file beside the venv)."""
+    src = tmp_path_factory.mktemp("patrol") / "patrol"
+    shutil.copytree(EXAMPLE, src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    with open(Path(sys.prefix) / ".patrol-install.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        r = subprocess.run(
+            [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--no-compile",
+             "--disable-pip-version-check", str(src)],
+            capture_output=True, text=True, timeout=300,
+        )
     assert r.returncode == 0, r.stderr
     importlib.invalidate_caches()
     return importlib.import_module("ubswarm_patrol")
