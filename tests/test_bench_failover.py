@@ -8,6 +8,8 @@ belong to the benchmark, not to tests.
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -126,11 +128,17 @@ def test_a_run_through_a_router_takes_over_with_every_process_a_client_of_it() -
     router`` (a client talks to its router only), so the take-overs seen went through it."""
     argv = [sys.executable, "-m", "ubswarm_mesh.cli.main", "bench", "failover", "--router", "--peers", "3", "--rounds", "2",
             "--warmup", "1", "--crash-rounds", "1", "--stop-rounds", "1", "--fanout-s", "1", "--rt-rounds", "30",
-            "--timeout", "60", "--json"]
+            "--timeout", "60", "--keep", "--json"]
     done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     rep = json.loads(done.stdout)
     assert any("--router" in n for n in rep["notes"])
+    kept = Path(re.search(r"logs kept in (\S+)", done.stderr).group(1))
+    try:  # the router logs each session that connects: the observer, 1 gateway, the holder and its restarts
+        joined = re.findall(r"router: (\w+) \S+ connected", (kept / "router.log").read_text())
+    finally:
+        shutil.rmtree(kept, ignore_errors=True)
+    assert len(joined) >= 1 + len(rep["layout"]["gateways"]) + len(rep["layout"]["holders"]) and set(joined) == {"client"}, joined
     assert rep["sensor"]["total"]["n"] == 2 and rep["sensor"]["winners"] == ["g00"]
     assert rep["crash"]["total"]["n"] == 1 and rep["crash"]["winners"] == ["g00"]
     stop = rep["crash"]["sigstop"]

@@ -136,6 +136,28 @@ def test_each_false_silence_doubles_that_robots_silence_bound_up_to_eight_times_
     assert ticking(r1, quiet_from + 0.25, quiet_from + 20.0) == quiet_from + 1.25  # its bound is 1x again
 
 
+def test_a_robot_s_false_silences_lengthen_its_own_bound_only() -> None:
+    """R3 falls silent and comes back three times (its bound grows to 8x); R2, silent next, is
+    still counted gone after the plain bound."""
+    r1 = swarm(**LIVE)["R1"]
+    hear(r1, 9.0)
+    r1.tick(9.0)
+    last = 9.0
+    for _ in range(3):
+        gone = ticking(r1, last + 0.25, last + 20.0)
+        assert gone is not None
+        last = gone + 0.25
+        hear(r1, last)
+        r1.tick(last)
+    assert r1._extra_silent_s("R3", last) == pytest.approx(7.0)  # 8x the 1 s bound
+    t = last
+    while "R2" in r1.live:  # everyone heard but R2, from `last` on
+        t = round(t + 0.25, 6)
+        hear(r1, t, but=("R2",))
+        r1.tick(t)
+    assert t == pytest.approx(last + 1.25)
+
+
 def test_the_others_silence_across_a_freeze_of_its_own_counts_from_its_thaw() -> None:
     """A robot frozen itself (not ticked for stall_s) heard nobody meanwhile: nobody is counted
     silent at its thaw; a robot still unheard a bound after the thaw is."""

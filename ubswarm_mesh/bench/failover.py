@@ -569,8 +569,7 @@ class _Run:
         self.holder_proc: dict[str, _Child] = {}
         self.gateway_args: dict[int, list[str]] = {}  # more arguments of gateway i's process
         if self.router_ep is not None:
-            self.session = self._client_of_router(MeshConfig(mode="client", connect=(self.router_ep,),
-                                                             lease_s=lease_s), open_session)
+            self.session = self._client_of_router(MeshConfig(mode="client", connect=(self.router_ep,), lease_s=lease_s))
         else:
             self.session = open_session(MeshConfig(listen=(self.observer_ep,), connect=(),
                                                    multicast_scouting=False, lease_s=lease_s,
@@ -578,8 +577,10 @@ class _Run:
         self.obs = _Observer(self.session, self.swarm)
         self._round = 0
 
-    def _client_of_router(self, cfg: Any, open_session: Callable[[Any], Any]) -> Any:
+    def _client_of_router(self, cfg: Any) -> Any:
         """The observer's client session, once the router listens (a client's open fails until then)."""
+        from ..mesh.session import open_session
+
         deadline = time.monotonic() + self.timeout
         while True:
             try:
@@ -587,6 +588,7 @@ class _Run:
             except MeshError:
                 assert self.router is not None
                 if not self.router.alive() or time.monotonic() > deadline:
+                    self.router.stop()  # no _Run to close it: the bench has not started yet
                     raise MeshError(f"the bench's router did not come up; see {self.router.log}") from None
                 time.sleep(0.2)
 

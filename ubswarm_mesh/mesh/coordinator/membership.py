@@ -217,9 +217,14 @@ class Membership(State):
         a silent robot keeps its work a little longer, and one that is frozen does none (its own
         stall stops its jobs); a cut or a crash is seen by its token, not by this bound."""
         k, at = self._false_silences.get(rid, (0, -math.inf))
-        if not k or now - at >= SILENT_FORGET_BOUNDS * self.p.silent_s:
+        if not k or now - at >= self._forget_s:
             return 0.0
         return (2 ** min(k, MAX_SILENT_DOUBLINGS) - 1) * self.p.silent_s
+
+    @property
+    def _forget_s(self) -> float:
+        """How long after its last false silence a robot's bound is the plain one again."""
+        return SILENT_FORGET_BOUNDS * self.p.silent_s
 
     def _silent_at(self, rid: str, now: float) -> float:
         """When ``rid``, unheard from now on, is counted silent: its bound after its last sign of life
@@ -268,8 +273,7 @@ class Membership(State):
                           f"any process keeps its own; another session holds a copy (or {rid}'s program hangs "
                           "with its session up); it is not counted live")
                 out += [self._say(LogLevel.WARNING, "%s", detail), Publish(Event(self.rid, EventType.ERROR, detail=detail))]
-        forget = SILENT_FORGET_BOUNDS * self.p.silent_s
-        for rid in [r for r, (_, at) in self._false_silences.items() if now - at >= forget]:
+        for rid in [r for r, (_, at) in self._false_silences.items() if now - at >= self._forget_s]:
             del self._false_silences[rid]  # its bound is the plain one again (and the watch needs no wake for it)
         self._live_due = self._live_watch()
         if out:
@@ -298,17 +302,16 @@ class Membership(State):
         (:meth:`on_heard`); a live robot still marked a copy runs the loop too (it clears that
         mark)."""
         due = math.inf
-        forget = SILENT_FORGET_BOUNDS * self.p.silent_s
         for rid in self.tokens:
             last = self._last_sign(rid)
-            k, at = self._false_silences.get(rid, (0, -math.inf))
-            extra = self._extra_silent_s(rid, at) if k else 0.0  # as it stands until at + forget
+            at = self._false_silences.get(rid, (0, -math.inf))[1]
+            extra = self._extra_silent_s(rid, at)  # as it stands until its forget time
             if rid in self.live:
                 due = min(due, max(last, self._awake_since) + self.p.silent_s + extra)
             elif self.p.ghost_s and rid not in self._ghosted:
                 due = min(due, max(last, self._awake_since) + self.p.ghost_s + extra)
             if extra:
-                due = min(due, at + forget)  # its bound shrinks back then
+                due = min(due, at + self._forget_s)  # its bound shrinks back then
         return due - 1e-6
 
     def _pause_if_no_quorum(self, now: float) -> list[Effect]:
