@@ -16,9 +16,11 @@ def test_bench_record_small_run_loses_nothing_and_reports_the_target() -> None:
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(p.stdout)
     z = r["zenoh"]
-    for phase in ("raw", "recorder_json", "recorder_raw"):
+    for phase in ("raw", "recorder_json", "recorder_json_paced", "recorder_raw"):
         assert z[phase]["lost"] == 0 and z[phase]["rate"] > 0, (phase, z[phase])
     assert z["recorder_json"]["in_file"] == 2000
+    pub = z["recorder_json_paced"]["publisher"]  # held to the target rate: 2000 messages take 40 ms at least
+    assert pub["seconds"] >= 2000 / 50_000
     mix = r["mix"]
     assert mix["robots"] == 5 and mix["by_type"]["status"] > 0 and mix["mb_per_robot_hour"] > 0
     assert mix["raw_bytes"] < mix["wire_bytes"]  # compressed chunks

@@ -78,10 +78,41 @@ def _encode_json(obj: Any, payload: bytes) -> bytes:
     return _STD_JSON(obj).encode()
 
 
+def _as_json(payload: bytes, pack: Any) -> tuple[dict[str, Any], bytes] | None:
+    """(the message, its JSON) when ``payload`` is a wire message that JSON holds exactly
+    (packing the decoded map again gives back ``payload``), else None: it is kept raw."""
+    if _fast_codec is not None and _orjson_dumps is not None and _NON_FINITE.search(payload) is None:
+        # msgspec decodes and packs again in about half msgpack's time.  It reads more than
+        # unpackb(strict_map_key=True) does (int keys; timestamps as datetimes), and orjson
+        # refuses each of those (a non-str key; a datetime passed through): whatever it
+        # refuses, or a payload it would keep raw, takes the reference path below: both write the same file.
+        decode, encode = _fast_codec
+        try:
+            obj = decode(payload)
+            if type(obj) is dict and obj.get("type") in BODY_TYPES and encode(obj) == payload:
+                return obj, _orjson_dumps(obj, option=_PASSTHROUGH)
+        except Exception:  # noqa: BLE001 - decided by the reference path
+            pass
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        if type(obj) is dict and obj.get("type") in BODY_TYPES and pack(obj) == payload:
+            return obj, _encode_json(obj, payload)
+    except Exception:  # noqa: BLE001 - msgpack and json raise several types; the bytes are kept verbatim
+        pass
+    return None
+
+
 try:
+    from orjson import OPT_PASSTHROUGH_DATETIME as _PASSTHROUGH
     from orjson import dumps as _orjson_dumps
 except ImportError:  # pragma: no cover - a dependency; the stdlib still writes the same JSON, slower
-    _orjson_dumps = None
+    _orjson_dumps, _PASSTHROUGH = None, 0
+try:
+    import msgspec as _msgspec
+
+    _fast_codec: tuple[Any, Any] | None = (_msgspec.msgpack.Decoder().decode, _msgspec.msgpack.Encoder().encode)
+except ImportError:  # optional (no wheel for every board): msgpack reads and packs the same, slower
+    _fast_codec = None
 _ALIVE = (b'{"alive":false}', b'{"alive":true}')
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -190,15 +221,12 @@ class RecordingWriter:
         st.bytes_in += len(payload)
         data, what, seq = payload, "raw", 0
         if not self._raw:
-            try:
-                obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-                tname = obj.get("type") if type(obj) is dict else None
-                if tname in BODY_TYPES and self._pack(obj) == payload:
-                    data, what = _encode_json(obj, payload), tname
-                    s = obj.get("seq")
-                    seq = s if type(s) is int and 0 <= s < 1 << 32 else 0
-            except Exception:  # noqa: BLE001 - msgpack and json raise several types; the bytes are kept verbatim
-                pass
+            js = _as_json(payload, self._pack)
+            if js is not None:
+                obj, data = js
+                what = obj["type"]
+                s = obj.get("seq")
+                seq = s if type(s) is int and 0 <= s < 1 << 32 else 0
         if what == "raw":
             st.raw += 1
             st.by_type["raw"] += 1
@@ -256,6 +284,7 @@ def _fast_add_message(w: Any) -> Any:
     knows (then add_message is used): the tests compare both files byte for byte.
     """
     import struct
+    from itertools import chain
 
     from mcap.opcode import Opcode
     from mcap.records import MessageIndex
@@ -264,10 +293,20 @@ def _fast_add_message(w: Any) -> Any:
     cb = getattr(w, "_Writer__chunk_builder", None)
     fin = getattr(w, "_Writer__maybe_finalize_chunk", None)
     rw = getattr(cb, "record_writer", None)
-    if st is None or fin is None or not hasattr(cb, "message_indices") or not isinstance(getattr(rw, "_buffer", None), BytesIO):
+    size = getattr(w, "_Writer__chunk_size", None)
+    if st is None or fin is None or type(size) is not int or not hasattr(cb, "message_indices") or not isinstance(getattr(rw, "_buffer", None), BytesIO):
         return None
     head, opcode = struct.Struct("<BQHIQQ").pack, int(Opcode.MESSAGE)
     counts, indices = st.channel_message_counts, cb.message_indices
+    index_head, index_op = struct.Struct("<BQHI").pack, int(Opcode.MESSAGE_INDEX)
+
+    class PackedIndex(MessageIndex):
+        """A chunk's message index written in one pack (mcap writes 8 bytes at a time: a fifth of the writer)."""
+
+        def write(self, stream: Any) -> None:
+            r = self.records
+            stream.write(index_head(index_op, 6 + 16 * len(r), self.channel_id, 16 * len(r)))
+            stream.write(struct.pack(f"<{2 * len(r)}Q", *chain.from_iterable(r)))
 
     def add(cid: int, t: int, data: bytes, seq: int) -> None:
         if st.message_count == 0 or t < st.message_start_time:
@@ -283,12 +322,14 @@ def _fast_add_message(w: Any) -> Any:
         buf = rw._buffer  # replaced when a chunk ends
         idx = indices.get(cid)
         if idx is None:
-            idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
-        idx.records.append((t, buf.tell()))
+            idx = indices[cid] = PackedIndex(channel_id=cid, records=[])
+        at = buf.tell()
+        idx.records.append((t, at))
         cb.num_messages += 1
         buf.write(head(opcode, 22 + len(data), cid, seq, t, t))
         buf.write(data)
-        fin()
+        if at + 31 + len(data) > size:  # the chunk's size after it (mcap's own test, without its calls)
+            fin()
 
     return add
 
