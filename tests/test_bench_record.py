@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ubswarm_mesh.bench.record import TARGET_RATE, RecordBenchReport, paced_met
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -25,3 +27,13 @@ def test_bench_record_small_run_loses_nothing_and_reports_the_target() -> None:
     assert mix["robots"] == 5 and mix["by_type"]["status"] > 0 and mix["mb_per_robot_hour"] > 0
     assert mix["raw_bytes"] < mix["wire_bytes"]  # compressed chunks
     assert r["writer"]["json"]["rate"] > 0 and r["writer"]["raw"]["rate"] > 0
+    # the table a person reads states the target and its verdict on the paced phase
+    rep = RecordBenchReport(r["params"], {k: v for k, v in r.items() if k not in ("bench", "params")})
+    verdict = "met" if paced_met(z["recorder_json_paced"]) else "MISSED"
+    assert f"target {TARGET_RATE} msg/s on one core without loss (JSON recorder, paced): {verdict}" in rep.table()
+
+
+def test_the_paced_target_needs_nothing_lost_and_a_rate_within_two_percent_of_it() -> None:
+    assert paced_met({"lost": 0, "rate": 0.98 * TARGET_RATE})
+    assert not paced_met({"lost": 0, "rate": 0.97 * TARGET_RATE})
+    assert not paced_met({"lost": 1, "rate": TARGET_RATE})
